@@ -1,0 +1,1 @@
+//! The PPO learner. See the learner issue.
