@@ -1,0 +1,335 @@
+//! The actor's configuration: raw values read from TOML, validated, with every default in one place.
+//!
+//! Relative paths inside a configuration file are resolved against the directory of that file;
+//! the built-in defaults are relative to the current directory (the project root under `make`).
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// A configuration value that is out of its range, or a file that could not be read or parsed.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config field `{field}`: {message}")]
+    Invalid { field: &'static str, message: String },
+}
+
+fn invalid(field: &'static str, message: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid { field, message: message.into() }
+}
+
+/// Everything one actor needs to build its network and run its simulation.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    pub network: NetworkConfig,
+    pub sumo: SumoConfig,
+    pub signal: SignalConfig,
+    pub observation: ObservationConfig,
+    pub reward: RewardConfig,
+    pub controllers: ControllersConfig,
+}
+
+impl ActorConfig {
+    /// Reads and validates a TOML file; relative paths in it become relative to its directory.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let mut config: ActorConfig = toml::from_str(&text)
+            .map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        config.resolve_paths(base);
+        config.validate()?;
+        Ok(config)
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let resolve = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Geometry::Coordinates { file } = &mut self.network.geometry {
+            resolve(file);
+        }
+        resolve(&mut self.network.cache_dir);
+        if let Some(home) = &mut self.sumo.home {
+            resolve(home);
+        }
+    }
+
+    /// Checks every value against its range; the error names the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let n = &self.network;
+        if n.rows == 0 || n.cols == 0 {
+            return Err(invalid("network.rows/cols", "the grid needs at least one row and one column"));
+        }
+        if n.rows > 50 || n.cols > 50 {
+            return Err(invalid("network.rows/cols", "at most 50 × 50 intersections"));
+        }
+        positive("network.outer_length_m", n.outer_length_m)?;
+        positive("network.speed_limit_mps", n.speed_limit_mps)?;
+        if let Geometry::Regular { spacing_m } = n.geometry {
+            positive("network.geometry.spacing_m", spacing_m)?;
+        }
+        let s = &self.signal;
+        if s.yellow_s == 0 {
+            return Err(invalid("signal.yellow_s", "a clearance needs at least 1 s of yellow"));
+        }
+        if s.min_green_s == 0 {
+            return Err(invalid("signal.min_green_s", "every phase change shows at least 1 s of green"));
+        }
+        let o = &self.observation;
+        positive("observation.max_phase_time_s", o.max_phase_time_s)?;
+        positive("observation.jam_spacing_m", o.jam_spacing_m)?;
+        positive("observation.queue_norm_vehicles", o.queue_norm_vehicles)?;
+        positive("observation.halting_speed_mps", o.halting_speed_mps)?;
+        finite("reward.kappa_speed", self.reward.kappa_speed)?;
+        finite("reward.kappa_queue", self.reward.kappa_queue)?;
+        positive("sumo.reply_timeout_s", self.sumo.reply_timeout_s)?;
+        positive("sumo.connect_timeout_s", self.sumo.connect_timeout_s)?;
+        let c = &self.controllers;
+        if c.fixed_time.plan.is_empty() {
+            return Err(invalid("controllers.fixed_time.plan", "the plan needs at least one phase"));
+        }
+        for entry in &c.fixed_time.plan {
+            if entry.phase >= crate::signal::PHASE_COUNT {
+                return Err(invalid("controllers.fixed_time.plan.phase", format!("phase {} is not one of 0..8", entry.phase)));
+            }
+            if entry.green_s < s.min_green_s {
+                return Err(invalid("controllers.fixed_time.plan.green_s", format!("{} s is below signal.min_green_s", entry.green_s)));
+            }
+        }
+        positive("controllers.webster.saturation_flow_vphpl", c.webster.saturation_flow_vphpl)?;
+        positive("controllers.max_pressure.saturation_flow_vphpl", c.max_pressure.saturation_flow_vphpl)?;
+        if c.webster.min_cycle_s >= c.webster.max_cycle_s {
+            return Err(invalid("controllers.webster.min_cycle_s", "must be below max_cycle_s"));
+        }
+        Ok(())
+    }
+}
+
+fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must be a finite number above 0, got {value}")))
+    }
+}
+
+fn finite(field: &'static str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must be finite, got {value}")))
+    }
+}
+
+/// The grid: its size, where its intersections are, and the roads around it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// Intersections from north to south.
+    pub rows: usize,
+    /// Intersections from west to east.
+    pub cols: usize,
+    /// Where the intersections are.
+    pub geometry: Geometry,
+    /// Length of each of the outer approach roads, in metres.
+    pub outer_length_m: f64,
+    /// Speed limit on every lane, in m/s (13.89 = 50 km/h).
+    pub speed_limit_mps: f64,
+    /// Where generated networks are cached, keyed by a hash of this section.
+    pub cache_dir: PathBuf,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self {
+            rows: 3,
+            cols: 3,
+            geometry: Geometry::default(),
+            outer_length_m: 150.0,
+            speed_limit_mps: 13.89,
+            cache_dir: PathBuf::from(".cache/networks"),
+        }
+    }
+}
+
+/// Intersection positions.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Geometry {
+    /// Real coordinates from a CSV file with columns `grid_row,grid_col,lat,lon,…`, projected to
+    /// metres on a local tangent plane.
+    Coordinates { file: PathBuf },
+    /// A regular grid with the same spacing in both directions, in metres.
+    Regular { spacing_m: f64 },
+}
+
+impl Default for Geometry {
+    fn default() -> Self {
+        Geometry::Coordinates { file: PathBuf::from("configs/network/athens_3x3_intersections.csv") }
+    }
+}
+
+/// How SUMO is found and started.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SumoConfig {
+    /// SUMO's home (the folder with `bin/sumo`); found from `SUMO_HOME`, `PATH` or the project's
+    /// `.venv` when absent.
+    pub home: Option<PathBuf>,
+    /// Seconds before SUMO's reply to one message counts as a hang.
+    pub reply_timeout_s: f64,
+    /// Seconds to wait for SUMO to accept the TraCI connection.
+    pub connect_timeout_s: f64,
+    /// Seconds a vehicle may wait before SUMO teleports it (SUMO's `--time-to-teleport`).
+    pub time_to_teleport_s: u32,
+    /// Further command-line options passed to SUMO as they are.
+    pub extra_args: Vec<String>,
+}
+
+impl Default for SumoConfig {
+    fn default() -> Self {
+        Self {
+            home: None,
+            reply_timeout_s: 30.0,
+            connect_timeout_s: 10.0,
+            time_to_teleport_s: 300,
+            extra_args: Vec::new(),
+        }
+    }
+}
+
+/// Signal timing shared by every controller.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SignalConfig {
+    /// Yellow part of the clearance after a phase change, in seconds.
+    pub yellow_s: u32,
+    /// All-red part of the clearance after the yellow, in seconds.
+    pub all_red_s: u32,
+    /// Green shown after every clearance before the next decision is taken, in seconds.
+    pub min_green_s: u32,
+}
+
+impl Default for SignalConfig {
+    fn default() -> Self {
+        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1 }
+    }
+}
+
+/// Normalization constants of the observation (see `observation` for each feature).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationConfig {
+    /// Time since the last phase change is divided by this and clipped to 1, in seconds.
+    pub max_phase_time_s: f64,
+    /// Bumper-to-bumper spacing of a jammed lane, in metres: lane density is vehicles over
+    /// lane length / this.
+    pub jam_spacing_m: f64,
+    /// Halting vehicles that make a full queue (the paper's 10-vehicle queue).
+    pub queue_norm_vehicles: f64,
+    /// Speed below which a vehicle is halting (queued), in m/s; SUMO's own threshold is 0.1.
+    pub halting_speed_mps: f64,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self { max_phase_time_s: 60.0, jam_spacing_m: 7.5, queue_norm_vehicles: 10.0, halting_speed_mps: 0.1 }
+    }
+}
+
+/// Weights of the local reward r_i = κ_s·s_i − κ_q·q̄_i.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// κ_s, weight of the normalized mean speed on incoming lanes.
+    pub kappa_speed: f64,
+    /// κ_q, weight of the normalized queue on incoming lanes.
+    pub kappa_queue: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self { kappa_speed: 1.0, kappa_queue: 1.0 }
+    }
+}
+
+/// The classical controllers.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllersConfig {
+    pub fixed_time: FixedTimeConfig,
+    pub webster: WebsterConfig,
+    pub max_pressure: MaxPressureConfig,
+}
+
+/// One phase of a fixed plan and its green time.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PlanEntry {
+    /// Phase index, 0..8 (see `signal::Phase`).
+    pub phase: usize,
+    /// Green time in seconds; each entry is followed by the clearance.
+    pub green_s: u32,
+}
+
+/// A fixed cycle, the same at every intersection, all starting together at t = 0.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FixedTimeConfig {
+    pub plan: Vec<PlanEntry>,
+}
+
+impl Default for FixedTimeConfig {
+    fn default() -> Self {
+        // A 90 s cycle (the avenues' observed cycle in Athens): 70 s of green and 4 × 5 s clearance.
+        Self {
+            plan: vec![
+                PlanEntry { phase: 0, green_s: 25 },
+                PlanEntry { phase: 2, green_s: 10 },
+                PlanEntry { phase: 1, green_s: 25 },
+                PlanEntry { phase: 3, green_s: 10 },
+            ],
+        }
+    }
+}
+
+/// Webster's fixed plan, computed per intersection from the demand.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WebsterConfig {
+    /// Saturation flow of one lane, in veh/h of green.
+    pub saturation_flow_vphpl: f64,
+    /// Shortest cycle Webster may choose, in seconds.
+    pub min_cycle_s: f64,
+    /// Longest cycle, used as well when the intersection is oversaturated (Y ≥ 0.95).
+    pub max_cycle_s: f64,
+}
+
+impl Default for WebsterConfig {
+    fn default() -> Self {
+        Self { saturation_flow_vphpl: 1800.0, min_cycle_s: 40.0, max_cycle_s: 150.0 }
+    }
+}
+
+/// Max-pressure (Varaiya 2013).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MaxPressureConfig {
+    /// Saturation flow of one lane, in veh/h of green; a movement's capacity is this times its lanes.
+    pub saturation_flow_vphpl: f64,
+    /// Green a phase keeps before max-pressure may switch away from it, in seconds.
+    pub min_green_s: u32,
+}
+
+impl Default for MaxPressureConfig {
+    fn default() -> Self {
+        Self { saturation_flow_vphpl: 1800.0, min_green_s: 10 }
+    }
+}

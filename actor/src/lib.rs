@@ -1,0 +1,37 @@
+//! The actor: everything needed to drive one SUMO simulation of the signalized grid exactly as
+//! the paper specifies, and nothing about training.
+//!
+//! Layers, from the bottom up:
+//! - [`rng`]: a small seedable generator, so that demand is reproducible forever.
+//! - [`config`]: the raw, validated configuration read from TOML.
+//! - [`install`]: finding SUMO (`SUMO_HOME`, `PATH` or the project's `.venv`).
+//! - [`grid`]: grid geometry (Athens coordinates or a regular spacing) and the outer-edge order.
+//! - [`netgen`]: writes the plain node/edge/connection XML and runs `netconvert`, with a cache.
+//! - [`network`]: the generated net read back: lanes, edges, intersections, links and conflicts.
+//! - [`traci`]: a pure-Rust TraCI client (framing, typed commands, the SUMO child process).
+//! - [`sim`]: the one trait through which the environment talks to SUMO, and its TraCI backend.
+//! - [`signal`]: the 8 phases, clearance with green carryover, and the signal state strings.
+//! - [`demand`]: OD matrices, shortest-path routes and Poisson arrivals injected at run time.
+//! - [`traffic`]: per-step vehicle table and lane statistics computed from the backend's samples.
+//! - [`observation`]: the 79 features per intersection and the speed-minus-queue reward.
+//! - [`metrics`]: network metrics every second and their horizon summary.
+//! - [`env`]: the environment that ties the above together, one step per simulated second.
+//! - [`controller`]: fixed-time, Webster and max-pressure baselines over the same phases.
+//! - [`run`]: the `simulate` and `bench` jobs behind the CLI.
+
+pub mod config;
+pub mod controller;
+pub mod demand;
+pub mod env;
+pub mod grid;
+pub mod install;
+pub mod metrics;
+pub mod netgen;
+pub mod network;
+pub mod observation;
+pub mod rng;
+pub mod run;
+pub mod signal;
+pub mod sim;
+pub mod traci;
+pub mod traffic;

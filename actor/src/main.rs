@@ -1,0 +1,74 @@
+//! `actor`: runs the SUMO grid with a classical controller, or benchmarks the TraCI path.
+
+use actor::controller::ControllerKind;
+use actor::env::World;
+use actor::run::{self, DemandSource};
+use anyhow::Context;
+use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "actor", version, about = "Drives one SUMO simulation of the signalized grid")]
+struct Cli {
+    /// Actor configuration (TOML); defaults to configs/actor.toml when it exists.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Backend {
+    Traci,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Runs a classical controller and prints one JSON line of metrics.
+    Simulate {
+        #[arg(long, value_enum, default_value = "max-pressure")]
+        controller: ControllerKind,
+        /// `baseline` (400 veh/h per origin) or an OD matrix CSV file.
+        #[arg(long, default_value = "baseline")]
+        demand: String,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 3600)]
+        seconds: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// SUMO alone against the actor on the same demand and fixed-time plan; one JSON line.
+    Bench {
+        #[arg(long, value_enum, default_value = "traci")]
+        backend: Backend,
+        #[arg(long, default_value_t = 3600)]
+        seconds: u64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Where the route and program files for SUMO alone are written.
+        #[arg(long, default_value = "target/bench")]
+        work_dir: PathBuf,
+    },
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
+    let world = World::build(config).context("building the network")?;
+    match cli.command {
+        Command::Simulate { controller, demand, seconds, seed } => {
+            let matrix = DemandSource::parse(&demand).load(&world)?;
+            let report = run::simulate(world, controller, matrix, seconds, seed)?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
+        Command::Bench { backend: Backend::Traci, seconds, seed, work_dir } => {
+            let report = run::bench(world, seconds, seed, &work_dir)?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,79 @@
+//! Network metrics every simulated second, and their horizon summary.
+
+use serde::Serialize;
+
+/// The network after one step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StepMetrics {
+    /// Simulated time at the end of the step, seconds.
+    pub time: f64,
+    /// Halting vehicles (v < 0.1 m/s) in the network: the queue.
+    pub queue: u32,
+    /// Mean speed of all vehicles in the network, m/s; `None` when it is empty.
+    pub mean_speed: Option<f64>,
+    /// Vehicles in the network.
+    pub running: u32,
+    /// Waiting time accrued during this step by all vehicles, seconds (queue × 1 s).
+    pub waiting_s: f64,
+    /// Totals since the start.
+    pub inserted: u64,
+    pub arrived: u64,
+    pub teleports: u64,
+    /// Vehicles generated but not yet inserted (no room at their entry).
+    pub pending: u32,
+    /// Per intersection: mean speed on incoming lanes (m/s) and density (veh/km per lane).
+    pub intersections: Vec<[f64; 2]>,
+}
+
+/// Horizon averages and totals, as `actor simulate` prints them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Summary {
+    pub steps: u64,
+    /// Mean over steps of the queue.
+    pub mean_queue: f64,
+    /// Mean over the steps with vehicles in the network of their mean speed, m/s.
+    pub mean_speed: f64,
+    pub total_waiting_s: f64,
+    pub inserted: u64,
+    pub arrived: u64,
+    pub teleports: u64,
+    pub pending: u32,
+}
+
+/// Accumulates [`StepMetrics`] into a [`Summary`].
+#[derive(Debug, Clone, Default)]
+pub struct Accumulator {
+    steps: u64,
+    queue_sum: f64,
+    speed_sum: f64,
+    speed_steps: u64,
+    waiting: f64,
+    last: StepMetrics,
+}
+
+impl Accumulator {
+    pub fn add(&mut self, m: &StepMetrics) {
+        self.steps += 1;
+        self.queue_sum += m.queue as f64;
+        if let Some(s) = m.mean_speed {
+            self.speed_sum += s;
+            self.speed_steps += 1;
+        }
+        self.waiting += m.waiting_s;
+        self.last.clone_from(m);
+    }
+
+    pub fn summary(&self) -> Summary {
+        let mean = |sum: f64, n: u64| if n == 0 { 0.0 } else { sum / n as f64 };
+        Summary {
+            steps: self.steps,
+            mean_queue: mean(self.queue_sum, self.steps),
+            mean_speed: mean(self.speed_sum, self.speed_steps),
+            total_waiting_s: self.waiting,
+            inserted: self.last.inserted,
+            arrived: self.last.arrived,
+            teleports: self.last.teleports,
+            pending: self.last.pending,
+        }
+    }
+}

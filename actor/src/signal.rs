@@ -1,0 +1,258 @@
+//! Signal control: the paper's 8 phases, the 5 s clearance with green carryover, and the state
+//! strings SUMO shows, built from the generated network's link indices.
+//!
+//! **Timing.** Decisions are taken once per simulated second, after each step. When a decision
+//! picks a phase other than the current one, the next `yellow_s` seconds show yellow on every
+//! link that is green now but not in the new phase, the following `all_red_s` seconds show red on
+//! them, and links green in both phases (carryover) stay green throughout. Then the new phase is
+//! green for at least `min_green_s` seconds. Decisions that fall inside the clearance or that
+//! minimum green are ignored: the environment reports them with `can_act = false` (the trajectory's
+//! decision mask), and the learner leaves them out of the policy loss.
+
+use crate::config::SignalConfig;
+use crate::grid::{Side, Turn};
+use crate::network::Intersection;
+
+/// Number of phases at every intersection.
+pub const PHASE_COUNT: usize = 8;
+
+/// The 8 phases, in action order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Phase {
+    /// 0: north and south approaches, straight and right.
+    NorthSouthStraightRight,
+    /// 1: east and west approaches, straight and right.
+    EastWestStraightRight,
+    /// 2: north and south approaches, protected left (and U-turn).
+    NorthSouthLeft,
+    /// 3: east and west approaches, protected left (and U-turn).
+    EastWestLeft,
+    /// 4–7: every movement of one approach.
+    North,
+    East,
+    South,
+    West,
+}
+
+impl Phase {
+    pub const ALL: [Phase; PHASE_COUNT] = [
+        Phase::NorthSouthStraightRight,
+        Phase::EastWestStraightRight,
+        Phase::NorthSouthLeft,
+        Phase::EastWestLeft,
+        Phase::North,
+        Phase::East,
+        Phase::South,
+        Phase::West,
+    ];
+
+    pub fn from_index(index: usize) -> Option<Phase> {
+        Self::ALL.get(index).copied()
+    }
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// Whether this phase gives green to `turn` from `approach`.
+    pub fn serves(self, approach: Side, turn: Turn) -> bool {
+        let straight_right = matches!(turn, Turn::Straight | Turn::Right);
+        let north_south = matches!(approach, Side::North | Side::South);
+        match self {
+            Phase::NorthSouthStraightRight => north_south && straight_right,
+            Phase::EastWestStraightRight => !north_south && straight_right,
+            Phase::NorthSouthLeft => north_south && !straight_right,
+            Phase::EastWestLeft => !north_south && !straight_right,
+            Phase::North => approach == Side::North,
+            Phase::East => approach == Side::East,
+            Phase::South => approach == Side::South,
+            Phase::West => approach == Side::West,
+        }
+    }
+}
+
+/// For one intersection, which links each phase turns green.
+#[derive(Debug, Clone)]
+pub struct PhaseTable {
+    /// `green[p][k]`: link k is green in phase p.
+    pub green: Vec<Vec<bool>>,
+}
+
+impl PhaseTable {
+    pub fn new(intersection: &Intersection) -> Self {
+        let green = Phase::ALL
+            .iter()
+            .map(|p| intersection.links.iter().map(|l| p.serves(l.approach, l.turn)).collect())
+            .collect();
+        Self { green }
+    }
+
+    /// The state string of phase `p` with no clearance: `G` green, `r` red.
+    pub fn green_state(&self, p: Phase) -> String {
+        self.green[p.index()].iter().map(|&g| if g { 'G' } else { 'r' }).collect()
+    }
+
+    /// The state string during the clearance from `from` to `to`: links green in both stay
+    /// green (carryover), links losing their green show `y` during the yellow part and `r` after.
+    pub fn clearance_state(&self, from: Phase, to: Phase, yellow: bool) -> String {
+        let (old, new) = (&self.green[from.index()], &self.green[to.index()]);
+        old.iter()
+            .zip(new)
+            .map(|(&was, &will)| match (was, will) {
+                (true, true) => 'G',
+                (true, false) if yellow => 'y',
+                _ => 'r',
+            })
+            .collect()
+    }
+}
+
+/// Where one intersection's signal is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Interval {
+    /// Showing `phase`, for `elapsed` seconds so far.
+    Green { phase: Phase, elapsed: u32 },
+    /// Switching from `from` to `to`; `elapsed` seconds of the clearance shown so far.
+    Clearance { from: Phase, to: Phase, elapsed: u32 },
+}
+
+/// The signal of one intersection, advanced once per simulated second.
+#[derive(Debug, Clone)]
+pub struct Signal {
+    table: PhaseTable,
+    timing: SignalConfig,
+    interval: Interval,
+    /// Seconds since the last phase change began (the start of its clearance).
+    since_change: u32,
+    /// The initial green counts as having served its minimum.
+    initial: bool,
+}
+
+impl Signal {
+    /// A signal showing `phase` from t = 0; its first decision is always applied.
+    pub fn new(table: PhaseTable, timing: SignalConfig, phase: Phase) -> Self {
+        Self { table, timing, interval: Interval::Green { phase, elapsed: 0 }, since_change: 0, initial: true }
+    }
+
+    pub fn interval(&self) -> Interval {
+        self.interval
+    }
+
+    /// The phase shown now, or the one being switched to during a clearance.
+    pub fn phase(&self) -> Phase {
+        match self.interval {
+            Interval::Green { phase, .. } => phase,
+            Interval::Clearance { to, .. } => to,
+        }
+    }
+
+    pub fn in_clearance(&self) -> bool {
+        matches!(self.interval, Interval::Clearance { .. })
+    }
+
+    pub fn since_change(&self) -> u32 {
+        self.since_change
+    }
+
+    /// Seconds of green shown so far in the current phase (0 during a clearance).
+    pub fn green_elapsed(&self) -> u32 {
+        match self.interval {
+            Interval::Green { elapsed, .. } => elapsed,
+            Interval::Clearance { .. } => 0,
+        }
+    }
+
+    /// Whether a decision taken now would be applied (not in a clearance nor its minimum green).
+    pub fn can_act(&self) -> bool {
+        matches!(self.interval, Interval::Green { elapsed, .. } if self.initial || elapsed >= self.timing.min_green_s)
+    }
+
+    /// Applies a decision; returns whether it was applied (see [`Signal::can_act`]).
+    pub fn decide(&mut self, phase: Phase) -> bool {
+        if !self.can_act() {
+            return false;
+        }
+        if let Interval::Green { phase: current, .. } = self.interval
+            && current != phase
+        {
+            self.interval = Interval::Clearance { from: current, to: phase, elapsed: 0 };
+            self.since_change = 0;
+            self.initial = false;
+        }
+        true
+    }
+
+    /// The state string for the coming second.
+    pub fn state(&self) -> String {
+        match self.interval {
+            Interval::Green { phase, .. } => self.table.green_state(phase),
+            Interval::Clearance { from, to, elapsed } => self.table.clearance_state(from, to, elapsed < self.timing.yellow_s),
+        }
+    }
+
+    /// Moves the clock on by the one second that was just simulated.
+    pub fn advance(&mut self) {
+        self.since_change = self.since_change.saturating_add(1);
+        self.interval = match self.interval {
+            Interval::Green { phase, elapsed } => Interval::Green { phase, elapsed: elapsed.saturating_add(1) },
+            Interval::Clearance { to, elapsed, .. } if elapsed + 1 >= self.timing.yellow_s + self.timing.all_red_s => {
+                Interval::Green { phase: to, elapsed: 0 }
+            }
+            Interval::Clearance { from, to, elapsed } => Interval::Clearance { from, to, elapsed: elapsed + 1 },
+        };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A table over the 24 links netgen writes, in netgen's order (approach-major).
+    fn table() -> PhaseTable {
+        let links: Vec<(Side, Turn)> = Side::ALL
+            .iter()
+            .flat_map(|&a| crate::netgen::LANE_CONNECTIONS.iter().map(move |&(_, t, _)| (a, t)))
+            .collect();
+        PhaseTable { green: Phase::ALL.iter().map(|p| links.iter().map(|&(a, t)| p.serves(a, t)).collect()).collect() }
+    }
+
+    #[test]
+    fn clearance_is_yellow_then_red_with_carryover_green() {
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 1 };
+        let mut s = Signal::new(table(), timing, Phase::North);
+        assert!(s.decide(Phase::NorthSouthStraightRight));
+        let mut states = Vec::new();
+        for _ in 0..7 {
+            states.push(s.state());
+            s.advance();
+        }
+        // North's straight/right links (approach N, link order s, r, s, l, l, t) carry over.
+        assert_eq!(&states[0][..6], "GGGyyy");
+        assert_eq!(&states[3][..6], "GGGrrr");
+        assert_eq!(&states[5][..6], "GGGrrr");
+        // South's straight/right turn green only after the 5 s clearance.
+        assert_eq!(&states[4][12..18], "rrrrrr");
+        assert_eq!(&states[5][12..18], "GGGrrr");
+        assert!(states[..5].iter().all(|st| !st[6..12].contains('G')));
+    }
+
+    #[test]
+    fn decisions_in_clearance_and_min_green_are_ignored() {
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 2 };
+        let mut s = Signal::new(table(), timing, Phase::East);
+        s.advance();
+        s.advance();
+        assert!(s.decide(Phase::West));
+        for _ in 0..5 {
+            assert!(!s.can_act());
+            assert!(!s.decide(Phase::North));
+            s.advance();
+        }
+        assert_eq!(s.interval(), Interval::Green { phase: Phase::West, elapsed: 0 });
+        assert!(!s.decide(Phase::North));
+        s.advance();
+        s.advance();
+        assert!(s.decide(Phase::West), "keeping the phase is a decision too");
+        assert!(!s.in_clearance());
+    }
+}

@@ -1,0 +1,122 @@
+//! The one trait through which the environment talks to SUMO, and its TraCI implementation.
+//!
+//! A backend queues changes (routes, vehicles, signal states) and applies them with the next
+//! [`Simulation::step`], which advances SUMO by one second and reports every vehicle in the
+//! network (lane, position on it, speed) plus the simulation's counters. Everything the
+//! environment computes — observations, rewards, metrics — comes from these samples, so two
+//! backends that report the same samples yield the same environment, bit for bit.
+
+use crate::config::SumoConfig;
+use crate::install::SumoInstall;
+use crate::traci::process::{LaunchOptions, SumoProcess, sumo_args};
+use crate::traci::TraciError;
+use std::path::Path;
+use std::time::Duration;
+
+/// What a step reports about the simulation itself.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SimulationCounts {
+    /// Simulated time after the step, seconds.
+    pub time: f64,
+    /// Vehicles that entered the network during the step.
+    pub departed: u32,
+    /// Vehicles that reached their destination during the step.
+    pub arrived: u32,
+    /// Teleports that started during the step.
+    pub teleports: u32,
+    /// Vehicles running plus those still waiting to be inserted.
+    pub min_expected: u32,
+}
+
+/// Receives each vehicle's sample from a step.
+pub trait VehicleSink {
+    /// `lane` is empty while the vehicle waits to be inserted or is teleporting; `position` is
+    /// metres from the lane's start, `speed` m/s.
+    fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64);
+}
+
+/// A failure of the simulation backend; the environment recovers by restarting SUMO.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    #[error(transparent)]
+    Traci(#[from] TraciError),
+}
+
+/// A running SUMO simulation with one-second steps.
+pub trait Simulation {
+    /// Queues a route named `id` through `edges`.
+    fn add_route(&mut self, id: &str, edges: &[&str]) -> Result<(), SimError>;
+    /// Queues a vehicle `id` that departs now on route `route`, entering on the best lane at
+    /// its maximum speed; it is reported by every step from then until it arrives.
+    fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError>;
+    /// Queues a signal state for traffic light `tls`: one of `G g y r` per link index.
+    fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError>;
+    /// Applies what was queued, advances one second and reports every vehicle to `sink`.
+    fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError>;
+    /// The signal state SUMO shows now for `tls` (for checks; not needed to run).
+    fn signal_state(&mut self, tls: &str) -> Result<String, SimError>;
+    /// Ends the simulation.
+    fn close(self: Box<Self>) -> Result<(), SimError>;
+    /// Backend and SUMO version, for logs.
+    fn describe(&self) -> String;
+}
+
+/// SUMO as a child process, driven over TraCI.
+pub struct TraciSimulation {
+    process: SumoProcess,
+}
+
+impl TraciSimulation {
+    pub fn start(install: &SumoInstall, net: &Path, seed: u64, config: &SumoConfig) -> Result<Self, SimError> {
+        let options = LaunchOptions {
+            binary: install.sumo(),
+            home: install.home.clone(),
+            args: sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args),
+            connect_timeout: Duration::from_secs_f64(config.connect_timeout_s),
+            reply_timeout: Duration::from_secs_f64(config.reply_timeout_s),
+        };
+        let mut process = SumoProcess::launch(&options)?;
+        process.client.subscribe_simulation().map_err(|e| process.explain(e))?;
+        Ok(Self { process })
+    }
+
+    /// Process id of the SUMO child.
+    pub fn pid(&self) -> u32 {
+        self.process.pid()
+    }
+}
+
+impl Simulation for TraciSimulation {
+    fn add_route(&mut self, id: &str, edges: &[&str]) -> Result<(), SimError> {
+        self.process.client.queue_add_route(id, edges);
+        Ok(())
+    }
+
+    fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
+        self.process.client.queue_add_vehicle(id, route, "best", "max");
+        Ok(())
+    }
+
+    fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError> {
+        self.process.client.queue_signal_state(tls, state);
+        Ok(())
+    }
+
+    fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
+        let process = &mut self.process;
+        process.client.step(sink).map_err(|e| process.explain(e).into())
+    }
+
+    fn signal_state(&mut self, tls: &str) -> Result<String, SimError> {
+        let process = &mut self.process;
+        process.client.signal_state(tls).map_err(|e| process.explain(e).into())
+    }
+
+    fn close(self: Box<Self>) -> Result<(), SimError> {
+        Ok(self.process.close()?)
+    }
+
+    fn describe(&self) -> String {
+        format!("traci ({})", self.process.version)
+    }
+}

@@ -1,0 +1,300 @@
+//! Typed TraCI commands over a [`Connection`], with replies decoded into values.
+//!
+//! Commands that only change SUMO (signal states, routes, vehicles, subscriptions) are queued
+//! and sent in the same message as the next `simulationStep`, so that one simulated second costs
+//! one round trip. Their status blocks come back in order and are checked one by one.
+
+use super::TraciError;
+use super::connection::Connection;
+use super::storage::{DecodeError, Reader, Writer, ty};
+
+/// The TraCI API version this client speaks (SUMO 1.28 reports 22).
+pub const API_VERSION: i32 = 22;
+
+/// Command ids.
+pub mod cmd {
+    pub const GET_VERSION: u8 = 0x00;
+    pub const SIMULATION_STEP: u8 = 0x02;
+    pub const CLOSE: u8 = 0x7F;
+    pub const GET_TL: u8 = 0xa2;
+    pub const SET_TL: u8 = 0xc2;
+    pub const SET_VEHICLE: u8 = 0xc4;
+    pub const SET_ROUTE: u8 = 0xc6;
+    pub const SUBSCRIBE_VEHICLE: u8 = 0xd4;
+    pub const SUBSCRIBE_SIMULATION: u8 = 0xdb;
+    pub const RESPONSE_GET_TL: u8 = 0xb2;
+    pub const RESPONSE_SUBSCRIBE_VEHICLE: u8 = 0xe4;
+    pub const RESPONSE_SUBSCRIBE_SIMULATION: u8 = 0xeb;
+}
+
+/// Variable ids, by domain.
+pub mod var {
+    pub const TL_RED_YELLOW_GREEN_STATE: u8 = 0x20;
+    pub const ROUTE_ADD: u8 = 0x80;
+    pub const VEHICLE_ADD_FULL: u8 = 0x85;
+    pub const VEHICLE_SPEED: u8 = 0x40;
+    pub const VEHICLE_LANE_ID: u8 = 0x51;
+    pub const VEHICLE_LANE_POSITION: u8 = 0x56;
+    pub const SIM_TIME: u8 = 0x66;
+    pub const SIM_DEPARTED_NUMBER: u8 = 0x73;
+    pub const SIM_STARTING_TELEPORT_NUMBER: u8 = 0x75;
+    pub const SIM_ARRIVED_NUMBER: u8 = 0x79;
+    pub const SIM_MIN_EXPECTED_NUMBER: u8 = 0x7d;
+}
+
+/// TraCI's "no value" double, sent for a vehicle that is subscribed but not yet inserted.
+pub const INVALID_DOUBLE: f64 = -1_073_741_824.0;
+
+pub use crate::sim::{SimulationCounts, VehicleSink};
+
+/// What a queued command expects back besides its status block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Expect {
+    /// A set command: its status block only.
+    Status(u8),
+    /// A subscription (the response id given): a status block followed by the subscription's first result block.
+    Subscription(u8),
+}
+
+pub struct Client {
+    connection: Connection,
+    queue: Writer,
+    expected: Vec<Expect>,
+    scratch: Writer,
+}
+
+impl Client {
+    pub fn new(connection: Connection) -> Self {
+        Self { connection, queue: Writer::default(), expected: Vec::new(), scratch: Writer::default() }
+    }
+
+    /// Checks the server's API version.
+    pub fn handshake(&mut self) -> Result<String, TraciError> {
+        let mut w = Writer::default();
+        w.command(cmd::GET_VERSION, &[]);
+        let reply = self.connection.exchange(&w.buf)?;
+        let mut r = Reader::new(reply);
+        read_status(&mut r, cmd::GET_VERSION)?;
+        let mut block = read_block(&mut r, cmd::GET_VERSION)?;
+        let api = block.i32()?;
+        let name = block.string()?.to_owned();
+        if api != API_VERSION {
+            return Err(TraciError::Version { expected: API_VERSION, got: api, name });
+        }
+        Ok(name)
+    }
+
+    fn queue(&mut self, id: u8, expect: Expect) {
+        self.queue.command(id, &self.scratch.buf);
+        self.scratch.buf.clear();
+        self.expected.push(expect);
+    }
+
+    /// Queues a new red/yellow/green state for traffic light `tls` (one character per link).
+    pub fn queue_signal_state(&mut self, tls: &str, state: &str) {
+        self.scratch.u8(var::TL_RED_YELLOW_GREEN_STATE).string(tls).typed_string(state);
+        self.queue(cmd::SET_TL, Expect::Status(cmd::SET_TL));
+    }
+
+    /// Queues a route made of `edges`.
+    pub fn queue_add_route(&mut self, id: &str, edges: &[&str]) {
+        self.scratch.u8(var::ROUTE_ADD).string(id).typed_string_list(edges);
+        self.queue(cmd::SET_ROUTE, Expect::Status(cmd::SET_ROUTE));
+    }
+
+    /// Queues a vehicle that departs now on `route`, then subscribes to its lane, lane position
+    /// and speed, so that it reports every step from its insertion until it leaves.
+    pub fn queue_add_vehicle(&mut self, id: &str, route: &str, depart_lane: &str, depart_speed: &str) {
+        let strings = [route, "DEFAULT_VEHTYPE", "now", depart_lane, "base", depart_speed, "current", "max", "current", "", "", ""];
+        self.scratch.u8(var::VEHICLE_ADD_FULL).string(id).u8(ty::COMPOUND).i32(14);
+        for s in strings {
+            self.scratch.typed_string(s);
+        }
+        self.scratch.typed_i32(0).typed_i32(0);
+        self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
+        self.scratch.f64(INVALID_DOUBLE).f64(INVALID_DOUBLE).string(id).u8(3);
+        self.scratch.u8(var::VEHICLE_LANE_ID).u8(var::VEHICLE_LANE_POSITION).u8(var::VEHICLE_SPEED);
+        self.queue(cmd::SUBSCRIBE_VEHICLE, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE));
+    }
+
+    /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once).
+    pub fn subscribe_simulation(&mut self) -> Result<(), TraciError> {
+        self.scratch.f64(0.0).f64(2_147_483_647.0).string("").u8(5);
+        for v in [var::SIM_TIME, var::SIM_DEPARTED_NUMBER, var::SIM_ARRIVED_NUMBER, var::SIM_STARTING_TELEPORT_NUMBER, var::SIM_MIN_EXPECTED_NUMBER] {
+            self.scratch.u8(v);
+        }
+        self.queue(cmd::SUBSCRIBE_SIMULATION, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION));
+        self.flush()
+    }
+
+    /// Sends the queued commands on their own and checks their replies.
+    pub fn flush(&mut self) -> Result<(), TraciError> {
+        if self.expected.is_empty() {
+            return Ok(());
+        }
+        let expected = std::mem::take(&mut self.expected);
+        let reply = self.connection.exchange(&self.queue.buf);
+        self.queue.buf.clear();
+        let mut r = Reader::new(reply?);
+        read_queued(&mut r, &expected)?;
+        ensure_consumed(&r)
+    }
+
+    /// Sends the queued commands and one `simulationStep`; feeds every subscribed vehicle to `sink`.
+    pub fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, TraciError> {
+        self.queue.command(cmd::SIMULATION_STEP, &0.0f64.to_be_bytes());
+        let expected = std::mem::take(&mut self.expected);
+        let reply = self.connection.exchange(&self.queue.buf);
+        self.queue.buf.clear();
+        decode_step_reply(reply?, &expected, sink)
+    }
+
+    /// Reads a traffic light's current state string (one round trip).
+    pub fn signal_state(&mut self, tls: &str) -> Result<String, TraciError> {
+        self.flush()?;
+        let mut w = Writer::default();
+        let mut payload = Writer::default();
+        payload.u8(var::TL_RED_YELLOW_GREEN_STATE).string(tls);
+        w.command(cmd::GET_TL, &payload.buf);
+        let reply = self.connection.exchange(&w.buf)?;
+        let mut r = Reader::new(reply);
+        read_status(&mut r, cmd::GET_TL)?;
+        let mut block = read_block(&mut r, cmd::RESPONSE_GET_TL)?;
+        let _var = block.u8()?;
+        let _id = block.string()?;
+        Ok(block.typed_string()?.to_owned())
+    }
+
+    /// Asks SUMO to end the simulation and exit.
+    pub fn close(&mut self) -> Result<(), TraciError> {
+        let mut w = Writer::default();
+        w.command(cmd::CLOSE, &[]);
+        let reply = self.connection.exchange(&w.buf)?;
+        read_status(&mut Reader::new(reply), cmd::CLOSE)
+    }
+}
+
+/// Decodes a full `simulationStep` reply: the queued commands' replies, then the step's own
+/// status, then every subscription result. Public so that it can be fuzzed on its own.
+pub fn decode_step_reply(reply: &[u8], queued: &[Expect], sink: &mut dyn VehicleSink) -> Result<SimulationCounts, TraciError> {
+    let mut r = Reader::new(reply);
+    read_queued(&mut r, queued)?;
+    read_status(&mut r, cmd::SIMULATION_STEP)?;
+    let count = r.count(2)?;
+    let mut counts = SimulationCounts::default();
+    for _ in 0..count {
+        read_subscription_block(&mut r, sink, &mut counts)?;
+    }
+    ensure_consumed(&r)?;
+    Ok(counts)
+}
+
+fn read_queued(r: &mut Reader<'_>, queued: &[Expect]) -> Result<(), TraciError> {
+    for &expect in queued {
+        match expect {
+            Expect::Status(command) => read_status(r, command)?,
+            Expect::Subscription(response) => {
+                let subscribe = response.wrapping_sub(0x10);
+                read_status(r, subscribe)?;
+                let len = r.command_length()?;
+                let mut block = r.sub(len)?;
+                let at = r.position();
+                let found = block.u8()?;
+                if found != response {
+                    return Err(DecodeError::WrongCommand { at, expected: response, found }.into());
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn ensure_consumed(r: &Reader<'_>) -> Result<(), TraciError> {
+    if r.is_empty() {
+        Ok(())
+    } else {
+        Err(DecodeError::BadLength { at: r.position(), value: r.remaining() as i64 }.into())
+    }
+}
+
+/// A status block: `len | command | result | description`.
+fn read_status(r: &mut Reader<'_>, command: u8) -> Result<(), TraciError> {
+    let len = r.command_length()?;
+    let at = r.position();
+    let mut block = r.sub(len)?;
+    let found = block.u8()?;
+    if found != command {
+        return Err(DecodeError::WrongCommand { at, expected: command, found }.into());
+    }
+    let result = block.u8()?;
+    let message = block.string()?;
+    if result != 0 {
+        return Err(TraciError::Rejected { command, message: message.to_owned() });
+    }
+    Ok(())
+}
+
+/// A response block with a known id; returns a reader over what follows the id.
+fn read_block<'a>(r: &mut Reader<'a>, id: u8) -> Result<Reader<'a>, TraciError> {
+    let len = r.command_length()?;
+    let at = r.position();
+    let mut block = r.sub(len)?;
+    let found = block.u8()?;
+    if found != id {
+        return Err(DecodeError::WrongCommand { at, expected: id, found }.into());
+    }
+    Ok(block)
+}
+
+fn read_subscription_block(r: &mut Reader<'_>, sink: &mut dyn VehicleSink, counts: &mut SimulationCounts) -> Result<(), TraciError> {
+    let len = r.command_length()?;
+    let mut block = r.sub(len)?;
+    let at = r.position();
+    match block.u8()? {
+        cmd::RESPONSE_SUBSCRIBE_VEHICLE => {
+            let id = block.string()?;
+            let n = block.u8()?;
+            let (mut lane, mut position, mut speed) = ("", INVALID_DOUBLE, INVALID_DOUBLE);
+            for _ in 0..n {
+                let variable = block.u8()?;
+                let status = block.u8()?;
+                if status != 0 {
+                    let message = block.typed_string()?;
+                    return Err(TraciError::Rejected { command: cmd::SUBSCRIBE_VEHICLE, message: format!("{id}: {message}") });
+                }
+                match variable {
+                    var::VEHICLE_LANE_ID => lane = block.typed_string()?,
+                    var::VEHICLE_LANE_POSITION => position = block.typed_f64()?,
+                    var::VEHICLE_SPEED => speed = block.typed_f64()?,
+                    _ => block.skip_typed()?,
+                }
+            }
+            sink.vehicle(id, lane, position, speed);
+        }
+        cmd::RESPONSE_SUBSCRIBE_SIMULATION => {
+            let _id = block.string()?;
+            let n = block.u8()?;
+            for _ in 0..n {
+                let variable = block.u8()?;
+                let status = block.u8()?;
+                if status != 0 {
+                    let message = block.typed_string()?;
+                    return Err(TraciError::Rejected { command: cmd::SUBSCRIBE_SIMULATION, message: message.to_owned() });
+                }
+                let nonneg = |v: i32| v.max(0) as u32;
+                match variable {
+                    var::SIM_TIME => counts.time = block.typed_f64()?,
+                    var::SIM_DEPARTED_NUMBER => counts.departed = nonneg(block.typed_i32()?),
+                    var::SIM_ARRIVED_NUMBER => counts.arrived = nonneg(block.typed_i32()?),
+                    var::SIM_STARTING_TELEPORT_NUMBER => counts.teleports = nonneg(block.typed_i32()?),
+                    var::SIM_MIN_EXPECTED_NUMBER => counts.min_expected = nonneg(block.typed_i32()?),
+                    _ => block.skip_typed()?,
+                }
+            }
+        }
+        // Blocks of other subscriptions are skipped whole: every block has a length.
+        0x90..=0x9f | 0xe0..=0xef => {}
+        found => return Err(DecodeError::UnknownType { at, found }.into()),
+    }
+    Ok(())
+}
