@@ -105,6 +105,9 @@ impl ActorConfig {
         }
         positive("controllers.webster.saturation_flow_vphpl", c.webster.saturation_flow_vphpl)?;
         positive("controllers.max_pressure.saturation_flow_vphpl", c.max_pressure.saturation_flow_vphpl)?;
+        if !(c.webster.startup_lost_s.is_finite() && c.webster.startup_lost_s >= 0.0) {
+            return Err(invalid("controllers.webster.startup_lost_s", "must be a finite number of seconds, 0 or more"));
+        }
         if c.webster.min_cycle_s >= c.webster.max_cycle_s {
             return Err(invalid("controllers.webster.min_cycle_s", "must be below max_cycle_s"));
         }
@@ -310,11 +313,15 @@ pub struct WebsterConfig {
     pub min_cycle_s: f64,
     /// Longest cycle, used as well when the intersection is oversaturated (Y ≥ 0.95).
     pub max_cycle_s: f64,
+    /// Start-up lost time of each phase, in seconds, added to its clearance in Webster's lost time.
+    pub startup_lost_s: f64,
+    /// Shortest green Webster may give a phase, in seconds.
+    pub min_green_s: u32,
 }
 
 impl Default for WebsterConfig {
     fn default() -> Self {
-        Self { saturation_flow_vphpl: 1800.0, min_cycle_s: 40.0, max_cycle_s: 150.0 }
+        Self { saturation_flow_vphpl: 1800.0, min_cycle_s: 40.0, max_cycle_s: 150.0, startup_lost_s: 2.0, min_green_s: 7 }
     }
 }
 

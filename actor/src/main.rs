@@ -37,6 +37,11 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Prints the Webster plan of every intersection for a demand, as JSON.
+    WebsterPlan {
+        #[arg(long, default_value = "baseline")]
+        demand: String,
+    },
     /// SUMO alone against the actor on the same demand and fixed-time plan; one JSON line.
     Bench {
         #[arg(long, value_enum, default_value = "traci")]
@@ -64,6 +69,14 @@ fn main() -> anyhow::Result<()> {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
+        }
+        Command::WebsterPlan { demand } => {
+            let matrix = DemandSource::parse(&demand).load(&world)?;
+            let c = &world.config;
+            let routes = actor::demand::Routes::new(&world.network);
+            let plans = actor::controller::webster_plan(&world.network, &routes, &matrix, &c.controllers.webster, &c.signal);
+            let named: Vec<_> = world.network.intersections.iter().map(|j| &j.id).zip(&plans).collect();
+            println!("{}", serde_json::to_string(&named)?);
         }
         Command::Bench { backend: Backend::Traci, seconds, seed, work_dir } => {
             let report = run::bench(world, seconds, seed, &work_dir)?;

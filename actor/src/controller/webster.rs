@@ -12,9 +12,9 @@ use crate::signal::Phase;
 /// Four phases in a cycle: NS straight/right, NS left, EW straight/right, EW left. For each
 /// phase the critical flow ratio y is the largest of flow ÷ saturation flow over its lane
 /// groups (two lanes each: SR on lanes 0–1, LT on lanes 2–3). With Y = Σ y and the lost time
-/// L = 4 × clearance, Webster's optimum cycle is C₀ = (1.5 L + 5) / (1 − Y), clamped to the
+/// L = 4 × (clearance + start-up lost time), Webster's optimum cycle is C₀ = (1.5 L + 5) / (1 − Y), clamped to the
 /// configured range (the maximum when Y ≥ 0.95), and the effective green C₀ − L is split in
-/// proportion to y (Webster 1958, Road Research Technical Paper 39).
+/// proportion to y, each green at least `min_green_s` (Webster 1958, Road Research Technical Paper 39).
 pub struct Webster {
     inner: FixedTime,
 }
@@ -43,7 +43,8 @@ pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webst
     let flows = routes.turn_flows(matrix);
     let phases = [Phase::NorthSouthStraightRight, Phase::NorthSouthLeft, Phase::EastWestStraightRight, Phase::EastWestLeft];
     let clearance = (signal.yellow_s + signal.all_red_s) as f64;
-    let lost = phases.len() as f64 * clearance;
+    let lost = phases.len() as f64 * (clearance + webster.startup_lost_s);
+    let min_green = webster.min_green_s.max(signal.min_green_s);
     network
         .intersections
         .iter()
@@ -74,13 +75,15 @@ pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webst
             } else {
                 ((1.5 * lost + 5.0) / (1.0 - total)).clamp(webster.min_cycle_s, webster.max_cycle_s)
             };
-            let effective = (cycle - lost).max(phases.len() as f64 * signal.min_green_s as f64);
             phases
                 .iter()
                 .zip(&y)
                 .map(|(p, &yi)| {
                     let share = if total > 0.0 { yi / total } else { 1.0 / phases.len() as f64 };
-                    PlanEntry { phase: p.index(), green_s: ((effective * share).round() as u32).max(signal.min_green_s) }
+                    // Shown green = effective green + the start-up time it loses.
+                    let effective = (cycle - lost) * share;
+                    let green = (effective + webster.startup_lost_s).round() as u32;
+                    PlanEntry { phase: p.index(), green_s: green.max(min_green) }
                 })
                 .collect()
         })
