@@ -72,6 +72,7 @@ impl ActorConfig {
         }
         positive("network.outer_length_m", n.outer_length_m)?;
         positive("network.speed_limit_mps", n.speed_limit_mps)?;
+        positive("network.junction_radius_m", n.junction_radius_m)?;
         if let Geometry::Regular { spacing_m } = n.geometry {
             positive("network.geometry.spacing_m", spacing_m)?;
         }
@@ -145,6 +146,12 @@ pub struct NetworkConfig {
     pub outer_length_m: f64,
     /// Speed limit on every lane, in m/s (13.89 = 50 km/h).
     pub speed_limit_mps: f64,
+    /// Corner radius of every signalized junction, in metres (netconvert's node `radius`). With
+    /// netconvert's default of 4 m, SUMO's junction shapes make the opposing inner left turns
+    /// touch, so that the protected-left phases would green conflicting links; 2 m avoids that
+    /// and keeps the most storage on the short Athens blocks. The safety tests check the result
+    /// against SUMO's own conflict matrix.
+    pub junction_radius_m: f64,
     /// Where generated networks are cached, keyed by a hash of this section.
     pub cache_dir: PathBuf,
 }
@@ -157,6 +164,7 @@ impl Default for NetworkConfig {
             geometry: Geometry::default(),
             outer_length_m: 150.0,
             speed_limit_mps: 13.89,
+            junction_radius_m: 2.0,
             cache_dir: PathBuf::from(".cache/networks"),
         }
     }

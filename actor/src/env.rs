@@ -165,6 +165,11 @@ impl Environment {
         self.backend_wall
     }
 
+    /// Process id of the SUMO child, if the backend runs SUMO as a process.
+    pub fn backend_pid(&self) -> Option<u32> {
+        self.sim.pid()
+    }
+
     /// The backend's description (kind and SUMO version).
     pub fn backend(&self) -> String {
         self.sim.describe()

@@ -80,7 +80,8 @@ pub fn plain_xml(grid: &Grid, config: &NetworkConfig) -> PlainXml {
     for r in 0..grid.rows {
         for c in 0..grid.cols {
             let [x, y] = grid.positions[grid.index(r, c)];
-            let _ = writeln!(nodes, r#"    <node id="{}" x="{x:.3}" y="{y:.3}" type="traffic_light"/>"#, intersection_id(r, c));
+            let radius = config.junction_radius_m;
+            let _ = writeln!(nodes, r#"    <node id="{}" x="{x:.3}" y="{y:.3}" type="traffic_light" radius="{radius}"/>"#, intersection_id(r, c));
         }
     }
     for road in &grid.outer {
@@ -151,7 +152,10 @@ pub fn build_network(grid: &Grid, config: &NetworkConfig, sumo: &SumoInstall) ->
         let path = path.to_owned();
         move |source| NetgenError::Io { path, source }
     };
-    let tmp = config.cache_dir.join(format!(".tmp-{}-{:x}", std::process::id(), fnv1a(key.as_bytes())));
+    // Unique per process and call, so that concurrent builders never share a scratch folder.
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = config.cache_dir.join(format!(".tmp-{}-{call}-{:x}", std::process::id(), fnv1a(key.as_bytes())));
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     for (name, text) in [("grid.nod.xml", &xml.nodes), ("grid.edg.xml", &xml.edges), ("grid.con.xml", &xml.connections)] {
         std::fs::write(tmp.join(name), text).map_err(io(&tmp))?;

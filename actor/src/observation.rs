@@ -7,11 +7,11 @@
 //! |---|---|---|
 //! | 0 | movement id | 0 for SR, 1 for LT |
 //! | 1 | distance of the closest vehicle to the stop line | ÷ lane length, in [0, 1]; 1 when there is none |
-//! | 2 | speed of the closest vehicle | ÷ speed limit; 0 when there is none |
+//! | 2 | speed of the closest vehicle | ÷ speed limit, clipped to [0, 1] (SUMO drivers may exceed the limit by up to ~20 %); 0 when there is none |
 //! | 3 | distance of the second-closest vehicle | as 1 |
 //! | 4 | speed of the second-closest vehicle | as 2 |
 //! | 5 | lane density | vehicles ÷ (lanes × lane length ÷ jam spacing), clipped to [0, 1] |
-//! | 6 | mean speed | ÷ speed limit; 1 (free flow) when the movement's lanes are empty |
+//! | 6 | mean speed | ÷ speed limit, clipped to [0, 1]; 1 (free flow) when the movement's lanes are empty |
 //! | 7 | queue fraction | halting vehicles (v < 0.1 m/s) ÷ 10, clipped to [0, 1] |
 //!
 //! **Signal features (15)**: for the intersection itself, then its neighbours on the N, E, S and
@@ -21,7 +21,7 @@
 //! 0, 0, 0 (the phase value 0 is what marks it missing, since a real phase is at least 1/8).
 //!
 //! **Reward** of intersection i: r_i = κ_s·s_i − κ_q·q̄_i, with s_i the mean speed of all vehicles
-//! on its incoming lanes ÷ speed limit (1 when they are empty) and q̄_i the mean of its eight
+//! on its incoming lanes ÷ speed limit, at most 1 (1 when they are empty) and q̄_i the mean of its eight
 //! queue fractions (feature 7). The team reward is Σ_i r_i.
 
 use crate::config::{ObservationConfig, RewardConfig};
@@ -98,10 +98,10 @@ pub fn observe(
             for (m, lanes) in MOVEMENT_LANES.iter().enumerate() {
                 let (g, length) = movement(network, traffic, intersection, side, *lanes);
                 let distance = |v: Option<(f64, f64)>| v.map_or(1.0, |(d, _)| (d / length).clamp(0.0, 1.0));
-                let speed = |v: Option<(f64, f64)>| v.map_or(0.0, |(_, s)| (s / speed_limit).max(0.0));
+                let speed = |v: Option<(f64, f64)>| v.map_or(0.0, |(_, s)| (s / speed_limit).clamp(0.0, 1.0));
                 let capacity = g.lane_length / obs.jam_spacing_m;
                 let queue = (g.halting as f64 / obs.queue_norm_vehicles).min(1.0);
-                let mean_speed = if g.vehicles == 0 { 1.0 } else { g.speed_sum / g.vehicles as f64 / speed_limit };
+                let mean_speed = if g.vehicles == 0 { 1.0 } else { (g.speed_sum / g.vehicles as f64 / speed_limit).clamp(0.0, 1.0) };
                 let features = [
                     m as f64,
                     distance(g.closest[0]),
@@ -140,7 +140,7 @@ pub fn observe(
             }
         }
         debug_assert_eq!(k, OBSERVATION_DIM);
-        let s = if all.vehicles == 0 { 1.0 } else { all.speed_sum / all.vehicles as f64 / speed_limit };
+        let s = if all.vehicles == 0 { 1.0 } else { (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0) };
         let q = queue_sum / (2 * Side::ALL.len()) as f64;
         rewards[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;
     }

@@ -124,14 +124,12 @@ pub struct Signal {
     interval: Interval,
     /// Seconds since the last phase change began (the start of its clearance).
     since_change: u32,
-    /// The initial green counts as having served its minimum.
-    initial: bool,
 }
 
 impl Signal {
-    /// A signal showing `phase` from t = 0; its first decision is always applied.
+    /// A signal showing `phase` from t = 0; like every green, it lasts at least `min_green_s`.
     pub fn new(table: PhaseTable, timing: SignalConfig, phase: Phase) -> Self {
-        Self { table, timing, interval: Interval::Green { phase, elapsed: 0 }, since_change: 0, initial: true }
+        Self { table, timing, interval: Interval::Green { phase, elapsed: 0 }, since_change: 0 }
     }
 
     pub fn interval(&self) -> Interval {
@@ -164,7 +162,7 @@ impl Signal {
 
     /// Whether a decision taken now would be applied (not in a clearance nor its minimum green).
     pub fn can_act(&self) -> bool {
-        matches!(self.interval, Interval::Green { elapsed, .. } if self.initial || elapsed >= self.timing.min_green_s)
+        matches!(self.interval, Interval::Green { elapsed, .. } if elapsed >= self.timing.min_green_s)
     }
 
     /// Applies a decision; returns whether it was applied (see [`Signal::can_act`]).
@@ -177,7 +175,6 @@ impl Signal {
         {
             self.interval = Interval::Clearance { from: current, to: phase, elapsed: 0 };
             self.since_change = 0;
-            self.initial = false;
         }
         true
     }
@@ -220,6 +217,8 @@ mod tests {
     fn clearance_is_yellow_then_red_with_carryover_green() {
         let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 1 };
         let mut s = Signal::new(table(), timing, Phase::North);
+        assert!(!s.decide(Phase::East), "the first second of green is its minimum");
+        s.advance();
         assert!(s.decide(Phase::NorthSouthStraightRight));
         let mut states = Vec::new();
         for _ in 0..7 {

@@ -59,6 +59,8 @@ pub trait Simulation {
     fn close(self: Box<Self>) -> Result<(), SimError>;
     /// Backend and SUMO version, for logs.
     fn describe(&self) -> String;
+    /// Process id of a SUMO child process, if the backend has one.
+    fn pid(&self) -> Option<u32>;
 }
 
 /// SUMO as a child process, driven over TraCI.
@@ -80,10 +82,6 @@ impl TraciSimulation {
         Ok(Self { process })
     }
 
-    /// Process id of the SUMO child.
-    pub fn pid(&self) -> u32 {
-        self.process.pid()
-    }
 }
 
 impl Simulation for TraciSimulation {
@@ -118,5 +116,9 @@ impl Simulation for TraciSimulation {
 
     fn describe(&self) -> String {
         format!("traci ({})", self.process.version)
+    }
+
+    fn pid(&self) -> Option<u32> {
+        Some(self.process.pid())
     }
 }
