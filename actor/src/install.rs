@@ -50,7 +50,10 @@ impl SumoInstall {
                 }
             }
         }
-        for start in [std::env::current_dir().ok(), std::env::current_exe().ok()].into_iter().flatten() {
+        for start in [std::env::current_dir().ok(), std::env::current_exe().ok()]
+            .into_iter()
+            .flatten()
+        {
             for dir in start.ancestors() {
                 if let Some(home) = venv_home(&dir.join(".venv")) {
                     candidates.push(home);
@@ -64,7 +67,9 @@ impl SumoInstall {
             }
             searched.push(home.display().to_string());
         }
-        Err(NotFound { searched: searched.join(", ") })
+        Err(NotFound {
+            searched: searched.join(", "),
+        })
     }
 }
 

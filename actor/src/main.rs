@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "actor", version, about = "Drives one SUMO simulation of the signalized grid")]
+#[command(
+    name = "actor",
+    version,
+    about = "Drives one SUMO simulation of the signalized grid"
+)]
 struct Cli {
     /// Actor configuration (TOML); defaults to configs/actor.toml when it exists.
     #[arg(long, global = true)]
@@ -58,14 +62,21 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
     let world = World::build(config).context("building the network")?;
     match cli.command {
-        Command::Simulate { controller, demand, seconds, seed } => {
+        Command::Simulate {
+            controller,
+            demand,
+            seconds,
+            seed,
+        } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
@@ -74,11 +85,28 @@ fn main() -> anyhow::Result<()> {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let c = &world.config;
             let routes = actor::demand::Routes::new(&world.network);
-            let plans = actor::controller::webster_plan(&world.network, &routes, &matrix, &c.controllers.webster, &c.signal);
-            let named: Vec<_> = world.network.intersections.iter().map(|j| &j.id).zip(&plans).collect();
+            let plans = actor::controller::webster_plan(
+                &world.network,
+                &routes,
+                &matrix,
+                &c.controllers.webster,
+                &c.signal,
+            );
+            let named: Vec<_> = world
+                .network
+                .intersections
+                .iter()
+                .map(|j| &j.id)
+                .zip(&plans)
+                .collect();
             println!("{}", serde_json::to_string(&named)?);
         }
-        Command::Bench { backend: Backend::Traci, seconds, seed, work_dir } => {
+        Command::Bench {
+            backend: Backend::Traci,
+            seconds,
+            seed,
+            work_dir,
+        } => {
             let report = run::bench(world, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }

@@ -6,7 +6,7 @@ use crate::controller::{self, ControllerKind, FixedTime};
 use crate::demand::{Arrival, DemandGenerator, OdMatrix, Routes};
 use crate::env::{EnvError, Environment, World};
 use crate::metrics::{Accumulator, Summary};
-use crate::signal::{Phase, PHASE_COUNT};
+use crate::signal::{PHASE_COUNT, Phase};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -33,7 +33,11 @@ pub enum DemandSource {
 
 impl DemandSource {
     pub fn parse(text: &str) -> Self {
-        if text == "baseline" { DemandSource::Baseline } else { DemandSource::File(text.into()) }
+        if text == "baseline" {
+            DemandSource::Baseline
+        } else {
+            DemandSource::File(text.into())
+        }
     }
 
     pub fn load(&self, world: &World) -> Result<OdMatrix, EnvError> {
@@ -45,7 +49,13 @@ impl DemandSource {
 }
 
 /// Runs `controller` for `seconds` simulated seconds.
-pub fn simulate(world: Arc<World>, kind: ControllerKind, demand: OdMatrix, seconds: u64, seed: u64) -> Result<SimulateReport, EnvError> {
+pub fn simulate(
+    world: Arc<World>,
+    kind: ControllerKind,
+    demand: OdMatrix,
+    seconds: u64,
+    seed: u64,
+) -> Result<SimulateReport, EnvError> {
     let started = Instant::now();
     let mut env = Environment::start(world, demand, seed)?;
     let mut controller = controller::build(kind, &env);
@@ -58,7 +68,13 @@ pub fn simulate(world: Arc<World>, kind: ControllerKind, demand: OdMatrix, secon
     }
     env.close()?;
     let wall_s = started.elapsed().as_secs_f64();
-    Ok(SimulateReport { controller: kind, seed, wall_s, steps_per_s: seconds as f64 / wall_s, summary: acc.summary() })
+    Ok(SimulateReport {
+        controller: kind,
+        seed,
+        wall_s,
+        steps_per_s: seconds as f64 / wall_s,
+        summary: acc.summary(),
+    })
 }
 
 /// What `actor bench` prints.
@@ -80,7 +96,12 @@ pub struct BenchReport {
 }
 
 /// SUMO alone (route file + static programs) against the actor over TraCI, same demand and plan.
-pub fn bench(world: Arc<World>, seconds: u64, seed: u64, work_dir: &Path) -> Result<BenchReport, anyhow::Error> {
+pub fn bench(
+    world: Arc<World>,
+    seconds: u64,
+    seed: u64,
+    work_dir: &Path,
+) -> Result<BenchReport, anyhow::Error> {
     let demand = world.baseline_demand();
     let plan = world.config.controllers.fixed_time.plan.clone();
     std::fs::create_dir_all(work_dir)?;
@@ -91,7 +112,12 @@ pub fn bench(world: Arc<World>, seconds: u64, seed: u64, work_dir: &Path) -> Res
     let started = Instant::now();
     let status = std::process::Command::new(world.install.sumo())
         .env("SUMO_HOME", &world.install.home)
-        .args(crate::traci::process::sumo_args(&world.network.net_file, seed, world.config.sumo.time_to_teleport_s, &[]))
+        .args(crate::traci::process::sumo_args(
+            &world.network.net_file,
+            seed,
+            world.config.sumo.time_to_teleport_s,
+            &[],
+        ))
         .arg("--route-files")
         .arg(&routes_file)
         .arg("--additional-files")
@@ -132,7 +158,13 @@ pub fn bench(world: Arc<World>, seconds: u64, seed: u64, work_dir: &Path) -> Res
 }
 
 /// The same arrivals the environment would insert, as a SUMO route file.
-fn write_route_file(world: &World, demand: &OdMatrix, seconds: u64, seed: u64, dir: &Path) -> std::io::Result<(std::path::PathBuf, u64)> {
+fn write_route_file(
+    world: &World,
+    demand: &OdMatrix,
+    seconds: u64,
+    seed: u64,
+    dir: &Path,
+) -> std::io::Result<(std::path::PathBuf, u64)> {
     let mut generator = DemandGenerator::new(Routes::new(&world.network), demand.clone(), seed);
     let mut arrivals: Vec<Arrival> = Vec::new();
     let mut xml = String::from("<routes>\n");
@@ -141,8 +173,17 @@ fn write_route_file(world: &World, demand: &OdMatrix, seconds: u64, seed: u64, d
         generator.arrivals(1.0, &mut arrivals);
         for a in &arrivals {
             if a.new_route {
-                let edges: Vec<&str> = generator.route_edges(a.route).iter().map(|&e| world.network.edges[e].id.as_str()).collect();
-                let _ = writeln!(xml, r#"    <route id="r{}" edges="{}"/>"#, a.route, edges.join(" "));
+                let edges: Vec<&str> = generator
+                    .route_edges(a.route)
+                    .iter()
+                    .map(|&e| world.network.edges[e].id.as_str())
+                    .collect();
+                let _ = writeln!(
+                    xml,
+                    r#"    <route id="r{}" edges="{}"/>"#,
+                    a.route,
+                    edges.join(" ")
+                );
             }
             let _ = writeln!(
                 xml,
@@ -164,15 +205,36 @@ pub fn tls_programs(world: &World, plan: &[PlanEntry]) -> String {
     let mut xml = String::from("<additional>\n");
     for (j, intersection) in world.network.intersections.iter().enumerate() {
         let table = &world.phases[j];
-        let _ = writeln!(xml, r#"    <tlLogic id="{}" type="static" programID="fixed" offset="0">"#, intersection.id);
+        let _ = writeln!(
+            xml,
+            r#"    <tlLogic id="{}" type="static" programID="fixed" offset="0">"#,
+            intersection.id
+        );
         for (k, entry) in plan.iter().enumerate() {
-            let phase = Phase::from_index(entry.phase.min(PHASE_COUNT - 1)).unwrap_or(Phase::NorthSouthStraightRight);
-            let next = Phase::from_index(plan[(k + 1) % plan.len()].phase.min(PHASE_COUNT - 1)).unwrap_or(phase);
-            let _ = writeln!(xml, r#"        <phase duration="{}" state="{}"/>"#, entry.green_s, table.green_state(phase));
+            let phase = Phase::from_index(entry.phase.min(PHASE_COUNT - 1))
+                .unwrap_or(Phase::NorthSouthStraightRight);
+            let next = Phase::from_index(plan[(k + 1) % plan.len()].phase.min(PHASE_COUNT - 1))
+                .unwrap_or(phase);
+            let _ = writeln!(
+                xml,
+                r#"        <phase duration="{}" state="{}"/>"#,
+                entry.green_s,
+                table.green_state(phase)
+            );
             if next != phase {
-                let _ = writeln!(xml, r#"        <phase duration="{}" state="{}"/>"#, timing.yellow_s, table.clearance_state(phase, next, true));
+                let _ = writeln!(
+                    xml,
+                    r#"        <phase duration="{}" state="{}"/>"#,
+                    timing.yellow_s,
+                    table.clearance_state(phase, next, true)
+                );
                 if timing.all_red_s > 0 {
-                    let _ = writeln!(xml, r#"        <phase duration="{}" state="{}"/>"#, timing.all_red_s, table.clearance_state(phase, next, false));
+                    let _ = writeln!(
+                        xml,
+                        r#"        <phase duration="{}" state="{}"/>"#,
+                        timing.all_red_s,
+                        table.clearance_state(phase, next, false)
+                    );
                 }
             }
         }
@@ -186,7 +248,11 @@ pub fn tls_programs(world: &World, plan: &[PlanEntry]) -> String {
 pub fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(0.0, |kb| kb / 1024.0)
 }
 
@@ -194,7 +260,9 @@ pub fn peak_rss_mb() -> f64 {
 pub fn load_config(path: Option<&Path>) -> Result<ActorConfig, crate::config::ConfigError> {
     match path {
         Some(p) => ActorConfig::load(p),
-        None if Path::new("configs/actor.toml").is_file() => ActorConfig::load(Path::new("configs/actor.toml")),
+        None if Path::new("configs/actor.toml").is_file() => {
+            ActorConfig::load(Path::new("configs/actor.toml"))
+        }
         None => {
             let config = ActorConfig::default();
             config.validate()?;

@@ -100,8 +100,24 @@ impl Traffic {
     }
 
     /// Registers a vehicle the environment is inserting.
-    pub fn register(&mut self, number: u64, origin: usize, destination: usize, route: Arc<[EdgeId]>) {
-        self.vehicles.insert(number, Vehicle { origin, destination, route, route_pos: 0, inserted: false, seen: self.stamp });
+    pub fn register(
+        &mut self,
+        number: u64,
+        origin: usize,
+        destination: usize,
+        route: Arc<[EdgeId]>,
+    ) {
+        self.vehicles.insert(
+            number,
+            Vehicle {
+                origin,
+                destination,
+                route,
+                route_pos: 0,
+                inserted: false,
+                seen: self.stamp,
+            },
+        );
     }
 
     /// Clears the per-step statistics before a step's samples arrive.
@@ -148,8 +164,13 @@ impl Traffic {
 
 impl VehicleSink for Traffic {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
-        let Some(vehicle) = id.strip_prefix('v').and_then(|n| n.parse::<u64>().ok()).and_then(|n| self.vehicles.get_mut(&n)) else {
-            self.error.get_or_insert(TrafficError::UnknownVehicle(id.to_owned()));
+        let Some(vehicle) = id
+            .strip_prefix('v')
+            .and_then(|n| n.parse::<u64>().ok())
+            .and_then(|n| self.vehicles.get_mut(&n))
+        else {
+            self.error
+                .get_or_insert(TrafficError::UnknownVehicle(id.to_owned()));
             return;
         };
         vehicle.seen = self.stamp;
@@ -168,17 +189,26 @@ impl VehicleSink for Traffic {
             return; // inside a junction
         }
         let Some(lane_id) = self.network.lane(lane) else {
-            self.error.get_or_insert(TrafficError::UnknownLane { vehicle: id.to_owned(), lane: lane.to_owned() });
+            self.error.get_or_insert(TrafficError::UnknownLane {
+                vehicle: id.to_owned(),
+                lane: lane.to_owned(),
+            });
             return;
         };
         let info = &self.network.lanes[lane_id];
         self.lanes[lane_id].add((info.length - position).max(0.0), speed, halting);
         let edge = info.edge;
-        if let Some(k) = vehicle.route[vehicle.route_pos..].iter().position(|&e| e == edge) {
+        if let Some(k) = vehicle.route[vehicle.route_pos..]
+            .iter()
+            .position(|&e| e == edge)
+        {
             vehicle.route_pos += k;
         }
         if let Some(&next) = vehicle.route.get(vehicle.route_pos + 1)
-            && let Some(turn) = self.network.edges[edge].next.iter().position(|&(_, e)| e == next)
+            && let Some(turn) = self.network.edges[edge]
+                .next
+                .iter()
+                .position(|&(_, e)| e == next)
         {
             self.turns[edge][turn] += 1;
         }

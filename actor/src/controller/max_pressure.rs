@@ -45,7 +45,10 @@ impl MaxPressure {
                 r
             })
             .collect();
-        Self { config: world.config.controllers.max_pressure.clone(), ratios }
+        Self {
+            config: world.config.controllers.max_pressure.clone(),
+            ratios,
+        }
     }
 }
 
@@ -73,7 +76,9 @@ impl Controller for MaxPressure {
                 let mut pressure = 0.0;
                 for &l in &intersection.incoming {
                     let edge = &network.edges[l];
-                    let Some((_, side)) = edge.downstream else { continue };
+                    let Some((_, side)) = edge.downstream else {
+                        continue;
+                    };
                     let queued = traffic.turns(l);
                     for (k, &(turn, m)) in edge.next.iter().enumerate() {
                         if !phase.serves(side, turn) {
@@ -83,7 +88,9 @@ impl Controller for MaxPressure {
                             EdgeKind::Outbound(_) => 0.0,
                             _ => {
                                 let x = traffic.turns(m);
-                                (0..network.edges[m].next.len()).map(|p| self.ratios[m][p] * x[p] as f64).sum()
+                                (0..network.edges[m].next.len())
+                                    .map(|p| self.ratios[m][p] * x[p] as f64)
+                                    .sum()
                             }
                         };
                         let weight = queued[k] as f64 - downstream;

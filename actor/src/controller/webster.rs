@@ -1,10 +1,10 @@
 use super::{Controller, FixedTime};
 use crate::config::{PlanEntry, SignalConfig, WebsterConfig};
 use crate::demand::OdMatrix;
+use crate::demand::Routes;
 use crate::env::Environment;
 use crate::grid::{Side, Turn};
 use crate::network::Network;
-use crate::demand::Routes;
 use crate::signal::Phase;
 
 /// Webster's fixed plan at each intersection, from the demand's expected turning flows.
@@ -23,8 +23,16 @@ impl Webster {
     pub fn new(env: &Environment) -> Self {
         let world = env.world();
         let config = &world.config;
-        let plans = webster_plan(&world.network, env.demand().routes(), env.demand().matrix(), &config.controllers.webster, &config.signal);
-        Self { inner: FixedTime::new(plans) }
+        let plans = webster_plan(
+            &world.network,
+            env.demand().routes(),
+            env.demand().matrix(),
+            &config.controllers.webster,
+            &config.signal,
+        );
+        Self {
+            inner: FixedTime::new(plans),
+        }
     }
 
     pub fn plans(&self) -> &[Vec<PlanEntry>] {
@@ -39,9 +47,20 @@ impl Controller for Webster {
 }
 
 /// The per-intersection plans Webster's method gives for `matrix`.
-pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webster: &WebsterConfig, signal: &SignalConfig) -> Vec<Vec<PlanEntry>> {
+pub fn webster_plan(
+    network: &Network,
+    routes: &Routes,
+    matrix: &OdMatrix,
+    webster: &WebsterConfig,
+    signal: &SignalConfig,
+) -> Vec<Vec<PlanEntry>> {
     let flows = routes.turn_flows(matrix);
-    let phases = [Phase::NorthSouthStraightRight, Phase::NorthSouthLeft, Phase::EastWestStraightRight, Phase::EastWestLeft];
+    let phases = [
+        Phase::NorthSouthStraightRight,
+        Phase::NorthSouthLeft,
+        Phase::EastWestStraightRight,
+        Phase::EastWestLeft,
+    ];
     let clearance = (signal.yellow_s + signal.all_red_s) as f64;
     let lost = phases.len() as f64 * (clearance + webster.startup_lost_s);
     let min_green = webster.min_green_s.max(signal.min_green_s);
@@ -54,7 +73,12 @@ pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webst
                 edge.next
                     .iter()
                     .filter(|(t, _)| matches!(t, Turn::Left | Turn::UTurn) == left)
-                    .map(|&(_, to)| flows.get(&(j.incoming[side as usize], to)).copied().unwrap_or(0.0))
+                    .map(|&(_, to)| {
+                        flows
+                            .get(&(j.incoming[side as usize], to))
+                            .copied()
+                            .unwrap_or(0.0)
+                    })
                     .sum()
             };
             let capacity = 2.0 * webster.saturation_flow_vphpl;
@@ -62,11 +86,16 @@ pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webst
                 .iter()
                 .map(|p| {
                     let sides: [Side; 2] = match p {
-                        Phase::NorthSouthStraightRight | Phase::NorthSouthLeft => [Side::North, Side::South],
+                        Phase::NorthSouthStraightRight | Phase::NorthSouthLeft => {
+                            [Side::North, Side::South]
+                        }
                         _ => [Side::East, Side::West],
                     };
                     let left = matches!(p, Phase::NorthSouthLeft | Phase::EastWestLeft);
-                    sides.iter().map(|&s| group_flow(s, left) / capacity).fold(0.0, f64::max)
+                    sides
+                        .iter()
+                        .map(|&s| group_flow(s, left) / capacity)
+                        .fold(0.0, f64::max)
                 })
                 .collect();
             let total: f64 = y.iter().sum();
@@ -79,11 +108,18 @@ pub fn webster_plan(network: &Network, routes: &Routes, matrix: &OdMatrix, webst
                 .iter()
                 .zip(&y)
                 .map(|(p, &yi)| {
-                    let share = if total > 0.0 { yi / total } else { 1.0 / phases.len() as f64 };
+                    let share = if total > 0.0 {
+                        yi / total
+                    } else {
+                        1.0 / phases.len() as f64
+                    };
                     // Shown green = effective green + the start-up time it loses.
                     let effective = (cycle - lost) * share;
                     let green = (effective + webster.startup_lost_s).round() as u32;
-                    PlanEntry { phase: p.index(), green_s: green.max(min_green) }
+                    PlanEntry {
+                        phase: p.index(),
+                        green_s: green.max(min_green),
+                    }
                 })
                 .collect()
         })

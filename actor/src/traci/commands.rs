@@ -65,7 +65,12 @@ pub struct Client {
 
 impl Client {
     pub fn new(connection: Connection) -> Self {
-        Self { connection, queue: Writer::default(), expected: Vec::new(), scratch: Writer::default() }
+        Self {
+            connection,
+            queue: Writer::default(),
+            expected: Vec::new(),
+            scratch: Writer::default(),
+        }
     }
 
     /// Checks the server's API version.
@@ -79,7 +84,11 @@ impl Client {
         let api = block.i32()?;
         let name = block.string()?.to_owned();
         if api != API_VERSION {
-            return Err(TraciError::Version { expected: API_VERSION, got: api, name });
+            return Err(TraciError::Version {
+                expected: API_VERSION,
+                got: api,
+                name,
+            });
         }
         Ok(name)
     }
@@ -92,38 +101,86 @@ impl Client {
 
     /// Queues a new red/yellow/green state for traffic light `tls` (one character per link).
     pub fn queue_signal_state(&mut self, tls: &str, state: &str) {
-        self.scratch.u8(var::TL_RED_YELLOW_GREEN_STATE).string(tls).typed_string(state);
+        self.scratch
+            .u8(var::TL_RED_YELLOW_GREEN_STATE)
+            .string(tls)
+            .typed_string(state);
         self.queue(cmd::SET_TL, Expect::Status(cmd::SET_TL));
     }
 
     /// Queues a route made of `edges`.
     pub fn queue_add_route(&mut self, id: &str, edges: &[&str]) {
-        self.scratch.u8(var::ROUTE_ADD).string(id).typed_string_list(edges);
+        self.scratch
+            .u8(var::ROUTE_ADD)
+            .string(id)
+            .typed_string_list(edges);
         self.queue(cmd::SET_ROUTE, Expect::Status(cmd::SET_ROUTE));
     }
 
     /// Queues a vehicle that departs now on `route`, then subscribes to its lane, lane position
     /// and speed, so that it reports every step from its insertion until it leaves.
-    pub fn queue_add_vehicle(&mut self, id: &str, route: &str, depart_lane: &str, depart_speed: &str) {
-        let strings = [route, "DEFAULT_VEHTYPE", "now", depart_lane, "base", depart_speed, "current", "max", "current", "", "", ""];
-        self.scratch.u8(var::VEHICLE_ADD_FULL).string(id).u8(ty::COMPOUND).i32(14);
+    pub fn queue_add_vehicle(
+        &mut self,
+        id: &str,
+        route: &str,
+        depart_lane: &str,
+        depart_speed: &str,
+    ) {
+        let strings = [
+            route,
+            "DEFAULT_VEHTYPE",
+            "now",
+            depart_lane,
+            "base",
+            depart_speed,
+            "current",
+            "max",
+            "current",
+            "",
+            "",
+            "",
+        ];
+        self.scratch
+            .u8(var::VEHICLE_ADD_FULL)
+            .string(id)
+            .u8(ty::COMPOUND)
+            .i32(14);
         for s in strings {
             self.scratch.typed_string(s);
         }
         self.scratch.typed_i32(0).typed_i32(0);
         self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
-        self.scratch.f64(INVALID_DOUBLE).f64(INVALID_DOUBLE).string(id).u8(3);
-        self.scratch.u8(var::VEHICLE_LANE_ID).u8(var::VEHICLE_LANE_POSITION).u8(var::VEHICLE_SPEED);
-        self.queue(cmd::SUBSCRIBE_VEHICLE, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE));
+        self.scratch
+            .f64(INVALID_DOUBLE)
+            .f64(INVALID_DOUBLE)
+            .string(id)
+            .u8(3);
+        self.scratch
+            .u8(var::VEHICLE_LANE_ID)
+            .u8(var::VEHICLE_LANE_POSITION)
+            .u8(var::VEHICLE_SPEED);
+        self.queue(
+            cmd::SUBSCRIBE_VEHICLE,
+            Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE),
+        );
     }
 
     /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once).
     pub fn subscribe_simulation(&mut self) -> Result<(), TraciError> {
         self.scratch.f64(0.0).f64(2_147_483_647.0).string("").u8(5);
-        for v in [var::SIM_TIME, var::SIM_DEPARTED_NUMBER, var::SIM_ARRIVED_NUMBER, var::SIM_STARTING_TELEPORT_NUMBER, var::SIM_MIN_EXPECTED_NUMBER] {
+        for v in [
+            var::SIM_TIME,
+            var::SIM_DEPARTED_NUMBER,
+            var::SIM_ARRIVED_NUMBER,
+            var::SIM_STARTING_TELEPORT_NUMBER,
+            var::SIM_MIN_EXPECTED_NUMBER,
+        ] {
             self.scratch.u8(v);
         }
-        self.queue(cmd::SUBSCRIBE_SIMULATION, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION));
+        self.queue(
+            cmd::SUBSCRIBE_SIMULATION,
+            Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION),
+        );
         self.flush()
     }
 
@@ -142,7 +199,8 @@ impl Client {
 
     /// Sends the queued commands and one `simulationStep`; feeds every subscribed vehicle to `sink`.
     pub fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, TraciError> {
-        self.queue.command(cmd::SIMULATION_STEP, &0.0f64.to_be_bytes());
+        self.queue
+            .command(cmd::SIMULATION_STEP, &0.0f64.to_be_bytes());
         let expected = std::mem::take(&mut self.expected);
         let reply = self.connection.exchange(&self.queue.buf);
         self.queue.buf.clear();
@@ -176,7 +234,11 @@ impl Client {
 
 /// Decodes a full `simulationStep` reply: the queued commands' replies, then the step's own
 /// status, then every subscription result. Public so that it can be fuzzed on its own.
-pub fn decode_step_reply(reply: &[u8], queued: &[Expect], sink: &mut dyn VehicleSink) -> Result<SimulationCounts, TraciError> {
+pub fn decode_step_reply(
+    reply: &[u8],
+    queued: &[Expect],
+    sink: &mut dyn VehicleSink,
+) -> Result<SimulationCounts, TraciError> {
     let mut r = Reader::new(reply);
     read_queued(&mut r, queued)?;
     read_status(&mut r, cmd::SIMULATION_STEP)?;
@@ -201,7 +263,12 @@ fn read_queued(r: &mut Reader<'_>, queued: &[Expect]) -> Result<(), TraciError> 
                 let at = r.position();
                 let found = block.u8()?;
                 if found != response {
-                    return Err(DecodeError::WrongCommand { at, expected: response, found }.into());
+                    return Err(DecodeError::WrongCommand {
+                        at,
+                        expected: response,
+                        found,
+                    }
+                    .into());
                 }
             }
         }
@@ -213,7 +280,11 @@ fn ensure_consumed(r: &Reader<'_>) -> Result<(), TraciError> {
     if r.is_empty() {
         Ok(())
     } else {
-        Err(DecodeError::BadLength { at: r.position(), value: r.remaining() as i64 }.into())
+        Err(DecodeError::BadLength {
+            at: r.position(),
+            value: r.remaining() as i64,
+        }
+        .into())
     }
 }
 
@@ -224,12 +295,20 @@ fn read_status(r: &mut Reader<'_>, command: u8) -> Result<(), TraciError> {
     let mut block = r.sub(len)?;
     let found = block.u8()?;
     if found != command {
-        return Err(DecodeError::WrongCommand { at, expected: command, found }.into());
+        return Err(DecodeError::WrongCommand {
+            at,
+            expected: command,
+            found,
+        }
+        .into());
     }
     let result = block.u8()?;
     let message = block.string()?;
     if result != 0 {
-        return Err(TraciError::Rejected { command, message: message.to_owned() });
+        return Err(TraciError::Rejected {
+            command,
+            message: message.to_owned(),
+        });
     }
     Ok(())
 }
@@ -241,12 +320,21 @@ fn read_block<'a>(r: &mut Reader<'a>, id: u8) -> Result<Reader<'a>, TraciError> 
     let mut block = r.sub(len)?;
     let found = block.u8()?;
     if found != id {
-        return Err(DecodeError::WrongCommand { at, expected: id, found }.into());
+        return Err(DecodeError::WrongCommand {
+            at,
+            expected: id,
+            found,
+        }
+        .into());
     }
     Ok(block)
 }
 
-fn read_subscription_block(r: &mut Reader<'_>, sink: &mut dyn VehicleSink, counts: &mut SimulationCounts) -> Result<(), TraciError> {
+fn read_subscription_block(
+    r: &mut Reader<'_>,
+    sink: &mut dyn VehicleSink,
+    counts: &mut SimulationCounts,
+) -> Result<(), TraciError> {
     let len = r.command_length()?;
     let mut block = r.sub(len)?;
     let at = r.position();
@@ -260,7 +348,10 @@ fn read_subscription_block(r: &mut Reader<'_>, sink: &mut dyn VehicleSink, count
                 let status = block.u8()?;
                 if status != 0 {
                     let message = block.typed_string()?;
-                    return Err(TraciError::Rejected { command: cmd::SUBSCRIBE_VEHICLE, message: format!("{id}: {message}") });
+                    return Err(TraciError::Rejected {
+                        command: cmd::SUBSCRIBE_VEHICLE,
+                        message: format!("{id}: {message}"),
+                    });
                 }
                 match variable {
                     var::VEHICLE_LANE_ID => lane = block.typed_string()?,
@@ -279,15 +370,22 @@ fn read_subscription_block(r: &mut Reader<'_>, sink: &mut dyn VehicleSink, count
                 let status = block.u8()?;
                 if status != 0 {
                     let message = block.typed_string()?;
-                    return Err(TraciError::Rejected { command: cmd::SUBSCRIBE_SIMULATION, message: message.to_owned() });
+                    return Err(TraciError::Rejected {
+                        command: cmd::SUBSCRIBE_SIMULATION,
+                        message: message.to_owned(),
+                    });
                 }
                 let nonneg = |v: i32| v.max(0) as u32;
                 match variable {
                     var::SIM_TIME => counts.time = block.typed_f64()?,
                     var::SIM_DEPARTED_NUMBER => counts.departed = nonneg(block.typed_i32()?),
                     var::SIM_ARRIVED_NUMBER => counts.arrived = nonneg(block.typed_i32()?),
-                    var::SIM_STARTING_TELEPORT_NUMBER => counts.teleports = nonneg(block.typed_i32()?),
-                    var::SIM_MIN_EXPECTED_NUMBER => counts.min_expected = nonneg(block.typed_i32()?),
+                    var::SIM_STARTING_TELEPORT_NUMBER => {
+                        counts.teleports = nonneg(block.typed_i32()?)
+                    }
+                    var::SIM_MIN_EXPECTED_NUMBER => {
+                        counts.min_expected = nonneg(block.typed_i32()?)
+                    }
                     _ => block.skip_typed()?,
                 }
             }

@@ -44,7 +44,10 @@ impl SumoProcess {
                 Err(e) => return Err(e),
             }
         }
-        Err(last.unwrap_or(TraciError::Connect { seconds: 0.0, detail: String::new() }))
+        Err(last.unwrap_or(TraciError::Connect {
+            seconds: 0.0,
+            detail: String::new(),
+        }))
     }
 
     fn try_launch(options: &LaunchOptions) -> Result<Self, TraciError> {
@@ -60,7 +63,10 @@ impl SumoProcess {
             .stdout(Stdio::null())
             .stderr(log_file);
         die_with_parent(&mut command);
-        let mut child = command.spawn().map_err(|source| TraciError::Spawn { program: options.binary.clone(), source })?;
+        let mut child = command.spawn().map_err(|source| TraciError::Spawn {
+            program: options.binary.clone(),
+            source,
+        })?;
         let deadline = Instant::now() + options.connect_timeout;
         let stream = loop {
             match TcpStream::connect((Ipv4Addr::LOCALHOST, port)) {
@@ -69,20 +75,31 @@ impl SumoProcess {
                     if let Ok(Some(status)) = child.try_wait() {
                         let detail = format!(": SUMO exited with {status}{}", log_tail(&log));
                         let _ = std::fs::remove_file(&log);
-                        return Err(TraciError::Connect { seconds: 0.0, detail });
+                        return Err(TraciError::Connect {
+                            seconds: 0.0,
+                            detail,
+                        });
                     }
                     if Instant::now() > deadline {
                         let _ = child.kill();
                         let _ = child.wait();
                         let _ = std::fs::remove_file(&log);
-                        return Err(TraciError::Connect { seconds: options.connect_timeout.as_secs_f64(), detail: String::new() });
+                        return Err(TraciError::Connect {
+                            seconds: options.connect_timeout.as_secs_f64(),
+                            detail: String::new(),
+                        });
                     }
                     std::thread::sleep(Duration::from_millis(10));
                 }
             }
         };
         let connection = Connection::new(stream, options.reply_timeout)?;
-        let mut process = SumoProcess { child, log, client: Client::new(connection), version: String::new() };
+        let mut process = SumoProcess {
+            child,
+            log,
+            client: Client::new(connection),
+            version: String::new(),
+        };
         process.version = process.client.handshake().map_err(|e| process.explain(e))?;
         Ok(process)
     }
@@ -136,7 +153,9 @@ impl WaitTimeout for Child {
         loop {
             match self.try_wait() {
                 Ok(Some(status)) => return Some(status),
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                Ok(None) if Instant::now() < deadline => {
+                    std::thread::sleep(Duration::from_millis(5))
+                }
                 _ => return None,
             }
         }
@@ -155,7 +174,9 @@ fn log_tail(log: &Path) -> String {
 }
 
 fn free_port() -> std::io::Result<u16> {
-    Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?.local_addr()?.port())
+    Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?
+        .local_addr()?
+        .port())
 }
 
 #[cfg(target_os = "linux")]
@@ -179,13 +200,20 @@ fn die_with_parent(_command: &mut Command) {}
 /// Builds SUMO's command line for the grid.
 pub fn sumo_args(net: &Path, seed: u64, time_to_teleport_s: u32, extra: &[String]) -> Vec<String> {
     let mut args: Vec<String> = [
-        "--net-file", &net.display().to_string(),
-        "--seed", &seed.to_string(),
-        "--step-length", "1",
-        "--time-to-teleport", &time_to_teleport_s.to_string(),
-        "--no-step-log", "true",
-        "--no-warnings", "true",
-        "--duration-log.disable", "true",
+        "--net-file",
+        &net.display().to_string(),
+        "--seed",
+        &seed.to_string(),
+        "--step-length",
+        "1",
+        "--time-to-teleport",
+        &time_to_teleport_s.to_string(),
+        "--no-step-log",
+        "true",
+        "--no-warnings",
+        "true",
+        "--duration-log.disable",
+        "true",
     ]
     .iter()
     .map(|s| s.to_string())

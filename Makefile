@@ -1,0 +1,34 @@
+# The project's two commands are `make run` and `make test`; the other targets are helpers.
+SUMO_VERSION := 1.28.0
+VENV := .venv
+CARGO ?= cargo
+
+.PHONY: run test sumo build lint fuzz bench
+
+## run: one simulated hour of the baseline demand under max-pressure, printing the metrics.
+run: sumo build
+	./target/release/actor simulate --controller max-pressure --demand baseline --seconds 3600 --seed 1
+
+## test: every test of the workspace, on real SUMO (installed first if missing).
+test: sumo
+	$(CARGO) fmt --all -- --check
+	$(CARGO) test --release --workspace
+
+## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
+sumo:
+	@deploy/ensure-sumo.sh $(SUMO_VERSION) $(VENV)
+
+build:
+	$(CARGO) build --release --workspace
+
+lint:
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --release --workspace --all-targets -- -D warnings
+
+## fuzz: the TraCI reply decoder with 100 000 inputs per property.
+fuzz:
+	PROPTEST_CASES=100000 $(CARGO) test --release -p actor --test traci_decoder
+
+## bench: SUMO alone against the actor over TraCI (one JSON line).
+bench: sumo build
+	./target/release/actor bench --backend traci --seconds 3600
