@@ -28,11 +28,14 @@ pub struct SimulationCounts {
     pub min_expected: u32,
 }
 
-/// Receives each vehicle's sample from a step.
+/// Receives each vehicle's sample from a step, in any order.
 pub trait VehicleSink {
-    /// `lane` is empty while the vehicle waits to be inserted or is teleporting; `position` is
-    /// metres from the lane's start, `speed` m/s.
+    /// A vehicle in the network: `lane` is its lane id (empty while it waits to be inserted or
+    /// teleports: such samples may or may not be reported), `position` metres from the lane's
+    /// start, `speed` m/s.
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64);
+    /// A vehicle that reached its destination during the step.
+    fn arrived(&mut self, id: &str);
 }
 
 /// A failure of the simulation backend; the environment recovers by restarting SUMO.

@@ -49,7 +49,17 @@ struct Vehicle {
     /// Index in `route` of the edge the vehicle was last seen on.
     route_pos: usize,
     inserted: bool,
-    seen: u64,
+}
+
+/// One sample of a step, kept until the step's end so that the aggregation runs in vehicle
+/// order whatever order the backend reported in (sums of floats depend on their order).
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    vehicle: u64,
+    /// `None` inside a junction.
+    lane: Option<LaneId>,
+    position: f64,
+    speed: f64,
 }
 
 /// Totals over the whole network after a step.
@@ -70,17 +80,23 @@ pub enum TrafficError {
     UnknownLane { vehicle: String, lane: String },
 }
 
+/// Vehicles stay tracked from their registration until SUMO reports their arrival, whether or
+/// not a step reports them (vehicles waiting for insertion or teleporting may not be).
 pub struct Traffic {
     network: Arc<Network>,
     halting_speed: f64,
     vehicles: FxHashMap<u64, Vehicle>,
+    samples: Vec<Sample>,
     lanes: Vec<LaneStats>,
     /// Per edge, vehicles on it by the turn they will take next (index into `Edge::next`).
     turns: Vec<[u32; 4]>,
     totals: NetworkTotals,
-    stamp: u64,
     inserted_by_od: Vec<Vec<u64>>,
     error: Option<TrafficError>,
+}
+
+fn vehicle_number(id: &str) -> Option<u64> {
+    id.strip_prefix('v').and_then(|n| n.parse::<u64>().ok())
 }
 
 impl Traffic {
@@ -92,8 +108,8 @@ impl Traffic {
             network,
             halting_speed,
             vehicles: FxHashMap::default(),
+            samples: Vec::new(),
             totals: NetworkTotals::default(),
-            stamp: 0,
             inserted_by_od: vec![vec![0; n]; n],
             error: None,
         }
@@ -115,27 +131,67 @@ impl Traffic {
                 route,
                 route_pos: 0,
                 inserted: false,
-                seen: self.stamp,
             },
         );
     }
 
     /// Clears the per-step statistics before a step's samples arrive.
     pub fn begin_step(&mut self) {
-        self.stamp += 1;
+        self.samples.clear();
+        self.error = None;
+    }
+
+    /// Aggregates the step's samples (in vehicle order) and returns the first sample error.
+    pub fn end_step(&mut self) -> Result<(), TrafficError> {
+        if let Some(e) = self.error.take() {
+            return Err(e);
+        }
         self.lanes.fill(LaneStats::default());
         self.turns.fill([0; 4]);
         self.totals = NetworkTotals::default();
-    }
-
-    /// Drops vehicles that no longer report (they arrived) and returns the first sample error.
-    pub fn end_step(&mut self) -> Result<(), TrafficError> {
-        let stamp = self.stamp;
-        self.vehicles.retain(|_, v| v.seen == stamp);
-        match self.error.take() {
-            Some(e) => Err(e),
-            None => Ok(()),
+        self.samples.sort_unstable_by_key(|s| s.vehicle);
+        for s in &self.samples {
+            let halting = s.speed < self.halting_speed;
+            self.totals.running += 1;
+            self.totals.halting += halting as u32;
+            self.totals.speed_sum += s.speed;
+            let Some(lane) = s.lane else { continue };
+            // Samples are only kept for registered vehicles.
+            let Some(vehicle) = self.vehicles.get_mut(&s.vehicle) else {
+                continue;
+            };
+            if !vehicle.inserted {
+                vehicle.inserted = true;
+                self.inserted_by_od[vehicle.origin][vehicle.destination] += 1;
+            }
+            let info = &self.network.lanes[lane];
+            self.lanes[lane].add((info.length - s.position).max(0.0), s.speed, halting);
+            let edge = info.edge;
+            if let Some(k) = vehicle.route[vehicle.route_pos..]
+                .iter()
+                .position(|&e| e == edge)
+            {
+                vehicle.route_pos += k;
+            }
+            if let Some(&next) = vehicle.route.get(vehicle.route_pos + 1)
+                && let Some(turn) = self.network.edges[edge]
+                    .next
+                    .iter()
+                    .position(|&(_, e)| e == next)
+            {
+                self.turns[edge][turn] += 1;
+            }
         }
+        // A vehicle first seen inside a junction counts as inserted there.
+        for s in self.samples.iter().filter(|s| s.lane.is_none()) {
+            if let Some(vehicle) = self.vehicles.get_mut(&s.vehicle)
+                && !vehicle.inserted
+            {
+                vehicle.inserted = true;
+                self.inserted_by_od[vehicle.origin][vehicle.destination] += 1;
+            }
+        }
+        Ok(())
     }
 
     pub fn lane(&self, lane: LaneId) -> &LaneStats {
@@ -164,53 +220,39 @@ impl Traffic {
 
 impl VehicleSink for Traffic {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
-        let Some(vehicle) = id
-            .strip_prefix('v')
-            .and_then(|n| n.parse::<u64>().ok())
-            .and_then(|n| self.vehicles.get_mut(&n))
-        else {
+        let Some(vehicle) = vehicle_number(id).filter(|n| self.vehicles.contains_key(n)) else {
             self.error
                 .get_or_insert(TrafficError::UnknownVehicle(id.to_owned()));
             return;
         };
-        vehicle.seen = self.stamp;
         if lane.is_empty() {
             return; // waiting to be inserted, or teleporting
         }
-        if !vehicle.inserted {
-            vehicle.inserted = true;
-            self.inserted_by_od[vehicle.origin][vehicle.destination] += 1;
-        }
-        let halting = speed < self.halting_speed;
-        self.totals.running += 1;
-        self.totals.halting += halting as u32;
-        self.totals.speed_sum += speed;
-        if lane.starts_with(':') {
-            return; // inside a junction
-        }
-        let Some(lane_id) = self.network.lane(lane) else {
-            self.error.get_or_insert(TrafficError::UnknownLane {
-                vehicle: id.to_owned(),
-                lane: lane.to_owned(),
-            });
-            return;
+        let lane = if lane.starts_with(':') {
+            None // inside a junction
+        } else {
+            match self.network.lane(lane) {
+                Some(l) => Some(l),
+                None => {
+                    self.error.get_or_insert(TrafficError::UnknownLane {
+                        vehicle: id.to_owned(),
+                        lane: lane.to_owned(),
+                    });
+                    return;
+                }
+            }
         };
-        let info = &self.network.lanes[lane_id];
-        self.lanes[lane_id].add((info.length - position).max(0.0), speed, halting);
-        let edge = info.edge;
-        if let Some(k) = vehicle.route[vehicle.route_pos..]
-            .iter()
-            .position(|&e| e == edge)
-        {
-            vehicle.route_pos += k;
-        }
-        if let Some(&next) = vehicle.route.get(vehicle.route_pos + 1)
-            && let Some(turn) = self.network.edges[edge]
-                .next
-                .iter()
-                .position(|&(_, e)| e == next)
-        {
-            self.turns[edge][turn] += 1;
+        self.samples.push(Sample {
+            vehicle,
+            lane,
+            position,
+            speed,
+        });
+    }
+
+    fn arrived(&mut self, id: &str) {
+        if let Some(n) = vehicle_number(id) {
+            self.vehicles.remove(&n);
         }
     }
 }

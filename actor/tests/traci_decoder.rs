@@ -8,12 +8,16 @@ use actor::traci::storage::{Writer, ty};
 use proptest::prelude::*;
 
 #[derive(Default)]
-struct Collect(Vec<(String, String, f64, f64)>);
+struct Collect(Vec<(String, String, f64, f64)>, Vec<String>);
 
 impl VehicleSink for Collect {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
         self.0
             .push((id.to_owned(), lane.to_owned(), position, speed));
+    }
+
+    fn arrived(&mut self, id: &str) {
+        self.1.push(id.to_owned());
     }
 }
 
@@ -21,7 +25,8 @@ impl VehicleSink for Collect {
 struct Reply {
     queued: Vec<bool>, // true: a subscription (status + first result), false: a set command
     vehicles: Vec<(String, String, f64, f64)>,
-    counts: [i32; 4],
+    arrived: Vec<String>,
+    counts: [i32; 3],
     time: f64,
 }
 
@@ -61,17 +66,18 @@ fn encode(reply: &Reply) -> (Vec<u8>, Vec<Expect>) {
     let mut sim = Writer::default();
     sim.string("").u8(5);
     sim.u8(var::SIM_TIME).u8(0).u8(ty::DOUBLE).f64(reply.time);
-    for (v, value) in [
+    let ints = [
         var::SIM_DEPARTED_NUMBER,
-        var::SIM_ARRIVED_NUMBER,
         var::SIM_STARTING_TELEPORT_NUMBER,
         var::SIM_MIN_EXPECTED_NUMBER,
-    ]
-    .into_iter()
-    .zip(reply.counts)
-    {
+    ];
+    for (v, value) in ints.into_iter().zip(reply.counts) {
         sim.u8(v).u8(0).typed_i32(value);
     }
+    let arrived: Vec<&str> = reply.arrived.iter().map(String::as_str).collect();
+    sim.u8(var::SIM_ARRIVED_IDS)
+        .u8(0)
+        .typed_string_list(&arrived);
     w.command(cmd::RESPONSE_SUBSCRIBE_SIMULATION, &sim.buf);
     for (id, lane, pos, speed) in &reply.vehicles {
         vehicle_block(&mut w, id, lane, *pos, *speed);
@@ -94,12 +100,14 @@ fn reply() -> impl Strategy<Value = Reply> {
     (
         proptest::collection::vec(any::<bool>(), 0..6),
         proptest::collection::vec(vehicle, 0..40),
-        [0i32..100, 0..100, 0..10, 0..1000],
+        proptest::collection::vec("v[0-9]{1,6}", 0..5),
+        [0i32..100, 0..10, 0..1000],
         0f64..1e5,
     )
-        .prop_map(|(queued, vehicles, counts, time)| Reply {
+        .prop_map(|(queued, vehicles, arrived, counts, time)| Reply {
             queued,
             vehicles,
+            arrived,
             counts,
             time,
         })
@@ -121,7 +129,9 @@ proptest! {
         let mut sink = Collect::default();
         let counts = decode_step_reply(&bytes, &expect, &mut sink).unwrap();
         prop_assert_eq!(sink.0, r.vehicles.clone());
-        prop_assert_eq!([counts.departed as i32, counts.arrived as i32, counts.teleports as i32, counts.min_expected as i32], r.counts);
+        prop_assert_eq!(&sink.1, &r.arrived);
+        prop_assert_eq!(counts.arrived as usize, r.arrived.len());
+        prop_assert_eq!([counts.departed as i32, counts.teleports as i32, counts.min_expected as i32], r.counts);
         prop_assert_eq!(counts.time, r.time);
     }
 

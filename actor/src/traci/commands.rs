@@ -38,7 +38,7 @@ pub mod var {
     pub const SIM_TIME: u8 = 0x66;
     pub const SIM_DEPARTED_NUMBER: u8 = 0x73;
     pub const SIM_STARTING_TELEPORT_NUMBER: u8 = 0x75;
-    pub const SIM_ARRIVED_NUMBER: u8 = 0x79;
+    pub const SIM_ARRIVED_IDS: u8 = 0x7a;
     pub const SIM_MIN_EXPECTED_NUMBER: u8 = 0x7d;
 }
 
@@ -171,7 +171,7 @@ impl Client {
         for v in [
             var::SIM_TIME,
             var::SIM_DEPARTED_NUMBER,
-            var::SIM_ARRIVED_NUMBER,
+            var::SIM_ARRIVED_IDS,
             var::SIM_STARTING_TELEPORT_NUMBER,
             var::SIM_MIN_EXPECTED_NUMBER,
         ] {
@@ -379,7 +379,23 @@ fn read_subscription_block(
                 match variable {
                     var::SIM_TIME => counts.time = block.typed_f64()?,
                     var::SIM_DEPARTED_NUMBER => counts.departed = nonneg(block.typed_i32()?),
-                    var::SIM_ARRIVED_NUMBER => counts.arrived = nonneg(block.typed_i32()?),
+                    var::SIM_ARRIVED_IDS => {
+                        let at = block.position();
+                        let found = block.u8()?;
+                        if found != ty::STRINGLIST {
+                            return Err(DecodeError::WrongType {
+                                at,
+                                expected: ty::STRINGLIST,
+                                found,
+                            }
+                            .into());
+                        }
+                        let n = block.count(4)?;
+                        for _ in 0..n {
+                            sink.arrived(block.string()?);
+                        }
+                        counts.arrived = n as u32;
+                    }
                     var::SIM_STARTING_TELEPORT_NUMBER => {
                         counts.teleports = nonneg(block.typed_i32()?)
                     }
