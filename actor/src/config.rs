@@ -10,24 +10,15 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     #[error("config file {path}: {message}")]
     Parse { path: PathBuf, message: String },
     #[error("config field `{field}`: {message}")]
-    Invalid {
-        field: &'static str,
-        message: String,
-    },
+    Invalid { field: &'static str, message: String },
 }
 
 fn invalid(field: &'static str, message: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid {
-        field,
-        message: message.into(),
-    }
+    ConfigError::Invalid { field, message: message.into() }
 }
 
 /// Everything one actor needs to build its network and run its simulation.
@@ -45,14 +36,10 @@ pub struct ActorConfig {
 impl ActorConfig {
     /// Reads and validates a TOML file; relative paths in it become relative to its directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.to_owned(),
-            source,
-        })?;
-        let mut config: ActorConfig = toml::from_str(&text).map_err(|e| ConfigError::Parse {
-            path: path.to_owned(),
-            message: e.to_string(),
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+        let mut config: ActorConfig =
+            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
         let base = path.parent().unwrap_or(Path::new("."));
         config.resolve_paths(base);
         config.validate()?;
@@ -78,16 +65,10 @@ impl ActorConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let n = &self.network;
         if n.rows == 0 || n.cols == 0 {
-            return Err(invalid(
-                "network.rows/cols",
-                "the grid needs at least one row and one column",
-            ));
+            return Err(invalid("network.rows/cols", "the grid needs at least one row and one column"));
         }
         if n.rows > 50 || n.cols > 50 {
-            return Err(invalid(
-                "network.rows/cols",
-                "at most 50 × 50 intersections",
-            ));
+            return Err(invalid("network.rows/cols", "at most 50 × 50 intersections"));
         }
         positive("network.outer_length_m", n.outer_length_m)?;
         positive("network.speed_limit_mps", n.speed_limit_mps)?;
@@ -97,16 +78,10 @@ impl ActorConfig {
         }
         let s = &self.signal;
         if s.yellow_s == 0 {
-            return Err(invalid(
-                "signal.yellow_s",
-                "a clearance needs at least 1 s of yellow",
-            ));
+            return Err(invalid("signal.yellow_s", "a clearance needs at least 1 s of yellow"));
         }
         if s.min_green_s == 0 {
-            return Err(invalid(
-                "signal.min_green_s",
-                "every phase change shows at least 1 s of green",
-            ));
+            return Err(invalid("signal.min_green_s", "every phase change shows at least 1 s of green"));
         }
         let o = &self.observation;
         positive("observation.max_phase_time_s", o.max_phase_time_s)?;
@@ -119,10 +94,7 @@ impl ActorConfig {
         positive("sumo.connect_timeout_s", self.sumo.connect_timeout_s)?;
         let c = &self.controllers;
         if c.fixed_time.plan.is_empty() {
-            return Err(invalid(
-                "controllers.fixed_time.plan",
-                "the plan needs at least one phase",
-            ));
+            return Err(invalid("controllers.fixed_time.plan", "the plan needs at least one phase"));
         }
         for entry in &c.fixed_time.plan {
             if entry.phase >= crate::signal::PHASE_COUNT {
@@ -138,25 +110,13 @@ impl ActorConfig {
                 ));
             }
         }
-        positive(
-            "controllers.webster.saturation_flow_vphpl",
-            c.webster.saturation_flow_vphpl,
-        )?;
-        positive(
-            "controllers.max_pressure.saturation_flow_vphpl",
-            c.max_pressure.saturation_flow_vphpl,
-        )?;
+        positive("controllers.webster.saturation_flow_vphpl", c.webster.saturation_flow_vphpl)?;
+        positive("controllers.max_pressure.saturation_flow_vphpl", c.max_pressure.saturation_flow_vphpl)?;
         if !(c.webster.startup_lost_s.is_finite() && c.webster.startup_lost_s >= 0.0) {
-            return Err(invalid(
-                "controllers.webster.startup_lost_s",
-                "must be a finite number of seconds, 0 or more",
-            ));
+            return Err(invalid("controllers.webster.startup_lost_s", "must be a finite number of seconds, 0 or more"));
         }
         if c.webster.min_cycle_s >= c.webster.max_cycle_s {
-            return Err(invalid(
-                "controllers.webster.min_cycle_s",
-                "must be below max_cycle_s",
-            ));
+            return Err(invalid("controllers.webster.min_cycle_s", "must be below max_cycle_s"));
         }
         Ok(())
     }
@@ -166,19 +126,12 @@ fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {
     if value.is_finite() && value > 0.0 {
         Ok(())
     } else {
-        Err(invalid(
-            field,
-            format!("must be a finite number above 0, got {value}"),
-        ))
+        Err(invalid(field, format!("must be a finite number above 0, got {value}")))
     }
 }
 
 fn finite(field: &'static str, value: f64) -> Result<(), ConfigError> {
-    if value.is_finite() {
-        Ok(())
-    } else {
-        Err(invalid(field, format!("must be finite, got {value}")))
-    }
+    if value.is_finite() { Ok(()) } else { Err(invalid(field, format!("must be finite, got {value}"))) }
 }
 
 /// The grid: its size, where its intersections are, and the roads around it.
@@ -232,16 +185,29 @@ pub enum Geometry {
 
 impl Default for Geometry {
     fn default() -> Self {
-        Geometry::Coordinates {
-            file: PathBuf::from("configs/network/athens_3x3_intersections.csv"),
-        }
+        Geometry::Coordinates { file: PathBuf::from("configs/network/athens_3x3_intersections.csv") }
     }
+}
+
+/// Which implementation of the simulation trait runs SUMO.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// libsumo when this build has it, else TraCI.
+    #[default]
+    Auto,
+    /// SUMO inside the actor process (one simulation per process).
+    Libsumo,
+    /// SUMO as a child process over TraCI (also for `sumo-gui` or a remote SUMO).
+    Traci,
 }
 
 /// How SUMO is found and started.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SumoConfig {
+    /// The backend: `auto`, `libsumo` or `traci`.
+    pub backend: Backend,
     /// SUMO's home (the folder with `bin/sumo`); found from `SUMO_HOME`, `PATH` or the project's
     /// `.venv` when absent.
     pub home: Option<PathBuf>,
@@ -258,6 +224,7 @@ pub struct SumoConfig {
 impl Default for SumoConfig {
     fn default() -> Self {
         Self {
+            backend: Backend::Auto,
             home: None,
             reply_timeout_s: 30.0,
             connect_timeout_s: 10.0,
@@ -281,11 +248,7 @@ pub struct SignalConfig {
 
 impl Default for SignalConfig {
     fn default() -> Self {
-        Self {
-            yellow_s: 3,
-            all_red_s: 2,
-            min_green_s: 1,
-        }
+        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1 }
     }
 }
 
@@ -306,12 +269,7 @@ pub struct ObservationConfig {
 
 impl Default for ObservationConfig {
     fn default() -> Self {
-        Self {
-            max_phase_time_s: 60.0,
-            jam_spacing_m: 7.5,
-            queue_norm_vehicles: 10.0,
-            halting_speed_mps: 0.1,
-        }
+        Self { max_phase_time_s: 60.0, jam_spacing_m: 7.5, queue_norm_vehicles: 10.0, halting_speed_mps: 0.1 }
     }
 }
 
@@ -327,10 +285,7 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        Self {
-            kappa_speed: 1.0,
-            kappa_queue: 1.0,
-        }
+        Self { kappa_speed: 1.0, kappa_queue: 1.0 }
     }
 }
 
@@ -365,22 +320,10 @@ impl Default for FixedTimeConfig {
         // A 90 s cycle (the avenues' observed cycle in Athens): 70 s of green and 4 × 5 s clearance.
         Self {
             plan: vec![
-                PlanEntry {
-                    phase: 0,
-                    green_s: 25,
-                },
-                PlanEntry {
-                    phase: 2,
-                    green_s: 10,
-                },
-                PlanEntry {
-                    phase: 1,
-                    green_s: 25,
-                },
-                PlanEntry {
-                    phase: 3,
-                    green_s: 10,
-                },
+                PlanEntry { phase: 0, green_s: 25 },
+                PlanEntry { phase: 2, green_s: 10 },
+                PlanEntry { phase: 1, green_s: 25 },
+                PlanEntry { phase: 3, green_s: 10 },
             ],
         }
     }
@@ -426,9 +369,6 @@ pub struct MaxPressureConfig {
 
 impl Default for MaxPressureConfig {
     fn default() -> Self {
-        Self {
-            saturation_flow_vphpl: 1800.0,
-            min_green_s: 10,
-        }
+        Self { saturation_flow_vphpl: 1800.0, min_green_s: 10 }
     }
 }

@@ -16,30 +16,15 @@ use std::path::Path;
 #[derive(Debug, thiserror::Error)]
 pub enum DemandError {
     #[error("cannot read OD matrix {path}: {source}")]
-    Read {
-        path: String,
-        source: std::io::Error,
-    },
+    Read { path: String, source: std::io::Error },
     #[error("{path}:{line}: {message}")]
-    Line {
-        path: String,
-        line: usize,
-        message: String,
-    },
+    Line { path: String, line: usize, message: String },
     #[error("{path}: {message}")]
     File { path: String, message: String },
     #[error("OD matrix row {origin}, column {destination}: {message}")]
-    Value {
-        origin: String,
-        destination: String,
-        message: String,
-    },
+    Value { origin: String, destination: String, message: String },
     #[error("OD matrix has {rows} × {cols} entries, the grid has {expected} outer roads")]
-    Shape {
-        rows: usize,
-        cols: usize,
-        expected: usize,
-    },
+    Shape { rows: usize, cols: usize, expected: usize },
 }
 
 /// Trips per hour between outer roads: `rates[o][d]` veh/h from road o to road d, in the
@@ -54,18 +39,9 @@ impl OdMatrix {
     /// The paper's baseline: `per_origin` veh/h from every origin, destinations uniform over the others.
     pub fn uniform(grid: &Grid, per_origin: f64) -> Self {
         let n = grid.outer.len();
-        let each = if n > 1 {
-            per_origin / (n - 1) as f64
-        } else {
-            0.0
-        };
-        let rates = (0..n)
-            .map(|o| (0..n).map(|d| if o == d { 0.0 } else { each }).collect())
-            .collect();
-        Self {
-            labels: grid.outer.iter().map(|r| r.label()).collect(),
-            rates,
-        }
+        let each = if n > 1 { per_origin / (n - 1) as f64 } else { 0.0 };
+        let rates = (0..n).map(|o| (0..n).map(|d| if o == d { 0.0 } else { each }).collect()).collect();
+        Self { labels: grid.outer.iter().map(|r| r.label()).collect(), rates }
     }
 
     /// The paper's baseline demand: 400 veh/h per origin, 4800 veh/h on the 3 × 3 grid.
@@ -80,18 +56,9 @@ impl OdMatrix {
     /// Checks shape, finiteness and signs; errors name the row and column.
     pub fn validate(&self, grid: &Grid) -> Result<(), DemandError> {
         let expected = grid.outer.len();
-        let cols = self
-            .rates
-            .iter()
-            .map(Vec::len)
-            .find(|&c| c != expected)
-            .unwrap_or(expected);
+        let cols = self.rates.iter().map(Vec::len).find(|&c| c != expected).unwrap_or(expected);
         if self.rates.len() != expected || cols != expected || self.labels.len() != expected {
-            return Err(DemandError::Shape {
-                rows: self.rates.len(),
-                cols,
-                expected,
-            });
+            return Err(DemandError::Shape { rows: self.rates.len(), cols, expected });
         }
         for (o, row) in self.rates.iter().enumerate() {
             for (d, &v) in row.iter().enumerate() {
@@ -110,10 +77,7 @@ impl OdMatrix {
     /// Reads a CSV file: `#` comments, a header `origin,<labels…>`, then one row per origin.
     pub fn load(path: &Path, grid: &Grid) -> Result<Self, DemandError> {
         let name = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| DemandError::Read {
-            path: name.clone(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path).map_err(|source| DemandError::Read { path: name.clone(), source })?;
         Self::parse(&text, &name, grid)
     }
 
@@ -128,35 +92,21 @@ impl OdMatrix {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            let err = |message: String| DemandError::Line {
-                path: name.to_owned(),
-                line: line_no,
-                message,
-            };
+            let err = |message: String| DemandError::Line { path: name.to_owned(), line: line_no, message };
             let fields: Vec<&str> = line.split(',').map(str::trim).collect();
             if !header_seen {
                 header_seen = true;
-                let expected: Vec<&str> = std::iter::once("origin")
-                    .chain(labels.iter().map(String::as_str))
-                    .collect();
+                let expected: Vec<&str> = std::iter::once("origin").chain(labels.iter().map(String::as_str)).collect();
                 if fields != expected {
                     return Err(err(format!("header must be `{}`", expected.join(","))));
                 }
                 continue;
             }
             let origin = labels.iter().position(|l| l == fields[0]).ok_or_else(|| {
-                err(format!(
-                    "row label `{}` is not an outer road ({})",
-                    fields[0],
-                    labels.join(", ")
-                ))
+                err(format!("row label `{}` is not an outer road ({})", fields[0], labels.join(", ")))
             })?;
             if fields.len() != n + 1 {
-                return Err(err(format!(
-                    "row {} has {} values, expected {n}",
-                    fields[0],
-                    fields.len() - 1
-                )));
+                return Err(err(format!("row {} has {} values, expected {n}", fields[0], fields.len() - 1)));
             }
             let mut row = Vec::with_capacity(n);
             for (d, field) in fields[1..].iter().enumerate() {
@@ -175,10 +125,7 @@ impl OdMatrix {
             }
         }
         if !header_seen {
-            return Err(DemandError::File {
-                path: name.to_owned(),
-                message: "no header line".into(),
-            });
+            return Err(DemandError::File { path: name.to_owned(), message: "no header line".into() });
         }
         let rates = rates
             .into_iter()
@@ -228,11 +175,7 @@ pub struct Routes {
 impl Routes {
     pub fn new(network: &Network) -> Self {
         let m = network.edges.len();
-        let next: Vec<Vec<EdgeId>> = network
-            .edges
-            .iter()
-            .map(|e| e.next.iter().map(|&(_, n)| n).collect())
-            .collect();
+        let next: Vec<Vec<EdgeId>> = network.edges.iter().map(|e| e.next.iter().map(|&(_, n)| n).collect()).collect();
         let mut prev = vec![Vec::new(); m];
         for (e, succ) in next.iter().enumerate() {
             for &n in succ {
@@ -259,22 +202,12 @@ impl Routes {
             let mut c = vec![0.0; m];
             c[target] = 1.0;
             for &e in order.iter().skip(1) {
-                c[e] = next[e]
-                    .iter()
-                    .filter(|&&n| d[n] != u32::MAX && d[n] + 1 == d[e])
-                    .map(|&n| c[n])
-                    .sum();
+                c[e] = next[e].iter().filter(|&&n| d[n] != u32::MAX && d[n] + 1 == d[e]).map(|&n| c[n]).sum();
             }
             dist.push(d);
             count.push(c);
         }
-        Self {
-            dist,
-            count,
-            next,
-            inbound: network.inbound.clone(),
-            outbound: network.outbound.clone(),
-        }
+        Self { dist, count, next, inbound: network.inbound.clone(), outbound: network.outbound.clone() }
     }
 
     /// Whether any route leads from origin road `o` to destination road `d`.
@@ -294,10 +227,7 @@ impl Routes {
         let mut e = self.inbound[o];
         path.push(e);
         while e != self.outbound[d] {
-            let options = self.next[e]
-                .iter()
-                .copied()
-                .filter(|&n| dist[n] != u32::MAX && dist[n] + 1 == dist[e]);
+            let options = self.next[e].iter().copied().filter(|&n| dist[n] != u32::MAX && dist[n] + 1 == dist[e]);
             let mut pick = rng.next_f64() * count[e];
             let mut chosen = None;
             for n in options {
@@ -422,13 +352,7 @@ impl DemandGenerator {
                             (k, true)
                         }
                     };
-                    out.push(Arrival {
-                        vehicle: self.next_vehicle,
-                        origin: o,
-                        destination: d,
-                        route,
-                        new_route,
-                    });
+                    out.push(Arrival { vehicle: self.next_vehicle, origin: o, destination: d, route, new_route });
                     self.next_vehicle += 1;
                 }
             }

@@ -8,10 +8,11 @@
 //! Episodes end only on a time horizon, which the caller sets: traffic never *terminates*, so
 //! every episode end is a *truncation* and the learner bootstraps from the final observation.
 
-use crate::config::ActorConfig;
+use crate::config::{ActorConfig, Backend};
 use crate::demand::{Arrival, DemandGenerator, OdMatrix, Routes};
 use crate::grid::Grid;
 use crate::install::SumoInstall;
+use crate::libsumo::LibsumoSimulation;
 use crate::metrics::StepMetrics;
 use crate::netgen;
 use crate::network::Network;
@@ -58,12 +59,7 @@ impl World {
         let net_file = netgen::build_network(&grid, &config.network, &install)?;
         let network = Arc::new(Network::load(&net_file, grid)?);
         let phases = network.intersections.iter().map(PhaseTable::new).collect();
-        Ok(Arc::new(Self {
-            config,
-            install,
-            network,
-            phases,
-        }))
+        Ok(Arc::new(Self { config, install, network, phases }))
     }
 
     pub fn intersections(&self) -> usize {
@@ -109,17 +105,27 @@ pub struct Environment {
 }
 
 impl Environment {
-    /// Starts SUMO over TraCI with `seed` and the demand `matrix`.
+    /// Starts SUMO with the configured backend, `seed` and the demand `matrix`.
     pub fn start(world: Arc<World>, matrix: OdMatrix, seed: u64) -> Result<Self, EnvError> {
+        let backend = world.config.sumo.backend;
+        Self::start_with(world, backend, matrix, seed)
+    }
+
+    /// Starts SUMO with the given backend.
+    pub fn start_with(world: Arc<World>, backend: Backend, matrix: OdMatrix, seed: u64) -> Result<Self, EnvError> {
         matrix.validate(&world.network.grid)?;
-        let sim = TraciSimulation::start(
-            &world.install,
-            &world.network.net_file,
-            seed,
-            &world.config.sumo,
-        )
-        .map_err(|source| EnvError::Sim { time: 0.0, source })?;
-        Self::with_simulation(world, Box::new(sim), matrix, seed)
+        let (install, net, config) = (&world.install, &world.network.net_file, &world.config.sumo);
+        let sim: Result<Box<dyn Simulation>, SimError> = match backend {
+            Backend::Libsumo => LibsumoSimulation::start(install, net, seed, config).map(|s| Box::new(s) as _),
+            Backend::Auto if crate::libsumo::AVAILABLE => {
+                LibsumoSimulation::start(install, net, seed, config).map(|s| Box::new(s) as _)
+            }
+            Backend::Auto | Backend::Traci => {
+                TraciSimulation::start(install, net, seed, config).map(|s| Box::new(s) as _)
+            }
+        };
+        let sim = sim.map_err(|source| EnvError::Sim { time: 0.0, source })?;
+        Self::with_simulation(world, sim, matrix, seed)
     }
 
     /// Uses an already started backend.
@@ -134,19 +140,10 @@ impl Environment {
         let signals: Vec<Signal> = world
             .phases
             .iter()
-            .map(|t| {
-                Signal::new(
-                    t.clone(),
-                    world.config.signal.clone(),
-                    Phase::NorthSouthStraightRight,
-                )
-            })
+            .map(|t| Signal::new(t.clone(), world.config.signal.clone(), Phase::NorthSouthStraightRight))
             .collect();
         let demand = DemandGenerator::new(Routes::new(&world.network), matrix, seed);
-        let traffic = Traffic::new(
-            world.network.clone(),
-            world.config.observation.halting_speed_mps,
-        );
+        let traffic = Traffic::new(world.network.clone(), world.config.observation.halting_speed_mps);
         let mut env = Self {
             sim,
             signals,
@@ -221,20 +218,14 @@ impl Environment {
     /// The signal state SUMO shows now at intersection `j` (a check; costs a round trip).
     pub fn shown_signal_state(&mut self, j: usize) -> Result<String, EnvError> {
         let id = &self.world.network.intersections[j].id;
-        self.sim.signal_state(id).map_err(|source| EnvError::Sim {
-            time: self.time,
-            source,
-        })
+        self.sim.signal_state(id).map_err(|source| EnvError::Sim { time: self.time, source })
     }
 
     /// One simulated second; see the module documentation.
     pub fn step(&mut self, decisions: &[Option<Phase>]) -> Result<&StepOutput, EnvError> {
         let n = self.signals.len();
         if decisions.len() != n {
-            return Err(EnvError::Decisions {
-                expected: n,
-                got: decisions.len(),
-            });
+            return Err(EnvError::Decisions { expected: n, got: decisions.len() });
         }
         let time = self.time;
         let sim_err = |source| EnvError::Sim { time, source };
@@ -245,9 +236,7 @@ impl Environment {
             };
             let state = self.signals[j].state();
             if state != self.shown[j] {
-                self.sim
-                    .set_signal_state(&self.world.network.intersections[j].id, &state)
-                    .map_err(sim_err)?;
+                self.sim.set_signal_state(&self.world.network.intersections[j].id, &state).map_err(sim_err)?;
                 self.shown[j] = state;
             }
         }
@@ -256,32 +245,18 @@ impl Environment {
         for a in &self.arrivals {
             if a.new_route {
                 let edges = self.demand.route_edges(a.route);
-                let ids: Vec<&str> = edges
-                    .iter()
-                    .map(|&e| network.edges[e].id.as_str())
-                    .collect();
-                self.sim
-                    .add_route(&format!("r{}", a.route), &ids)
-                    .map_err(sim_err)?;
+                let ids: Vec<&str> = edges.iter().map(|&e| network.edges[e].id.as_str()).collect();
+                self.sim.add_route(&format!("r{}", a.route), &ids).map_err(sim_err)?;
                 self.routes.push(Arc::from(edges));
             }
-            self.traffic.register(
-                a.vehicle,
-                a.origin,
-                a.destination,
-                self.routes[a.route].clone(),
-            );
-            self.sim
-                .add_vehicle(&format!("v{}", a.vehicle), &format!("r{}", a.route))
-                .map_err(sim_err)?;
+            self.traffic.register(a.vehicle, a.origin, a.destination, self.routes[a.route].clone());
+            self.sim.add_vehicle(&format!("v{}", a.vehicle), &format!("r{}", a.route)).map_err(sim_err)?;
         }
         self.traffic.begin_step();
         let started = std::time::Instant::now();
         let counts = self.sim.step(&mut self.traffic).map_err(sim_err)?;
         self.backend_wall += started.elapsed();
-        self.traffic
-            .end_step()
-            .map_err(|source| EnvError::Traffic { time, source })?;
+        self.traffic.end_step().map_err(|source| EnvError::Traffic { time, source })?;
         for s in &mut self.signals {
             s.advance();
         }
@@ -299,12 +274,7 @@ impl Environment {
         m.waiting_s = totals.halting as f64;
         (m.inserted, m.arrived, m.teleports) = self.totals;
         m.pending = counts.min_expected.saturating_sub(totals.running);
-        observation::context(
-            &network,
-            &self.traffic,
-            network_speed(&self.world),
-            &mut m.intersections,
-        );
+        observation::context(&network, &self.traffic, network_speed(&self.world), &mut m.intersections);
         Ok(&self.output)
     }
 
@@ -329,9 +299,7 @@ impl Environment {
     /// Ends the simulation cleanly.
     pub fn close(self) -> Result<(), EnvError> {
         let time = self.time;
-        self.sim
-            .close()
-            .map_err(|source| EnvError::Sim { time, source })
+        self.sim.close().map_err(|source| EnvError::Sim { time, source })
     }
 }
 

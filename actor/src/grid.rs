@@ -86,46 +86,17 @@ impl Grid {
         let (rows, cols) = (config.rows, config.cols);
         let positions = match &config.geometry {
             Geometry::Regular { spacing_m } => (0..rows)
-                .flat_map(|r| {
-                    (0..cols).map(move |c| [c as f64 * spacing_m, -(r as f64) * spacing_m])
-                })
+                .flat_map(|r| (0..cols).map(move |c| [c as f64 * spacing_m, -(r as f64) * spacing_m]))
                 .collect(),
             Geometry::Coordinates { file } => project(&read_coordinates(file, rows, cols)?),
         };
         let (north, east) = axes(&positions, rows, cols);
         let mut outer = Vec::with_capacity(2 * (rows + cols));
-        outer.extend((0..cols).map(|c| OuterRoad {
-            side: Side::North,
-            offset: c,
-            row: 0,
-            col: c,
-        }));
-        outer.extend((0..rows).map(|r| OuterRoad {
-            side: Side::East,
-            offset: r,
-            row: r,
-            col: cols - 1,
-        }));
-        outer.extend((0..cols).map(|c| OuterRoad {
-            side: Side::South,
-            offset: c,
-            row: rows - 1,
-            col: c,
-        }));
-        outer.extend((0..rows).map(|r| OuterRoad {
-            side: Side::West,
-            offset: r,
-            row: r,
-            col: 0,
-        }));
-        Ok(Self {
-            rows,
-            cols,
-            positions,
-            outer,
-            north,
-            east,
-        })
+        outer.extend((0..cols).map(|c| OuterRoad { side: Side::North, offset: c, row: 0, col: c }));
+        outer.extend((0..rows).map(|r| OuterRoad { side: Side::East, offset: r, row: r, col: cols - 1 }));
+        outer.extend((0..cols).map(|c| OuterRoad { side: Side::South, offset: c, row: rows - 1, col: c }));
+        outer.extend((0..rows).map(|r| OuterRoad { side: Side::West, offset: r, row: r, col: 0 }));
+        Ok(Self { rows, cols, positions, outer, north, east })
     }
 
     pub fn len(&self) -> usize {
@@ -162,9 +133,7 @@ impl Grid {
 
     /// Index of the outer road on `side` of border intersection (row, col).
     pub fn outer_index(&self, row: usize, col: usize, side: Side) -> Option<usize> {
-        self.outer
-            .iter()
-            .position(|o| o.side == side && o.row == row && o.col == col)
+        self.outer.iter().position(|o| o.side == side && o.row == row && o.col == col)
     }
 }
 
@@ -172,36 +141,23 @@ impl Grid {
 #[derive(Debug, thiserror::Error)]
 pub enum GridError {
     #[error("cannot read coordinates file {path}: {source}")]
-    Read {
-        path: String,
-        source: std::io::Error,
-    },
+    Read { path: String, source: std::io::Error },
     #[error("{path}:{line}: {message}")]
-    Line {
-        path: String,
-        line: usize,
-        message: String,
-    },
+    Line { path: String, line: usize, message: String },
     #[error("{path}: {message}")]
     File { path: String, message: String },
 }
 
 impl From<GridError> for ConfigError {
     fn from(e: GridError) -> Self {
-        ConfigError::Invalid {
-            field: "network.geometry",
-            message: e.to_string(),
-        }
+        ConfigError::Invalid { field: "network.geometry", message: e.to_string() }
     }
 }
 
 /// Reads `grid_row,grid_col,lat,lon,…` lines (comments start with `#`, one header line).
 fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2]>, GridError> {
     let name = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| GridError::Read {
-        path: name.clone(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|source| GridError::Read { path: name.clone(), source })?;
     let mut cells: Vec<Option<[f64; 2]>> = vec![None; rows * cols];
     let mut header_seen = false;
     for (i, raw) in text.lines().enumerate() {
@@ -210,52 +166,34 @@ fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let err = |message: String| GridError::Line {
-            path: name.clone(),
-            line: line_no,
-            message,
-        };
+        let err = |message: String| GridError::Line { path: name.clone(), line: line_no, message };
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         if !header_seen {
             header_seen = true;
             if fields.len() < 4 || fields[..4] != ["grid_row", "grid_col", "lat", "lon"] {
-                return Err(err(
-                    "the header must start with grid_row,grid_col,lat,lon".into()
-                ));
+                return Err(err("the header must start with grid_row,grid_col,lat,lon".into()));
             }
             continue;
         }
         if fields.len() < 4 {
-            return Err(err(format!(
-                "expected at least 4 fields, found {}",
-                fields.len()
-            )));
+            return Err(err(format!("expected at least 4 fields, found {}", fields.len())));
         }
         let index = |k: usize, label: &str| -> Result<usize, GridError> {
-            fields[k]
-                .parse()
-                .map_err(|_| err(format!("{label} `{}` is not a whole number", fields[k])))
+            fields[k].parse().map_err(|_| err(format!("{label} `{}` is not a whole number", fields[k])))
         };
         let number = |k: usize, label: &str| -> Result<f64, GridError> {
             match fields[k].parse::<f64>() {
                 Ok(v) if v.is_finite() => Ok(v),
-                _ => Err(err(format!(
-                    "{label} `{}` is not a finite number",
-                    fields[k]
-                ))),
+                _ => Err(err(format!("{label} `{}` is not a finite number", fields[k]))),
             }
         };
         let (r, c) = (index(0, "grid_row")?, index(1, "grid_col")?);
         let (lat, lon) = (number(2, "lat")?, number(3, "lon")?);
         if r >= rows || c >= cols {
-            return Err(err(format!(
-                "cell ({r}, {c}) is outside the configured {rows} × {cols} grid"
-            )));
+            return Err(err(format!("cell ({r}, {c}) is outside the configured {rows} × {cols} grid")));
         }
         if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-            return Err(err(format!(
-                "({lat}, {lon}) is not a latitude/longitude pair"
-            )));
+            return Err(err(format!("({lat}, {lon}) is not a latitude/longitude pair")));
         }
         if cells[r * cols + c].replace([lat, lon]).is_some() {
             return Err(err(format!("cell ({r}, {c}) is given twice")));
@@ -281,26 +219,14 @@ fn project(lat_lon: &[[f64; 2]]) -> Vec<[f64; 2]> {
     let lat0 = lat_lon.iter().map(|p| p[0]).sum::<f64>() / n;
     let lon0 = lat_lon.iter().map(|p| p[1]).sum::<f64>() / n;
     let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
-    lat_lon
-        .iter()
-        .map(|p| {
-            [
-                k * lat0.to_radians().cos() * (p[1] - lon0),
-                k * (p[0] - lat0),
-            ]
-        })
-        .collect()
+    lat_lon.iter().map(|p| [k * lat0.to_radians().cos() * (p[1] - lon0), k * (p[0] - lat0)]).collect()
 }
 
 /// Mean unit vectors of grid north (row − 1) and grid east (col + 1); compass axes for a 1 × 1 grid.
 fn axes(positions: &[[f64; 2]], rows: usize, cols: usize) -> ([f64; 2], [f64; 2]) {
     let unit = |v: [f64; 2]| {
         let len = v[0].hypot(v[1]);
-        if len > 1e-9 {
-            Some([v[0] / len, v[1] / len])
-        } else {
-            None
-        }
+        if len > 1e-9 { Some([v[0] / len, v[1] / len]) } else { None }
     };
     let at = |r: usize, c: usize| positions[r * cols + c];
     let mut north = [0.0, 0.0];
@@ -342,20 +268,11 @@ mod tests {
 
     #[test]
     fn outer_roads_are_ordered_and_counted_for_any_grid() {
-        let config = NetworkConfig {
-            rows: 2,
-            cols: 4,
-            geometry: Geometry::Regular { spacing_m: 100.0 },
-            ..Default::default()
-        };
+        let config =
+            NetworkConfig { rows: 2, cols: 4, geometry: Geometry::Regular { spacing_m: 100.0 }, ..Default::default() };
         let grid = Grid::from_config(&config).unwrap();
         let labels: Vec<String> = grid.outer.iter().map(OuterRoad::label).collect();
-        assert_eq!(
-            labels,
-            [
-                "N0", "N1", "N2", "N3", "E0", "E1", "S0", "S1", "S2", "S3", "W0", "W1"
-            ]
-        );
+        assert_eq!(labels, ["N0", "N1", "N2", "N3", "E0", "E1", "S0", "S1", "S2", "S3", "W0", "W1"]);
         assert_eq!(grid.outer_index(1, 3, Side::East), Some(5));
         assert_eq!(grid.neighbour(0, 0, Side::North), None);
         assert_eq!(grid.neighbour(0, 0, Side::South), Some((1, 0)));
@@ -363,12 +280,8 @@ mod tests {
 
     #[test]
     fn athens_block_projects_to_realistic_block_lengths() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../configs/network/athens_3x3_intersections.csv");
-        let config = NetworkConfig {
-            geometry: Geometry::Coordinates { file: path },
-            ..Default::default()
-        };
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/network/athens_3x3_intersections.csv");
+        let config = NetworkConfig { geometry: Geometry::Coordinates { file: path }, ..Default::default() };
         let grid = Grid::from_config(&config).unwrap();
         let d = |a: usize, b: usize| {
             let (p, q) = (grid.positions[a], grid.positions[b]);
@@ -379,10 +292,7 @@ mod tests {
         // Stadiou to Panepistimiou (west-east) is about 110–120 m.
         assert!((100.0..130.0).contains(&d(grid.index(0, 0), grid.index(0, 1))));
         // Grid north points roughly north-north-west (bearing ≈ 327°).
-        let bearing = grid.north[0]
-            .atan2(grid.north[1])
-            .to_degrees()
-            .rem_euclid(360.0);
+        let bearing = grid.north[0].atan2(grid.north[1]).to_degrees().rem_euclid(360.0);
         assert!((310.0..345.0).contains(&bearing), "bearing {bearing}");
     }
 
@@ -391,11 +301,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("grid-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("bad.csv");
-        std::fs::write(
-            &path,
-            "# c\ngrid_row,grid_col,lat,lon\n0,0,37.9,23.7\n0,1,north,23.7\n",
-        )
-        .unwrap();
+        std::fs::write(&path, "# c\ngrid_row,grid_col,lat,lon\n0,0,37.9,23.7\n0,1,north,23.7\n").unwrap();
         let config = NetworkConfig {
             rows: 1,
             cols: 2,
@@ -403,9 +309,6 @@ mod tests {
             ..Default::default()
         };
         let message = Grid::from_config(&config).unwrap_err().to_string();
-        assert!(
-            message.contains("bad.csv:4") && message.contains("lat"),
-            "{message}"
-        );
+        assert!(message.contains("bad.csv:4") && message.contains("lat"), "{message}");
     }
 }

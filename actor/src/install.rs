@@ -50,10 +50,7 @@ impl SumoInstall {
                 }
             }
         }
-        for start in [std::env::current_dir().ok(), std::env::current_exe().ok()]
-            .into_iter()
-            .flatten()
-        {
+        for start in [std::env::current_dir().ok(), std::env::current_exe().ok()].into_iter().flatten() {
             for dir in start.ancestors() {
                 if let Some(home) = venv_home(&dir.join(".venv")) {
                     candidates.push(home);
@@ -67,16 +64,12 @@ impl SumoInstall {
             }
             searched.push(home.display().to_string());
         }
-        Err(NotFound {
-            searched: searched.join(", "),
-        })
+        Err(NotFound { searched: searched.join(", ") })
     }
 }
 
 /// `<venv>/lib/python3.*/site-packages/sumo`, if the venv has eclipse-sumo installed.
 fn venv_home(venv: &Path) -> Option<PathBuf> {
     let lib = std::fs::read_dir(venv.join("lib")).ok()?;
-    lib.flatten()
-        .map(|e| e.path().join("site-packages").join("sumo"))
-        .find(|p| p.join("bin").join("sumo").is_file())
+    lib.flatten().map(|e| e.path().join("site-packages").join("sumo")).find(|p| p.join("bin").join("sumo").is_file())
 }

@@ -10,6 +10,7 @@
 //! - [`network`]: the generated net read back: lanes, edges, intersections, links and conflicts.
 //! - [`traci`]: a pure-Rust TraCI client (framing, typed commands, the SUMO child process).
 //! - [`sim`]: the one trait through which the environment talks to SUMO, and its TraCI backend.
+//! - [`libsumo`]: the in-process backend over SUMO's C++ library, when the build found it.
 //! - [`signal`]: the 8 phases, clearance with green carryover, and the signal state strings.
 //! - [`demand`]: OD matrices, shortest-path routes and Poisson arrivals injected at run time.
 //! - [`traffic`]: per-step vehicle table and lane statistics computed from the backend's samples.
@@ -25,6 +26,7 @@ pub mod demand;
 pub mod env;
 pub mod grid;
 pub mod install;
+pub mod libsumo;
 pub mod metrics;
 pub mod netgen;
 pub mod network;

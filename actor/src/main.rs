@@ -1,29 +1,24 @@
 //! `actor`: runs the SUMO grid with a classical controller, or benchmarks the TraCI path.
 
+use actor::config::Backend;
 use actor::controller::ControllerKind;
 use actor::env::World;
 use actor::run::{self, DemandSource};
 use anyhow::Context;
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(
-    name = "actor",
-    version,
-    about = "Drives one SUMO simulation of the signalized grid"
-)]
+#[command(name = "actor", version, about = "Drives one SUMO simulation of the signalized grid")]
 struct Cli {
     /// Actor configuration (TOML); defaults to configs/actor.toml when it exists.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
+    /// Overrides the configuration's `sumo.backend` (`auto` prefers libsumo).
+    #[arg(long, global = true, value_enum)]
+    backend: Option<Backend>,
     #[command(subcommand)]
     command: Command,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum Backend {
-    Traci,
 }
 
 #[derive(Subcommand)]
@@ -48,8 +43,6 @@ enum Command {
     },
     /// SUMO alone against the actor on the same demand and fixed-time plan; one JSON line.
     Bench {
-        #[arg(long, value_enum, default_value = "traci")]
-        backend: Backend,
         #[arg(long, default_value_t = 3600)]
         seconds: u64,
         #[arg(long, default_value_t = 1)]
@@ -62,21 +55,17 @@ enum Command {
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
+    let mut config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
+    if let Some(backend) = cli.backend {
+        config.sumo.backend = backend;
+    }
     let world = World::build(config).context("building the network")?;
     match cli.command {
-        Command::Simulate {
-            controller,
-            demand,
-            seconds,
-            seed,
-        } => {
+        Command::Simulate { controller, demand, seconds, seed } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
@@ -85,29 +74,14 @@ fn main() -> anyhow::Result<()> {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let c = &world.config;
             let routes = actor::demand::Routes::new(&world.network);
-            let plans = actor::controller::webster_plan(
-                &world.network,
-                &routes,
-                &matrix,
-                &c.controllers.webster,
-                &c.signal,
-            );
-            let named: Vec<_> = world
-                .network
-                .intersections
-                .iter()
-                .map(|j| &j.id)
-                .zip(&plans)
-                .collect();
+            let plans =
+                actor::controller::webster_plan(&world.network, &routes, &matrix, &c.controllers.webster, &c.signal);
+            let named: Vec<_> = world.network.intersections.iter().map(|j| &j.id).zip(&plans).collect();
             println!("{}", serde_json::to_string(&named)?);
         }
-        Command::Bench {
-            backend: Backend::Traci,
-            seconds,
-            seed,
-            work_dir,
-        } => {
-            let report = run::bench(world, seconds, seed, &work_dir)?;
+        Command::Bench { seconds, seed, work_dir } => {
+            let backend = world.config.sumo.backend;
+            let report = run::bench(world, backend, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }
     }

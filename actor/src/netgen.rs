@@ -32,21 +32,11 @@ pub const LANE_CONNECTIONS: [(usize, Turn, usize); 6] = [
 #[derive(Debug, thiserror::Error)]
 pub enum NetgenError {
     #[error("cannot write network files in {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("cannot run {program}: {source}")]
-    Spawn {
-        program: PathBuf,
-        source: std::io::Error,
-    },
+    Spawn { program: PathBuf, source: std::io::Error },
     #[error("netconvert failed ({status}) on {dir}: {stderr}")]
-    Netconvert {
-        status: String,
-        dir: PathBuf,
-        stderr: String,
-    },
+    Netconvert { status: String, dir: PathBuf, stderr: String },
 }
 
 /// Node ids: intersections `J<row>_<col>`, the far ends of outer roads `N<col>`, `E<row>`, …
@@ -69,11 +59,7 @@ pub fn node_on_side(grid: &Grid, row: usize, col: usize, side: Side) -> String {
     match grid.neighbour(row, col, side) {
         Some((r, c)) => intersection_id(r, c),
         None => {
-            let offset = if matches!(side, Side::North | Side::South) {
-                col
-            } else {
-                row
-            };
+            let offset = if matches!(side, Side::North | Side::South) { col } else { row };
             fringe_id(side, offset)
         }
     }
@@ -105,10 +91,7 @@ pub fn plain_xml(grid: &Grid, config: &NetworkConfig) -> PlainXml {
     for road in &grid.outer {
         let [x, y] = grid.positions[grid.index(road.row, road.col)];
         let [dx, dy] = grid.direction(road.side);
-        let (fx, fy) = (
-            x + dx * config.outer_length_m,
-            y + dy * config.outer_length_m,
-        );
+        let (fx, fy) = (x + dx * config.outer_length_m, y + dy * config.outer_length_m);
         let _ = writeln!(
             nodes,
             r#"    <node id="{}" x="{fx:.3}" y="{fy:.3}" type="priority"/>"#,
@@ -150,50 +133,25 @@ pub fn plain_xml(grid: &Grid, config: &NetworkConfig) -> PlainXml {
     nodes.push_str("</nodes>\n");
     edges.push_str("</edges>\n");
     connections.push_str("</connections>\n");
-    PlainXml {
-        nodes,
-        edges,
-        connections,
-    }
+    PlainXml { nodes, edges, connections }
 }
 
 /// FNV-1a, 64 bit: a stable hash for cache keys (not for security).
 pub fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
 /// Returns the path of the generated `.net.xml`, running netconvert only on a cache miss.
-pub fn build_network(
-    grid: &Grid,
-    config: &NetworkConfig,
-    sumo: &SumoInstall,
-) -> Result<PathBuf, NetgenError> {
+pub fn build_network(grid: &Grid, config: &NetworkConfig, sumo: &SumoInstall) -> Result<PathBuf, NetgenError> {
     let xml = plain_xml(grid, config);
     let netconvert = sumo.netconvert();
     let version = Command::new(&netconvert)
         .arg("--version")
         .output()
-        .map_err(|source| NetgenError::Spawn {
-            program: netconvert.clone(),
-            source,
-        })?;
-    let version = String::from_utf8_lossy(&version.stdout)
-        .lines()
-        .next()
-        .unwrap_or("")
-        .to_owned();
-    let key = format!(
-        "v{FORMAT_VERSION}\n{version}\n{}{}{}",
-        xml.nodes, xml.edges, xml.connections
-    );
-    let dir = config.cache_dir.join(format!(
-        "grid-{}x{}-{:016x}",
-        grid.rows,
-        grid.cols,
-        fnv1a(key.as_bytes())
-    ));
+        .map_err(|source| NetgenError::Spawn { program: netconvert.clone(), source })?;
+    let version = String::from_utf8_lossy(&version.stdout).lines().next().unwrap_or("").to_owned();
+    let key = format!("v{FORMAT_VERSION}\n{version}\n{}{}{}", xml.nodes, xml.edges, xml.connections);
+    let dir = config.cache_dir.join(format!("grid-{}x{}-{:016x}", grid.rows, grid.cols, fnv1a(key.as_bytes())));
     let net = dir.join("grid.net.xml");
     if net.is_file() {
         return Ok(net);
@@ -205,43 +163,20 @@ pub fn build_network(
     // Unique per process and call, so that concurrent builders never share a scratch folder.
     static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let tmp = config.cache_dir.join(format!(
-        ".tmp-{}-{call}-{:x}",
-        std::process::id(),
-        fnv1a(key.as_bytes())
-    ));
+    let tmp = config.cache_dir.join(format!(".tmp-{}-{call}-{:x}", std::process::id(), fnv1a(key.as_bytes())));
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-    for (name, text) in [
-        ("grid.nod.xml", &xml.nodes),
-        ("grid.edg.xml", &xml.edges),
-        ("grid.con.xml", &xml.connections),
-    ] {
+    for (name, text) in [("grid.nod.xml", &xml.nodes), ("grid.edg.xml", &xml.edges), ("grid.con.xml", &xml.connections)]
+    {
         std::fs::write(tmp.join(name), text).map_err(io(&tmp))?;
     }
     let output = Command::new(&netconvert)
         .current_dir(&tmp)
         .env("SUMO_HOME", &sumo.home)
-        .args([
-            "--node-files",
-            "grid.nod.xml",
-            "--edge-files",
-            "grid.edg.xml",
-            "--connection-files",
-            "grid.con.xml",
-        ])
-        .args([
-            "--no-turnarounds",
-            "--tls.default-type",
-            "static",
-            "--no-warnings",
-            "true",
-        ])
+        .args(["--node-files", "grid.nod.xml", "--edge-files", "grid.edg.xml", "--connection-files", "grid.con.xml"])
+        .args(["--no-turnarounds", "--tls.default-type", "static", "--no-warnings", "true"])
         .args(["--output-file", "grid.net.xml"])
         .output()
-        .map_err(|source| NetgenError::Spawn {
-            program: netconvert.clone(),
-            source,
-        })?;
+        .map_err(|source| NetgenError::Spawn { program: netconvert.clone(), source })?;
     if !output.status.success() || !tmp.join("grid.net.xml").is_file() {
         return Err(NetgenError::Netconvert {
             status: output.status.to_string(),

@@ -14,16 +14,9 @@ pub type EdgeId = usize;
 #[derive(Debug, thiserror::Error)]
 pub enum NetworkError {
     #[error("cannot read {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     #[error("{path}, byte {offset}: {message}")]
-    Xml {
-        path: PathBuf,
-        offset: u64,
-        message: String,
-    },
+    Xml { path: PathBuf, offset: u64, message: String },
     #[error("{path}: {message}")]
     Content { path: PathBuf, message: String },
 }
@@ -128,10 +121,7 @@ impl Network {
     }
 
     fn from_raw(path: &Path, grid: Grid, raw: RawNet) -> Result<Self, NetworkError> {
-        let content = |message: String| NetworkError::Content {
-            path: path.to_owned(),
-            message,
-        };
+        let content = |message: String| NetworkError::Content { path: path.to_owned(), message };
         let mut lanes = Vec::new();
         let mut edges = Vec::new();
         let mut lane_by_id = FxHashMap::default();
@@ -141,24 +131,14 @@ impl Network {
             let mut by_index = vec![usize::MAX; raw_lanes.len()];
             for (lane_id, index, length) in raw_lanes {
                 if index >= by_index.len() {
-                    return Err(content(format!(
-                        "lane {lane_id} has index {index} on an edge with fewer lanes"
-                    )));
+                    return Err(content(format!("lane {lane_id} has index {index} on an edge with fewer lanes")));
                 }
                 by_index[index] = lanes.len();
                 lane_by_id.insert(lane_id.clone(), lanes.len());
-                lanes.push(Lane {
-                    id: lane_id,
-                    edge,
-                    index,
-                    length,
-                });
+                lanes.push(Lane { id: lane_id, edge, index, length });
             }
             if by_index.len() != LANES {
-                return Err(content(format!(
-                    "edge {edge_id} has {} lanes, expected {LANES}",
-                    by_index.len()
-                )));
+                return Err(content(format!("edge {edge_id} has {} lanes, expected {LANES}", by_index.len())));
             }
             edge_by_id.insert(edge_id.clone(), edge);
             edges.push(Edge {
@@ -169,21 +149,13 @@ impl Network {
                 next: Vec::new(),
             });
         }
-        let find_edge = |id: &str| {
-            edge_by_id
-                .get(id)
-                .copied()
-                .ok_or_else(|| content(format!("edge {id} is missing")))
-        };
+        let find_edge = |id: &str| edge_by_id.get(id).copied().ok_or_else(|| content(format!("edge {id} is missing")));
         let mut inbound = Vec::new();
         let mut outbound = Vec::new();
         for (k, road) in grid.outer.iter().enumerate() {
             let here = netgen::intersection_id(road.row, road.col);
             let far = netgen::fringe_id(road.side, road.offset);
-            let (i, o) = (
-                find_edge(&netgen::edge_id(&far, &here))?,
-                find_edge(&netgen::edge_id(&here, &far))?,
-            );
+            let (i, o) = (find_edge(&netgen::edge_id(&far, &here))?, find_edge(&netgen::edge_id(&here, &far))?);
             edges[i].kind = EdgeKind::Inbound(k);
             edges[o].kind = EdgeKind::Outbound(k);
             inbound.push(i);
@@ -200,9 +172,7 @@ impl Network {
                     let other = netgen::node_on_side(&grid, r, c, side);
                     incoming[side as usize] = find_edge(&netgen::edge_id(&other, &id))?;
                     outgoing[side as usize] = find_edge(&netgen::edge_id(&id, &other))?;
-                    neighbours[side as usize] = grid
-                        .neighbour(r, c, side)
-                        .map(|(nr, nc)| grid.index(nr, nc));
+                    neighbours[side as usize] = grid.neighbour(r, c, side).map(|(nr, nc)| grid.index(nr, nc));
                 }
                 let index = intersections.len();
                 for side in Side::ALL {
@@ -225,31 +195,21 @@ impl Network {
                 });
             }
         }
-        let by_id: FxHashMap<String, usize> = intersections
-            .iter()
-            .enumerate()
-            .map(|(k, j)| (j.id.clone(), k))
-            .collect();
+        let by_id: FxHashMap<String, usize> =
+            intersections.iter().enumerate().map(|(k, j)| (j.id.clone(), k)).collect();
         for (from, to, from_lane, tl, link_index, dir) in &raw.connections {
-            let &j = by_id.get(tl).ok_or_else(|| {
-                content(format!("connection {from}->{to} names unknown signal {tl}"))
-            })?;
+            let &j =
+                by_id.get(tl).ok_or_else(|| content(format!("connection {from}->{to} names unknown signal {tl}")))?;
             let (from_edge, to_edge) = (find_edge(from)?, find_edge(to)?);
             let Some((_, approach)) = edges[from_edge].downstream.filter(|(d, _)| *d == j) else {
-                return Err(content(format!(
-                    "connection {from}->{to} does not enter {tl}"
-                )));
+                return Err(content(format!("connection {from}->{to} does not enter {tl}")));
             };
             let turn = edges[from_edge]
                 .next
                 .iter()
                 .find(|(_, e)| *e == to_edge)
                 .map(|(t, _)| *t)
-                .ok_or_else(|| {
-                    content(format!(
-                        "connection {from}->{to} leaves {tl} by an unexpected edge"
-                    ))
-                })?;
+                .ok_or_else(|| content(format!("connection {from}->{to} leaves {tl} by an unexpected edge")))?;
             let dir_matches = match turn {
                 Turn::Straight => dir == "s",
                 Turn::Right => dir == "r" || dir == "R",
@@ -261,29 +221,15 @@ impl Network {
                     "connection {from}_{from_lane}->{to} is a {turn:?} but SUMO says dir={dir}"
                 )));
             }
-            intersections[j].links.push(Link {
-                index: *link_index,
-                approach,
-                from_lane: *from_lane,
-                turn,
-                to_edge,
-            });
+            intersections[j].links.push(Link { index: *link_index, approach, from_lane: *from_lane, turn, to_edge });
         }
         for j in &mut intersections {
             j.links.sort_by_key(|l| l.index);
             let expected: Vec<(Side, usize, Turn)> = Side::ALL
                 .iter()
-                .flat_map(|&a| {
-                    LANE_CONNECTIONS
-                        .iter()
-                        .map(move |&(lane, turn, _)| (a, lane, turn))
-                })
+                .flat_map(|&a| LANE_CONNECTIONS.iter().map(move |&(lane, turn, _)| (a, lane, turn)))
                 .collect();
-            let mut got: Vec<(Side, usize, Turn)> = j
-                .links
-                .iter()
-                .map(|l| (l.approach, l.from_lane, l.turn))
-                .collect();
+            let mut got: Vec<(Side, usize, Turn)> = j.links.iter().map(|l| (l.approach, l.from_lane, l.turn)).collect();
             let mut want = expected.clone();
             let key = |x: &(Side, usize, Turn)| (x.0 as usize, x.1, x.2 as usize);
             got.sort_by_key(key);
@@ -295,18 +241,12 @@ impl Network {
                 )));
             }
             let n = j.links.len();
-            let requests = raw
-                .foes
-                .get(&j.id)
-                .ok_or_else(|| content(format!("junction {} has no requests", j.id)))?;
+            let requests = raw.foes.get(&j.id).ok_or_else(|| content(format!("junction {} has no requests", j.id)))?;
             let mut foes = vec![vec![false; n]; n];
             for (index, bits) in requests {
                 // SUMO writes the bits of link n-1 first: character k is about link n-1-k.
                 if *index >= n || bits.len() != n {
-                    return Err(content(format!(
-                        "junction {} request {index} does not match its {n} links",
-                        j.id
-                    )));
+                    return Err(content(format!("junction {} request {index} does not match its {n} links", j.id)));
                 }
                 for (k, ch) in bits.bytes().enumerate() {
                     foes[*index][n - 1 - k] = ch == b'1';
@@ -329,21 +269,14 @@ impl Network {
 }
 
 fn read_raw(path: &Path) -> Result<RawNet, NetworkError> {
-    let text = std::fs::read_to_string(path).map_err(|source| NetworkError::Read {
-        path: path.to_owned(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|source| NetworkError::Read { path: path.to_owned(), source })?;
     let mut reader = quick_xml::Reader::from_str(&text);
     let mut raw = RawNet::default();
     let mut current_edge: Option<usize> = None;
     let mut current_junction: Option<String> = None;
     loop {
         let offset = reader.buffer_position();
-        let xml_err = |message: String| NetworkError::Xml {
-            path: path.to_owned(),
-            offset,
-            message,
-        };
+        let xml_err = |message: String| NetworkError::Xml { path: path.to_owned(), offset, message };
         let event = reader.read_event().map_err(|e| xml_err(e.to_string()))?;
         match event {
             Event::Start(e) | Event::Empty(e) => {
@@ -352,8 +285,7 @@ fn read_raw(path: &Path) -> Result<RawNet, NetworkError> {
                     b"edge" => {
                         current_edge = None;
                         if attrs.get("function").is_none() {
-                            raw.edges
-                                .push((attrs.need("id").map_err(xml_err)?.to_owned(), Vec::new()));
+                            raw.edges.push((attrs.need("id").map_err(xml_err)?.to_owned(), Vec::new()));
                             current_edge = Some(raw.edges.len() - 1);
                         }
                     }
@@ -365,9 +297,7 @@ fn read_raw(path: &Path) -> Result<RawNet, NetworkError> {
                             raw.edges[k].1.push((id, index, length));
                         }
                     }
-                    b"junction" => {
-                        current_junction = Some(attrs.need("id").map_err(xml_err)?.to_owned())
-                    }
+                    b"junction" => current_junction = Some(attrs.need("id").map_err(xml_err)?.to_owned()),
                     b"request" => {
                         if let Some(j) = &current_junction {
                             let index = attrs.number("index").map_err(xml_err)? as usize;
@@ -411,29 +341,22 @@ impl Attrs {
         for attr in e.attributes() {
             let attr = attr.map_err(|err| err.to_string())?;
             let key = attr.key.as_ref().to_owned();
-            let value = attr
-                .normalized_value(quick_xml::XmlVersion::Implicit1_0)
-                .map_err(|err| err.to_string())?;
+            let value = attr.normalized_value(quick_xml::XmlVersion::Implicit1_0).map_err(|err| err.to_string())?;
             out.push((key, value.into_owned()));
         }
         Ok(Self(out))
     }
 
     fn get(&self, key: &str) -> Option<&str> {
-        self.0
-            .iter()
-            .find(|(k, _)| k == key)
-            .map(|(_, v)| v.as_str())
+        self.0.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
     }
 
     fn need(&self, key: &str) -> Result<&str, String> {
-        self.get(key)
-            .ok_or_else(|| format!("missing attribute `{key}`"))
+        self.get(key).ok_or_else(|| format!("missing attribute `{key}`"))
     }
 
     fn number(&self, key: &str) -> Result<f64, String> {
         let v = self.need(key)?;
-        v.parse()
-            .map_err(|_| format!("attribute `{key}`=`{v}` is not a number"))
+        v.parse().map_err(|_| format!("attribute `{key}`=`{v}` is not a number"))
     }
 }

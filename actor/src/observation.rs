@@ -103,18 +103,12 @@ pub fn observe(
         for side in Side::ALL {
             for (m, lanes) in MOVEMENT_LANES.iter().enumerate() {
                 let (g, length) = movement(network, traffic, intersection, side, *lanes);
-                let distance =
-                    |v: Option<(f64, f64)>| v.map_or(1.0, |(d, _)| (d / length).clamp(0.0, 1.0));
-                let speed = |v: Option<(f64, f64)>| {
-                    v.map_or(0.0, |(_, s)| (s / speed_limit).clamp(0.0, 1.0))
-                };
+                let distance = |v: Option<(f64, f64)>| v.map_or(1.0, |(d, _)| (d / length).clamp(0.0, 1.0));
+                let speed = |v: Option<(f64, f64)>| v.map_or(0.0, |(_, s)| (s / speed_limit).clamp(0.0, 1.0));
                 let capacity = g.lane_length / obs.jam_spacing_m;
                 let queue = (g.halting as f64 / obs.queue_norm_vehicles).min(1.0);
-                let mean_speed = if g.vehicles == 0 {
-                    1.0
-                } else {
-                    (g.speed_sum / g.vehicles as f64 / speed_limit).clamp(0.0, 1.0)
-                };
+                let mean_speed =
+                    if g.vehicles == 0 { 1.0 } else { (g.speed_sum / g.vehicles as f64 / speed_limit).clamp(0.0, 1.0) };
                 let features = [
                     m as f64,
                     distance(g.closest[0]),
@@ -134,11 +128,8 @@ pub fn observe(
                 all.speed_sum += g.speed_sum;
             }
         }
-        let neighbourhood = std::iter::once(Some(j)).chain(
-            Side::ALL
-                .iter()
-                .map(|&s| intersection.neighbours[s as usize]),
-        );
+        let neighbourhood =
+            std::iter::once(Some(j)).chain(Side::ALL.iter().map(|&s| intersection.neighbours[s as usize]));
         for n in neighbourhood {
             let features = match n {
                 Some(n) => {
@@ -157,11 +148,7 @@ pub fn observe(
             }
         }
         debug_assert_eq!(k, OBSERVATION_DIM);
-        let s = if all.vehicles == 0 {
-            1.0
-        } else {
-            (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0)
-        };
+        let s = if all.vehicles == 0 { 1.0 } else { (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0) };
         let q = queue_sum / (2 * Side::ALL.len()) as f64;
         rewards[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;
     }
@@ -179,11 +166,7 @@ pub fn context(network: &Network, traffic: &Traffic, speed_limit: f64, out: &mut
                 g.add(traffic.lane(lane), network.lanes[lane].length);
             }
         }
-        let speed = if g.vehicles == 0 {
-            speed_limit
-        } else {
-            g.speed_sum / g.vehicles as f64
-        };
+        let speed = if g.vehicles == 0 { speed_limit } else { g.speed_sum / g.vehicles as f64 };
         out.push([speed, g.vehicles as f64 / (g.lane_length / 1000.0)]);
     }
 }

@@ -76,17 +76,10 @@ mod tests {
 
     #[test]
     fn same_seed_same_stream_and_streams_differ() {
-        let a: Vec<u64> = (0..4)
-            .scan(SplitMix64::new(7), |r, _| Some(r.next_u64()))
-            .collect();
-        let b: Vec<u64> = (0..4)
-            .scan(SplitMix64::new(7), |r, _| Some(r.next_u64()))
-            .collect();
+        let a: Vec<u64> = (0..4).scan(SplitMix64::new(7), |r, _| Some(r.next_u64())).collect();
+        let b: Vec<u64> = (0..4).scan(SplitMix64::new(7), |r, _| Some(r.next_u64())).collect();
         assert_eq!(a, b);
-        assert_ne!(
-            SplitMix64::stream(7, 1).next_u64(),
-            SplitMix64::stream(7, 2).next_u64()
-        );
+        assert_ne!(SplitMix64::stream(7, 1).next_u64(), SplitMix64::stream(7, 2).next_u64());
     }
 
     #[test]
@@ -98,14 +91,8 @@ mod tests {
             let mean = draws.iter().sum::<f64>() / n as f64;
             let var = draws.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
             let se = (lambda / n as f64).sqrt();
-            assert!(
-                (mean - lambda).abs() < 5.0 * se,
-                "lambda {lambda}: mean {mean}"
-            );
-            assert!(
-                (var - lambda).abs() < 0.05 * lambda + 10.0 * se,
-                "lambda {lambda}: var {var}"
-            );
+            assert!((mean - lambda).abs() < 5.0 * se, "lambda {lambda}: mean {mean}");
+            assert!((var - lambda).abs() < 0.05 * lambda + 10.0 * se, "lambda {lambda}: var {var}");
         }
     }
 

@@ -1,7 +1,7 @@
 //! The jobs behind the CLI: `simulate` (a controller over a demand) and `bench` (SUMO alone
 //! against the actor over TraCI on the same demand and the same fixed-time plan).
 
-use crate::config::{ActorConfig, PlanEntry};
+use crate::config::{ActorConfig, Backend, PlanEntry};
 use crate::controller::{self, ControllerKind, FixedTime};
 use crate::demand::{Arrival, DemandGenerator, OdMatrix, Routes};
 use crate::env::{EnvError, Environment, World};
@@ -33,11 +33,7 @@ pub enum DemandSource {
 
 impl DemandSource {
     pub fn parse(text: &str) -> Self {
-        if text == "baseline" {
-            DemandSource::Baseline
-        } else {
-            DemandSource::File(text.into())
-        }
+        if text == "baseline" { DemandSource::Baseline } else { DemandSource::File(text.into()) }
     }
 
     pub fn load(&self, world: &World) -> Result<OdMatrix, EnvError> {
@@ -68,13 +64,7 @@ pub fn simulate(
     }
     env.close()?;
     let wall_s = started.elapsed().as_secs_f64();
-    Ok(SimulateReport {
-        controller: kind,
-        seed,
-        wall_s,
-        steps_per_s: seconds as f64 / wall_s,
-        summary: acc.summary(),
-    })
+    Ok(SimulateReport { controller: kind, seed, wall_s, steps_per_s: seconds as f64 / wall_s, summary: acc.summary() })
 }
 
 /// What `actor bench` prints.
@@ -90,7 +80,7 @@ pub struct BenchReport {
     pub backend_share: f64,
     /// Wall time per step outside the backend (our observation, metrics, demand), microseconds.
     pub actor_us_per_step: f64,
-    /// Peak resident memory of the actor process, MB (SUMO runs in its own process).
+    /// Peak resident memory of the actor process, MB (with libsumo, SUMO's memory included).
     pub actor_peak_rss_mb: f64,
     pub mean_queue: f64,
 }
@@ -98,6 +88,7 @@ pub struct BenchReport {
 /// SUMO alone (route file + static programs) against the actor over TraCI, same demand and plan.
 pub fn bench(
     world: Arc<World>,
+    backend: Backend,
     seconds: u64,
     seed: u64,
     work_dir: &Path,
@@ -129,7 +120,7 @@ pub fn bench(
     let sumo_alone = seconds as f64 / started.elapsed().as_secs_f64();
 
     let started = Instant::now();
-    let mut env = Environment::start(world.clone(), demand, seed)?;
+    let mut env = Environment::start_with(world.clone(), backend, demand, seed)?;
     let backend = env.backend();
     let mut controller = FixedTime::uniform(&plan, env.signals().len());
     let mut decisions = vec![None; env.signals().len()];
@@ -173,17 +164,9 @@ fn write_route_file(
         generator.arrivals(1.0, &mut arrivals);
         for a in &arrivals {
             if a.new_route {
-                let edges: Vec<&str> = generator
-                    .route_edges(a.route)
-                    .iter()
-                    .map(|&e| world.network.edges[e].id.as_str())
-                    .collect();
-                let _ = writeln!(
-                    xml,
-                    r#"    <route id="r{}" edges="{}"/>"#,
-                    a.route,
-                    edges.join(" ")
-                );
+                let edges: Vec<&str> =
+                    generator.route_edges(a.route).iter().map(|&e| world.network.edges[e].id.as_str()).collect();
+                let _ = writeln!(xml, r#"    <route id="r{}" edges="{}"/>"#, a.route, edges.join(" "));
             }
             let _ = writeln!(
                 xml,
@@ -205,22 +188,12 @@ pub fn tls_programs(world: &World, plan: &[PlanEntry]) -> String {
     let mut xml = String::from("<additional>\n");
     for (j, intersection) in world.network.intersections.iter().enumerate() {
         let table = &world.phases[j];
-        let _ = writeln!(
-            xml,
-            r#"    <tlLogic id="{}" type="static" programID="fixed" offset="0">"#,
-            intersection.id
-        );
+        let _ = writeln!(xml, r#"    <tlLogic id="{}" type="static" programID="fixed" offset="0">"#, intersection.id);
         for (k, entry) in plan.iter().enumerate() {
-            let phase = Phase::from_index(entry.phase.min(PHASE_COUNT - 1))
-                .unwrap_or(Phase::NorthSouthStraightRight);
-            let next = Phase::from_index(plan[(k + 1) % plan.len()].phase.min(PHASE_COUNT - 1))
-                .unwrap_or(phase);
-            let _ = writeln!(
-                xml,
-                r#"        <phase duration="{}" state="{}"/>"#,
-                entry.green_s,
-                table.green_state(phase)
-            );
+            let phase = Phase::from_index(entry.phase.min(PHASE_COUNT - 1)).unwrap_or(Phase::NorthSouthStraightRight);
+            let next = Phase::from_index(plan[(k + 1) % plan.len()].phase.min(PHASE_COUNT - 1)).unwrap_or(phase);
+            let _ =
+                writeln!(xml, r#"        <phase duration="{}" state="{}"/>"#, entry.green_s, table.green_state(phase));
             if next != phase {
                 let _ = writeln!(
                     xml,
@@ -249,9 +222,7 @@ pub fn peak_rss_mb() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
         })
         .map_or(0.0, |kb| kb / 1024.0)
 }
@@ -260,9 +231,7 @@ pub fn peak_rss_mb() -> f64 {
 pub fn load_config(path: Option<&Path>) -> Result<ActorConfig, crate::config::ConfigError> {
     match path {
         Some(p) => ActorConfig::load(p),
-        None if Path::new("configs/actor.toml").is_file() => {
-            ActorConfig::load(Path::new("configs/actor.toml"))
-        }
+        None if Path::new("configs/actor.toml").is_file() => ActorConfig::load(Path::new("configs/actor.toml")),
         None => {
             let config = ActorConfig::default();
             config.validate()?;

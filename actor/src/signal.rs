@@ -82,23 +82,14 @@ impl PhaseTable {
     pub fn new(intersection: &Intersection) -> Self {
         let green = Phase::ALL
             .iter()
-            .map(|p| {
-                intersection
-                    .links
-                    .iter()
-                    .map(|l| p.serves(l.approach, l.turn))
-                    .collect()
-            })
+            .map(|p| intersection.links.iter().map(|l| p.serves(l.approach, l.turn)).collect())
             .collect();
         Self { green }
     }
 
     /// The state string of phase `p` with no clearance: `G` green, `r` red.
     pub fn green_state(&self, p: Phase) -> String {
-        self.green[p.index()]
-            .iter()
-            .map(|&g| if g { 'G' } else { 'r' })
-            .collect()
+        self.green[p.index()].iter().map(|&g| if g { 'G' } else { 'r' }).collect()
     }
 
     /// The state string during the clearance from `from` to `to`: links green in both stay
@@ -122,11 +113,7 @@ pub enum Interval {
     /// Showing `phase`, for `elapsed` seconds so far.
     Green { phase: Phase, elapsed: u32 },
     /// Switching from `from` to `to`; `elapsed` seconds of the clearance shown so far.
-    Clearance {
-        from: Phase,
-        to: Phase,
-        elapsed: u32,
-    },
+    Clearance { from: Phase, to: Phase, elapsed: u32 },
 }
 
 /// The signal of one intersection, advanced once per simulated second.
@@ -142,12 +129,7 @@ pub struct Signal {
 impl Signal {
     /// A signal showing `phase` from t = 0; like every green, it lasts at least `min_green_s`.
     pub fn new(table: PhaseTable, timing: SignalConfig, phase: Phase) -> Self {
-        Self {
-            table,
-            timing,
-            interval: Interval::Green { phase, elapsed: 0 },
-            since_change: 0,
-        }
+        Self { table, timing, interval: Interval::Green { phase, elapsed: 0 }, since_change: 0 }
     }
 
     pub fn interval(&self) -> Interval {
@@ -191,11 +173,7 @@ impl Signal {
         if let Interval::Green { phase: current, .. } = self.interval
             && current != phase
         {
-            self.interval = Interval::Clearance {
-                from: current,
-                to: phase,
-                elapsed: 0,
-            };
+            self.interval = Interval::Clearance { from: current, to: phase, elapsed: 0 };
             self.since_change = 0;
         }
         true
@@ -206,8 +184,7 @@ impl Signal {
         match self.interval {
             Interval::Green { phase, .. } => self.table.green_state(phase),
             Interval::Clearance { from, to, elapsed } => {
-                self.table
-                    .clearance_state(from, to, elapsed < self.timing.yellow_s)
+                self.table.clearance_state(from, to, elapsed < self.timing.yellow_s)
             }
         }
     }
@@ -216,23 +193,11 @@ impl Signal {
     pub fn advance(&mut self) {
         self.since_change = self.since_change.saturating_add(1);
         self.interval = match self.interval {
-            Interval::Green { phase, elapsed } => Interval::Green {
-                phase,
-                elapsed: elapsed.saturating_add(1),
-            },
-            Interval::Clearance { to, elapsed, .. }
-                if elapsed + 1 >= self.timing.yellow_s + self.timing.all_red_s =>
-            {
-                Interval::Green {
-                    phase: to,
-                    elapsed: 0,
-                }
+            Interval::Green { phase, elapsed } => Interval::Green { phase, elapsed: elapsed.saturating_add(1) },
+            Interval::Clearance { to, elapsed, .. } if elapsed + 1 >= self.timing.yellow_s + self.timing.all_red_s => {
+                Interval::Green { phase: to, elapsed: 0 }
             }
-            Interval::Clearance { from, to, elapsed } => Interval::Clearance {
-                from,
-                to,
-                elapsed: elapsed + 1,
-            },
+            Interval::Clearance { from, to, elapsed } => Interval::Clearance { from, to, elapsed: elapsed + 1 },
         };
     }
 }
@@ -245,32 +210,16 @@ mod tests {
     fn table() -> PhaseTable {
         let links: Vec<(Side, Turn)> = Side::ALL
             .iter()
-            .flat_map(|&a| {
-                crate::netgen::LANE_CONNECTIONS
-                    .iter()
-                    .map(move |&(_, t, _)| (a, t))
-            })
+            .flat_map(|&a| crate::netgen::LANE_CONNECTIONS.iter().map(move |&(_, t, _)| (a, t)))
             .collect();
-        PhaseTable {
-            green: Phase::ALL
-                .iter()
-                .map(|p| links.iter().map(|&(a, t)| p.serves(a, t)).collect())
-                .collect(),
-        }
+        PhaseTable { green: Phase::ALL.iter().map(|p| links.iter().map(|&(a, t)| p.serves(a, t)).collect()).collect() }
     }
 
     #[test]
     fn clearance_is_yellow_then_red_with_carryover_green() {
-        let timing = SignalConfig {
-            yellow_s: 3,
-            all_red_s: 2,
-            min_green_s: 1,
-        };
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 1 };
         let mut s = Signal::new(table(), timing, Phase::North);
-        assert!(
-            !s.decide(Phase::East),
-            "the first second of green is its minimum"
-        );
+        assert!(!s.decide(Phase::East), "the first second of green is its minimum");
         s.advance();
         assert!(s.decide(Phase::NorthSouthStraightRight));
         let mut states = Vec::new();
@@ -290,11 +239,7 @@ mod tests {
 
     #[test]
     fn decisions_in_clearance_and_min_green_are_ignored() {
-        let timing = SignalConfig {
-            yellow_s: 3,
-            all_red_s: 2,
-            min_green_s: 2,
-        };
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 2 };
         let mut s = Signal::new(table(), timing, Phase::East);
         s.advance();
         s.advance();
@@ -304,13 +249,7 @@ mod tests {
             assert!(!s.decide(Phase::North));
             s.advance();
         }
-        assert_eq!(
-            s.interval(),
-            Interval::Green {
-                phase: Phase::West,
-                elapsed: 0
-            }
-        );
+        assert_eq!(s.interval(), Interval::Green { phase: Phase::West, elapsed: 0 });
         assert!(!s.decide(Phase::North));
         s.advance();
         s.advance();

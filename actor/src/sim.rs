@@ -43,6 +43,8 @@ pub trait VehicleSink {
 pub enum SimError {
     #[error(transparent)]
     Traci(#[from] TraciError),
+    #[error("libsumo: {0}")]
+    Libsumo(String),
 }
 
 /// A running SUMO simulation with one-second steps.
@@ -72,12 +74,7 @@ pub struct TraciSimulation {
 }
 
 impl TraciSimulation {
-    pub fn start(
-        install: &SumoInstall,
-        net: &Path,
-        seed: u64,
-        config: &SumoConfig,
-    ) -> Result<Self, SimError> {
+    pub fn start(install: &SumoInstall, net: &Path, seed: u64, config: &SumoConfig) -> Result<Self, SimError> {
         let options = LaunchOptions {
             binary: install.sumo(),
             home: install.home.clone(),
@@ -86,10 +83,7 @@ impl TraciSimulation {
             reply_timeout: Duration::from_secs_f64(config.reply_timeout_s),
         };
         let mut process = SumoProcess::launch(&options)?;
-        process
-            .client
-            .subscribe_simulation()
-            .map_err(|e| process.explain(e))?;
+        process.client.subscribe_simulation().map_err(|e| process.explain(e))?;
         Ok(Self { process })
     }
 }
@@ -101,9 +95,7 @@ impl Simulation for TraciSimulation {
     }
 
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
-        self.process
-            .client
-            .queue_add_vehicle(id, route, "best", "max");
+        self.process.client.queue_add_vehicle(id, route, "best", "max");
         Ok(())
     }
 
@@ -114,18 +106,12 @@ impl Simulation for TraciSimulation {
 
     fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
         let process = &mut self.process;
-        process
-            .client
-            .step(sink)
-            .map_err(|e| process.explain(e).into())
+        process.client.step(sink).map_err(|e| process.explain(e).into())
     }
 
     fn signal_state(&mut self, tls: &str) -> Result<String, SimError> {
         let process = &mut self.process;
-        process
-            .client
-            .signal_state(tls)
-            .map_err(|e| process.explain(e).into())
+        process.client.signal_state(tls).map_err(|e| process.explain(e).into())
     }
 
     fn close(self: Box<Self>) -> Result<(), SimError> {

@@ -116,23 +116,8 @@ impl Traffic {
     }
 
     /// Registers a vehicle the environment is inserting.
-    pub fn register(
-        &mut self,
-        number: u64,
-        origin: usize,
-        destination: usize,
-        route: Arc<[EdgeId]>,
-    ) {
-        self.vehicles.insert(
-            number,
-            Vehicle {
-                origin,
-                destination,
-                route,
-                route_pos: 0,
-                inserted: false,
-            },
-        );
+    pub fn register(&mut self, number: u64, origin: usize, destination: usize, route: Arc<[EdgeId]>) {
+        self.vehicles.insert(number, Vehicle { origin, destination, route, route_pos: 0, inserted: false });
     }
 
     /// Clears the per-step statistics before a step's samples arrive.
@@ -167,17 +152,11 @@ impl Traffic {
             let info = &self.network.lanes[lane];
             self.lanes[lane].add((info.length - s.position).max(0.0), s.speed, halting);
             let edge = info.edge;
-            if let Some(k) = vehicle.route[vehicle.route_pos..]
-                .iter()
-                .position(|&e| e == edge)
-            {
+            if let Some(k) = vehicle.route[vehicle.route_pos..].iter().position(|&e| e == edge) {
                 vehicle.route_pos += k;
             }
             if let Some(&next) = vehicle.route.get(vehicle.route_pos + 1)
-                && let Some(turn) = self.network.edges[edge]
-                    .next
-                    .iter()
-                    .position(|&(_, e)| e == next)
+                && let Some(turn) = self.network.edges[edge].next.iter().position(|&(_, e)| e == next)
             {
                 self.turns[edge][turn] += 1;
             }
@@ -221,8 +200,7 @@ impl Traffic {
 impl VehicleSink for Traffic {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
         let Some(vehicle) = vehicle_number(id).filter(|n| self.vehicles.contains_key(n)) else {
-            self.error
-                .get_or_insert(TrafficError::UnknownVehicle(id.to_owned()));
+            self.error.get_or_insert(TrafficError::UnknownVehicle(id.to_owned()));
             return;
         };
         if lane.is_empty() {
@@ -234,20 +212,13 @@ impl VehicleSink for Traffic {
             match self.network.lane(lane) {
                 Some(l) => Some(l),
                 None => {
-                    self.error.get_or_insert(TrafficError::UnknownLane {
-                        vehicle: id.to_owned(),
-                        lane: lane.to_owned(),
-                    });
+                    self.error
+                        .get_or_insert(TrafficError::UnknownLane { vehicle: id.to_owned(), lane: lane.to_owned() });
                     return;
                 }
             }
         };
-        self.samples.push(Sample {
-            vehicle,
-            lane,
-            position,
-            speed,
-        });
+        self.samples.push(Sample { vehicle, lane, position, speed });
     }
 
     fn arrived(&mut self, id: &str) {

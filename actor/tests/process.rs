@@ -12,8 +12,11 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// These tests are about SUMO as a child process: the TraCI backend.
 fn config() -> actor::config::ActorConfig {
-    actor::config::ActorConfig::load(&root().join("configs/actor.toml")).unwrap()
+    let mut config = actor::config::ActorConfig::load(&root().join("configs/actor.toml")).unwrap();
+    config.sumo.backend = actor::config::Backend::Traci;
+    config
 }
 
 fn world() -> Arc<actor::env::World> {
@@ -21,10 +24,7 @@ fn world() -> Arc<actor::env::World> {
 }
 
 fn signal(pid: u32, sig: &str) {
-    let status = std::process::Command::new("kill")
-        .args([sig, &pid.to_string()])
-        .status()
-        .unwrap();
+    let status = std::process::Command::new("kill").args([sig, &pid.to_string()]).status().unwrap();
     assert!(status.success());
 }
 
@@ -56,13 +56,7 @@ fn a_killed_sumo_is_an_error_and_a_restart_recovers() {
         }
     };
     assert!(
-        matches!(
-            err,
-            EnvError::Sim {
-                source: SimError::Traci(TraciError::Closed { .. } | TraciError::Io(_)),
-                ..
-            }
-        ),
+        matches!(err, EnvError::Sim { source: SimError::Traci(TraciError::Closed { .. } | TraciError::Io(_)), .. }),
         "{err}"
     );
     assert!(err.to_string().contains("SUMO"), "{err}");
@@ -86,23 +80,11 @@ fn a_hung_sumo_times_out() {
     signal(pid, "-STOP");
     let started = Instant::now();
     let err = env.step(&decisions).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            EnvError::Sim {
-                source: SimError::Traci(TraciError::Timeout { .. }),
-                ..
-            }
-        ),
-        "{err}"
-    );
+    assert!(matches!(err, EnvError::Sim { source: SimError::Traci(TraciError::Timeout { .. }), .. }), "{err}");
     assert!(started.elapsed() < Duration::from_secs(5));
     signal(pid, "-CONT");
     drop(env);
-    assert!(
-        wait_until(Duration::from_secs(5), || !alive(pid)),
-        "dropping the environment kills SUMO"
-    );
+    assert!(wait_until(Duration::from_secs(5), || !alive(pid)), "dropping the environment kills SUMO");
 }
 
 #[test]
@@ -110,13 +92,7 @@ fn killing_the_actor_with_sigkill_leaves_no_sumo_behind() {
     let root = root();
     let mut actor = std::process::Command::new(env!("CARGO_BIN_EXE_actor"))
         .current_dir(&root)
-        .args([
-            "simulate",
-            "--controller",
-            "fixed-time",
-            "--seconds",
-            "1000000",
-        ])
+        .args(["simulate", "--backend", "traci", "--controller", "fixed-time", "--seconds", "1000000"])
         .stdout(std::process::Stdio::null())
         .spawn()
         .unwrap();
@@ -132,10 +108,7 @@ fn killing_the_actor_with_sigkill_leaves_no_sumo_behind() {
     actor.kill().unwrap();
     actor.wait().unwrap();
     for pid in sumo {
-        assert!(
-            wait_until(Duration::from_secs(5), || !alive(pid)),
-            "SUMO {pid} outlived its actor"
-        );
+        assert!(wait_until(Duration::from_secs(5), || !alive(pid)), "SUMO {pid} outlived its actor");
     }
 }
 
@@ -146,11 +119,7 @@ pub fn children_of(parent: u32) -> Vec<u32> {
         return out;
     };
     for entry in entries.flatten() {
-        let Some(pid) = entry
-            .file_name()
-            .to_str()
-            .and_then(|s| s.parse::<u32>().ok())
-        else {
+        let Some(pid) = entry.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
             continue;
         };
         let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
@@ -158,11 +127,7 @@ pub fn children_of(parent: u32) -> Vec<u32> {
         };
         // Fields after the parenthesised command: state, ppid, …
         if let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r)
-            && rest
-                .split_whitespace()
-                .nth(1)
-                .and_then(|p| p.parse::<u32>().ok())
-                == Some(parent)
+            && rest.split_whitespace().nth(1).and_then(|p| p.parse::<u32>().ok()) == Some(parent)
         {
             out.push(pid);
         }
@@ -173,11 +138,7 @@ pub fn children_of(parent: u32) -> Vec<u32> {
 /// Whether a process exists and is not a zombie.
 pub fn alive(pid: u32) -> bool {
     match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => {
-            stat.rsplit_once(')')
-                .and_then(|(_, r)| r.split_whitespace().next())
-                != Some("Z")
-        }
+        Ok(stat) => stat.rsplit_once(')').and_then(|(_, r)| r.split_whitespace().next()) != Some("Z"),
         Err(_) => false,
     }
 }

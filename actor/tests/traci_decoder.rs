@@ -12,8 +12,7 @@ struct Collect(Vec<(String, String, f64, f64)>, Vec<String>);
 
 impl VehicleSink for Collect {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
-        self.0
-            .push((id.to_owned(), lane.to_owned(), position, speed));
+        self.0.push((id.to_owned(), lane.to_owned(), position, speed));
     }
 
     fn arrived(&mut self, id: &str) {
@@ -40,10 +39,7 @@ fn vehicle_block(w: &mut Writer, id: &str, lane: &str, pos: f64, speed: f64) {
     let mut p = Writer::default();
     p.string(id).u8(3);
     p.u8(var::VEHICLE_LANE_ID).u8(0).typed_string(lane);
-    p.u8(var::VEHICLE_LANE_POSITION)
-        .u8(0)
-        .u8(ty::DOUBLE)
-        .f64(pos);
+    p.u8(var::VEHICLE_LANE_POSITION).u8(0).u8(ty::DOUBLE).f64(pos);
     p.u8(var::VEHICLE_SPEED).u8(0).u8(ty::DOUBLE).f64(speed);
     w.command(cmd::RESPONSE_SUBSCRIBE_VEHICLE, &p.buf);
 }
@@ -66,18 +62,12 @@ fn encode(reply: &Reply) -> (Vec<u8>, Vec<Expect>) {
     let mut sim = Writer::default();
     sim.string("").u8(5);
     sim.u8(var::SIM_TIME).u8(0).u8(ty::DOUBLE).f64(reply.time);
-    let ints = [
-        var::SIM_DEPARTED_NUMBER,
-        var::SIM_STARTING_TELEPORT_NUMBER,
-        var::SIM_MIN_EXPECTED_NUMBER,
-    ];
+    let ints = [var::SIM_DEPARTED_NUMBER, var::SIM_STARTING_TELEPORT_NUMBER, var::SIM_MIN_EXPECTED_NUMBER];
     for (v, value) in ints.into_iter().zip(reply.counts) {
         sim.u8(v).u8(0).typed_i32(value);
     }
     let arrived: Vec<&str> = reply.arrived.iter().map(String::as_str).collect();
-    sim.u8(var::SIM_ARRIVED_IDS)
-        .u8(0)
-        .typed_string_list(&arrived);
+    sim.u8(var::SIM_ARRIVED_IDS).u8(0).typed_string_list(&arrived);
     w.command(cmd::RESPONSE_SUBSCRIBE_SIMULATION, &sim.buf);
     for (id, lane, pos, speed) in &reply.vehicles {
         vehicle_block(&mut w, id, lane, *pos, *speed);
@@ -88,12 +78,7 @@ fn encode(reply: &Reply) -> (Vec<u8>, Vec<Expect>) {
 fn reply() -> impl Strategy<Value = Reply> {
     let vehicle = (
         "v[0-9]{1,6}",
-        prop_oneof![
-            "",
-            "[A-Z][0-9]_[0-9]-J[0-9]_[0-9]_[0-3]",
-            ":J[0-9]_[0-9]_[0-9]{1,2}_0",
-            ".{0,300}"
-        ],
+        prop_oneof!["", "[A-Z][0-9]_[0-9]-J[0-9]_[0-9]_[0-3]", ":J[0-9]_[0-9]_[0-9]{1,2}_0", ".{0,300}"],
         -1e3f64..1e3,
         0f64..40.0,
     );
@@ -104,20 +89,11 @@ fn reply() -> impl Strategy<Value = Reply> {
         [0i32..100, 0..10, 0..1000],
         0f64..1e5,
     )
-        .prop_map(|(queued, vehicles, arrived, counts, time)| Reply {
-            queued,
-            vehicles,
-            arrived,
-            counts,
-            time,
-        })
+        .prop_map(|(queued, vehicles, arrived, counts, time)| Reply { queued, vehicles, arrived, counts, time })
 }
 
 fn cases() -> u32 {
-    std::env::var("PROPTEST_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(3000)
+    std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(3000)
 }
 
 proptest! {

@@ -7,15 +7,16 @@ use std::sync::Arc;
 
 /// The repository root.
 pub fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("tests/ has a parent")
-        .to_path_buf()
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
 }
 
-/// The default configuration, `configs/actor.toml`.
+/// The default configuration, `configs/actor.toml`, on the TraCI backend: tests in one binary
+/// run in parallel threads, and libsumo holds one simulation per process (the libsumo backend
+/// is checked against this one step by step in `actor/tests/backends.rs`).
 pub fn config() -> ActorConfig {
-    ActorConfig::load(&root().join("configs/actor.toml")).expect("configs/actor.toml loads")
+    let mut config = ActorConfig::load(&root().join("configs/actor.toml")).expect("configs/actor.toml loads");
+    config.sumo.backend = actor::config::Backend::Traci;
+    config
 }
 
 /// The default world (the Athens 3 × 3 grid), built with real netconvert.

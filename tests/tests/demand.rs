@@ -32,10 +32,7 @@ fn an_hour_of_baseline_demand_inserts_4800_vehicles_spread_as_the_matrix_says() 
         m.teleports
     );
     let inserted = m.inserted as f64;
-    assert!(
-        (inserted - 4800.0).abs() <= 0.03 * 4800.0,
-        "inserted {inserted} veh in 1 h"
-    );
+    assert!((inserted - 4800.0).abs() <= 0.03 * 4800.0, "inserted {inserted} veh in 1 h");
     // Per-OD counts against the matrix: Pearson's χ² over the 132 off-diagonal pairs, each a
     // Poisson count with mean rate × 1 h, must stay below the 0.999 quantile.
     let counts = env.traffic().inserted_by_od().to_vec();
@@ -47,23 +44,13 @@ fn an_hour_of_baseline_demand_inserts_4800_vehicles_spread_as_the_matrix_says() 
                 chi2 += (counts[o][d] as f64 - expected).powi(2) / expected;
                 cells += 1.0;
             } else {
-                assert_eq!(
-                    counts[o][d], 0,
-                    "no trips where the matrix has none ({o}, {d})"
-                );
+                assert_eq!(counts[o][d], 0, "no trips where the matrix has none ({o}, {d})");
             }
         }
     }
     let limit = chi2_quantile(cells, 3.09);
-    assert!(
-        chi2 < limit,
-        "χ² = {chi2:.1} over {cells} cells exceeds {limit:.1}"
-    );
-    assert_eq!(
-        counts.iter().flatten().sum::<u64>(),
-        m.inserted,
-        "every inserted vehicle was counted once"
-    );
+    assert!(chi2 < limit, "χ² = {chi2:.1} over {cells} cells exceeds {limit:.1}");
+    assert_eq!(counts.iter().flatten().sum::<u64>(), m.inserted, "every inserted vehicle was counted once");
     env.close().unwrap();
 }
 
@@ -90,12 +77,6 @@ fn tied_shortest_paths_are_drawn_uniformly() {
     }
     assert_eq!(seen.len() as f64, n, "every tied path is drawn");
     let expected = draws as f64 / n;
-    let chi2: f64 = seen
-        .values()
-        .map(|&c| (c as f64 - expected).powi(2) / expected)
-        .sum();
-    assert!(
-        chi2 < chi2_quantile(n - 1.0, 3.09),
-        "χ² {chi2:.2} over {n} paths"
-    );
+    let chi2: f64 = seen.values().map(|&c| (c as f64 - expected).powi(2) / expected).sum();
+    assert!(chi2 < chi2_quantile(n - 1.0, 3.09), "χ² {chi2:.2} over {n} paths");
 }

@@ -31,11 +31,7 @@ fn same_seed_gives_identical_metrics_and_another_seed_does_not() {
     assert_eq!(a, b, "same seed, same metrics at every step");
     assert_eq!(obs_a, obs_b, "same seed, same observations at every step");
     assert_ne!(a, c, "another seed gives other traffic");
-    assert!(
-        a.last().unwrap().inserted > 500,
-        "traffic flowed: {:?}",
-        a.last()
-    );
+    assert!(a.last().unwrap().inserted > 500, "traffic flowed: {:?}", a.last());
 }
 
 #[test]
@@ -50,10 +46,7 @@ fn observations_have_79_bounded_features_and_edge_neighbours_are_zero() {
         assert_eq!(out.observations.len(), n * OBSERVATION_DIM);
         for (j, o) in out.observations.chunks(OBSERVATION_DIM).enumerate() {
             for (k, &f) in o.iter().enumerate() {
-                assert!(
-                    (0.0..=1.0).contains(&f),
-                    "t={t} intersection {j} feature {k} = {f}"
-                );
+                assert!((0.0..=1.0).contains(&f), "t={t} intersection {j} feature {k} = {f}");
             }
             for m in 0..8 {
                 assert_eq!(o[m * 8], (m % 2) as f32, "movement id of movement {m}");

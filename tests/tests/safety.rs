@@ -17,28 +17,19 @@ fn random_decisions_for_an_hour_never_show_conflicting_greens_and_keep_full_clea
     let mut env = Environment::start(world.clone(), world.baseline_demand(), 11).unwrap();
     let mut rng = SplitMix64::new(99);
     // Per intersection and link: the states shown so far (one byte per second).
-    let mut history: Vec<Vec<Vec<u8>>> = world
-        .network
-        .intersections
-        .iter()
-        .map(|j| vec![Vec::new(); j.links.len()])
-        .collect();
+    let mut history: Vec<Vec<Vec<u8>>> =
+        world.network.intersections.iter().map(|j| vec![Vec::new(); j.links.len()]).collect();
     let (mut switches, mut carryover_checks, mut ignored) = (0u32, 0u64, 0u64);
     for _ in 0..3600 {
-        let decisions: Vec<Option<Phase>> = (0..n)
-            .map(|_| Phase::from_index(rng.below(PHASE_COUNT as u64) as usize))
-            .collect();
+        let decisions: Vec<Option<Phase>> =
+            (0..n).map(|_| Phase::from_index(rng.below(PHASE_COUNT as u64) as usize)).collect();
         let before: Vec<Interval> = env.signals().iter().map(|s| s.interval()).collect();
         let applied = env.step(&decisions).unwrap().applied.clone();
         ignored += applied.iter().filter(|a| !**a).count() as u64;
         for j in 0..n {
             let intersection = &world.network.intersections[j];
             let state = env.shown_signal_state(j).unwrap().into_bytes();
-            assert_eq!(
-                state.len(),
-                intersection.links.len(),
-                "one state character per link"
-            );
+            assert_eq!(state.len(), intersection.links.len(), "one state character per link");
             // No two conflicting links green together.
             for a in 0..state.len() {
                 for b in 0..state.len() {
@@ -55,11 +46,7 @@ fn random_decisions_for_an_hour_never_show_conflicting_greens_and_keep_full_clea
                 let table = &world.phases[j];
                 for k in 0..state.len() {
                     if table.green[from.index()][k] && table.green[to.index()][k] {
-                        assert_eq!(
-                            state[k], b'G',
-                            "{}: carryover link {k} must stay green",
-                            intersection.id
-                        );
+                        assert_eq!(state[k], b'G', "{}: carryover link {k} must stay green", intersection.id);
                         carryover_checks += 1;
                     }
                 }
@@ -128,18 +115,9 @@ fn random_decisions_for_an_hour_never_show_conflicting_greens_and_keep_full_clea
         }
     }
     env.close().unwrap();
-    assert!(
-        switches > 1000,
-        "random decisions should switch often, got {switches}"
-    );
-    assert!(
-        carryover_checks > 1000,
-        "carryover was exercised {carryover_checks} times"
-    );
-    assert!(
-        ignored > 0,
-        "some decisions fell inside clearances and were ignored"
-    );
+    assert!(switches > 1000, "random decisions should switch often, got {switches}");
+    assert!(carryover_checks > 1000, "carryover was exercised {carryover_checks} times");
+    assert!(ignored > 0, "some decisions fell inside clearances and were ignored");
 }
 
 #[test]

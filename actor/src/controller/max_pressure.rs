@@ -45,10 +45,7 @@ impl MaxPressure {
                 r
             })
             .collect();
-        Self {
-            config: world.config.controllers.max_pressure.clone(),
-            ratios,
-        }
+        Self { config: world.config.controllers.max_pressure.clone(), ratios }
     }
 }
 
@@ -88,9 +85,7 @@ impl Controller for MaxPressure {
                             EdgeKind::Outbound(_) => 0.0,
                             _ => {
                                 let x = traffic.turns(m);
-                                (0..network.edges[m].next.len())
-                                    .map(|p| self.ratios[m][p] * x[p] as f64)
-                                    .sum()
+                                (0..network.edges[m].next.len()).map(|p| self.ratios[m][p] * x[p] as f64).sum()
                             }
                         };
                         let weight = queued[k] as f64 - downstream;

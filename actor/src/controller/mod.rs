@@ -34,10 +34,9 @@ pub enum ControllerKind {
 pub fn build(kind: ControllerKind, env: &Environment) -> Box<dyn Controller> {
     let config = &env.world().config;
     match kind {
-        ControllerKind::FixedTime => Box::new(FixedTime::uniform(
-            &config.controllers.fixed_time.plan,
-            env.signals().len(),
-        )),
+        ControllerKind::FixedTime => {
+            Box::new(FixedTime::uniform(&config.controllers.fixed_time.plan, env.signals().len()))
+        }
         ControllerKind::Webster => Box::new(Webster::new(env)),
         ControllerKind::MaxPressure => Box::new(MaxPressure::new(env)),
     }

@@ -30,9 +30,7 @@ impl Webster {
             &config.controllers.webster,
             &config.signal,
         );
-        Self {
-            inner: FixedTime::new(plans),
-        }
+        Self { inner: FixedTime::new(plans) }
     }
 
     pub fn plans(&self) -> &[Vec<PlanEntry>] {
@@ -55,12 +53,8 @@ pub fn webster_plan(
     signal: &SignalConfig,
 ) -> Vec<Vec<PlanEntry>> {
     let flows = routes.turn_flows(matrix);
-    let phases = [
-        Phase::NorthSouthStraightRight,
-        Phase::NorthSouthLeft,
-        Phase::EastWestStraightRight,
-        Phase::EastWestLeft,
-    ];
+    let phases =
+        [Phase::NorthSouthStraightRight, Phase::NorthSouthLeft, Phase::EastWestStraightRight, Phase::EastWestLeft];
     let clearance = (signal.yellow_s + signal.all_red_s) as f64;
     let lost = phases.len() as f64 * (clearance + webster.startup_lost_s);
     let min_green = webster.min_green_s.max(signal.min_green_s);
@@ -73,12 +67,7 @@ pub fn webster_plan(
                 edge.next
                     .iter()
                     .filter(|(t, _)| matches!(t, Turn::Left | Turn::UTurn) == left)
-                    .map(|&(_, to)| {
-                        flows
-                            .get(&(j.incoming[side as usize], to))
-                            .copied()
-                            .unwrap_or(0.0)
-                    })
+                    .map(|&(_, to)| flows.get(&(j.incoming[side as usize], to)).copied().unwrap_or(0.0))
                     .sum()
             };
             let capacity = 2.0 * webster.saturation_flow_vphpl;
@@ -86,16 +75,11 @@ pub fn webster_plan(
                 .iter()
                 .map(|p| {
                     let sides: [Side; 2] = match p {
-                        Phase::NorthSouthStraightRight | Phase::NorthSouthLeft => {
-                            [Side::North, Side::South]
-                        }
+                        Phase::NorthSouthStraightRight | Phase::NorthSouthLeft => [Side::North, Side::South],
                         _ => [Side::East, Side::West],
                     };
                     let left = matches!(p, Phase::NorthSouthLeft | Phase::EastWestLeft);
-                    sides
-                        .iter()
-                        .map(|&s| group_flow(s, left) / capacity)
-                        .fold(0.0, f64::max)
+                    sides.iter().map(|&s| group_flow(s, left) / capacity).fold(0.0, f64::max)
                 })
                 .collect();
             let total: f64 = y.iter().sum();
@@ -108,18 +92,11 @@ pub fn webster_plan(
                 .iter()
                 .zip(&y)
                 .map(|(p, &yi)| {
-                    let share = if total > 0.0 {
-                        yi / total
-                    } else {
-                        1.0 / phases.len() as f64
-                    };
+                    let share = if total > 0.0 { yi / total } else { 1.0 / phases.len() as f64 };
                     // Shown green = effective green + the start-up time it loses.
                     let effective = (cycle - lost) * share;
                     let green = (effective + webster.startup_lost_s).round() as u32;
-                    PlanEntry {
-                        phase: p.index(),
-                        green_s: green.max(min_green),
-                    }
+                    PlanEntry { phase: p.index(), green_s: green.max(min_green) }
                 })
                 .collect()
         })

@@ -65,12 +65,7 @@ pub struct Client {
 
 impl Client {
     pub fn new(connection: Connection) -> Self {
-        Self {
-            connection,
-            queue: Writer::default(),
-            expected: Vec::new(),
-            scratch: Writer::default(),
-        }
+        Self { connection, queue: Writer::default(), expected: Vec::new(), scratch: Writer::default() }
     }
 
     /// Checks the server's API version.
@@ -84,11 +79,7 @@ impl Client {
         let api = block.i32()?;
         let name = block.string()?.to_owned();
         if api != API_VERSION {
-            return Err(TraciError::Version {
-                expected: API_VERSION,
-                got: api,
-                name,
-            });
+            return Err(TraciError::Version { expected: API_VERSION, got: api, name });
         }
         Ok(name)
     }
@@ -101,31 +92,19 @@ impl Client {
 
     /// Queues a new red/yellow/green state for traffic light `tls` (one character per link).
     pub fn queue_signal_state(&mut self, tls: &str, state: &str) {
-        self.scratch
-            .u8(var::TL_RED_YELLOW_GREEN_STATE)
-            .string(tls)
-            .typed_string(state);
+        self.scratch.u8(var::TL_RED_YELLOW_GREEN_STATE).string(tls).typed_string(state);
         self.queue(cmd::SET_TL, Expect::Status(cmd::SET_TL));
     }
 
     /// Queues a route made of `edges`.
     pub fn queue_add_route(&mut self, id: &str, edges: &[&str]) {
-        self.scratch
-            .u8(var::ROUTE_ADD)
-            .string(id)
-            .typed_string_list(edges);
+        self.scratch.u8(var::ROUTE_ADD).string(id).typed_string_list(edges);
         self.queue(cmd::SET_ROUTE, Expect::Status(cmd::SET_ROUTE));
     }
 
     /// Queues a vehicle that departs now on `route`, then subscribes to its lane, lane position
     /// and speed, so that it reports every step from its insertion until it leaves.
-    pub fn queue_add_vehicle(
-        &mut self,
-        id: &str,
-        route: &str,
-        depart_lane: &str,
-        depart_speed: &str,
-    ) {
+    pub fn queue_add_vehicle(&mut self, id: &str, route: &str, depart_lane: &str, depart_speed: &str) {
         let strings = [
             route,
             "DEFAULT_VEHTYPE",
@@ -140,29 +119,15 @@ impl Client {
             "",
             "",
         ];
-        self.scratch
-            .u8(var::VEHICLE_ADD_FULL)
-            .string(id)
-            .u8(ty::COMPOUND)
-            .i32(14);
+        self.scratch.u8(var::VEHICLE_ADD_FULL).string(id).u8(ty::COMPOUND).i32(14);
         for s in strings {
             self.scratch.typed_string(s);
         }
         self.scratch.typed_i32(0).typed_i32(0);
         self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
-        self.scratch
-            .f64(INVALID_DOUBLE)
-            .f64(INVALID_DOUBLE)
-            .string(id)
-            .u8(3);
-        self.scratch
-            .u8(var::VEHICLE_LANE_ID)
-            .u8(var::VEHICLE_LANE_POSITION)
-            .u8(var::VEHICLE_SPEED);
-        self.queue(
-            cmd::SUBSCRIBE_VEHICLE,
-            Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE),
-        );
+        self.scratch.f64(INVALID_DOUBLE).f64(INVALID_DOUBLE).string(id).u8(3);
+        self.scratch.u8(var::VEHICLE_LANE_ID).u8(var::VEHICLE_LANE_POSITION).u8(var::VEHICLE_SPEED);
+        self.queue(cmd::SUBSCRIBE_VEHICLE, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE));
     }
 
     /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once).
@@ -177,10 +142,7 @@ impl Client {
         ] {
             self.scratch.u8(v);
         }
-        self.queue(
-            cmd::SUBSCRIBE_SIMULATION,
-            Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION),
-        );
+        self.queue(cmd::SUBSCRIBE_SIMULATION, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION));
         self.flush()
     }
 
@@ -199,8 +161,7 @@ impl Client {
 
     /// Sends the queued commands and one `simulationStep`; feeds every subscribed vehicle to `sink`.
     pub fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, TraciError> {
-        self.queue
-            .command(cmd::SIMULATION_STEP, &0.0f64.to_be_bytes());
+        self.queue.command(cmd::SIMULATION_STEP, &0.0f64.to_be_bytes());
         let expected = std::mem::take(&mut self.expected);
         let reply = self.connection.exchange(&self.queue.buf);
         self.queue.buf.clear();
@@ -263,12 +224,7 @@ fn read_queued(r: &mut Reader<'_>, queued: &[Expect]) -> Result<(), TraciError> 
                 let at = r.position();
                 let found = block.u8()?;
                 if found != response {
-                    return Err(DecodeError::WrongCommand {
-                        at,
-                        expected: response,
-                        found,
-                    }
-                    .into());
+                    return Err(DecodeError::WrongCommand { at, expected: response, found }.into());
                 }
             }
         }
@@ -280,11 +236,7 @@ fn ensure_consumed(r: &Reader<'_>) -> Result<(), TraciError> {
     if r.is_empty() {
         Ok(())
     } else {
-        Err(DecodeError::BadLength {
-            at: r.position(),
-            value: r.remaining() as i64,
-        }
-        .into())
+        Err(DecodeError::BadLength { at: r.position(), value: r.remaining() as i64 }.into())
     }
 }
 
@@ -295,20 +247,12 @@ fn read_status(r: &mut Reader<'_>, command: u8) -> Result<(), TraciError> {
     let mut block = r.sub(len)?;
     let found = block.u8()?;
     if found != command {
-        return Err(DecodeError::WrongCommand {
-            at,
-            expected: command,
-            found,
-        }
-        .into());
+        return Err(DecodeError::WrongCommand { at, expected: command, found }.into());
     }
     let result = block.u8()?;
     let message = block.string()?;
     if result != 0 {
-        return Err(TraciError::Rejected {
-            command,
-            message: message.to_owned(),
-        });
+        return Err(TraciError::Rejected { command, message: message.to_owned() });
     }
     Ok(())
 }
@@ -320,12 +264,7 @@ fn read_block<'a>(r: &mut Reader<'a>, id: u8) -> Result<Reader<'a>, TraciError> 
     let mut block = r.sub(len)?;
     let found = block.u8()?;
     if found != id {
-        return Err(DecodeError::WrongCommand {
-            at,
-            expected: id,
-            found,
-        }
-        .into());
+        return Err(DecodeError::WrongCommand { at, expected: id, found }.into());
     }
     Ok(block)
 }
@@ -383,12 +322,7 @@ fn read_subscription_block(
                         let at = block.position();
                         let found = block.u8()?;
                         if found != ty::STRINGLIST {
-                            return Err(DecodeError::WrongType {
-                                at,
-                                expected: ty::STRINGLIST,
-                                found,
-                            }
-                            .into());
+                            return Err(DecodeError::WrongType { at, expected: ty::STRINGLIST, found }.into());
                         }
                         let n = block.count(4)?;
                         for _ in 0..n {
@@ -396,12 +330,8 @@ fn read_subscription_block(
                         }
                         counts.arrived = n as u32;
                     }
-                    var::SIM_STARTING_TELEPORT_NUMBER => {
-                        counts.teleports = nonneg(block.typed_i32()?)
-                    }
-                    var::SIM_MIN_EXPECTED_NUMBER => {
-                        counts.min_expected = nonneg(block.typed_i32()?)
-                    }
+                    var::SIM_STARTING_TELEPORT_NUMBER => counts.teleports = nonneg(block.typed_i32()?),
+                    var::SIM_MIN_EXPECTED_NUMBER => counts.min_expected = nonneg(block.typed_i32()?),
                     _ => block.skip_typed()?,
                 }
             }

@@ -30,16 +30,9 @@ pub enum TraciError {
     #[error("socket error talking to SUMO: {0}")]
     Io(std::io::Error),
     #[error("cannot start SUMO {program}: {source}")]
-    Spawn {
-        program: PathBuf,
-        source: std::io::Error,
-    },
+    Spawn { program: PathBuf, source: std::io::Error },
     #[error("SUMO did not accept a connection within {seconds} s{detail}")]
     Connect { seconds: f64, detail: String },
     #[error("SUMO speaks TraCI API {got} ({name}); this client needs {expected}")]
-    Version {
-        expected: i32,
-        got: i32,
-        name: String,
-    },
+    Version { expected: i32, got: i32, name: String },
 }

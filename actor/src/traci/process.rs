@@ -44,10 +44,7 @@ impl SumoProcess {
                 Err(e) => return Err(e),
             }
         }
-        Err(last.unwrap_or(TraciError::Connect {
-            seconds: 0.0,
-            detail: String::new(),
-        }))
+        Err(last.unwrap_or(TraciError::Connect { seconds: 0.0, detail: String::new() }))
     }
 
     fn try_launch(options: &LaunchOptions) -> Result<Self, TraciError> {
@@ -63,10 +60,8 @@ impl SumoProcess {
             .stdout(Stdio::null())
             .stderr(log_file);
         die_with_parent(&mut command);
-        let mut child = command.spawn().map_err(|source| TraciError::Spawn {
-            program: options.binary.clone(),
-            source,
-        })?;
+        let mut child =
+            command.spawn().map_err(|source| TraciError::Spawn { program: options.binary.clone(), source })?;
         let deadline = Instant::now() + options.connect_timeout;
         let stream = loop {
             match TcpStream::connect((Ipv4Addr::LOCALHOST, port)) {
@@ -75,10 +70,7 @@ impl SumoProcess {
                     if let Ok(Some(status)) = child.try_wait() {
                         let detail = format!(": SUMO exited with {status}{}", log_tail(&log));
                         let _ = std::fs::remove_file(&log);
-                        return Err(TraciError::Connect {
-                            seconds: 0.0,
-                            detail,
-                        });
+                        return Err(TraciError::Connect { seconds: 0.0, detail });
                     }
                     if Instant::now() > deadline {
                         let _ = child.kill();
@@ -94,12 +86,7 @@ impl SumoProcess {
             }
         };
         let connection = Connection::new(stream, options.reply_timeout)?;
-        let mut process = SumoProcess {
-            child,
-            log,
-            client: Client::new(connection),
-            version: String::new(),
-        };
+        let mut process = SumoProcess { child, log, client: Client::new(connection), version: String::new() };
         process.version = process.client.handshake().map_err(|e| process.explain(e))?;
         Ok(process)
     }
@@ -153,9 +140,7 @@ impl WaitTimeout for Child {
         loop {
             match self.try_wait() {
                 Ok(Some(status)) => return Some(status),
-                Ok(None) if Instant::now() < deadline => {
-                    std::thread::sleep(Duration::from_millis(5))
-                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
                 _ => return None,
             }
         }
@@ -174,9 +159,7 @@ fn log_tail(log: &Path) -> String {
 }
 
 fn free_port() -> std::io::Result<u16> {
-    Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?
-        .local_addr()?
-        .port())
+    Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?.local_addr()?.port())
 }
 
 #[cfg(target_os = "linux")]

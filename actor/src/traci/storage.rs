@@ -5,11 +5,7 @@
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
     #[error("reply ends at byte {len}, {needed} more bytes needed at byte {at}")]
-    Truncated {
-        at: usize,
-        needed: usize,
-        len: usize,
-    },
+    Truncated { at: usize, needed: usize, len: usize },
     #[error("negative or oversized length {value} at byte {at}")]
     BadLength { at: usize, value: i64 },
     #[error("expected type 0x{expected:02x} at byte {at}, found 0x{found:02x}")]
@@ -63,11 +59,7 @@ impl<'a> Reader<'a> {
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], DecodeError> {
         if self.remaining() < n {
-            return Err(DecodeError::Truncated {
-                at: self.pos,
-                needed: n - self.remaining(),
-                len: self.buf.len(),
-            });
+            return Err(DecodeError::Truncated { at: self.pos, needed: n - self.remaining(), len: self.buf.len() });
         }
         let out = &self.buf[self.pos..self.pos + n];
         self.pos += n;
@@ -95,10 +87,7 @@ impl<'a> Reader<'a> {
         let at = self.pos;
         let value = self.i32()?;
         if value < 0 || (value as usize).saturating_mul(min_item_bytes) > self.remaining() {
-            return Err(DecodeError::BadLength {
-                at,
-                value: value as i64,
-            });
+            return Err(DecodeError::BadLength { at, value: value as i64 });
         }
         Ok(value as usize)
     }
@@ -117,20 +106,14 @@ impl<'a> Reader<'a> {
         let body = if short == 0 {
             let long = self.i32()?;
             if long < 5 {
-                return Err(DecodeError::BadLength {
-                    at,
-                    value: long as i64,
-                });
+                return Err(DecodeError::BadLength { at, value: long as i64 });
             }
             long as usize - 5
         } else {
             short as usize - 1
         };
         if body > self.remaining() {
-            return Err(DecodeError::BadLength {
-                at,
-                value: body as i64,
-            });
+            return Err(DecodeError::BadLength { at, value: body as i64 });
         }
         Ok(body)
     }
@@ -144,11 +127,7 @@ impl<'a> Reader<'a> {
         let at = self.pos;
         let found = self.u8()?;
         if found != expected {
-            return Err(DecodeError::WrongType {
-                at,
-                expected,
-                found,
-            });
+            return Err(DecodeError::WrongType { at, expected, found });
         }
         Ok(())
     }
