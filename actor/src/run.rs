@@ -76,6 +76,9 @@ pub struct BenchReport {
     pub sumo_alone_steps_per_s: f64,
     pub actor_steps_per_s: f64,
     pub ratio_vs_sumo: f64,
+    /// The same ratio in CPU time (user + system, SUMO's child processes included): steadier than
+    /// wall time on a busy machine.
+    pub cpu_ratio_vs_sumo: f64,
     /// Share of the actor's wall time spent inside the backend's step (SUMO + exchange).
     pub backend_share: f64,
     /// Wall time per step outside the backend (our observation, metrics, demand), microseconds.
@@ -100,6 +103,7 @@ pub fn bench(
     let tls_file = work_dir.join("fixed-time.add.xml");
     std::fs::write(&tls_file, tls_programs(&world, &plan))?;
 
+    let cpu_before = cpu_seconds();
     let started = Instant::now();
     let status = std::process::Command::new(world.install.sumo())
         .env("SUMO_HOME", &world.install.home)
@@ -118,7 +122,9 @@ pub fn bench(
         .status()?;
     anyhow::ensure!(status.success(), "SUMO alone failed: {status}");
     let sumo_alone = seconds as f64 / started.elapsed().as_secs_f64();
+    let sumo_alone_cpu = cpu_seconds() - cpu_before;
 
+    let cpu_before = cpu_seconds();
     let started = Instant::now();
     let mut env = Environment::start_with(world.clone(), backend, demand, seed)?;
     let backend = env.backend();
@@ -133,6 +139,7 @@ pub fn bench(
     let backend_wall = env.backend_wall().as_secs_f64();
     env.close()?;
     let wall = started.elapsed().as_secs_f64();
+    let actor_cpu = cpu_seconds() - cpu_before;
     let actor = seconds as f64 / wall;
     Ok(BenchReport {
         backend,
@@ -141,6 +148,7 @@ pub fn bench(
         sumo_alone_steps_per_s: sumo_alone,
         actor_steps_per_s: actor,
         ratio_vs_sumo: actor / sumo_alone,
+        cpu_ratio_vs_sumo: sumo_alone_cpu / actor_cpu,
         backend_share: backend_wall / wall,
         actor_us_per_step: (wall - backend_wall) / seconds as f64 * 1e6,
         actor_peak_rss_mb: peak_rss_mb(),
@@ -215,6 +223,18 @@ pub fn tls_programs(world: &World, plan: &[PlanEntry]) -> String {
     }
     xml.push_str("</additional>\n");
     xml
+}
+
+/// CPU seconds (user + system) used so far by this process and its waited-for children.
+fn cpu_seconds() -> f64 {
+    let usage = |who| {
+        // SAFETY: getrusage writes one plain struct that we own; both `who` values are valid.
+        let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+        unsafe { libc::getrusage(who, &mut u) };
+        let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+        t(u.ru_utime) + t(u.ru_stime)
+    };
+    usage(libc::RUSAGE_SELF) + usage(libc::RUSAGE_CHILDREN)
 }
 
 /// Peak resident set size of this process (VmHWM), MB; 0 where /proc is absent.

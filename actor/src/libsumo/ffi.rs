@@ -15,6 +15,9 @@ pub mod bridge {
     unsafe extern "C++" {
         include!("actor/src/libsumo/shim.h");
 
+        /// Buffers one step's samples on the C++ side, read by Rust without copying.
+        type Collector;
+
         /// `libsumo::Simulation::start` with a full command line (`args[0]` is "sumo").
         fn start(args: &[String]) -> Result<()>;
         fn close() -> Result<()>;
@@ -23,8 +26,13 @@ pub mod bridge {
         fn add_vehicle(id: &str, route: &str) -> Result<()>;
         fn set_signal_state(tls: &str, state: &str) -> Result<()>;
         fn signal_state(tls: &str) -> Result<String>;
-        /// One step; appends `id\0lane\0` per vehicle to `names`, `position, speed` to
-        /// `values`, and `id\0` per arrived vehicle to `arrived` (all cleared first).
-        fn step(names: &mut Vec<u8>, values: &mut Vec<f64>, arrived: &mut Vec<u8>) -> Result<StepCounts>;
+
+        fn new_collector() -> UniquePtr<Collector>;
+        /// One step; then `names` holds `id\0lane\0` per vehicle, `values` its position and
+        /// speed, and `arrived` `id\0` per vehicle that arrived.
+        fn step(self: Pin<&mut Collector>) -> Result<StepCounts>;
+        fn names(self: &Collector) -> &[u8];
+        fn values(self: &Collector) -> &[f64];
+        fn arrived(self: &Collector) -> &[u8];
     }
 }

@@ -26,9 +26,8 @@ static IN_USE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::ne
 /// The simulation of this process, run by libsumo.
 pub struct LibsumoSimulation {
     version: String,
-    names: Vec<u8>,
-    values: Vec<f64>,
-    arrived: Vec<u8>,
+    #[cfg(libsumo)]
+    collector: cxx::UniquePtr<ffi::bridge::Collector>,
     open: bool,
 }
 
@@ -49,7 +48,7 @@ impl LibsumoSimulation {
         args.extend(crate::traci::process::sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args));
         let started = ffi::bridge::start(&args).map_err(err).and_then(|()| ffi::bridge::version().map_err(err));
         match started {
-            Ok(version) => Ok(Self { version, names: Vec::new(), values: Vec::new(), arrived: Vec::new(), open: true }),
+            Ok(version) => Ok(Self { version, collector: ffi::bridge::new_collector(), open: true }),
             Err(e) => {
                 IN_USE.store(false, Ordering::Release);
                 Err(e)
@@ -111,9 +110,10 @@ impl Simulation for LibsumoSimulation {
     }
 
     fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
-        let c = ffi::bridge::step(&mut self.names, &mut self.values, &mut self.arrived).map_err(err)?;
-        let mut names = self.names.split(|&b| b == 0);
-        for pair in self.values.chunks_exact(2) {
+        let c = self.collector.pin_mut().step().map_err(err)?;
+        let collector = &*self.collector;
+        let mut names = collector.names().split(|&b| b == 0);
+        for pair in collector.values().chunks_exact(2) {
             let (Some(id), Some(lane)) = (names.next(), names.next()) else {
                 return Err(SimError::Libsumo("the shim returned fewer names than values".into()));
             };
@@ -121,7 +121,7 @@ impl Simulation for LibsumoSimulation {
             sink.vehicle(text(id), text(lane), pair[0], pair[1]);
         }
         let mut arrived = 0;
-        for id in parts(&self.arrived) {
+        for id in parts(collector.arrived()) {
             sink.arrived(id);
             arrived += 1;
         }

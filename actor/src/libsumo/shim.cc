@@ -1,5 +1,5 @@
-// The C++ side of the libsumo bridge: plain calls into libsumo, with names and numbers
-// returned in flat buffers so that a step costs no allocation per vehicle on the Rust side.
+// The C++ side of the libsumo bridge: plain calls into libsumo; a step's names and numbers go
+// into flat C++ buffers that Rust reads in place (no copy, no call per value across the bridge).
 #include "actor/src/libsumo/shim.h"
 #include "actor/src/libsumo/ffi.rs.h"
 
@@ -19,10 +19,6 @@ std::vector<std::string> own(rust::Slice<const rust::String> items) {
   return out;
 }
 
-void append(rust::Vec<std::uint8_t> &out, const std::string &s) {
-  for (char c : s) out.push_back(static_cast<std::uint8_t>(c));
-  out.push_back(0);
-}
 }  // namespace
 
 void start(rust::Slice<const rust::String> args) { libsumo::Simulation::start(own(args)); }
@@ -45,23 +41,40 @@ void set_signal_state(rust::Str tls, rust::Str state) {
 
 rust::String signal_state(rust::Str tls) { return rust::String(libsumo::TrafficLight::getRedYellowGreenState(own(tls))); }
 
-StepCounts step(rust::Vec<std::uint8_t> &names, rust::Vec<double> &values, rust::Vec<std::uint8_t> &arrived) {
+std::unique_ptr<Collector> new_collector() { return std::make_unique<Collector>(); }
+
+StepCounts Collector::step() {
   libsumo::Simulation::step();
-  names.clear();
-  values.clear();
-  arrived.clear();
+  names_.clear();
+  values_.clear();
+  arrived_.clear();
   for (const std::string &id : libsumo::Vehicle::getIDList()) {
-    append(names, id);
-    append(names, libsumo::Vehicle::getLaneID(id));
-    values.push_back(libsumo::Vehicle::getLanePosition(id));
-    values.push_back(libsumo::Vehicle::getSpeed(id));
+    names_ += id;
+    names_ += '\0';
+    names_ += libsumo::Vehicle::getLaneID(id);
+    names_ += '\0';
+    values_.push_back(libsumo::Vehicle::getLanePosition(id));
+    values_.push_back(libsumo::Vehicle::getSpeed(id));
   }
-  for (const std::string &id : libsumo::Simulation::getArrivedIDList()) append(arrived, id);
+  for (const std::string &id : libsumo::Simulation::getArrivedIDList()) {
+    arrived_ += id;
+    arrived_ += '\0';
+  }
   StepCounts counts;
   counts.time = libsumo::Simulation::getTime();
   counts.departed = libsumo::Simulation::getDepartedNumber();
   counts.teleports = libsumo::Simulation::getStartingTeleportNumber();
   counts.min_expected = libsumo::Simulation::getMinExpectedNumber();
   return counts;
+}
+
+rust::Slice<const std::uint8_t> Collector::names() const {
+  return {reinterpret_cast<const std::uint8_t *>(names_.data()), names_.size()};
+}
+
+rust::Slice<const double> Collector::values() const { return {values_.data(), values_.size()}; }
+
+rust::Slice<const std::uint8_t> Collector::arrived() const {
+  return {reinterpret_cast<const std::uint8_t *>(arrived_.data()), arrived_.size()};
 }
 }  // namespace drmarl

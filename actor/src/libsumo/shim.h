@@ -3,6 +3,9 @@
 #include "rust/cxx.h"
 #include <cstdint>
 #include <exception>
+#include <memory>
+#include <string>
+#include <vector>
 
 namespace rust {
 namespace behavior {
@@ -21,6 +24,21 @@ static void trycatch(Try &&func, Fail &&fail) noexcept try {
 namespace drmarl {
 struct StepCounts;
 
+// One step's samples, kept in C++ buffers that Rust reads in place.
+class Collector {
+ public:
+  StepCounts step();
+  rust::Slice<const std::uint8_t> names() const;
+  rust::Slice<const double> values() const;
+  rust::Slice<const std::uint8_t> arrived() const;
+
+ private:
+  std::string names_;
+  std::vector<double> values_;
+  std::string arrived_;
+};
+
+std::unique_ptr<Collector> new_collector();
 void start(rust::Slice<const rust::String> args);
 void close();
 rust::String version();
@@ -28,5 +46,4 @@ void add_route(rust::Str id, rust::Slice<const rust::String> edges);
 void add_vehicle(rust::Str id, rust::Str route);
 void set_signal_state(rust::Str tls, rust::Str state);
 rust::String signal_state(rust::Str tls);
-StepCounts step(rust::Vec<std::uint8_t> &names, rust::Vec<double> &values, rust::Vec<std::uint8_t> &arrived);
 }  // namespace drmarl
