@@ -29,6 +29,8 @@ lint:
 fuzz:
 	PROPTEST_CASES=100000 $(CARGO) test --release -p actor --test traci_decoder
 
-## bench: SUMO alone against the actor over TraCI (one JSON line).
+## bench: SUMO alone against the actor, in process and over TraCI (JSON lines).
 bench: sumo build
+	./target/release/actor bench --backend libsumo --seconds 3600
 	./target/release/actor bench --backend traci --seconds 3600
+	./target/release/learner bench

@@ -306,7 +306,7 @@ impl DemandGenerator {
         Self {
             routes,
             matrix,
-            rng: SplitMix64::stream(seed, 0xDE3A_4D),
+            rng: SplitMix64::stream(seed, 0x00DE_3A4D),
             next_vehicle: 0,
             known: FxHashMap::default(),
             route_edges: Vec::new(),

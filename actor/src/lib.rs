@@ -18,6 +18,7 @@
 //! - [`metrics`]: network metrics every second and their horizon summary.
 //! - [`env`]: the environment that ties the above together, one step per simulated second.
 //! - [`controller`]: fixed-time, Webster and max-pressure baselines over the same phases.
+//! - [`supervise`]: restarts an actor process that died (e.g. a fatal abort inside libsumo).
 //! - [`run`]: the `simulate` and `bench` jobs behind the CLI.
 
 pub mod config;
@@ -35,5 +36,6 @@ pub mod rng;
 pub mod run;
 pub mod signal;
 pub mod sim;
+pub mod supervise;
 pub mod traci;
 pub mod traffic;

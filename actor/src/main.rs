@@ -36,6 +36,15 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Runs `actor ARGS…` as a child and restarts it whenever it dies abnormally.
+    Supervise {
+        /// Restarts before giving up.
+        #[arg(long, default_value_t = 10)]
+        max_restarts: u32,
+        /// The actor command line to supervise, after `--`.
+        #[arg(last = true, required = true)]
+        args: Vec<String>,
+    },
     /// Prints the Webster plan of every intersection for a demand, as JSON.
     WebsterPlan {
         #[arg(long, default_value = "baseline")]
@@ -59,6 +68,9 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    if let Command::Supervise { max_restarts, args } = &cli.command {
+        return supervise(*max_restarts, args);
+    }
     let mut config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
     if let Some(backend) = cli.backend {
         config.sumo.backend = backend;
@@ -70,6 +82,7 @@ fn main() -> anyhow::Result<()> {
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
         }
+        Command::Supervise { .. } => unreachable!("handled before the world is built"),
         Command::WebsterPlan { demand } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let c = &world.config;
@@ -86,4 +99,22 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Supervision needs no world: it only runs this same binary again.
+fn supervise(max_restarts: u32, args: &[String]) -> anyhow::Result<()> {
+    use actor::supervise::{Outcome, Policy};
+    let policy = Policy {
+        max_restarts,
+        backoff: std::time::Duration::from_millis(200),
+        max_backoff: std::time::Duration::from_secs(10),
+    };
+    let me = std::env::current_exe().context("finding the actor binary")?;
+    match actor::supervise::supervise(&me, args, &policy)? {
+        Outcome::Finished { restarts } | Outcome::Stopped { restarts } => {
+            eprintln!("supervise: done after {restarts} restarts");
+            Ok(())
+        }
+        Outcome::GaveUp { restarts, last } => anyhow::bail!("supervise: gave up after {restarts} restarts ({last})"),
+    }
 }

@@ -95,12 +95,17 @@ pub struct Network {
     edge_by_id: FxHashMap<String, EdgeId>,
 }
 
+/// A lane as read: id, index, length.
+type RawLane = (String, usize, f64);
+/// A signal connection as read: from edge, to edge, from lane, tl, link index, dir.
+type RawConnection = (String, String, usize, String, usize, String);
+
 #[derive(Default)]
 struct RawNet {
     /// (edge id, lanes as (id, index, length)).
-    edges: Vec<(String, Vec<(String, usize, f64)>)>,
+    edges: Vec<(String, Vec<RawLane>)>,
     /// (from edge, to edge, from lane, tl, link index, dir).
-    connections: Vec<(String, String, usize, String, usize, String)>,
+    connections: Vec<RawConnection>,
     /// junction id → foes strings by request index.
     foes: FxHashMap<String, Vec<(usize, String)>>,
 }

@@ -142,3 +142,45 @@ pub fn alive(pid: u32) -> bool {
         Err(_) => false,
     }
 }
+
+#[test]
+fn the_supervisor_restarts_an_actor_that_aborted() {
+    use std::os::unix::process::CommandExt;
+    let mut supervisor = std::process::Command::new(env!("CARGO_BIN_EXE_actor"));
+    supervisor
+        .current_dir(root())
+        .args(["supervise", "--max-restarts", "3", "--"])
+        .args(["simulate", "--backend", "auto", "--controller", "fixed-time", "--seconds", "1000000"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    // SAFETY: only setrlimit runs between fork and exec; it is async-signal-safe. No core files.
+    unsafe {
+        supervisor.pre_exec(|| {
+            let none = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+            libc::setrlimit(libc::RLIMIT_CORE, &none);
+            Ok(())
+        });
+    }
+    let mut supervisor = supervisor.spawn().unwrap();
+    let mut first = Vec::new();
+    assert!(wait_until(Duration::from_secs(30), || {
+        first = children_of(supervisor.id());
+        !first.is_empty()
+    }));
+    std::thread::sleep(Duration::from_millis(500));
+    // A fatal abort of the actor process, as an abort inside libsumo would be.
+    signal(first[0], "-ABRT");
+    let mut second = Vec::new();
+    assert!(
+        wait_until(Duration::from_secs(30), || {
+            second = children_of(supervisor.id()).into_iter().filter(|p| !first.contains(p) && alive(*p)).collect();
+            !second.is_empty()
+        }),
+        "the supervisor started a new actor"
+    );
+    assert!(!alive(first[0]), "the aborted actor is gone");
+    signal(supervisor.id(), "-TERM");
+    let status = supervisor.wait().unwrap();
+    assert!(status.success(), "a stopped supervisor exits cleanly: {status}");
+    assert!(wait_until(Duration::from_secs(5), || !alive(second[0])), "stopping the supervisor stops its actor");
+}

@@ -1,0 +1,150 @@
+//! Timings on a paper-sized batch: a full PPO update on 10 rollouts × 900 steps × 9 agents
+//! (81 000 samples of 79 features) with the default config, and batch-9 inference latency.
+
+use std::io::Write;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::config::{ModelConfig, PpoConfig};
+use crate::error::LearnerError;
+use crate::inference::{ActionMode, Policy};
+use crate::ppo::PpoLearner;
+use crate::rng::Rng;
+use crate::rollout::{FinalObservation, RolloutBatch, Trajectory};
+
+/// Sizes of the benchmark.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BenchSizes {
+    /// Rollouts (trajectories) per update.
+    pub rollouts: usize,
+    /// Steps per rollout.
+    pub steps: usize,
+    /// Agents per step.
+    pub agents: usize,
+    /// PPO updates to time.
+    pub updates: usize,
+    /// Inference calls to time.
+    pub inference_calls: usize,
+}
+
+impl Default for BenchSizes {
+    fn default() -> Self {
+        Self { rollouts: 10, steps: 900, agents: 9, updates: 2, inference_calls: 20_000 }
+    }
+}
+
+#[derive(Serialize)]
+struct UpdateLine {
+    bench: &'static str,
+    update: usize,
+    samples: usize,
+    obs_dim: usize,
+    epochs: usize,
+    minibatches: usize,
+    wall_s: f64,
+    samples_per_s_per_epoch: f64,
+    approx_kl: f64,
+}
+
+#[derive(Serialize)]
+struct InferenceLine {
+    bench: &'static str,
+    agents: usize,
+    mode: &'static str,
+    calls: usize,
+    mean_us: f64,
+    p50_us: f64,
+    p99_us: f64,
+}
+
+/// A random batch of the given sizes; every rollout ends with a truncation (a time horizon).
+pub fn synthetic_batch(config: &ModelConfig, sizes: &BenchSizes, rng: &mut Rng) -> RolloutBatch {
+    let (n, d) = (sizes.agents, config.obs_dim);
+    let uniform_log_prob = -(config.action_count as f32).ln();
+    let trajectories = (0..sizes.rollouts)
+        .map(|_| {
+            let mut t = Trajectory::new(n, d);
+            let samples = sizes.steps * n;
+            t.observations = (0..samples * d).map(|_| rng.normal() as f32).collect();
+            t.actions = (0..samples).map(|_| rng.below(config.action_count) as u32).collect();
+            t.behaviour_log_probs = (0..samples).map(|_| uniform_log_prob + 0.1 * rng.normal() as f32).collect();
+            t.values = (0..samples).map(|_| rng.normal() as f32).collect();
+            t.team_rewards = (0..sizes.steps).map(|_| rng.normal() as f32).collect();
+            t.terminated = vec![false; sizes.steps];
+            t.truncated = vec![false; sizes.steps];
+            t.truncated[sizes.steps - 1] = true;
+            // About 1 in 5 decisions falls in a clearance interval.
+            t.can_act = (0..samples).map(|_| rng.below(5) != 0).collect();
+            t.policy_versions = vec![0; sizes.steps];
+            t.final_observations = vec![FinalObservation {
+                step: sizes.steps - 1,
+                observations: (0..n * d).map(|_| rng.normal() as f32).collect(),
+            }];
+            t
+        })
+        .collect();
+    RolloutBatch { trajectories }
+}
+
+/// Runs the benchmark and writes one JSON line per measurement to `out`.
+pub fn run(sizes: &BenchSizes, out: &mut impl Write) -> Result<(), LearnerError> {
+    let model = ModelConfig::default();
+    let ppo = PpoConfig::default();
+    let mut rng = Rng::seed_from_u64(1);
+    let batch = synthetic_batch(&model, sizes, &mut rng);
+    let mut learner = PpoLearner::new(model.clone(), ppo.clone(), 1)?;
+    for update in 0..sizes.updates {
+        let start = Instant::now();
+        // The synthetic batch is from version 0; later updates would see it as stale, so every
+        // update uses a copy tagged with the learner's current version.
+        let mut fresh = batch.clone();
+        let version = learner.counters().policy_version;
+        for t in &mut fresh.trajectories {
+            t.policy_versions.iter_mut().for_each(|v| *v = version);
+        }
+        let stats = learner.update(&fresh)?;
+        let wall_s = start.elapsed().as_secs_f64();
+        let line = UpdateLine {
+            bench: "ppo_update",
+            update: update + 1,
+            samples: stats.samples,
+            obs_dim: model.obs_dim,
+            epochs: stats.epochs,
+            minibatches: ppo.num_minibatches,
+            wall_s,
+            samples_per_s_per_epoch: stats.samples as f64 * stats.epochs as f64 / wall_s,
+            approx_kl: stats.approx_kl,
+        };
+        writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
+    }
+
+    let policy: Policy = learner.policy();
+    let obs: Vec<f32> = (0..sizes.agents * model.obs_dim).map(|_| rng.normal() as f32).collect();
+    for (mode, name) in [(ActionMode::Deterministic, "deterministic"), (ActionMode::Stochastic, "stochastic")] {
+        // Warm-up calls are not timed.
+        for _ in 0..100 {
+            policy.act(&obs, sizes.agents, mode, &mut rng)?;
+        }
+        let calls = sizes.inference_calls.max(1);
+        let mut times = Vec::with_capacity(calls);
+        for _ in 0..calls {
+            let start = Instant::now();
+            let decisions = policy.act(&obs, sizes.agents, mode, &mut rng)?;
+            times.push(start.elapsed().as_secs_f64() * 1e6);
+            std::hint::black_box(decisions);
+        }
+        times.sort_by(f64::total_cmp);
+        let line = InferenceLine {
+            bench: "inference",
+            agents: sizes.agents,
+            mode: name,
+            calls: times.len(),
+            mean_us: times.iter().sum::<f64>() / times.len() as f64,
+            p50_us: times[times.len() / 2],
+            p99_us: times[times.len() * 99 / 100],
+        };
+        writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
+    }
+    Ok(())
+}

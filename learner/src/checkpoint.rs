@@ -1,0 +1,203 @@
+//! Atomic checkpoints and exact resume.
+//!
+//! Layout under a checkpoint root:
+//!
+//! ```text
+//! ROOT/LATEST                 name of the newest complete checkpoint, e.g. "update-00000010"
+//! ROOT/update-00000010/
+//!     config.toml             the resolved run config (model, PPO and driver settings)
+//!     model.bpk               the network's parameters (burnpack, with parameter ids)
+//!     optimizer.bpk           Adam's state, keyed by parameter id
+//!     learner.json            policy version, update and sample counters, learner RNG state
+//!     driver.json             the driver's own state (environments, driver RNG, step counter)
+//! ```
+//!
+//! A checkpoint is written into `ROOT/.update-…​.tmp/`, every file synced, then renamed into
+//! place, and only then is `LATEST` replaced (written to `LATEST.tmp` and renamed). A crash at any
+//! point leaves the previous checkpoint and `LATEST` intact. The two newest checkpoints are kept.
+
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::OptimizerRecord;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ModelConfig, PpoConfig};
+use crate::error::{CheckpointError, LearnerError};
+use crate::ppo::{Counters, PpoLearner};
+use crate::rng::Rng;
+
+/// Format version written to `learner.json`.
+const FORMAT_VERSION: u32 = 1;
+/// Checkpoints kept under a root (older ones are deleted after a successful save).
+const KEEP: usize = 2;
+const LATEST: &str = "LATEST";
+const CONFIG_FILE: &str = "config.toml";
+const MODEL_FILE: &str = "model.bpk";
+const OPTIMIZER_FILE: &str = "optimizer.bpk";
+const LEARNER_FILE: &str = "learner.json";
+const DRIVER_FILE: &str = "driver.json";
+
+/// The learner's small state, as stored in `learner.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+struct LearnerState {
+    format_version: u32,
+    counters: Counters,
+    rng: [u64; 4],
+}
+
+/// What a checkpoint holds besides the learner, as read back.
+#[derive(Debug, Clone)]
+pub struct CheckpointFiles {
+    /// The checkpoint directory that was read.
+    pub path: PathBuf,
+    /// Contents of `config.toml`.
+    pub config_toml: String,
+    /// Contents of `driver.json`.
+    pub driver_json: String,
+}
+
+/// Writes a checkpoint of `learner` with the driver's `config_toml` and `driver_json` under
+/// `root`, atomically. Returns the checkpoint's directory.
+pub fn save(root: &Path, learner: &PpoLearner, config_toml: &str, driver_json: &str) -> Result<PathBuf, LearnerError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Io { path, source }
+    };
+    fs::create_dir_all(root).map_err(io(root))?;
+    let name = format!("update-{:08}", learner.counters().updates);
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+
+    let record_err = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Record { path, source }
+    };
+    let model_path = tmp.join(MODEL_FILE);
+    let model_bytes = learner.model().clone().into_record().into_bytes().map_err(record_err(&model_path))?;
+    write_synced(&model_path, &model_bytes)?;
+    let optim_path = tmp.join(OPTIMIZER_FILE);
+    let optim_bytes = learner.optimizer().into_bytes().map_err(record_err(&optim_path))?;
+    write_synced(&optim_path, &optim_bytes)?;
+    let state =
+        LearnerState { format_version: FORMAT_VERSION, counters: learner.counters(), rng: learner.rng().state() };
+    let state_path = tmp.join(LEARNER_FILE);
+    let state_json = serde_json::to_string_pretty(&state)
+        .map_err(|e| CheckpointError::Format { path: state_path.clone(), message: e.to_string() })?;
+    write_synced(&state_path, state_json.as_bytes())?;
+    write_synced(&tmp.join(CONFIG_FILE), config_toml.as_bytes())?;
+    write_synced(&tmp.join(DRIVER_FILE), driver_json.as_bytes())?;
+    sync_dir(&tmp)?;
+
+    let dir = root.join(&name);
+    if dir.exists() {
+        // The same update saved twice (a periodic checkpoint, then the shutdown one).
+        fs::remove_dir_all(&dir).map_err(io(&dir))?;
+    }
+    fs::rename(&tmp, &dir).map_err(io(&dir))?;
+    let latest_tmp = root.join(format!("{LATEST}.tmp"));
+    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
+    let latest = root.join(LATEST);
+    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
+    sync_dir(root)?;
+    prune(root)?;
+    Ok(dir)
+}
+
+/// Resolves `path` to a checkpoint directory: either a root with `LATEST`, or a checkpoint
+/// directory itself.
+pub fn resolve(path: &Path) -> Result<PathBuf, LearnerError> {
+    let latest = path.join(LATEST);
+    if latest.exists() {
+        let name =
+            fs::read_to_string(&latest).map_err(|source| CheckpointError::Io { path: latest.clone(), source })?;
+        return Ok(path.join(name.trim()));
+    }
+    if path.join(LEARNER_FILE).exists() {
+        return Ok(path.to_path_buf());
+    }
+    Err(CheckpointError::Format {
+        path: path.to_path_buf(),
+        message: format!("neither {LATEST} nor {LEARNER_FILE} found"),
+    }
+    .into())
+}
+
+/// Reads the driver's files of the checkpoint at `path` (a root or a checkpoint directory).
+pub fn read_files(path: &Path) -> Result<CheckpointFiles, LearnerError> {
+    let dir = resolve(path)?;
+    Ok(CheckpointFiles {
+        config_toml: read_string(&dir.join(CONFIG_FILE))?,
+        driver_json: read_string(&dir.join(DRIVER_FILE))?,
+        path: dir,
+    })
+}
+
+/// Rebuilds the learner of the checkpoint directory `dir` with the configs its driver resolved
+/// from `config.toml`.
+pub fn load_learner(dir: &Path, model_config: ModelConfig, ppo: PpoConfig) -> Result<PpoLearner, LearnerError> {
+    let state_path = dir.join(LEARNER_FILE);
+    let state: LearnerState = serde_json::from_str(&read_string(&state_path)?)
+        .map_err(|e| CheckpointError::Format { path: state_path.clone(), message: e.to_string() })?;
+    if state.format_version != FORMAT_VERSION {
+        return Err(CheckpointError::Format {
+            path: state_path,
+            message: format!("format version {} is not {FORMAT_VERSION}", state.format_version),
+        }
+        .into());
+    }
+    let model_path = dir.join(MODEL_FILE);
+    let model_record = ModuleRecord::from_bytes(read_bytes(&model_path)?)
+        .map_err(|source| CheckpointError::Record { path: model_path.clone(), source })?;
+    let optim_path = dir.join(OPTIMIZER_FILE);
+    let optim_record = OptimizerRecord::from_bytes(read_bytes(&optim_path)?)
+        .map_err(|source| CheckpointError::Record { path: optim_path.clone(), source })?;
+    PpoLearner::from_parts(model_config, ppo, model_record, optim_record, Rng::from_state(state.rng), state.counters)
+}
+
+fn read_string(path: &Path) -> Result<String, CheckpointError> {
+    fs::read_to_string(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+}
+
+fn read_bytes(path: &Path) -> Result<Bytes, CheckpointError> {
+    let data = fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
+    Ok(Bytes::from_bytes_vec(data))
+}
+
+fn write_synced(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
+    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
+    let mut file = fs::File::create(path).map_err(io)?;
+    file.write_all(data).map_err(io)?;
+    file.sync_all().map_err(io)
+}
+
+fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
+    fs::File::open(path)
+        .and_then(|dir| dir.sync_all())
+        .map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
+}
+
+/// Deletes all but the `KEEP` newest `update-*` directories.
+fn prune(root: &Path) -> Result<(), CheckpointError> {
+    let entries = fs::read_dir(root).map_err(|source| CheckpointError::Io { path: root.to_path_buf(), source })?;
+    let mut names: Vec<String> = entries
+        .filter_map(Result::ok)
+        .filter_map(|e| e.file_name().into_string().ok())
+        .filter(|n| n.starts_with("update-"))
+        .collect();
+    // Zero-padded update numbers sort lexicographically.
+    names.sort();
+    let excess = names.len().saturating_sub(KEEP);
+    for name in &names[..excess] {
+        let path = root.join(name);
+        fs::remove_dir_all(&path).map_err(|source| CheckpointError::Io { path, source })?;
+    }
+    Ok(())
+}

@@ -1,0 +1,282 @@
+//! Every hyperparameter of the model and of PPO, one field each with a doc line.
+//!
+//! The structs are plain serde types read from and written to TOML. [`ModelConfig::validate`] and
+//! [`PpoConfig::validate`] check ranges once, so the rest of the crate can rely on them.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::ConfigError;
+
+/// What the critic (value network) sees. The actor always sees only the local observation (CTDE).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticInput {
+    /// Centralised critic: the agent's own observation concatenated with the mean of all agents'
+    /// observations at the same step of the same environment, `[o_i ‖ mean_j o_j]`.
+    Centralized,
+    /// Local critic: the agent's own observation only, like the actor.
+    Local,
+    /// Joint critic: the agent's own observation followed by every agent's observation in agent
+    /// order, `[o_i ‖ o_1 ‖ … ‖ o_N]`, for a fixed number of agents N (`joint_agents`).
+    Joint,
+}
+
+impl CriticInput {
+    /// The name used in TOML and on the command line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Centralized => "centralized",
+            Self::Local => "local",
+            Self::Joint => "joint",
+        }
+    }
+}
+
+/// Sizes and initialisation of the shared actor–critic network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Length of one agent's local observation vector (79 for the traffic grid).
+    pub obs_dim: usize,
+    /// Number of discrete actions (8 signal phases for the traffic grid).
+    pub action_count: usize,
+    /// Widths of the actor's hidden layers (tanh after each).
+    pub actor_hidden: Vec<usize>,
+    /// Widths of the critic's hidden layers (tanh after each).
+    pub critic_hidden: Vec<usize>,
+    /// What the critic sees: `centralized` (own ‖ mean of all agents) or `local` (own only).
+    pub critic: CriticInput,
+    /// Agents per environment the joint critic is built for (read only when `critic = "joint"`).
+    pub joint_agents: usize,
+    /// Gain of the orthogonal initialisation of hidden layers (CleanRL: √2).
+    pub hidden_init_gain: f64,
+    /// Gain of the orthogonal initialisation of the actor's output layer (CleanRL: 0.01).
+    pub actor_output_init_gain: f64,
+    /// Gain of the orthogonal initialisation of the critic's output layer (CleanRL: 1.0).
+    pub critic_output_init_gain: f64,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            obs_dim: 79,
+            action_count: 8,
+            actor_hidden: vec![64, 64],
+            critic_hidden: vec![64, 64],
+            critic: CriticInput::Centralized,
+            joint_agents: 9,
+            hidden_init_gain: std::f64::consts::SQRT_2,
+            actor_output_init_gain: 0.01,
+            critic_output_init_gain: 1.0,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Width of the critic's input for this configuration.
+    pub fn critic_input_dim(&self) -> usize {
+        match self.critic {
+            CriticInput::Centralized => 2 * self.obs_dim,
+            CriticInput::Local => self.obs_dim,
+            CriticInput::Joint => (1 + self.joint_agents) * self.obs_dim,
+        }
+    }
+
+    /// Whether the critic can be fed environments of `agents` agents (only the joint critic
+    /// needs a fixed count).
+    pub fn accepts_agents(&self, agents: usize) -> bool {
+        self.critic != CriticInput::Joint || agents == self.joint_agents
+    }
+
+    /// Checks that every size is usable.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.obs_dim == 0 {
+            return Err(invalid("model.obs_dim", "must be positive"));
+        }
+        if self.action_count < 2 {
+            return Err(invalid("model.action_count", "must be at least 2"));
+        }
+        if self.actor_hidden.contains(&0) {
+            return Err(invalid("model.actor_hidden", "layer widths must be positive"));
+        }
+        if self.critic_hidden.contains(&0) {
+            return Err(invalid("model.critic_hidden", "layer widths must be positive"));
+        }
+        if self.critic == CriticInput::Joint && self.joint_agents == 0 {
+            return Err(invalid("model.joint_agents", "must be positive for the joint critic"));
+        }
+        for (field, gain) in [
+            ("model.hidden_init_gain", self.hidden_init_gain),
+            ("model.actor_output_init_gain", self.actor_output_init_gain),
+            ("model.critic_output_init_gain", self.critic_output_init_gain),
+        ] {
+            if !(gain.is_finite() && gain > 0.0) {
+                return Err(invalid(field, "must be a positive finite number"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// PPO hyperparameters. Defaults are CleanRL's `ppo.py` defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Adam learning rate at the start of training.
+    pub learning_rate: f64,
+    /// Anneal the learning rate linearly from `learning_rate` to 0 over `anneal_over_updates`.
+    pub anneal_lr: bool,
+    /// Number of updates over which the learning rate is annealed to zero.
+    pub anneal_over_updates: u64,
+    /// Discount factor γ.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Passes (epochs) over the whole batch per update.
+    pub update_epochs: usize,
+    /// Minibatches the batch is split into per epoch.
+    pub num_minibatches: usize,
+    /// Normalise advantages per minibatch (over the samples whose agent could act).
+    pub norm_adv: bool,
+    /// PPO surrogate clipping coefficient ε.
+    pub clip_coef: f64,
+    /// Clip the value loss around the behaviour values with the same ε (CleanRL `clip_vloss`).
+    pub clip_vloss: bool,
+    /// Weight of the entropy bonus.
+    pub ent_coef: f64,
+    /// Weight of the value loss.
+    pub vf_coef: f64,
+    /// Global gradient-norm clipping threshold over all parameters together; none to disable.
+    pub max_grad_norm: Option<f64>,
+    /// Stop an update's remaining epochs once the approximate KL exceeds this; none to disable.
+    pub target_kl: Option<f64>,
+    /// Adam β1.
+    pub adam_beta1: f64,
+    /// Adam β2.
+    pub adam_beta2: f64,
+    /// Adam ε (CleanRL: 1e-5).
+    pub adam_epsilon: f64,
+    /// Samples produced by a policy more than this many versions older than the learner's are
+    /// dropped (and counted in `dropped_stale`).
+    pub max_policy_lag: u64,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            learning_rate: 2.5e-4,
+            anneal_lr: true,
+            anneal_over_updates: 3000,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            update_epochs: 4,
+            num_minibatches: 4,
+            norm_adv: true,
+            clip_coef: 0.2,
+            clip_vloss: true,
+            ent_coef: 0.01,
+            vf_coef: 0.5,
+            max_grad_norm: Some(0.5),
+            target_kl: None,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_epsilon: 1e-5,
+            max_policy_lag: 4,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks that every value is in range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        positive("ppo.learning_rate", self.learning_rate)?;
+        if self.anneal_lr && self.anneal_over_updates == 0 {
+            return Err(invalid("ppo.anneal_over_updates", "must be positive when anneal_lr is set"));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(invalid("ppo.gamma", "must be in (0, 1]"));
+        }
+        if !(0.0..=1.0).contains(&self.gae_lambda) {
+            return Err(invalid("ppo.gae_lambda", "must be in [0, 1]"));
+        }
+        if self.update_epochs == 0 {
+            return Err(invalid("ppo.update_epochs", "must be positive"));
+        }
+        if self.num_minibatches == 0 {
+            return Err(invalid("ppo.num_minibatches", "must be positive"));
+        }
+        positive("ppo.clip_coef", self.clip_coef)?;
+        non_negative("ppo.ent_coef", self.ent_coef)?;
+        non_negative("ppo.vf_coef", self.vf_coef)?;
+        if let Some(norm) = self.max_grad_norm {
+            positive("ppo.max_grad_norm", norm)?;
+        }
+        if let Some(kl) = self.target_kl {
+            positive("ppo.target_kl", kl)?;
+        }
+        for (field, beta) in [("ppo.adam_beta1", self.adam_beta1), ("ppo.adam_beta2", self.adam_beta2)] {
+            if !(0.0..1.0).contains(&beta) {
+                return Err(invalid(field, "must be in [0, 1)"));
+            }
+        }
+        positive("ppo.adam_epsilon", self.adam_epsilon)?;
+        Ok(())
+    }
+
+    /// The learning rate for the update that follows `completed_updates` updates.
+    ///
+    /// With annealing this is CleanRL's `(1 − (iteration − 1) / num_iterations) · lr`, floored
+    /// at zero once the annealing horizon is passed.
+    pub fn learning_rate_at(&self, completed_updates: u64) -> f64 {
+        if !self.anneal_lr {
+            return self.learning_rate;
+        }
+        let frac = 1.0 - completed_updates as f64 / self.anneal_over_updates as f64;
+        self.learning_rate * frac.max(0.0)
+    }
+}
+
+fn invalid(field: &'static str, reason: &str) -> ConfigError {
+    ConfigError::Invalid { field, reason: reason.to_owned() }
+}
+
+fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && value > 0.0 { Ok(()) } else { Err(invalid(field, "must be a positive finite number")) }
+}
+
+fn non_negative(field: &'static str, value: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && value >= 0.0 { Ok(()) } else { Err(invalid(field, "must be a non-negative finite number")) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_round_trip_through_toml() {
+        let model = ModelConfig::default();
+        let ppo = PpoConfig::default();
+        model.validate().expect("default model config is valid");
+        ppo.validate().expect("default PPO config is valid");
+        let text = toml::to_string(&ppo).expect("PPO config serialises");
+        let back: PpoConfig = toml::from_str(&text).expect("PPO config parses back");
+        assert_eq!(back, ppo);
+        let text = toml::to_string(&model).expect("model config serialises");
+        let back: ModelConfig = toml::from_str(&text).expect("model config parses back");
+        assert_eq!(back, model);
+    }
+
+    #[test]
+    fn learning_rate_anneals_like_cleanrl() {
+        let ppo = PpoConfig { anneal_over_updates: 4, ..PpoConfig::default() };
+        assert_eq!(ppo.learning_rate_at(0), ppo.learning_rate);
+        assert!((ppo.learning_rate_at(2) - ppo.learning_rate * 0.5).abs() < 1e-15);
+        assert_eq!(ppo.learning_rate_at(9), 0.0);
+    }
+
+    #[test]
+    fn invalid_values_are_refused() {
+        let ppo = PpoConfig { gamma: 1.5, ..PpoConfig::default() };
+        assert!(matches!(ppo.validate(), Err(ConfigError::Invalid { field: "ppo.gamma", .. })));
+    }
+}

@@ -1,0 +1,268 @@
+//! The shared actor–critic network. It has no training dependencies: actors load it for
+//! inference only (see [`crate::inference`]).
+//!
+//! - Actor π_θ(a | o): the agent's local observation `[obs_dim]` → `action_count` logits. Every
+//!   intersection uses the same actor (parameter sharing) and sees only its own observation
+//!   (decentralised execution).
+//! - Critic V(·): a separate MLP whose input is chosen by [`CriticInput`]: either the local
+//!   observation, or `[o_i ‖ mean_j o_j]` with the mean over all agents of the same environment
+//!   at the same step (centralised training; the mean keeps the input size independent of the
+//!   number of agents, so one model serves any grid size), or `[o_i ‖ o_1 ‖ … ‖ o_N]` for a fixed
+//!   N (joint).
+
+use burn::module::{ModuleVisitor, Param};
+use burn::nn::Linear;
+use burn::prelude::*;
+
+use crate::config::{CriticInput, ModelConfig};
+use crate::rng::Rng;
+
+/// A multi-layer perceptron with tanh between layers and a linear output.
+#[derive(Module, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// Builds layers `sizes[0] → sizes[1] → … → sizes[n]`, orthogonally initialised with
+    /// `hidden_gain` for every layer but the last, which uses `output_gain`; biases start at 0.
+    fn init(sizes: &[usize], hidden_gain: f64, output_gain: f64, device: &Device, rng: &mut Rng) -> Self {
+        let count = sizes.len() - 1;
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, pair)| {
+                let gain = if i + 1 == count { output_gain } else { hidden_gain };
+                orthogonal_linear(pair[0], pair[1], gain, device, rng)
+            })
+            .collect();
+        Self { layers }
+    }
+
+    /// `[batch, in] → [batch, out]`.
+    fn forward(&self, input: Tensor<2>) -> Tensor<2> {
+        let last = self.layers.len() - 1;
+        let mut x = input;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x); // [batch, width_i]
+            if i != last {
+                x = x.tanh();
+            }
+        }
+        x
+    }
+}
+
+/// The actor and critic networks (no shared layers, as in CleanRL).
+#[derive(Module, Debug)]
+pub struct ActorCritic {
+    /// π_θ: local observation → action logits.
+    pub actor: Mlp,
+    /// V: critic input (see [`CriticInput`]) → scalar value.
+    pub critic: Mlp,
+}
+
+impl ModelConfig {
+    /// Builds a freshly initialised network on `device`, drawing the weights from `rng`.
+    ///
+    /// The config must have passed [`ModelConfig::validate`].
+    pub fn init(&self, device: &Device, rng: &mut Rng) -> ActorCritic {
+        let mut actor_sizes = vec![self.obs_dim];
+        actor_sizes.extend(&self.actor_hidden);
+        actor_sizes.push(self.action_count);
+        let mut critic_sizes = vec![self.critic_input_dim()];
+        critic_sizes.extend(&self.critic_hidden);
+        critic_sizes.push(1);
+        ActorCritic {
+            actor: Mlp::init(&actor_sizes, self.hidden_init_gain, self.actor_output_init_gain, device, rng),
+            critic: Mlp::init(&critic_sizes, self.hidden_init_gain, self.critic_output_init_gain, device, rng),
+        }
+    }
+}
+
+impl ActorCritic {
+    /// Action logits. `observations: [batch, obs_dim] → [batch, action_count]`.
+    pub fn logits(&self, observations: Tensor<2>) -> Tensor<2> {
+        self.actor.forward(observations)
+    }
+
+    /// State values. `critic_inputs: [batch, critic_input_dim] → [batch]`.
+    pub fn values(&self, critic_inputs: Tensor<2>) -> Tensor<1> {
+        let values = self.critic.forward(critic_inputs); // [batch, 1]
+        values.squeeze_dim(1) // [batch]
+    }
+}
+
+/// Builds critic inputs for `groups` environments of `agents` agents each.
+///
+/// `observations` is `[groups, agents, obs_dim]` row-major; the result is
+/// `[groups, agents, critic_input_dim]`. For [`CriticInput::Centralized`] each row is the agent's
+/// observation followed by the mean over the agents of its group; for [`CriticInput::Joint`] it
+/// is the agent's observation followed by all the group's observations in agent order.
+pub fn critic_inputs(mode: CriticInput, observations: &[f32], agents: usize, obs_dim: usize) -> Vec<f32> {
+    match mode {
+        CriticInput::Local => observations.to_vec(),
+        CriticInput::Joint => {
+            let group_len = agents * obs_dim;
+            let mut out = Vec::with_capacity(observations.len() * (1 + agents));
+            for group in observations.chunks_exact(group_len) {
+                for agent in group.chunks_exact(obs_dim) {
+                    out.extend_from_slice(agent);
+                    out.extend_from_slice(group);
+                }
+            }
+            out
+        }
+        CriticInput::Centralized => {
+            let group_len = agents * obs_dim;
+            let mut out = Vec::with_capacity(observations.len() * 2);
+            let mut mean = vec![0.0f32; obs_dim];
+            for group in observations.chunks_exact(group_len) {
+                mean.iter_mut().for_each(|m| *m = 0.0);
+                for agent in group.chunks_exact(obs_dim) {
+                    for (m, &o) in mean.iter_mut().zip(agent) {
+                        *m += o;
+                    }
+                }
+                let inv = 1.0 / agents as f32;
+                mean.iter_mut().for_each(|m| *m *= inv);
+                for agent in group.chunks_exact(obs_dim) {
+                    out.extend_from_slice(agent);
+                    out.extend_from_slice(&mean);
+                }
+            }
+            out
+        }
+    }
+}
+
+/// Every float parameter's values, in the module's visiting order (stable for a given config).
+pub fn parameter_values<M: Module>(module: &M) -> Vec<Vec<f32>> {
+    struct Collect(Vec<Vec<f32>>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            // Parameters are f32 on the flex backend, so the conversion cannot fail.
+            let values = param.val().into_data().try_into_vec::<f32>().expect("parameters are f32");
+            self.0.push(values);
+        }
+    }
+    let mut collect = Collect(Vec::new());
+    module.visit(&mut collect);
+    collect.0
+}
+
+/// FNV-1a over the bits of every parameter, to tell runs apart or prove them identical.
+pub fn parameter_fingerprint<M: Module>(module: &M) -> u64 {
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    for tensor in parameter_values(module) {
+        for value in tensor {
+            for byte in value.to_bits().to_le_bytes() {
+                hash ^= u64::from(byte);
+                hash = hash.wrapping_mul(0x0100_0000_01b3);
+            }
+        }
+    }
+    hash
+}
+
+/// A linear layer `d_in → d_out` whose weight is a (semi-)orthogonal matrix times `gain` and whose
+/// bias is zero, like `torch.nn.init.orthogonal_` with CleanRL's `layer_init`.
+fn orthogonal_linear(d_in: usize, d_out: usize, gain: f64, device: &Device, rng: &mut Rng) -> Linear {
+    let weight = orthogonal(d_in, d_out, gain, rng); // [d_in, d_out], burn's layout
+    let weight = Tensor::<2>::from_data(TensorData::new(weight, [d_in, d_out]), device);
+    let bias = Tensor::<1>::zeros([d_out], device);
+    Linear { weight: Param::from_tensor(weight), bias: Some(Param::from_tensor(bias)) }
+}
+
+/// A `rows × cols` row-major matrix with orthonormal columns (if rows ≥ cols) or rows (otherwise),
+/// scaled by `gain`: Gram–Schmidt on a standard normal matrix, which is QR with a positive R
+/// diagonal, the sign convention of `orthogonal_`.
+pub fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut Rng) -> Vec<f32> {
+    let (tall, short) = (rows.max(cols), rows.min(cols));
+    // `basis[k]` is the k-th orthonormal vector of length `tall`.
+    let mut basis: Vec<Vec<f64>> = Vec::with_capacity(short);
+    while basis.len() < short {
+        let mut v: Vec<f64> = (0..tall).map(|_| rng.normal()).collect();
+        // Modified Gram–Schmidt, twice for numerical orthogonality.
+        for _ in 0..2 {
+            for b in &basis {
+                let dot: f64 = v.iter().zip(b).map(|(x, y)| x * y).sum();
+                v.iter_mut().zip(b).for_each(|(x, y)| *x -= dot * y);
+            }
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        // A draw that is (numerically) in the span of the previous ones is redrawn.
+        if norm > 1e-6 {
+            basis.push(v.into_iter().map(|x| x / norm).collect());
+        }
+    }
+    let mut out = vec![0.0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            let value = if rows >= cols { basis[c][r] } else { basis[r][c] };
+            out[r * cols + c] = (gain * value) as f32;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gram(m: &[f32], rows: usize, cols: usize) -> Vec<f64> {
+        // Gram matrix of the shorter side: columns if tall, rows if wide.
+        let short = rows.min(cols);
+        let mut g = vec![0.0; short * short];
+        for i in 0..short {
+            for j in 0..short {
+                g[i * short + j] = if rows >= cols {
+                    (0..rows).map(|r| f64::from(m[r * cols + i]) * f64::from(m[r * cols + j])).sum()
+                } else {
+                    (0..cols).map(|c| f64::from(m[i * cols + c]) * f64::from(m[j * cols + c])).sum()
+                };
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn orthogonal_matrices_are_orthonormal_on_the_short_side() {
+        let mut rng = Rng::seed_from_u64(5);
+        for (rows, cols) in [(79, 64), (64, 64), (64, 8), (4, 64)] {
+            let m = orthogonal(rows, cols, 1.0, &mut rng);
+            let g = gram(&m, rows, cols);
+            let short = rows.min(cols);
+            for i in 0..short {
+                for j in 0..short {
+                    let expected = if i == j { 1.0 } else { 0.0 };
+                    assert!((g[i * short + j] - expected).abs() < 1e-5, "{rows}x{cols} [{i},{j}]");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn centralized_critic_input_appends_the_group_mean() {
+        // Two groups of two agents with 2-dim observations.
+        let obs = [1.0, 2.0, 3.0, 4.0, /* group 2 */ 0.0, 0.0, 2.0, 2.0];
+        let x = critic_inputs(CriticInput::Centralized, &obs, 2, 2);
+        assert_eq!(x, vec![1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 2.0, 3.0, 0.0, 0.0, 1.0, 1.0, 2.0, 2.0, 1.0, 1.0]);
+        assert_eq!(critic_inputs(CriticInput::Local, &obs, 2, 2), obs.to_vec());
+        let joint = critic_inputs(CriticInput::Joint, &obs, 2, 2);
+        assert_eq!(&joint[..6], &[1.0, 2.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(&joint[6..12], &[3.0, 4.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(joint.len(), 4 * 6);
+    }
+
+    #[test]
+    fn network_shapes_follow_the_config() {
+        let device = Device::flex();
+        let config = ModelConfig::default();
+        let model = config.init(&device, &mut Rng::seed_from_u64(1));
+        let obs = Tensor::<2>::zeros([9, config.obs_dim], &device);
+        assert_eq!(model.logits(obs).dims(), [9, config.action_count]);
+        let critic_in = Tensor::<2>::zeros([9, config.critic_input_dim()], &device);
+        assert_eq!(model.values(critic_in).dims(), [9]);
+    }
+}

@@ -1,0 +1,553 @@
+//! The PPO update, in algorithm order: drop stale samples, bootstrap and GAE, flatten,
+//! epochs × minibatches (policy loss, value loss, entropy, global gradient clipping, Adam step),
+//! then diagnostics under stable names (see [`UpdateStats`]).
+
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+use serde::Serialize;
+
+use crate::config::{ModelConfig, PpoConfig};
+use crate::error::LearnerError;
+use crate::gae::{GaeSeries, compute_gae};
+use crate::inference::{Policy, PolicySnapshot};
+use crate::losses::{categorical_entropy, clipped_policy_loss, masked_mean, value_loss};
+use crate::model::{ActorCritic, critic_inputs};
+use crate::rng::Rng;
+use crate::rollout::RolloutBatch;
+
+/// Diagnostics of one update. Losses and KL are means over the minibatches that ran.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct UpdateStats {
+    /// Index of this update (1-based: the first update is 1).
+    pub update: u64,
+    /// The learner's policy version after the update.
+    pub policy_version: u64,
+    /// Samples trained on (after dropping stale ones).
+    pub samples: usize,
+    /// Samples whose agent could act (the ones in the policy loss).
+    pub samples_can_act: usize,
+    /// Samples dropped because their policy was more than `max_policy_lag` versions old.
+    pub dropped_stale: usize,
+    /// Mean of (learner version − behaviour version) over the samples trained on.
+    pub policy_lag_mean: f64,
+    /// Largest policy lag among the samples trained on.
+    pub policy_lag_max: u64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Epochs that ran (fewer than `update_epochs` after a KL early stop).
+    pub epochs: usize,
+    /// Clipped surrogate loss.
+    pub policy_loss: f64,
+    /// Value loss (without the `vf_coef` weight).
+    pub value_loss: f64,
+    /// Mean policy entropy over samples that could act.
+    pub entropy: f64,
+    /// Approximate KL(behaviour ‖ new), the `(ρ − 1) − log ρ` estimator.
+    pub approx_kl: f64,
+    /// Fraction of samples whose ratio was outside `[1 − ε, 1 + ε]`.
+    pub clip_fraction: f64,
+    /// `1 − Var(R − V_b) / Var(R)` of the behaviour values against the return targets.
+    pub explained_variance: f64,
+    /// Global gradient norm before clipping, mean over minibatches.
+    pub grad_norm: f64,
+}
+
+/// The learner's counters, saved in checkpoints.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Counters {
+    /// Version of the current policy; incremented by every update.
+    pub policy_version: u64,
+    /// Updates completed.
+    pub updates: u64,
+    /// Samples trained on, over all updates.
+    pub samples_trained: u64,
+}
+
+/// The PPO learner: the network with autodiff, its Adam state, an RNG for minibatch shuffles and
+/// the counters.
+pub struct PpoLearner {
+    ppo: PpoConfig,
+    model_config: ModelConfig,
+    device: Device,
+    model: ActorCritic,
+    optim: ModuleOptimizer,
+    rng: Rng,
+    counters: Counters,
+}
+
+/// The flattened samples of one update (structure of arrays), in trajectory/step/agent order.
+#[derive(Default)]
+struct Flat {
+    observations: Vec<f32>,
+    critic_inputs: Vec<f32>,
+    actions: Vec<u32>,
+    behaviour_log_probs: Vec<f32>,
+    values: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    can_act: Vec<bool>,
+}
+
+impl Flat {
+    fn len(&self) -> usize {
+        self.actions.len()
+    }
+}
+
+/// Running sums of per-minibatch diagnostics.
+#[derive(Default)]
+struct Sums {
+    minibatches: usize,
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    grad_norm: f64,
+}
+
+impl PpoLearner {
+    /// A learner with a freshly initialised network, weights drawn from `seed`.
+    pub fn new(model_config: ModelConfig, ppo: PpoConfig, seed: u64) -> Result<Self, LearnerError> {
+        model_config.validate()?;
+        ppo.validate()?;
+        let device = Device::flex().autodiff();
+        let mut rng = Rng::seed_from_u64(seed);
+        let model = model_config.init(&device, &mut rng);
+        let optim = adam(&ppo);
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default() })
+    }
+
+    /// Rebuilds a learner from checkpointed parts (see [`crate::checkpoint`]).
+    pub(crate) fn from_parts(
+        model_config: ModelConfig,
+        ppo: PpoConfig,
+        model_record: burn::store::ModuleRecord,
+        optim_record: burn::optim::OptimizerRecord,
+        rng: Rng,
+        counters: Counters,
+    ) -> Result<Self, LearnerError> {
+        model_config.validate()?;
+        ppo.validate()?;
+        let device = Device::flex().autodiff();
+        // The initial weights are overwritten by the record, so their RNG stream is throw-away.
+        let model = model_config.init(&device, &mut Rng::seed_from_u64(0));
+        let model = model.try_load_record(model_record)?;
+        let optim = adam(&ppo).load_record(optim_record);
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters })
+    }
+
+    /// The PPO hyperparameters.
+    pub fn ppo_config(&self) -> &PpoConfig {
+        &self.ppo
+    }
+
+    /// The network's configuration.
+    pub fn model_config(&self) -> &ModelConfig {
+        &self.model_config
+    }
+
+    /// Policy version, update and sample counters.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The learner's RNG state (for checkpoints).
+    pub fn rng(&self) -> &Rng {
+        &self.rng
+    }
+
+    /// The network (with autodiff).
+    pub fn model(&self) -> &ActorCritic {
+        &self.model
+    }
+
+    /// Adam's state.
+    pub fn optimizer(&self) -> &ModuleOptimizer {
+        &self.optim
+    }
+
+    /// The current policy for inference, without autodiff, tagged with the current version.
+    pub fn policy(&self) -> Policy {
+        Policy::new(self.model.valid(), self.model_config.clone(), self.counters.policy_version)
+    }
+
+    /// The current policy as versioned bytes for actors.
+    pub fn snapshot(&self) -> Result<PolicySnapshot, LearnerError> {
+        Ok(self.policy().snapshot()?)
+    }
+
+    /// One PPO update on `batch`; the policy version increments if any sample was trained on.
+    pub fn update(&mut self, batch: &RolloutBatch) -> Result<UpdateStats, LearnerError> {
+        for (i, trajectory) in batch.trajectories.iter().enumerate() {
+            trajectory.validate(i, &self.model_config)?;
+        }
+        let version = self.counters.policy_version;
+        let mut stats = UpdateStats {
+            update: self.counters.updates + 1,
+            policy_version: version,
+            learning_rate: self.ppo.learning_rate_at(self.counters.updates),
+            ..UpdateStats::default()
+        };
+
+        // 1–3. Bootstrap, GAE per agent, drop stale samples, flatten.
+        let (flat, lags) = self.flatten(batch, &mut stats);
+        if flat.len() == 0 {
+            return Ok(stats);
+        }
+        stats.samples = flat.len();
+        stats.samples_can_act = flat.can_act.iter().filter(|&&c| c).count();
+        stats.policy_lag_max = lags.iter().copied().max().unwrap_or(0);
+        stats.policy_lag_mean = lags.iter().map(|&l| l as f64).sum::<f64>() / lags.len() as f64;
+        stats.explained_variance = explained_variance(&flat.values, &flat.returns);
+
+        // 4. Epochs × minibatches.
+        let lr = stats.learning_rate;
+        let samples = flat.len();
+        let minibatch_size = samples.div_ceil(self.ppo.num_minibatches);
+        let mut indices: Vec<usize> = (0..samples).collect();
+        let mut sums = Sums::default();
+        for _epoch in 0..self.ppo.update_epochs {
+            stats.epochs += 1;
+            self.rng.shuffle(&mut indices);
+            let mut last_kl = 0.0;
+            for chunk in indices.chunks(minibatch_size) {
+                last_kl = self.minibatch_step(&flat, chunk, lr, &mut sums)?;
+            }
+            // 5. Optional KL early stop (CleanRL checks the last minibatch of each epoch).
+            if let Some(target) = self.ppo.target_kl
+                && last_kl > target
+            {
+                break;
+            }
+        }
+
+        // 6. Diagnostics and counters.
+        let n = sums.minibatches.max(1) as f64;
+        stats.policy_loss = sums.policy_loss / n;
+        stats.value_loss = sums.value_loss / n;
+        stats.entropy = sums.entropy / n;
+        stats.approx_kl = sums.approx_kl / n;
+        stats.clip_fraction = sums.clip_fraction / n;
+        stats.grad_norm = sums.grad_norm / n;
+        self.counters.updates += 1;
+        self.counters.policy_version += 1;
+        self.counters.samples_trained += samples as u64;
+        stats.policy_version = self.counters.policy_version;
+        Ok(stats)
+    }
+
+    /// Bootstraps, computes GAE for every agent of every trajectory, drops stale samples and
+    /// flattens what is left. Returns the samples and their policy lags.
+    ///
+    /// GAE runs over the whole trajectory before stale steps are dropped, so fresher steps still
+    /// see the rewards that follow them; stale steps only leave the loss.
+    fn flatten(&self, batch: &RolloutBatch, stats: &mut UpdateStats) -> (Flat, Vec<u64>) {
+        let version = self.counters.policy_version;
+        let oldest_allowed = version.saturating_sub(self.ppo.max_policy_lag);
+        let config = &self.model_config;
+        let obs_dim = config.obs_dim;
+        let critic = self.model.valid();
+        let gamma = self.ppo.gamma as f32;
+        let lambda = self.ppo.gae_lambda as f32;
+        let mut flat = Flat::default();
+        let mut lags = Vec::new();
+
+        for trajectory in &batch.trajectories {
+            let steps = trajectory.len();
+            let n = trajectory.num_agents;
+            if trajectory.policy_versions.iter().all(|&v| v < oldest_allowed) {
+                stats.dropped_stale += steps * n;
+                continue;
+            }
+            // Values of the observations to bootstrap from, with the current critic: every
+            // truncated step's final observations, then the observations after the last step.
+            let mut boot_obs = Vec::new();
+            let mut boot_steps = Vec::new();
+            for fin in &trajectory.final_observations {
+                if trajectory.truncated[fin.step] && !trajectory.terminated[fin.step] {
+                    boot_obs.extend_from_slice(&fin.observations);
+                    boot_steps.push(fin.step);
+                }
+            }
+            let has_next = !trajectory.ends_episode();
+            if has_next {
+                boot_obs.extend_from_slice(&trajectory.next_observations);
+            }
+            let boot_values = if boot_obs.is_empty() {
+                Vec::new()
+            } else {
+                values_of(&critic, config, &boot_obs, n, &Device::flex())
+            };
+            let mut truncation_values = vec![0.0f32; steps * n]; // [T, N]
+            for (k, &step) in boot_steps.iter().enumerate() {
+                truncation_values[step * n..(step + 1) * n].copy_from_slice(&boot_values[k * n..(k + 1) * n]);
+            }
+            let last_values: Vec<f32> =
+                if has_next { boot_values[boot_steps.len() * n..].to_vec() } else { vec![0.0; n] };
+
+            // GAE per agent over the team reward.
+            let mut advantages = vec![0.0f32; steps * n];
+            let mut returns = vec![0.0f32; steps * n];
+            for agent in 0..n {
+                let column = |xs: &[f32]| -> Vec<f32> { (0..steps).map(|t| xs[t * n + agent]).collect() };
+                let values = column(&trajectory.values);
+                let trunc = column(&truncation_values);
+                let out = compute_gae(
+                    &GaeSeries {
+                        rewards: &trajectory.team_rewards,
+                        values: &values,
+                        terminated: &trajectory.terminated,
+                        truncated: &trajectory.truncated,
+                        truncation_values: &trunc,
+                        last_value: last_values[agent],
+                    },
+                    gamma,
+                    lambda,
+                );
+                for t in 0..steps {
+                    advantages[t * n + agent] = out.advantages[t];
+                    returns[t * n + agent] = out.returns[t];
+                }
+            }
+
+            let trajectory_critic_inputs = critic_inputs(config.critic, &trajectory.observations, n, obs_dim);
+            let critic_dim = config.critic_input_dim();
+            for t in 0..steps {
+                let sample_version = trajectory.policy_versions[t];
+                if sample_version < oldest_allowed {
+                    stats.dropped_stale += n;
+                    continue;
+                }
+                for agent in 0..n {
+                    let k = t * n + agent;
+                    flat.observations.extend_from_slice(&trajectory.observations[k * obs_dim..(k + 1) * obs_dim]);
+                    flat.critic_inputs
+                        .extend_from_slice(&trajectory_critic_inputs[k * critic_dim..(k + 1) * critic_dim]);
+                    flat.actions.push(trajectory.actions[k]);
+                    flat.behaviour_log_probs.push(trajectory.behaviour_log_probs[k]);
+                    flat.values.push(trajectory.values[k]);
+                    flat.advantages.push(advantages[k]);
+                    flat.returns.push(returns[k]);
+                    flat.can_act.push(trajectory.can_act[k]);
+                    lags.push(version.saturating_sub(sample_version));
+                }
+            }
+        }
+        (flat, lags)
+    }
+
+    /// One gradient step on the samples `idx` of `flat`. Returns the minibatch's approximate KL.
+    fn minibatch_step(&mut self, flat: &Flat, idx: &[usize], lr: f64, sums: &mut Sums) -> Result<f64, LearnerError> {
+        let config = &self.model_config;
+        let (obs_dim, critic_dim, actions) = (config.obs_dim, config.critic_input_dim(), config.action_count);
+        let b = idx.len();
+        let device = &self.device;
+
+        // Gather the minibatch.
+        let mut obs = Vec::with_capacity(b * obs_dim);
+        let mut critic_in = Vec::with_capacity(b * critic_dim);
+        let mut one_hot = vec![0.0f32; b * actions];
+        let mut mask = Vec::with_capacity(b);
+        let mut old_log_probs = Vec::with_capacity(b);
+        let mut old_values = Vec::with_capacity(b);
+        let mut advantages = Vec::with_capacity(b);
+        let mut returns = Vec::with_capacity(b);
+        for (row, &i) in idx.iter().enumerate() {
+            obs.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
+            critic_in.extend_from_slice(&flat.critic_inputs[i * critic_dim..(i + 1) * critic_dim]);
+            one_hot[row * actions + flat.actions[i] as usize] = 1.0;
+            mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
+            old_log_probs.push(flat.behaviour_log_probs[i]);
+            old_values.push(flat.values[i]);
+            advantages.push(flat.advantages[i]);
+            returns.push(flat.returns[i]);
+        }
+        let mask_count: f32 = mask.iter().sum();
+        if self.ppo.norm_adv {
+            normalize_masked(&mut advantages, &mask);
+        }
+
+        let tensor1 = |xs: Vec<f32>| Tensor::<1>::from_data(TensorData::new(xs, [b]), device);
+        let obs = Tensor::<2>::from_data(TensorData::new(obs, [b, obs_dim]), device); // [b, obs_dim]
+        let critic_in = Tensor::<2>::from_data(TensorData::new(critic_in, [b, critic_dim]), device);
+        let one_hot = Tensor::<2>::from_data(TensorData::new(one_hot, [b, actions]), device); // [b, A]
+        let mask_t = tensor1(mask.clone());
+        let old_log_probs_t = tensor1(old_log_probs.clone());
+
+        // Forward.
+        let log_probs = log_softmax(self.model.logits(obs), 1); // [b, A]
+        let new_log_probs = (log_probs.clone() * one_hot).sum_dim(1).squeeze_dim(1); // [b]
+        let new_values = self.model.values(critic_in); // [b]
+
+        // Losses. Samples whose agent could not act (clearance interval) are masked out of the
+        // policy loss and the entropy: their action was forced, so its log-probability carries
+        // no signal about the policy. They stay in the value loss, since the state still has a
+        // value and the critic must predict it for the bootstrap of neighbouring steps.
+        let clip = self.ppo.clip_coef as f32;
+        let pg_loss = clipped_policy_loss(
+            new_log_probs.clone(),
+            old_log_probs_t,
+            tensor1(advantages),
+            mask_t.clone(),
+            mask_count,
+            clip,
+        );
+        let v_loss = value_loss(new_values, tensor1(old_values), tensor1(returns), self.ppo.clip_vloss.then_some(clip));
+        let entropy = masked_mean(categorical_entropy(log_probs), mask_t, mask_count);
+        let loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
+            + v_loss.clone().mul_scalar(self.ppo.vf_coef);
+
+        let loss_value = f64::from(loss.clone().into_scalar::<f32>());
+        if !loss_value.is_finite() {
+            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "loss" });
+        }
+
+        // Backward, global gradient clipping, Adam.
+        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let (grads, grad_norm) = clip_global_grad_norm(grads, &self.model, self.ppo.max_grad_norm)?;
+        if !grad_norm.is_finite() {
+            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "gradient norm" });
+        }
+        self.model = self.optim.step(lr, self.model.clone(), grads);
+
+        // Diagnostics from the pre-step forward pass.
+        let new_lp =
+            new_log_probs.into_data().try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
+        let (mut kl, mut clipped) = (0.0f64, 0.0f64);
+        for ((&new, &old), &m) in new_lp.iter().zip(&old_log_probs).zip(&mask) {
+            if m > 0.0 {
+                let log_ratio = f64::from(new) - f64::from(old);
+                let ratio = log_ratio.exp();
+                kl += (ratio - 1.0) - log_ratio;
+                if (ratio - 1.0).abs() > self.ppo.clip_coef {
+                    clipped += 1.0;
+                }
+            }
+        }
+        let count = f64::from(mask_count.max(1.0));
+        let approx_kl = kl / count;
+        sums.minibatches += 1;
+        sums.policy_loss += f64::from(pg_loss.into_scalar::<f32>());
+        sums.value_loss += f64::from(v_loss.into_scalar::<f32>());
+        sums.entropy += f64::from(entropy.into_scalar::<f32>());
+        sums.approx_kl += approx_kl;
+        sums.clip_fraction += clipped / count;
+        sums.grad_norm += grad_norm;
+        Ok(approx_kl)
+    }
+}
+
+/// Adam as configured.
+fn adam(ppo: &PpoConfig) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_beta_1(ppo.adam_beta1 as f32)
+        .with_beta_2(ppo.adam_beta2 as f32)
+        .with_epsilon(ppo.adam_epsilon as f32)
+        .init()
+}
+
+/// Critic values of `observations` (`[groups, agents, obs_dim]`) with a model without autodiff.
+fn values_of(
+    model: &ActorCritic,
+    config: &ModelConfig,
+    observations: &[f32],
+    agents: usize,
+    device: &Device,
+) -> Vec<f32> {
+    let rows = observations.len() / config.obs_dim;
+    let inputs = critic_inputs(config.critic, observations, agents, config.obs_dim);
+    let inputs = Tensor::<2>::from_data(TensorData::new(inputs, [rows, config.critic_input_dim()]), device);
+    let values = model.values(inputs).into_data();
+    // A float tensor's data is f32 on this backend, so the conversion cannot fail; a failure would
+    // be a burn bug, not a user error, and every caller would have to abort anyway.
+    values.try_into_vec::<f32>().expect("critic values are f32")
+}
+
+/// Subtracts the mean and divides by the (unbiased, as `torch.std`) standard deviation + 1e-8,
+/// both taken over the masked samples only. Masked-out entries are normalised with the same
+/// statistics (their policy loss is masked anyway).
+fn normalize_masked(values: &mut [f32], mask: &[f32]) {
+    let count: f64 = mask.iter().map(|&m| f64::from(m)).sum();
+    if count < 2.0 {
+        return;
+    }
+    let mean = values.iter().zip(mask).map(|(&v, &m)| f64::from(v) * f64::from(m)).sum::<f64>() / count;
+    let var = values.iter().zip(mask).map(|(&v, &m)| f64::from(m) * (f64::from(v) - mean).powi(2)).sum::<f64>()
+        / (count - 1.0);
+    let std = var.sqrt() + 1e-8;
+    for v in values.iter_mut() {
+        *v = ((f64::from(*v) - mean) / std) as f32;
+    }
+}
+
+/// `1 − Var(returns − values) / Var(returns)`; NaN when the returns have no variance (as CleanRL).
+pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
+    let var = |xs: &mut dyn Iterator<Item = f64>| {
+        let xs: Vec<f64> = xs.collect();
+        let n = xs.len() as f64;
+        let mean = xs.iter().sum::<f64>() / n;
+        xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n
+    };
+    let var_returns = var(&mut returns.iter().map(|&r| f64::from(r)));
+    if var_returns == 0.0 {
+        return f64::NAN;
+    }
+    let var_residual = var(&mut values.iter().zip(returns).map(|(&v, &r)| f64::from(r) - f64::from(v)));
+    1.0 - var_residual / var_returns
+}
+
+/// The float parameters of a module with their ranks.
+#[derive(Default)]
+struct ParamRanks(Vec<(ParamId, usize)>);
+
+impl ModuleVisitor for ParamRanks {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push((param.id, D));
+    }
+}
+
+/// Clips the gradients of all parameters together to a global L2 norm of at most `max_norm`, like
+/// PyTorch's `clip_grad_norm_` (burn's own `GradientClipping::Norm` clips each tensor apart).
+/// Returns the gradients and the norm before clipping.
+pub fn clip_global_grad_norm<M: Module>(
+    mut grads: GradientsParams,
+    module: &M,
+    max_norm: Option<f64>,
+) -> Result<(GradientsParams, f64), LearnerError> {
+    let mut params = ParamRanks::default();
+    module.visit(&mut params);
+    let mut sum_squares = 0.0f64;
+    for &(id, rank) in &params.0 {
+        let square = match rank {
+            1 => grads.get::<1>(id).map(|g| g.powi_scalar(2).sum().into_scalar::<f32>()),
+            2 => grads.get::<2>(id).map(|g| g.powi_scalar(2).sum().into_scalar::<f32>()),
+            other => return Err(LearnerError::UnsupportedParamRank(other)),
+        };
+        sum_squares += f64::from(square.unwrap_or(0.0));
+    }
+    let norm = sum_squares.sqrt();
+    if let Some(max_norm) = max_norm {
+        let coef = max_norm / (norm + 1e-6);
+        if coef < 1.0 {
+            for &(id, rank) in &params.0 {
+                match rank {
+                    1 => {
+                        if let Some(g) = grads.remove::<1>(id) {
+                            grads.register(id, g.mul_scalar(coef));
+                        }
+                    }
+                    2 => {
+                        if let Some(g) = grads.remove::<2>(id) {
+                            grads.register(id, g.mul_scalar(coef));
+                        }
+                    }
+                    other => return Err(LearnerError::UnsupportedParamRank(other)),
+                }
+            }
+        }
+    }
+    Ok((grads, norm))
+}

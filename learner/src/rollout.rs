@@ -1,0 +1,158 @@
+//! The rollout data the learner consumes: plain domain types, free of any transport.
+//!
+//! A [`Trajectory`] is a chunk of `T` consecutive steps of one environment with `N` agents
+//! (intersections). Arrays are row-major: per-sample arrays are `[T, N]`, observations
+//! `[T, N, obs_dim]`. Steps may span several episodes: `terminated[t]` / `truncated[t]` say that
+//! the transition out of step `t` ended an episode, and the next step starts a new one.
+//! A gRPC or shared-memory transport fills these structs; the learner never sees wire types.
+
+use crate::config::ModelConfig;
+use crate::error::BatchError;
+
+/// The observations that follow a truncated step, needed to bootstrap its value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FinalObservation {
+    /// Index of the truncated step within the trajectory.
+    pub step: usize,
+    /// The N agents' observations after the step, `[N, obs_dim]`.
+    pub observations: Vec<f32>,
+}
+
+/// `T` steps of one environment with `N` agents.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Trajectory {
+    /// Agents per step, N (9 for the 3×3 grid).
+    pub num_agents: usize,
+    /// Length of one agent's observation.
+    pub obs_dim: usize,
+    /// `o_t^i`, `[T, N, obs_dim]`.
+    pub observations: Vec<f32>,
+    /// `a_t^i`, `[T, N]`.
+    pub actions: Vec<u32>,
+    /// `log π_behaviour(a_t^i | o_t^i)`, recorded when the action was chosen, `[T, N]`.
+    pub behaviour_log_probs: Vec<f32>,
+    /// The behaviour critic's value of the step, `[T, N]`.
+    pub values: Vec<f32>,
+    /// Team reward `r_t = Σ_i r_t^i`, shared by every agent of the step, `[T]`.
+    pub team_rewards: Vec<f32>,
+    /// The episode reached a terminal state after step t (no bootstrap), `[T]`.
+    pub terminated: Vec<bool>,
+    /// The episode was cut off by a time limit after step t (bootstrap from the final
+    /// observation), `[T]`. A step that is both terminated and truncated counts as terminated.
+    pub truncated: Vec<bool>,
+    /// The agent could choose its action (false during a clearance interval), `[T, N]`.
+    pub can_act: Vec<bool>,
+    /// Version of the policy that chose step t's actions, `[T]`.
+    pub policy_versions: Vec<u64>,
+    /// One entry per truncated step (in any order).
+    pub final_observations: Vec<FinalObservation>,
+    /// The N agents' observations after the last step, `[N, obs_dim]`; may be empty when the last
+    /// step ended an episode.
+    pub next_observations: Vec<f32>,
+}
+
+impl Trajectory {
+    /// An empty trajectory for `num_agents` agents with `obs_dim`-long observations.
+    pub fn new(num_agents: usize, obs_dim: usize) -> Self {
+        Self { num_agents, obs_dim, ..Self::default() }
+    }
+
+    /// Number of steps T.
+    pub fn len(&self) -> usize {
+        self.team_rewards.len()
+    }
+
+    /// Whether the trajectory has no step.
+    pub fn is_empty(&self) -> bool {
+        self.team_rewards.is_empty()
+    }
+
+    /// Whether the last step ended an episode (then `next_observations` is not needed).
+    pub fn ends_episode(&self) -> bool {
+        match (self.terminated.last(), self.truncated.last()) {
+            (Some(&term), Some(&trunc)) => term || trunc,
+            _ => false,
+        }
+    }
+
+    /// Checks every length and value the learner relies on.
+    pub fn validate(&self, index: usize, model: &ModelConfig) -> Result<(), BatchError> {
+        let (obs_dim, action_count) = (model.obs_dim, model.action_count);
+        let steps = self.len();
+        let n = self.num_agents;
+        if self.obs_dim != obs_dim {
+            return Err(BatchError::Shape {
+                trajectory: index,
+                what: format!("obs_dim {} differs from the model's {obs_dim}", self.obs_dim),
+            });
+        }
+        if n == 0 {
+            return Err(BatchError::Shape { trajectory: index, what: "num_agents is 0".to_owned() });
+        }
+        if !model.accepts_agents(n) {
+            return Err(BatchError::Shape {
+                trajectory: index,
+                what: format!("{n} agents, but the joint critic is built for {}", model.joint_agents),
+            });
+        }
+        let check = |field: &'static str, actual: usize, expected: usize| {
+            if actual == expected {
+                Ok(())
+            } else {
+                Err(BatchError::Length { trajectory: index, field, actual, expected })
+            }
+        };
+        check("observations", self.observations.len(), steps * n * obs_dim)?;
+        check("actions", self.actions.len(), steps * n)?;
+        check("behaviour_log_probs", self.behaviour_log_probs.len(), steps * n)?;
+        check("values", self.values.len(), steps * n)?;
+        check("terminated", self.terminated.len(), steps)?;
+        check("truncated", self.truncated.len(), steps)?;
+        check("can_act", self.can_act.len(), steps * n)?;
+        check("policy_versions", self.policy_versions.len(), steps)?;
+        if !self.ends_episode() {
+            check("next_observations", self.next_observations.len(), n * obs_dim)?;
+        }
+        for fin in &self.final_observations {
+            check("final_observations[].observations", fin.observations.len(), n * obs_dim)?;
+        }
+        for t in 0..steps {
+            if self.truncated[t] && !self.terminated[t] && !self.final_observations.iter().any(|f| f.step == t) {
+                return Err(BatchError::MissingFinalObservation { trajectory: index, step: t });
+            }
+        }
+        if let Some(&action) = self.actions.iter().find(|&&a| a as usize >= action_count) {
+            return Err(BatchError::ActionOutOfRange { trajectory: index, action, action_count });
+        }
+        let finite = |field: &'static str, xs: &[f32]| {
+            if xs.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                Err(BatchError::NonFinite { trajectory: index, field })
+            }
+        };
+        finite("observations", &self.observations)?;
+        finite("behaviour_log_probs", &self.behaviour_log_probs)?;
+        finite("values", &self.values)?;
+        finite("team_rewards", &self.team_rewards)?;
+        finite("next_observations", &self.next_observations)?;
+        for fin in &self.final_observations {
+            finite("final_observations[].observations", &fin.observations)?;
+        }
+        Ok(())
+    }
+}
+
+/// The trajectories of one PPO update (the paper: 10 rollouts of 900 steps with 9 agents).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RolloutBatch {
+    /// The chunks, possibly from different actors and policy versions.
+    pub trajectories: Vec<Trajectory>,
+}
+
+impl RolloutBatch {
+    /// Total number of (step, agent) samples.
+    pub fn num_samples(&self) -> usize {
+        self.trajectories.iter().map(|t| t.len() * t.num_agents).sum()
+    }
+}

@@ -1,0 +1,114 @@
+//! Properties of the PPO update: stale data is dropped and counted, clearance-interval samples do
+//! not move the policy, and the update is deterministic for a seed.
+
+use learner::bench::{BenchSizes, synthetic_batch};
+use learner::config::{ModelConfig, PpoConfig};
+use learner::model::parameter_values;
+use learner::ppo::PpoLearner;
+use learner::rng::Rng;
+use learner::rollout::RolloutBatch;
+
+fn small() -> (ModelConfig, PpoConfig, BenchSizes) {
+    let model = ModelConfig {
+        obs_dim: 6,
+        action_count: 3,
+        actor_hidden: vec![16],
+        critic_hidden: vec![16],
+        ..ModelConfig::default()
+    };
+    let sizes = BenchSizes { rollouts: 3, steps: 20, agents: 4, updates: 1, inference_calls: 1 };
+    (model, PpoConfig::default(), sizes)
+}
+
+fn with_version(mut batch: RolloutBatch, version: u64) -> RolloutBatch {
+    for t in &mut batch.trajectories {
+        t.policy_versions.iter_mut().for_each(|v| *v = version);
+    }
+    batch
+}
+
+#[test]
+fn stale_samples_are_dropped_and_counted() {
+    let (model, ppo, sizes) = small();
+    let ppo = PpoConfig { max_policy_lag: 1, ..ppo };
+    let mut learner = PpoLearner::new(model.clone(), ppo, 3).expect("valid config");
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(1));
+    for _ in 0..3 {
+        let version = learner.counters().policy_version;
+        learner.update(&with_version(batch.clone(), version)).expect("update");
+    }
+    assert_eq!(learner.counters().policy_version, 3);
+    // Trajectory 0 from version 0 (lag 3: dropped), 1 from version 2 (lag 1: kept), and 2 half
+    // from version 1 (lag 2: dropped) and half from version 3 (lag 0: kept).
+    let mut mixed = batch.clone();
+    mixed.trajectories[0].policy_versions.iter_mut().for_each(|v| *v = 0);
+    mixed.trajectories[1].policy_versions.iter_mut().for_each(|v| *v = 2);
+    for (t, v) in mixed.trajectories[2].policy_versions.iter_mut().enumerate() {
+        *v = if t < 10 { 1 } else { 3 };
+    }
+    let stats = learner.update(&mixed).expect("update");
+    let per_step = sizes.agents;
+    assert_eq!(stats.dropped_stale, 20 * per_step + 10 * per_step);
+    assert_eq!(stats.samples, 20 * per_step + 10 * per_step);
+    assert_eq!(stats.policy_lag_max, 1);
+    assert!((stats.policy_lag_mean - 20.0 / 30.0).abs() < 1e-12);
+    assert_eq!(stats.policy_version, 4);
+}
+
+#[test]
+fn clearance_samples_do_not_move_the_policy() {
+    let (model, ppo, sizes) = small();
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(2));
+    // The same batch with the actions and behaviour log-probs of every masked sample changed.
+    let mut altered = batch.clone();
+    for t in &mut altered.trajectories {
+        for k in 0..t.actions.len() {
+            if !t.can_act[k] {
+                t.actions[k] = (t.actions[k] + 1) % model.action_count as u32;
+                t.behaviour_log_probs[k] -= 0.7;
+            }
+        }
+    }
+    assert_ne!(batch, altered);
+    let mut a = PpoLearner::new(model.clone(), ppo.clone(), 5).expect("valid config");
+    let mut b = PpoLearner::new(model, ppo, 5).expect("valid config");
+    let sa = a.update(&batch).expect("update");
+    let sb = b.update(&altered).expect("update");
+    assert_eq!(parameter_values(a.model()), parameter_values(b.model()));
+    assert_eq!(sa, sb);
+    assert!(sa.samples_can_act < sa.samples);
+}
+
+#[test]
+fn the_update_is_deterministic_for_a_seed() {
+    let (model, ppo, sizes) = small();
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(4));
+    let mut a = PpoLearner::new(model.clone(), ppo.clone(), 9).expect("valid config");
+    let mut b = PpoLearner::new(model, ppo, 9).expect("valid config");
+    let sa = a.update(&batch).expect("update");
+    let sb = b.update(&batch).expect("update");
+    assert_eq!(sa, sb);
+    assert_eq!(parameter_values(a.model()), parameter_values(b.model()));
+    for name in [sa.approx_kl, sa.clip_fraction, sa.entropy, sa.policy_loss, sa.value_loss, sa.grad_norm] {
+        assert!(name.is_finite());
+    }
+}
+
+#[test]
+fn global_gradient_clipping_bounds_the_norm_and_reports_the_raw_one() {
+    use burn::optim::GradientsParams;
+    use burn::prelude::*;
+    use learner::ppo::clip_global_grad_norm;
+
+    let device = Device::flex().autodiff();
+    let model = ModelConfig::default().init(&device, &mut Rng::seed_from_u64(1));
+    let obs = Tensor::<2>::ones([5, 79], &device);
+    let loss = model.logits(obs).sum().mul_scalar(100.0);
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    let (grads, raw) = clip_global_grad_norm(grads, &model, None).expect("clip");
+    assert!(raw > 1.0);
+    let (grads, again) = clip_global_grad_norm(grads, &model, Some(0.5)).expect("clip");
+    assert!((again - raw).abs() < 1e-6 * raw);
+    let (_, clipped) = clip_global_grad_norm(grads, &model, None).expect("clip");
+    assert!((clipped - 0.5).abs() < 1e-4, "norm after clipping is {clipped}");
+}
