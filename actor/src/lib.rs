@@ -20,6 +20,7 @@
 //! - [`controller`]: fixed-time, Webster and max-pressure baselines over the same phases.
 //! - [`supervise`]: restarts an actor process that died (e.g. a fatal abort inside libsumo).
 //! - [`run`]: the `simulate` and `bench` jobs behind the CLI.
+//! - [`scenarios`]: the nine demand groups (synthetic, pNEUMA-based, Sioux Falls), their tools and mixtures.
 
 pub mod config;
 pub mod controller;
@@ -34,6 +35,7 @@ pub mod network;
 pub mod observation;
 pub mod rng;
 pub mod run;
+pub mod scenarios;
 pub mod signal;
 pub mod sim;
 pub mod supervise;

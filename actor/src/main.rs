@@ -60,6 +60,11 @@ enum Command {
         #[arg(long, default_value = "target/bench")]
         work_dir: PathBuf,
     },
+    /// Builds the demand groups under configs/scenarios (no SUMO needed).
+    Scenarios {
+        #[command(subcommand)]
+        command: actor::scenarios::cli::ScenariosCommand,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -75,8 +80,16 @@ fn main() -> anyhow::Result<()> {
     if let Some(backend) = cli.backend {
         config.sumo.backend = backend;
     }
+    let command = match cli.command {
+        Command::Scenarios { command } => {
+            let report = actor::scenarios::cli::run(command, &config)?;
+            println!("{}", serde_json::to_string(&report)?);
+            return Ok(());
+        }
+        command => command,
+    };
     let world = World::build(config).context("building the network")?;
-    match cli.command {
+    match command {
         Command::Simulate { controller, demand, seconds, seed } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
@@ -97,6 +110,8 @@ fn main() -> anyhow::Result<()> {
             let report = run::bench(world, backend, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }
+        // Handled above, before the world is built.
+        Command::Scenarios { .. } => {}
     }
     Ok(())
 }
