@@ -117,7 +117,7 @@ impl Environment {
         let (install, net, config) = (&world.install, &world.network.net_file, &world.config.sumo);
         let sim: Result<Box<dyn Simulation>, SimError> = match backend {
             Backend::Libsumo => LibsumoSimulation::start(install, net, seed, config).map(|s| Box::new(s) as _),
-            Backend::Auto if crate::libsumo::AVAILABLE => {
+            Backend::Auto if crate::libsumo::available() => {
                 LibsumoSimulation::start(install, net, seed, config).map(|s| Box::new(s) as _)
             }
             Backend::Auto | Backend::Traci => {

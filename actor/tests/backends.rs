@@ -17,7 +17,7 @@ fn world() -> std::sync::Arc<World> {
 
 #[test]
 fn traci_and_libsumo_agree_bit_for_bit_over_900_seconds() {
-    assert!(actor::libsumo::AVAILABLE, "make installs SUMO before building, so libsumo must be linked");
+    assert!(actor::libsumo::available(), "make installs SUMO before building, so libsumo must be linked");
     let world = world();
     let n = world.intersections();
     let mut traci = Environment::start_with(world.clone(), Backend::Traci, world.baseline_demand(), 8).unwrap();

@@ -44,9 +44,9 @@ fn random_decisions_for_an_hour_never_show_conflicting_greens_and_keep_full_clea
             // Carryover: during a clearance from p to q, links green in both phases stay green.
             if let Interval::Clearance { from, to, .. } = before[j] {
                 let table = &world.phases[j];
-                for k in 0..state.len() {
+                for (k, &shown) in state.iter().enumerate() {
                     if table.green[from.index()][k] && table.green[to.index()][k] {
-                        assert_eq!(state[k], b'G', "{}: carryover link {k} must stay green", intersection.id);
+                        assert_eq!(shown, b'G', "{}: carryover link {k} must stay green", intersection.id);
                         carryover_checks += 1;
                     }
                 }

@@ -18,7 +18,9 @@ use std::path::Path;
 mod ffi;
 
 /// Whether this build links libsumo.
-pub const AVAILABLE: bool = cfg!(libsumo);
+pub fn available() -> bool {
+    cfg!(libsumo)
+}
 
 #[cfg(libsumo)]
 static IN_USE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
