@@ -20,6 +20,7 @@
 //! - [`controller`]: fixed-time, Webster and max-pressure baselines over the same phases.
 //! - [`supervise`]: restarts an actor process that died (e.g. a fatal abort inside libsumo).
 //! - [`run`]: the `simulate` and `bench` jobs behind the CLI.
+//! - [`worker`]: `train-worker`: episodes with the learner's policy, streamed to it over gRPC.
 //! - [`scenarios`]: the nine demand groups (synthetic, pNEUMA-based, Sioux Falls), their tools and mixtures.
 
 pub mod config;
@@ -41,3 +42,4 @@ pub mod sim;
 pub mod supervise;
 pub mod traci;
 pub mod traffic;
+pub mod worker;

@@ -60,6 +60,29 @@ enum Command {
         #[arg(long, default_value = "target/bench")]
         work_dir: PathBuf,
     },
+    /// Runs episodes with the learner's current policy and streams them to the learner (gRPC).
+    TrainWorker {
+        /// The learner's URL.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        learner: String,
+        /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// Name of this actor in the learner's logs (default: actor-<pid>).
+        #[arg(long)]
+        actor_id: Option<String>,
+        /// Episode length, simulated seconds.
+        #[arg(long, default_value_t = 900)]
+        horizon: usize,
+        /// Steps per trajectory chunk (the 600 s window).
+        #[arg(long, default_value_t = 600)]
+        chunk_steps: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Stop after this many complete episodes (default: run until SIGINT/SIGTERM).
+        #[arg(long)]
+        episodes: Option<u64>,
+    },
     /// Builds the demand groups under configs/scenarios (no SUMO needed).
     Scenarios {
         #[command(subcommand)]
@@ -108,6 +131,14 @@ fn main() -> anyhow::Result<()> {
         Command::Bench { seconds, seed, work_dir } => {
             let backend = world.config.sumo.backend;
             let report = run::bench(world, backend, seconds, seed, &work_dir)?;
+            println!("{}", serde_json::to_string(&report)?);
+        }
+        Command::TrainWorker { learner, token_file, actor_id, horizon, chunk_steps, seed, episodes } => {
+            anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
+            let token = learner::service::auth::Token::load(token_file.as_deref())?;
+            let actor_id = actor_id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
+            let config = actor::worker::WorkerConfig { learner, token, actor_id, horizon, chunk_steps, seed };
+            let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);
         }
         // Handled above, before the world is built.

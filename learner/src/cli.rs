@@ -27,6 +27,10 @@ pub enum Command {
     Cartpole(CartpoleArgs),
     /// Time a PPO update on a paper-sized batch and batch-9 inference; print JSON lines.
     Bench(BenchArgs),
+    /// Serve the gRPC learner: accept actors' trajectories, train PPO, publish each policy.
+    ServeTrain(crate::service::run::ServeTrainArgs),
+    /// Serve a checkpoint's policy over gRPC (`Act`, status) without training.
+    Serve(crate::service::run::ServeArgs),
 }
 
 /// Options of `learner cartpole`.
@@ -127,6 +131,8 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
             };
             bench::run(&sizes, &mut out)?;
         }
+        Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,
+        Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,
     }
     out.flush()?;
     Ok(())

@@ -32,6 +32,7 @@ pub mod model;
 pub mod ppo;
 pub mod rng;
 pub mod rollout;
+pub mod service;
 
 pub use cli::{Cli, run};
 pub use error::LearnerError;

@@ -1,5 +1,28 @@
-//! The wire contract between actors, the learner and the scheduler.
+//! The wire contract between actors, the learner and live-policy callers (protobuf + tonic).
 //!
-//! This crate will hold the protobuf definitions and their generated tonic/prost code (see the
-//! service issue). It is the only crate allowed to know wire types: every other crate converts to
-//! and from its own domain types at the edge. Until the service lands it holds nothing, on purpose.
+//! - [`v1`]: the generated messages and services of `proto/traffic/v1/service.proto`, which
+//!   documents every RPC's kind and semantics and every field's unit.
+//! - [`MAX_MESSAGE_BYTES`]: the message size limit every server and client sets on purpose.
+//! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors for gRPC reflection.
+//!
+//! This is the only crate that knows wire types: every other crate converts to and from its own
+//! domain types at its edge (the learner's `service::convert`), and no domain type is a prost type.
+
+/// Generated code of package `traffic.v1`.
+pub mod v1 {
+    #![allow(missing_docs, clippy::all)]
+    tonic::include_proto!("traffic.v1");
+}
+
+/// The encoded file descriptor set of `traffic.v1`, for tonic-reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("traffic_v1_descriptor");
+
+/// Largest message a server or client of this contract encodes or decodes: 16 MiB.
+///
+/// A 600 s × 9-agent chunk is ~1.7 MB and a whole 900 s episode ~2.6 MB; tonic's 4 MiB default
+/// would already cut a 1 400-step chunk. Anything above this bound is refused by tonic's codec
+/// with `OUT_OF_RANGE` (decode side) or `RESOURCE_EXHAUSTED` (encode side).
+pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
+
+/// The metadata key of the bearer token.
+pub const AUTHORIZATION: &str = "authorization";

@@ -23,3 +23,107 @@ pub fn config() -> ActorConfig {
 pub fn world() -> Arc<World> {
     World::build(config()).expect("the default world builds")
 }
+
+/// A release binary of the workspace (`actor`, `learner`), found next to this test executable
+/// (`target/release/deps/..` → `target/release/`). Cargo builds a package's binaries only for
+/// that package's own tests, so build them first: `cargo build --release -p actor -p learner`
+/// (`make test` runs `cargo test --release --workspace`, which builds every binary first).
+pub fn binary(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("the test executable has a path");
+    // target/release/deps/<test> → target/release.
+    let dir = exe.parent().and_then(|p| p.parent()).expect("the test executable sits in target/<profile>/deps");
+    let path = dir.join(name);
+    assert!(
+        path.is_file(),
+        "{} is missing: build it first with `cargo build --release -p actor -p learner`",
+        path.display()
+    );
+    path
+}
+
+/// A child process that is killed (SIGKILL) and reaped when dropped, so a failing test leaves
+/// no process behind; its stdout lines arrive on a channel.
+pub struct Child {
+    /// The process.
+    pub child: std::process::Child,
+    /// Its stdout, line by line.
+    pub lines: std::sync::mpsc::Receiver<String>,
+    /// Every line read so far.
+    pub seen: Vec<String>,
+}
+
+impl Child {
+    /// Spawns `command` with stdout piped (stderr goes to the test's stderr).
+    pub fn spawn(mut command: std::process::Command) -> Self {
+        use std::io::BufRead;
+        command.stdout(std::process::Stdio::piped()).stdin(std::process::Stdio::null());
+        let mut child = command.spawn().expect("the binary starts");
+        let stdout = child.stdout.take().expect("stdout is piped");
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Self { child, lines, seen: Vec::new() }
+    }
+
+    /// Collects the lines printed so far.
+    pub fn drain(&mut self) -> &[String] {
+        while let Ok(line) = self.lines.try_recv() {
+            self.seen.push(line);
+        }
+        &self.seen
+    }
+
+    /// Waits up to `timeout` for a line containing `needle`.
+    pub fn wait_for_line(&mut self, needle: &str, timeout: std::time::Duration) -> Option<String> {
+        let deadline = std::time::Instant::now() + timeout;
+        if let Some(line) = self.seen.iter().find(|l| l.contains(needle)) {
+            return Some(line.clone());
+        }
+        while let Some(left) = deadline.checked_duration_since(std::time::Instant::now()) {
+            match self.lines.recv_timeout(left) {
+                Ok(line) => {
+                    self.seen.push(line.clone());
+                    if line.contains(needle) {
+                        return Some(line);
+                    }
+                }
+                Err(_) => return None,
+            }
+        }
+        None
+    }
+
+    /// Sends `signal` (e.g. `libc::SIGTERM`) to the process.
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill(2) with the pid of a child this process spawned and has not reaped.
+        unsafe {
+            libc::kill(self.child.id() as i32, signal);
+        }
+    }
+
+    /// Waits up to `timeout` for the process to exit; its status if it did.
+    pub fn wait_exit(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return Some(status);
+            }
+            if std::time::Instant::now() > deadline {
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

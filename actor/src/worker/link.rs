@@ -1,0 +1,170 @@
+//! The async side of the worker: the connection to the learner. One task streams chunks
+//! (`PushTrajectories`), one follows new policies (`WatchPolicy`); both reconnect with
+//! exponential backoff when the learner goes away, and both stop on the stop signal.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use learner::inference::PolicySnapshot;
+use learner::service::auth::{BearerAuth, Token, client_interceptor};
+use learner::service::convert::{Chunk, chunk_to_wire, snapshot_from_wire};
+use proto::MAX_MESSAGE_BYTES;
+use proto::v1;
+use proto::v1::trainer_client::TrainerClient;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::Channel;
+
+use crate::worker::WorkerCounters;
+
+/// First and largest wait between reconnection attempts.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+/// The doubling wait between attempts, reset after a success.
+struct Backoff(Duration);
+
+impl Backoff {
+    fn new() -> Self {
+        Self(BACKOFF_MIN)
+    }
+
+    /// Waits the current delay (or until stop); false when stopped.
+    async fn wait(&mut self, stop: &mut watch::Receiver<bool>) -> bool {
+        let delay = self.0;
+        self.0 = (self.0 * 2).min(BACKOFF_MAX);
+        tokio::select! {
+            _ = stopped(stop) => false,
+            _ = tokio::time::sleep(delay) => true,
+        }
+    }
+
+    fn reset(&mut self) {
+        self.0 = BACKOFF_MIN;
+    }
+}
+
+/// Resolves once the stop signal is set (or its sender is gone).
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+/// A `Trainer` client whose requests carry the token.
+pub type AuthedTrainerClient = TrainerClient<tonic::service::interceptor::InterceptedService<Channel, BearerAuth>>;
+
+/// A client of the learner's `Trainer` service carrying the token and the size limits.
+pub fn trainer_client(channel: Channel, token: Token) -> AuthedTrainerClient {
+    TrainerClient::with_interceptor(channel, client_interceptor(token))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// Follows `WatchPolicy`, publishing each snapshot to the environment thread, until stopped.
+pub async fn watch_policies(
+    channel: Channel,
+    token: Token,
+    actor_id: String,
+    policies: watch::Sender<Option<Arc<PolicySnapshot>>>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut backoff = Backoff::new();
+    loop {
+        let mut client = trainer_client(channel.clone(), token.clone());
+        let request = v1::WatchPolicyRequest { actor_id: actor_id.clone() };
+        let opened = tokio::select! {
+            _ = stopped(&mut stop) => return,
+            opened = client.watch_policy(request) => opened,
+        };
+        match opened {
+            Ok(response) => {
+                let mut stream = response.into_inner();
+                loop {
+                    let message = tokio::select! {
+                        _ = stopped(&mut stop) => return,
+                        message = stream.message() => message,
+                    };
+                    match message {
+                        Ok(Some(snapshot)) => {
+                            backoff.reset();
+                            policies.send_replace(Some(Arc::new(snapshot_from_wire(snapshot))));
+                        }
+                        Ok(None) => break,
+                        Err(status) => {
+                            tracing::warn!(code = ?status.code(), message = status.message(), "policy stream broke");
+                            break;
+                        }
+                    }
+                }
+            }
+            Err(status) => tracing::warn!(code = ?status.code(), message = status.message(), "cannot watch policies"),
+        }
+        if !backoff.wait(&mut stop).await {
+            return;
+        }
+    }
+}
+
+/// Streams the environment thread's chunks to the learner until stopped, reconnecting when the
+/// stream breaks. After a break, chunks are skipped until the next episode starts (window 0):
+/// the learner has discarded the broken episode's start, so its rest would be orphans.
+pub async fn push_chunks(
+    channel: Channel,
+    token: Token,
+    mut chunks: mpsc::Receiver<Chunk>,
+    counters: Arc<WorkerCounters>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut backoff = Backoff::new();
+    let mut need_episode_start = false;
+    loop {
+        let mut client = trainer_client(channel.clone(), token.clone());
+        let (tx, rx) = mpsc::channel::<v1::TrajectoryChunk>(1);
+        let mut call = tokio::spawn(async move { client.push_trajectories(ReceiverStream::new(rx)).await });
+        let mut delivered_any = false;
+        loop {
+            tokio::select! {
+                _ = stopped(&mut stop) => {
+                    // Closing the stream ends the call cleanly; the learner drops the partial episode.
+                    drop(tx);
+                    let _ = tokio::time::timeout(Duration::from_secs(2), &mut call).await;
+                    return;
+                }
+                ended = &mut call => {
+                    match ended {
+                        Ok(Ok(summary)) => tracing::info!(chunks = summary.get_ref().chunks, "trajectory stream ended"),
+                        Ok(Err(status)) => tracing::warn!(code = ?status.code(), message = status.message(), "trajectory stream broke"),
+                        Err(error) => tracing::warn!(%error, "trajectory stream task failed"),
+                    }
+                    break;
+                }
+                chunk = chunks.recv() => {
+                    let Some(chunk) = chunk else { return };
+                    if need_episode_start && chunk.header.window_index != 0 {
+                        counters.skipped_chunks.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                    need_episode_start = false;
+                    // Waits while the learner is behind (flow control), but not past a stop.
+                    let sent = tokio::select! {
+                        _ = stopped(&mut stop) => return,
+                        sent = tx.send(chunk_to_wire(&chunk)) => sent,
+                    };
+                    if sent.is_err() {
+                        counters.skipped_chunks.fetch_add(1, Ordering::Relaxed);
+                        break;
+                    }
+                    if !delivered_any {
+                        delivered_any = true;
+                        backoff.reset();
+                    }
+                }
+            }
+        }
+        need_episode_start = true;
+        counters.reconnects.fetch_add(1, Ordering::Relaxed);
+        if !backoff.wait(&mut stop).await {
+            return;
+        }
+    }
+}

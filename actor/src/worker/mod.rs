@@ -1,0 +1,198 @@
+//! `actor train-worker`: one SUMO, the current policy, trajectories streamed to the learner.
+//!
+//! - [`episode`]: the environment thread (synchronous): episodes of `horizon` steps with the
+//!   learner's inference `Policy` (stochastic), chunked every `chunk_steps`, truncated at the
+//!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
+//! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
+//!
+//! The two sides talk over channels only: a bounded chunk queue (the environment waits when the
+//! learner is behind) and a `watch` of the newest policy snapshot (swapped in between decisions).
+//! Stop: SIGINT/SIGTERM set one flag and one `watch`; the environment thread closes SUMO, the
+//! link closes its streams, and [`run`] returns the counters.
+
+pub mod episode;
+pub mod link;
+
+use std::io::Write;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Instant, SystemTime};
+
+use learner::service::auth::Token;
+use serde::Serialize;
+use tokio::sync::{mpsc, watch};
+
+use crate::env::World;
+use crate::worker::episode::EnvThread;
+
+/// Settings of one worker.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// The learner's URL, e.g. `http://127.0.0.1:50051`.
+    pub learner: String,
+    /// The bearer token of the learner's `Trainer` service.
+    pub token: Token,
+    /// Stable name of this actor, for logs.
+    pub actor_id: String,
+    /// Episode length, simulated seconds (steps).
+    pub horizon: usize,
+    /// Steps per trajectory chunk (the 600 s window by default).
+    pub chunk_steps: usize,
+    /// Seed of SUMO, the demand and the action sampling.
+    pub seed: u64,
+}
+
+/// Counters shared by the two sides.
+#[derive(Debug, Default)]
+pub struct WorkerCounters {
+    /// Environment steps taken.
+    pub steps: AtomicU64,
+    /// Chunks handed to the link.
+    pub chunks: AtomicU64,
+    /// Complete episodes.
+    pub episodes: AtomicU64,
+    /// Episodes abandoned because SUMO failed.
+    pub partial_episodes: AtomicU64,
+    /// SUMO restarts.
+    pub sumo_restarts: AtomicU64,
+    /// Chunks not sent because the stream broke inside their episode.
+    pub skipped_chunks: AtomicU64,
+    /// Trajectory stream reconnections.
+    pub reconnects: AtomicU64,
+    /// Version of the policy in use.
+    pub policy_version: AtomicU64,
+}
+
+/// What the worker prints when it stops.
+#[derive(Debug, Serialize)]
+pub struct WorkerReport {
+    event: &'static str,
+    run_id: u64,
+    actor_id: String,
+    wall_s: f64,
+    steps: u64,
+    steps_per_s: f64,
+    chunks: u64,
+    episodes: u64,
+    partial_episodes: u64,
+    sumo_restarts: u64,
+    skipped_chunks: u64,
+    reconnects: u64,
+    policy_version: u64,
+}
+
+/// Errors that end the worker.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The learner address is not a URL.
+    #[error("bad learner address: {0}")]
+    Address(#[from] tonic::transport::Error),
+    /// Threads or the runtime could not start.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// The environment thread panicked.
+    #[error("the environment thread panicked")]
+    EnvPanicked,
+}
+
+/// A run id drawn anew at every start (time and process id, mixed).
+pub fn new_run_id() -> u64 {
+    let nanos = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    episode::mix(nanos, u64::from(std::process::id()))
+}
+
+/// Prints one JSON line on stdout.
+pub fn emit<T: Serialize>(value: &T) {
+    if let Ok(text) = serde_json::to_string(value) {
+        let stdout = std::io::stdout();
+        let mut out = stdout.lock();
+        // A closed stdout must not stop the worker.
+        let _ = writeln!(out, "{text}");
+        let _ = out.flush();
+    }
+}
+
+/// Runs the worker until SIGINT/SIGTERM (or `stop_after_episodes` episodes, when set).
+pub fn run(
+    world: Arc<World>,
+    config: WorkerConfig,
+    stop_after_episodes: Option<u64>,
+) -> Result<WorkerReport, WorkerError> {
+    let started = Instant::now();
+    let run_id = new_run_id();
+    emit(
+        &serde_json::json!({"event": "started", "run_id": run_id, "actor_id": config.actor_id, "pid": std::process::id()}),
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let counters = Arc::new(WorkerCounters::default());
+    let stop_flag = Arc::new(AtomicBool::new(false));
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (policy_tx, policy_rx) = watch::channel(None);
+    let (chunk_tx, chunk_rx) = mpsc::channel(2);
+
+    let channel = runtime.block_on(async {
+        tonic::transport::Endpoint::from_shared(config.learner.clone())
+            .map(|e| e.connect_timeout(std::time::Duration::from_secs(2)).tcp_nodelay(true).connect_lazy())
+    })?;
+    let env_thread = EnvThread {
+        world,
+        config: config.clone(),
+        run_id,
+        policies: policy_rx,
+        chunks: chunk_tx,
+        stop: stop_flag.clone(),
+        counters: counters.clone(),
+    };
+    let env = std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?;
+
+    runtime.block_on(async {
+        let watcher = tokio::spawn(link::watch_policies(
+            channel.clone(),
+            config.token.clone(),
+            config.actor_id.clone(),
+            policy_tx,
+            stop_rx.clone(),
+        ));
+        let pusher =
+            tokio::spawn(link::push_chunks(channel, config.token.clone(), chunk_rx, counters.clone(), stop_rx));
+        let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        let mut tick = tokio::time::interval(std::time::Duration::from_millis(100));
+        loop {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => break,
+                _ = terminate.recv() => break,
+                _ = tick.tick() => {
+                    let done = stop_after_episodes.is_some_and(|n| counters.episodes.load(Ordering::Relaxed) >= n);
+                    if done || env.is_finished() {
+                        break;
+                    }
+                }
+            }
+        }
+        tracing::info!("worker stopping");
+        stop_flag.store(true, Ordering::Relaxed);
+        let _ = stop_tx.send(true);
+        let _ = watcher.await;
+        let _ = pusher.await;
+        Ok::<(), std::io::Error>(())
+    })?;
+    env.join().map_err(|_| WorkerError::EnvPanicked)?;
+    let c = &counters;
+    let load = |x: &AtomicU64| x.load(Ordering::Relaxed);
+    let wall_s = started.elapsed().as_secs_f64();
+    Ok(WorkerReport {
+        event: "stopped",
+        run_id,
+        actor_id: config.actor_id,
+        wall_s,
+        steps: load(&c.steps),
+        steps_per_s: load(&c.steps) as f64 / wall_s,
+        chunks: load(&c.chunks),
+        episodes: load(&c.episodes),
+        partial_episodes: load(&c.partial_episodes),
+        sumo_restarts: load(&c.sumo_restarts),
+        skipped_chunks: load(&c.skipped_chunks),
+        reconnects: load(&c.reconnects),
+        policy_version: load(&c.policy_version),
+    })
+}

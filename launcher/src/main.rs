@@ -1,0 +1,229 @@
+//! `launcher`: starts the learner and N actors on this host as child processes, prints their
+//! output with a name prefix and one progress line per policy version, and stops them all
+//! cleanly on Ctrl-C / SIGTERM (or after `--updates` versions): actors first, then the learner,
+//! which writes its final checkpoint. Children get `PR_SET_PDEATHSIG`, so even a `kill -9` of the
+//! launcher leaves no orphan (and an actor's SUMO dies with its actor the same way).
+
+use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+
+/// Starts a learner and N actors, and stops them all cleanly.
+#[derive(Debug, Parser)]
+#[command(name = "launcher", version, about)]
+struct Args {
+    /// Actor processes (one SUMO each).
+    #[arg(long, default_value_t = 2)]
+    actors: usize,
+    /// Episode length, simulated seconds.
+    #[arg(long, default_value_t = 900)]
+    horizon: usize,
+    /// Steps per trajectory chunk.
+    #[arg(long, default_value_t = 600)]
+    chunk_steps: usize,
+    /// Complete episodes per PPO update.
+    #[arg(long, default_value_t = 2)]
+    rollouts: usize,
+    /// Stop everything once the learner has published this many policy versions (default: run
+    /// until Ctrl-C).
+    #[arg(long)]
+    updates: Option<u64>,
+    /// Where the learner writes checkpoints.
+    #[arg(long, default_value = "target/run/checkpoints")]
+    checkpoint_dir: PathBuf,
+    /// Continue from this checkpoint.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// The learner's address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: String,
+    /// Actor configuration.
+    #[arg(long, default_value = "configs/actor.toml")]
+    actor_config: PathBuf,
+    /// Folder holding the `learner` and `actor` binaries (default: this binary's folder).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// Seed of actor i is `seed + i`.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+/// Set by SIGINT or SIGTERM.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn request_stop(_signal: libc::c_int) {
+    // An atomic store is async-signal-safe.
+    STOP.store(true, Ordering::Relaxed);
+}
+
+/// What the output threads tell the main loop.
+enum Note {
+    Listening(String),
+    Version(u64),
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(code) => code,
+        Err(error) => {
+            eprintln!("launcher: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<ExitCode> {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only performs an atomic store (async-signal-safe) and has the C
+        // signature `signal` expects.
+        unsafe {
+            libc::signal(signal, request_stop as *const () as libc::sighandler_t);
+        }
+    }
+    let bin_dir = match &args.bin_dir {
+        Some(dir) => dir.clone(),
+        None => std::env::current_exe()?.parent().context("the launcher has a folder")?.to_path_buf(),
+    };
+    let token = match std::env::var("LEARNER_TOKEN") {
+        Ok(token) => token,
+        Err(_) => random_token()?,
+    };
+    let (notes_tx, notes) = mpsc::channel();
+
+    let mut learner_cmd = Command::new(bin_dir.join("learner"));
+    learner_cmd
+        .args(["serve-train", "--listen", &args.listen, "--rollouts", &args.rollouts.to_string()])
+        .arg("--checkpoint-dir")
+        .arg(&args.checkpoint_dir);
+    if let Some(resume) = &args.resume {
+        learner_cmd.arg("--resume").arg(resume);
+    }
+    let mut learner = spawn("learner", learner_cmd, &token, notes_tx.clone())?;
+    let url = match notes.recv_timeout(Duration::from_secs(60)) {
+        Ok(Note::Listening(addr)) => format!("http://{addr}"),
+        _ => bail!("the learner did not start listening"),
+    };
+    eprintln!("[launcher] learner at {url}; starting {} actors", args.actors);
+    let mut actors = Vec::new();
+    for i in 0..args.actors {
+        let name = format!("actor-{i}");
+        let mut cmd = Command::new(bin_dir.join("actor"));
+        cmd.arg("--config")
+            .arg(&args.actor_config)
+            .args(["train-worker", "--learner", &url, "--actor-id", &name])
+            .args(["--horizon", &args.horizon.to_string(), "--chunk-steps", &args.chunk_steps.to_string()])
+            .args(["--seed", &(args.seed + i as u64).to_string()]);
+        actors.push(spawn(&name, cmd, &token, notes_tx.clone())?);
+    }
+    drop(notes_tx);
+
+    let version = AtomicU64::new(0);
+    let reason = loop {
+        if STOP.load(Ordering::Relaxed) {
+            break "stop requested";
+        }
+        if let Some(status) = learner.try_wait()? {
+            eprintln!("[launcher] the learner exited on its own: {status}");
+            break "learner exited";
+        }
+        match notes.recv_timeout(Duration::from_millis(100)) {
+            Ok(Note::Version(v)) => version.store(v, Ordering::Relaxed),
+            Ok(Note::Listening(_)) | Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break "all outputs closed",
+        }
+        if args.updates.is_some_and(|n| version.load(Ordering::Relaxed) >= n) {
+            break "update budget reached";
+        }
+    };
+    eprintln!("[launcher] stopping ({reason}): actors first, then the learner (final checkpoint)");
+    for actor in &mut actors {
+        terminate(actor);
+    }
+    for actor in &mut actors {
+        reap(actor, Duration::from_secs(20));
+    }
+    terminate(&mut learner);
+    let status = reap(&mut learner, Duration::from_secs(60));
+    eprintln!("[launcher] all stopped; checkpoints in {}", args.checkpoint_dir.display());
+    Ok(if status.is_some_and(|s| s.success()) { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+}
+
+/// Spawns a child that dies with the launcher, forwarding its stdout lines with a prefix.
+fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note>) -> anyhow::Result<Child> {
+    command.env("LEARNER_TOKEN", token).stdin(Stdio::null()).stdout(Stdio::piped());
+    // SAFETY: prctl and getppid are async-signal-safe, which is all a pre_exec hook may call.
+    unsafe {
+        command.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut child = command.spawn().with_context(|| format!("starting {name}"))?;
+    let stdout = child.stdout.take().context("stdout is piped")?;
+    let name = name.to_owned();
+    let started = Instant::now();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let value: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+            match value["event"].as_str() {
+                Some("listening") => {
+                    let _ = notes.send(Note::Listening(value["addr"].as_str().unwrap_or_default().to_owned()));
+                }
+                Some("update") => {
+                    let version = value["policy_version"].as_u64().unwrap_or(0);
+                    eprintln!(
+                        "[progress] {:>6.0} s | policy version {version} | {:.0} env steps/s | mean episode team reward {:.1}",
+                        started.elapsed().as_secs_f64(),
+                        value["env_steps_per_s"].as_f64().unwrap_or(f64::NAN),
+                        value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
+                    );
+                    let _ = notes.send(Note::Version(version));
+                }
+                _ => {}
+            }
+            if !line.contains("\"episode\"") && !line.contains("\"policy\"") {
+                println!("[{name}] {line}");
+            }
+        }
+    });
+    Ok(child)
+}
+
+fn terminate(child: &mut Child) {
+    // SAFETY: kill(2) on the pid of a child of this process that has not been reaped.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+}
+
+/// Waits up to `timeout` for `child`, then kills it.
+fn reap(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some(status);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    eprintln!("[launcher] pid {} did not stop in {timeout:?}; killing it", child.id());
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+/// 32 hex characters from the kernel's random source.
+fn random_token() -> anyhow::Result<String> {
+    use std::io::Read;
+    let mut bytes = [0u8; 16];
+    std::fs::File::open("/dev/urandom")?.read_exact(&mut bytes)?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}

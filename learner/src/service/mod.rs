@@ -1,0 +1,193 @@
+//! The learner as a gRPC service: actors stream trajectories in, policies stream out, anyone
+//! queries the live policy.
+//!
+//! Modules, in data-flow order:
+//! - [`convert`]: wire ↔ domain at the edge (the only code here that names `proto::v1` messages
+//!   besides [`grpc`]); validation of chunks and `Act` input.
+//! - [`ingest`]: one stream's chunks → complete episodes (partial ones are discarded), and the
+//!   status book.
+//! - [`trainer`]: the training thread: bounded episode queue → batch → PPO update → publish →
+//!   checkpoint.
+//! - [`grpc`]: the tonic services `Trainer` and `LivePolicy`; the only place `tonic::Status` is made.
+//! - [`auth`]: the bearer token and its interceptor.
+//! - [`config`]: `[service]`, `[model]`, `[ppo]` settings.
+//! - [`run`]: the `serve-train` and `serve` commands.
+//!
+//! [`serve`] wires everything in one function: one `watch` channel says "stop", every task and
+//! stream selects on it, the trainer writes its checkpoint after it, and `serve` returns only
+//! when the server and the trainer have both finished.
+
+pub mod auth;
+pub mod config;
+pub mod convert;
+pub mod grpc;
+pub mod ingest;
+pub mod run;
+pub mod trainer;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use proto::MAX_MESSAGE_BYTES;
+use proto::v1::live_policy_server::LivePolicyServer;
+use proto::v1::trainer_server::TrainerServer;
+use tokio::net::TcpListener;
+use tokio::sync::{Semaphore, mpsc, watch};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpIncoming;
+
+use crate::error::LearnerError;
+use crate::inference::Policy;
+use crate::ppo::PpoLearner;
+use crate::service::auth::Token;
+use crate::service::config::ServeTrainConfig;
+use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
+use crate::service::ingest::Book;
+use crate::service::trainer::{LivePolicy, Trainer};
+
+/// How long open connections may take to close after the stop signal.
+const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Errors of the service's set-up and shutdown.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The learner library failed.
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// The gRPC server failed.
+    #[error("gRPC server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Reflection could not be built from the descriptors.
+    #[error("gRPC reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The trainer thread panicked.
+    #[error("the trainer thread panicked")]
+    TrainerPanicked,
+    /// Socket set-up failed.
+    #[error("socket: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// What the server does besides answering `Act`.
+pub enum Mode {
+    /// Train: accept trajectories and publish each new policy.
+    Train {
+        /// The learner (new or resumed).
+        learner: Box<PpoLearner>,
+        /// Where checkpoints go.
+        checkpoint_dir: Option<PathBuf>,
+    },
+    /// Serve a fixed policy (a checkpoint) without training; trajectory pushes are refused.
+    Serve {
+        /// The policy.
+        policy: Box<Policy>,
+    },
+}
+
+/// Runs the learner service on `listener` until `shutdown` completes; then stops every stream,
+/// lets the trainer finish its update and write its checkpoint, and returns. `events` receives
+/// the trainer's JSON lines (one per update and per checkpoint).
+pub async fn serve(
+    listener: TcpListener,
+    config: ServeTrainConfig,
+    mode: Mode,
+    token: Token,
+    events: Option<mpsc::UnboundedSender<String>>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    config.validate().map_err(LearnerError::from)?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let (version, updates, policy) = match &mode {
+        Mode::Train { learner, .. } => {
+            (learner.counters().policy_version, learner.counters().updates, learner.policy())
+        }
+        Mode::Serve { policy } => (policy.version(), 0, (**policy).clone()),
+    };
+    let (publish, live) = watch::channel(Arc::new(LivePolicy::new(policy)?));
+    let book = Arc::new(Mutex::new(Book::new(version, updates)));
+    let shared = Shared { book: book.clone(), live, stop: stop_rx.clone(), model: config.model.clone() };
+
+    let (episode_tx, control_tx, trainer) = match mode {
+        Mode::Train { learner, checkpoint_dir } => {
+            let (episode_tx, episode_rx) = mpsc::channel(config.service.queue_episodes);
+            let (control_tx, control_rx) = mpsc::channel(4);
+            let trainer = Trainer { learner: *learner, config: config.clone(), checkpoint_dir, book, publish, events };
+            let handle = tokio::runtime::Handle::current();
+            let stop = stop_rx.clone();
+            let thread = std::thread::Builder::new()
+                .name("trainer".to_owned())
+                .spawn(move || trainer.run(handle, episode_rx, control_rx, stop))?;
+            (Some(episode_tx), Some(control_tx), Some(thread))
+        }
+        Mode::Serve { .. } => (None, None, None),
+    };
+
+    let trainer_service = TrainerService {
+        shared: shared.clone(),
+        episodes: episode_tx.clone(),
+        control: control_tx,
+        streams: Arc::new(Semaphore::new(config.service.max_streams)),
+        max_episode_steps: config.service.max_episode_steps,
+    };
+    let trainer_server = TrainerServer::new(trainer_service)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let token_check = token.clone();
+    let trainer_server = InterceptedService::new(trainer_server, move |request: tonic::Request<()>| {
+        auth::check(&token_check, &request).map(|()| request)
+    });
+    let policy_server = LivePolicyServer::new(LivePolicyService { shared, queue: episode_tx })
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<TrainerServer<TrainerService>>().await;
+    health_reporter.set_serving::<LivePolicyServer<LivePolicyService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, "learner service listening");
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let stop_on_shutdown = async move {
+        shutdown.await;
+        tracing::info!("stopping: closing streams, then the final checkpoint");
+        health_reporter.set_not_serving::<TrainerServer<TrainerService>>().await;
+        // Receivers may all be gone already; then nothing is left to stop.
+        let _ = stop_tx.send(true);
+    };
+    let server = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(trainer_server)
+        .add_service(policy_server)
+        .serve_with_incoming_shutdown(incoming, stop_on_shutdown);
+    // Graceful shutdown waits for clients to close their connections; actors that keep retrying
+    // would hold it open, so after the grace period the remaining connections are dropped.
+    let mut grace = stop_rx.clone();
+    let served = tokio::select! {
+        served = server => served,
+        _ = async {
+            let _ = grace.wait_for(|s| *s).await;
+            tokio::time::sleep(SHUTDOWN_GRACE).await;
+        } => {
+            tracing::warn!("connections still open {SHUTDOWN_GRACE:?} after the stop; dropping them");
+            Ok(())
+        }
+    };
+    // Whatever ended the server, the trainer must stop and checkpoint: it watches `stop`, whose
+    // sender was dropped or set by now.
+    let trained = match trainer {
+        Some(thread) => tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .map_err(|_| ServiceError::TrainerPanicked)?
+            .map_err(|_| ServiceError::TrainerPanicked)?
+            .map_err(ServiceError::from),
+        None => Ok(()),
+    };
+    served?;
+    trained
+}

@@ -1,0 +1,174 @@
+//! The `learner serve-train` and `learner serve` commands: parse settings, build or resume the
+//! learner, bind, print the address as a JSON line, and serve until the stop flag is set.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use clap::Args;
+
+use crate::checkpoint;
+use crate::error::{CheckpointError, ConfigError, LearnerError};
+use crate::inference::Policy;
+use crate::ppo::PpoLearner;
+use crate::service::auth::Token;
+use crate::service::config::ServeTrainConfig;
+use crate::service::{Mode, ServiceError, serve};
+
+/// Options of `learner serve-train`.
+#[derive(Debug, Args)]
+pub struct ServeTrainArgs {
+    /// Address to listen on (port 0: any free port; the chosen address is printed).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// A TOML file with `[service]`, `[model]` and `[ppo]` tables (all optional).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Overrides `service.rollouts_per_update`.
+    #[arg(long)]
+    pub rollouts: Option<usize>,
+    /// Overrides `service.checkpoint_every`.
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Overrides `service.seed`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Where checkpoints go (periodic, on request, and on shutdown).
+    #[arg(long)]
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Continue from this checkpoint (root or directory) with its saved configuration.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+}
+
+/// Options of `learner serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// The checkpoint (root or directory) whose policy is served.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+}
+
+/// Errors of the commands.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The service failed.
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    /// The learner library failed.
+    #[error(transparent)]
+    Learner(#[from] LearnerError),
+    /// No usable token.
+    #[error(transparent)]
+    Token(#[from] crate::service::auth::TokenError),
+    /// The runtime or the socket could not be set up.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// `learner serve-train`.
+pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunError> {
+    let token = Token::load(args.token_file.as_deref())?;
+    let (config, learner) = match &args.resume {
+        Some(path) => {
+            let files = checkpoint::read_files(path)?;
+            let config: ServeTrainConfig = toml::from_str(&files.config_toml)
+                .map_err(|source| ConfigError::Parse { path: files.path.join("config.toml"), source })
+                .map_err(LearnerError::from)?;
+            let learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
+            tracing::info!(path = %files.path.display(), version = learner.counters().policy_version, "resumed");
+            (config, learner)
+        }
+        None => {
+            let mut config = match &args.config {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path)
+                        .map_err(|source| CheckpointError::Io { path: path.clone(), source })
+                        .map_err(LearnerError::from)?;
+                    toml::from_str(&text)
+                        .map_err(|source| ConfigError::Parse { path: path.clone(), source })
+                        .map_err(LearnerError::from)?
+                }
+                None => ServeTrainConfig::default(),
+            };
+            if let Some(n) = args.rollouts {
+                config.service.rollouts_per_update = n;
+            }
+            if let Some(n) = args.checkpoint_every {
+                config.service.checkpoint_every = n;
+            }
+            if let Some(seed) = args.seed {
+                config.service.seed = seed;
+            }
+            config.validate().map_err(LearnerError::from)?;
+            let learner = PpoLearner::new(config.model.clone(), config.ppo.clone(), config.service.seed)?;
+            (config, learner)
+        }
+    };
+    tracing::info!(
+        bytes = config.memory_bound_bytes(9),
+        "trajectory memory bound for 9 agents (open streams + queue + batch, each at most max_episode_steps)"
+    );
+    let mode = Mode::Train { learner: Box::new(learner), checkpoint_dir: args.checkpoint_dir.clone() };
+    run_server(args.listen, config, mode, token, stop)
+}
+
+/// `learner serve`.
+pub fn serve_checkpoint(args: ServeArgs, stop: &AtomicBool) -> Result<(), RunError> {
+    let token = Token::load(args.token_file.as_deref())?;
+    let files = checkpoint::read_files(&args.checkpoint)?;
+    let config: ServeTrainConfig = toml::from_str(&files.config_toml).unwrap_or_default();
+    let learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
+    let policy: Policy = learner.policy();
+    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, stop)
+}
+
+fn run_server(
+    listen: SocketAddr,
+    config: ServeTrainConfig,
+    mode: Mode,
+    token: Token,
+    stop: &AtomicBool,
+) -> Result<(), RunError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(listen).await?;
+        let addr = listener.local_addr()?;
+        println!("{}", serde_json::json!({"event": "listening", "addr": addr.to_string()}));
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        // The trainer's lines are printed here: the caller holds stdout's lock on this thread.
+        let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel();
+        let server = tokio::spawn(serve(listener, config, mode, token, Some(events_tx), async move {
+            let _ = stop_rx.await;
+        }));
+        let mut stop_tx = Some(stop_tx);
+        let mut poll = tokio::time::interval(Duration::from_millis(50));
+        loop {
+            tokio::select! {
+                event = events.recv() => match event {
+                    Some(text) => println!("{text}"),
+                    None => break,
+                },
+                _ = poll.tick() => {
+                    if stop.load(Ordering::Relaxed)
+                        && let Some(tx) = stop_tx.take()
+                    {
+                        let _ = tx.send(());
+                    }
+                }
+            }
+        }
+        server.await.map_err(|e| std::io::Error::other(e.to_string()))??;
+        Ok(())
+    })
+}
