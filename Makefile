@@ -5,9 +5,11 @@ CARGO ?= cargo
 
 .PHONY: run test sumo build lint fuzz bench
 
-## run: one simulated hour of the baseline demand under max-pressure, printing the metrics.
+## run: the max-pressure baseline for one simulated hour (its metrics), then baseline PPO with a
+## learner and 2 actors on this host for 60 policy updates (about 2 minutes; Ctrl-C stops cleanly).
 run: sumo build
 	./target/release/actor simulate --controller max-pressure --demand baseline --seconds 3600 --seed 1
+	./target/release/launcher --actors 2 --horizon 900 --rollouts 2 --updates 60 --checkpoint-dir target/run/checkpoints
 
 ## test: every test of the workspace, on real SUMO (installed first if missing).
 test: sumo
