@@ -154,8 +154,9 @@ impl From<GridError> for ConfigError {
     }
 }
 
-/// Reads `grid_row,grid_col,lat,lon,…` lines (comments start with `#`, one header line).
-fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2]>, GridError> {
+/// Reads `grid_row,grid_col,lat,lon,…` lines (comments start with `#`, one header line) into
+/// row-major (latitude, longitude) pairs.
+pub fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2]>, GridError> {
     let name = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|source| GridError::Read { path: name.clone(), source })?;
     let mut cells: Vec<Option<[f64; 2]>> = vec![None; rows * cols];
@@ -211,15 +212,43 @@ fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2
         .collect()
 }
 
-/// Equirectangular projection on the tangent plane at the centroid: x east, y north, metres.
-/// Over a block of a few hundred metres its error is far below a millimetre.
+/// Equirectangular projection on the tangent plane at the centroid of a set of points: x east,
+/// y north, metres. Over a block of a few hundred metres its error is far below a millimetre.
+/// The grid's positions and anything mapped onto them (trajectories) use this one projection.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalProjection {
+    lat0: f64,
+    lon0: f64,
+    /// Metres per degree of longitude and of latitude.
+    kx: f64,
+    ky: f64,
+}
+
+impl LocalProjection {
+    /// The projection at the centroid of `lat_lon` (pairs of latitude, longitude; not empty).
+    pub fn at_centroid(lat_lon: &[[f64; 2]]) -> Self {
+        const EARTH_RADIUS_M: f64 = 6_371_008.8;
+        let n = lat_lon.len() as f64;
+        let lat0 = lat_lon.iter().map(|p| p[0]).sum::<f64>() / n;
+        let lon0 = lat_lon.iter().map(|p| p[1]).sum::<f64>() / n;
+        let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
+        Self { lat0, lon0, kx: k * lat0.to_radians().cos(), ky: k }
+    }
+
+    /// The point in metres.
+    pub fn project(&self, lat: f64, lon: f64) -> [f64; 2] {
+        [self.kx * (lon - self.lon0), self.ky * (lat - self.lat0)]
+    }
+
+    /// The latitude and longitude of a point in metres (the inverse of [`Self::project`]).
+    pub fn unproject(&self, p: [f64; 2]) -> (f64, f64) {
+        (self.lat0 + p[1] / self.ky, self.lon0 + p[0] / self.kx)
+    }
+}
+
 fn project(lat_lon: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    const EARTH_RADIUS_M: f64 = 6_371_008.8;
-    let n = lat_lon.len() as f64;
-    let lat0 = lat_lon.iter().map(|p| p[0]).sum::<f64>() / n;
-    let lon0 = lat_lon.iter().map(|p| p[1]).sum::<f64>() / n;
-    let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
-    lat_lon.iter().map(|p| [k * lat0.to_radians().cos() * (p[1] - lon0), k * (p[0] - lat0)]).collect()
+    let projection = LocalProjection::at_centroid(lat_lon);
+    lat_lon.iter().map(|p| projection.project(p[0], p[1])).collect()
 }
 
 /// Mean unit vectors of grid north (row − 1) and grid east (col + 1); compass axes for a 1 × 1 grid.

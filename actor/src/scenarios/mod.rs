@@ -112,6 +112,8 @@ pub enum ScenarioError {
     #[error("{context}: {message}")]
     Invalid { context: String, message: String },
     #[error(transparent)]
+    Grid(#[from] crate::grid::GridError),
+    #[error(transparent)]
     Demand(#[from] DemandError),
     #[error(transparent)]
     Mix(#[from] MixError),

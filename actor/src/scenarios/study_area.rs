@@ -15,22 +15,16 @@
 //! is `E_round(r)`, and so on (rounded to the nearest intersection, clamped to the grid).
 
 use super::ScenarioError;
-use crate::grid::{Grid, Side};
+use crate::grid::{Grid, LocalProjection, Side};
 use std::path::Path;
-
-/// Same constant as the grid's projection.
-const EARTH_RADIUS_M: f64 = 6_371_008.8;
 
 /// The projection, the fitted affine map and the box.
 #[derive(Debug, Clone)]
 pub struct StudyArea {
     rows: usize,
     cols: usize,
-    lat0: f64,
-    lon0: f64,
-    /// Metres per degree of longitude and of latitude.
-    kx: f64,
-    ky: f64,
+    /// The grid's own projection.
+    projection: LocalProjection,
     /// Row-major intersection positions, metres.
     positions: Vec<[f64; 2]>,
     /// The least-squares affine map `p = origin + col·a + row·b` gives [`Self::locate`] its first
@@ -57,13 +51,10 @@ impl StudyArea {
         if !(margin.is_finite() && margin > 0.0) {
             return Err(file_err(format!("the margin must be a positive number of blocks, got {margin}")));
         }
-        let lat_lon = read_lat_lon(coordinates, grid.rows, grid.cols)?;
+        let lat_lon = crate::grid::read_coordinates(coordinates, grid.rows, grid.cols)?;
+        let projection = LocalProjection::at_centroid(&lat_lon);
         let n = lat_lon.len() as f64;
-        let lat0 = lat_lon.iter().map(|p| p[0]).sum::<f64>() / n;
-        let lon0 = lat_lon.iter().map(|p| p[1]).sum::<f64>() / n;
-        let k = EARTH_RADIUS_M * std::f64::consts::PI / 180.0;
-        let (kx, ky) = (k * lat0.to_radians().cos(), k);
-        let projected: Vec<[f64; 2]> = lat_lon.iter().map(|p| [kx * (p[1] - lon0), ky * (p[0] - lat0)]).collect();
+        let projected: Vec<[f64; 2]> = lat_lon.iter().map(|p| projection.project(p[0], p[1])).collect();
         let worst =
             projected.iter().zip(&grid.positions).map(|(a, b)| (a[0] - b[0]).hypot(a[1] - b[1])).fold(0.0, f64::max);
         if grid.positions.len() != projected.len() || worst > 1e-6 {
@@ -104,19 +95,7 @@ impl StudyArea {
                 .collect::<Option<Vec<_>>>()
                 .ok_or_else(|| file_err("the grid has no outer road on every border position".into()))?;
         }
-        Ok(Self {
-            rows: grid.rows,
-            cols: grid.cols,
-            lat0,
-            lon0,
-            kx,
-            ky,
-            positions: projected,
-            origin,
-            inverse,
-            margin,
-            road,
-        })
+        Ok(Self { rows: grid.rows, cols: grid.cols, projection, positions: projected, origin, inverse, margin, road })
     }
 
     /// Number of outer roads.
@@ -131,7 +110,7 @@ impl StudyArea {
 
     /// The point in metres on the grid's plane (x east, y north).
     pub fn project(&self, lat: f64, lon: f64) -> [f64; 2] {
-        [self.kx * (lon - self.lon0), self.ky * (lat - self.lat0)]
+        self.projection.project(lat, lon)
     }
 
     /// Fractional grid coordinates `[row, col]` of a point.
@@ -160,7 +139,7 @@ impl StudyArea {
     pub fn lat_lon(&self, row: f64, col: f64) -> (f64, f64) {
         let (r0, c0) = self.block([row, col]);
         let p = self.bilinear(r0, c0, [row - r0 as f64, col - c0 as f64]);
-        (self.lat0 + p[1] / self.ky, self.lon0 + p[0] / self.kx)
+        self.projection.unproject(p)
     }
 
     /// The block (top-left intersection) whose interpolation covers `[row, col]`; outer blocks
@@ -278,53 +257,4 @@ impl StudyArea {
         }
         best.1
     }
-}
-
-/// `grid_row,grid_col,lat,lon,…` lines (comments `#`, one header), row-major.
-fn read_lat_lon(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f64; 2]>, ScenarioError> {
-    let name = path.display().to_string();
-    let text = super::read_file(path)?;
-    let mut cells: Vec<Option<[f64; 2]>> = vec![None; rows * cols];
-    let mut header_seen = false;
-    for (i, raw) in text.lines().enumerate() {
-        let line = raw.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let err = |message: String| ScenarioError::Line { path: name.clone(), line: i + 1, message };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        if !header_seen {
-            header_seen = true;
-            if fields.len() < 4 || fields[..4] != ["grid_row", "grid_col", "lat", "lon"] {
-                return Err(err("the header must start with grid_row,grid_col,lat,lon".into()));
-            }
-            continue;
-        }
-        if fields.len() < 4 {
-            return Err(err(format!("expected at least 4 fields, found {}", fields.len())));
-        }
-        let index =
-            |k: usize| fields[k].parse::<usize>().map_err(|_| err(format!("`{}` is not a whole number", fields[k])));
-        let number = |k: usize| match fields[k].parse::<f64>() {
-            Ok(v) if v.is_finite() => Ok(v),
-            _ => Err(err(format!("`{}` is not a finite number", fields[k]))),
-        };
-        let (r, c) = (index(0)?, index(1)?);
-        if r >= rows || c >= cols {
-            return Err(err(format!("cell ({r}, {c}) is outside the {rows} × {cols} grid")));
-        }
-        if cells[r * cols + c].replace([number(2)?, number(3)?]).is_some() {
-            return Err(err(format!("cell ({r}, {c}) is given twice")));
-        }
-    }
-    cells
-        .into_iter()
-        .enumerate()
-        .map(|(k, cell)| {
-            cell.ok_or_else(|| ScenarioError::File {
-                path: name.clone(),
-                message: format!("no coordinates for cell ({}, {})", k / cols, k % cols),
-            })
-        })
-        .collect()
 }
