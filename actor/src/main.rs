@@ -23,6 +23,28 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Runs `actor ARGS…` as a child and restarts it whenever it dies abnormally.
+    Supervise {
+        /// Restarts before giving up.
+        #[arg(long, default_value_t = 10)]
+        max_restarts: u32,
+        /// The actor command line to supervise, after `--`.
+        #[arg(last = true, required = true)]
+        args: Vec<String>,
+    },
+    /// Builds the demand groups under configs/scenarios (no SUMO needed).
+    Scenarios {
+        #[command(subcommand)]
+        command: actor::scenarios::cli::ScenariosCommand,
+    },
+    /// Commands that run on the built network.
+    #[command(flatten)]
+    World(WorldCommand),
+}
+
+/// The commands that need the network (and SUMO).
+#[derive(Subcommand)]
+enum WorldCommand {
     /// Runs a classical controller and prints one JSON line of metrics.
     Simulate {
         #[arg(long, value_enum, default_value = "max-pressure")]
@@ -35,15 +57,6 @@ enum Command {
         seconds: u64,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-    },
-    /// Runs `actor ARGS…` as a child and restarts it whenever it dies abnormally.
-    Supervise {
-        /// Restarts before giving up.
-        #[arg(long, default_value_t = 10)]
-        max_restarts: u32,
-        /// The actor command line to supervise, after `--`.
-        #[arg(last = true, required = true)]
-        args: Vec<String>,
     },
     /// Prints the Webster plan of every intersection for a demand, as JSON.
     WebsterPlan {
@@ -83,11 +96,6 @@ enum Command {
         #[arg(long)]
         episodes: Option<u64>,
     },
-    /// Builds the demand groups under configs/scenarios (no SUMO needed).
-    Scenarios {
-        #[command(subcommand)]
-        command: actor::scenarios::cli::ScenariosCommand,
-    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -96,30 +104,33 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if let Command::Supervise { max_restarts, args } = &cli.command {
-        return supervise(*max_restarts, args);
-    }
+    let command = match cli.command {
+        // Supervision needs no configuration: it only runs this binary again.
+        Command::Supervise { max_restarts, args } => return supervise(max_restarts, &args),
+        command => command,
+    };
     let mut config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
     if let Some(backend) = cli.backend {
         config.sumo.backend = backend;
     }
-    let command = match cli.command {
+    let command = match command {
+        Command::Supervise { max_restarts, args } => return supervise(max_restarts, &args),
         Command::Scenarios { command } => {
+            // The scenario tools need no network and never start SUMO.
             let report = actor::scenarios::cli::run(command, &config)?;
             println!("{}", serde_json::to_string(&report)?);
             return Ok(());
         }
-        command => command,
+        Command::World(command) => command,
     };
     let world = World::build(config).context("building the network")?;
     match command {
-        Command::Simulate { controller, demand, seconds, seed } => {
+        WorldCommand::Simulate { controller, demand, seconds, seed } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        Command::Supervise { .. } => unreachable!("handled before the world is built"),
-        Command::WebsterPlan { demand } => {
+        WorldCommand::WebsterPlan { demand } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let c = &world.config;
             let routes = actor::demand::Routes::new(&world.network);
@@ -128,12 +139,12 @@ fn main() -> anyhow::Result<()> {
             let named: Vec<_> = world.network.intersections.iter().map(|j| &j.id).zip(&plans).collect();
             println!("{}", serde_json::to_string(&named)?);
         }
-        Command::Bench { seconds, seed, work_dir } => {
+        WorldCommand::Bench { seconds, seed, work_dir } => {
             let backend = world.config.sumo.backend;
             let report = run::bench(world, backend, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        Command::TrainWorker { learner, token_file, actor_id, horizon, chunk_steps, seed, episodes } => {
+        WorldCommand::TrainWorker { learner, token_file, actor_id, horizon, chunk_steps, seed, episodes } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             let token = learner::service::auth::Token::load(token_file.as_deref())?;
             let actor_id = actor_id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
@@ -141,8 +152,6 @@ fn main() -> anyhow::Result<()> {
             let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        // Handled above, before the world is built.
-        Command::Scenarios { .. } => {}
     }
     Ok(())
 }
