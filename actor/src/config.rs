@@ -17,6 +17,15 @@ pub enum ConfigError {
     Invalid { field: &'static str, message: String },
 }
 
+/// The records of a project CSV file (OD matrices, coordinates): `(line number, trimmed fields)`
+/// for every line that is neither blank nor a `#` comment.
+pub(crate) fn csv_records(text: &str) -> impl Iterator<Item = (usize, Vec<&str>)> {
+    text.lines().enumerate().filter_map(|(i, raw)| {
+        let line = raw.trim();
+        (!line.is_empty() && !line.starts_with('#')).then(|| (i + 1, line.split(',').map(str::trim).collect()))
+    })
+}
+
 fn invalid(field: &'static str, message: impl Into<String>) -> ConfigError {
     ConfigError::Invalid { field, message: message.into() }
 }

@@ -86,14 +86,8 @@ impl OdMatrix {
         let n = labels.len();
         let mut rates: Vec<Option<Vec<f64>>> = vec![None; n];
         let mut header_seen = false;
-        for (i, raw) in text.lines().enumerate() {
-            let line_no = i + 1;
-            let line = raw.trim();
-            if line.is_empty() || line.starts_with('#') {
-                continue;
-            }
+        for (line_no, fields) in crate::config::csv_records(text) {
             let err = |message: String| DemandError::Line { path: name.to_owned(), line: line_no, message };
-            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
             if !header_seen {
                 header_seen = true;
                 let expected: Vec<&str> = std::iter::once("origin").chain(labels.iter().map(String::as_str)).collect();

@@ -161,14 +161,8 @@ pub fn read_coordinates(path: &Path, rows: usize, cols: usize) -> Result<Vec<[f6
     let text = std::fs::read_to_string(path).map_err(|source| GridError::Read { path: name.clone(), source })?;
     let mut cells: Vec<Option<[f64; 2]>> = vec![None; rows * cols];
     let mut header_seen = false;
-    for (i, raw) in text.lines().enumerate() {
-        let line_no = i + 1;
-        let line = raw.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
+    for (line_no, fields) in crate::config::csv_records(&text) {
         let err = |message: String| GridError::Line { path: name.clone(), line: line_no, message };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         if !header_seen {
             header_seen = true;
             if fields.len() < 4 || fields[..4] != ["grid_row", "grid_col", "lat", "lon"] {
