@@ -274,6 +274,8 @@ impl Environment {
         m.waiting_s = totals.halting as f64;
         (m.inserted, m.arrived, m.teleports) = self.totals;
         m.pending = counts.min_expected.saturating_sub(totals.running);
+        let trips = self.traffic.trips();
+        (m.trips, m.travel_time_s) = (trips.trips, trips.travel_time_s);
         observation::context(&network, &self.traffic, network_speed(&self.world), &mut m.intersections);
         Ok(&self.output)
     }

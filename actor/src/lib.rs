@@ -27,6 +27,7 @@ pub mod config;
 pub mod controller;
 pub mod demand;
 pub mod env;
+pub mod evaluate;
 pub mod grid;
 pub mod install;
 pub mod libsumo;

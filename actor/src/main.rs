@@ -58,6 +58,35 @@ enum WorldCommand {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Rollouts of one controller on one fixed demand group, as the paper evaluates (a learned
+    /// policy acts greedily); one JSON line (`learner::evaluation::RolloutRecord`) per rollout.
+    Evaluate {
+        #[arg(long, value_enum)]
+        controller: EvalController,
+        /// The learner checkpoint (root or `update-*` directory) of `--controller policy`.
+        #[arg(long, required_if_eq("controller", "policy"))]
+        policy: Option<PathBuf>,
+        /// Name of the policy in the records (e.g. `marl`, `dr-marl`).
+        #[arg(long, default_value = "policy")]
+        label: String,
+        /// Demand group (0–8): `configs/scenarios/group-<K>.csv` unless `--demand` is given.
+        #[arg(long)]
+        group: u32,
+        /// An OD matrix CSV to use instead of the group's file.
+        #[arg(long)]
+        demand: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        rollouts: u32,
+        /// Horizon of each rollout, simulated seconds.
+        #[arg(long, default_value_t = 3600)]
+        seconds: u64,
+        /// Rollout r uses seed `seed + r` (the same under every controller).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Seconds per point of the queue and speed series.
+        #[arg(long, default_value_t = 10)]
+        series_every: u64,
+    },
     /// Prints the Webster plan of every intersection for a demand, as JSON.
     WebsterPlan {
         #[arg(long, default_value = "baseline")]
@@ -130,6 +159,30 @@ fn main() -> anyhow::Result<()> {
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
         }
+        WorldCommand::Evaluate { controller, policy, label, group, demand, rollouts, seconds, seed, series_every } => {
+            use actor::evaluate::{Evaluated, Rollout};
+            let evaluated = match (controller, policy) {
+                (EvalController::Policy, Some(dir)) => {
+                    let (_, policy) = learner::service::run::load_checkpoint_policy(&dir)
+                        .with_context(|| format!("loading the policy of {}", dir.display()))?;
+                    Evaluated::Policy { label, policy: Box::new(policy) }
+                }
+                (EvalController::Policy, None) => anyhow::bail!("--controller policy needs --policy DIR"),
+                (EvalController::FixedTime, _) => Evaluated::Classical(ControllerKind::FixedTime),
+                (EvalController::Webster, _) => Evaluated::Classical(ControllerKind::Webster),
+                (EvalController::MaxPressure, _) => Evaluated::Classical(ControllerKind::MaxPressure),
+            };
+            let path = demand.unwrap_or_else(|| PathBuf::from(format!("configs/scenarios/group-{group}.csv")));
+            let matrix = DemandSource::File(path.clone())
+                .load(&world)
+                .with_context(|| format!("loading the demand of group {group} from {}", path.display()))?;
+            for r in 0..rollouts {
+                let settings =
+                    Rollout { group, rollout: r, seed: seed + u64::from(r), seconds, series_every_s: series_every };
+                let record = actor::evaluate::rollout(&world, &evaluated, matrix.clone(), settings)?;
+                println!("{}", serde_json::to_string(&record)?);
+            }
+        }
         WorldCommand::WebsterPlan { demand } => {
             let matrix = DemandSource::parse(&demand).load(&world)?;
             let c = &world.config;
@@ -154,6 +207,16 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The controllers `actor evaluate` runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EvalController {
+    FixedTime,
+    Webster,
+    MaxPressure,
+    /// A learned policy from a checkpoint (`--policy`).
+    Policy,
 }
 
 /// Supervision needs no world: it only runs this same binary again.

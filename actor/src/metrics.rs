@@ -21,6 +21,10 @@ pub struct StepMetrics {
     pub teleports: u64,
     /// Vehicles generated but not yet inserted (no room at their entry).
     pub pending: u32,
+    /// Trips completed since the start and their summed travel time, seconds (see
+    /// [`crate::traffic::TripTotals`]).
+    pub trips: u64,
+    pub travel_time_s: f64,
     /// Per intersection: mean speed on incoming lanes (m/s) and density (veh/km per lane).
     pub intersections: Vec<[f64; 2]>,
 }
@@ -38,6 +42,9 @@ pub struct Summary {
     pub arrived: u64,
     pub teleports: u64,
     pub pending: u32,
+    /// Trips completed (the throughput) and their mean travel time, seconds (0 without trips).
+    pub trips: u64,
+    pub mean_travel_time_s: f64,
 }
 
 /// Accumulates [`StepMetrics`] into a [`Summary`].
@@ -74,6 +81,12 @@ impl Accumulator {
             arrived: self.last.arrived,
             teleports: self.last.teleports,
             pending: self.last.pending,
+            trips: self.last.trips,
+            mean_travel_time_s: if self.last.trips == 0 {
+                0.0
+            } else {
+                self.last.travel_time_s / self.last.trips as f64
+            },
         }
     }
 }

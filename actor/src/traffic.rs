@@ -48,7 +48,8 @@ struct Vehicle {
     route: Arc<[EdgeId]>,
     /// Index in `route` of the edge the vehicle was last seen on.
     route_pos: usize,
-    inserted: bool,
+    /// The step in which SUMO first reported the vehicle on a lane or in a junction.
+    inserted_at: Option<u64>,
 }
 
 /// One sample of a step, kept until the step's end so that the aggregation runs in vehicle
@@ -92,7 +93,20 @@ pub struct Traffic {
     turns: Vec<[u32; 4]>,
     totals: NetworkTotals,
     inserted_by_od: Vec<Vec<u64>>,
+    /// Steps begun so far (the index of the current step).
+    step: u64,
+    /// Completed trips and their summed travel time (arrival step − insertion step), seconds.
+    trips: TripTotals,
     error: Option<TrafficError>,
+}
+
+/// Trips completed since the start: vehicles that arrived after SUMO had reported them in the
+/// network. A trip's travel time runs from the step the vehicle was first seen to the step of its
+/// arrival (the time spent waiting for insertion is not part of it).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct TripTotals {
+    pub trips: u64,
+    pub travel_time_s: f64,
 }
 
 fn vehicle_number(id: &str) -> Option<u64> {
@@ -111,19 +125,22 @@ impl Traffic {
             samples: Vec::new(),
             totals: NetworkTotals::default(),
             inserted_by_od: vec![vec![0; n]; n],
+            step: 0,
+            trips: TripTotals::default(),
             error: None,
         }
     }
 
     /// Registers a vehicle the environment is inserting.
     pub fn register(&mut self, number: u64, origin: usize, destination: usize, route: Arc<[EdgeId]>) {
-        self.vehicles.insert(number, Vehicle { origin, destination, route, route_pos: 0, inserted: false });
+        self.vehicles.insert(number, Vehicle { origin, destination, route, route_pos: 0, inserted_at: None });
     }
 
     /// Clears the per-step statistics before a step's samples arrive.
     pub fn begin_step(&mut self) {
         self.samples.clear();
         self.error = None;
+        self.step += 1;
     }
 
     /// Aggregates the step's samples (in vehicle order) and returns the first sample error.
@@ -145,8 +162,8 @@ impl Traffic {
             let Some(vehicle) = self.vehicles.get_mut(&s.vehicle) else {
                 continue;
             };
-            if !vehicle.inserted {
-                vehicle.inserted = true;
+            if vehicle.inserted_at.is_none() {
+                vehicle.inserted_at = Some(self.step);
                 self.inserted_by_od[vehicle.origin][vehicle.destination] += 1;
             }
             let info = &self.network.lanes[lane];
@@ -164,9 +181,9 @@ impl Traffic {
         // A vehicle first seen inside a junction counts as inserted there.
         for s in self.samples.iter().filter(|s| s.lane.is_none()) {
             if let Some(vehicle) = self.vehicles.get_mut(&s.vehicle)
-                && !vehicle.inserted
+                && vehicle.inserted_at.is_none()
             {
-                vehicle.inserted = true;
+                vehicle.inserted_at = Some(self.step);
                 self.inserted_by_od[vehicle.origin][vehicle.destination] += 1;
             }
         }
@@ -189,6 +206,11 @@ impl Traffic {
     /// Vehicles inserted so far by (origin, destination).
     pub fn inserted_by_od(&self) -> &[Vec<u64>] {
         &self.inserted_by_od
+    }
+
+    /// Trips completed so far.
+    pub fn trips(&self) -> TripTotals {
+        self.trips
     }
 
     /// Vehicles tracked now (running, waiting to be inserted or teleporting).
@@ -222,8 +244,11 @@ impl VehicleSink for Traffic {
     }
 
     fn arrived(&mut self, id: &str) {
-        if let Some(n) = vehicle_number(id) {
-            self.vehicles.remove(&n);
+        if let Some(n) = vehicle_number(id)
+            && let Some(Vehicle { inserted_at: Some(at), .. }) = self.vehicles.remove(&n)
+        {
+            self.trips.trips += 1;
+            self.trips.travel_time_s += (self.step - at) as f64;
         }
     }
 }

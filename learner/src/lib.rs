@@ -25,6 +25,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod config;
 pub mod error;
+pub mod evaluation;
 pub mod gae;
 pub mod inference;
 pub mod losses;

@@ -126,11 +126,21 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
 /// `learner serve`.
 pub fn serve_checkpoint(args: ServeArgs, stop: &AtomicBool) -> Result<(), RunError> {
     let token = Token::load(args.token_file.as_deref())?;
-    let files = checkpoint::read_files(&args.checkpoint)?;
-    let config: ServeTrainConfig = toml::from_str(&files.config_toml).unwrap_or_default();
+    let (config, policy) = load_checkpoint_policy(&args.checkpoint)?;
+    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, stop)
+}
+
+/// The policy of a checkpoint (its root, which follows `LATEST`, or one `update-*` directory),
+/// with the configuration it was trained with: what `learner serve`, the actors' frozen-policy
+/// mode and the evaluation run.
+pub fn load_checkpoint_policy(path: &std::path::Path) -> Result<(ServeTrainConfig, Policy), RunError> {
+    let files = checkpoint::read_files(path)?;
+    let config: ServeTrainConfig = toml::from_str(&files.config_toml)
+        .map_err(|source| ConfigError::Parse { path: files.path.join("config.toml"), source })
+        .map_err(LearnerError::from)?;
     let learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
     let policy: Policy = learner.policy();
-    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, stop)
+    Ok((config, policy))
 }
 
 fn run_server(

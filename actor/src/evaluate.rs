@@ -1,0 +1,189 @@
+//! `actor evaluate`: rollouts of one controller on one fixed demand, as the paper evaluates
+//! (Section 5): the demand is fixed to a group for the whole horizon, a learned policy is fixed
+//! and acts deterministically (argmax), and only the seed changes across rollouts. Rollout r runs
+//! with seed `base + r` under every controller, so controllers are compared on the same vehicle
+//! arrivals (common random numbers).
+//!
+//! Each rollout becomes one [`RolloutRecord`] (horizon averages, totals, and the queue and
+//! speed series for the figures).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use learner::evaluation::RolloutRecord;
+use learner::inference::{ActionMode, Policy};
+use learner::rng::Rng;
+
+use crate::controller::{self, Controller, ControllerKind};
+use crate::demand::OdMatrix;
+use crate::env::{EnvError, Environment, World};
+use crate::metrics::Accumulator;
+use crate::signal::Phase;
+
+/// Who decides the phases.
+pub enum Evaluated {
+    /// A classical controller.
+    Classical(ControllerKind),
+    /// A learned policy, acting greedily; `label` names it in the records.
+    Policy { label: String, policy: Box<Policy> },
+}
+
+impl Evaluated {
+    /// The controller's name in the records.
+    pub fn label(&self) -> String {
+        match self {
+            Evaluated::Classical(kind) => {
+                serde_json::to_value(kind).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default()
+            }
+            Evaluated::Policy { label, .. } => label.clone(),
+        }
+    }
+}
+
+/// Why a rollout failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error("the policy could not act: {0}")]
+    Policy(#[from] learner::LearnerError),
+    #[error("`series_every_s` must be at least 1")]
+    SeriesEvery,
+}
+
+/// One rollout's settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Rollout {
+    pub group: u32,
+    pub rollout: u32,
+    pub seed: u64,
+    pub seconds: u64,
+    pub series_every_s: u64,
+}
+
+/// Runs one rollout of `evaluated` on `demand`.
+pub fn rollout(
+    world: &Arc<World>,
+    evaluated: &Evaluated,
+    demand: OdMatrix,
+    settings: Rollout,
+) -> Result<RolloutRecord, EvaluateError> {
+    if settings.series_every_s == 0 {
+        return Err(EvaluateError::SeriesEvery);
+    }
+    let started = Instant::now();
+    let mut env = Environment::start(world.clone(), demand, settings.seed)?;
+    let n = env.signals().len();
+    let mut decider = match evaluated {
+        Evaluated::Classical(kind) => Decider::Classical(controller::build(*kind, &env)),
+        Evaluated::Policy { policy, .. } => Decider::Policy(policy),
+    };
+    // Deterministic actions never draw from it.
+    let mut rng = Rng::seed_from_u64(settings.seed);
+    let mut decisions: Vec<Option<Phase>> = vec![None; n];
+    let mut acc = Accumulator::default();
+    let mut series = Series::new(settings.series_every_s);
+    for _ in 0..settings.seconds {
+        match &mut decider {
+            Decider::Classical(c) => c.decide(&env, &mut decisions),
+            Decider::Policy(policy) => {
+                let d = policy.act(&env.output().observations, n, ActionMode::Deterministic, &mut rng)?;
+                for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
+                    *slot = Phase::from_index(a as usize);
+                }
+            }
+        }
+        let out = env.step(&decisions)?;
+        acc.add(&out.metrics);
+        series.add(f64::from(out.metrics.queue), out.metrics.mean_speed);
+    }
+    env.close()?;
+    let summary = acc.summary();
+    let (queue_series, speed_series) = series.finish();
+    Ok(RolloutRecord {
+        controller: evaluated.label(),
+        group: settings.group,
+        rollout: settings.rollout,
+        seed: settings.seed,
+        seconds: settings.seconds,
+        policy_version: match evaluated {
+            Evaluated::Policy { policy, .. } => Some(policy.version()),
+            Evaluated::Classical(_) => None,
+        },
+        mean_queue: summary.mean_queue,
+        mean_speed: summary.mean_speed,
+        mean_travel_time_s: summary.mean_travel_time_s,
+        total_waiting_s: summary.total_waiting_s,
+        throughput: summary.trips,
+        inserted: summary.inserted,
+        teleports: summary.teleports,
+        wall_s: started.elapsed().as_secs_f64(),
+        series_every_s: settings.series_every_s,
+        queue_series,
+        speed_series,
+    })
+}
+
+enum Decider<'a> {
+    Classical(Box<dyn Controller>),
+    Policy(&'a Policy),
+}
+
+/// Block averages of the queue and the speed (steps without vehicles have no speed and are left
+/// out of the speed's average; a block without any speed reads 0).
+struct Series {
+    every: u64,
+    count: u64,
+    queue: f64,
+    speed: f64,
+    speed_n: u64,
+    out: (Vec<f64>, Vec<f64>),
+}
+
+impl Series {
+    fn new(every: u64) -> Self {
+        Self { every, count: 0, queue: 0.0, speed: 0.0, speed_n: 0, out: (Vec::new(), Vec::new()) }
+    }
+
+    fn add(&mut self, queue: f64, speed: Option<f64>) {
+        self.count += 1;
+        self.queue += queue;
+        if let Some(s) = speed {
+            self.speed += s;
+            self.speed_n += 1;
+        }
+        if self.count == self.every {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        if self.count == 0 {
+            return;
+        }
+        self.out.0.push(self.queue / self.count as f64);
+        self.out.1.push(if self.speed_n == 0 { 0.0 } else { self.speed / self.speed_n as f64 });
+        (self.count, self.queue, self.speed, self.speed_n) = (0, 0.0, 0.0, 0);
+    }
+
+    fn finish(mut self) -> (Vec<f64>, Vec<f64>) {
+        self.flush();
+        self.out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Series;
+
+    #[test]
+    fn series_averages_blocks_and_keeps_a_partial_last_block() {
+        let mut s = Series::new(2);
+        s.add(1.0, Some(2.0));
+        s.add(3.0, None);
+        s.add(5.0, Some(4.0));
+        let (q, v) = s.finish();
+        assert_eq!(q, vec![2.0, 5.0]);
+        assert_eq!(v, vec![2.0, 4.0]);
+    }
+}
