@@ -31,6 +31,9 @@ pub enum Command {
     ServeTrain(crate::service::run::ServeTrainArgs),
     /// Serve a checkpoint's policy over gRPC (`Act`, status) without training.
     Serve(crate::service::run::ServeArgs),
+    /// The paper's three stages (baseline, CB-WCE, DR-MARL), the evaluation and the report,
+    /// resumable stage by stage from the output folder.
+    Pipeline(crate::pipeline::PipelineArgs),
 }
 
 /// Options of `learner cartpole`.
@@ -133,6 +136,10 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
         }
         Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,
         Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,
+        Command::Pipeline(args) => {
+            let report = crate::pipeline::run(args, stop).map_err(std::io::Error::other)?;
+            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+        }
     }
     out.flush()?;
     Ok(())

@@ -118,9 +118,9 @@ impl ModelConfig {
     }
 }
 
-/// PPO hyperparameters. Defaults are CleanRL's `ppo.py` defaults.
+/// PPO hyperparameters. Defaults are CleanRL's `ppo.py` defaults; a TOML table may set any subset.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct PpoConfig {
     /// Adam learning rate at the start of training.
     pub learning_rate: f64,

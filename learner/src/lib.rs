@@ -30,6 +30,7 @@ pub mod gae;
 pub mod inference;
 pub mod losses;
 pub mod model;
+pub mod pipeline;
 pub mod ppo;
 pub mod rng;
 pub mod rollout;

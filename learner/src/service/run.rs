@@ -38,8 +38,13 @@ pub struct ServeTrainArgs {
     #[arg(long)]
     pub checkpoint_dir: Option<PathBuf>,
     /// Continue from this checkpoint (root or directory) with its saved configuration.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "init")]
     pub resume: Option<PathBuf>,
+    /// Start from this checkpoint's weights, optimizer state, RNG and version count, but with this
+    /// run's configuration (`--config` and the flags; the model's shape must match): how DR-MARL
+    /// fine-tunes the baseline.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
@@ -111,7 +116,23 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
                 config.service.seed = seed;
             }
             config.validate().map_err(LearnerError::from)?;
-            let learner = PpoLearner::new(config.model.clone(), config.ppo.clone(), config.service.seed)?;
+            let learner = match &args.init {
+                Some(path) => {
+                    let (saved, _) = load_checkpoint_policy(path)?;
+                    if saved.model != config.model {
+                        return Err(LearnerError::from(ConfigError::Invalid {
+                            field: "model",
+                            reason: format!("differs from the model of the --init checkpoint {}", path.display()),
+                        })
+                        .into());
+                    }
+                    let files = checkpoint::read_files(path)?;
+                    let learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
+                    tracing::info!(path = %files.path.display(), version = learner.counters().policy_version, "initialised");
+                    learner
+                }
+                None => PpoLearner::new(config.model.clone(), config.ppo.clone(), config.service.seed)?,
+            };
             (config, learner)
         }
     };

@@ -54,7 +54,10 @@ enum Event {
 struct UpdateLine<'a> {
     event: &'static str,
     episodes: usize,
+    /// Summed team reward of an episode, averaged over the batch's episodes.
     mean_episode_reward: f64,
+    /// Steps of an episode, averaged over the batch's episodes.
+    mean_episode_steps: f64,
     env_steps_per_s: f64,
     #[serde(flatten)]
     stats: &'a UpdateStats,
@@ -146,6 +149,8 @@ impl Trainer {
         let mean_episode_reward =
             episodes.iter().map(|e| e.trajectory.team_rewards.iter().map(|&r| f64::from(r)).sum::<f64>()).sum::<f64>()
                 / episodes.len() as f64;
+        let mean_episode_steps =
+            episodes.iter().map(|e| e.trajectory.len() as f64).sum::<f64>() / episodes.len() as f64;
         let batch = RolloutBatch { trajectories: episodes.into_iter().map(|e| e.trajectory).collect() };
         let stats = self.learner.update(&batch)?;
         let live = Arc::new(LivePolicy::new(self.learner.policy())?);
@@ -167,6 +172,7 @@ impl Trainer {
             event: "update",
             episodes: refs.len(),
             mean_episode_reward,
+            mean_episode_steps,
             env_steps_per_s,
             stats: &stats,
         });

@@ -1,0 +1,212 @@
+//! The processes of one pipeline stage: the learner, the scheduler and the actors as children of
+//! this process, each with its output in a log file and its JSON events on one channel.
+//!
+//! Children get `PR_SET_PDEATHSIG` (SIGKILL), so even a `kill -9` of the pipeline leaves no
+//! orphan, and an actor's SUMO dies with its actor. A stage stops its children in dependency
+//! order: actors first (they stop streaming), then the scheduler, then the learner, each with
+//! SIGTERM (the learner and the scheduler write their final checkpoints) and SIGKILL after a
+//! grace period.
+
+use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use super::PipelineError;
+
+/// One JSON line a child printed on stdout.
+#[derive(Debug, Clone)]
+pub struct Event {
+    /// The child's name (`learner`, `scheduler`, `actor-0`, …).
+    pub from: String,
+    /// The parsed line.
+    pub value: serde_json::Value,
+}
+
+impl Event {
+    /// The line's `event` field.
+    pub fn kind(&self) -> &str {
+        self.value["event"].as_str().unwrap_or("")
+    }
+}
+
+struct Member {
+    name: String,
+    child: Child,
+}
+
+/// The children of one stage.
+pub struct Cluster {
+    members: Vec<Member>,
+    events_tx: mpsc::Sender<Event>,
+    events: mpsc::Receiver<Event>,
+    logs: PathBuf,
+    token: String,
+}
+
+impl Cluster {
+    /// A cluster whose children log into `logs/` and share the bearer `token` (`LEARNER_TOKEN`).
+    pub fn new(logs: &Path, token: &str) -> Result<Self, PipelineError> {
+        std::fs::create_dir_all(logs).map_err(|e| PipelineError::io(logs, e))?;
+        let (events_tx, events) = mpsc::channel();
+        Ok(Self { members: Vec::new(), events_tx, events, logs: logs.to_path_buf(), token: token.to_owned() })
+    }
+
+    /// Starts `command` as the child `name`: stdout lines go to `logs/<name>.log` and, when
+    /// they are JSON, onto the event channel; stderr goes to the same log.
+    pub fn spawn(&mut self, name: &str, mut command: Command) -> Result<(), PipelineError> {
+        let path = self.logs.join(format!("{name}.log"));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| PipelineError::io(&path, e))?;
+        let stderr = log.try_clone().map_err(|e| PipelineError::io(&path, e))?;
+        command.env("LEARNER_TOKEN", &self.token).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(stderr);
+        // SAFETY: prctl is async-signal-safe, which is all a pre_exec hook may call.
+        unsafe {
+            command.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let program = command.get_program().to_string_lossy().into_owned();
+        let mut child =
+            command.spawn().map_err(|source| PipelineError::Spawn { name: name.to_owned(), program, source })?;
+        let stdout = child.stdout.take().ok_or_else(|| PipelineError::Child {
+            name: name.to_owned(),
+            message: "its stdout is not piped".to_owned(),
+        })?;
+        let (from, tx) = (name.to_owned(), self.events_tx.clone());
+        std::thread::spawn(move || {
+            let mut log = log;
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = writeln!(log, "{line}");
+                if let Ok(value) = serde_json::from_str::<serde_json::Value>(&line)
+                    && value.is_object()
+                {
+                    let _ = tx.send(Event { from: from.clone(), value });
+                }
+            }
+        });
+        self.members.push(Member { name: name.to_owned(), child });
+        Ok(())
+    }
+
+    /// Waits for the first event for which `pick` returns a value; fails when a child exits
+    /// first (its log is named), on `timeout`, or when `stop` is set.
+    pub fn wait_for<T>(
+        &mut self,
+        timeout: Option<Duration>,
+        stop: &AtomicBool,
+        mut pick: impl FnMut(&Event) -> Option<T>,
+    ) -> Result<T, PipelineError> {
+        let started = Instant::now();
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Err(PipelineError::Stopped);
+            }
+            if timeout.is_some_and(|t| started.elapsed() > t) {
+                return Err(PipelineError::Timeout { what: "an expected event".to_owned(), after: started.elapsed() });
+            }
+            match self.events.recv_timeout(Duration::from_millis(100)) {
+                Ok(event) => {
+                    if let Some(value) = pick(&event) {
+                        return Ok(value);
+                    }
+                }
+                // The cluster holds a sender itself: the channel cannot disconnect.
+                Err(_) => {}
+            }
+            if let Err(exited) = self.check_alive() {
+                // Its last lines may still be on their way: give the reader a moment.
+                std::thread::sleep(Duration::from_millis(300));
+                for event in self.events.try_iter() {
+                    if let Some(value) = pick(&event) {
+                        return Ok(value);
+                    }
+                }
+                return Err(exited);
+            }
+        }
+    }
+
+    /// An error when a child has exited (children run until told to stop).
+    fn check_alive(&mut self) -> Result<(), PipelineError> {
+        for m in &mut self.members {
+            if let Ok(Some(status)) = m.child.try_wait() {
+                return Err(PipelineError::Child {
+                    name: m.name.clone(),
+                    message: format!(
+                        "exited on its own ({status}); see {}",
+                        self.logs.join(format!("{}.log", m.name)).display()
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Stops every child: all actors at once (SIGTERM, then SIGKILL after 30 s), then the other
+    /// children newest first (the scheduler, then the learner; 120 s each, so that final
+    /// checkpoints get written). Returns each child's exit status (`None`: it had to be killed).
+    pub fn stop(&mut self) -> Vec<(String, Option<ExitStatus>)> {
+        let members = std::mem::take(&mut self.members);
+        let (mut actors, mut services): (Vec<Member>, Vec<Member>) =
+            members.into_iter().partition(|m| m.name.starts_with("actor"));
+        let mut out = Vec::new();
+        for a in &mut actors {
+            terminate(&mut a.child);
+        }
+        for mut a in actors {
+            let status = reap(&mut a.child, Duration::from_secs(30));
+            out.push((a.name, status));
+        }
+        while let Some(mut m) = services.pop() {
+            terminate(&mut m.child);
+            let status = reap(&mut m.child, Duration::from_secs(120));
+            out.push((m.name, status));
+        }
+        out
+    }
+
+    /// Events already received, without waiting.
+    pub fn drain(&mut self) -> Vec<Event> {
+        self.events.try_iter().collect()
+    }
+}
+
+fn terminate(child: &mut Child) {
+    // SAFETY: kill(2) on the pid of a child of this process that has not been reaped.
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+}
+
+/// Waits up to `timeout` for `child`, then kills it.
+fn reap(child: &mut Child, timeout: Duration) -> Option<ExitStatus> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some(status);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        for m in &mut self.members {
+            let _ = m.child.kill();
+            let _ = m.child.wait();
+        }
+    }
+}

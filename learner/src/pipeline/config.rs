@@ -1,0 +1,229 @@
+//! The pipeline's configuration: one TOML file (`configs/paper.toml`, `configs/quick.toml`,
+//! `configs/smoke.toml`), every table required so that a budget is always written down, every
+//! field checked with an error that names it.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::service::config::ServeTrainConfig;
+
+use super::PipelineError;
+
+/// The whole pipeline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    pub run: RunConfig,
+    /// The learner of the training stages (`[learner.service]`, `[learner.model]`,
+    /// `[learner.ppo]`, as `learner serve-train --config` reads them); the pipeline sets
+    /// `rollouts_per_update` and `max_episode_steps` per stage.
+    #[serde(default)]
+    pub learner: ServeTrainConfig,
+    pub baseline: BaselineStage,
+    pub estimator: EstimatorStage,
+    pub dr_marl: DrMarlStage,
+    pub evaluation: EvaluationStage,
+}
+
+/// What every stage shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Actor processes (one SUMO each) in every training stage.
+    pub actors: usize,
+    /// Actor i of a stage uses seed `seed + i` (evaluation has its own seed).
+    pub seed: u64,
+    /// The actors' configuration file.
+    #[serde(default = "default_actor_config")]
+    pub actor_config: PathBuf,
+    /// Length of a scheduler window, simulated seconds (the paper: 600).
+    pub window_s: usize,
+    /// Warm-up before an episode's first window, under a random mixture, simulated seconds.
+    pub warmup_s: usize,
+}
+
+fn default_actor_config() -> PathBuf {
+    PathBuf::from("configs/actor.toml")
+}
+
+/// Stage 1: baseline PPO on the even demand.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BaselineStage {
+    /// Episode horizon H, simulated seconds (the paper: 900).
+    pub horizon_s: usize,
+    /// Rollouts per PPO iteration (the paper: 10).
+    pub rollouts: usize,
+    /// PPO iterations (the paper: 3000).
+    pub updates: u64,
+}
+
+/// Stage 2: the CB-WCE trained against the frozen baseline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorStage {
+    /// Episode horizon, simulated seconds (the paper: 9600 = 16 windows).
+    pub horizon_s: usize,
+    /// Rollouts per estimator iteration (the paper: 8).
+    pub rollouts: usize,
+    /// Estimator iterations (the paper: 50).
+    pub iterations: u64,
+}
+
+/// Stage 3: DR-MARL, PPO fine-tuning from the baseline under the frozen estimator's mixtures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DrMarlStage {
+    /// Episode horizon, simulated seconds (the paper: 9600).
+    pub horizon_s: usize,
+    /// Rollouts per PPO iteration (the paper: 2).
+    pub rollouts: usize,
+    /// PPO iterations after the baseline (the paper: 400).
+    pub updates: u64,
+    /// Learning rate of the fine-tuning, constant (default: `learner.ppo.learning_rate`); the
+    /// baseline's annealed schedule has run out by the time fine-tuning starts.
+    #[serde(default)]
+    pub learning_rate: Option<f64>,
+    /// Also train the co-trained variant, whose estimator keeps learning against the evolving
+    /// policy (the paper's future work), for the same budget.
+    #[serde(default)]
+    pub co_train: bool,
+}
+
+/// Stage 4: evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationStage {
+    /// Demand groups (the paper: 0–8).
+    pub groups: Vec<u32>,
+    /// Rollouts per controller and group (the paper: 10).
+    pub rollouts: u32,
+    /// Horizon of a rollout, simulated seconds (the paper: 3600).
+    pub seconds: u64,
+    /// Rollout r uses seed `seed + r` under every controller.
+    pub seed: u64,
+    /// Classical controllers evaluated beside the learned ones.
+    pub classical: Vec<String>,
+    /// Evaluation processes at once.
+    pub workers: usize,
+    /// Seconds per point of the queue and speed series.
+    #[serde(default = "default_series_every")]
+    pub series_every_s: u64,
+    /// α of the CVaR over groups (mean of the worst ⌈α·K⌉ groups).
+    #[serde(default = "default_cvar_alpha")]
+    pub cvar_alpha: f64,
+}
+
+fn default_series_every() -> u64 {
+    10
+}
+
+fn default_cvar_alpha() -> f64 {
+    0.25
+}
+
+/// Classical controllers `actor evaluate` knows.
+pub const CLASSICAL: [&str; 3] = ["fixed-time", "webster", "max-pressure"];
+
+impl PipelineConfig {
+    /// Reads and checks a pipeline file.
+    pub fn load(path: &Path) -> Result<Self, PipelineError> {
+        let text = std::fs::read_to_string(path).map_err(|e| PipelineError::io(path, e))?;
+        let config: PipelineConfig = toml::from_str(&text)
+            .map_err(|e| PipelineError::Config { path: path.to_path_buf(), message: e.to_string() })?;
+        config.validate().map_err(|message| PipelineError::Config { path: path.to_path_buf(), message })?;
+        Ok(config)
+    }
+
+    /// Checks every value; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("run.actors", self.run.actors as u64),
+            ("run.window_s", self.run.window_s as u64),
+            ("baseline.horizon_s", self.baseline.horizon_s as u64),
+            ("baseline.rollouts", self.baseline.rollouts as u64),
+            ("baseline.updates", self.baseline.updates),
+            ("estimator.horizon_s", self.estimator.horizon_s as u64),
+            ("estimator.rollouts", self.estimator.rollouts as u64),
+            ("estimator.iterations", self.estimator.iterations),
+            ("dr_marl.horizon_s", self.dr_marl.horizon_s as u64),
+            ("dr_marl.rollouts", self.dr_marl.rollouts as u64),
+            ("dr_marl.updates", self.dr_marl.updates),
+            ("evaluation.rollouts", u64::from(self.evaluation.rollouts)),
+            ("evaluation.seconds", self.evaluation.seconds),
+            ("evaluation.workers", self.evaluation.workers as u64),
+            ("evaluation.series_every_s", self.evaluation.series_every_s),
+        ];
+        for (field, value) in positive {
+            if value == 0 {
+                return Err(format!("`{field}` must be positive"));
+            }
+        }
+        for (field, horizon) in
+            [("estimator.horizon_s", self.estimator.horizon_s), ("dr_marl.horizon_s", self.dr_marl.horizon_s)]
+        {
+            if horizon % self.run.window_s != 0 {
+                return Err(format!(
+                    "`{field}` ({horizon}) must be a whole number of windows of `run.window_s` ({})",
+                    self.run.window_s
+                ));
+            }
+        }
+        if self.evaluation.groups.is_empty() {
+            return Err("`evaluation.groups` is empty".to_owned());
+        }
+        if let Some(g) = self.evaluation.groups.iter().find(|&&g| g > 8) {
+            return Err(format!("`evaluation.groups` holds {g}; groups are 0–8"));
+        }
+        if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
+            return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
+        }
+        if !(self.evaluation.cvar_alpha > 0.0 && self.evaluation.cvar_alpha <= 1.0) {
+            return Err(format!("`evaluation.cvar_alpha` ({}) must be in (0, 1]", self.evaluation.cvar_alpha));
+        }
+        self.learner.validate().map_err(|e| format!("learner: {e}"))
+    }
+
+    /// Windows per episode of the estimator stage.
+    pub fn estimator_windows(&self) -> usize {
+        self.estimator.horizon_s / self.run.window_s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn root() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    }
+
+    #[test]
+    fn the_shipped_configs_load_and_the_paper_budget_is_the_papers() {
+        for name in ["paper", "quick", "smoke"] {
+            PipelineConfig::load(&root().join(format!("configs/{name}.toml"))).unwrap();
+        }
+        let paper = PipelineConfig::load(&root().join("configs/paper.toml")).unwrap();
+        assert_eq!((paper.baseline.horizon_s, paper.baseline.rollouts, paper.baseline.updates), (900, 10, 3000));
+        assert_eq!((paper.estimator.horizon_s, paper.estimator.rollouts, paper.estimator.iterations), (9600, 8, 50));
+        assert_eq!((paper.dr_marl.horizon_s, paper.dr_marl.rollouts, paper.dr_marl.updates), (9600, 2, 400));
+        assert_eq!((paper.evaluation.rollouts, paper.evaluation.seconds, paper.evaluation.groups.len()), (10, 3600, 9));
+        assert_eq!(paper.run.window_s, 600);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let mut c = PipelineConfig::load(&root().join("configs/smoke.toml")).unwrap();
+        c.dr_marl.horizon_s = c.run.window_s + 1;
+        assert!(c.validate().unwrap_err().contains("dr_marl.horizon_s"));
+        let mut c = PipelineConfig::load(&root().join("configs/smoke.toml")).unwrap();
+        c.evaluation.classical.push("sotl".into());
+        assert!(c.validate().unwrap_err().contains("evaluation.classical"));
+        let text = std::fs::read_to_string(root().join("configs/smoke.toml"))
+            .unwrap()
+            .replace("[baseline]", "[baseline]\nhorizon = 3");
+        let error = toml::from_str::<PipelineConfig>(&text).unwrap_err().to_string();
+        assert!(error.contains("horizon"), "{error}");
+    }
+}

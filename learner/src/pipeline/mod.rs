@@ -1,0 +1,567 @@
+//! `learner pipeline --config FILE --out DIR`: the paper's three stages and the evaluation, each
+//! stage run by the real service (a learner, a scheduler and actor processes on this host), then
+//! the report.
+//!
+//! 1. `baseline`: PPO from scratch on the even demand (the scheduler in `fixed --even` mode).
+//! 2. `estimator`: the CB-WCE trained by the scheduler (`training` mode) from the window reports
+//!    of actors that run the frozen baseline policy (`--frozen-policy`, nothing streamed).
+//! 3. `dr-marl`: PPO fine-tuning initialised from the baseline (`serve-train --init`) while the
+//!    frozen estimator picks every window's mixture; with `dr_marl.co_train`, also `dr-marl-cotrain`,
+//!    whose estimator starts from stage 2's and keeps learning against the evolving policy.
+//! 4. `evaluation`: `actor evaluate` for every controller and group, `evaluation.workers` at once.
+//! 5. the report ([`report`]): `report.md`, `results.csv`, PNG figures.
+//!
+//! Resumable stage by stage: a finished stage leaves `DIR/<stage>/done.json` and is skipped; an
+//! interrupted training stage resumes from its latest checkpoint; an evaluation job's records are
+//! written (renamed into place) only when the job completed. `DIR/pipeline.toml` is the resolved
+//! configuration; a second run with a different configuration into the same DIR is refused.
+
+pub mod cluster;
+pub mod config;
+pub mod report;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use serde::{Deserialize, Serialize};
+
+use crate::evaluation::RolloutRecord;
+use cluster::{Cluster, Event};
+pub use config::PipelineConfig;
+
+/// Options of `learner pipeline`.
+#[derive(Debug, Args)]
+pub struct PipelineArgs {
+    /// The pipeline configuration (`configs/quick.toml`, ...).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// The output folder (created; a finished stage in it is not run again).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Folder holding the `actor` and `scheduler` binaries (default: this binary's folder).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// Why the pipeline stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error("cannot start {name} ({program}): {source}")]
+    Spawn { name: String, program: String, source: std::io::Error },
+    #[error("{name}: {message}")]
+    Child { name: String, message: String },
+    #[error("timed out after {after:?} waiting for {what}")]
+    Timeout { what: String, after: Duration },
+    #[error("{path} line {line}: {message}")]
+    Record { path: PathBuf, line: usize, message: String },
+    #[error("the report: {0}")]
+    Report(String),
+    #[error("stopped on request; run the same command again to resume")]
+    Stopped,
+}
+
+impl PipelineError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        PipelineError::Io { path: path.to_path_buf(), source }
+    }
+}
+
+/// What a finished stage leaves in `DIR/<stage>/done.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageDone {
+    pub stage: String,
+    /// Policy version (training stages) or estimator iterations (stage 2) reached.
+    pub version: u64,
+    /// Wall time of the stage's last run, seconds (a resumed stage: of the part after resuming).
+    pub wall_s: f64,
+    /// Simulated seconds the actors stepped in that run (warm-ups included).
+    pub simulated_s: u64,
+}
+
+/// Runs the pipeline; returns the path of the report.
+pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError> {
+    let config = PipelineConfig::load(&args.config)?;
+    let out = args.out.clone();
+    std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
+    let resolved = toml::to_string(&config)
+        .map_err(|e| PipelineError::Config { path: args.config.clone(), message: e.to_string() })?;
+    let resolved_path = out.join("pipeline.toml");
+    match std::fs::read_to_string(&resolved_path) {
+        Ok(previous) if previous != resolved => {
+            return Err(PipelineError::Config {
+                path: resolved_path,
+                message: format!("{} was made with another configuration; use a new --out", out.display()),
+            });
+        }
+        Ok(_) => {}
+        Err(_) => write_atomic(&resolved_path, resolved.as_bytes())?,
+    }
+    let bin_dir = match &args.bin_dir {
+        Some(dir) => dir.clone(),
+        None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).ok_or_else(|| {
+            PipelineError::Child { name: "learner".into(), message: "cannot find its own folder".into() }
+        })?,
+    };
+    let p = Pipeline { config, out, bin_dir, token: random_token()? };
+    let baseline = p.stage("baseline", stop, |p, stop| p.baseline(stop))?;
+    let estimator = p.stage("estimator", stop, |p, stop| p.estimator(stop))?;
+    let dr = p.stage("dr-marl", stop, |p, stop| p.dr_marl(false, stop))?;
+    let cotrain = if p.config.dr_marl.co_train {
+        Some(p.stage("dr-marl-cotrain", stop, |p, stop| p.dr_marl(true, stop))?)
+    } else {
+        None
+    };
+    p.evaluation(cotrain.is_some(), stop)?;
+    let stages: Vec<StageDone> = [Some(baseline), Some(estimator), Some(dr), cotrain].into_iter().flatten().collect();
+    report::write(&p.out, &p.config, &stages)
+}
+
+struct Pipeline {
+    config: PipelineConfig,
+    out: PathBuf,
+    bin_dir: PathBuf,
+    token: String,
+}
+
+/// The actors' final `stopped` lines: simulated seconds stepped.
+fn simulated_steps(events: &[Event]) -> u64 {
+    events.iter().filter(|e| e.kind() == "stopped").map(|e| e.value["steps"].as_u64().unwrap_or(0)).sum()
+}
+
+impl Pipeline {
+    fn dir(&self, stage: &str) -> PathBuf {
+        self.out.join(stage)
+    }
+
+    /// Runs `body` unless the stage is done; records its `done.json`.
+    fn stage(
+        &self,
+        name: &str,
+        stop: &AtomicBool,
+        body: impl FnOnce(&Self, &AtomicBool) -> Result<(u64, u64), PipelineError>,
+    ) -> Result<StageDone, PipelineError> {
+        let done_path = self.dir(name).join("done.json");
+        if let Ok(text) = std::fs::read_to_string(&done_path) {
+            let done: StageDone = serde_json::from_str(&text).map_err(|e| PipelineError::Record {
+                path: done_path.clone(),
+                line: 1,
+                message: e.to_string(),
+            })?;
+            eprintln!("[pipeline] {name}: done before (version {}), skipped", done.version);
+            return Ok(done);
+        }
+        std::fs::create_dir_all(self.dir(name)).map_err(|e| PipelineError::io(&self.dir(name), e))?;
+        eprintln!("[pipeline] {name}: starting");
+        let started = Instant::now();
+        let (version, simulated_s) = body(self, stop)?;
+        let done = StageDone { stage: name.to_owned(), version, wall_s: started.elapsed().as_secs_f64(), simulated_s };
+        let text = serde_json::to_string_pretty(&done).map_err(|e| PipelineError::Report(e.to_string()))?;
+        write_atomic(&done_path, text.as_bytes())?;
+        eprintln!("[pipeline] {name}: done in {:.0} s, {} simulated s, version {version}", done.wall_s, simulated_s);
+        Ok(done)
+    }
+
+    fn command(&self, binary: &str) -> Command {
+        let mut c = Command::new(self.bin_dir.join(binary));
+        c.current_dir(std::env::current_dir().unwrap_or_else(|_| PathBuf::from(".")));
+        c
+    }
+
+    /// Writes the learner's settings for a stage and returns the file.
+    fn learner_config(
+        &self,
+        stage: &str,
+        rollouts: usize,
+        horizon: usize,
+        fine_tune: bool,
+    ) -> Result<PathBuf, PipelineError> {
+        let mut learner = self.config.learner.clone();
+        if fine_tune {
+            learner.ppo.anneal_lr = false;
+            learner.ppo.learning_rate = self.config.dr_marl.learning_rate.unwrap_or(learner.ppo.learning_rate);
+        }
+        learner.service.rollouts_per_update = rollouts;
+        learner.service.max_episode_steps = learner.service.max_episode_steps.max(horizon);
+        // Long episodes: fewer buffered streams and queued episodes keep the bound small.
+        learner.service.max_streams = learner.service.max_streams.min(self.config.run.actors.max(1) * 2);
+        learner.service.queue_episodes = learner.service.queue_episodes.min(rollouts.max(2));
+        let text = toml::to_string(&learner).map_err(|e| PipelineError::Report(e.to_string()))?;
+        let path = self.dir(stage).join("learner.toml");
+        write_atomic(&path, text.as_bytes())?;
+        Ok(path)
+    }
+
+    /// Starts the learner (`serve-train` with `extra` arguments) and returns its URL.
+    fn start_learner(
+        &self,
+        cluster: &mut Cluster,
+        stop: &AtomicBool,
+        extra: &[&std::ffi::OsStr],
+    ) -> Result<String, PipelineError> {
+        let mut c = self.command("learner");
+        c.args(["serve-train", "--listen", "127.0.0.1:0"]).args(extra);
+        cluster.spawn("learner", c)?;
+        listening(cluster, "learner", stop)
+    }
+
+    /// Starts the scheduler (`serve` with `args`) and returns its URL.
+    fn start_scheduler(
+        &self,
+        cluster: &mut Cluster,
+        stop: &AtomicBool,
+        args: &[&std::ffi::OsStr],
+    ) -> Result<String, PipelineError> {
+        let mut c = self.command("scheduler");
+        c.args(["serve", "--listen", "127.0.0.1:0"]).args(args);
+        cluster.spawn("scheduler", c)?;
+        listening(cluster, "scheduler", stop)
+    }
+
+    /// Starts the stage's actors; `extra` are the train-worker arguments of the stage.
+    fn start_actors(
+        &self,
+        cluster: &mut Cluster,
+        horizon: usize,
+        extra: &[&std::ffi::OsStr],
+    ) -> Result<(), PipelineError> {
+        let run = &self.config.run;
+        for i in 0..run.actors {
+            let name = format!("actor-{i}");
+            let mut c = self.command("actor");
+            c.arg("--config").arg(&run.actor_config).args(["train-worker", "--actor-id", &name]);
+            c.args(["--horizon", &horizon.to_string(), "--chunk-steps", &run.window_s.to_string()]);
+            c.args(["--window-s", &run.window_s.to_string(), "--warmup-s", &run.warmup_s.to_string()]);
+            c.args(["--seed", &(run.seed + i as u64).to_string()]).args(extra);
+            cluster.spawn(&name, c)?;
+        }
+        Ok(())
+    }
+
+    /// Follows the learner's `update` lines until `target` versions, logging each to
+    /// `DIR/<stage>/updates.jsonl`; returns the version reached.
+    fn train_until(
+        &self,
+        stage: &str,
+        cluster: &mut Cluster,
+        target: u64,
+        stop: &AtomicBool,
+    ) -> Result<u64, PipelineError> {
+        let path = self.dir(stage).join("updates.jsonl");
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| PipelineError::io(&path, e))?;
+        let started = Instant::now();
+        cluster.wait_for(None, stop, |e| {
+            if e.from != "learner" || e.kind() != "update" {
+                return None;
+            }
+            use std::io::Write;
+            let _ = writeln!(log, "{}", e.value);
+            let version = e.value["policy_version"].as_u64().unwrap_or(0);
+            eprintln!(
+                "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1}",
+                started.elapsed().as_secs_f64(),
+                e.value["env_steps_per_s"].as_f64().unwrap_or(f64::NAN),
+                e.value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
+            );
+            (version >= target).then_some(version)
+        })
+    }
+
+    /// Stops the cluster and returns the simulated seconds its actors stepped.
+    fn finish(cluster: &mut Cluster) -> u64 {
+        let statuses = cluster.stop();
+        for (name, status) in &statuses {
+            if !status.is_some_and(|s| s.success()) {
+                eprintln!("[pipeline] {name} did not stop cleanly ({status:?})");
+            }
+        }
+        simulated_steps(&cluster.drain())
+    }
+
+    fn baseline(&self, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
+        let stage = "baseline";
+        let b = &self.config.baseline;
+        let checkpoints = self.dir(stage).join("checkpoints");
+        let mut cluster = Cluster::new(&self.dir(stage).join("logs"), &self.token)?;
+        let config = self.learner_config(stage, b.rollouts, b.horizon_s, false)?;
+        let resume = checkpoints.join("LATEST").is_file();
+        let mut args: Vec<&std::ffi::OsStr> = vec!["--checkpoint-dir".as_ref(), checkpoints.as_os_str()];
+        if resume {
+            args.extend(["--resume".as_ref(), checkpoints.as_os_str()]);
+        } else {
+            args.extend(["--config".as_ref(), config.as_os_str()]);
+        }
+        let learner = self.start_learner(&mut cluster, stop, &args)?;
+        let scheduler =
+            self.start_scheduler(&mut cluster, stop, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
+        self.start_actors(
+            &mut cluster,
+            b.horizon_s,
+            &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
+        )?;
+        let reached = self.train_until(stage, &mut cluster, b.updates, stop);
+        let simulated = Self::finish(&mut cluster);
+        Ok((reached?, simulated))
+    }
+
+    fn estimator(&self, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
+        let stage = "estimator";
+        let e = &self.config.estimator;
+        let checkpoints = self.dir(stage).join("checkpoints");
+        let baseline = self.dir("baseline").join("checkpoints");
+        let mut cluster = Cluster::new(&self.dir(stage).join("logs"), &self.token)?;
+        let batch = (e.rollouts * self.config.estimator_windows()).to_string();
+        let iterations = e.iterations.to_string();
+        let seed = self.config.run.seed.to_string();
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            "--mode".as_ref(),
+            "training".as_ref(),
+            "--checkpoint-dir".as_ref(),
+            checkpoints.as_os_str(),
+            "--iterations".as_ref(),
+            iterations.as_ref(),
+            "--batch-tuples".as_ref(),
+            batch.as_ref(),
+            "--seed".as_ref(),
+            seed.as_ref(),
+        ];
+        if checkpoints.join("LATEST").is_file() {
+            args.extend(["--estimator".as_ref(), checkpoints.as_os_str()]);
+        }
+        let scheduler = self.start_scheduler(&mut cluster, stop, &args)?;
+        self.start_actors(
+            &mut cluster,
+            e.horizon_s,
+            &["--frozen-policy".as_ref(), baseline.as_os_str(), "--scheduler".as_ref(), scheduler.as_ref()],
+        )?;
+        let started = Instant::now();
+        let reached = cluster.wait_for(None, stop, |ev| {
+            if ev.from != "scheduler" || ev.kind() != "iteration" {
+                return None;
+            }
+            let iteration = ev.value["iteration"].as_u64().unwrap_or(0);
+            eprintln!(
+                "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window waiting {:.0} s | mean weights {}",
+                started.elapsed().as_secs_f64(),
+                e.iterations,
+                ev.value["mean_reward"].as_f64().unwrap_or(f64::NAN),
+                ev.value["mean_weights"],
+            );
+            (iteration >= e.iterations).then_some(iteration)
+        });
+        let simulated = Self::finish(&mut cluster);
+        Ok((reached?, simulated))
+    }
+
+    fn dr_marl(&self, co_train: bool, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
+        let stage = if co_train { "dr-marl-cotrain" } else { "dr-marl" };
+        let d = &self.config.dr_marl;
+        let checkpoints = self.dir(stage).join("checkpoints");
+        let baseline = self.dir("baseline").join("checkpoints");
+        let estimator = self.dir("estimator").join("checkpoints");
+        let target = read_done(&self.dir("baseline"))?.version + d.updates;
+        let mut cluster = Cluster::new(&self.dir(stage).join("logs"), &self.token)?;
+        let config = self.learner_config(stage, d.rollouts, d.horizon_s, true)?;
+        let mut args: Vec<&std::ffi::OsStr> = vec!["--checkpoint-dir".as_ref(), checkpoints.as_os_str()];
+        if checkpoints.join("LATEST").is_file() {
+            args.extend(["--resume".as_ref(), checkpoints.as_os_str()]);
+        } else {
+            args.extend(["--config".as_ref(), config.as_os_str(), "--init".as_ref(), baseline.as_os_str()]);
+        }
+        let learner = self.start_learner(&mut cluster, stop, &args)?;
+        let estimator_out = self.dir(stage).join("estimator");
+        let batch = (self.config.estimator.rollouts * self.config.estimator_windows()).to_string();
+        let seed = (self.config.run.seed + 100).to_string();
+        let scheduler_args: Vec<&std::ffi::OsStr> = if co_train {
+            let from = if estimator_out.join("LATEST").is_file() { &estimator_out } else { &estimator };
+            vec![
+                "--mode".as_ref(),
+                "training".as_ref(),
+                "--continue".as_ref(),
+                "--estimator".as_ref(),
+                from.as_os_str(),
+                "--checkpoint-dir".as_ref(),
+                estimator_out.as_os_str(),
+                "--iterations".as_ref(),
+                "0".as_ref(),
+                "--batch-tuples".as_ref(),
+                batch.as_ref(),
+                "--seed".as_ref(),
+                seed.as_ref(),
+            ]
+        } else {
+            vec![
+                "--mode".as_ref(),
+                "frozen".as_ref(),
+                "--estimator".as_ref(),
+                estimator.as_os_str(),
+                "--seed".as_ref(),
+                seed.as_ref(),
+            ]
+        };
+        let scheduler = self.start_scheduler(&mut cluster, stop, &scheduler_args)?;
+        self.start_actors(
+            &mut cluster,
+            d.horizon_s,
+            &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
+        )?;
+        let reached = self.train_until(stage, &mut cluster, target, stop);
+        let simulated = Self::finish(&mut cluster);
+        Ok((reached?, simulated))
+    }
+
+    /// Every (controller, group) job; each job's records land in
+    /// `DIR/evaluation/<controller>-group-<k>.jsonl` once the job completed.
+    fn evaluation(&self, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
+        let e = &self.config.evaluation;
+        let dir = self.dir("evaluation");
+        std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
+        let mut controllers: Vec<(String, Option<PathBuf>)> = e.classical.iter().map(|c| (c.clone(), None)).collect();
+        controllers.push(("marl".into(), Some(self.dir("baseline").join("checkpoints"))));
+        controllers.push(("dr-marl".into(), Some(self.dir("dr-marl").join("checkpoints"))));
+        if co_train {
+            controllers.push(("dr-marl-cotrain".into(), Some(self.dir("dr-marl-cotrain").join("checkpoints"))));
+        }
+        let mut jobs = Vec::new();
+        for (label, policy) in &controllers {
+            for &group in &e.groups {
+                let path = dir.join(format!("{label}-group-{group}.jsonl"));
+                if !path.is_file() {
+                    jobs.push((label.clone(), policy.clone(), group, path));
+                }
+            }
+        }
+        eprintln!(
+            "[evaluation] {} jobs to run ({} done before), {} at once",
+            jobs.len(),
+            controllers.len() * e.groups.len() - jobs.len(),
+            e.workers
+        );
+        let started = Instant::now();
+        let total = jobs.len();
+        let queue = std::sync::Mutex::new(jobs.into_iter());
+        let finished = std::sync::atomic::AtomicUsize::new(0);
+        let failure: std::sync::Mutex<Option<PipelineError>> = std::sync::Mutex::new(None);
+        std::thread::scope(|scope| {
+            for _ in 0..e.workers {
+                scope.spawn(|| {
+                    loop {
+                        if stop.load(Ordering::Relaxed) || failure.lock().map(|f| f.is_some()).unwrap_or(true) {
+                            return;
+                        }
+                        let Some(job) = queue.lock().ok().and_then(|mut q| q.next()) else { return };
+                        match self.evaluate_job(&job.0, job.1.as_deref(), job.2, &job.3, stop) {
+                            Ok(()) => {
+                                let n = finished.fetch_add(1, Ordering::Relaxed) + 1;
+                                eprintln!(
+                                    "[evaluation] {:>6.0} s | {n}/{total} | {} group {}",
+                                    started.elapsed().as_secs_f64(),
+                                    job.0,
+                                    job.2
+                                );
+                            }
+                            Err(error) => {
+                                if let Ok(mut f) = failure.lock() {
+                                    f.get_or_insert(error);
+                                }
+                                return;
+                            }
+                        }
+                    }
+                });
+            }
+        });
+        if let Some(error) = failure.into_inner().ok().flatten() {
+            return Err(error);
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Err(PipelineError::Stopped);
+        }
+        Ok(())
+    }
+
+    fn evaluate_job(
+        &self,
+        label: &str,
+        policy: Option<&Path>,
+        group: u32,
+        path: &Path,
+        stop: &AtomicBool,
+    ) -> Result<(), PipelineError> {
+        let e = &self.config.evaluation;
+        let mut c = self.command("actor");
+        c.arg("--config").arg(&self.config.run.actor_config).arg("evaluate");
+        match policy {
+            Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
+            None => c.args(["--controller", label]),
+        };
+        c.args([
+            "--group",
+            &group.to_string(),
+            "--rollouts",
+            &e.rollouts.to_string(),
+            "--seconds",
+            &e.seconds.to_string(),
+        ]);
+        c.args(["--seed", &e.seed.to_string(), "--series-every", &e.series_every_s.to_string()]);
+        let logs = self.dir("evaluation").join("logs");
+        let name = format!("{label}-group-{group}");
+        let mut cluster = Cluster::new(&logs, &self.token)?;
+        cluster.spawn(&name, c)?;
+        let mut records = Vec::new();
+        let outcome = cluster.wait_for(None, stop, |ev| {
+            if let Ok(record) = serde_json::from_value::<RolloutRecord>(ev.value.clone()) {
+                records.push(record);
+            }
+            (records.len() == e.rollouts as usize).then_some(())
+        });
+        cluster.stop();
+        outcome?;
+        let mut text = String::new();
+        for r in &records {
+            text.push_str(&serde_json::to_string(r).map_err(|err| PipelineError::Report(err.to_string()))?);
+            text.push('\n');
+        }
+        write_atomic(path, text.as_bytes())
+    }
+}
+
+/// Waits for `name`'s `listening` line and returns its URL.
+fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<String, PipelineError> {
+    cluster.wait_for(Some(Duration::from_secs(120)), stop, |e| {
+        (e.from == name && e.kind() == "listening")
+            .then(|| format!("http://{}", e.value["addr"].as_str().unwrap_or("")))
+    })
+}
+
+fn read_done(dir: &Path) -> Result<StageDone, PipelineError> {
+    let path = dir.join("done.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| PipelineError::Record { path, line: 1, message: e.to_string() })
+}
+
+/// Writes `bytes` to a temporary file beside `path`, then renames it into place.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PipelineError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| PipelineError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| PipelineError::io(path, e))
+}
+
+/// 32 hex characters from the kernel's random source.
+fn random_token() -> Result<String, PipelineError> {
+    use std::io::Read;
+    let mut bytes = [0u8; 16];
+    let path = Path::new("/dev/urandom");
+    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut bytes)).map_err(|e| PipelineError::io(path, e))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}

@@ -1,0 +1,495 @@
+//! The report of a pipeline run, written into its output folder:
+//! - `report.md`: the run's budget, the paper's Table 1 (queue and speed per group, MARL vs
+//!   DR-MARL) and Table 2 (relative change), the worst-case sentence as the paper writes it, and
+//!   the same tables with every controller (mean ± 95 % CI over rollouts; J_avg, J_worst, CVaR);
+//! - `results.csv`: every evaluation rollout;
+//! - PNG figures: queue and speed over time per group under each controller (paper Figs 2–5),
+//!   the worst groups of MARL and DR-MARL with min–max bands over rollouts (Figs 6–7), the
+//!   CB-WCE's mean mixture weights over its training, and the training curves.
+//!
+//! The report only reads files (`evaluation/*.jsonl`, `*/updates.jsonl`, the estimator's
+//! `training.jsonl`), so it can be rebuilt from a finished run at any time.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use plotters::prelude::*;
+
+use crate::evaluation::{MeanCi, Metric, RolloutRecord, aggregate, mean_ci, relative_change};
+
+use super::config::PipelineConfig;
+use super::{PipelineError, StageDone, write_atomic};
+
+/// The paper's simulated budget: 3000 × 10 × 900 s + 50 × 8 × 9600 s + 400 × 2 × 9600 s.
+pub const PAPER_SIMULATED_S: u64 = 3000 * 10 * 900 + 50 * 8 * 9600 + 400 * 2 * 9600;
+
+/// Files a report consists of, relative to the output folder (a test checks each exists).
+pub const FIGURES: [&str; 5] = [
+    "fig-worst-queue.png",
+    "fig-worst-speed.png",
+    "fig-estimator-weights.png",
+    "fig-training.png",
+    "fig-queue-marl.png",
+];
+
+/// Evaluation records by controller, then group.
+type Records = BTreeMap<String, BTreeMap<u32, Vec<RolloutRecord>>>;
+
+/// Writes `report.md`, `results.csv` and the figures; returns the report's path.
+pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Result<PathBuf, PipelineError> {
+    register_font()?;
+    let records = load_records(&out.join("evaluation"))?;
+    write_csv(&out.join("results.csv"), &records)?;
+    let mut md = String::new();
+    header(&mut md, config, stages);
+    let order = controller_order(&records);
+    paper_tables(&mut md, &records, config.evaluation.cvar_alpha);
+    for metric in Metric::ALL {
+        full_table(&mut md, &records, &order, metric, config.evaluation.cvar_alpha);
+    }
+    let mut figures = Vec::new();
+    for name in &order {
+        for metric in [Metric::Queue, Metric::Speed] {
+            let file = format!("fig-{}-{name}.png", metric.key());
+            group_figure(&out.join(&file), &records[name], name, metric)?;
+            figures.push(file);
+        }
+    }
+    for metric in [Metric::Queue, Metric::Speed] {
+        let file = format!("fig-worst-{}.png", metric.key());
+        worst_figure(&out.join(&file), &records, metric)?;
+        figures.push(file);
+    }
+    let weights = estimator_log(out)?;
+    weights_figure(&out.join("fig-estimator-weights.png"), &weights)?;
+    figures.push("fig-estimator-weights.png".into());
+    training_figure(&out.join("fig-training.png"), out)?;
+    figures.push("fig-training.png".into());
+    let _ = writeln!(md, "## Figures\n");
+    for f in &figures {
+        let _ = writeln!(md, "![{f}]({f})\n");
+    }
+    let path = out.join("report.md");
+    write_atomic(&path, md.as_bytes())?;
+    Ok(path)
+}
+
+fn register_font() -> Result<(), PipelineError> {
+    static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+    plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
+        .map_err(|_| PipelineError::Report("the bundled DejaVu Sans font does not load".into()))
+}
+
+fn load_records(dir: &Path) -> Result<Records, PipelineError> {
+    let mut records = Records::new();
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| PipelineError::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "jsonl"))
+        .collect();
+    paths.sort();
+    for path in paths {
+        let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::io(&path, e))?;
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let r: RolloutRecord = serde_json::from_str(line).map_err(|e| PipelineError::Record {
+                path: path.clone(),
+                line: i + 1,
+                message: e.to_string(),
+            })?;
+            records.entry(r.controller.clone()).or_default().entry(r.group).or_default().push(r);
+        }
+    }
+    if records.is_empty() {
+        return Err(PipelineError::Report(format!("no evaluation records in {}", dir.display())));
+    }
+    Ok(records)
+}
+
+/// Classical controllers first (in the configured order they appear in), then the learned ones.
+fn controller_order(records: &Records) -> Vec<String> {
+    let rank = |name: &str| match name {
+        "fixed-time" => 0,
+        "webster" => 1,
+        "max-pressure" => 2,
+        "marl" => 3,
+        "dr-marl" => 4,
+        "dr-marl-cotrain" => 5,
+        _ => 6,
+    };
+    let mut names: Vec<String> = records.keys().cloned().collect();
+    names.sort_by_key(|n| (rank(n), n.clone()));
+    names
+}
+
+fn write_csv(path: &Path, records: &Records) -> Result<(), PipelineError> {
+    let mut csv = String::from(
+        "controller,group,rollout,seed,seconds,policy_version,mean_queue,mean_speed,mean_travel_time_s,total_waiting_s,throughput,inserted,teleports\n",
+    );
+    for r in records.values().flat_map(|g| g.values()).flatten() {
+        let version = r.policy_version.map(|v| v.to_string()).unwrap_or_default();
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{version},{},{},{},{},{},{},{}",
+            r.controller,
+            r.group,
+            r.rollout,
+            r.seed,
+            r.seconds,
+            r.mean_queue,
+            r.mean_speed,
+            r.mean_travel_time_s,
+            r.total_waiting_s,
+            r.throughput,
+            r.inserted,
+            r.teleports
+        );
+    }
+    write_atomic(path, csv.as_bytes())
+}
+
+fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
+    let e = &config.evaluation;
+    let _ = writeln!(md, "# DR-MARL pipeline report\n");
+    let _ = writeln!(
+        md,
+        "Evaluation: {} rollouts of {} s per controller and group, demand fixed to the group, learned policies \
+         acting greedily; rollout r uses seed {} + r under every controller. Means over rollouts with 95 % \
+         confidence half-widths (Student's t). Queue = halting vehicles (v < 0.1 m/s) in the network, averaged \
+         over the horizon; speed = mean speed of the vehicles in the network (m/s), averaged over the horizon.\n",
+        e.rollouts, e.seconds, e.seed
+    );
+    let _ = writeln!(md, "## Budget\n\n| stage | wall (s) | simulated (s) | version reached |\n|---|---:|---:|---:|");
+    let mut simulated = 0;
+    for s in stages {
+        simulated += s.simulated_s;
+        let _ = writeln!(md, "| {} | {:.0} | {} | {} |", s.stage, s.wall_s, s.simulated_s, s.version);
+    }
+    let _ = writeln!(
+        md,
+        "\nTraining used {simulated} simulated seconds, {:.2} % of the paper's {PAPER_SIMULATED_S} \
+         (3000 × 10 × 900 s + 50 × 8 × 9600 s + 400 × 2 × 9600 s). Resolved configuration: `pipeline.toml`; \
+         checkpoints under `*/checkpoints/`.\n",
+        100.0 * simulated as f64 / PAPER_SIMULATED_S as f64
+    );
+}
+
+fn stats(records: &Records, controller: &str, group: u32, metric: Metric) -> Option<MeanCi> {
+    let rollouts = records.get(controller)?.get(&group)?;
+    Some(mean_ci(&rollouts.iter().map(|r| metric.of(r)).collect::<Vec<_>>()))
+}
+
+fn groups_of(records: &Records) -> Vec<u32> {
+    let mut groups: Vec<u32> = records.values().flat_map(|g| g.keys().copied()).collect();
+    groups.sort_unstable();
+    groups.dedup();
+    groups
+}
+
+fn fmt_ci(ci: Option<MeanCi>) -> String {
+    match ci {
+        Some(c) if c.n > 1 => format!("{:.2} ± {:.2}", c.mean, c.half_width),
+        Some(c) => format!("{:.2}", c.mean),
+        None => "–".into(),
+    }
+}
+
+/// Per-group means of a controller over `groups` (groups it lacks are skipped).
+fn group_means(records: &Records, controller: &str, groups: &[u32], metric: Metric) -> Vec<(u32, f64)> {
+    groups.iter().filter_map(|&g| stats(records, controller, g, metric).map(|s| (g, s.mean))).collect()
+}
+
+fn paper_tables(md: &mut String, records: &Records, alpha: f64) {
+    let groups = groups_of(records);
+    let (a, b) = ("marl", "dr-marl");
+    if !records.contains_key(a) || !records.contains_key(b) {
+        let _ = writeln!(md, "(MARL or DR-MARL was not evaluated: no paper tables.)\n");
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "## Table 1 — MARL vs DR-MARL per group (horizon- and rollout-averaged)\n\n\
+         | Group | MARL queue | DR-MARL queue | MARL speed (m/s) | DR-MARL speed (m/s) |\n|---|---:|---:|---:|---:|"
+    );
+    for &g in &groups {
+        let _ = writeln!(
+            md,
+            "| {g} | {} | {} | {} | {} |",
+            fmt_ci(stats(records, a, g, Metric::Queue)),
+            fmt_ci(stats(records, b, g, Metric::Queue)),
+            fmt_ci(stats(records, a, g, Metric::Speed)),
+            fmt_ci(stats(records, b, g, Metric::Speed)),
+        );
+    }
+    let _ =
+        writeln!(md, "\n## Table 2 — relative change of DR-MARL vs MARL\n\n| Group | queue | speed |\n|---|---:|---:|");
+    for &g in &groups {
+        let change = |m| match (stats(records, a, g, m), stats(records, b, g, m)) {
+            (Some(x), Some(y)) => format!("{:+.1} %", relative_change(x.mean, y.mean)),
+            _ => "–".into(),
+        };
+        let _ = writeln!(md, "| {g} | {} | {} |", change(Metric::Queue), change(Metric::Speed));
+    }
+    let _ = writeln!(md, "\n{}\n", worst_case_sentence(records, &groups, alpha));
+}
+
+/// The paper's worst-case comparison (Section 5.1), from this run's numbers.
+pub fn worst_case_sentence(records: &Records, groups: &[u32], alpha: f64) -> String {
+    let worst = |controller: &str, metric: Metric| {
+        let means = group_means(records, controller, groups, metric);
+        let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+        aggregate(&values, metric, alpha).map(|a| (means[a.worst].0, a.j_worst))
+    };
+    let (Some((mq_g, mq)), Some((dq_g, dq)), Some((ms_g, ms)), Some((ds_g, ds))) = (
+        worst("marl", Metric::Queue),
+        worst("dr-marl", Metric::Queue),
+        worst("marl", Metric::Speed),
+        worst("dr-marl", Metric::Speed),
+    ) else {
+        return String::new();
+    };
+    let q = relative_change(mq, dq);
+    let s = relative_change(ms, ds);
+    let verb = |x: f64, down: &str, up: &str| {
+        if x <= 0.0 { format!("{down} by about {:.1} %", -x) } else { format!("{up} by about {x:.1} %") }
+    };
+    format!(
+        "**Worst case.** Under the baseline MARL controller, group {mq_g} is the worst-performing group in terms of \
+         average queue length ({mq:.2}) and group {ms_g} the worst for average speed ({ms:.2} m/s), whereas group \
+         {dq_g} is the worst for queue ({dq:.2}) and group {ds_g} for speed ({ds:.2} m/s) under DR-MARL. Comparing \
+         these worst cases, the DR-MARL controller {} (baseline group {mq_g} vs. DR-MARL group {dq_g}) and {} \
+         (baseline group {ms_g} vs. DR-MARL group {ds_g}). The paper reports −51.2 % queue and +38.4 % speed.",
+        verb(q, "reduces the worst observed average queue length", "increases the worst observed average queue length"),
+        verb(s, "decreases the worst observed average speed", "increases the worst observed average speed"),
+    )
+}
+
+fn full_table(md: &mut String, records: &Records, order: &[String], metric: Metric, alpha: f64) {
+    let groups = groups_of(records);
+    let _ = writeln!(md, "## All controllers — {}\n", metric.name());
+    let _ = writeln!(md, "| Group | {} |", order.join(" | "));
+    let _ = writeln!(md, "|---|{}", "---:|".repeat(order.len()));
+    for &g in &groups {
+        let cells: Vec<String> = order.iter().map(|c| fmt_ci(stats(records, c, g, metric))).collect();
+        let _ = writeln!(md, "| {g} | {} |", cells.join(" | "));
+    }
+    let aggregates: Vec<_> = order
+        .iter()
+        .map(|c| {
+            let means = group_means(records, c, &groups, metric);
+            let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+            aggregate(&values, metric, alpha).map(|a| (a, means[a.worst].0))
+        })
+        .collect();
+    let row = |label: &str, f: &dyn Fn(&(crate::evaluation::GroupAggregate, u32)) -> String| {
+        let cells: Vec<String> = aggregates.iter().map(|a| a.as_ref().map(f).unwrap_or_else(|| "–".into())).collect();
+        format!("| {label} | {} |", cells.join(" | "))
+    };
+    let _ = writeln!(md, "{}", row("J_avg", &|a| format!("{:.2}", a.0.j_avg)));
+    let _ = writeln!(md, "{}", row("J_worst (group)", &|a| format!("{:.2} ({})", a.0.j_worst, a.1)));
+    let _ = writeln!(md, "{}\n", row(&format!("CVaR {alpha}"), &|a| format!("{:.2}", a.0.cvar)));
+}
+
+const PALETTE: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// One line of a chart, with an optional (low, high) band.
+struct Line {
+    label: String,
+    points: Vec<(f64, f64)>,
+    band: Option<Vec<(f64, f64, f64)>>,
+}
+
+fn chart(path: &Path, title: &str, x_label: &str, y_label: &str, lines: &[Line]) -> Result<(), PipelineError> {
+    let err = |e: &dyn std::fmt::Display| PipelineError::Report(format!("{}: {e}", path.display()));
+    let xs = lines.iter().flat_map(|l| l.points.iter().map(|p| p.0));
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    let ys =
+        lines.iter().flat_map(|l| l.points.iter().map(|p| p.1).chain(l.band.iter().flatten().flat_map(|b| [b.1, b.2])));
+    let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
+    let (y0, y1) = if y0.is_finite() && y1 > y0 { (y0.min(0.0), y1 * 1.05) } else { (0.0, 1.0) };
+    let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut c = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
+    c.configure_mesh().x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 15)).draw().map_err(|e| err(&e))?;
+    for (i, line) in lines.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        if let Some(band) = &line.band {
+            let upper = band.iter().map(|b| (b.0, b.2));
+            let lower = band.iter().rev().map(|b| (b.0, b.1));
+            c.draw_series(std::iter::once(Polygon::new(upper.chain(lower).collect::<Vec<_>>(), color.mix(0.2))))
+                .map_err(|e| err(&e))?;
+        }
+        c.draw_series(LineSeries::new(line.points.clone(), color.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label(line.label.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+    }
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+/// Mean (and min, max) over rollouts of a series, per point.
+fn series_stats(rollouts: &[RolloutRecord], metric: Metric) -> Vec<(f64, f64, f64, f64)> {
+    let series =
+        |r: &RolloutRecord| if metric == Metric::Queue { r.queue_series.clone() } else { r.speed_series.clone() };
+    let all: Vec<Vec<f64>> = rollouts.iter().map(series).collect();
+    let len = all.iter().map(Vec::len).min().unwrap_or(0);
+    let every = rollouts.first().map(|r| r.series_every_s as f64).unwrap_or(1.0);
+    (0..len)
+        .map(|i| {
+            let values: Vec<f64> = all.iter().map(|s| s[i]).collect();
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            ((i as f64 + 1.0) * every, mean, lo, hi)
+        })
+        .collect()
+}
+
+fn y_label(metric: Metric) -> &'static str {
+    if metric == Metric::Queue { "queue (halting vehicles)" } else { "mean speed (m/s)" }
+}
+
+fn group_figure(
+    path: &Path,
+    groups: &BTreeMap<u32, Vec<RolloutRecord>>,
+    controller: &str,
+    metric: Metric,
+) -> Result<(), PipelineError> {
+    let lines: Vec<Line> = groups
+        .iter()
+        .map(|(g, rollouts)| Line {
+            label: format!("group {g}"),
+            points: series_stats(rollouts, metric).iter().map(|p| (p.0, p.1)).collect(),
+            band: None,
+        })
+        .collect();
+    let what = if metric == Metric::Queue { "Queue" } else { "Speed" };
+    chart(
+        path,
+        &format!("{what} over time per group — {controller} (mean over rollouts)"),
+        "time (s)",
+        y_label(metric),
+        &lines,
+    )
+}
+
+fn worst_figure(path: &Path, records: &Records, metric: Metric) -> Result<(), PipelineError> {
+    let groups = groups_of(records);
+    let mut lines = Vec::new();
+    for controller in ["marl", "dr-marl"] {
+        let means = group_means(records, controller, &groups, metric);
+        let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+        let Some(a) = aggregate(&values, metric, 1.0) else { continue };
+        let g = means[a.worst].0;
+        let s = series_stats(&records[controller][&g], metric);
+        lines.push(Line {
+            label: format!("{controller}, worst group {g}"),
+            points: s.iter().map(|p| (p.0, p.1)).collect(),
+            band: Some(s.iter().map(|p| (p.0, p.2, p.3)).collect()),
+        });
+    }
+    let what = if metric == Metric::Queue { "Queue" } else { "Speed" };
+    chart(
+        path,
+        &format!("{what} in the worst group: MARL vs DR-MARL (band: min–max over rollouts)"),
+        "time (s)",
+        y_label(metric),
+        &lines,
+    )
+}
+
+/// The estimator's per-iteration mean mixture weights (`training.jsonl` lines with `iteration`
+/// and `mean_weights`), from stage 2 and, when present, the co-trained run.
+fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<(u64, Vec<f64>)>)>, PipelineError> {
+    let mut logs = Vec::new();
+    for (label, path) in [
+        ("stage 2", out.join("estimator/checkpoints/training.jsonl")),
+        ("co-train", out.join("dr-marl-cotrain/estimator/training.jsonl")),
+    ] {
+        let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let mut rows = Vec::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let v: serde_json::Value = serde_json::from_str(line).map_err(|e| PipelineError::Record {
+                path: path.clone(),
+                line: i + 1,
+                message: e.to_string(),
+            })?;
+            let weights: Vec<f64> =
+                v["mean_weights"].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
+            if let Some(it) = v["iteration"].as_u64() {
+                rows.push((it, weights));
+            }
+        }
+        logs.push((label.to_owned(), rows));
+    }
+    Ok(logs)
+}
+
+fn weights_figure(path: &Path, logs: &[(String, Vec<(u64, Vec<f64>)>)]) -> Result<(), PipelineError> {
+    let Some((_, rows)) = logs.first() else {
+        return chart(path, "CB-WCE mean mixture weights (no training log found)", "iteration", "weight", &[]);
+    };
+    let k = rows.iter().map(|r| r.1.len()).max().unwrap_or(0);
+    let lines: Vec<Line> = (0..k)
+        .map(|j| Line {
+            label: format!("group {j}"),
+            points: rows.iter().filter_map(|(it, w)| w.get(j).map(|&x| (*it as f64, x))).collect(),
+            band: None,
+        })
+        .collect();
+    chart(path, "CB-WCE mean mixture weights over its training (stage 2)", "iteration", "mean weight", &lines)
+}
+
+fn training_figure(path: &Path, out: &Path) -> Result<(), PipelineError> {
+    let mut lines = Vec::new();
+    for stage in ["baseline", "dr-marl", "dr-marl-cotrain"] {
+        let file = out.join(stage).join("updates.jsonl");
+        let Ok(text) = std::fs::read_to_string(&file) else { continue };
+        let mut points = Vec::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let v: serde_json::Value = serde_json::from_str(line).map_err(|e| PipelineError::Record {
+                path: file.clone(),
+                line: i + 1,
+                message: e.to_string(),
+            })?;
+            if let (Some(version), Some(reward)) = (v["policy_version"].as_u64(), v["mean_episode_reward"].as_f64()) {
+                // Per simulated second, so that 900 s and 9600 s episodes share an axis.
+                let steps = v["mean_episode_steps"].as_f64().unwrap_or(1.0).max(1.0);
+                points.push((version as f64, reward / steps));
+            }
+        }
+        lines.push(Line { label: stage.to_owned(), points, band: None });
+    }
+    chart(
+        path,
+        "Training: mean team reward per simulated second of the batch's episodes",
+        "policy version",
+        "team reward / s",
+        &lines,
+    )
+}
