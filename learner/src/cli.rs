@@ -34,6 +34,8 @@ pub enum Command {
     /// The paper's three stages (baseline, CB-WCE, DR-MARL), the evaluation and the report,
     /// resumable stage by stage from the output folder.
     Pipeline(crate::pipeline::PipelineArgs),
+    /// Rebuild the report of a pipeline run from its output folder.
+    Report(crate::pipeline::ReportArgs),
 }
 
 /// Options of `learner cartpole`.
@@ -138,6 +140,10 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
         Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,
         Command::Pipeline(args) => {
             let report = crate::pipeline::run(args, stop).map_err(std::io::Error::other)?;
+            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+        }
+        Command::Report(args) => {
+            let report = crate::pipeline::rebuild_report(args).map_err(std::io::Error::other)?;
             writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
         }
     }

@@ -46,6 +46,26 @@ pub struct PipelineArgs {
     pub bin_dir: Option<PathBuf>,
 }
 
+/// Options of `learner report`.
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// A pipeline's output folder (with its `pipeline.toml`, stages and evaluation records).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Rebuilds the report of a pipeline run from its files; returns the report's path.
+pub fn rebuild_report(args: ReportArgs) -> Result<PathBuf, PipelineError> {
+    let config = PipelineConfig::load(&args.out.join("pipeline.toml"))?;
+    let stages: Vec<StageDone> = ["baseline", "estimator", "dr-marl", "dr-marl-cotrain"]
+        .iter()
+        .map(|s| args.out.join(s))
+        .filter(|d| d.join("done.json").is_file())
+        .map(|d| read_done(&d))
+        .collect::<Result<_, _>>()?;
+    report::write(&args.out, &config, &stages)
+}
+
 /// Why the pipeline stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {

@@ -423,27 +423,28 @@ fn worst_figure(path: &Path, records: &Records, metric: Metric) -> Result<(), Pi
     )
 }
 
-/// The estimator's per-iteration mean mixture weights (`training.jsonl` lines with `iteration`
-/// and `mean_weights`), from stage 2 and, when present, the co-trained run.
+/// The estimator's per-iteration mean mixture weights: the scheduler's `training.csv` (columns
+/// `iteration` and `w0`…`w7`), from stage 2 and, when present, the co-trained run.
 fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<(u64, Vec<f64>)>)>, PipelineError> {
     let mut logs = Vec::new();
     for (label, path) in [
-        ("stage 2", out.join("estimator/checkpoints/training.jsonl")),
-        ("co-train", out.join("dr-marl-cotrain/estimator/training.jsonl")),
+        ("stage 2", out.join("estimator/checkpoints/training.csv")),
+        ("co-train", out.join("dr-marl-cotrain/estimator/training.csv")),
     ] {
         let Ok(text) = std::fs::read_to_string(&path) else { continue };
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+        let column = |name: &str| header.iter().position(|h| *h == name);
+        let bad = |line: usize, message: String| PipelineError::Record { path: path.clone(), line, message };
+        let iteration = column("iteration").ok_or_else(|| bad(1, "no `iteration` column".into()))?;
+        let weights: Vec<usize> = (0..8).filter_map(|k| column(&format!("w{k}"))).collect();
         let mut rows = Vec::new();
-        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let v: serde_json::Value = serde_json::from_str(line).map_err(|e| PipelineError::Record {
-                path: path.clone(),
-                line: i + 1,
-                message: e.to_string(),
-            })?;
-            let weights: Vec<f64> =
-                v["mean_weights"].as_array().map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
-            if let Some(it) = v["iteration"].as_u64() {
-                rows.push((it, weights));
-            }
+        for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let cells: Vec<&str> = line.split(',').collect();
+            let number = |c: usize| cells.get(c).and_then(|x| x.trim().parse::<f64>().ok());
+            let it = number(iteration).ok_or_else(|| bad(i + 2, "`iteration` is not a number".into()))?;
+            let w: Option<Vec<f64>> = weights.iter().map(|&c| number(c)).collect();
+            rows.push((it as u64, w.ok_or_else(|| bad(i + 2, "a weight is not a number".into()))?));
         }
         logs.push((label.to_owned(), rows));
     }

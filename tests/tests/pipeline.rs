@@ -1,0 +1,110 @@
+//! The smoke pipeline end to end with real processes and real SUMO: `learner pipeline --config
+//! configs/smoke.toml` runs the baseline, the CB-WCE, DR-MARL and its co-trained variant, the
+//! evaluation of every controller on groups 0–8, and writes the report; the test reads every table
+//! and figure back, then runs the command again and checks that every stage is skipped.
+
+use integration_tests::{binary, root};
+use learner::evaluation::RolloutRecord;
+use std::process::Command;
+
+fn pipeline(out: &std::path::Path) -> std::process::Output {
+    Command::new(binary("learner"))
+        .current_dir(root())
+        .args(["pipeline", "--config", "configs/smoke.toml", "--out"])
+        .arg(out)
+        .output()
+        .expect("learner pipeline starts")
+}
+
+/// A PNG: the signature, then an IHDR chunk with a non-empty size.
+fn assert_png(path: &std::path::Path) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is not a PNG", path.display());
+    let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+    let height = u32::from_be_bytes(bytes[20..24].try_into().unwrap());
+    assert!(width >= 400 && height >= 300, "{}: {width}×{height}", path.display());
+    assert!(bytes.len() > 10_000, "{} holds almost nothing ({} bytes)", path.display(), bytes.len());
+}
+
+#[test]
+fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure() {
+    let out = std::env::temp_dir().join(format!("drmarl-smoke-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let run = pipeline(&out);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "the pipeline failed:\n{stderr}");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(stdout.contains("\"report\""), "no report line: {stdout}");
+
+    // Every stage finished and recorded what it did.
+    for stage in ["baseline", "estimator", "dr-marl", "dr-marl-cotrain"] {
+        let done: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(stage).join("done.json")).unwrap()).unwrap();
+        assert!(done["simulated_s"].as_u64().unwrap() > 0, "{stage}: {done}");
+    }
+    let baseline: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("baseline/done.json")).unwrap()).unwrap();
+    let dr: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("dr-marl/done.json")).unwrap()).unwrap();
+    assert!(baseline["version"].as_u64().unwrap() >= 3);
+    // DR-MARL continues the baseline's version count (initialised from it).
+    assert!(dr["version"].as_u64().unwrap() >= baseline["version"].as_u64().unwrap() + 2, "{dr}");
+
+    // results.csv: one row per controller, group and rollout (6 controllers × 9 groups × 1).
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    assert_eq!(rows.len(), 6 * 9, "{csv}");
+    for controller in ["fixed-time", "webster", "max-pressure", "marl", "dr-marl", "dr-marl-cotrain"] {
+        assert_eq!(rows.iter().filter(|r| r.starts_with(&format!("{controller},"))).count(), 9, "{controller}");
+    }
+    // The records are real rollouts: traffic moved and was measured.
+    let text = std::fs::read_to_string(out.join("evaluation/marl-group-7.jsonl")).unwrap();
+    let record: RolloutRecord = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!((record.group, record.seconds, record.queue_series.len()), (7, 120, 12));
+    assert!(record.inserted > 50 && record.mean_speed > 0.5, "{record:?}");
+    assert!(record.policy_version.unwrap() >= 3);
+
+    // report.md: the paper's tables, the worst-case sentence, the full tables, the figures.
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "## Budget",
+        "## Table 1",
+        "## Table 2",
+        "**Worst case.**",
+        "## All controllers — queue",
+        "## All controllers — speed",
+        "## All controllers — travel time",
+        "J_worst (group)",
+        "CVaR",
+    ] {
+        assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
+    }
+    let table1: Vec<&str> = report
+        .split("## Table 1")
+        .nth(1)
+        .unwrap()
+        .lines()
+        .filter(|l| l.starts_with("| ") && l.chars().nth(2).is_some_and(|c| c.is_ascii_digit()))
+        .take_while(|l| !l.is_empty())
+        .collect();
+    assert!(table1.len() >= 9, "Table 1 has {} group rows", table1.len());
+    let mut figures = 0;
+    for line in report.lines().filter(|l| l.starts_with("![")) {
+        let file = line.split('(').nth(1).unwrap().trim_end_matches(')');
+        assert_png(&out.join(file));
+        figures += 1;
+    }
+    // Queue and speed per controller (12), worst groups (2), estimator weights, training.
+    assert_eq!(figures, 6 * 2 + 2 + 1 + 1, "{report}");
+    for f in learner::pipeline::report::FIGURES {
+        assert!(report.contains(f), "report.md does not show {f}");
+    }
+
+    // A second run finds every stage and job done and only rebuilds the report.
+    let again = pipeline(&out);
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{stderr}");
+    assert_eq!(stderr.matches("done before").count(), 4, "{stderr}");
+    assert!(stderr.contains("0 jobs to run"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&out);
+}
