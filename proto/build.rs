@@ -1,5 +1,6 @@
-//! Generates the prost messages and tonic services of `proto/traffic/v1/service.proto`, with the
-//! vendored protoc (no system protoc needed) and a file descriptor set for gRPC reflection.
+//! Generates the prost messages and tonic services of `proto/traffic/v1/service.proto` and
+//! `proto/traffic/v1/scheduler.proto`, with the vendored protoc (no system protoc needed) and a
+//! file descriptor set for gRPC reflection.
 
 use std::path::PathBuf;
 
@@ -11,7 +12,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(out_dir.join("traffic_v1_descriptor.bin"))
         // Policy weights are handed on without a copy.
         .bytes(".traffic.v1.PolicySnapshot.weights")
-        .compile_with_config(config, &["proto/traffic/v1/service.proto"], &["proto"])?;
+        .compile_with_config(
+            config,
+            &["proto/traffic/v1/service.proto", "proto/traffic/v1/scheduler.proto"],
+            &["proto"],
+        )?;
     println!("cargo:rerun-if-changed=proto");
     Ok(())
 }

@@ -1,7 +1,8 @@
 //! The wire contract between actors, the learner and live-policy callers (protobuf + tonic).
 //!
-//! - [`v1`]: the generated messages and services of `proto/traffic/v1/service.proto`, which
-//!   documents every RPC's kind and semantics and every field's unit.
+//! - [`v1`]: the generated messages and services of `proto/traffic/v1/service.proto` (actors ↔
+//!   learner) and `proto/traffic/v1/scheduler.proto` (actors ↔ scheduler), which document every
+//!   RPC's kind and semantics and every field's unit.
 //! - [`MAX_MESSAGE_BYTES`]: the message size limit every server and client sets on purpose.
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors for gRPC reflection.
 //!
