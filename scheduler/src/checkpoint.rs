@@ -1,0 +1,295 @@
+//! Atomic estimator checkpoints, exact resume, and the training log.
+//!
+//! Layout under a checkpoint root (the `--checkpoint-dir`):
+//!
+//! ```text
+//! ROOT/LATEST                     name of the newest complete checkpoint, e.g. "iteration-00000012"
+//! ROOT/iteration-00000012/
+//!     config.toml                 the EstimatorConfig (an `[estimator]` table)
+//!     model.bpk                   π_ψ's parameters (burnpack, with parameter ids)
+//!     optimizer.bpk               Adam's state, keyed by parameter id
+//!     estimator.json              format version, counters, both RNG states, the reward
+//!                                 statistics, the replay buffer and how many of it are fresh
+//! ROOT/training.csv               one row per iteration (below)
+//! ```
+//!
+//! As the learner's: written into `ROOT/.iteration-….tmp/`, every file synced, renamed into
+//! place, then `LATEST` replaced through `LATEST.tmp` and a rename; the two newest are kept. A
+//! checkpoint holds everything the next iteration depends on, so a resumed estimator continues
+//! bit-exactly (a test checks the parameters after further iterations).
+//!
+//! `training.csv` has the header
+//! `iteration,tuples,trained_on,mean_reward_s,w0,w1,w2,w3,w4,w5,w6,w7,entropy,loss,reward_mean_s,reward_std_s,grad_norm`:
+//! the iteration (= estimator version after it), the new tuples it took in, the tuples it trained
+//! on, their mean window reward (total waiting time, vehicle-seconds), the mean mixture weights
+//! of the new tuples (the decisions since the previous iteration, groups 0–7), the mean
+//! Dirichlet entropy (nats) and loss over its minibatches, the running reward mean and standard
+//! deviation (the normalisation, vehicle-seconds) and the mean gradient norm before clipping.
+//! Plot `w0`…`w7` against `iteration` for the estimator's mean weights over training. On resume
+//! the rows after the resumed iteration are removed.
+
+use std::collections::VecDeque;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::OptimizerRecord;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
+use learner::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::EstimatorConfig;
+use crate::error::EstimatorError;
+use crate::estimator::{Counters, Estimator, IterationStats, RunningStats, Tuple, adam};
+use crate::model::EstimatorNet;
+
+const FORMAT_VERSION: u32 = 1;
+const KEEP: usize = 2;
+const LATEST: &str = "LATEST";
+const CONFIG_FILE: &str = "config.toml";
+const MODEL_FILE: &str = "model.bpk";
+const OPTIMIZER_FILE: &str = "optimizer.bpk";
+const STATE_FILE: &str = "estimator.json";
+/// The training log's file name under the root.
+pub const TRAINING_LOG: &str = "training.csv";
+const PREFIX: &str = "iteration-";
+
+/// The small state, as stored in `estimator.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct State {
+    format_version: u32,
+    counters: Counters,
+    train_rng: [u64; 4],
+    sample_rng: [u64; 4],
+    rewards: RunningStats,
+    buffer: Vec<Tuple>,
+    fresh: usize,
+    last: Option<IterationStats>,
+}
+
+/// `[estimator]` as a table of its own.
+#[derive(Serialize, Deserialize)]
+struct ConfigFile {
+    estimator: EstimatorConfig,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> EstimatorError + '_ {
+    move |source| EstimatorError::Io { path: path.to_path_buf(), source }
+}
+
+/// Writes a checkpoint of `estimator` under `root`, atomically; returns its directory.
+pub fn save(root: &Path, estimator: &Estimator) -> Result<PathBuf, EstimatorError> {
+    fs::create_dir_all(root).map_err(io(root))?;
+    let name = format!("{PREFIX}{:08}", estimator.version());
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let record = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| EstimatorError::Record { path, source }
+    };
+    let model_path = tmp.join(MODEL_FILE);
+    let model = estimator.net.clone().into_record().into_bytes().map_err(record(&model_path))?;
+    write_synced(&model_path, &model)?;
+    let optim_path = tmp.join(OPTIMIZER_FILE);
+    let optim = estimator.optim.into_bytes().map_err(record(&optim_path))?;
+    write_synced(&optim_path, &optim)?;
+    let state = State {
+        format_version: FORMAT_VERSION,
+        counters: estimator.counters,
+        train_rng: estimator.train_rng.state(),
+        sample_rng: estimator.sample_rng.state(),
+        rewards: estimator.rewards,
+        buffer: estimator.buffer.iter().cloned().collect(),
+        fresh: estimator.fresh,
+        last: estimator.last.clone(),
+    };
+    let state_path = tmp.join(STATE_FILE);
+    let json = serde_json::to_string(&state)
+        .map_err(|e| EstimatorError::Format { path: state_path.clone(), message: e.to_string() })?;
+    write_synced(&state_path, json.as_bytes())?;
+    let config = toml::to_string(&ConfigFile { estimator: estimator.config.clone() })
+        .map_err(crate::error::ConfigError::from)?;
+    write_synced(&tmp.join(CONFIG_FILE), config.as_bytes())?;
+    sync_dir(&tmp)?;
+
+    let dir = root.join(&name);
+    if dir.exists() {
+        // The same version saved twice (after an iteration, then on request or at shutdown).
+        fs::remove_dir_all(&dir).map_err(io(&dir))?;
+    }
+    fs::rename(&tmp, &dir).map_err(io(&dir))?;
+    let latest_tmp = root.join(format!("{LATEST}.tmp"));
+    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
+    let latest = root.join(LATEST);
+    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
+    sync_dir(root)?;
+    prune(root)?;
+    Ok(dir)
+}
+
+/// Resolves `path` to a checkpoint directory: a root with `LATEST`, or a checkpoint itself.
+pub fn resolve(path: &Path) -> Result<PathBuf, EstimatorError> {
+    let latest = path.join(LATEST);
+    if latest.exists() {
+        let name = fs::read_to_string(&latest).map_err(io(&latest))?;
+        return Ok(path.join(name.trim()));
+    }
+    if path.join(STATE_FILE).exists() {
+        return Ok(path.to_path_buf());
+    }
+    Err(EstimatorError::Format {
+        path: path.to_path_buf(),
+        message: format!("neither {LATEST} nor {STATE_FILE} found"),
+    })
+}
+
+/// Loads the estimator of the checkpoint at `path` (a root or a checkpoint directory) with its
+/// saved configuration. Returns it with the directory read.
+pub fn load(path: &Path) -> Result<(Estimator, PathBuf), EstimatorError> {
+    let dir = resolve(path)?;
+    let config_path = dir.join(CONFIG_FILE);
+    let text = fs::read_to_string(&config_path).map_err(io(&config_path))?;
+    let config: ConfigFile = toml::from_str(&text)
+        .map_err(|source| crate::error::ConfigError::Parse { path: config_path.clone(), source })?;
+    let config = config.estimator;
+    config.validate()?;
+    let state_path = dir.join(STATE_FILE);
+    let text = fs::read_to_string(&state_path).map_err(io(&state_path))?;
+    let state: State = serde_json::from_str(&text)
+        .map_err(|e| EstimatorError::Format { path: state_path.clone(), message: e.to_string() })?;
+    if state.format_version != FORMAT_VERSION {
+        return Err(EstimatorError::Format {
+            path: state_path,
+            message: format!("format version {} is not {FORMAT_VERSION}", state.format_version),
+        });
+    }
+    let record = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| EstimatorError::Record { path, source }
+    };
+    let model_path = dir.join(MODEL_FILE);
+    let model = ModuleRecord::from_bytes(read_bytes(&model_path)?).map_err(record(&model_path))?;
+    let optim_path = dir.join(OPTIMIZER_FILE);
+    let optim = OptimizerRecord::from_bytes(read_bytes(&optim_path)?).map_err(record(&optim_path))?;
+    let device = burn::prelude::Device::flex().autodiff();
+    // The initial weights are replaced by the record, so their RNG stream does not matter.
+    let net = EstimatorNet::init(&config, &device, &mut Rng::seed_from_u64(0))
+        .try_load_record(model)
+        .map_err(record(&model_path))?;
+    let optim = adam(&config).load_record(optim);
+    let mut estimator = Estimator::from_parts(
+        config,
+        device,
+        net,
+        optim,
+        Rng::from_state(state.train_rng),
+        Rng::from_state(state.sample_rng),
+    );
+    estimator.counters = state.counters;
+    estimator.rewards = state.rewards;
+    estimator.buffer = VecDeque::from(state.buffer);
+    estimator.fresh = state.fresh.min(estimator.buffer.len());
+    estimator.last = state.last;
+    Ok((estimator, dir))
+}
+
+/// The header of `training.csv`.
+pub fn training_log_header(groups: usize) -> String {
+    let weights: Vec<String> = (0..groups).map(|k| format!("w{k}")).collect();
+    format!(
+        "iteration,tuples,trained_on,mean_reward_s,{},entropy,loss,reward_mean_s,reward_std_s,grad_norm",
+        weights.join(",")
+    )
+}
+
+/// One row of `training.csv`.
+pub fn training_log_row(stats: &IterationStats) -> String {
+    let weights: Vec<String> = stats.mean_weights.iter().map(|w| format!("{w:.6}")).collect();
+    format!(
+        "{},{},{},{:.3},{},{:.6},{:.6},{:.3},{:.3},{:.6}",
+        stats.iteration,
+        stats.tuples,
+        stats.trained_on,
+        stats.mean_reward_s,
+        weights.join(","),
+        stats.entropy,
+        stats.loss,
+        stats.reward_mean_s,
+        stats.reward_std_s,
+        stats.grad_norm
+    )
+}
+
+/// Appends `stats` to `ROOT/training.csv` (writing the header first when the file is new).
+pub fn append_training_log(root: &Path, stats: &IterationStats) -> Result<(), EstimatorError> {
+    fs::create_dir_all(root).map_err(io(root))?;
+    let path = root.join(TRAINING_LOG);
+    let new = !path.exists();
+    let mut file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
+    let mut text = String::new();
+    if new {
+        text.push_str(&training_log_header(stats.mean_weights.len()));
+        text.push('\n');
+    }
+    text.push_str(&training_log_row(stats));
+    text.push('\n');
+    file.write_all(text.as_bytes()).map_err(io(&path))?;
+    file.sync_data().map_err(io(&path))
+}
+
+/// Keeps only the rows of `ROOT/training.csv` up to `iteration` (on resume).
+pub fn truncate_training_log(root: &Path, iteration: u64) -> Result<(), EstimatorError> {
+    let path = root.join(TRAINING_LOG);
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = fs::read_to_string(&path).map_err(io(&path))?;
+    let mut kept = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let keep = i == 0 || line.split(',').next().and_then(|v| v.parse::<u64>().ok()).is_some_and(|v| v <= iteration);
+        if keep {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    let tmp = root.join(format!("{TRAINING_LOG}.tmp"));
+    write_synced(&tmp, kept.as_bytes())?;
+    fs::rename(&tmp, &path).map_err(io(&path))
+}
+
+fn read_bytes(path: &Path) -> Result<Bytes, EstimatorError> {
+    Ok(Bytes::from_bytes_vec(fs::read(path).map_err(io(path))?))
+}
+
+fn write_synced(path: &Path, data: &[u8]) -> Result<(), EstimatorError> {
+    let mut file = fs::File::create(path).map_err(io(path))?;
+    file.write_all(data).map_err(io(path))?;
+    file.sync_all().map_err(io(path))
+}
+
+fn sync_dir(path: &Path) -> Result<(), EstimatorError> {
+    fs::File::open(path).and_then(|dir| dir.sync_all()).map_err(io(path))
+}
+
+/// Deletes all but the `KEEP` newest checkpoints.
+fn prune(root: &Path) -> Result<(), EstimatorError> {
+    let mut names: Vec<String> = fs::read_dir(root)
+        .map_err(io(root))?
+        .filter_map(Result::ok)
+        .filter_map(|e| e.file_name().into_string().ok())
+        .filter(|n| n.starts_with(PREFIX))
+        .collect();
+    // Zero-padded iteration numbers sort lexicographically.
+    names.sort();
+    let excess = names.len().saturating_sub(KEEP);
+    for name in &names[..excess] {
+        let path = root.join(name);
+        fs::remove_dir_all(&path).map_err(io(&path))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! The `scheduler` binary's commands: `serve` (the gRPC service in any mode) and `init` (an
+//! untrained estimator checkpoint, e.g. to serve Dirichlet(1, …, 1) through frozen mode or to
+//! fix a training run's starting weights).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use learner::service::auth::Token;
+
+use crate::checkpoint;
+use crate::config::{Action, FileConfig, ModeKind};
+use crate::estimator::Estimator;
+use crate::service::serve;
+
+/// Hands out demand mixtures to actors (fixed, random, or chosen by the CB-WCE).
+#[derive(Debug, Parser)]
+#[command(name = "scheduler", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The commands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serves `Scheduler` (and health, reflection) until SIGINT/SIGTERM.
+    Serve(Box<ServeArgs>),
+    /// Writes an untrained estimator checkpoint to `--out` and prints its directory.
+    Init(InitArgs),
+}
+
+/// Options of `scheduler serve`; each overrides the `--config` file's field of the same name.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Address to listen on (port 0: any free port; the chosen address is printed).
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    pub listen: SocketAddr,
+    /// A TOML file with `[scheduler]` and `[estimator]` tables (every field optional).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// `scheduler.mode`.
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeKind>,
+    /// `scheduler.group`: fixed mode, this group (0–7) every window.
+    #[arg(long, conflicts_with_all = ["mixture", "even"])]
+    pub group: Option<usize>,
+    /// `scheduler.mixture`: fixed mode, these 8 comma-separated weights every window.
+    #[arg(long, value_delimiter = ',', conflicts_with = "even")]
+    pub mixture: Option<Vec<f64>>,
+    /// `scheduler.even`: fixed mode, the grid's even baseline demand (not a group mixture).
+    #[arg(long)]
+    pub even: bool,
+    /// `scheduler.estimator`: frozen mode's checkpoint, or training's starting point.
+    #[arg(long)]
+    pub estimator: Option<PathBuf>,
+    /// `scheduler.checkpoint_dir`: where training writes checkpoints and training.csv.
+    #[arg(long)]
+    pub checkpoint_dir: Option<PathBuf>,
+    /// `scheduler.action`: sample from π_ψ or take its mean.
+    #[arg(long, value_enum)]
+    pub action: Option<Action>,
+    /// `scheduler.continue_training`: keep learning after the iterations (co-training).
+    #[arg(long = "continue")]
+    pub continue_training: bool,
+    /// `scheduler.seed`.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// `scheduler.decision_timeout_s`.
+    #[arg(long)]
+    pub decision_timeout_s: Option<f64>,
+    /// `estimator.iterations`.
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// `estimator.batch_tuples`.
+    #[arg(long)]
+    pub batch_tuples: Option<usize>,
+    /// `estimator.epochs`.
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// `estimator.minibatches`.
+    #[arg(long)]
+    pub minibatches: Option<usize>,
+    /// `estimator.learning_rate`.
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
+    /// `estimator.entropy_coef`.
+    #[arg(long)]
+    pub entropy_coef: Option<f64>,
+    /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+}
+
+/// Options of `scheduler init`.
+#[derive(Debug, Args)]
+pub struct InitArgs {
+    /// The checkpoint root to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A TOML file with an `[estimator]` table.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the initial weights.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl ServeArgs {
+    /// The file config (or defaults) with every given flag applied, validated.
+    pub fn resolve(&self) -> anyhow::Result<FileConfig> {
+        let mut config = match &self.config {
+            Some(path) => FileConfig::load(path)?,
+            None => FileConfig::default(),
+        };
+        let s = &mut config.scheduler;
+        if let Some(mode) = self.mode {
+            s.mode = mode;
+        }
+        if self.group.is_some() || self.mixture.is_some() || self.even {
+            s.group = self.group;
+            s.mixture = self.mixture.clone();
+            s.even = self.even;
+        }
+        if let Some(path) = &self.estimator {
+            s.estimator = Some(path.clone());
+        }
+        if let Some(path) = &self.checkpoint_dir {
+            s.checkpoint_dir = Some(path.clone());
+        }
+        if let Some(action) = self.action {
+            s.action = action;
+        }
+        s.continue_training |= self.continue_training;
+        if let Some(seed) = self.seed {
+            s.seed = seed;
+        }
+        if let Some(t) = self.decision_timeout_s {
+            s.decision_timeout_s = t;
+        }
+        let e = &mut config.estimator;
+        if let Some(n) = self.iterations {
+            e.iterations = n;
+        }
+        if let Some(n) = self.batch_tuples {
+            e.batch_tuples = n;
+        }
+        if let Some(n) = self.epochs {
+            e.epochs = n;
+        }
+        if let Some(n) = self.minibatches {
+            e.minibatches = n;
+        }
+        if let Some(x) = self.learning_rate {
+            e.learning_rate = x;
+        }
+        if let Some(x) = self.entropy_coef {
+            e.entropy_coef = x;
+        }
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+/// Runs a command. `serve` stops on SIGINT/SIGTERM.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Init(args) => {
+            let config = match &args.config {
+                Some(path) => FileConfig::load(path)?.estimator,
+                None => Default::default(),
+            };
+            let estimator = Estimator::new(config, args.seed)?;
+            let dir = checkpoint::save(&args.out, &estimator)?;
+            println!("{}", serde_json::json!({"event": "checkpoint", "path": dir, "estimator_version": 0}));
+            Ok(())
+        }
+        Command::Serve(args) => {
+            let config = args.resolve()?;
+            let token = Token::load(args.token_file.as_deref())?;
+            let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+            runtime.block_on(async move {
+                let listener = tokio::net::TcpListener::bind(args.listen).await?;
+                let addr = listener.local_addr()?;
+                println!(
+                    "{}",
+                    serde_json::json!({"event": "listening", "addr": addr.to_string(), "mode": config.scheduler.mode.name()})
+                );
+                let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel::<String>();
+                let printer = tokio::spawn(async move {
+                    while let Some(line) = events.recv().await {
+                        println!("{line}");
+                    }
+                });
+                let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+                let shutdown = async move {
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = terminate.recv() => {}
+                    }
+                };
+                serve(listener, config, token, Some(events_tx), shutdown).await?;
+                // The core (and so every event sender) is gone once `serve` returned.
+                let _ = printer.await;
+                Ok(())
+            })
+        }
+    }
+}

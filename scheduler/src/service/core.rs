@@ -1,0 +1,493 @@
+//! The scheduler's state, without any transport: open decisions, how reports close them into
+//! tuples, the mode's chooser, training iterations and checkpoints, and the counters.
+//!
+//! A **decision** is a mixture handed out for window τ of one episode of one run. The next
+//! report of that run and episode names it (`decision_id`) and carries the window's total
+//! waiting time r_τ: the decision is closed into the tuple (s_τ, w_τ, r_τ), with s_τ the context
+//! it was chosen in. Decisions are **dropped** (counted, never trained on) when their run is
+//! replaced (a new run id under the same actor id: the actor restarted), when the run reports a
+//! later episode (the actor abandoned the episode after a SUMO failure), or when their run has
+//! sent nothing for `decision_timeout_s` wall seconds (the actor died).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use learner::rng::Rng;
+use serde::Serialize;
+
+use crate::checkpoint;
+use crate::config::{Action, FileConfig, ModeKind};
+use crate::dirichlet;
+use crate::error::EstimatorError;
+use crate::estimator::{Estimator, IterationStats, Tuple};
+
+/// A window report, as the domain sees it (converted from the wire in [`super::grpc`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    /// The actor's stable name.
+    pub actor_id: String,
+    /// The actor run.
+    pub run_id: u64,
+    /// The episode within the run.
+    pub episode_id: u64,
+    /// Index of the window about to start (the number of windows, for an episode end).
+    pub window_index: u32,
+    /// The raw context, `context_dim` values.
+    pub context: Vec<f32>,
+    /// Total waiting time of the window that ended, vehicle-seconds.
+    pub total_waiting_time_s: f64,
+    /// The decision applied in the window that ended; 0 for none.
+    pub decision_id: u64,
+    /// No new mixture wanted.
+    pub episode_end: bool,
+}
+
+/// The demand for the next window.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reply {
+    /// Mixture weights over the groups; empty for `baseline` and episode ends.
+    pub weights: Vec<f32>,
+    /// The even baseline demand instead of a mixture.
+    pub baseline: bool,
+    /// The new decision's id; 0 for an episode end.
+    pub decision_id: u64,
+    /// The estimator version that chose (0 without an estimator).
+    pub estimator_version: u64,
+}
+
+/// A report that cannot be accepted; `field` names the wire field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct ReportError {
+    /// The offending field.
+    pub field: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+/// Failures of the scheduler's own work (not the caller's fault).
+#[derive(Debug, thiserror::Error)]
+pub enum CoreError {
+    /// The estimator failed.
+    #[error(transparent)]
+    Estimator(#[from] EstimatorError),
+    /// A checkpoint was asked for where none can be written.
+    #[error("{0}")]
+    Precondition(&'static str),
+}
+
+/// The counters and state `GetStatus` shows.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Status {
+    /// The mode's name.
+    pub mode: &'static str,
+    /// Reports accepted.
+    pub reports: u64,
+    /// Reports refused.
+    pub reports_rejected: u64,
+    /// Closed decisions.
+    pub tuples: u64,
+    /// Dropped decisions.
+    pub tuples_dropped: u64,
+    /// Open decisions.
+    pub open_decisions: u64,
+    /// Reports naming an unknown decision.
+    pub unknown_decisions: u64,
+    /// Training iterations done.
+    pub iterations: u64,
+    /// Iterations training mode is configured for.
+    pub target_iterations: u64,
+    /// Training mode reached `target_iterations`.
+    pub done: bool,
+    /// The answering estimator's version.
+    pub estimator_version: u64,
+    /// The last iteration's mean weights.
+    pub last_mean_weights: Vec<f64>,
+    /// The last iteration's mean reward, vehicle-seconds.
+    pub last_mean_reward_s: f64,
+    /// Running reward mean, vehicle-seconds.
+    pub reward_mean_s: f64,
+    /// Running reward standard deviation, vehicle-seconds.
+    pub reward_std_s: f64,
+    /// Tuples waiting for the next iteration.
+    pub pending_tuples: u64,
+    /// The newest checkpoint written.
+    pub last_checkpoint: Option<PathBuf>,
+}
+
+/// How mixtures are chosen.
+pub enum Chooser {
+    /// The same weights every window.
+    Mixture(Vec<f64>),
+    /// The even baseline demand every window.
+    Baseline,
+    /// Dirichlet(1, …, 1) draws.
+    Random(Rng),
+    /// The estimator; it learns while `learning`.
+    Estimator {
+        /// π_ψ and its training state.
+        estimator: Box<Estimator>,
+        /// Training iterations run on closed decisions.
+        learning: bool,
+        /// Sample, or take the mean (frozen mode, or training after `done`).
+        action: Action,
+    },
+}
+
+/// One open decision.
+#[derive(Debug, Clone)]
+struct Decision {
+    run_id: u64,
+    episode_id: u64,
+    /// The window the mixture is for.
+    window_index: u32,
+    context: Vec<f32>,
+    log_weights: Vec<f32>,
+}
+
+/// What a run last did.
+#[derive(Debug, Clone)]
+struct RunState {
+    actor_id: String,
+    episode_id: u64,
+    last_seen: Instant,
+}
+
+/// Something to print as a JSON line (iterations, checkpoints, drops).
+pub type Events = tokio::sync::mpsc::UnboundedSender<String>;
+
+/// The whole state behind the service's lock.
+pub struct Core {
+    mode: ModeKind,
+    chooser: Chooser,
+    target_iterations: u64,
+    continue_training: bool,
+    checkpoint_dir: Option<PathBuf>,
+    timeout: Duration,
+    open: HashMap<u64, Decision>,
+    runs: HashMap<u64, RunState>,
+    /// The current run of each actor id.
+    actors: HashMap<String, u64>,
+    next_id: u64,
+    status: Status,
+    events: Option<Events>,
+}
+
+impl Core {
+    /// The state for a validated `config` and its chooser.
+    pub fn new(config: &FileConfig, chooser: Chooser, events: Option<Events>) -> Self {
+        let s = &config.scheduler;
+        let mut core = Self {
+            mode: s.mode,
+            chooser,
+            target_iterations: config.estimator.iterations,
+            continue_training: s.continue_training,
+            checkpoint_dir: s.checkpoint_dir.clone(),
+            timeout: Duration::from_secs_f64(s.decision_timeout_s),
+            open: HashMap::new(),
+            runs: HashMap::new(),
+            actors: HashMap::new(),
+            next_id: first_decision_id(),
+            status: Status { mode: s.mode.name(), ..Status::default() },
+            events,
+        };
+        core.refresh_estimator_status();
+        // A resumed estimator that already reached its budget stops learning at once.
+        core.check_done();
+        core
+    }
+
+    /// The mode.
+    pub fn mode(&self) -> ModeKind {
+        self.mode
+    }
+
+    /// Counters and state.
+    pub fn status(&self) -> Status {
+        let mut status = self.status.clone();
+        status.open_decisions = self.open.len() as u64;
+        status
+    }
+
+    /// Counts a report refused at the edge (before it reached [`Core::report`]).
+    pub fn count_rejected(&mut self) {
+        self.status.reports_rejected += 1;
+    }
+
+    /// Handles one report: closes its decision (training when due) and chooses the next mixture.
+    /// Nothing changes when the report is refused.
+    pub fn report(&mut self, report: Report, now: Instant) -> Result<Reply, ReportOutcome> {
+        if let Err(error) = self.validate(&report) {
+            self.status.reports_rejected += 1;
+            return Err(ReportOutcome::Invalid(error));
+        }
+        self.status.reports += 1;
+        self.sweep(now);
+        self.track_run(&report, now);
+
+        if report.decision_id != 0 {
+            match self.open.remove(&report.decision_id) {
+                None => self.status.unknown_decisions += 1,
+                Some(decision) => {
+                    self.status.tuples += 1;
+                    let tuple = Tuple {
+                        context: decision.context,
+                        log_weights: decision.log_weights,
+                        reward_s: report.total_waiting_time_s,
+                    };
+                    self.learn(tuple).map_err(ReportOutcome::Failed)?;
+                }
+            }
+        }
+        if report.episode_end {
+            return Ok(Reply { weights: Vec::new(), baseline: false, decision_id: 0, estimator_version: 0 });
+        }
+        let (weights, log_weights, baseline, version) = self.choose(&report.context).map_err(ReportOutcome::Failed)?;
+        let decision_id = self.new_decision_id();
+        self.open.insert(
+            decision_id,
+            Decision {
+                run_id: report.run_id,
+                episode_id: report.episode_id,
+                window_index: report.window_index,
+                context: report.context,
+                log_weights,
+            },
+        );
+        Ok(Reply { weights, baseline, decision_id, estimator_version: version })
+    }
+
+    /// Drops decisions whose run has been silent for longer than the timeout.
+    pub fn sweep(&mut self, now: Instant) {
+        let silent: Vec<u64> = self
+            .runs
+            .iter()
+            .filter(|(_, run)| now.duration_since(run.last_seen) > self.timeout)
+            .map(|(&id, _)| id)
+            .collect();
+        for run_id in silent {
+            if let Some(run) = self.runs.remove(&run_id) {
+                if self.actors.get(&run.actor_id) == Some(&run_id) {
+                    self.actors.remove(&run.actor_id);
+                }
+                self.drop_decisions(|d| d.run_id == run_id, "run silent past the decision timeout");
+            }
+        }
+    }
+
+    /// Writes a checkpoint of the estimator now.
+    pub fn checkpoint(&mut self) -> Result<(PathBuf, u64), CoreError> {
+        let Some(root) = self.checkpoint_dir.clone() else {
+            return Err(CoreError::Precondition("no checkpoint directory is set (--checkpoint-dir)"));
+        };
+        let Chooser::Estimator { estimator, .. } = &self.chooser else {
+            return Err(CoreError::Precondition("this mode has no estimator to checkpoint"));
+        };
+        let version = estimator.version();
+        let path = checkpoint::save(&root, estimator)?;
+        self.status.last_checkpoint = Some(path.clone());
+        self.emit(&serde_json::json!({"event": "checkpoint", "path": path, "estimator_version": version}));
+        Ok((path, version))
+    }
+
+    /// Whether this mode writes checkpoints (training with a directory).
+    pub fn checkpoints(&self) -> bool {
+        self.mode == ModeKind::Training && self.checkpoint_dir.is_some()
+    }
+
+    fn validate(&self, report: &Report) -> Result<(), ReportError> {
+        let expected = crate::config::CONTEXT_DIM;
+        if report.context.len() != expected {
+            return Err(ReportError {
+                field: "context",
+                message: format!("has {} values, expected {expected}", report.context.len()),
+            });
+        }
+        if let Some(i) = report.context.iter().position(|v| !v.is_finite() || *v < 0.0) {
+            return Err(ReportError {
+                field: "context",
+                message: format!("value {i} is {}, not a finite non-negative number", report.context[i]),
+            });
+        }
+        let wait = report.total_waiting_time_s;
+        if !(wait.is_finite() && wait >= 0.0) {
+            return Err(ReportError {
+                field: "total_waiting_time_s",
+                message: format!("is {wait}, not a finite non-negative number"),
+            });
+        }
+        if let Some(d) = self.open.get(&report.decision_id) {
+            if d.run_id != report.run_id || d.episode_id != report.episode_id {
+                return Err(ReportError {
+                    field: "decision_id",
+                    message: format!(
+                        "decision {} belongs to run {} episode {}, not run {} episode {}",
+                        report.decision_id, d.run_id, d.episode_id, report.run_id, report.episode_id
+                    ),
+                });
+            }
+            if d.window_index + 1 != report.window_index {
+                return Err(ReportError {
+                    field: "window_index",
+                    message: format!(
+                        "is {}, but decision {} was for window {}",
+                        report.window_index, report.decision_id, d.window_index
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Records the run's activity; drops what a restart or a new episode orphaned.
+    fn track_run(&mut self, report: &Report, now: Instant) {
+        let run_id = report.run_id;
+        if let Some(old) = self.actors.insert(report.actor_id.clone(), run_id)
+            && old != run_id
+        {
+            self.runs.remove(&old);
+            self.drop_decisions(|d| d.run_id == old, "the actor restarted (new run id)");
+        }
+        let episode = report.episode_id;
+        let state = self.runs.entry(run_id).or_insert_with(|| RunState {
+            actor_id: report.actor_id.clone(),
+            episode_id: episode,
+            last_seen: now,
+        });
+        state.last_seen = now;
+        if episode > state.episode_id {
+            state.episode_id = episode;
+            self.drop_decisions(|d| d.run_id == run_id && d.episode_id < episode, "the run started a later episode");
+        }
+    }
+
+    fn drop_decisions(&mut self, matches: impl Fn(&Decision) -> bool, reason: &'static str) {
+        let ids: Vec<u64> = self.open.iter().filter(|(_, d)| matches(d)).map(|(&id, _)| id).collect();
+        for id in &ids {
+            self.open.remove(id);
+        }
+        if !ids.is_empty() {
+            self.status.tuples_dropped += ids.len() as u64;
+            tracing::info!(count = ids.len(), reason, "open decisions dropped");
+            self.emit(&serde_json::json!({"event": "dropped", "decisions": ids.len(), "reason": reason}));
+        }
+    }
+
+    /// Hands a closed decision to a learning estimator; runs an iteration when one is due.
+    fn learn(&mut self, tuple: Tuple) -> Result<(), EstimatorError> {
+        let Chooser::Estimator { estimator, learning: true, .. } = &mut self.chooser else { return Ok(()) };
+        if !estimator.push(tuple) {
+            self.status.pending_tuples = estimator.pending() as u64;
+            return Ok(());
+        }
+        let span = tracing::info_span!("iteration", iteration = estimator.version() + 1);
+        let _entered = span.enter();
+        let stats = estimator.iterate()?;
+        self.after_iteration(&stats)?;
+        Ok(())
+    }
+
+    fn after_iteration(&mut self, stats: &IterationStats) -> Result<(), EstimatorError> {
+        self.refresh_estimator_status();
+        self.check_done();
+        if let Some(root) = &self.checkpoint_dir {
+            checkpoint::append_training_log(root, stats)?;
+        }
+        let mut line = serde_json::to_value(stats).unwrap_or_default();
+        line["event"] = "iteration".into();
+        line["done"] = self.status.done.into();
+        self.emit(&line);
+        if self.checkpoints() {
+            self.checkpoint().map_err(|e| match e {
+                CoreError::Estimator(e) => e,
+                CoreError::Precondition(m) => EstimatorError::Format { path: PathBuf::new(), message: m.to_owned() },
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Sets `done` once training reached its iterations, and stops learning unless continuing.
+    fn check_done(&mut self) {
+        if self.mode != ModeKind::Training {
+            return;
+        }
+        if let Chooser::Estimator { estimator, learning, .. } = &mut self.chooser
+            && estimator.version() >= self.target_iterations
+        {
+            self.status.done = true;
+            if !self.continue_training {
+                *learning = false;
+            }
+        }
+    }
+
+    fn refresh_estimator_status(&mut self) {
+        self.status.target_iterations = if self.mode == ModeKind::Training { self.target_iterations } else { 0 };
+        if let Chooser::Estimator { estimator, .. } = &self.chooser {
+            self.status.iterations = estimator.version();
+            self.status.estimator_version = estimator.version();
+            self.status.pending_tuples = estimator.pending() as u64;
+            let rewards = estimator.reward_stats();
+            self.status.reward_mean_s = rewards.mean;
+            self.status.reward_std_s = rewards.std();
+            if let Some(last) = estimator.last_iteration() {
+                self.status.last_mean_weights = last.mean_weights.clone();
+                self.status.last_mean_reward_s = last.mean_reward_s;
+            }
+        }
+    }
+
+    /// The mixture for `context`: (weights, ln weights, baseline, estimator version).
+    fn choose(&mut self, context: &[f32]) -> Result<(Vec<f32>, Vec<f32>, bool, u64), EstimatorError> {
+        Ok(match &mut self.chooser {
+            Chooser::Baseline => (Vec::new(), Vec::new(), true, 0),
+            Chooser::Mixture(w) => {
+                (w.iter().map(|&x| x as f32).collect(), w.iter().map(|&x| x.ln() as f32).collect(), false, 0)
+            }
+            Chooser::Random(rng) => {
+                let draw = dirichlet::sample(&[1.0; crate::config::GROUPS], rng);
+                (to_f32(&draw.weights), to_f32(&draw.log_weights), false, 0)
+            }
+            Chooser::Estimator { estimator, action, .. } => {
+                let draw = estimator.choose(context, *action)?;
+                (to_f32(&draw.weights), to_f32(&draw.log_weights), false, estimator.version())
+            }
+        })
+    }
+
+    fn new_decision_id(&mut self) -> u64 {
+        let id = self.next_id;
+        self.next_id = self.next_id.wrapping_add(1).max(1);
+        id
+    }
+
+    fn emit(&self, value: &serde_json::Value) {
+        if let Some(events) = &self.events {
+            // The printer may be gone at shutdown; the line is then lost, nothing else.
+            let _ = events.send(value.to_string());
+        }
+    }
+}
+
+/// Why [`Core::report`] did not answer.
+#[derive(Debug)]
+pub enum ReportOutcome {
+    /// The report was refused (INVALID_ARGUMENT).
+    Invalid(ReportError),
+    /// The scheduler failed (INTERNAL).
+    Failed(EstimatorError),
+}
+
+fn to_f32(xs: &[f64]) -> Vec<f32> {
+    xs.iter().map(|&x| x as f32).collect()
+}
+
+/// A first decision id that differs between scheduler starts (time and pid), so that a report
+/// naming a decision of a previous scheduler process is not mistaken for one of this process.
+fn first_decision_id() -> u64 {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let mut rng = Rng::seed_from_u64(nanos ^ u64::from(std::process::id()).rotate_left(32));
+    // The top bits are random, the low 32 bits count from 1: ids stay far from wrapping.
+    (rng.next_u64() & !0xFFFF_FFFF) | 1
+}

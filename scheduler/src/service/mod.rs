@@ -1,0 +1,195 @@
+//! The scheduler as a gRPC service.
+//!
+//! - [`core`]: decisions, tuples, the mode's chooser, training and checkpoints (no transport).
+//! - [`grpc`]: the tonic `Scheduler` service; wire ↔ domain at the edge; `tonic::Status`.
+//!
+//! [`serve`] wires everything in one function: the `Scheduler` service, health
+//! (tonic-health) and reflection (tonic-reflection) on one server; one `watch<bool>` says
+//! "stop"; a sweeper task drops decisions of silent runs every second until it; after the
+//! server has stopped, training mode writes its final checkpoint, and `serve` returns.
+
+pub mod core;
+pub mod grpc;
+
+use std::future::Future;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use learner::rng::Rng;
+use learner::service::auth::Token;
+use proto::v1::scheduler_server::SchedulerServer;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tonic::transport::server::TcpIncoming;
+
+use crate::checkpoint;
+use crate::config::{FileConfig, ModeKind};
+use crate::error::{ConfigError, EstimatorError};
+use crate::estimator::Estimator;
+use crate::service::core::{Chooser, Core, Events};
+use crate::service::grpc::{SchedulerService, lock};
+
+/// How long open connections may take to close after the stop signal.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(2);
+/// How often silent runs are looked for.
+const SWEEP_EVERY: Duration = Duration::from_secs(1);
+
+/// Errors of the service's set-up and shutdown.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The estimator could not be built, loaded or saved.
+    #[error(transparent)]
+    Estimator(#[from] EstimatorError),
+    /// The gRPC server failed.
+    #[error("gRPC server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Reflection could not be built from the descriptors.
+    #[error("gRPC reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// Socket set-up failed.
+    #[error("socket: {0}")]
+    Io(#[from] std::io::Error),
+    /// A blocking task panicked.
+    #[error("a scheduler task panicked")]
+    Panicked,
+}
+
+/// Builds the chooser of a validated `config`: the fixed demand, the random stream, or the
+/// estimator (new, or loaded from `scheduler.estimator`).
+///
+/// Training from a checkpoint keeps the checkpoint's network settings and counters and takes
+/// the training settings (`batch_tuples`, `iterations`, `replay_capacity`, `epochs`,
+/// `minibatches`, `learning_rate`, `entropy_coef`, `max_grad_norm`, `reward_std_floor_s`) from
+/// `config`; `training.csv` in the checkpoint directory is cut back to the resumed iteration.
+pub fn build_chooser(config: &FileConfig) -> Result<Chooser, ServiceError> {
+    config.validate()?;
+    let s = &config.scheduler;
+    Ok(match s.mode {
+        ModeKind::Fixed => {
+            if s.even {
+                Chooser::Baseline
+            } else if let Some(k) = s.group {
+                let mut w = vec![0.0; config.estimator.groups];
+                w[k] = 1.0;
+                Chooser::Mixture(w)
+            } else {
+                // `validate` guarantees one of the three.
+                Chooser::Mixture(s.mixture.clone().unwrap_or_default())
+            }
+        }
+        ModeKind::Random => Chooser::Random(Rng::seed_from_u64(s.seed)),
+        ModeKind::Frozen => {
+            // `validate` guarantees the path in frozen mode.
+            let path = s.estimator.clone().unwrap_or_default();
+            let (estimator, dir) = checkpoint::load(&path)?;
+            tracing::info!(path = %dir.display(), version = estimator.version(), "serving a frozen estimator");
+            Chooser::Estimator { estimator: Box::new(estimator), learning: false, action: s.action }
+        }
+        ModeKind::Training => {
+            let estimator = match &s.estimator {
+                Some(path) => {
+                    let (mut estimator, dir) = checkpoint::load(path)?;
+                    estimator.set_training_settings(&config.estimator)?;
+                    tracing::info!(path = %dir.display(), version = estimator.version(), "training from a checkpoint");
+                    if let Some(root) = &s.checkpoint_dir {
+                        checkpoint::truncate_training_log(root, estimator.version())?;
+                    }
+                    estimator
+                }
+                None => Estimator::new(config.estimator.clone(), s.seed)?,
+            };
+            Chooser::Estimator { estimator: Box::new(estimator), learning: true, action: s.action }
+        }
+    })
+}
+
+/// Runs the scheduler on `listener` until `shutdown` completes; then stops the server, writes
+/// the final checkpoint (training mode) and returns. `events` receives JSON lines (iterations,
+/// checkpoints, dropped decisions).
+pub async fn serve(
+    listener: TcpListener,
+    config: FileConfig,
+    token: Token,
+    events: Option<Events>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    let chooser = tokio::task::spawn_blocking({
+        let config = config.clone();
+        move || build_chooser(&config)
+    })
+    .await
+    .map_err(|_| ServiceError::Panicked)??;
+    let core = Arc::new(Mutex::new(Core::new(&config, chooser, events)));
+    let (stop_tx, stop_rx) = watch::channel(false);
+
+    let service = SchedulerService { core: core.clone(), token };
+    let server = SchedulerServer::new(service)
+        .max_decoding_message_size(proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<SchedulerServer<SchedulerService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let sweeper = tokio::spawn({
+        let core = core.clone();
+        let mut stop = stop_rx.clone();
+        async move {
+            let mut tick = tokio::time::interval(SWEEP_EVERY);
+            loop {
+                tokio::select! {
+                    _ = stop.wait_for(|s| *s) => return,
+                    _ = tick.tick() => lock(&core).sweep(Instant::now()),
+                }
+            }
+        }
+    });
+
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, mode = config.scheduler.mode.name(), "scheduler listening");
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let stop_on_shutdown = async move {
+        shutdown.await;
+        tracing::info!("stopping: closing connections, then the final checkpoint");
+        health_reporter.set_not_serving::<SchedulerServer<SchedulerService>>().await;
+        // Receivers may all be gone already; then nothing is left to stop.
+        let _ = stop_tx.send(true);
+    };
+    let server = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(server)
+        .serve_with_incoming_shutdown(incoming, stop_on_shutdown);
+    // Actors that keep their connection open would hold a graceful shutdown forever; after the
+    // grace period the remaining connections are dropped.
+    let mut grace = stop_rx.clone();
+    let served = tokio::select! {
+        served = server => served,
+        _ = async {
+            let _ = grace.wait_for(|s| *s).await;
+            tokio::time::sleep(SHUTDOWN_GRACE).await;
+        } => {
+            tracing::warn!("connections still open {SHUTDOWN_GRACE:?} after the stop; dropping them");
+            Ok(())
+        }
+    };
+    let _ = sweeper.await;
+    let saved = tokio::task::spawn_blocking(move || {
+        let mut core = lock(&core);
+        if core.checkpoints() { core.checkpoint().map(|_| ()) } else { Ok(()) }
+    })
+    .await
+    .map_err(|_| ServiceError::Panicked)?;
+    served?;
+    saved.map_err(|e| match e {
+        crate::service::core::CoreError::Estimator(e) => ServiceError::Estimator(e),
+        crate::service::core::CoreError::Precondition(m) => {
+            ServiceError::Estimator(EstimatorError::Format { path: Default::default(), message: m.to_owned() })
+        }
+    })
+}
