@@ -95,6 +95,23 @@ enum WorldCommand {
         /// Stop after this many complete episodes (default: run until SIGINT/SIGTERM).
         #[arg(long)]
         episodes: Option<u64>,
+        /// The scheduler's URL: each episode warms up under a random mixture, then asks it for
+        /// every window's demand. Without it: the even baseline demand, no warm-up.
+        #[arg(long)]
+        scheduler: Option<String>,
+        /// Window length, simulated seconds (one scheduler report per window).
+        #[arg(long, default_value_t = 600)]
+        window_s: usize,
+        /// Warm-up before each episode (with --scheduler), simulated seconds; not in the trajectory.
+        #[arg(long, default_value_t = 300)]
+        warmup_s: usize,
+        /// The folder of the demand groups `group-0.csv` … `group-8.csv`.
+        #[arg(long, default_value = "configs/scenarios")]
+        scenarios: PathBuf,
+        /// Run this learner checkpoint's policy (root or directory) instead of the learner's: no
+        /// learner connection, nothing streamed.
+        #[arg(long)]
+        frozen_policy: Option<PathBuf>,
     },
 }
 
@@ -144,11 +161,37 @@ fn main() -> anyhow::Result<()> {
             let report = run::bench(world, backend, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        WorldCommand::TrainWorker { learner, token_file, actor_id, horizon, chunk_steps, seed, episodes } => {
+        WorldCommand::TrainWorker {
+            learner,
+            token_file,
+            actor_id,
+            horizon,
+            chunk_steps,
+            seed,
+            episodes,
+            scheduler,
+            window_s,
+            warmup_s,
+            scenarios,
+            frozen_policy,
+        } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
+            anyhow::ensure!(window_s > 0, "--window-s must be positive");
             let token = learner::service::auth::Token::load(token_file.as_deref())?;
             let actor_id = actor_id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
-            let config = actor::worker::WorkerConfig { learner, token, actor_id, horizon, chunk_steps, seed };
+            let config = actor::worker::WorkerConfig {
+                learner,
+                token,
+                actor_id,
+                horizon,
+                chunk_steps,
+                seed,
+                scheduler,
+                window_s,
+                warmup_s,
+                scenarios_dir: scenarios,
+                frozen_policy,
+            };
             let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);
         }

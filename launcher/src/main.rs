@@ -3,6 +3,12 @@
 //! cleanly on Ctrl-C / SIGTERM (or after `--updates` versions): actors first, then the learner,
 //! which writes its final checkpoint. Children get `PR_SET_PDEATHSIG`, so even a `kill -9` of the
 //! launcher leaves no orphan (and an actor's SUMO dies with its actor the same way).
+//!
+//! With `--scheduler-mode` it also starts `scheduler serve` (before the actors, stopped after the
+//! learner, so a training scheduler writes its final checkpoint last) and passes `--scheduler`
+//! to every actor. With `--frozen-policy DIR` no learner is started: the actors run that policy
+//! and stream nothing (the CB-WCE training stage); the launcher then stops once a training
+//! scheduler reports `done`.
 
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
@@ -53,6 +59,26 @@ struct Args {
     /// Seed of actor i is `seed + i`.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Start a scheduler in this mode (`fixed`, `random`, `frozen`, `training`) and let the
+    /// actors ask it for every window's demand; without it the actors run the baseline demand.
+    #[arg(long)]
+    scheduler_mode: Option<String>,
+    /// The scheduler's address.
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    scheduler_listen: String,
+    /// Further `scheduler serve` arguments, whitespace-separated (e.g. "--group 3" or
+    /// "--estimator DIR" or "--iterations 50 --batch-tuples 128 --checkpoint-dir DIR").
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    scheduler_args: String,
+    /// Window length for the actors, simulated seconds.
+    #[arg(long, default_value_t = 600)]
+    window_s: usize,
+    /// Warm-up before each scheduled episode, simulated seconds.
+    #[arg(long, default_value_t = 300)]
+    warmup_s: usize,
+    /// Actors run this learner checkpoint's policy and no learner is started.
+    #[arg(long)]
+    frozen_policy: Option<PathBuf>,
 }
 
 /// Set by SIGINT or SIGTERM.
@@ -67,6 +93,8 @@ extern "C" fn request_stop(_signal: libc::c_int) {
 enum Note {
     Listening(String),
     Version(u64),
+    /// A training scheduler reached its iterations.
+    SchedulerDone,
 }
 
 fn main() -> ExitCode {
@@ -97,29 +125,62 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let (notes_tx, notes) = mpsc::channel();
 
-    let mut learner_cmd = Command::new(bin_dir.join("learner"));
-    learner_cmd
-        .args(["serve-train", "--listen", &args.listen, "--rollouts", &args.rollouts.to_string()])
-        .arg("--checkpoint-dir")
-        .arg(&args.checkpoint_dir);
-    if let Some(resume) = &args.resume {
-        learner_cmd.arg("--resume").arg(resume);
+    let mut scheduler = None;
+    let mut scheduler_url = None;
+    if let Some(mode) = &args.scheduler_mode {
+        let mut cmd = Command::new(bin_dir.join("scheduler"));
+        cmd.args(["serve", "--listen", &args.scheduler_listen, "--mode", mode])
+            .args(args.scheduler_args.split_whitespace());
+        scheduler = Some(spawn("scheduler", cmd, &token, notes_tx.clone())?);
+        scheduler_url = match notes.recv_timeout(Duration::from_secs(60)) {
+            Ok(Note::Listening(addr)) => Some(format!("http://{addr}")),
+            _ => bail!("the scheduler did not start listening"),
+        };
+        eprintln!("[launcher] scheduler ({mode}) at {}", scheduler_url.as_deref().unwrap_or_default());
     }
-    let mut learner = spawn("learner", learner_cmd, &token, notes_tx.clone())?;
-    let url = match notes.recv_timeout(Duration::from_secs(60)) {
-        Ok(Note::Listening(addr)) => format!("http://{addr}"),
-        _ => bail!("the learner did not start listening"),
-    };
-    eprintln!("[launcher] learner at {url}; starting {} actors", args.actors);
+    let mut learner = None;
+    let mut url = None;
+    if args.frozen_policy.is_none() {
+        let mut learner_cmd = Command::new(bin_dir.join("learner"));
+        learner_cmd
+            .args(["serve-train", "--listen", &args.listen, "--rollouts", &args.rollouts.to_string()])
+            .arg("--checkpoint-dir")
+            .arg(&args.checkpoint_dir);
+        if let Some(resume) = &args.resume {
+            learner_cmd.arg("--resume").arg(resume);
+        }
+        learner = Some(spawn("learner", learner_cmd, &token, notes_tx.clone())?);
+        let learner_url = match notes.recv_timeout(Duration::from_secs(60)) {
+            Ok(Note::Listening(addr)) => format!("http://{addr}"),
+            _ => bail!("the learner did not start listening"),
+        };
+        eprintln!("[launcher] learner at {learner_url}");
+        url = Some(learner_url);
+    }
+    eprintln!("[launcher] starting {} actors", args.actors);
     let mut actors = Vec::new();
     for i in 0..args.actors {
         let name = format!("actor-{i}");
         let mut cmd = Command::new(bin_dir.join("actor"));
         cmd.arg("--config")
             .arg(&args.actor_config)
-            .args(["train-worker", "--learner", &url, "--actor-id", &name])
+            .args(["train-worker", "--actor-id", &name])
             .args(["--horizon", &args.horizon.to_string(), "--chunk-steps", &args.chunk_steps.to_string()])
             .args(["--seed", &(args.seed + i as u64).to_string()]);
+        if let Some(url) = &url {
+            cmd.args(["--learner", url]);
+        }
+        if let Some(scheduler_url) = &scheduler_url {
+            cmd.args(["--scheduler", scheduler_url]).args([
+                "--window-s",
+                &args.window_s.to_string(),
+                "--warmup-s",
+                &args.warmup_s.to_string(),
+            ]);
+        }
+        if let Some(policy) = &args.frozen_policy {
+            cmd.arg("--frozen-policy").arg(policy);
+        }
         actors.push(spawn(&name, cmd, &token, notes_tx.clone())?);
     }
     drop(notes_tx);
@@ -129,30 +190,42 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if STOP.load(Ordering::Relaxed) {
             break "stop requested";
         }
-        if let Some(status) = learner.try_wait()? {
+        if let Some(learner) = &mut learner
+            && let Some(status) = learner.try_wait()?
+        {
             eprintln!("[launcher] the learner exited on its own: {status}");
             break "learner exited";
         }
+        if let Some(scheduler) = &mut scheduler
+            && let Some(status) = scheduler.try_wait()?
+        {
+            eprintln!("[launcher] the scheduler exited on its own: {status}");
+            break "scheduler exited";
+        }
         match notes.recv_timeout(Duration::from_millis(100)) {
             Ok(Note::Version(v)) => version.store(v, Ordering::Relaxed),
-            Ok(Note::Listening(_)) | Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Ok(Note::SchedulerDone) if learner.is_none() => break "the scheduler's training is done",
+            Ok(Note::Listening(_) | Note::SchedulerDone) | Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break "all outputs closed",
         }
         if args.updates.is_some_and(|n| version.load(Ordering::Relaxed) >= n) {
             break "update budget reached";
         }
     };
-    eprintln!("[launcher] stopping ({reason}): actors first, then the learner (final checkpoint)");
+    eprintln!("[launcher] stopping ({reason}): actors first, then the learner and the scheduler (final checkpoints)");
     for actor in &mut actors {
         terminate(actor);
     }
     for actor in &mut actors {
         reap(actor, Duration::from_secs(20));
     }
-    terminate(&mut learner);
-    let status = reap(&mut learner, Duration::from_secs(60));
+    let mut success = true;
+    for child in [learner.as_mut(), scheduler.as_mut()].into_iter().flatten() {
+        terminate(child);
+        success &= reap(child, Duration::from_secs(60)).is_some_and(|s| s.success());
+    }
     eprintln!("[launcher] all stopped; checkpoints in {}", args.checkpoint_dir.display());
-    Ok(if status.is_some_and(|s| s.success()) { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    Ok(if success { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 /// Spawns a child that dies with the launcher, forwarding its stdout lines with a prefix.
@@ -187,6 +260,18 @@ fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note
                         value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
                     );
                     let _ = notes.send(Note::Version(version));
+                }
+                Some("iteration") => {
+                    eprintln!(
+                        "[progress] {:>6.0} s | estimator iteration {} | mean window waiting {:.0} s | mean weights {}",
+                        started.elapsed().as_secs_f64(),
+                        value["iteration"].as_u64().unwrap_or(0),
+                        value["mean_reward_s"].as_f64().unwrap_or(f64::NAN),
+                        value["mean_weights"],
+                    );
+                    if value["done"].as_bool() == Some(true) {
+                        let _ = notes.send(Note::SchedulerDone);
+                    }
                 }
                 _ => {}
             }

@@ -1,6 +1,16 @@
 //! The environment thread: owns one SUMO, runs episodes of `horizon` steps with the current
 //! policy, and hands their chunks to the link. Everything here is synchronous.
 //!
+//! With a scheduler, every episode starts with a **warm-up**: `warmup_s` steps under a random
+//! mixture (Dirichlet(1, …, 1), drawn from the actor seed and the episode number) with the
+//! policy acting (sampled actions). The warm-up steps are **not part of the trajectory** (no
+//! sample, no reward, no policy-version entry; the episode's time starts after them): they only
+//! fill the empty network and give the context of the first report. Then window 0's report
+//! (context over the warm-up, no waiting time, no decision) gets the first mixture, and at every
+//! `window_s` boundary the next report carries the context and total waiting time of the window
+//! that ended and the decision applied in it; the episode's last report (`episode_end`) closes
+//! the last decision. The new demand applies from the next second on (`set_demand`).
+//!
 //! SUMO is started on this thread and stays on it (a TraCI child gets `PR_SET_PDEATHSIG` bound
 //! to the thread that spawned it; libsumo holds one simulation per process).
 
@@ -14,11 +24,17 @@ use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::convert::{Chunk, ChunkHeader};
 use tokio::sync::{mpsc, watch};
 
+use crate::demand::OdMatrix;
 use crate::env::{EnvError, Environment, World};
 use crate::observation::OBSERVATION_DIM;
 use crate::rng::SplitMix64;
+use crate::scenarios::{ScenarioSet, TRAINING_GROUPS};
 use crate::signal::Phase;
+use crate::worker::mixtures::{Demand, MixtureClient, MixtureError, WindowAccumulator, WindowReport, random_mixture};
 use crate::worker::{WorkerConfig, WorkerCounters, emit};
+
+/// Stream of the actor seed that draws the warm-up mixtures.
+const WARMUP_STREAM: u64 = 0x5741_524D_5550; // "WARMUP"
 
 /// Why an episode ended early.
 #[derive(Debug, thiserror::Error)]
@@ -32,6 +48,31 @@ pub enum EpisodeError {
     /// A stop was requested or the link is gone.
     #[error("stopped")]
     Stopped,
+    /// The scheduler refused a report or sent weights that do not form a mixture.
+    #[error("scheduler: {0}")]
+    Scheduler(String),
+}
+
+impl From<MixtureError> for EpisodeError {
+    fn from(error: MixtureError) -> Self {
+        match error {
+            MixtureError::Stopped => Self::Stopped,
+            MixtureError::Refused(message) => Self::Scheduler(message),
+        }
+    }
+}
+
+/// Where each window's demand comes from.
+pub enum DemandSource {
+    /// The grid's even baseline demand for the whole episode, no warm-up (no scheduler).
+    Baseline,
+    /// The scheduler, with the mixture groups 0–7.
+    Scheduler {
+        /// The handle to the scheduler task.
+        client: MixtureClient,
+        /// The nine groups (0–7 are mixed).
+        groups: Arc<ScenarioSet>,
+    },
 }
 
 /// What the environment thread needs.
@@ -44,8 +85,13 @@ pub struct EnvThread {
     pub run_id: u64,
     /// The newest policy snapshot from the learner.
     pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
-    /// Chunks to the link (bounded: the thread waits when the learner is behind).
-    pub chunks: mpsc::Sender<Chunk>,
+    /// Chunks to the link (bounded: the thread waits when the learner is behind); none with a
+    /// frozen policy (nothing is streamed).
+    pub chunks: Option<mpsc::Sender<Chunk>>,
+    /// A fixed policy instead of the learner's (`--frozen-policy`).
+    pub frozen: Option<Policy>,
+    /// Where the demand comes from.
+    pub demand: DemandSource,
     /// Set to stop.
     pub stop: Arc<AtomicBool>,
     /// Shared counters.
@@ -55,7 +101,8 @@ pub struct EnvThread {
 impl EnvThread {
     /// Runs episodes until stopped. SUMO failures restart SUMO with a new episode.
     pub fn run(mut self) {
-        let Some(mut policy) = self.wait_for_policy() else { return };
+        let frozen = self.frozen.take();
+        let Some(mut policy) = frozen.or_else(|| self.wait_for_policy()) else { return };
         let mut rng = Rng::seed_from_u64(mix(self.config.seed, u64::MAX));
         for episode_id in 0u64.. {
             if self.stop.load(Ordering::Relaxed) {
@@ -63,7 +110,15 @@ impl EnvThread {
             }
             let sumo_seed = mix(self.config.seed, episode_id) % (i32::MAX as u64);
             let started = Instant::now();
-            let mut env = match Environment::start(self.world.clone(), self.world.baseline_demand(), sumo_seed) {
+            let mut warmup_rng = Rng::seed_from_u64(mix(self.config.seed ^ WARMUP_STREAM, episode_id));
+            let initial = match self.initial_demand(&mut warmup_rng) {
+                Ok(matrix) => matrix,
+                Err(error) => {
+                    tracing::error!(%error, "no warm-up demand; stopping");
+                    return;
+                }
+            };
+            let mut env = match Environment::start(self.world.clone(), initial, sumo_seed) {
                 Ok(env) => env,
                 Err(error) => {
                     tracing::warn!(%error, episode_id, "SUMO did not start; retrying");
@@ -97,6 +152,80 @@ impl EnvThread {
                     drop(env);
                 }
             }
+        }
+    }
+
+    /// The demand SUMO starts with: the baseline, or the warm-up's random mixture.
+    fn initial_demand(&self, rng: &mut Rng) -> Result<OdMatrix, EpisodeError> {
+        match &self.demand {
+            DemandSource::Baseline => Ok(self.world.baseline_demand()),
+            DemandSource::Scheduler { groups, .. } => groups
+                .mix(&random_mixture(TRAINING_GROUPS, rng))
+                .map_err(|e| EpisodeError::Scheduler(format!("warm-up mixture: {e}"))),
+        }
+    }
+
+    /// The matrix of a scheduler's demand (None: keep the current one).
+    fn matrix_for(&self, demand: &Demand) -> Result<Option<OdMatrix>, EpisodeError> {
+        match (demand, &self.demand) {
+            (Demand::Baseline, _) => Ok(Some(self.world.baseline_demand())),
+            (Demand::Mixture(w), DemandSource::Scheduler { groups, .. }) => {
+                groups.mix(w).map(Some).map_err(|e| EpisodeError::Scheduler(format!("mixture: {e}")))
+            }
+            _ => Ok(None),
+        }
+    }
+
+    /// Asks the scheduler (when there is one) and applies its demand; returns the decision id.
+    fn next_window(&self, env: &mut Environment, report: WindowReport) -> Result<u64, EpisodeError> {
+        let DemandSource::Scheduler { client, .. } = &self.demand else { return Ok(0) };
+        let window = report.window_index;
+        let reply = client.ask(report)?;
+        if let Some(matrix) = self.matrix_for(&reply.demand)? {
+            env.set_demand(matrix)?;
+        }
+        self.counters.scheduler_reports.fetch_add(1, Ordering::Relaxed);
+        tracing::debug!(window, decision = reply.decision_id, version = reply.estimator_version, "window demand");
+        Ok(reply.decision_id)
+    }
+
+    /// The warm-up: `warmup_s` steps of the policy under the initial (random) demand, not part of
+    /// the trajectory; returns the context over them. Nothing happens without a scheduler.
+    fn warm_up(&mut self, env: &mut Environment, policy: &mut Policy, rng: &mut Rng) -> Result<Vec<f32>, EpisodeError> {
+        let n = env.world().intersections();
+        let mut decisions: Vec<Option<Phase>> = vec![None; n];
+        let mut window = WindowAccumulator::default();
+        for _ in 0..self.config.warmup_s {
+            if self.stop.load(Ordering::Relaxed) {
+                return Err(EpisodeError::Stopped);
+            }
+            if let Some(newer) = self.take_new_policy() {
+                *policy = newer;
+            }
+            let observations = env.output().observations.clone();
+            let d = policy.act(&observations, n, ActionMode::Stochastic, rng)?;
+            for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
+                *slot = Phase::from_index(a as usize);
+            }
+            let out = env.step(&decisions)?;
+            window.add(&out.metrics.intersections, out.metrics.waiting_s);
+        }
+        Ok(window.take().0)
+    }
+
+    /// The report of window `window_index` of `episode_id` with the window's `context`; the
+    /// caller fills in the waiting time, decision, time and end flag.
+    fn report(&self, episode_id: u64, window_index: u32, context: Vec<f32>) -> WindowReport {
+        WindowReport {
+            actor_id: self.config.actor_id.clone(),
+            run_id: self.run_id,
+            episode_id,
+            window_index,
+            context,
+            total_waiting_time_s: 0.0,
+            decision_id: 0,
+            time_s: 0.0,
+            episode_end: false,
         }
     }
 
@@ -146,7 +275,25 @@ impl EnvThread {
         let (mut window_index, mut chunk_start) = (0u32, 0usize);
         let mut decisions: Vec<Option<Phase>> = vec![None; n];
         let mut reward_sum = 0.0f64;
+        let scheduled = matches!(self.demand, DemandSource::Scheduler { .. });
+        let window_s = self.config.window_s;
+        let mut window = WindowAccumulator::default();
+        let mut decision = 0u64;
+        if scheduled {
+            let context = self.warm_up(env, policy, rng)?;
+            decision = self.next_window(env, self.report(episode_id, 0, context))?;
+        }
         for t in 0..horizon {
+            if scheduled && t > 0 && t % window_s == 0 {
+                let (context, waiting) = window.take();
+                let report = WindowReport {
+                    total_waiting_time_s: waiting,
+                    decision_id: decision,
+                    time_s: t as f64,
+                    ..self.report(episode_id, (t / window_s) as u32, context)
+                };
+                decision = self.next_window(env, report)?;
+            }
             if self.stop.load(Ordering::Relaxed) {
                 return Err(EpisodeError::Stopped);
             }
@@ -162,6 +309,7 @@ impl EnvThread {
                 *slot = Phase::from_index(a as usize);
             }
             let out = env.step(&decisions)?;
+            window.add(&out.metrics.intersections, out.metrics.waiting_s);
             let truncated = t + 1 == horizon;
             chunk.observations.extend_from_slice(&observations);
             chunk.actions.extend_from_slice(&d.actions);
@@ -193,11 +341,25 @@ impl EnvThread {
                 };
                 let full = std::mem::replace(&mut chunk, Trajectory::new(n, OBSERVATION_DIM));
                 // Blocks while the link (and so the learner) is behind: backpressure, no drop.
-                self.chunks.blocking_send(Chunk { header, trajectory: full }).map_err(|_| EpisodeError::Stopped)?;
-                self.counters.chunks.fetch_add(1, Ordering::Relaxed);
+                if let Some(chunks) = &self.chunks {
+                    chunks.blocking_send(Chunk { header, trajectory: full }).map_err(|_| EpisodeError::Stopped)?;
+                    self.counters.chunks.fetch_add(1, Ordering::Relaxed);
+                }
                 window_index += 1;
                 chunk_start = t + 1;
             }
+        }
+        if scheduled {
+            let (context, waiting) = window.take();
+            let windows = horizon.div_ceil(window_s) as u32;
+            let report = WindowReport {
+                total_waiting_time_s: waiting,
+                decision_id: decision,
+                time_s: horizon as f64,
+                episode_end: true,
+                ..self.report(episode_id, windows, context)
+            };
+            self.next_window(env, report)?;
         }
         Ok(reward_sum)
     }

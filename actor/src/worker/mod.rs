@@ -4,6 +4,12 @@
 //!   learner's inference `Policy` (stochastic), chunked every `chunk_steps`, truncated at the
 //!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
+//! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
+//!   retries and backoff while it is unreachable (the environment waits).
+//!
+//! With `--frozen-policy DIR` the worker connects to no learner: it loads the policy of a learner
+//! checkpoint once, runs episodes with it (sampled actions) and streams nothing; this is how the
+//! CB-WCE is trained against a frozen baseline.
 //!
 //! The two sides talk over channels only: a bounded chunk queue (the environment waits when the
 //! learner is behind) and a `watch` of the newest policy snapshot (swapped in between decisions).
@@ -12,8 +18,10 @@
 
 pub mod episode;
 pub mod link;
+pub mod mixtures;
 
 use std::io::Write;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Instant, SystemTime};
@@ -23,7 +31,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
 use crate::env::World;
-use crate::worker::episode::EnvThread;
+use crate::worker::episode::{DemandSource, EnvThread};
 
 /// Settings of one worker.
 #[derive(Debug, Clone)]
@@ -40,6 +48,17 @@ pub struct WorkerConfig {
     pub chunk_steps: usize,
     /// Seed of SUMO, the demand and the action sampling.
     pub seed: u64,
+    /// The scheduler's URL; none: the even baseline demand, no warm-up.
+    pub scheduler: Option<String>,
+    /// Window length, simulated seconds (a report at every multiple).
+    pub window_s: usize,
+    /// Warm-up before each episode with a scheduler, simulated seconds (not in the trajectory).
+    pub warmup_s: usize,
+    /// The folder holding `group-0.csv` … `group-8.csv`.
+    pub scenarios_dir: PathBuf,
+    /// A learner checkpoint (root or directory) whose policy is used instead of the learner's;
+    /// then nothing is streamed and `learner` is not contacted.
+    pub frozen_policy: Option<PathBuf>,
 }
 
 /// Counters shared by the two sides.
@@ -61,6 +80,10 @@ pub struct WorkerCounters {
     pub reconnects: AtomicU64,
     /// Version of the policy in use.
     pub policy_version: AtomicU64,
+    /// Reports answered by the scheduler.
+    pub scheduler_reports: AtomicU64,
+    /// Report attempts retried because the scheduler was unreachable.
+    pub scheduler_retries: AtomicU64,
 }
 
 /// What the worker prints when it stops.
@@ -79,6 +102,8 @@ pub struct WorkerReport {
     skipped_chunks: u64,
     reconnects: u64,
     policy_version: u64,
+    scheduler_reports: u64,
+    scheduler_retries: u64,
 }
 
 /// Errors that end the worker.
@@ -93,6 +118,21 @@ pub enum WorkerError {
     /// The environment thread panicked.
     #[error("the environment thread panicked")]
     EnvPanicked,
+    /// The frozen policy's checkpoint cannot be loaded.
+    #[error("frozen policy: {0}")]
+    FrozenPolicy(#[from] learner::LearnerError),
+    /// The demand groups cannot be loaded.
+    #[error("demand groups: {0}")]
+    Scenarios(#[from] crate::scenarios::ScenarioError),
+}
+
+/// The policy of a learner checkpoint (a root with LATEST or a checkpoint directory).
+pub fn load_frozen_policy(path: &std::path::Path) -> Result<learner::inference::Policy, learner::LearnerError> {
+    let files = learner::checkpoint::read_files(path)?;
+    let config: learner::service::config::ServeTrainConfig = toml::from_str(&files.config_toml)
+        .map_err(|source| learner::error::ConfigError::Parse { path: files.path.join("config.toml"), source })?;
+    let trained = learner::checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
+    Ok(trained.policy())
 }
 
 /// A run id drawn anew at every start (time and process id, mixed).
@@ -134,27 +174,70 @@ pub fn run(
         tonic::transport::Endpoint::from_shared(config.learner.clone())
             .map(|e| e.connect_timeout(std::time::Duration::from_secs(2)).tcp_nodelay(true).connect_lazy())
     })?;
+    let frozen = match &config.frozen_policy {
+        Some(path) => {
+            let policy = load_frozen_policy(path)?;
+            counters.policy_version.store(policy.version(), Ordering::Relaxed);
+            emit(
+                &serde_json::json!({"event": "policy", "run_id": run_id, "version": policy.version(), "frozen": true}),
+            );
+            Some(policy)
+        }
+        None => None,
+    };
+    let (demand, mixture_requests) = match &config.scheduler {
+        Some(url) => {
+            let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
+            let channel = runtime.block_on(async {
+                tonic::transport::Endpoint::from_shared(url.clone())
+                    .map(|e| e.connect_timeout(std::time::Duration::from_secs(2)).tcp_nodelay(true).connect_lazy())
+            })?;
+            let (client, requests) = mixtures::channel();
+            (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
+        }
+        None => (DemandSource::Baseline, None),
+    };
+    let streams = frozen.is_none();
     let env_thread = EnvThread {
         world,
         config: config.clone(),
         run_id,
         policies: policy_rx,
-        chunks: chunk_tx,
+        chunks: streams.then_some(chunk_tx),
+        frozen,
+        demand,
         stop: stop_flag.clone(),
         counters: counters.clone(),
     };
     let env = std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?;
 
     runtime.block_on(async {
-        let watcher = tokio::spawn(link::watch_policies(
-            channel.clone(),
-            config.token.clone(),
-            config.actor_id.clone(),
-            policy_tx,
-            stop_rx.clone(),
-        ));
-        let pusher =
-            tokio::spawn(link::push_chunks(channel, config.token.clone(), chunk_rx, counters.clone(), stop_rx));
+        let mut tasks = Vec::new();
+        if streams {
+            tasks.push(tokio::spawn(link::watch_policies(
+                channel.clone(),
+                config.token.clone(),
+                config.actor_id.clone(),
+                policy_tx,
+                stop_rx.clone(),
+            )));
+            tasks.push(tokio::spawn(link::push_chunks(
+                channel,
+                config.token.clone(),
+                chunk_rx,
+                counters.clone(),
+                stop_rx.clone(),
+            )));
+        }
+        if let Some((channel, requests)) = mixture_requests {
+            tasks.push(tokio::spawn(mixtures::serve_requests(
+                channel,
+                config.token.clone(),
+                requests,
+                counters.clone(),
+                stop_rx.clone(),
+            )));
+        }
         let mut terminate = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         let mut tick = tokio::time::interval(std::time::Duration::from_millis(100));
         loop {
@@ -172,8 +255,9 @@ pub fn run(
         tracing::info!("worker stopping");
         stop_flag.store(true, Ordering::Relaxed);
         let _ = stop_tx.send(true);
-        let _ = watcher.await;
-        let _ = pusher.await;
+        for task in tasks {
+            let _ = task.await;
+        }
         Ok::<(), std::io::Error>(())
     })?;
     env.join().map_err(|_| WorkerError::EnvPanicked)?;
@@ -194,5 +278,7 @@ pub fn run(
         skipped_chunks: load(&c.skipped_chunks),
         reconnects: load(&c.reconnects),
         policy_version: load(&c.policy_version),
+        scheduler_reports: load(&c.scheduler_reports),
+        scheduler_retries: load(&c.scheduler_retries),
     })
 }

@@ -1,0 +1,264 @@
+//! The worker's side of the scheduler: window reports out, demand mixtures in (paper §3.3).
+//!
+//! The environment thread holds a [`MixtureClient`] and asks it synchronously at every window
+//! boundary ([`MixtureClient::ask`] blocks: the simulation waits for its next demand). An async
+//! task ([`serve_requests`]) makes the `ReportWindow` call; when the scheduler cannot be reached
+//! it retries the same report with exponential backoff (100 ms doubling to 5 s) until it answers
+//! or the worker stops, counting each retry in `scheduler_retries`. A refusal
+//! (INVALID_ARGUMENT, UNAUTHENTICATED, …) is not retried: the episode is abandoned.
+//!
+//! Wire types of the scheduler appear only in this file.
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use learner::service::auth::{BearerAuth, Token, client_interceptor};
+use proto::v1;
+use proto::v1::scheduler_client::SchedulerClient;
+use tokio::sync::{mpsc, oneshot, watch};
+use tonic::transport::Channel;
+
+use crate::worker::WorkerCounters;
+
+/// First and largest wait between attempts.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(5);
+
+/// One window report (see `proto/traffic/v1/scheduler.proto` for every field's unit).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowReport {
+    /// The actor's stable name.
+    pub actor_id: String,
+    /// The run id.
+    pub run_id: u64,
+    /// The episode.
+    pub episode_id: u64,
+    /// Index of the window about to start (the number of windows at the episode's end).
+    pub window_index: u32,
+    /// Mean speed (m/s) and density (veh/km/lane) per intersection, interleaved.
+    pub context: Vec<f32>,
+    /// Vehicle-seconds of waiting in the window that ended.
+    pub total_waiting_time_s: f64,
+    /// The decision applied in the window that ended (0 for the warm-up).
+    pub decision_id: u64,
+    /// Simulated seconds since the episode started (the warm-up not counted).
+    pub time_s: f64,
+    /// The episode's last report.
+    pub episode_end: bool,
+}
+
+/// The demand the scheduler chose.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Demand {
+    /// Mixture weights over groups 0–7.
+    Mixture(Vec<f64>),
+    /// The grid's even baseline demand.
+    Baseline,
+    /// Nothing (the reply to an episode end).
+    None,
+}
+
+/// A reply, as the environment uses it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MixtureReply {
+    /// The demand for the next window.
+    pub demand: Demand,
+    /// The decision id to send back at the window's end.
+    pub decision_id: u64,
+    /// The estimator version that chose.
+    pub estimator_version: u64,
+}
+
+/// Why no reply came.
+#[derive(Debug, thiserror::Error)]
+pub enum MixtureError {
+    /// The worker is stopping.
+    #[error("stopped")]
+    Stopped,
+    /// The scheduler refused the report.
+    #[error("the scheduler refused the report: {0}")]
+    Refused(String),
+}
+
+type Request = (WindowReport, oneshot::Sender<Result<MixtureReply, MixtureError>>);
+
+/// The environment thread's handle.
+pub struct MixtureClient {
+    requests: mpsc::Sender<Request>,
+}
+
+impl MixtureClient {
+    /// Sends `report` and waits for the reply (blocking; call from the environment thread).
+    pub fn ask(&self, report: WindowReport) -> Result<MixtureReply, MixtureError> {
+        let (tx, rx) = oneshot::channel();
+        self.requests.blocking_send((report, tx)).map_err(|_| MixtureError::Stopped)?;
+        rx.blocking_recv().map_err(|_| MixtureError::Stopped)?
+    }
+}
+
+/// A client and its request queue, for [`serve_requests`].
+pub fn channel() -> (MixtureClient, mpsc::Receiver<Request>) {
+    let (requests, rx) = mpsc::channel(1);
+    (MixtureClient { requests }, rx)
+}
+
+fn to_wire(r: WindowReport) -> v1::WindowReport {
+    v1::WindowReport {
+        actor_id: r.actor_id,
+        run_id: r.run_id,
+        episode_id: r.episode_id,
+        window_index: r.window_index,
+        context: r.context,
+        total_waiting_time_s: r.total_waiting_time_s,
+        decision_id: r.decision_id,
+        time_s: r.time_s,
+        episode_end: r.episode_end,
+    }
+}
+
+fn from_wire(r: v1::MixtureReply) -> Result<MixtureReply, MixtureError> {
+    let demand = if r.baseline {
+        Demand::Baseline
+    } else if r.decision_id == 0 {
+        Demand::None
+    } else {
+        let weights: Vec<f64> = r.weights.iter().map(|&w| f64::from(w)).collect();
+        let sum: f64 = weights.iter().sum();
+        // f32 weights sum to 1 within ~1e-6; renormalising in f64 meets the mixture's check.
+        if !(sum.is_finite() && sum > 0.5 && weights.iter().all(|w| *w >= 0.0)) {
+            return Err(MixtureError::Refused(format!("the scheduler sent unusable weights {:?}", r.weights)));
+        }
+        Demand::Mixture(weights.iter().map(|w| w / sum).collect())
+    };
+    Ok(MixtureReply { demand, decision_id: r.decision_id, estimator_version: r.estimator_version })
+}
+
+/// Answers the environment thread's requests until stopped.
+pub async fn serve_requests(
+    channel: Channel,
+    token: Token,
+    mut requests: mpsc::Receiver<Request>,
+    counters: Arc<WorkerCounters>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut client: SchedulerClient<tonic::service::interceptor::InterceptedService<Channel, BearerAuth>> =
+        SchedulerClient::with_interceptor(channel, client_interceptor(token));
+    loop {
+        let request = tokio::select! {
+            _ = stop.wait_for(|s| *s) => return,
+            request = requests.recv() => request,
+        };
+        let Some((report, reply)) = request else { return };
+        let wire = to_wire(report);
+        let mut delay = BACKOFF_MIN;
+        let outcome = loop {
+            let call = tokio::select! {
+                _ = stop.wait_for(|s| *s) => return,
+                call = client.report_window(wire.clone()) => call,
+            };
+            match call {
+                Ok(response) => break from_wire(response.into_inner()),
+                Err(status) if retryable(status.code()) => {
+                    tracing::warn!(code = ?status.code(), message = status.message(), ?delay, "scheduler unreachable; retrying");
+                    counters.scheduler_retries.fetch_add(1, Ordering::Relaxed);
+                    tokio::select! {
+                        _ = stop.wait_for(|s| *s) => return,
+                        _ = tokio::time::sleep(delay) => {}
+                    }
+                    delay = (delay * 2).min(BACKOFF_MAX);
+                }
+                Err(status) => break Err(MixtureError::Refused(format!("{:?}: {}", status.code(), status.message()))),
+            }
+        };
+        // The environment thread may have stopped meanwhile; then nobody needs the reply.
+        let _ = reply.send(outcome);
+    }
+}
+
+/// Failures that a later attempt can fix (the scheduler is down, restarting or busy).
+fn retryable(code: tonic::Code) -> bool {
+    matches!(
+        code,
+        tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
+    )
+}
+
+/// A Dirichlet(1, …, 1) draw over `groups` from `rng`: normalised Exp(1) variables, the warm-up's
+/// random mixture.
+pub fn random_mixture(groups: usize, rng: &mut learner::rng::Rng) -> Vec<f64> {
+    // 1 − u is in (0, 1], so −ln(1 − u) is finite and non-negative.
+    let x: Vec<f64> = (0..groups).map(|_| -(1.0 - rng.next_f64()).ln()).collect();
+    let sum: f64 = x.iter().sum();
+    if sum > 0.0 { x.iter().map(|v| v / sum).collect() } else { vec![1.0 / groups as f64; groups] }
+}
+
+/// Sums the per-step window context and waiting time over a window.
+#[derive(Debug, Clone, Default)]
+pub struct WindowAccumulator {
+    sums: Vec<[f64; 2]>,
+    steps: u64,
+    waiting_s: f64,
+}
+
+impl WindowAccumulator {
+    /// Adds one step's per-intersection [speed, density] and its waiting vehicle-seconds.
+    pub fn add(&mut self, intersections: &[[f64; 2]], waiting_s: f64) {
+        if self.sums.len() != intersections.len() {
+            self.sums = vec![[0.0; 2]; intersections.len()];
+        }
+        for (s, v) in self.sums.iter_mut().zip(intersections) {
+            s[0] += v[0];
+            s[1] += v[1];
+        }
+        self.steps += 1;
+        self.waiting_s += waiting_s;
+    }
+
+    /// The window's context (means over its steps, interleaved) and total waiting time; resets.
+    pub fn take(&mut self) -> (Vec<f32>, f64) {
+        let n = self.steps.max(1) as f64;
+        let context = self.sums.iter().flat_map(|s| [(s[0] / n) as f32, (s[1] / n) as f32]).collect();
+        let waiting = self.waiting_s;
+        *self = Self::default();
+        (context, waiting)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_mixtures_are_on_the_simplex_and_the_accumulator_averages() {
+        let mut rng = learner::rng::Rng::seed_from_u64(1);
+        let w = random_mixture(8, &mut rng);
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12 && w.iter().all(|x| *x >= 0.0));
+        assert_ne!(w, random_mixture(8, &mut rng));
+        let mut acc = WindowAccumulator::default();
+        acc.add(&[[10.0, 20.0], [2.0, 0.0]], 3.0);
+        acc.add(&[[12.0, 40.0], [4.0, 10.0]], 5.0);
+        let (context, waiting) = acc.take();
+        assert_eq!(context, vec![11.0, 30.0, 3.0, 5.0]);
+        assert_eq!(waiting, 8.0);
+        assert_eq!(acc.take().1, 0.0);
+    }
+
+    #[test]
+    fn replies_become_demands() {
+        let reply = |weights: Vec<f32>, baseline, decision_id| v1::MixtureReply {
+            weights,
+            baseline,
+            decision_id,
+            mode: "fixed".into(),
+            estimator_version: 0,
+        };
+        assert_eq!(from_wire(reply(vec![], true, 5)).unwrap().demand, Demand::Baseline);
+        assert_eq!(from_wire(reply(vec![], false, 0)).unwrap().demand, Demand::None);
+        let Demand::Mixture(w) = from_wire(reply(vec![0.5, 0.25, 0.25], false, 7)).unwrap().demand else {
+            panic!("a mixture")
+        };
+        assert_eq!(w, vec![0.5, 0.25, 0.25]);
+        assert!(from_wire(reply(vec![-1.0, 2.0], false, 7)).is_err());
+    }
+}
