@@ -128,11 +128,7 @@ pub enum WorkerError {
 
 /// The policy of a learner checkpoint (a root with LATEST or a checkpoint directory).
 pub fn load_frozen_policy(path: &std::path::Path) -> Result<learner::inference::Policy, learner::LearnerError> {
-    let files = learner::checkpoint::read_files(path)?;
-    let config: learner::service::config::ServeTrainConfig = toml::from_str(&files.config_toml)
-        .map_err(|source| learner::error::ConfigError::Parse { path: files.path.join("config.toml"), source })?;
-    let trained = learner::checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
-    Ok(trained.policy())
+    learner::service::run::load_checkpoint_policy(path).map(|(_, policy)| policy)
 }
 
 /// A run id drawn anew at every start (time and process id, mixed).

@@ -371,10 +371,10 @@ impl Pipeline {
             }
             let iteration = ev.value["iteration"].as_u64().unwrap_or(0);
             eprintln!(
-                "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window waiting {:.0} s | mean weights {}",
+                "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window waiting {:.0} veh·s | mean weights {}",
                 started.elapsed().as_secs_f64(),
                 e.iterations,
-                ev.value["mean_reward"].as_f64().unwrap_or(f64::NAN),
+                ev.value["mean_reward_s"].as_f64().unwrap_or(f64::NAN),
                 ev.value["mean_weights"],
             );
             (iteration >= e.iterations).then_some(iteration)

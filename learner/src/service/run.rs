@@ -154,7 +154,7 @@ pub fn serve_checkpoint(args: ServeArgs, stop: &AtomicBool) -> Result<(), RunErr
 /// The policy of a checkpoint (its root, which follows `LATEST`, or one `update-*` directory),
 /// with the configuration it was trained with: what `learner serve`, the actors' frozen-policy
 /// mode and the evaluation run.
-pub fn load_checkpoint_policy(path: &std::path::Path) -> Result<(ServeTrainConfig, Policy), RunError> {
+pub fn load_checkpoint_policy(path: &std::path::Path) -> Result<(ServeTrainConfig, Policy), LearnerError> {
     let files = checkpoint::read_files(path)?;
     let config: ServeTrainConfig = toml::from_str(&files.config_toml)
         .map_err(|source| ConfigError::Parse { path: files.path.join("config.toml"), source })
