@@ -9,7 +9,7 @@
 //! later episode (the actor abandoned the episode after a SUMO failure), or when their run has
 //! sent nothing for `decision_timeout_s` wall seconds (the actor died).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -114,6 +114,10 @@ pub struct Status {
     pub pending_tuples: u64,
     /// The newest checkpoint written.
     pub last_checkpoint: Option<PathBuf>,
+    /// Closed decisions per actor id.
+    pub tuples_by_actor: BTreeMap<String, u64>,
+    /// Open decisions per actor id.
+    pub open_by_actor: BTreeMap<String, u64>,
 }
 
 /// How mixtures are chosen.
@@ -138,6 +142,7 @@ pub enum Chooser {
 /// One open decision.
 #[derive(Debug, Clone)]
 struct Decision {
+    actor_id: String,
     run_id: u64,
     episode_id: u64,
     /// The window the mixture is for.
@@ -207,12 +212,10 @@ impl Core {
     pub fn status(&self) -> Status {
         let mut status = self.status.clone();
         status.open_decisions = self.open.len() as u64;
+        for d in self.open.values() {
+            *status.open_by_actor.entry(d.actor_id.clone()).or_default() += 1;
+        }
         status
-    }
-
-    /// Counts a report refused at the edge (before it reached [`Core::report`]).
-    pub fn count_rejected(&mut self) {
-        self.status.reports_rejected += 1;
     }
 
     /// Handles one report: closes its decision (training when due) and chooses the next mixture.
@@ -231,6 +234,7 @@ impl Core {
                 None => self.status.unknown_decisions += 1,
                 Some(decision) => {
                     self.status.tuples += 1;
+                    *self.status.tuples_by_actor.entry(decision.actor_id).or_default() += 1;
                     let tuple = Tuple {
                         context: decision.context,
                         log_weights: decision.log_weights,
@@ -248,6 +252,7 @@ impl Core {
         self.open.insert(
             decision_id,
             Decision {
+                actor_id: report.actor_id,
                 run_id: report.run_id,
                 episode_id: report.episode_id,
                 window_index: report.window_index,
@@ -289,6 +294,12 @@ impl Core {
         self.status.last_checkpoint = Some(path.clone());
         self.emit(&serde_json::json!({"event": "checkpoint", "path": path, "estimator_version": version}));
         Ok((path, version))
+    }
+
+    /// Drops the event sender, so the printer ends even while connection tasks still hold the
+    /// core (after the shutdown grace period they are abandoned, not joined).
+    pub fn close_events(&mut self) {
+        self.events = None;
     }
 
     /// Whether this mode writes checkpoints (training with a directory).
@@ -490,4 +501,126 @@ fn first_decision_id() -> u64 {
     let mut rng = Rng::seed_from_u64(nanos ^ u64::from(std::process::id()).rotate_left(32));
     // The top bits are random, the low 32 bits count from 1: ids stay far from wrapping.
     (rng.next_u64() & !0xFFFF_FFFF) | 1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::build_chooser;
+
+    fn report(actor: &str, run_id: u64, episode_id: u64, window_index: u32, decision_id: u64, wait: f64) -> Report {
+        Report {
+            actor_id: actor.to_owned(),
+            run_id,
+            episode_id,
+            window_index,
+            context: (0..18).map(|i| if i % 2 == 0 { 8.0 } else { 30.0 + i as f32 }).collect(),
+            total_waiting_time_s: wait,
+            decision_id,
+            episode_end: false,
+        }
+    }
+
+    fn core(toml_text: &str) -> Core {
+        let config: FileConfig = toml::from_str(toml_text).expect("config");
+        let chooser = build_chooser(&config).expect("chooser");
+        Core::new(&config, chooser, None)
+    }
+
+    #[test]
+    fn reports_close_decisions_into_tuples_and_training_reaches_done() {
+        let dir = std::env::temp_dir().join(format!("sched-core-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut c = core(&format!(
+            "[scheduler]\nmode = \"training\"\ncheckpoint_dir = {:?}\n[estimator]\nbatch_tuples = 2\niterations = 1\n",
+            dir.display().to_string()
+        ));
+        let now = Instant::now();
+        let r0 = c.report(report("a", 1, 0, 0, 0, 0.0), now).expect("window 0");
+        assert_eq!(r0.weights.len(), 8);
+        assert!((r0.weights.iter().sum::<f32>() - 1.0).abs() < 1e-5 && !r0.baseline && r0.decision_id != 0);
+        let r1 = c.report(report("a", 1, 0, 1, r0.decision_id, 900.0), now).expect("window 1");
+        assert_ne!(r1.decision_id, r0.decision_id);
+        assert_eq!(c.status().tuples, 1);
+        assert_eq!(c.status().iterations, 0);
+        let end = Report { episode_end: true, ..report("a", 1, 0, 2, r1.decision_id, 1500.0) };
+        let r2 = c.report(end, now).expect("episode end");
+        assert_eq!((r2.decision_id, r2.weights.len()), (0, 0));
+        let s = c.status();
+        assert_eq!((s.tuples, s.iterations, s.open_decisions, s.estimator_version), (2, 1, 0, 1));
+        assert!(s.done);
+        assert_eq!(s.tuples_by_actor.get("a"), Some(&2));
+        assert!((s.last_mean_reward_s - 1200.0).abs() < 1e-9);
+        assert_eq!(s.last_mean_weights.len(), 8);
+        assert!(dir.join("LATEST").exists() && dir.join("training.csv").exists());
+        // Done without --continue: tuples are still counted, but no longer trained on.
+        let r3 = c.report(report("a", 1, 1, 0, 0, 0.0), now).expect("next episode");
+        c.report(report("a", 1, 1, 1, r3.decision_id, 10.0), now).expect("window 1");
+        c.report(report("a", 1, 1, 2, 0, 10.0), now).expect("no decision");
+        assert_eq!(c.status().tuples, 3);
+        assert_eq!(c.status().iterations, 1);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn bad_reports_are_refused_naming_the_field_and_change_nothing() {
+        let mut c = core("[scheduler]\nmode = \"random\"\n");
+        let now = Instant::now();
+        let d = c.report(report("a", 1, 0, 0, 0, 0.0), now).expect("window 0").decision_id;
+        let mut short = report("a", 1, 0, 1, d, 5.0);
+        short.context.pop();
+        let mut nan = report("a", 1, 0, 1, d, 5.0);
+        nan.context[3] = f32::NAN;
+        let cases = [
+            (short, "context"),
+            (nan, "context"),
+            (report("a", 1, 0, 1, d, -1.0), "total_waiting_time_s"),
+            (report("b", 2, 0, 1, d, 5.0), "decision_id"),
+            (report("a", 1, 0, 3, d, 5.0), "window_index"),
+        ];
+        for (bad, field) in cases {
+            match c.report(bad, now) {
+                Err(ReportOutcome::Invalid(e)) => assert_eq!(e.field, field, "{e}"),
+                other => panic!("expected INVALID_ARGUMENT on {field}, got {other:?}"),
+            }
+        }
+        let s = c.status();
+        assert_eq!((s.reports, s.reports_rejected, s.tuples, s.open_decisions), (1, 5, 0, 1));
+        c.report(report("a", 1, 0, 1, d, 5.0), now).expect("the right report still closes it");
+        assert_eq!(c.status().tuples, 1);
+        // An id this process never handed out is counted and the report still answered.
+        c.report(report("a", 1, 0, 2, 12345, 5.0), now).expect("unknown decision");
+        assert_eq!(c.status().unknown_decisions, 1);
+    }
+
+    #[test]
+    fn restarts_later_episodes_and_silence_drop_open_decisions() {
+        let mut c = core("[scheduler]\nmode = \"fixed\"\ngroup = 3\ndecision_timeout_s = 5.0\n");
+        let now = Instant::now();
+        let r = c.report(report("a", 1, 0, 0, 0, 0.0), now).expect("window 0");
+        assert_eq!(r.weights, vec![0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
+        // The same actor under a new run id: it restarted, its decision can never close.
+        c.report(report("a", 2, 0, 0, 0, 0.0), now).expect("new run");
+        assert_eq!(c.status().tuples_dropped, 1);
+        // A later episode of the same run abandons the earlier one's decision.
+        c.report(report("a", 2, 1, 0, 0, 0.0), now).expect("next episode");
+        assert_eq!(c.status().tuples_dropped, 2);
+        // Silence past the timeout drops the rest.
+        c.report(report("b", 7, 0, 0, 0, 0.0), now).expect("another actor");
+        assert_eq!(c.status().open_decisions, 2);
+        assert_eq!(c.status().open_by_actor.get("b"), Some(&1));
+        c.sweep(now + Duration::from_secs(4));
+        assert_eq!(c.status().open_decisions, 2);
+        c.sweep(now + Duration::from_secs(6));
+        assert_eq!((c.status().open_decisions, c.status().tuples_dropped), (0, 4));
+        assert!(matches!(c.checkpoint(), Err(CoreError::Precondition(_))));
+    }
+
+    #[test]
+    fn fixed_even_hands_out_the_baseline() {
+        let mut c = core("[scheduler]\nmode = \"fixed\"\neven = true\n");
+        let r = c.report(report("a", 1, 0, 0, 0, 0.0), Instant::now()).expect("window 0");
+        assert!(r.baseline && r.weights.is_empty() && r.decision_id != 0);
+        assert_eq!(c.status().mode, "fixed");
+    }
 }

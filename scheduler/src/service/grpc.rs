@@ -64,6 +64,8 @@ fn status_to_wire(s: CoreStatus) -> v1::SchedulerStatus {
         reward_std_s: s.reward_std_s,
         pending_tuples: s.pending_tuples,
         last_checkpoint: s.last_checkpoint.map(|p| p.display().to_string()).unwrap_or_default(),
+        tuples_by_actor: s.tuples_by_actor.into_iter().collect(),
+        open_by_actor: s.open_by_actor.into_iter().collect(),
     }
 }
 

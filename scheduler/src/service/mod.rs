@@ -181,7 +181,9 @@ pub async fn serve(
     let _ = sweeper.await;
     let saved = tokio::task::spawn_blocking(move || {
         let mut core = lock(&core);
-        if core.checkpoints() { core.checkpoint().map(|_| ()) } else { Ok(()) }
+        let saved = if core.checkpoints() { core.checkpoint().map(|_| ()) } else { Ok(()) };
+        core.close_events();
+        saved
     })
     .await
     .map_err(|_| ServiceError::Panicked)?;

@@ -1,0 +1,238 @@
+//! The scheduler on loopback with real processes: a `scheduler` in training mode fed by two real
+//! `actor train-worker --frozen-policy` processes on real SUMO, then frozen mode serving the
+//! estimator it wrote, the refusal paths, and a `kill -9` of an actor with an open decision.
+//!
+//! Needs the release binaries: `cargo build --release -p actor -p learner -p scheduler`
+//! (`make test` builds them as part of `cargo test --release --workspace`). The tests run one
+//! at a time (two SUMO actors on a 2-core machine).
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use integration_tests::{Child, binary, root};
+use learner::service::auth::{Token, client_interceptor};
+use proto::v1;
+use proto::v1::scheduler_client::SchedulerClient;
+use tonic::Code;
+
+const TOKEN: &str = "test-token-7";
+/// The process tests share the two cores: one at a time.
+static PROCESSES: Mutex<()> = Mutex::new(());
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
+}
+
+/// The address a child printed in its `listening` line.
+fn listening(child: &mut Child, what: &str) -> String {
+    let line =
+        child.wait_for_line("\"listening\"", Duration::from_secs(30)).unwrap_or_else(|| panic!("{what} listens"));
+    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
+    format!("http://{}", value["addr"].as_str().expect("an address"))
+}
+
+/// A freshly initialised policy checkpoint: a learner started and stopped at once writes
+/// `update-00000000` on SIGTERM.
+fn initial_policy(dir: &Path) -> std::path::PathBuf {
+    let root_dir = dir.join("policy");
+    let mut command = Command::new(binary("learner"));
+    command
+        .args(["serve-train", "--listen", "127.0.0.1:0", "--checkpoint-dir"])
+        .arg(&root_dir)
+        .env("LEARNER_TOKEN", TOKEN);
+    let mut learner = Child::spawn(command);
+    listening(&mut learner, "the learner");
+    learner.signal(libc::SIGTERM);
+    let exit = learner.wait_exit(Duration::from_secs(30)).expect("the learner stops");
+    assert!(exit.success(), "{exit:?}");
+    assert!(root_dir.join("LATEST").is_file(), "the initial policy checkpoint");
+    root_dir
+}
+
+fn start_scheduler(args: &[&str]) -> (Child, String) {
+    let mut command = Command::new(binary("scheduler"));
+    command.args(["serve", "--listen", "127.0.0.1:0"]).args(args).env("LEARNER_TOKEN", TOKEN);
+    let mut scheduler = Child::spawn(command);
+    let url = listening(&mut scheduler, "the scheduler");
+    (scheduler, url)
+}
+
+/// An actor with a frozen policy asking `scheduler` for its demand, 60 s windows.
+fn start_actor(scheduler: &str, policy: &Path, name: &str, seed: u64, horizon: usize) -> Child {
+    let mut command = Command::new(binary("actor"));
+    command
+        .current_dir(root())
+        .arg("--config")
+        .arg(root().join("configs/actor.toml"))
+        .args(["train-worker", "--scheduler", scheduler, "--actor-id", name, "--frozen-policy"])
+        .arg(policy)
+        .args(["--window-s", "60", "--warmup-s", "30", "--horizon", &horizon.to_string()])
+        .args(["--chunk-steps", "60", "--seed", &seed.to_string()])
+        .env("LEARNER_TOKEN", TOKEN);
+    let mut actor = Child::spawn(command);
+    actor.wait_for_line("\"started\"", Duration::from_secs(60)).expect("the actor starts");
+    actor
+}
+
+fn status(rt: &tokio::runtime::Runtime, url: &str) -> v1::SchedulerStatus {
+    rt.block_on(async {
+        // GetStatus needs no token.
+        let mut client = SchedulerClient::connect(url.to_owned()).await.expect("the scheduler answers");
+        client.get_status(v1::SchedulerStatusRequest {}).await.expect("status").into_inner()
+    })
+}
+
+fn wait_status(
+    rt: &tokio::runtime::Runtime,
+    url: &str,
+    timeout: Duration,
+    what: &str,
+    done: impl Fn(&v1::SchedulerStatus) -> bool,
+) -> v1::SchedulerStatus {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let s = status(rt, url);
+        if done(&s) {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}; last status: {s:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn report(context_len: usize, decision_id: u64) -> v1::WindowReport {
+    v1::WindowReport {
+        actor_id: "probe".into(),
+        run_id: 99,
+        episode_id: 0,
+        window_index: u32::from(decision_id != 0),
+        context: (0..context_len).map(|i| if i % 2 == 0 { 9.0 } else { 25.0 }).collect(),
+        total_waiting_time_s: 0.0,
+        decision_id,
+        time_s: 0.0,
+        episode_end: false,
+    }
+}
+
+/// ReportWindow with the token.
+fn ask(rt: &tokio::runtime::Runtime, url: &str, request: v1::WindowReport) -> Result<v1::MixtureReply, tonic::Status> {
+    rt.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(url.to_owned()).expect("url").connect().await.expect("connect");
+        let token = Token::new(TOKEN).expect("token");
+        let mut client = SchedulerClient::with_interceptor(channel, client_interceptor(token));
+        client.report_window(request).await.map(tonic::Response::into_inner)
+    })
+}
+
+#[test]
+fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
+    let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
+    let started = Instant::now();
+    let dir = std::env::temp_dir().join(format!("scheduler-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let rt = runtime();
+    let policy = initial_policy(&dir);
+    let estimator_dir = dir.join("estimator");
+
+    // 1. Training mode: 6 tuples per iteration, 2 iterations; two actors of 4 windows each.
+    let est = estimator_dir.to_str().expect("utf-8 path");
+    let (mut scheduler, url) = start_scheduler(&[
+        "--mode",
+        "training",
+        "--batch-tuples",
+        "6",
+        "--iterations",
+        "2",
+        "--checkpoint-dir",
+        est,
+        "--decision-timeout-s",
+        "3",
+    ]);
+    let mut a = start_actor(&url, &policy, "actor-a", 1, 240);
+    let mut b = start_actor(&url, &policy, "actor-b", 2, 240);
+    let s = wait_status(&rt, &url, Duration::from_secs(90), "2 iterations with tuples from both actors", |s| {
+        s.done && s.iterations >= 2 && s.tuples_by_actor.len() == 2
+    });
+    assert_eq!(s.mode, "training");
+    assert!(s.tuples >= 12, "{s:?}");
+    assert!(s.tuples_by_actor.values().all(|&n| n >= 1), "{s:?}");
+    assert_eq!(s.estimator_version, s.iterations);
+    assert_eq!(s.last_mean_weights.len(), 8);
+    assert!((s.last_mean_weights.iter().sum::<f32>() - 1.0).abs() < 1e-3, "{s:?}");
+    assert!(s.last_mean_reward_s > 0.0 && s.reward_std_s > 0.0, "waiting time was reported: {s:?}");
+    assert!(estimator_dir.join("LATEST").is_file());
+    let log = std::fs::read_to_string(estimator_dir.join("training.csv")).expect("training.csv");
+    assert!(log.starts_with("iteration,tuples,trained_on,mean_reward_s,w0,"), "{log}");
+    assert!(log.lines().count() >= 3, "a header and two iterations: {log}");
+    for actor in [&mut a, &mut b] {
+        actor.signal(libc::SIGTERM);
+        let exit = actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
+        assert!(exit.success(), "actor exit: {exit:?}");
+        let stopped = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
+        let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+        assert!(v["scheduler_reports"].as_u64().unwrap_or(0) >= 5, "{stopped}");
+        assert_eq!(v["chunks"].as_u64(), Some(0), "a frozen-policy actor streams nothing: {stopped}");
+    }
+
+    // Stopped mid-episode, their last decisions stay open until their runs are silent for the
+    // decision timeout (3 s), then they are dropped.
+    let s = wait_status(&rt, &url, Duration::from_secs(20), "the stopped actors' decisions to drop", |s| {
+        s.open_by_actor.is_empty()
+    });
+    assert!(s.tuples_dropped >= 1, "{s:?}");
+
+    // 2. kill -9 of an actor that holds an open decision: the decision is dropped and counted.
+    let dropped_before = s.tuples_dropped;
+    let mut victim = start_actor(&url, &policy, "victim", 3, 6000);
+    wait_status(&rt, &url, Duration::from_secs(60), "the victim to hold a decision", |s| {
+        s.open_by_actor.get("victim").copied().unwrap_or(0) >= 1 && s.tuples_by_actor.contains_key("victim")
+    });
+    victim.child.kill().expect("SIGKILL");
+    victim.child.wait().expect("reaped");
+    let s = wait_status(&rt, &url, Duration::from_secs(20), "the victim's decision to be dropped", |s| {
+        !s.open_by_actor.contains_key("victim")
+    });
+    assert_eq!(s.tuples_dropped, dropped_before + 1, "{s:?}");
+
+    // 3. Refusals: no token → UNAUTHENTICATED; a wrong context length → INVALID_ARGUMENT.
+    let no_token = rt.block_on(async {
+        let mut client = SchedulerClient::connect(url.clone()).await.expect("connect");
+        client.report_window(report(18, 0)).await
+    });
+    assert_eq!(no_token.expect_err("no token").code(), Code::Unauthenticated);
+    let short = ask(&rt, &url, report(17, 0)).expect_err("17 values");
+    assert_eq!(short.code(), Code::InvalidArgument);
+    assert!(short.message().contains("context"), "{}", short.message());
+    let rejected = status(&rt, &url).reports_rejected;
+    assert!(rejected >= 1);
+
+    // A clean stop writes the final checkpoint.
+    scheduler.signal(libc::SIGTERM);
+    let exit = scheduler.wait_exit(Duration::from_secs(20)).expect("the scheduler stops on SIGTERM");
+    assert!(exit.success(), "scheduler exit: {exit:?}");
+    assert!(scheduler.drain().iter().any(|l| l.contains("\"checkpoint\"")));
+
+    // 4. Frozen mode serves the checkpoint's estimator.
+    let (mut frozen, url) = start_scheduler(&["--mode", "frozen", "--estimator", est]);
+    let s = status(&rt, &url);
+    assert_eq!((s.mode.as_str(), s.iterations, s.done), ("frozen", 2, false));
+    let reply = ask(&rt, &url, report(18, 0)).expect("a mixture");
+    assert_eq!(reply.mode, "frozen");
+    assert_eq!(reply.estimator_version, 2);
+    assert_eq!(reply.weights.len(), 8);
+    assert!(reply.weights.iter().all(|w| *w >= 0.0) && (reply.weights.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    assert!(reply.decision_id != 0 && !reply.baseline);
+    let next = ask(&rt, &url, v1::WindowReport { total_waiting_time_s: 500.0, ..report(18, reply.decision_id) })
+        .expect("the decision closes");
+    assert_ne!(next.decision_id, reply.decision_id);
+    let s = status(&rt, &url);
+    assert_eq!((s.tuples, s.iterations), (1, 2), "frozen mode counts tuples but does not train: {s:?}");
+    frozen.signal(libc::SIGTERM);
+    assert!(frozen.wait_exit(Duration::from_secs(20)).expect("stops").success());
+    let _ = std::fs::remove_dir_all(&dir);
+    eprintln!("scheduler process test: {:.1} s", started.elapsed().as_secs_f64());
+}
