@@ -3,12 +3,22 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run test sumo build lint fuzz bench
+.PHONY: run smoke train test sumo build lint fuzz bench
 
-## run: the max-pressure baseline for one simulated hour (its metrics), then baseline PPO with a
-## learner and 2 actors on this host for 60 policy updates (about 2 minutes; Ctrl-C stops cleanly).
+## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35-45 minutes on 2
+## cores): baseline PPO, the CB-WCE, DR-MARL and its co-trained variant, the evaluation of every
+## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
+RUN_OUT ?= results/quick
 run: sumo build
-	./target/release/actor simulate --controller max-pressure --demand baseline --seconds 3600 --seed 1
+	./target/release/learner pipeline --config configs/quick.toml --out $(RUN_OUT)
+	@echo "The report: $(RUN_OUT)/report.md (tables), $(RUN_OUT)/results.csv (every rollout), $(RUN_OUT)/*.png (figures)"
+
+## smoke: the same pipeline on the smoke budget (about a minute), into results/smoke.
+smoke: sumo build
+	./target/release/learner pipeline --config configs/smoke.toml --out results/smoke
+
+## train: baseline PPO only, with the launcher (a learner, a scheduler and 2 actors), 60 updates.
+train: sumo build
 	./target/release/launcher --actors 2 --horizon 900 --rollouts 2 --updates 60 --checkpoint-dir target/run/checkpoints
 
 ## test: every test of the workspace, on real SUMO (installed first if missing).
