@@ -87,6 +87,9 @@ pub struct ServeArgs {
     /// `estimator.entropy_coef`.
     #[arg(long)]
     pub entropy_coef: Option<f64>,
+    /// `scheduler.metrics`: serve Prometheus metrics over HTTP on this address.
+    #[arg(long)]
+    pub metrics: Option<String>,
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
@@ -137,6 +140,9 @@ impl ServeArgs {
         }
         if let Some(t) = self.decision_timeout_s {
             s.decision_timeout_s = t;
+        }
+        if let Some(addr) = &self.metrics {
+            s.metrics = Some(addr.clone());
         }
         let e = &mut config.estimator;
         if let Some(n) = self.iterations {

@@ -216,6 +216,9 @@ pub struct SchedulerConfig {
     pub seed: u64,
     /// An open decision whose run sends nothing for this long (wall seconds) is dropped.
     pub decision_timeout_s: f64,
+    /// Serve Prometheus metrics over HTTP on this address (e.g. "127.0.0.1:9161"; port 0 picks
+    /// one, printed as a `metrics` JSON line).
+    pub metrics: Option<String>,
 }
 
 impl Default for SchedulerConfig {
@@ -231,6 +234,7 @@ impl Default for SchedulerConfig {
             continue_training: false,
             seed: 1,
             decision_timeout_s: 600.0,
+            metrics: None,
         }
     }
 }

@@ -127,6 +127,16 @@ fn ask(rt: &tokio::runtime::Runtime, url: &str, request: v1::WindowReport) -> Re
     })
 }
 
+/// The whole response to `GET /metrics` on `addr`.
+fn http_get(addr: &str) -> String {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(addr).expect("the metrics endpoint accepts");
+    stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n").expect("request sent");
+    let mut response = String::new();
+    stream.read_to_string(&mut response).expect("a response");
+    response
+}
+
 #[test]
 fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
@@ -217,7 +227,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert!(scheduler.drain().iter().any(|l| l.contains("\"checkpoint\"")));
 
     // 4. Frozen mode serves the checkpoint's estimator.
-    let (mut frozen, url) = start_scheduler(&["--mode", "frozen", "--estimator", est]);
+    let (mut frozen, url) = start_scheduler(&["--mode", "frozen", "--estimator", est, "--metrics", "127.0.0.1:0"]);
     let s = status(&rt, &url);
     assert_eq!((s.mode.as_str(), s.iterations, s.done), ("frozen", 2, false));
     let reply = ask(&rt, &url, report(18, 0)).expect("a mixture");
@@ -231,6 +241,11 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert_ne!(next.decision_id, reply.decision_id);
     let s = status(&rt, &url);
     assert_eq!((s.tuples, s.iterations), (1, 2), "frozen mode counts tuples but does not train: {s:?}");
+    let line = frozen.wait_for_line("\"metrics\"", Duration::from_secs(5)).expect("a metrics address");
+    let value: serde_json::Value = serde_json::from_str(&line).expect("JSON");
+    let metrics = http_get(value["addr"].as_str().expect("an address"));
+    assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
+    assert!(metrics.contains("scheduler_tuples_total 1\n") && metrics.contains("scheduler_estimator_iterations 2\n"));
     frozen.signal(libc::SIGTERM);
     assert!(frozen.wait_exit(Duration::from_secs(20)).expect("stops").success());
     let _ = std::fs::remove_dir_all(&dir);

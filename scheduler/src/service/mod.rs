@@ -2,6 +2,7 @@
 //!
 //! - [`core`]: decisions, tuples, the mode's chooser, training and checkpoints (no transport).
 //! - [`grpc`]: the tonic `Scheduler` service; wire ↔ domain at the edge; `tonic::Status`.
+//! - [`metrics`]: Prometheus text over plain HTTP (`--metrics ADDR`).
 //!
 //! [`serve`] wires everything in one function: the `Scheduler` service, health
 //! (tonic-health) and reflection (tonic-reflection) on one server; one `watch<bool>` says
@@ -10,6 +11,7 @@
 
 pub mod core;
 pub mod grpc;
+pub mod metrics;
 
 use std::future::Future;
 use std::sync::{Arc, Mutex};
@@ -122,8 +124,22 @@ pub async fn serve(
     })
     .await
     .map_err(|_| ServiceError::Panicked)??;
+    let metrics_listener = match &config.scheduler.metrics {
+        Some(addr) => {
+            let listener = TcpListener::bind(addr.as_str()).await?;
+            let bound = listener.local_addr()?;
+            tracing::info!(%bound, "metrics listening");
+            if let Some(events) = &events {
+                let _ = events.send(serde_json::json!({"event": "metrics", "addr": bound.to_string()}).to_string());
+            }
+            Some(listener)
+        }
+        None => None,
+    };
     let core = Arc::new(Mutex::new(Core::new(&config, chooser, events)));
     let (stop_tx, stop_rx) = watch::channel(false);
+    let metrics_task =
+        metrics_listener.map(|listener| tokio::spawn(metrics::serve_metrics(listener, core.clone(), stop_rx.clone())));
 
     let service = SchedulerService { core: core.clone(), token };
     let server = SchedulerServer::new(service)
@@ -179,6 +195,9 @@ pub async fn serve(
         }
     };
     let _ = sweeper.await;
+    if let Some(task) = metrics_task {
+        let _ = task.await;
+    }
     let saved = tokio::task::spawn_blocking(move || {
         let mut core = lock(&core);
         let saved = if core.checkpoints() { core.checkpoint().map(|_| ()) } else { Ok(()) };
