@@ -1,6 +1,7 @@
 //! The scheduler on loopback with real processes: a `scheduler` in training mode fed by two real
 //! `actor train-worker --frozen-policy` processes on real SUMO, then frozen mode serving the
-//! estimator it wrote, the refusal paths, and a `kill -9` of an actor with an open decision.
+//! estimator it wrote (health and metrics included), the refusal paths, an actor that retries
+//! until the scheduler is up, and a `kill -9` of an actor with an open decision.
 //!
 //! Needs the release binaries: `cargo build --release -p actor -p learner -p scheduler`
 //! (`make test` builds them as part of `cargo test --release --workspace`). The tests run one
@@ -52,8 +53,12 @@ fn initial_policy(dir: &Path) -> std::path::PathBuf {
 }
 
 fn start_scheduler(args: &[&str]) -> (Child, String) {
+    start_scheduler_on("127.0.0.1:0", args)
+}
+
+fn start_scheduler_on(listen: &str, args: &[&str]) -> (Child, String) {
     let mut command = Command::new(binary("scheduler"));
-    command.args(["serve", "--listen", "127.0.0.1:0"]).args(args).env("LEARNER_TOKEN", TOKEN);
+    command.args(["serve", "--listen", listen]).args(args).env("LEARNER_TOKEN", TOKEN);
     let mut scheduler = Child::spawn(command);
     let url = listening(&mut scheduler, "the scheduler");
     (scheduler, url)
@@ -226,8 +231,31 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert!(exit.success(), "scheduler exit: {exit:?}");
     assert!(scheduler.drain().iter().any(|l| l.contains("\"checkpoint\"")));
 
-    // 4. Frozen mode serves the checkpoint's estimator.
-    let (mut frozen, url) = start_scheduler(&["--mode", "frozen", "--estimator", est, "--metrics", "127.0.0.1:0"]);
+    // 4. Frozen mode serves the checkpoint's estimator. An actor started before it retries its
+    // first report until the scheduler is up (the environment waits).
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port").local_addr().expect("addr").port();
+    let listen = format!("127.0.0.1:{port}");
+    let mut late = start_actor(&format!("http://{listen}"), &policy, "late", 4, 240);
+    std::thread::sleep(Duration::from_millis(1500));
+    let (mut frozen, url) =
+        start_scheduler_on(&listen, &["--mode", "frozen", "--estimator", est, "--metrics", "127.0.0.1:0"]);
+    let serving = rt.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(url.clone()).expect("url").connect().await.expect("connect");
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        let request = tonic_health::pb::HealthCheckRequest { service: "traffic.v1.Scheduler".into() };
+        health.check(request).await.expect("health").into_inner().status
+    });
+    assert_eq!(serving, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    wait_status(&rt, &url, Duration::from_secs(30), "the late actor's windows", |s| {
+        s.tuples_by_actor.get("late").copied().unwrap_or(0) >= 2
+    });
+    late.signal(libc::SIGTERM);
+    assert!(late.wait_exit(Duration::from_secs(20)).expect("stops").success());
+    let stopped = late.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
+    let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+    assert!(v["scheduler_retries"].as_u64().unwrap_or(0) >= 1, "{stopped}");
+    let tuples_before = status(&rt, &url).tuples;
     let s = status(&rt, &url);
     assert_eq!((s.mode.as_str(), s.iterations, s.done), ("frozen", 2, false));
     let reply = ask(&rt, &url, report(18, 0)).expect("a mixture");
@@ -240,12 +268,13 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
         .expect("the decision closes");
     assert_ne!(next.decision_id, reply.decision_id);
     let s = status(&rt, &url);
-    assert_eq!((s.tuples, s.iterations), (1, 2), "frozen mode counts tuples but does not train: {s:?}");
+    assert_eq!((s.tuples, s.iterations), (tuples_before + 1, 2), "frozen mode counts tuples, does not train: {s:?}");
     let line = frozen.wait_for_line("\"metrics\"", Duration::from_secs(5)).expect("a metrics address");
     let value: serde_json::Value = serde_json::from_str(&line).expect("JSON");
     let metrics = http_get(value["addr"].as_str().expect("an address"));
     assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
-    assert!(metrics.contains("scheduler_tuples_total 1\n") && metrics.contains("scheduler_estimator_iterations 2\n"));
+    assert!(metrics.contains(&format!("scheduler_tuples_total {}\n", s.tuples)), "{metrics}");
+    assert!(metrics.contains("scheduler_estimator_iterations 2\n"), "{metrics}");
     frozen.signal(libc::SIGTERM);
     assert!(frozen.wait_exit(Duration::from_secs(20)).expect("stops").success());
     let _ = std::fs::remove_dir_all(&dir);
