@@ -1,4 +1,4 @@
-//! The `scheduler` binary's commands: `serve` (the gRPC service in any mode) and `init` (an
+//! The `scheduler` binary's commands: `serve` (the gRPC service in any mode), `bench`, and `init` (an
 //! untrained estimator checkpoint, e.g. to serve Dirichlet(1, …, 1) through frozen mode or to
 //! fix a training run's starting weights).
 
@@ -28,6 +28,16 @@ pub enum Command {
     Serve(Box<ServeArgs>),
     /// Writes an untrained estimator checkpoint to `--out` and prints its directory.
     Init(InitArgs),
+    /// Times training iterations of the default (paper-sized) estimator on synthetic tuples and
+    /// answers to single contexts; prints one JSON line.
+    Bench {
+        /// Iterations to time.
+        #[arg(long, default_value_t = 10)]
+        iterations: u64,
+        /// Seed of the weights and the synthetic tuples.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
 }
 
 /// Options of `scheduler serve`; each overrides the `--config` file's field of the same name.
@@ -181,6 +191,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::json!({"event": "checkpoint", "path": dir, "estimator_version": 0}));
             Ok(())
         }
+        Command::Bench { iterations, seed } => {
+            let line = bench(iterations, seed)?;
+            println!("{line}");
+            Ok(())
+        }
         Command::Serve(args) => {
             let config = args.resolve()?;
             let token = Token::load(args.token_file.as_deref())?;
@@ -212,4 +227,43 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
     }
+}
+
+/// `scheduler bench`: mean wall time of one iteration (batch_tuples tuples, epochs × minibatches
+/// Adam steps) and of one answer (forward pass and Dirichlet draw) with the default config.
+fn bench(iterations: u64, seed: u64) -> anyhow::Result<serde_json::Value> {
+    use std::time::Instant;
+    let config = crate::config::EstimatorConfig::default();
+    let mut estimator = Estimator::new(config.clone(), seed)?;
+    let mut rng = learner::rng::Rng::seed_from_u64(seed ^ 0xBE7C);
+    let context = |rng: &mut learner::rng::Rng| -> Vec<f32> {
+        (0..config.context_dim).map(|i| if i % 2 == 0 { 14.0 } else { 130.0 } * rng.next_f64() as f32).collect()
+    };
+    let (mut answer_s, mut answers, mut iterate_s) = (0.0, 0u64, 0.0);
+    for _ in 0..iterations.max(1) {
+        loop {
+            let s = context(&mut rng);
+            let started = Instant::now();
+            let draw = estimator.choose(&s, Action::Sample)?;
+            answer_s += started.elapsed().as_secs_f64();
+            answers += 1;
+            let log_weights = draw.log_weights.iter().map(|&l| l as f32).collect();
+            let tuple = crate::estimator::Tuple { context: s, log_weights, reward_s: 5000.0 * rng.next_f64() };
+            if estimator.push(tuple) {
+                break;
+            }
+        }
+        let started = Instant::now();
+        estimator.iterate()?;
+        iterate_s += started.elapsed().as_secs_f64();
+    }
+    Ok(serde_json::json!({
+        "bench": "cbwce",
+        "batch_tuples": config.batch_tuples,
+        "epochs": config.epochs,
+        "minibatches": config.minibatches,
+        "iterations": iterations.max(1),
+        "iteration_ms": 1e3 * iterate_s / iterations.max(1) as f64,
+        "answer_us": 1e6 * answer_s / answers as f64,
+    }))
 }
