@@ -114,14 +114,11 @@ impl Cluster {
             if timeout.is_some_and(|t| started.elapsed() > t) {
                 return Err(PipelineError::Timeout { what: "an expected event".to_owned(), after: started.elapsed() });
             }
-            match self.events.recv_timeout(Duration::from_millis(100)) {
-                Ok(event) => {
-                    if let Some(value) = pick(&event) {
-                        return Ok(value);
-                    }
-                }
-                // The cluster holds a sender itself: the channel cannot disconnect.
-                Err(_) => {}
+            // The cluster holds a sender itself: the channel cannot disconnect, only time out.
+            if let Ok(event) = self.events.recv_timeout(Duration::from_millis(100))
+                && let Some(value) = pick(&event)
+            {
+                return Ok(value);
             }
             if let Err(exited) = self.check_alive() {
                 // Its last lines may still be on their way: give the reader a moment.

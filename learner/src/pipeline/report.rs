@@ -423,9 +423,12 @@ fn worst_figure(path: &Path, records: &Records, metric: Metric) -> Result<(), Pi
     )
 }
 
+/// (iteration, mean weights of groups 0–7) per estimator iteration.
+type WeightLog = Vec<(u64, Vec<f64>)>;
+
 /// The estimator's per-iteration mean mixture weights: the scheduler's `training.csv` (columns
 /// `iteration` and `w0`…`w7`), from stage 2 and, when present, the co-trained run.
-fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<(u64, Vec<f64>)>)>, PipelineError> {
+fn estimator_log(out: &Path) -> Result<Vec<(String, WeightLog)>, PipelineError> {
     let mut logs = Vec::new();
     for (label, path) in [
         ("stage 2", out.join("estimator/checkpoints/training.csv")),
@@ -451,7 +454,7 @@ fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<(u64, Vec<f64>)>)>, Pipe
     Ok(logs)
 }
 
-fn weights_figure(path: &Path, logs: &[(String, Vec<(u64, Vec<f64>)>)]) -> Result<(), PipelineError> {
+fn weights_figure(path: &Path, logs: &[(String, WeightLog)]) -> Result<(), PipelineError> {
     let Some((_, rows)) = logs.first() else {
         return chart(path, "CB-WCE mean mixture weights (no training log found)", "iteration", "weight", &[]);
     };
