@@ -81,7 +81,7 @@ enum WorldCommand {
         /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
         #[arg(long)]
         token_file: Option<PathBuf>,
-        /// Name of this actor in the learner's logs (default: actor-<pid>).
+        /// Name of this actor in the learner's logs (default: <host name>-<pid>, or actor-<pid>).
         #[arg(long)]
         actor_id: Option<String>,
         /// Episode length, simulated seconds.
@@ -90,8 +90,10 @@ enum WorldCommand {
         /// Steps per trajectory chunk (the 600 s window).
         #[arg(long, default_value_t = 600)]
         chunk_steps: usize,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        /// A seed, or `host` to derive it from the host name (replicas of one container spec
+        /// then run different episodes).
+        #[arg(long, default_value = "1")]
+        seed: actor::worker::host::SeedChoice,
         /// Stop after this many complete episodes (default: run until SIGINT/SIGTERM).
         #[arg(long)]
         episodes: Option<u64>,
@@ -147,7 +149,11 @@ fn main() -> anyhow::Result<()> {
         WorldCommand::TrainWorker { learner, token_file, actor_id, horizon, chunk_steps, seed, episodes } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             let token = learner::service::auth::Token::load(token_file.as_deref())?;
-            let actor_id = actor_id.unwrap_or_else(|| format!("actor-{}", std::process::id()));
+            let actor_id = actor_id.unwrap_or_else(|| match actor::worker::host::host_name() {
+                Ok(host) => format!("{host}-{}", std::process::id()),
+                Err(_) => format!("actor-{}", std::process::id()),
+            });
+            let seed = seed.resolve()?;
             let config = actor::worker::WorkerConfig { learner, token, actor_id, horizon, chunk_steps, seed };
             let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -3,6 +3,7 @@
 //! - [`episode`]: the environment thread (synchronous): episodes of `horizon` steps with the
 //!   learner's inference `Policy` (stochastic), chunked every `chunk_steps`, truncated at the
 //!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
+//! - [`host`]: names and seeds of identical replicas, from the host name.
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
 //!
 //! The two sides talk over channels only: a bounded chunk queue (the environment waits when the
@@ -11,6 +12,7 @@
 //! link closes its streams, and [`run`] returns the counters.
 
 pub mod episode;
+pub mod host;
 pub mod link;
 
 use std::io::Write;

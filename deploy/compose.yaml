@@ -1,0 +1,93 @@
+# The training service on one host (`docker-compose up`) or across a Swarm (`docker stack deploy
+# -c deploy/compose.yaml traffic`). Build the image first: `make image` (deploy/build-image.sh).
+#
+#   LEARNER_TOKEN=$(openssl rand -hex 16) docker-compose -f deploy/compose.yaml -p traffic up -d --scale actor=3
+#   docker-compose -f deploy/compose.yaml -p traffic down        # SIGTERM: the learner checkpoints
+#
+# Environment (with its default):
+#   LEARNER_TOKEN        the bearer token of the learner's Trainer service (required)
+#   TRAFFIC_IMAGE        dr-marl-traffic:latest
+#   LEARNER_URL          http://learner:50051 (what the actors dial; another host's learner works too)
+#   LEARNER_PUBLISH      127.0.0.1:50051, the host address the learner is published on; `50051`
+#                        publishes it on every interface, for actors on other hosts;
+#                        `127.0.0.1:` picks a free loopback port
+#   LEARNER_ROLLOUTS     10 complete episodes per PPO update
+#   LEARNER_CHECKPOINT_EVERY 10 updates between periodic checkpoints (one is always written on stop)
+#   ACTOR_HORIZON        900 simulated seconds per episode; ACTOR_CHUNK_STEPS 600 steps per chunk
+#   ACTORS               2 replicas under Swarm (compose: --scale actor=N)
+#   SHM_SIZE             1g of /dev/shm for the learner (the iceoryx2 transport, when actors share its host)
+#
+# Checkpoints go to the volume `state` (/data/checkpoints). Health checks ask the gRPC health
+# service with the image's `grpc-health` probe. `docker-compose down` sends SIGTERM and waits
+# stop_grace_period: the learner finishes its update and writes its checkpoint in that time.
+
+services:
+  learner:
+    image: ${TRAFFIC_IMAGE:-dr-marl-traffic:latest}
+    command:
+      - learner
+      - serve-train
+      - --listen=0.0.0.0:50051
+      - --checkpoint-dir=/data/checkpoints
+      - --rollouts=${LEARNER_ROLLOUTS:-10}
+      - --checkpoint-every=${LEARNER_CHECKPOINT_EVERY:-10}
+    environment:
+      LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
+    ports:
+      - ${LEARNER_PUBLISH:-127.0.0.1:50051}:50051
+    volumes:
+      - state:/data
+    # iceoryx2 keeps its segments in /dev/shm (Docker's default is 64 MB; a publisher of 2 MiB
+    # chunks takes ~100 MB). Actors that share this host join with `ipc: service:learner`.
+    shm_size: ${SHM_SIZE:-1g}
+    ipc: shareable
+    healthcheck:
+      test: ["CMD", "grpc-health", "--addr", "http://127.0.0.1:50051", "--service", "traffic.v1.Trainer"]
+      interval: 5s
+      timeout: 3s
+      retries: 3
+      start_period: 20s
+    stop_signal: SIGTERM
+    stop_grace_period: 60s
+    restart: unless-stopped
+    deploy:
+      replicas: 1
+      restart_policy:
+        condition: any
+      resources:
+        limits:
+          memory: 4g
+
+  actor:
+    image: ${TRAFFIC_IMAGE:-dr-marl-traffic:latest}
+    command:
+      - actor
+      - --config=/app/configs/actor.toml
+      - train-worker
+      - --learner=${LEARNER_URL:-http://learner:50051}
+      - --horizon=${ACTOR_HORIZON:-900}
+      - --chunk-steps=${ACTOR_CHUNK_STEPS:-600}
+      # Replicas share this command line: each draws its seed from its container's host name.
+      - --seed=host
+    environment:
+      LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
+    # Started after the learner; until it answers, the actors retry with backoff (Swarm ignores
+    # depends_on, and `docker stack` accepts only this list form).
+    depends_on:
+      - learner
+    stop_signal: SIGTERM
+    stop_grace_period: 20s
+    # A killed actor is started again and joins as a new run (compose: on-failure covers SIGKILL,
+    # exit 137; Swarm: restart_policy).
+    restart: on-failure
+    deploy:
+      replicas: ${ACTORS:-2}
+      restart_policy:
+        condition: on-failure
+      resources:
+        limits:
+          cpus: "1"
+          memory: 1g
+
+volumes:
+  state: {}
