@@ -1,5 +1,7 @@
 //! Helpers shared by the integration tests: the project's configuration and a built world.
 
+pub mod cluster;
+
 use actor::config::ActorConfig;
 use actor::env::World;
 use std::path::PathBuf;

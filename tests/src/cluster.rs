@@ -1,0 +1,84 @@
+//! Helpers of the deployment tests (`compose.rs`, `netns.rs`): the learner's status over gRPC,
+//! polled until a condition holds, and what the tests print about each run.
+
+use std::time::{Duration, Instant};
+
+use proto::v1;
+use proto::v1::live_policy_client::LivePolicyClient;
+
+/// A single-threaded runtime for the gRPC calls of a test.
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
+}
+
+/// The learner's `GetStatus`, or the error that kept it from answering (within 5 s).
+pub fn status(rt: &tokio::runtime::Runtime, url: &str) -> Result<v1::LearnerStatus, String> {
+    rt.block_on(async {
+        let call = async {
+            let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
+                .map_err(|e| e.to_string())?
+                .connect_timeout(Duration::from_secs(2))
+                .connect()
+                .await
+                .map_err(|e| format!("connect {url}: {e}"))?;
+            LivePolicyClient::new(channel)
+                .get_status(v1::StatusRequest {})
+                .await
+                .map(|r| r.into_inner())
+                .map_err(|e| format!("GetStatus: {e}"))
+        };
+        tokio::time::timeout(Duration::from_secs(5), call).await.map_err(|_| "GetStatus timed out".to_owned())?
+    })
+}
+
+/// Polls the status every 250 ms until `done` holds; on timeout, an error naming `what` and the
+/// last status (or the last error).
+pub fn wait_status(
+    rt: &tokio::runtime::Runtime,
+    url: &str,
+    timeout: Duration,
+    what: &str,
+    done: impl Fn(&v1::LearnerStatus) -> bool,
+) -> Result<v1::LearnerStatus, String> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let last = match status(rt, url) {
+            Ok(s) if done(&s) => return Ok(s),
+            Ok(s) => format!("{}", summary(&s)),
+            Err(e) => e,
+        };
+        if Instant::now() > deadline {
+            return Err(format!("timed out after {timeout:?} waiting for {what}; last: {last}"));
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+/// The status in one JSON value: version, updates, env steps/s, and each run the learner saw.
+pub fn summary(s: &v1::LearnerStatus) -> serde_json::Value {
+    serde_json::json!({
+        "policy_version": s.policy_version,
+        "updates": s.updates,
+        "chunks_accepted": s.chunks_accepted,
+        "episodes_received": s.episodes_received,
+        "partial_episodes_discarded": s.partial_episodes_discarded,
+        "env_steps_per_s": s.env_steps_per_s,
+        "runs": s.runs.iter().map(|r| serde_json::json!({
+            "actor_id": r.actor_id, "run_id": r.run_id, "connected": r.connected,
+            "chunks": r.chunks, "episodes": r.episodes,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// Chunks the learner accepted from runs whose actor id starts with `prefix`, per run id.
+pub fn chunks_of(s: &v1::LearnerStatus, prefix: &str) -> Vec<(u64, u64, bool)> {
+    s.runs.iter().filter(|r| r.actor_id.starts_with(prefix)).map(|r| (r.run_id, r.chunks, r.connected)).collect()
+}
+
+/// A token of 32 hex characters from the kernel's random source.
+pub fn random_token() -> String {
+    use std::io::Read;
+    let mut bytes = [0u8; 16];
+    std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes)).expect("/dev/urandom reads");
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
