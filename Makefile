@@ -3,7 +3,7 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run test sumo build lint fuzz bench
+.PHONY: run test sumo build lint fuzz bench image deploy-tools bench-deploy
 
 ## run: the max-pressure baseline for one simulated hour (its metrics), then baseline PPO with a
 ## learner and 2 actors on this host for 60 policy updates (about 2 minutes; Ctrl-C stops cleanly).
@@ -11,8 +11,10 @@ run: sumo build
 	./target/release/actor simulate --controller max-pressure --demand baseline --seconds 3600 --seed 1
 	./target/release/launcher --actors 2 --horizon 900 --rollouts 2 --updates 60 --checkpoint-dir target/run/checkpoints
 
-## test: every test of the workspace, on real SUMO (installed first if missing).
-test: sumo
+## test: every test of the workspace, on real SUMO (installed first if missing). The deployment
+## tests need the manifest validator (installed below), root for network namespaces and a Docker
+## engine for the compose test; without the last two they say plainly that they did not run.
+test: sumo deploy-tools
 	$(CARGO) fmt --all -- --check
 	$(CARGO) test --release --workspace
 
@@ -36,3 +38,15 @@ bench: sumo build
 	./target/release/actor bench --backend libsumo --seconds 3600
 	./target/release/actor bench --backend traci --seconds 3600
 	./target/release/learner bench
+
+## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.
+image: sumo build
+	deploy/build-image.sh --bin-dir target/release
+
+## deploy-tools: the pinned Kubernetes manifest validator in .venv (tests/tests/manifests.rs).
+deploy-tools:
+	@deploy/ensure-validator.sh $(VENV)
+
+## bench-deploy: 3 actors in containers against 3 actors as processes, env steps/s (JSON lines).
+bench-deploy: image
+	deploy/bench-throughput.sh
