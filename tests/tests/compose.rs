@@ -229,8 +229,7 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
         .lines()
         .filter_map(|l| l.split_once('{').map(|(_, rest)| format!("{{{rest}")))
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
-        .filter(|v| v["event"] == "checkpoint")
-        .last()
+        .rfind(|v| v["event"] == "checkpoint")
         .unwrap_or_else(|| panic!("no checkpoint line in the learner's logs:\n{logs}"));
     assert!(checkpoint["policy_version"].as_u64() >= Some(s.policy_version), "{checkpoint}");
     // The checkpoint is in the volume: copied out of the stopped learner, LATEST names it.

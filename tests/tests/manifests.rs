@@ -4,6 +4,7 @@
 //!   pinned version from deploy/requirements-validate.txt);
 //! - `deploy/compose.yaml` with the compose tool (`config`) and Docker Swarm's loader
 //!   (`docker stack config`), when they are installed.
+//!
 //! Each check also runs on a copy with one mistake, which must fail naming the field.
 
 use std::path::{Path, PathBuf};
