@@ -12,6 +12,6 @@ ENV PATH=/usr/local/bin \
     RUST_LOG=info
 USER 10001:10001
 WORKDIR /app
-EXPOSE 50051 50052
+EXPOSE 50051 50061
 LABEL org.opencontainers.image.title="dr-marl-traffic" \
       org.opencontainers.image.description="learner, scheduler and actor (with SUMO and libsumo) of the traffic-signal training service"

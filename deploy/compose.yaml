@@ -29,6 +29,8 @@ services:
       - serve-train
       - --listen=0.0.0.0:50051
       - --checkpoint-dir=/data/checkpoints
+      # A restarted learner (or `up` after `down` without -v) continues from its checkpoint.
+      - --resume-latest
       - --rollouts=${LEARNER_ROLLOUTS:-10}
       - --checkpoint-every=${LEARNER_CHECKPOINT_EVERY:-10}
     environment:

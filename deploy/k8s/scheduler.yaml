@@ -13,7 +13,7 @@ spec:
     app.kubernetes.io/name: scheduler
   ports:
     - name: grpc
-      port: 50052
+      port: 50061
       targetPort: grpc
       protocol: TCP
 ---
@@ -48,21 +48,21 @@ spec:
           command:
             - scheduler
             - serve
-            - --listen=0.0.0.0:50052
+            - --listen=0.0.0.0:50061
             - --mode=fixed
             - --even
             - --token-file=/run/secrets/traffic/token
           ports:
             - name: grpc
-              containerPort: 50052
+              containerPort: 50061
               protocol: TCP
           readinessProbe:
             grpc:
-              port: 50052
+              port: 50061
             periodSeconds: 5
           livenessProbe:
             grpc:
-              port: 50052
+              port: 50061
             initialDelaySeconds: 10
             periodSeconds: 10
           resources:

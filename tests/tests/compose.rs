@@ -1,7 +1,8 @@
 //! The compose file on the real Docker engine: the image is built from the workspace's release
 //! binaries (`deploy/build-image.sh`), `deploy/compose.yaml` brings up a learner and 3 actors, an
 //! actor container is killed twice (by `docker kill`, then as a crash) and training goes on, the
-//! replacements rejoin as new runs, and a stop leaves the learner's final checkpoint.
+//! replacements rejoin as new runs, a stop leaves the learner's final checkpoint in the volume,
+//! and the learner started again resumes from it.
 //!
 //! Needs a Docker engine and the compose tool. Where `docker info` does not answer, the test
 //! prints plainly that it did not run and returns. Its JSON lines (prefixed `compose:`) say what
@@ -243,7 +244,19 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     let _ = std::fs::remove_dir_all(&copy);
     println!(
         "{}",
-        serde_json::json!({"compose": "stopped", "stop_s": stop_s, "learner_exit": exit, "checkpoint": checkpoint,
+        serde_json::json!({"compose": "stopped", "stop_s": stop_s, "learner_exit": exit, "checkpoint": checkpoint})
+    );
+
+    // 4. Started again (`--resume-latest`), the learner continues from that checkpoint.
+    project.run(&["start", "learner"]);
+    let url = format!("http://{}", project.run(&["port", "learner", "50051"]));
+    let saved = checkpoint["policy_version"].as_u64().expect("a version");
+    let s = wait_status(&rt, &url, Duration::from_secs(60), "the restarted learner", |_| true)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.policy_version, saved, "the restarted learner resumes at the checkpoint's version");
+    println!(
+        "{}",
+        serde_json::json!({"compose": "restarted learner resumed", "policy_version": s.policy_version,
             "wall_s": started.elapsed().as_secs()})
     );
     drop(project);

@@ -98,7 +98,7 @@ fn a_wrong_field_or_type_in_a_manifest_is_refused_naming_it() {
         (k8s.join("actors.yaml"), "  replicas: 3", "  replica: 3", "'replica' was unexpected"),
         (
             k8s.join("scheduler.yaml"),
-            "containerPort: 50052",
+            "containerPort: 50061",
             "containerPort: \"grpc-port\"",
             "is not of type 'integer'",
         ),

@@ -40,6 +40,10 @@ pub struct ServeTrainArgs {
     /// Continue from this checkpoint (root or directory) with its saved configuration.
     #[arg(long)]
     pub resume: Option<PathBuf>,
+    /// Continue from the newest checkpoint in `--checkpoint-dir` when it holds one, else start
+    /// anew: what a restarted container or pod wants.
+    #[arg(long, requires = "checkpoint_dir", conflicts_with = "resume")]
+    pub resume_latest: bool,
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
@@ -79,7 +83,16 @@ pub enum RunError {
 /// `learner serve-train`.
 pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunError> {
     let token = Token::load(args.token_file.as_deref())?;
-    let (config, learner) = match &args.resume {
+    let resume = match (&args.resume, &args.checkpoint_dir) {
+        (Some(path), _) => Some(path.clone()),
+        (None, Some(dir)) if args.resume_latest && checkpoint::resolve(dir).is_ok() => Some(dir.clone()),
+        (None, Some(dir)) if args.resume_latest => {
+            tracing::info!(dir = %dir.display(), "no checkpoint to resume from yet; starting anew");
+            None
+        }
+        (None, _) => None,
+    };
+    let (config, learner) = match &resume {
         Some(path) => {
             let files = checkpoint::read_files(path)?;
             let config: ServeTrainConfig = toml::from_str(&files.config_toml)
