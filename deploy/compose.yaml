@@ -1,4 +1,4 @@
-# The training service on one host (`docker-compose up`) or across a Swarm (`docker stack deploy
+# The training service (learner, scheduler, actors) on one host (`docker-compose up`) or across a Swarm (`docker stack deploy
 # -c deploy/compose.yaml traffic`). Build the image first: `make image` (deploy/build-image.sh).
 #
 #   LEARNER_TOKEN=$(openssl rand -hex 16) docker-compose -f deploy/compose.yaml -p traffic up -d --scale actor=3
@@ -8,12 +8,14 @@
 #   LEARNER_TOKEN        the bearer token of the learner's Trainer service (required)
 #   TRAFFIC_IMAGE        dr-marl-traffic:latest
 #   LEARNER_URL          http://learner:50051 (what the actors dial; another host's learner works too)
+#   SCHEDULER_URL        http://scheduler:50061; SCHEDULER_PUBLISH 127.0.0.1:50061 (as LEARNER_PUBLISH)
 #   LEARNER_PUBLISH      127.0.0.1:50051, the host address the learner is published on; `50051`
 #                        publishes it on every interface, for actors on other hosts;
 #                        `127.0.0.1:` picks a free loopback port
 #   LEARNER_ROLLOUTS     10 complete episodes per PPO update
 #   LEARNER_CHECKPOINT_EVERY 10 updates between periodic checkpoints (one is always written on stop)
-#   ACTOR_HORIZON        900 simulated seconds per episode; ACTOR_CHUNK_STEPS 600 steps per chunk
+#   ACTOR_HORIZON        900 simulated seconds per episode; ACTOR_CHUNK_STEPS 600 steps per chunk;
+#                        ACTOR_WINDOW_S 600 s per demand window; ACTOR_WARMUP_S 300 s of warm-up
 #   ACTORS               2 replicas under Swarm (compose: --scale actor=N)
 #   SHM_SIZE             1g of /dev/shm for the learner (the iceoryx2 transport, when actors share its host)
 #
@@ -60,6 +62,33 @@ services:
         limits:
           memory: 4g
 
+  scheduler:
+    image: ${TRAFFIC_IMAGE:-dr-marl-traffic:latest}
+    # The fixed even mixture; another mode: override the command (scheduler serve --help).
+    command:
+      - scheduler
+      - serve
+      - --listen=0.0.0.0:50061
+      - --mode=fixed
+      - --even
+    environment:
+      LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
+    ports:
+      - ${SCHEDULER_PUBLISH:-127.0.0.1:50061}:50061
+    healthcheck:
+      test: ["CMD", "grpc-health", "--addr", "http://127.0.0.1:50061", "--service", "traffic.v1.Scheduler"]
+      interval: 5s
+      timeout: 3s
+      retries: 3
+      start_period: 10s
+    stop_signal: SIGTERM
+    stop_grace_period: 20s
+    restart: unless-stopped
+    deploy:
+      replicas: 1
+      restart_policy:
+        condition: any
+
   actor:
     image: ${TRAFFIC_IMAGE:-dr-marl-traffic:latest}
     command:
@@ -69,6 +98,9 @@ services:
       - --learner=${LEARNER_URL:-http://learner:50051}
       - --horizon=${ACTOR_HORIZON:-900}
       - --chunk-steps=${ACTOR_CHUNK_STEPS:-600}
+      - --scheduler=${SCHEDULER_URL:-http://scheduler:50061}
+      - --window-s=${ACTOR_WINDOW_S:-600}
+      - --warmup-s=${ACTOR_WARMUP_S:-300}
       # Replicas share this command line: each draws its seed from its container's host name.
       - --seed=host
     environment:
@@ -77,6 +109,7 @@ services:
     # depends_on, and `docker stack` accepts only this list form).
     depends_on:
       - learner
+      - scheduler
     stop_signal: SIGTERM
     stop_grace_period: 20s
     # A killed actor is started again and joins as a new run (compose: on-failure covers SIGKILL,

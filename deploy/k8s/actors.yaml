@@ -35,6 +35,7 @@ spec:
             - --config=/app/configs/actor.toml
             - train-worker
             - --learner=http://learner:50051
+            - --scheduler=http://scheduler:50061
             - --token-file=/run/secrets/traffic/token
             - --horizon=900
             - --chunk-steps=600

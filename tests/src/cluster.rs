@@ -6,35 +6,33 @@ use std::time::{Duration, Instant};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
 
-/// A single-threaded runtime for the gRPC calls of a test.
-pub fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
+/// Runs one gRPC exchange on a runtime of its own, dropped with everything it spawned: the
+/// connection closes at once, so no idle client is left holding a server's graceful shutdown.
+fn once<T>(call: impl std::future::Future<Output = Result<T, String>>) -> Result<T, String> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
+    rt.block_on(async { tokio::time::timeout(Duration::from_secs(5), call).await.map_err(|_| "timed out".to_owned())? })
 }
 
-/// The learner's `GetStatus`, or the error that kept it from answering (within 5 s).
-pub fn status(rt: &tokio::runtime::Runtime, url: &str) -> Result<v1::LearnerStatus, String> {
-    rt.block_on(async {
-        let call = async {
-            let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
-                .map_err(|e| e.to_string())?
-                .connect_timeout(Duration::from_secs(2))
-                .connect()
-                .await
-                .map_err(|e| format!("connect {url}: {e}"))?;
-            LivePolicyClient::new(channel)
-                .get_status(v1::StatusRequest {})
-                .await
-                .map(|r| r.into_inner())
-                .map_err(|e| format!("GetStatus: {e}"))
-        };
-        tokio::time::timeout(Duration::from_secs(5), call).await.map_err(|_| "GetStatus timed out".to_owned())?
+/// The learner's `GetStatus` (no token), or the error that kept it from answering (within 5 s).
+pub fn status(url: &str) -> Result<v1::LearnerStatus, String> {
+    once(async {
+        let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
+            .map_err(|e| e.to_string())?
+            .connect_timeout(Duration::from_secs(2))
+            .connect()
+            .await
+            .map_err(|e| format!("connect {url}: {e}"))?;
+        LivePolicyClient::new(channel)
+            .get_status(v1::StatusRequest {})
+            .await
+            .map(|r| r.into_inner())
+            .map_err(|e| format!("GetStatus: {e}"))
     })
 }
 
 /// Polls the status every 250 ms until `done` holds; on timeout, an error naming `what` and the
 /// last status (or the last error).
 pub fn wait_status(
-    rt: &tokio::runtime::Runtime,
     url: &str,
     timeout: Duration,
     what: &str,
@@ -42,7 +40,7 @@ pub fn wait_status(
 ) -> Result<v1::LearnerStatus, String> {
     let deadline = Instant::now() + timeout;
     loop {
-        let last = match status(rt, url) {
+        let last = match status(url) {
             Ok(s) if done(&s) => return Ok(s),
             Ok(s) => format!("{}", summary(&s)),
             Err(e) => e,
@@ -81,4 +79,29 @@ pub fn random_token() -> String {
     let mut bytes = [0u8; 16];
     std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes)).expect("/dev/urandom reads");
     bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The scheduler's `GetStatus` (no token), or the error that kept it from answering (within 5 s).
+pub fn scheduler_status(url: &str) -> Result<v1::SchedulerStatus, String> {
+    once(async {
+        let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
+            .map_err(|e| e.to_string())?
+            .connect_timeout(Duration::from_secs(2))
+            .connect()
+            .await
+            .map_err(|e| format!("connect {url}: {e}"))?;
+        proto::v1::scheduler_client::SchedulerClient::new(channel)
+            .get_status(v1::SchedulerStatusRequest {})
+            .await
+            .map(|r| r.into_inner())
+            .map_err(|e| format!("scheduler GetStatus: {e}"))
+    })
+}
+
+/// The scheduler's counters in one JSON value.
+pub fn scheduler_summary(s: &v1::SchedulerStatus) -> serde_json::Value {
+    serde_json::json!({
+        "mode": s.mode, "reports": s.reports, "reports_rejected": s.reports_rejected, "tuples": s.tuples,
+        "tuples_dropped": s.tuples_dropped, "open_decisions": s.open_decisions,
+    })
 }

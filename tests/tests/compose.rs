@@ -1,5 +1,6 @@
 //! The compose file on the real Docker engine: the image is built from the workspace's release
-//! binaries (`deploy/build-image.sh`), `deploy/compose.yaml` brings up a learner and 3 actors, an
+//! binaries (`deploy/build-image.sh`), `deploy/compose.yaml` brings up a learner, the scheduler
+//! (fixed even mixture) and 3 actors, an
 //! actor container is killed twice (by `docker kill`, then as a crash) and training goes on, the
 //! replacements rejoin as new runs, a stop leaves the learner's final checkpoint in the volume,
 //! and the learner started again resumes from it.
@@ -132,25 +133,31 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
             ("LEARNER_CHECKPOINT_EVERY", "0".into()),
             ("ACTOR_HORIZON", "120".into()),
             ("ACTOR_CHUNK_STEPS", "60".into()),
+            ("ACTOR_WINDOW_S", "60".into()),
+            ("ACTOR_WARMUP_S", "30".into()),
+            ("SCHEDULER_PUBLISH", "127.0.0.1:".into()),
         ],
         image: image.clone(),
     };
     project.run(&["up", "-d", "--scale", "actor=3"]);
     let published = project.run(&["port", "learner", "50051"]);
     let url = format!("http://{published}");
-    let rt = cluster::runtime();
+    let scheduler_url = format!("http://{}", project.run(&["port", "scheduler", "50061"]));
     let actors = project.containers("actor");
     assert_eq!(actors.len(), 3, "three actor containers: {actors:?}");
     // An actor's id is `<host name>-<pid>`, and a container's host name is its short id.
     let short = |id: &str| id[..12].to_owned();
 
-    let s = wait_status(&rt, &url, Duration::from_secs(240), "3 policy versions with all 3 actors", |s| {
+    let s = wait_status(&url, Duration::from_secs(240), "3 policy versions with all 3 actors", |s| {
         s.policy_version >= 3 && actors.iter().all(|a| chunks_of(s, &short(a)).iter().any(|&(_, c, _)| c > 0))
     })
     .unwrap_or_else(|e| panic!("{e}\nlearner logs:\n{}", project.run(&["logs", "--tail", "30", "learner"])));
+    let sched = cluster::scheduler_status(&scheduler_url).unwrap_or_else(|e| panic!("{e}"));
+    assert!(sched.reports >= 3 && sched.reports_rejected == 0, "every actor reports its windows: {sched:?}");
     println!(
         "{}",
-        serde_json::json!({"compose": "trained", "after_s": started.elapsed().as_secs(), "status": summary(&s)})
+        serde_json::json!({"compose": "trained", "after_s": started.elapsed().as_secs(), "status": summary(&s),
+            "scheduler": cluster::scheduler_summary(&sched)})
     );
 
     // 1. `docker kill` (SIGKILL through the engine): Docker does not restart a container killed
@@ -168,7 +175,7 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     };
     assert_eq!(exit, "exited 137", "the killed container's state (SIGKILL: 128 + 9)");
     let at_kill = s.policy_version;
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "2 more versions after the kill", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "2 more versions after the kill", |s| {
         s.policy_version >= at_kill + 2 && chunks_of(s, &killed).iter().all(|&(_, _, connected)| !connected)
     })
     .unwrap_or_else(|e| panic!("{e}"));
@@ -178,7 +185,7 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
             "version_at_kill": at_kill, "version_after": s.policy_version, "status": summary(&s)})
     );
     project.run(&["up", "-d", "--no-recreate", "--scale", "actor=3"]);
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "the replaced actor's chunks as a new run", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "the replaced actor's chunks as a new run", |s| {
         chunks_of(s, &killed).iter().any(|&(run, chunks, _)| !old_runs.contains(&run) && chunks > 0)
     })
     .unwrap_or_else(|e| panic!("{e}"));
@@ -196,7 +203,7 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     // SAFETY: kill(2) on the pid Docker reports for the actor container's first process.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "SIGKILL to pid {pid}");
     let at_crash = s.policy_version;
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "the crashed actor back as a new run", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "the crashed actor back as a new run", |s| {
         chunks_of(s, &crashed).iter().any(|&(run, chunks, _)| !old_runs.contains(&run) && chunks > 0)
     })
     .unwrap_or_else(|e| panic!("{e}"));
@@ -207,15 +214,20 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
         serde_json::json!({"compose": "crash", "container": crashed, "restart_count": restarts,
             "version_at_crash": at_crash, "policy_version": s.policy_version, "runs": chunks_of(&s, &crashed)})
     );
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "2 more versions", |t| {
-        t.policy_version >= s.policy_version + 2
-    })
-    .unwrap_or_else(|e| panic!("{e}"));
+    let s =
+        wait_status(&url, Duration::from_secs(120), "2 more versions", |t| t.policy_version >= s.policy_version + 2)
+            .unwrap_or_else(|e| panic!("{e}"));
     let seen: std::collections::BTreeSet<&str> = s.runs.iter().map(|r| r.actor_id.as_str()).collect();
+    let sched_after = cluster::scheduler_status(&scheduler_url).unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        sched_after.reports > sched.reports && sched_after.tuples > 0,
+        "the scheduler still hears: {sched_after:?}"
+    );
     println!(
         "{}",
         serde_json::json!({"compose": "training went on", "policy_version": s.policy_version,
-            "actor_ids_seen": seen, "runs_seen": s.runs.len(), "env_steps_per_s": s.env_steps_per_s})
+            "actor_ids_seen": seen, "runs_seen": s.runs.len(), "env_steps_per_s": s.env_steps_per_s,
+            "scheduler": cluster::scheduler_summary(&sched_after)})
     );
 
     // 3. A stop (what `down` does first): SIGTERM, and the learner writes its final checkpoint.
@@ -251,8 +263,8 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     project.run(&["start", "learner"]);
     let url = format!("http://{}", project.run(&["port", "learner", "50051"]));
     let saved = checkpoint["policy_version"].as_u64().expect("a version");
-    let s = wait_status(&rt, &url, Duration::from_secs(60), "the restarted learner", |_| true)
-        .unwrap_or_else(|e| panic!("{e}"));
+    let s =
+        wait_status(&url, Duration::from_secs(60), "the restarted learner", |_| true).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(s.policy_version, saved, "the restarted learner resumes at the checkpoint's version");
     println!(
         "{}",

@@ -1,10 +1,10 @@
-//! Several hosts on one machine: a learner and two actors, each in its own network namespace
-//! with only its own address (10.77.0.x/24), joined by veth pairs to a bridge that lives in a
-//! fourth namespace; nothing is added to the machine's own network. The actors reach the learner
-//! only over gRPC across the bridge. Training advances; cutting one actor's link (its bridge port
-//! down, as a pulled cable) for 10 s does not stop it; restoring the link lets that actor's
-//! chunks arrive again, its policy catch up and its new episodes train. Namespaces are deleted
-//! on drop, pass or fail.
+//! Several hosts on one machine: a learner, the scheduler and two actors, each in its own network
+//! namespace with only its own address (10.77.0.x/24), joined by veth pairs to a bridge that
+//! lives in a namespace of its own; nothing is added to the machine's own network. The actors
+//! reach the learner and the scheduler only over gRPC across the bridge. Training advances;
+//! cutting one actor's link (its bridge port down, as a pulled cable) for 10 s does not stop it;
+//! restoring the link lets that actor's chunks arrive again, its policy catch up and its new
+//! episodes train. Namespaces are deleted on drop, pass or fail.
 //!
 //! Needs root and iproute2's `ip`; where either is missing the test prints plainly that it did
 //! not run and returns. The release binaries must be built (`make test` builds them).
@@ -18,6 +18,7 @@ use integration_tests::{Child, binary, root};
 
 const SUBNET_PREFIX: &str = "10.77.0";
 const PORT: u16 = 50051;
+const SCHEDULER_PORT: u16 = 50061;
 
 fn ip(args: &[&str]) -> Result<(), String> {
     let output = Command::new("ip").args(args).output().map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
@@ -127,10 +128,10 @@ fn actors_in_their_own_namespaces_train_lose_a_link_and_rejoin() {
 fn train_across_namespaces() {
     let started = Instant::now();
     let tag = format!("drm{}", std::process::id());
-    let hosts = Hosts::new(&tag, &[("learner", 1), ("a1", 11), ("a2", 12)])
+    let hosts = Hosts::new(&tag, &[("learner", 1), ("sched", 2), ("a1", 11), ("a2", 12)])
         .unwrap_or_else(|e| panic!("setting up the namespaces: {e}"));
     // Each host has only loopback and its own address.
-    for (host, byte) in [("learner", 1), ("a1", 11), ("a2", 12)] {
+    for (host, byte) in [("learner", 1), ("sched", 2), ("a1", 11), ("a2", 12)] {
         let addrs = ip_out(&["-n", &hosts.ns(host), "-4", "-o", "addr", "show"]);
         let own: Vec<&str> = addrs.split_whitespace().filter(|w| w.contains('/')).collect();
         assert_eq!(own, ["127.0.0.1/8", &format!("{SUBNET_PREFIX}.{byte}/24")], "{host}: {addrs}");
@@ -148,6 +149,12 @@ fn train_across_namespaces() {
     let mut learner = Child::spawn(command);
     learner.wait_for_line("\"listening\"", Duration::from_secs(30)).expect("the learner listens");
     let url = format!("http://{learner_addr}");
+    let scheduler_addr = format!("{SUBNET_PREFIX}.2:{SCHEDULER_PORT}");
+    let mut command = hosts.command("sched", &binary("scheduler"));
+    command.args(["serve", "--listen", &scheduler_addr, "--mode", "fixed", "--even"]).env("LEARNER_TOKEN", &token);
+    let mut scheduler = Child::spawn(command);
+    scheduler.wait_for_line("\"listening\"", Duration::from_secs(30)).expect("the scheduler listens");
+    let scheduler_url = format!("http://{scheduler_addr}");
 
     let mut actors = Vec::new();
     for (i, host) in ["a1", "a2"].into_iter().enumerate() {
@@ -157,7 +164,8 @@ fn train_across_namespaces() {
             .arg("--config")
             .arg(root().join("configs/actor.toml"))
             .args(["train-worker", "--learner", &url, "--actor-id", host, "--seed", &(i + 1).to_string()])
-            .args(["--horizon", "120", "--chunk-steps", "60"])
+            .args(["--horizon", "120", "--chunk-steps", "60", "--scheduler", &scheduler_url])
+            .args(["--window-s", "60", "--warmup-s", "30"])
             .env("LEARNER_TOKEN", &token);
         let mut actor = Child::spawn(command);
         actor.wait_for_line("\"started\"", Duration::from_secs(60)).expect("the actor starts");
@@ -166,14 +174,17 @@ fn train_across_namespaces() {
 
     // The test itself reads the learner's status from inside the learner's namespace.
     hosts.enter("learner");
-    let rt = cluster::runtime();
-    let s = wait_status(&rt, &url, Duration::from_secs(180), "2 policy versions with both actors", |s| {
+    let s = wait_status(&url, Duration::from_secs(180), "2 policy versions with both actors", |s| {
         s.policy_version >= 2 && ["a1", "a2"].iter().all(|a| chunks_of(s, a).iter().any(|&(_, c, _)| c > 0))
     })
     .unwrap_or_else(|e| panic!("{e}"));
+    // The scheduler is reached from the learner's namespace across the bridge, as the actors reach it.
+    let sched = cluster::scheduler_status(&scheduler_url).unwrap_or_else(|e| panic!("{e}"));
+    assert!(sched.reports >= 2 && sched.reports_rejected == 0, "both actors report their windows: {sched:?}");
     println!(
         "{}",
-        serde_json::json!({"netns": "trained", "after_s": started.elapsed().as_secs(), "status": summary(&s)})
+        serde_json::json!({"netns": "trained", "after_s": started.elapsed().as_secs(), "status": summary(&s),
+            "scheduler": cluster::scheduler_summary(&sched)})
     );
 
     // Cut a1's link. Its chunks stop arriving; the learner trains on a2's episodes.
@@ -181,16 +192,16 @@ fn train_across_namespaces() {
     let cut_at = s.policy_version;
     // Chunks already in flight may still land in the first seconds.
     std::thread::sleep(Duration::from_secs(3));
-    let before = cluster::status(&rt, &url).expect("status");
+    let before = cluster::status(&url).expect("status");
     let a1_chunks = |s: &proto::v1::LearnerStatus| chunks_of(s, "a1").iter().map(|r| r.1).sum::<u64>();
     let frozen = a1_chunks(&before);
-    wait_status(&rt, &url, Duration::from_secs(120), "2 more versions while a1 is cut off", |s| {
+    wait_status(&url, Duration::from_secs(120), "2 more versions while a1 is cut off", |s| {
         s.policy_version >= before.policy_version + 2
     })
     .unwrap_or_else(|e| panic!("{e}"));
     // At least 10 s off the network in all, long past TCP's first retransmissions.
     std::thread::sleep(Duration::from_secs(10).saturating_sub(Duration::from_secs(3)));
-    let s = cluster::status(&rt, &url).expect("status");
+    let s = cluster::status(&url).expect("status");
     assert_eq!(a1_chunks(&s), frozen, "no chunk of a1 crosses a link that is down: {}", summary(&s));
     assert!(
         chunks_of(&s, "a2").iter().map(|r| r.1).sum::<u64>()
@@ -206,16 +217,15 @@ fn train_across_namespaces() {
     // Restore it: a1's chunks arrive again (on the same connection, or a new one after backoff).
     hosts.link("a1", true);
     let restored = Instant::now();
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "a1's chunks after the link is back", |s| {
-        a1_chunks(s) > frozen
-    })
-    .unwrap_or_else(|e| panic!("{e}"));
+    let s =
+        wait_status(&url, Duration::from_secs(120), "a1's chunks after the link is back", |s| a1_chunks(s) > frozen)
+            .unwrap_or_else(|e| panic!("{e}"));
     let rejoin_s = restored.elapsed().as_secs_f64();
     // Rejoined for real: a1 follows the policy again, so its new episodes are fresh enough to
     // train (its backlog from before the cut is dropped as stale).
     let version = s.policy_version;
     let a1_runs: Vec<u64> = chunks_of(&s, "a1").iter().map(|r| r.0).collect();
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "a batch holding a1's episodes after the cut", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "a batch holding a1's episodes after the cut", |s| {
         s.recent_batches
             .iter()
             .any(|b| b.policy_version > version && b.episodes.iter().any(|e| a1_runs.contains(&e.run_id)))
@@ -244,11 +254,17 @@ fn train_across_namespaces() {
         let line = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stopped line");
         println!("netns: {line}");
     }
-    learner.signal(libc::SIGTERM);
-    let exit = learner.wait_exit(Duration::from_secs(60)).expect("the learner stops on SIGTERM");
-    assert!(exit.success(), "learner exit: {exit:?}");
+    let sched_end = cluster::scheduler_status(&scheduler_url).unwrap_or_else(|e| panic!("{e}"));
+    assert!(sched_end.reports > sched.reports && sched_end.tuples > 0, "the scheduler went on: {sched_end:?}");
+    println!("{}", serde_json::json!({"netns": "scheduler", "status": cluster::scheduler_summary(&sched_end)}));
+    for (name, child) in [("learner", &mut learner), ("scheduler", &mut scheduler)] {
+        child.signal(libc::SIGTERM);
+        let exit = child.wait_exit(Duration::from_secs(60)).expect("it stops on SIGTERM");
+        assert!(exit.success(), "{name} exit: {exit:?}");
+    }
     drop(actors);
     drop(learner);
+    drop(scheduler);
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
     println!("{}", serde_json::json!({"netns": "done", "wall_s": started.elapsed().as_secs()}));
