@@ -40,8 +40,8 @@ bench: sumo build
 	./target/release/learner bench
 
 ## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.
-image: sumo build
-	deploy/build-image.sh --bin-dir target/release
+image: sumo
+	CARGO="$(CARGO)" deploy/build-image.sh
 
 ## deploy-tools: the pinned Kubernetes manifest validator in .venv (tests/tests/manifests.rs).
 deploy-tools:
