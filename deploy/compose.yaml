@@ -1,5 +1,6 @@
-# The training service (learner, scheduler, actors) on one host (`docker-compose up`) or across a Swarm (`docker stack deploy
-# -c deploy/compose.yaml traffic`). Build the image first: `make image` (deploy/build-image.sh).
+# The training service (learner, scheduler, actors) on one host (`docker-compose up`) or across
+# a Swarm (`docker stack deploy -c deploy/compose.yaml traffic`). Build the image first:
+# `make image` (deploy/build-image.sh).
 #
 #   LEARNER_TOKEN=$(openssl rand -hex 16) docker-compose -f deploy/compose.yaml -p traffic up -d --scale actor=3
 #   docker-compose -f deploy/compose.yaml -p traffic down        # SIGTERM: the learner checkpoints
@@ -31,7 +32,8 @@ services:
       - serve-train
       - --listen=0.0.0.0:50051
       - --checkpoint-dir=/data/checkpoints
-      # A restarted learner (or `up` after `down` without -v) continues from its checkpoint.
+      # A restarted learner (or `up` after `down` without -v) continues from its checkpoint, with
+      # the checkpoint's saved settings (the two flags below then do not apply).
       - --resume-latest
       - --rollouts=${LEARNER_ROLLOUTS:-10}
       - --checkpoint-every=${LEARNER_CHECKPOINT_EVERY:-10}
