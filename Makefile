@@ -3,7 +3,7 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run smoke train test sumo build lint fuzz bench
+.PHONY: run smoke train test sumo build lint fuzz bench image deploy-tools bench-deploy
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35-45 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL and its co-trained variant, the evaluation of every
@@ -21,8 +21,10 @@ smoke: sumo build
 train: sumo build
 	./target/release/launcher --actors 2 --horizon 900 --rollouts 2 --updates 60 --checkpoint-dir target/run/checkpoints
 
-## test: every test of the workspace, on real SUMO (installed first if missing).
-test: sumo
+## test: every test of the workspace, on real SUMO (installed first if missing). The deployment
+## tests need the manifest validator (installed below), root for network namespaces and a Docker
+## engine for the compose test; without the last two they say plainly that they did not run.
+test: sumo deploy-tools
 	$(CARGO) fmt --all -- --check
 	$(CARGO) test --release --workspace
 
@@ -46,3 +48,15 @@ bench: sumo build
 	./target/release/actor bench --backend libsumo --seconds 3600
 	./target/release/actor bench --backend traci --seconds 3600
 	./target/release/learner bench
+
+## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.
+image: sumo
+	CARGO="$(CARGO)" deploy/build-image.sh
+
+## deploy-tools: the pinned Kubernetes manifest validator in .venv (tests/tests/manifests.rs).
+deploy-tools:
+	@deploy/ensure-validator.sh $(VENV)
+
+## bench-deploy: 3 actors in containers against 3 actors as processes, env steps/s (JSON lines).
+bench-deploy: image
+	deploy/bench-throughput.sh

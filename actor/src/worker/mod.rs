@@ -3,6 +3,7 @@
 //! - [`episode`]: the environment thread (synchronous): episodes of `horizon` steps with the
 //!   learner's inference `Policy` (stochastic), chunked every `chunk_steps`, truncated at the
 //!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
+//! - [`host`]: names and seeds of identical replicas, from the host name.
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
 //! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
 //!   retries and backoff while it is unreachable (the environment waits).
@@ -17,6 +18,7 @@
 //! link closes its streams, and [`run`] returns the counters.
 
 pub mod episode;
+pub mod host;
 pub mod link;
 pub mod mixtures;
 
