@@ -104,7 +104,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     let again = pipeline(&out);
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success(), "{stderr}");
-    assert_eq!(stderr.matches("done before").count(), 4, "{stderr}");
+    assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 4, "{stderr}");
     assert!(stderr.contains("0 jobs to run"), "{stderr}");
     let _ = std::fs::remove_dir_all(&out);
 }
