@@ -26,6 +26,9 @@ train: sumo build
 ## engine for the compose test; without the last two they say plainly that they did not run.
 test: sumo deploy-tools
 	$(CARGO) fmt --all -- --check
+	# The multi-process tests start the workspace's binaries (the launcher's `grpc-health` and the
+	# scheduler have no integration tests of their own, so `cargo test` alone would not build them).
+	$(CARGO) build --release --workspace --bins
 	$(CARGO) test --release --workspace
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
