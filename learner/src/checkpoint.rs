@@ -94,21 +94,7 @@ pub fn save(root: &Path, learner: &PpoLearner, config_toml: &str, driver_json: &
     write_synced(&state_path, state_json.as_bytes())?;
     write_synced(&tmp.join(CONFIG_FILE), config_toml.as_bytes())?;
     write_synced(&tmp.join(DRIVER_FILE), driver_json.as_bytes())?;
-    sync_dir(&tmp)?;
-
-    let dir = root.join(&name);
-    if dir.exists() {
-        // The same update saved twice (a periodic checkpoint, then the shutdown one).
-        fs::remove_dir_all(&dir).map_err(io(&dir))?;
-    }
-    fs::rename(&tmp, &dir).map_err(io(&dir))?;
-    let latest_tmp = root.join(format!("{LATEST}.tmp"));
-    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
-    let latest = root.join(LATEST);
-    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
-    sync_dir(root)?;
-    prune(root)?;
-    Ok(dir)
+    publish(root, &tmp, &name, "update-").map_err(LearnerError::from)
 }
 
 /// Resolves `path` to a checkpoint directory: either a root with `LATEST`, or a checkpoint
@@ -171,7 +157,8 @@ fn read_bytes(path: &Path) -> Result<Bytes, CheckpointError> {
     Ok(Bytes::from_bytes_vec(data))
 }
 
-fn write_synced(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
+/// Writes `data` to `path` and syncs it to disk.
+pub fn write_synced(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
     let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
     let mut file = fs::File::create(path).map_err(io)?;
     file.write_all(data).map_err(io)?;
@@ -184,15 +171,40 @@ fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
         .map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
 }
 
-/// Deletes all but the `KEEP` newest `update-*` directories.
-fn prune(root: &Path) -> Result<(), CheckpointError> {
+/// Makes the fully written checkpoint folder `tmp` the checkpoint `root/name` atomically: syncs
+/// it, renames it into place (replacing a checkpoint of the same name), points `root/LATEST` at it
+/// through a synced temporary file and a rename, and keeps only the `KEEP` newest `prefix*`
+/// folders. The learner and the scheduler's estimator both save through it.
+pub fn publish(root: &Path, tmp: &Path, name: &str, prefix: &str) -> Result<PathBuf, CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Io { path, source }
+    };
+    sync_dir(tmp)?;
+    let dir = root.join(name);
+    if dir.exists() {
+        // The same version saved twice (a periodic checkpoint, then the shutdown one).
+        fs::remove_dir_all(&dir).map_err(io(&dir))?;
+    }
+    fs::rename(tmp, &dir).map_err(io(&dir))?;
+    let latest_tmp = root.join(format!("{LATEST}.tmp"));
+    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
+    let latest = root.join(LATEST);
+    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
+    sync_dir(root)?;
+    prune(root, prefix)?;
+    Ok(dir)
+}
+
+/// Deletes all but the `KEEP` newest `prefix*` directories.
+fn prune(root: &Path, prefix: &str) -> Result<(), CheckpointError> {
     let entries = fs::read_dir(root).map_err(|source| CheckpointError::Io { path: root.to_path_buf(), source })?;
     let mut names: Vec<String> = entries
         .filter_map(Result::ok)
         .filter_map(|e| e.file_name().into_string().ok())
-        .filter(|n| n.starts_with("update-"))
+        .filter(|n| n.starts_with(prefix))
         .collect();
-    // Zero-padded update numbers sort lexicographically.
+    // Zero-padded numbers sort lexicographically.
     names.sort();
     let excess = names.len().saturating_sub(KEEP);
     for name in &names[..excess] {

@@ -46,7 +46,6 @@ use crate::estimator::{Counters, Estimator, IterationStats, RunningStats, Tuple,
 use crate::model::EstimatorNet;
 
 const FORMAT_VERSION: u32 = 1;
-const KEEP: usize = 2;
 const LATEST: &str = "LATEST";
 const CONFIG_FILE: &str = "config.toml";
 const MODEL_FILE: &str = "model.bpk";
@@ -115,20 +114,7 @@ pub fn save(root: &Path, estimator: &Estimator) -> Result<PathBuf, EstimatorErro
     let config = toml::to_string(&ConfigFile { estimator: estimator.config.clone() })
         .map_err(crate::error::ConfigError::from)?;
     write_synced(&tmp.join(CONFIG_FILE), config.as_bytes())?;
-    sync_dir(&tmp)?;
-
-    let dir = root.join(&name);
-    if dir.exists() {
-        // The same version saved twice (after an iteration, then on request or at shutdown).
-        fs::remove_dir_all(&dir).map_err(io(&dir))?;
-    }
-    fs::rename(&tmp, &dir).map_err(io(&dir))?;
-    let latest_tmp = root.join(format!("{LATEST}.tmp"));
-    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
-    let latest = root.join(LATEST);
-    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
-    sync_dir(root)?;
-    prune(root)?;
+    let dir = learner::checkpoint::publish(root, &tmp, &name, PREFIX).map_err(learner::LearnerError::from)?;
     Ok(dir)
 }
 
@@ -267,29 +253,5 @@ fn read_bytes(path: &Path) -> Result<Bytes, EstimatorError> {
 }
 
 fn write_synced(path: &Path, data: &[u8]) -> Result<(), EstimatorError> {
-    let mut file = fs::File::create(path).map_err(io(path))?;
-    file.write_all(data).map_err(io(path))?;
-    file.sync_all().map_err(io(path))
-}
-
-fn sync_dir(path: &Path) -> Result<(), EstimatorError> {
-    fs::File::open(path).and_then(|dir| dir.sync_all()).map_err(io(path))
-}
-
-/// Deletes all but the `KEEP` newest checkpoints.
-fn prune(root: &Path) -> Result<(), EstimatorError> {
-    let mut names: Vec<String> = fs::read_dir(root)
-        .map_err(io(root))?
-        .filter_map(Result::ok)
-        .filter_map(|e| e.file_name().into_string().ok())
-        .filter(|n| n.starts_with(PREFIX))
-        .collect();
-    // Zero-padded iteration numbers sort lexicographically.
-    names.sort();
-    let excess = names.len().saturating_sub(KEEP);
-    for name in &names[..excess] {
-        let path = root.join(name);
-        fs::remove_dir_all(&path).map_err(io(&path))?;
-    }
-    Ok(())
+    learner::checkpoint::write_synced(path, data).map_err(|e| learner::LearnerError::from(e).into())
 }
