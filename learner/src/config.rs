@@ -130,6 +130,12 @@ pub struct PpoConfig {
     pub anneal_over_updates: u64,
     /// Discount factor γ.
     pub gamma: f64,
+    /// Factor applied to the team reward before GAE (the critic learns scaled returns; logged
+    /// rewards stay unscaled). It does not change the optimal policy. CleanRL's default is 1; on
+    /// traffic the team reward of 9 intersections lies in [−9, 9] per second, so returns reach
+    /// hundreds, which a critic trained with Adam at PPO's learning rate cannot follow: the traffic
+    /// configs use 0.01 (returns of a few units).
+    pub reward_scale: f64,
     /// GAE λ.
     pub gae_lambda: f64,
     /// Passes (epochs) over the whole batch per update.
@@ -168,6 +174,7 @@ impl Default for PpoConfig {
             anneal_lr: true,
             anneal_over_updates: 3000,
             gamma: 0.99,
+            reward_scale: 1.0,
             gae_lambda: 0.95,
             update_epochs: 4,
             num_minibatches: 4,
@@ -196,6 +203,7 @@ impl PpoConfig {
         if !(self.gamma > 0.0 && self.gamma <= 1.0) {
             return Err(invalid("ppo.gamma", "must be in (0, 1]"));
         }
+        positive("ppo.reward_scale", self.reward_scale)?;
         if !(0.0..=1.0).contains(&self.gae_lambda) {
             return Err(invalid("ppo.gae_lambda", "must be in [0, 1]"));
         }

@@ -288,7 +288,15 @@ impl PpoLearner {
             let last_values: Vec<f32> =
                 if has_next { boot_values[boot_steps.len() * n..].to_vec() } else { vec![0.0; n] };
 
-            // GAE per agent over the team reward.
+            // GAE per agent over the (scaled) team reward.
+            let scaled_rewards: Vec<f32>;
+            let rewards: &[f32] = if self.ppo.reward_scale == 1.0 {
+                &trajectory.team_rewards
+            } else {
+                let scale = self.ppo.reward_scale as f32;
+                scaled_rewards = trajectory.team_rewards.iter().map(|r| r * scale).collect();
+                &scaled_rewards
+            };
             let mut advantages = vec![0.0f32; steps * n];
             let mut returns = vec![0.0f32; steps * n];
             for agent in 0..n {
@@ -297,7 +305,7 @@ impl PpoLearner {
                 let trunc = column(&truncation_values);
                 let out = compute_gae(
                     &GaeSeries {
-                        rewards: &trajectory.team_rewards,
+                        rewards,
                         values: &values,
                         terminated: &trajectory.terminated,
                         truncated: &trajectory.truncated,
