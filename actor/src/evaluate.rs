@@ -59,6 +59,8 @@ pub struct Rollout {
     pub seed: u64,
     pub seconds: u64,
     pub series_every_s: u64,
+    /// Sample the policy's actions (seeded by `seed`) instead of the argmax: a diagnostic.
+    pub sample: bool,
 }
 
 /// Runs one rollout of `evaluated` on `demand`.
@@ -79,6 +81,7 @@ pub fn rollout(
         Evaluated::Policy { policy, .. } => Decider::Policy(policy),
     };
     // Deterministic actions never draw from it.
+    let mode = if settings.sample { ActionMode::Stochastic } else { ActionMode::Deterministic };
     let mut rng = Rng::seed_from_u64(settings.seed);
     let mut decisions: Vec<Option<Phase>> = vec![None; n];
     let mut acc = Accumulator::default();
@@ -87,7 +90,7 @@ pub fn rollout(
         match &mut decider {
             Decider::Classical(c) => c.decide(&env, &mut decisions),
             Decider::Policy(policy) => {
-                let d = policy.act(&env.output().observations, n, ActionMode::Deterministic, &mut rng)?;
+                let d = policy.act(&env.output().observations, n, mode, &mut rng)?;
                 for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
                     *slot = Phase::from_index(a as usize);
                 }

@@ -86,6 +86,10 @@ enum WorldCommand {
         /// Seconds per point of the queue and speed series.
         #[arg(long, default_value_t = 10)]
         series_every: u64,
+        /// Sample the policy's actions instead of taking the most probable phase (a diagnostic:
+        /// the paper evaluates deterministic actions).
+        #[arg(long)]
+        sample: bool,
     },
     /// Prints the Webster plan of every intersection for a demand, as JSON.
     WebsterPlan {
@@ -178,7 +182,18 @@ fn main() -> anyhow::Result<()> {
             let report = run::simulate(world, controller, matrix, seconds, seed)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        WorldCommand::Evaluate { controller, policy, label, group, demand, rollouts, seconds, seed, series_every } => {
+        WorldCommand::Evaluate {
+            controller,
+            policy,
+            label,
+            group,
+            demand,
+            rollouts,
+            seconds,
+            seed,
+            series_every,
+            sample,
+        } => {
             use actor::evaluate::{Evaluated, Rollout};
             let evaluated = match (controller, policy) {
                 (EvalController::Policy, Some(dir)) => {
@@ -196,8 +211,14 @@ fn main() -> anyhow::Result<()> {
                 .load(&world)
                 .with_context(|| format!("loading the demand of group {group} from {}", path.display()))?;
             for r in 0..rollouts {
-                let settings =
-                    Rollout { group, rollout: r, seed: seed + u64::from(r), seconds, series_every_s: series_every };
+                let settings = Rollout {
+                    group,
+                    rollout: r,
+                    seed: seed + u64::from(r),
+                    seconds,
+                    series_every_s: series_every,
+                    sample,
+                };
                 let record = actor::evaluate::rollout(&world, &evaluated, matrix.clone(), settings)?;
                 println!("{}", serde_json::to_string(&record)?);
             }

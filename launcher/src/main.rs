@@ -53,6 +53,10 @@ struct Args {
     /// Actor configuration.
     #[arg(long, default_value = "configs/actor.toml")]
     actor_config: PathBuf,
+    /// Learner configuration (`serve-train --config`); CleanRL's defaults when the file is
+    /// missing. Not used with `--resume`, which continues with the checkpoint's own config.
+    #[arg(long, default_value = "configs/learner.toml")]
+    learner_config: PathBuf,
     /// Folder holding the `learner` and `actor` binaries (default: this binary's folder).
     #[arg(long)]
     bin_dir: Option<PathBuf>,
@@ -148,6 +152,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             .arg(&args.checkpoint_dir);
         if let Some(resume) = &args.resume {
             learner_cmd.arg("--resume").arg(resume);
+        } else if args.learner_config.is_file() {
+            learner_cmd.arg("--config").arg(&args.learner_config);
+        } else {
+            eprintln!("[launcher] {} not found: the learner uses its defaults", args.learner_config.display());
         }
         learner = Some(spawn("learner", learner_cmd, &token, notes_tx.clone())?);
         let learner_url = match notes.recv_timeout(Duration::from_secs(60)) {
