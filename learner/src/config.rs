@@ -286,5 +286,7 @@ mod tests {
     fn invalid_values_are_refused() {
         let ppo = PpoConfig { gamma: 1.5, ..PpoConfig::default() };
         assert!(matches!(ppo.validate(), Err(ConfigError::Invalid { field: "ppo.gamma", .. })));
+        let ppo = PpoConfig { reward_scale: 0.0, ..PpoConfig::default() };
+        assert!(matches!(ppo.validate(), Err(ConfigError::Invalid { field: "ppo.reward_scale", .. })));
     }
 }

@@ -112,3 +112,23 @@ fn global_gradient_clipping_bounds_the_norm_and_reports_the_raw_one() {
     let (_, clipped) = clip_global_grad_norm(grads, &model, None).expect("clip");
     assert!((clipped - 0.5).abs() < 1e-4, "norm after clipping is {clipped}");
 }
+
+#[test]
+fn reward_scale_is_the_same_as_scaled_rewards() {
+    let (model, ppo, sizes) = small();
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(4));
+    let scale = 0.25f32;
+    let mut scaled = batch.clone();
+    for t in &mut scaled.trajectories {
+        t.team_rewards.iter_mut().for_each(|r| *r *= scale);
+    }
+    let with_scale = PpoConfig { reward_scale: f64::from(scale), ..ppo.clone() };
+    let mut a = PpoLearner::new(model.clone(), with_scale, 6).expect("valid config");
+    let mut b = PpoLearner::new(model.clone(), ppo.clone(), 6).expect("valid config");
+    let mut c = PpoLearner::new(model, ppo, 6).expect("valid config");
+    a.update(&batch).expect("update");
+    b.update(&scaled).expect("update");
+    c.update(&batch).expect("update");
+    assert_eq!(parameter_values(a.model()), parameter_values(b.model()));
+    assert_ne!(parameter_values(a.model()), parameter_values(c.model()), "the scale has an effect");
+}
