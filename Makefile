@@ -5,8 +5,8 @@ CARGO ?= cargo
 
 .PHONY: run smoke train test sumo build lint fuzz bench image deploy-tools bench-deploy
 
-## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35-45 minutes on 2
-## cores): baseline PPO, the CB-WCE, DR-MARL and its co-trained variant, the evaluation of every
+## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35 minutes on 2 quiet
+## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
 ## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
 RUN_OUT ?= results/quick
 run: sumo build
