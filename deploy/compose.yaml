@@ -32,8 +32,10 @@ services:
       - serve-train
       - --listen=0.0.0.0:50051
       - --checkpoint-dir=/data/checkpoints
+      # The traffic PPO settings (configs/learner.toml says why they differ from CleanRL's).
+      - --config=/app/configs/learner.toml
       # A restarted learner (or `up` after `down` without -v) continues from its checkpoint, with
-      # the checkpoint's saved settings (the two flags below then do not apply).
+      # the checkpoint's saved settings (--config and the two flags below then do not apply).
       - --resume-latest
       - --rollouts=${LEARNER_ROLLOUTS:-10}
       - --checkpoint-every=${LEARNER_CHECKPOINT_EVERY:-10}

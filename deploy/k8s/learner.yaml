@@ -57,6 +57,7 @@ spec:
             - serve-train
             - --listen=0.0.0.0:50051
             - --checkpoint-dir=/data/checkpoints
+            - --config=/app/configs/learner.toml
             - --resume-latest
             - --rollouts=10
             - --checkpoint-every=10
