@@ -143,6 +143,14 @@ enum WorldCommand {
         /// learner connection, nothing streamed.
         #[arg(long)]
         frozen_policy: Option<PathBuf>,
+        /// How chunks travel: `auto` (shared memory when the learner is on this host and offers
+        /// it), `grpc`, or `shm`. Policies always come over gRPC.
+        #[arg(long, value_enum, default_value_t = learner::service::shm::TransportChoice::Auto)]
+        transport: learner::service::shm::TransportChoice,
+        /// Reproducible lockstep with a fresh learner that updates every N episodes: episode e
+        /// runs wholly with policy version e / N (waits for it). For one actor.
+        #[arg(long)]
+        lockstep: Option<u64>,
     },
 }
 
@@ -229,6 +237,8 @@ fn main() -> anyhow::Result<()> {
             warmup_s,
             scenarios,
             frozen_policy,
+            transport,
+            lockstep,
         } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             anyhow::ensure!(window_s > 0, "--window-s must be positive");
@@ -238,6 +248,7 @@ fn main() -> anyhow::Result<()> {
                 Err(_) => format!("actor-{}", std::process::id()),
             });
             let seed = seed.resolve()?;
+            anyhow::ensure!(lockstep != Some(0), "--lockstep must be positive");
             let config = actor::worker::WorkerConfig {
                 learner,
                 token,
@@ -250,6 +261,8 @@ fn main() -> anyhow::Result<()> {
                 warmup_s,
                 scenarios_dir: scenarios,
                 frozen_policy,
+                transport,
+                lockstep,
             };
             let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -36,6 +36,9 @@ pub enum Command {
     Pipeline(crate::pipeline::PipelineArgs),
     /// Rebuild the report of a pipeline run from its output folder.
     Report(crate::pipeline::ReportArgs),
+    /// A 600-step × 9-agent chunk into the ingest over gRPC and over shared memory: throughput
+    /// and latency, JSON lines.
+    BenchTransport(crate::service::bench_transport::TransportBenchArgs),
 }
 
 /// Options of `learner cartpole`.
@@ -145,6 +148,9 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
         Command::Report(args) => {
             let report = crate::pipeline::rebuild_report(args).map_err(std::io::Error::other)?;
             writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+        }
+        Command::BenchTransport(args) => {
+            crate::service::bench_transport::run(&args, &mut out).map_err(std::io::Error::other)?;
         }
     }
     out.flush()?;

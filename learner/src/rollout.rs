@@ -155,4 +155,94 @@ impl RolloutBatch {
     pub fn num_samples(&self) -> usize {
         self.trajectories.iter().map(|t| t.len() * t.num_agents).sum()
     }
+
+    /// A 64-bit digest of everything the update reads, trajectory by trajectory in batch order:
+    /// shapes, every array's length and bits (floats by their bit patterns), final observations.
+    /// Equal batches have equal digests on every platform; it is no cryptographic hash.
+    pub fn digest(&self) -> u64 {
+        let mut h = Digest::new();
+        h.word(self.trajectories.len() as u64);
+        for t in &self.trajectories {
+            h.word(t.num_agents as u64);
+            h.word(t.obs_dim as u64);
+            h.floats(&t.observations);
+            h.words(t.actions.iter().map(|&a| u64::from(a)), t.actions.len());
+            h.floats(&t.behaviour_log_probs);
+            h.floats(&t.values);
+            h.floats(&t.team_rewards);
+            for flags in [&t.terminated, &t.truncated, &t.can_act] {
+                h.words(flags.iter().map(|&b| u64::from(b)), flags.len());
+            }
+            h.words(t.policy_versions.iter().copied(), t.policy_versions.len());
+            h.word(t.final_observations.len() as u64);
+            for f in &t.final_observations {
+                h.word(f.step as u64);
+                h.floats(&f.observations);
+            }
+            h.floats(&t.next_observations);
+        }
+        h.finish()
+    }
+}
+
+/// FNV-1a over 64-bit words with a final avalanche (SplitMix64's finalizer).
+struct Digest(u64);
+
+impl Digest {
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+
+    fn new() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+
+    fn word(&mut self, w: u64) {
+        self.0 = (self.0 ^ w).wrapping_mul(Self::PRIME);
+    }
+
+    /// The length, then the items.
+    fn words(&mut self, items: impl Iterator<Item = u64>, len: usize) {
+        self.word(len as u64);
+        for w in items {
+            self.word(w);
+        }
+    }
+
+    fn floats(&mut self, xs: &[f32]) {
+        self.word(xs.len() as u64);
+        let mut pairs = xs.chunks_exact(2);
+        for p in &mut pairs {
+            self.word(u64::from(p[0].to_bits()) | (u64::from(p[1].to_bits()) << 32));
+        }
+        if let [x] = pairs.remainder() {
+            self.word(u64::from(x.to_bits()));
+        }
+    }
+
+    fn finish(self) -> u64 {
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+}
+
+#[cfg(test)]
+mod digest_tests {
+    use super::*;
+
+    #[test]
+    fn the_digest_sees_every_bit_and_the_order() {
+        let mut a = Trajectory::new(1, 2);
+        a.observations = vec![0.5, 0.25];
+        a.actions = vec![1];
+        a.team_rewards = vec![-1.0];
+        let mut b = a.clone();
+        b.actions = vec![2];
+        let ab = RolloutBatch { trajectories: vec![a.clone(), b.clone()] };
+        assert_eq!(ab.digest(), ab.clone().digest());
+        assert_ne!(ab.digest(), RolloutBatch { trajectories: vec![b.clone(), a.clone()] }.digest());
+        let mut c = a.clone();
+        c.observations[1] = f32::from_bits(0.25f32.to_bits() + 1);
+        assert_ne!(RolloutBatch { trajectories: vec![a] }.digest(), RolloutBatch { trajectories: vec![c] }.digest());
+    }
 }

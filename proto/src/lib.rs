@@ -5,6 +5,7 @@
 //!   RPC's kind and semantics and every field's unit.
 //! - [`MAX_MESSAGE_BYTES`]: the message size limit every server and client sets on purpose.
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors for gRPC reflection.
+//! - [`shm`]: the flat frame a trajectory chunk travels in over iceoryx2 shared memory.
 //!
 //! This is the only crate that knows wire types: every other crate converts to and from its own
 //! domain types at its edge (the learner's `service::convert`), and no domain type is a prost type.
@@ -14,6 +15,8 @@ pub mod v1 {
     #![allow(missing_docs, clippy::all)]
     tonic::include_proto!("traffic.v1");
 }
+
+pub mod shm;
 
 /// The encoded file descriptor set of `traffic.v1`, for tonic-reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("traffic_v1_descriptor");

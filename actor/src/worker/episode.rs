@@ -108,6 +108,10 @@ impl EnvThread {
             if self.stop.load(Ordering::Relaxed) {
                 return;
             }
+            if let Some(every) = self.config.lockstep {
+                let Some(current) = self.wait_for_version(policy, episode_id / every) else { return };
+                policy = current;
+            }
             let sumo_seed = mix(self.config.seed, episode_id) % (i32::MAX as u64);
             let started = Instant::now();
             let mut warmup_rng = Rng::seed_from_u64(mix(self.config.seed ^ WARMUP_STREAM, episode_id));
@@ -242,6 +246,23 @@ impl EnvThread {
         }
     }
 
+    /// Lockstep: `policy`, or a newer one, once its version is at least `version`; none when
+    /// stopped first.
+    fn wait_for_version(&mut self, mut policy: Policy, version: u64) -> Option<Policy> {
+        loop {
+            if let Some(newer) = self.take_new_policy() {
+                policy = newer;
+            }
+            if policy.version() >= version {
+                return Some(policy);
+            }
+            if self.stop.load(Ordering::Relaxed) {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
     /// A newly published policy, decoded, if one arrived since the last call.
     fn take_new_policy(&mut self) -> Option<Policy> {
         if !self.policies.has_changed().unwrap_or(false) {
@@ -297,8 +318,10 @@ impl EnvThread {
             if self.stop.load(Ordering::Relaxed) {
                 return Err(EpisodeError::Stopped);
             }
-            // New versions are swapped in between decisions.
-            if let Some(newer) = self.take_new_policy() {
+            // New versions are swapped in between decisions (in lockstep, only between episodes).
+            if self.config.lockstep.is_none()
+                && let Some(newer) = self.take_new_policy()
+            {
                 *policy = newer;
             }
             let before = env.output();

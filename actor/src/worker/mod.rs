@@ -7,6 +7,9 @@
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
 //! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
 //!   retries and backoff while it is unreachable (the environment waits).
+//! - [`shm_link`]: the same-host alternative to `PushTrajectories`: chunks published on the
+//!   learner's iceoryx2 service (policies still come over `WatchPolicy`); [`shm_link::choose`]
+//!   picks the transport.
 //!
 //! With `--frozen-policy DIR` the worker connects to no learner: it loads the policy of a learner
 //! checkpoint once, runs episodes with it (sampled actions) and streams nothing; this is how the
@@ -21,6 +24,7 @@ pub mod episode;
 pub mod host;
 pub mod link;
 pub mod mixtures;
+pub mod shm_link;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -61,6 +65,12 @@ pub struct WorkerConfig {
     /// A learner checkpoint (root or directory) whose policy is used instead of the learner's;
     /// then nothing is streamed and `learner` is not contacted.
     pub frozen_policy: Option<PathBuf>,
+    /// How chunks travel: gRPC, shared memory, or shared memory when the learner is on this
+    /// host and offers it.
+    pub transport: learner::service::shm::TransportChoice,
+    /// Lockstep with a fresh learner updating every this many episodes: episode e runs wholly
+    /// with policy version e / lockstep, waiting for it (reproducible runs; one actor).
+    pub lockstep: Option<u64>,
 }
 
 /// Counters shared by the two sides.
@@ -117,6 +127,9 @@ pub enum WorkerError {
     /// Threads or the runtime could not start.
     #[error("{0}")]
     Io(#[from] std::io::Error),
+    /// The transport asked for cannot be used with this learner address.
+    #[error(transparent)]
+    Transport(#[from] shm_link::ChooseError),
     /// The environment thread panicked.
     #[error("the environment thread panicked")]
     EnvPanicked,
@@ -196,6 +209,9 @@ pub fn run(
         None => (DemandSource::Baseline, None),
     };
     let streams = frozen.is_none();
+    // Chosen before anything starts: a forced transport that cannot work is an error at once.
+    let chosen = if streams { shm_link::choose(config.transport, &config.learner)? } else { shm_link::Chosen::Grpc };
+    let world_sizes = shm_link::Sizes { agents: world.intersections() };
     let env_thread = EnvThread {
         world,
         config: config.clone(),
@@ -219,13 +235,29 @@ pub fn run(
                 policy_tx,
                 stop_rx.clone(),
             )));
-            tasks.push(tokio::spawn(link::push_chunks(
-                channel,
-                config.token.clone(),
-                chunk_rx,
-                counters.clone(),
-                stop_rx.clone(),
-            )));
+            match chosen {
+                shm_link::Chosen::Grpc => tasks.push(tokio::spawn(link::push_chunks(
+                    channel,
+                    config.token.clone(),
+                    chunk_rx,
+                    counters.clone(),
+                    stop_rx.clone(),
+                ))),
+                shm_link::Chosen::Shm { port } => {
+                    let link = shm_link::ShmLink {
+                        port,
+                        frame_bytes: shm_link::frame_bytes_for(&world_sizes, &config),
+                        run_id,
+                        counters: counters.clone(),
+                        stop: stop_flag.clone(),
+                    };
+                    let thread =
+                        std::thread::Builder::new().name("shm-link".to_owned()).spawn(move || link.run(chunk_rx))?;
+                    tasks.push(tokio::task::spawn_blocking(move || {
+                        let _ = thread.join();
+                    }));
+                }
+            }
         }
         if let Some((channel, requests)) = mixture_requests {
             tasks.push(tokio::spawn(mixtures::serve_requests(

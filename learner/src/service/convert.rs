@@ -52,6 +52,9 @@ pub enum ChunkError {
         /// The offending step.
         step: usize,
     },
+    /// A shared-memory frame could not be read.
+    #[error("shared-memory frame: {0}")]
+    Frame(#[from] proto::shm::FrameError),
     /// `last_in_episode` disagrees with the last step's terminated/truncated flags.
     #[error("last_in_episode is {flag} but the last step {} the episode", if *flag { "does not end" } else { "ends" })]
     LastFlag {
@@ -88,6 +91,34 @@ pub fn chunk_to_wire(chunk: &Chunk) -> v1::TrajectoryChunk {
             .collect(),
         next_observations: t.next_observations.clone(),
     }
+}
+
+/// Calls `f` with the shared-memory view of `chunk` (its arrays borrowed, no copy).
+pub fn with_frame_view<R>(chunk: &Chunk, f: impl FnOnce(&proto::shm::ChunkView<'_>) -> R) -> R {
+    let (h, t) = (&chunk.header, &chunk.trajectory);
+    let finals: Vec<(u32, &[f32])> =
+        t.final_observations.iter().map(|f| (f.step as u32, f.observations.as_slice())).collect();
+    f(&proto::shm::ChunkView {
+        actor_id: &h.actor_id,
+        run_id: h.run_id,
+        episode_id: h.episode_id,
+        window_index: h.window_index,
+        start_time_s: h.start_time_s,
+        last_in_episode: h.last_in_episode,
+        num_agents: t.num_agents as u32,
+        obs_dim: t.obs_dim as u32,
+        observations: &t.observations,
+        actions: &t.actions,
+        behaviour_log_probs: &t.behaviour_log_probs,
+        values: &t.values,
+        team_rewards: &t.team_rewards,
+        terminated: &t.terminated,
+        truncated: &t.truncated,
+        can_act: &t.can_act,
+        policy_versions: &t.policy_versions,
+        final_observations: &finals,
+        next_observations: &t.next_observations,
+    })
 }
 
 /// Converts and validates a chunk from the wire against the model's sizes.
@@ -254,6 +285,23 @@ mod tests {
         let mut wire = chunk_to_wire(&sample(5, true));
         wire.last_in_episode = false;
         assert!(matches!(chunk_from_wire(wire, &ModelConfig::default()), Err(ChunkError::LastFlag { .. })));
+    }
+
+    #[test]
+    fn chunks_round_trip_through_shared_memory_frames_with_the_same_validation() {
+        for last in [false, true] {
+            let chunk = sample(5, last);
+            let frame = with_frame_view(&chunk, |view| {
+                let mut out = vec![0u8; proto::shm::encoded_len(view)];
+                proto::shm::encode(view, &mut out);
+                out
+            });
+            let proto::shm::Frame::Chunk(wire) = proto::shm::decode(&frame).expect("a frame") else {
+                panic!("a chunk frame")
+            };
+            assert_eq!(wire, chunk_to_wire(&chunk));
+            assert_eq!(chunk_from_wire(wire, &ModelConfig::default()).expect("valid"), chunk);
+        }
     }
 
     #[test]

@@ -8,14 +8,14 @@ use std::sync::{Arc, Mutex};
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
 use proto::v1;
-use tokio::sync::{Semaphore, mpsc, oneshot, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::ModelConfig;
-use crate::service::convert::{self, chunk_from_wire, validate_act_input};
-use crate::service::ingest::{Book, Episode, EpisodeRef, Pushed, StreamAssembler};
+use crate::service::convert::{self, Chunk, chunk_from_wire, validate_act_input};
+use crate::service::ingest::{Book, ChunkSource, Episode, EpisodeRef, Ingest, IngestError, SourceError, Transport};
 use crate::service::trainer::{Control, LivePolicy};
 
 /// What both services share.
@@ -42,35 +42,44 @@ impl Shared {
 pub struct TrainerService {
     /// Shared state.
     pub shared: Shared,
-    /// Complete episodes to the batcher (bounded: this is the flow control).
-    pub episodes: Option<mpsc::Sender<Episode>>,
+    /// The ingest every transport feeds (none: this learner serves a fixed checkpoint).
+    pub ingest: Option<Ingest>,
+    /// Whether `PushTrajectories` is offered (false when the learner takes shared memory only).
+    pub accept_grpc: bool,
     /// Control requests to the trainer.
     pub control: Option<mpsc::Sender<Control>>,
-    /// Limits the open push streams.
-    pub streams: Arc<Semaphore>,
-    /// Longest episode accepted, steps.
-    pub max_episode_steps: usize,
 }
 
-/// Marks a run disconnected and discards its partial episode however the stream ends
-/// (including when tonic drops the handler because the connection died).
-struct StreamGuard {
-    shared: Shared,
-    assembler: StreamAssembler,
-    run_id: Option<u64>,
+/// One `PushTrajectories` stream as a [`ChunkSource`]: wire chunks converted and validated at
+/// the edge.
+struct GrpcSource {
+    stream: Streaming<v1::TrajectoryChunk>,
+    model: ModelConfig,
 }
 
-impl Drop for StreamGuard {
-    fn drop(&mut self) {
-        let mut book = self.shared.lock();
-        if let Some(run) = self.run_id.and_then(|id| book.runs.get_mut(&id)) {
-            run.connected = false;
-            run.pending = None;
+impl ChunkSource for GrpcSource {
+    fn transport(&self) -> Transport {
+        Transport::Grpc
+    }
+
+    async fn next_chunk(&mut self) -> Result<Option<Chunk>, SourceError> {
+        match self.stream.message().await {
+            Ok(Some(wire)) => Ok(Some(chunk_from_wire(wire, &self.model)?)),
+            Ok(None) => Ok(None),
+            Err(status) => Err(SourceError::Broken(status.to_string())),
         }
-        if let Some(partial) = self.assembler.discard() {
-            book.discarded(partial);
+    }
+}
+
+/// The status of an ingest error.
+fn ingest_status(error: IngestError) -> Status {
+    match error {
+        IngestError::TooManyStreams => Status::resource_exhausted(error.to_string()),
+        IngestError::ShuttingDown | IngestError::TrainerStopped => Status::unavailable(error.to_string()),
+        IngestError::RunChanged { .. } | IngestError::Source(SourceError::Malformed(_)) => {
+            Status::invalid_argument(error.to_string())
         }
-        tracing::info!(run_id = self.run_id, "trajectory stream closed");
+        IngestError::Source(SourceError::Broken(_)) => Status::cancelled(error.to_string()),
     }
 }
 
@@ -82,82 +91,18 @@ impl v1::trainer_server::Trainer for TrainerService {
         &self,
         request: Request<Streaming<v1::TrajectoryChunk>>,
     ) -> Result<Response<v1::PushSummary>, Status> {
-        let Some(episodes) = self.episodes.clone() else {
+        let Some(ingest) = &self.ingest else {
             return Err(Status::failed_precondition("this learner serves a fixed checkpoint and does not train"));
         };
-        let _permit = self
-            .streams
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| Status::resource_exhausted("too many trajectory streams are open"))?;
-        let mut stream = request.into_inner();
-        let mut stop = self.shared.stop.clone();
-        let mut guard =
-            StreamGuard { shared: self.shared.clone(), assembler: StreamAssembler::default(), run_id: None };
-        let mut summary = v1::PushSummary::default();
-        loop {
-            let message = tokio::select! {
-                _ = stop.wait_for(|s| *s) => return Err(Status::unavailable("the learner is shutting down")),
-                message = stream.message() => message?,
-            };
-            let Some(wire) = message else { break };
-            let run_id = wire.run_id;
-            if guard.run_id.is_some_and(|id| id != run_id) {
-                self.shared.lock().chunks_rejected += 1;
-                return Err(Status::invalid_argument(format!(
-                    "run_id changed within a stream (from {} to {run_id}); open one stream per run",
-                    guard.run_id.unwrap_or_default()
-                )));
-            }
-            let chunk = match chunk_from_wire(wire, &self.shared.model) {
-                Ok(chunk) => chunk,
-                Err(error) => {
-                    self.shared.lock().chunks_rejected += 1;
-                    tracing::warn!(run_id, %error, "malformed chunk refused");
-                    return Err(Status::invalid_argument(format!("malformed chunk: {error}")));
-                }
-            };
-            let steps = chunk.trajectory.len();
-            let actor_id = chunk.header.actor_id.clone();
-            let mut discarded: Option<EpisodeRef> = None;
-            let pushed = guard.assembler.push(chunk, self.max_episode_steps, &mut discarded);
-            {
-                let mut book = self.shared.lock();
-                if guard.run_id.is_none() {
-                    guard.run_id = Some(run_id);
-                    tracing::info!(run_id, actor_id, "trajectory stream opened");
-                }
-                book.chunks_accepted += 1;
-                book.steps_received += steps as u64;
-                if let Some(partial) = discarded {
-                    book.discarded(partial);
-                }
-                if matches!(pushed, Pushed::Orphan) {
-                    book.orphan_chunks += 1;
-                }
-                if matches!(pushed, Pushed::Complete(_)) {
-                    book.episodes_received += 1;
-                }
-                let run = book.runs.entry(run_id).or_default();
-                run.actor_id = actor_id;
-                run.connected = true;
-                run.chunks += 1;
-                run.pending = guard.assembler.pending();
-                if matches!(pushed, Pushed::Complete(_)) {
-                    run.episodes += 1;
-                }
-            }
-            summary.chunks += 1;
-            if let Pushed::Complete(episode) = pushed {
-                summary.episodes += 1;
-                // Waiting here stops reading the stream: HTTP/2 flow control makes the actor wait.
-                tokio::select! {
-                    _ = stop.wait_for(|s| *s) => return Err(Status::unavailable("the learner is shutting down")),
-                    sent = episodes.send(*episode) => sent.map_err(|_| Status::unavailable("the trainer has stopped"))?,
-                }
-            }
+        if !self.accept_grpc {
+            return Err(Status::failed_precondition(
+                "this learner takes trajectories over same-host shared memory only (--transport shm)",
+            ));
         }
-        Ok(Response::new(summary))
+        let permit = ingest.try_admit().map_err(ingest_status)?;
+        let source = GrpcSource { stream: request.into_inner(), model: self.shared.model.clone() };
+        let summary = ingest.consume(source, permit).await.map_err(ingest_status)?;
+        Ok(Response::new(v1::PushSummary { chunks: summary.chunks, episodes: summary.episodes }))
     }
 
     type WatchPolicyStream = PolicyStream;
@@ -270,6 +215,7 @@ impl v1::live_policy_server::LivePolicy for LivePolicyService {
                     episodes: r.episodes,
                     pending_steps: r.pending.map_or(0, |p| p.1 as u32),
                     pending_episode_id: r.pending.map_or(0, |p| p.0),
+                    transport: r.transport.to_owned(),
                 })
                 .collect(),
             recent_batches: book
@@ -280,9 +226,13 @@ impl v1::live_policy_server::LivePolicy for LivePolicyService {
                     episodes: b.episodes.iter().map(episode).collect(),
                     dropped_stale: b.dropped_stale,
                     mean_episode_reward: b.mean_episode_reward,
+                    digest: b.digest,
                 })
                 .collect(),
             discarded_partials: book.discarded_partials.iter().map(episode).collect(),
+            chunks_grpc: book.chunks_grpc,
+            chunks_shm: book.chunks_shm,
+            shm_service: book.shm_service.clone().unwrap_or_default(),
         }))
     }
 }

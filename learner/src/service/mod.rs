@@ -4,25 +4,31 @@
 //! Modules, in data-flow order:
 //! - [`convert`]: wire ↔ domain at the edge (the only code here that names `proto::v1` messages
 //!   besides [`grpc`]); validation of chunks and `Act` input.
-//! - [`ingest`]: one stream's chunks → complete episodes (partial ones are discarded), and the
-//!   status book.
+//! - [`ingest`]: the one entry point every transport feeds ([`ingest::ChunkSource`] →
+//!   [`ingest::Ingest::consume`]): one run's chunks → complete episodes (partial ones are
+//!   discarded), and the status book.
+//! - [`shm`]: the same-host transport over iceoryx2 shared memory (the learner's subscriber and
+//!   the actors' publisher).
 //! - [`trainer`]: the training thread: bounded episode queue → batch → PPO update → publish →
 //!   checkpoint.
 //! - [`grpc`]: the tonic services `Trainer` and `LivePolicy`; the only place `tonic::Status` is made.
 //! - [`auth`]: the bearer token and its interceptor.
 //! - [`config`]: `[service]`, `[model]`, `[ppo]` settings.
 //! - [`run`]: the `serve-train` and `serve` commands.
+//! - [`bench_transport`]: `learner bench-transport`, gRPC against shared memory into the ingest.
 //!
 //! [`serve`] wires everything in one function: one `watch` channel says "stop", every task and
 //! stream selects on it, the trainer writes its checkpoint after it, and `serve` returns only
 //! when the server and the trainer have both finished.
 
 pub mod auth;
+pub mod bench_transport;
 pub mod config;
 pub mod convert;
 pub mod grpc;
 pub mod ingest;
 pub mod run;
+pub mod shm;
 pub mod trainer;
 
 use std::future::Future;
@@ -43,7 +49,8 @@ use crate::ppo::PpoLearner;
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
-use crate::service::ingest::Book;
+use crate::service::ingest::{Book, Ingest};
+use crate::service::shm::{ShmReceiver, TransportChoice};
 use crate::service::trainer::{LivePolicy, Trainer};
 
 /// How long open connections may take to close after the stop signal.
@@ -67,6 +74,9 @@ pub enum ServiceError {
     /// Socket set-up failed.
     #[error("socket: {0}")]
     Io(#[from] std::io::Error),
+    /// `--transport shm` was asked for but shared memory could not be set up.
+    #[error("shared-memory transport: {0}")]
+    Shm(#[from] shm::ShmError),
 }
 
 /// What the server does besides answering `Act`.
@@ -93,6 +103,7 @@ pub async fn serve(
     config: ServeTrainConfig,
     mode: Mode,
     token: Token,
+    transport: TransportChoice,
     events: Option<mpsc::UnboundedSender<String>>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
@@ -112,7 +123,14 @@ pub async fn serve(
         Mode::Train { learner, checkpoint_dir } => {
             let (episode_tx, episode_rx) = mpsc::channel(config.service.queue_episodes);
             let (control_tx, control_rx) = mpsc::channel(4);
-            let trainer = Trainer { learner: *learner, config: config.clone(), checkpoint_dir, book, publish, events };
+            let trainer = Trainer {
+                learner: *learner,
+                config: config.clone(),
+                checkpoint_dir,
+                book: book.clone(),
+                publish,
+                events,
+            };
             let handle = tokio::runtime::Handle::current();
             let stop = stop_rx.clone();
             let thread = std::thread::Builder::new()
@@ -123,12 +141,43 @@ pub async fn serve(
         Mode::Serve { .. } => (None, None, None),
     };
 
+    let addr = listener.local_addr()?;
+    let ingest = episode_tx.clone().map(|episodes| Ingest {
+        book: book.clone(),
+        episodes,
+        streams: Arc::new(Semaphore::new(config.service.max_streams)),
+        stop: stop_rx.clone(),
+        max_episode_steps: config.service.max_episode_steps,
+    });
+    // The same-host path feeds the same ingest; a learner that serves a checkpoint has none.
+    let shm_receiver = match (&ingest, transport) {
+        (Some(ingest), TransportChoice::Auto | TransportChoice::Shm) => {
+            let started = ShmReceiver::start(
+                addr.port(),
+                ingest.clone(),
+                config.model.clone(),
+                tokio::runtime::Handle::current(),
+                config.service.max_streams,
+            );
+            match (started, transport) {
+                (Ok(receiver), _) => {
+                    book.lock().expect("status lock poisoned").shm_service = Some(receiver.service.clone());
+                    Some(receiver)
+                }
+                (Err(error), TransportChoice::Shm) => return Err(error.into()),
+                (Err(error), _) => {
+                    tracing::warn!(%error, "shared memory unavailable; trajectories over gRPC only");
+                    None
+                }
+            }
+        }
+        _ => None,
+    };
     let trainer_service = TrainerService {
         shared: shared.clone(),
-        episodes: episode_tx.clone(),
+        ingest,
+        accept_grpc: transport != TransportChoice::Shm,
         control: control_tx,
-        streams: Arc::new(Semaphore::new(config.service.max_streams)),
-        max_episode_steps: config.service.max_episode_steps,
     };
     let trainer_server = TrainerServer::new(trainer_service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -149,7 +198,6 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let addr = listener.local_addr()?;
     tracing::info!(%addr, "learner service listening");
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let stop_on_shutdown = async move {
@@ -179,7 +227,10 @@ pub async fn serve(
         }
     };
     // Whatever ended the server, the trainer must stop and checkpoint: it watches `stop`, whose
-    // sender was dropped or set by now.
+    // sender was dropped or set by now. The shared-memory receiver watches it too.
+    if let Some(receiver) = shm_receiver {
+        let _ = tokio::task::spawn_blocking(move || receiver.join()).await;
+    }
     let trained = match trainer {
         Some(thread) => tokio::task::spawn_blocking(move || thread.join())
             .await

@@ -14,6 +14,7 @@ use crate::inference::Policy;
 use crate::ppo::PpoLearner;
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
+use crate::service::shm::TransportChoice;
 use crate::service::{Mode, ServiceError, serve};
 
 /// Options of `learner serve-train`.
@@ -52,6 +53,10 @@ pub struct ServeTrainArgs {
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// How trajectories may arrive: `auto` offers gRPC and same-host shared memory (iceoryx2),
+    /// `grpc` only gRPC, `shm` only shared memory (gRPC pushes are refused).
+    #[arg(long, value_enum, default_value_t = TransportChoice::Auto)]
+    pub transport: TransportChoice,
 }
 
 /// Options of `learner serve`.
@@ -154,14 +159,14 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
         "trajectory memory bound for 9 agents (open streams + queue + batch, each at most max_episode_steps)"
     );
     let mode = Mode::Train { learner: Box::new(learner), checkpoint_dir: args.checkpoint_dir.clone() };
-    run_server(args.listen, config, mode, token, stop)
+    run_server(args.listen, config, mode, token, args.transport, stop)
 }
 
 /// `learner serve`.
 pub fn serve_checkpoint(args: ServeArgs, stop: &AtomicBool) -> Result<(), RunError> {
     let token = Token::load(args.token_file.as_deref())?;
     let (config, policy) = load_checkpoint_policy(&args.checkpoint)?;
-    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, stop)
+    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, TransportChoice::Grpc, stop)
 }
 
 /// The policy of a checkpoint (its root, which follows `LATEST`, or one `update-*` directory),
@@ -182,6 +187,7 @@ fn run_server(
     config: ServeTrainConfig,
     mode: Mode,
     token: Token,
+    transport: TransportChoice,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
@@ -192,7 +198,7 @@ fn run_server(
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         // The trainer's lines are printed here: the caller holds stdout's lock on this thread.
         let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel();
-        let server = tokio::spawn(serve(listener, config, mode, token, Some(events_tx), async move {
+        let server = tokio::spawn(serve(listener, config, mode, token, transport, Some(events_tx), async move {
             let _ = stop_rx.await;
         }));
         let mut stop_tx = Some(stop_tx);

@@ -59,6 +59,8 @@ struct UpdateLine<'a> {
     /// Steps of an episode, averaged over the batch's episodes.
     mean_episode_steps: f64,
     env_steps_per_s: f64,
+    /// The batch's digest, hexadecimal (equal for equal batches, whatever the transport).
+    batch_digest: String,
     #[serde(flatten)]
     stats: &'a UpdateStats,
 }
@@ -152,6 +154,7 @@ impl Trainer {
         let mean_episode_steps =
             episodes.iter().map(|e| e.trajectory.len() as f64).sum::<f64>() / episodes.len() as f64;
         let batch = RolloutBatch { trajectories: episodes.into_iter().map(|e| e.trajectory).collect() };
+        let digest = batch.digest();
         let stats = self.learner.update(&batch)?;
         let live = Arc::new(LivePolicy::new(self.learner.policy())?);
         self.publish.send_replace(live);
@@ -165,6 +168,7 @@ impl Trainer {
                 episodes: refs.clone(),
                 dropped_stale: stats.dropped_stale as u64,
                 mean_episode_reward,
+                digest,
             });
             book.steps_received as f64 / book.started.elapsed().as_secs_f64()
         };
@@ -174,6 +178,7 @@ impl Trainer {
             mean_episode_reward,
             mean_episode_steps,
             env_steps_per_s,
+            batch_digest: format!("{digest:016x}"),
             stats: &stats,
         });
         let every = self.config.service.checkpoint_every;
