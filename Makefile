@@ -3,7 +3,7 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run smoke train test sumo build lint fuzz bench image deploy-tools bench-deploy
+.PHONY: run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35-45 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL and its co-trained variant, the evaluation of every
@@ -63,3 +63,11 @@ deploy-tools:
 ## bench-deploy: 3 actors in containers against 3 actors as processes, env steps/s (JSON lines).
 bench-deploy: image
 	deploy/bench-throughput.sh
+
+## bench-transport: a 600-step x 9-agent chunk over gRPC and over iceoryx2 shared memory (JSON lines).
+bench-transport: build
+	./target/release/learner bench-transport
+
+## bench-act: live Act queries/s and p50/p99 latency at 1, 8 and 64 concurrent callers (JSON lines).
+bench-act: build
+	./target/release/act-bench --learner-binary target/release/learner --concurrency 1,8,64 --seconds 5

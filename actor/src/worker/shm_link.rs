@@ -56,6 +56,16 @@ fn local_learner_port(url: &str) -> Result<Option<u16>, ChooseError> {
     Ok(local.then_some(port))
 }
 
+/// Looks for the learner's service `AUTO_TRIES` times, 100 ms apart, before `auto` takes gRPC.
+const AUTO_TRIES: u32 = 10;
+
+fn offered_after(port: u16, attempt: u32) -> bool {
+    if attempt > 0 {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    learner_offers_shm(port)
+}
+
 /// Picks the transport for `choice` and the learner at `url`.
 pub fn choose(choice: TransportChoice, url: &str) -> Result<Chosen, ChooseError> {
     let chosen = match choice {
@@ -65,7 +75,8 @@ pub fn choose(choice: TransportChoice, url: &str) -> Result<Chosen, ChooseError>
             None => return Err(ChooseError::NotLocal(url.to_owned())),
         },
         TransportChoice::Auto => match local_learner_port(url) {
-            Ok(Some(port)) if learner_offers_shm(port) => Chosen::Shm { port },
+            // A learner that just started may need a moment to offer its service.
+            Ok(Some(port)) if (0..AUTO_TRIES).any(|i| offered_after(port, i)) => Chosen::Shm { port },
             _ => Chosen::Grpc,
         },
     };

@@ -1,5 +1,6 @@
 //! `act-bench`: queries/s and latency of the live `Act` RPC at several concurrency levels, one
-//! JSON line per level. Point it at a running `learner serve --checkpoint DIR` (or serve-train).
+//! JSON line per level. Point it at a running `learner serve --checkpoint DIR` (or serve-train),
+//! or give `--learner-binary` to start a learner (serve-train, its initial policy) for the run.
 
 use std::time::{Duration, Instant};
 
@@ -19,17 +20,72 @@ struct Args {
     /// Wall time per level.
     #[arg(long, default_value_t = 5.0)]
     seconds: f64,
+    /// HTTP/2 connections the callers are spread over.
+    #[arg(long, default_value_t = 1)]
+    connections: usize,
+    /// Start this `learner` binary (`serve-train` on a free loopback port) instead of using
+    /// `--learner`; it is stopped at the end.
+    #[arg(long)]
+    learner_binary: Option<std::path::PathBuf>,
+    /// With `--learner-binary`: a learner TOML config (e.g. `[service] act_batch_window_us`).
+    #[arg(long)]
+    learner_config: Option<std::path::PathBuf>,
+}
+
+/// A learner started for the benchmark; killed when dropped.
+struct SpawnedLearner(std::process::Child);
+
+impl Drop for SpawnedLearner {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `binary serve-train` on a free port and returns it with its URL.
+fn spawn_learner(
+    binary: &std::path::Path,
+    config: Option<&std::path::Path>,
+) -> anyhow::Result<(SpawnedLearner, String)> {
+    use std::io::BufRead;
+    let mut command = std::process::Command::new(binary);
+    command.args(["serve-train", "--listen", "127.0.0.1:0", "--transport", "grpc"]);
+    if let Some(config) = config {
+        command.arg("--config").arg(config);
+    }
+    let mut child = command
+        .env("LEARNER_TOKEN", "act-bench")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()?;
+    let stdout = child.stdout.take().ok_or_else(|| anyhow::anyhow!("no stdout"))?;
+    let learner = SpawnedLearner(child);
+    let mut line = String::new();
+    std::io::BufReader::new(stdout).read_line(&mut line)?;
+    let value: serde_json::Value = serde_json::from_str(&line)?;
+    let addr = value["addr"].as_str().ok_or_else(|| anyhow::anyhow!("the learner printed no address: {line}"))?;
+    Ok((learner, format!("http://{addr}")))
 }
 
 #[tokio::main(flavor = "current_thread")]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let channel = tonic::transport::Endpoint::from_shared(args.learner.clone())?.tcp_nodelay(true).connect().await?;
+    let (_learner, url) = match &args.learner_binary {
+        Some(binary) => {
+            let (learner, url) = spawn_learner(binary, args.learner_config.as_deref())?;
+            (Some(learner), url)
+        }
+        None => (None, args.learner.clone()),
+    };
+    let mut channels = Vec::new();
+    for _ in 0..args.connections.max(1) {
+        channels.push(tonic::transport::Endpoint::from_shared(url.clone())?.tcp_nodelay(true).connect().await?);
+    }
     for &callers in &args.concurrency {
         let deadline = Instant::now() + Duration::from_secs_f64(args.seconds);
         let mut tasks = Vec::new();
-        for _ in 0..callers {
-            let mut client = LivePolicyClient::new(channel.clone());
+        for caller in 0..callers {
+            let mut client = LivePolicyClient::new(channels[caller % channels.len()].clone());
             tasks.push(tokio::spawn(async move {
                 let mut latencies = Vec::new();
                 while Instant::now() < deadline {
@@ -51,8 +107,9 @@ async fn main() -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "bench": "act", "callers": callers, "queries": all.len(),
-                "queries_per_s": all.len() as f64 / wall, "p50_us": pct(0.5), "p99_us": pct(0.99),
+                "bench": "act", "callers": callers, "connections": channels.len(), "queries": all.len(),
+                "queries_per_s": all.len() as f64 / wall, "p50_us": pct(0.5), "p90_us": pct(0.9),
+                "p99_us": pct(0.99),
             })
         );
     }

@@ -23,6 +23,11 @@ pub struct ServiceConfig {
     pub checkpoint_every: u64,
     /// Seed of the initial weights and of the minibatch shuffles.
     pub seed: u64,
+    /// Most observations in one batched `Act` forward pass.
+    pub act_max_batch: usize,
+    /// How long the first `Act` request of a batch waits for others, µs (0: take only what is
+    /// already waiting, so a lone caller never waits).
+    pub act_batch_window_us: u64,
 }
 
 impl Default for ServiceConfig {
@@ -34,6 +39,8 @@ impl Default for ServiceConfig {
             max_episode_steps: 1800,
             checkpoint_every: 10,
             seed: 1,
+            act_max_batch: 256,
+            act_batch_window_us: 0,
         }
     }
 }
@@ -59,6 +66,7 @@ impl ServeTrainConfig {
             ("service.queue_episodes", s.queue_episodes),
             ("service.max_streams", s.max_streams),
             ("service.max_episode_steps", s.max_episode_steps),
+            ("service.act_max_batch", s.act_max_batch),
         ] {
             if value == 0 {
                 return Err(ConfigError::Invalid { field, reason: "must be positive".to_owned() });

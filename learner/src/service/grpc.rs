@@ -5,8 +5,6 @@
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 
-use burn::prelude::*;
-use burn::tensor::activation::softmax;
 use proto::v1;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio_stream::Stream;
@@ -14,6 +12,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::ModelConfig;
+use crate::service::act::{ActBatcher, ActError};
 use crate::service::convert::{self, Chunk, chunk_from_wire, validate_act_input};
 use crate::service::ingest::{Book, ChunkSource, Episode, EpisodeRef, Ingest, IngestError, SourceError, Transport};
 use crate::service::trainer::{Control, LivePolicy};
@@ -157,35 +156,26 @@ pub struct LivePolicyService {
     pub shared: Shared,
     /// Queue depth of the trainer, for the status.
     pub queue: Option<mpsc::Sender<Episode>>,
+    /// Batches concurrent `Act` calls into shared forward passes.
+    pub batcher: ActBatcher,
 }
 
 #[tonic::async_trait]
 impl v1::live_policy_server::LivePolicy for LivePolicyService {
     async fn act(&self, request: Request<v1::ActRequest>) -> Result<Response<v1::ActReply>, Status> {
         let observations = request.into_inner().observations;
-        let live = self.shared.live.borrow().clone();
-        let config = live.policy.config();
-        let (obs_dim, actions) = (config.obs_dim, config.action_count);
+        let obs_dim = self.shared.model.obs_dim;
         let rows = validate_act_input(&observations, obs_dim).map_err(|e| Status::invalid_argument(e.to_string()))?;
-        let device = Device::flex();
-        let obs = Tensor::<2>::from_data(TensorData::new(observations, [rows, obs_dim]), &device);
-        let probabilities = softmax(live.policy.model().logits(obs), 1)
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| Status::internal(format!("tensor read-back failed: {e:?}")))?;
-        let phases = probabilities
-            .chunks_exact(actions)
-            .map(|row| {
-                let mut best = 0;
-                for (i, &p) in row.iter().enumerate() {
-                    if p > row[best] {
-                        best = i;
-                    }
-                }
-                best as u32
-            })
-            .collect();
-        Ok(Response::new(v1::ActReply { phases, probabilities, policy_version: live.snapshot.version }))
+        let out = self.batcher.act(observations, rows).await.map_err(|e| match e {
+            ActError::Overloaded => Status::resource_exhausted(e.to_string()),
+            ActError::Stopped => Status::unavailable(e.to_string()),
+            ActError::Forward(_) => Status::internal(e.to_string()),
+        })?;
+        Ok(Response::new(v1::ActReply {
+            phases: out.phases,
+            probabilities: out.probabilities,
+            policy_version: out.policy_version,
+        }))
     }
 
     async fn get_status(&self, _request: Request<v1::StatusRequest>) -> Result<Response<v1::LearnerStatus>, Status> {

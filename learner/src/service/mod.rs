@@ -12,6 +12,7 @@
 //! - [`trainer`]: the training thread: bounded episode queue → batch → PPO update → publish →
 //!   checkpoint.
 //! - [`grpc`]: the tonic services `Trainer` and `LivePolicy`; the only place `tonic::Status` is made.
+//! - [`act`]: server-side micro-batching of `Act` across concurrent callers.
 //! - [`auth`]: the bearer token and its interceptor.
 //! - [`config`]: `[service]`, `[model]`, `[ppo]` settings.
 //! - [`run`]: the `serve-train` and `serve` commands.
@@ -21,6 +22,7 @@
 //! stream selects on it, the trainer writes its checkpoint after it, and `serve` returns only
 //! when the server and the trainer have both finished.
 
+pub mod act;
 pub mod auth;
 pub mod bench_transport;
 pub mod config;
@@ -46,6 +48,7 @@ use tonic::transport::server::TcpIncoming;
 use crate::error::LearnerError;
 use crate::inference::Policy;
 use crate::ppo::PpoLearner;
+use crate::service::act::{ActBatcher, ActBatching};
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
@@ -186,7 +189,12 @@ pub async fn serve(
     let trainer_server = InterceptedService::new(trainer_server, move |request: tonic::Request<()>| {
         auth::check(&token_check, &request).map(|()| request)
     });
-    let policy_server = LivePolicyServer::new(LivePolicyService { shared, queue: episode_tx })
+    let batching = ActBatching {
+        max_rows: config.service.act_max_batch,
+        window: std::time::Duration::from_micros(config.service.act_batch_window_us),
+    };
+    let batcher = ActBatcher::start(shared.live.clone(), batching)?;
+    let policy_server = LivePolicyServer::new(LivePolicyService { shared, queue: episode_tx, batcher })
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
