@@ -194,7 +194,8 @@ mod tests {
             out
         });
         // With a 20 ms window, 16 callers arriving together share passes.
-        assert!(outputs.iter().any(|o| o.batch_rows > 1), "no batching: {:?}", outputs.iter().map(|o| o.batch_rows));
+        let sizes: Vec<usize> = outputs.iter().map(|o| o.batch_rows).collect();
+        assert!(sizes.iter().any(|&n| n > 1), "no batching: {sizes:?}");
         // Each answer is the one a lone forward pass gives for that caller's observation.
         let alone = ActBatcher::start(live, ActBatching { max_rows: 1, window: Duration::ZERO }).expect("batcher");
         for (k, o) in outputs.iter().enumerate() {
