@@ -77,7 +77,7 @@ pub struct ChunkView<'a> {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Frame {
     /// A trajectory chunk, as gRPC would have delivered it.
-    Chunk(v1::TrajectoryChunk),
+    Chunk(Box<v1::TrajectoryChunk>),
     /// The run's actor stopped cleanly: its partial episode can be discarded now.
     EndOfRun {
         /// The run.
@@ -258,7 +258,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
     if r.at != frame.len() {
         return Err(FrameError::Trailing(frame.len() - r.at));
     }
-    Ok(Frame::Chunk(v1::TrajectoryChunk {
+    Ok(Frame::Chunk(Box::new(v1::TrajectoryChunk {
         actor_id,
         run_id,
         episode_id,
@@ -278,7 +278,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
         policy_versions,
         final_observations,
         next_observations,
-    }))
+    })))
 }
 
 fn le_u32(b: &[u8]) -> u32 {
@@ -345,7 +345,7 @@ impl<'a> Reader<'a> {
     }
 
     fn f32s(&mut self, field: &'static str, n: usize) -> Result<Vec<f32>, FrameError> {
-        let bytes = self.take(field, n.checked_mul(4).unwrap_or(usize::MAX))?;
+        let bytes = self.take(field, n.saturating_mul(4))?;
         Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
     }
 
@@ -366,7 +366,10 @@ impl<'a> Reader<'a> {
 mod tests {
     use super::*;
 
-    fn view_parts() -> (Vec<f32>, Vec<u32>, Vec<bool>, Vec<u64>, Vec<f32>) {
+    /// Observations, actions, decision mask, policy versions and final observations.
+    type Parts = (Vec<f32>, Vec<u32>, Vec<bool>, Vec<u64>, Vec<f32>);
+
+    fn view_parts() -> Parts {
         let obs: Vec<f32> = (0..3 * 2 * 4).map(|i| i as f32 * 0.5).collect();
         (obs, vec![1, 2, 3, 4, 5, 6], vec![true, false, true, true, false, true], vec![7, 7, 8], vec![0.25; 8])
     }

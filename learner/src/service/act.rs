@@ -8,7 +8,7 @@
 //! caller with its own rows. Every request of a batch is answered by the same policy version.
 
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::time::{Duration, Instant};
 
 use burn::prelude::*;
@@ -103,10 +103,7 @@ fn batch_loop(rx: &Receiver<Job>, live: &watch::Receiver<Arc<LivePolicy>>, setti
             let next = match rx.try_recv() {
                 Ok(job) => Some(job),
                 Err(_) => match deadline.checked_duration_since(Instant::now()) {
-                    Some(left) if !left.is_zero() => match rx.recv_timeout(left) {
-                        Ok(job) => Some(job),
-                        Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-                    },
+                    Some(left) if !left.is_zero() => rx.recv_timeout(left).ok(),
                     _ => None,
                 },
             };

@@ -166,7 +166,7 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
         .map_err(ServiceError::from)?;
 
     let template = bench_chunk(args.steps, args.agents, obs_dim, 0);
-    let frame_bytes = with_frame_view(&template, |v| proto::shm::encoded_len(v));
+    let frame_bytes = with_frame_view(&template, proto::shm::encoded_len);
     let grpc_bytes = prost::Message::encoded_len(&chunk_to_wire(&template));
     writeln!(
         out,

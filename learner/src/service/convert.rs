@@ -299,8 +299,8 @@ mod tests {
             let proto::shm::Frame::Chunk(wire) = proto::shm::decode(&frame).expect("a frame") else {
                 panic!("a chunk frame")
             };
-            assert_eq!(wire, chunk_to_wire(&chunk));
-            assert_eq!(chunk_from_wire(wire, &ModelConfig::default()).expect("valid"), chunk);
+            assert_eq!(*wire, chunk_to_wire(&chunk));
+            assert_eq!(chunk_from_wire(*wire, &ModelConfig::default()).expect("valid"), chunk);
         }
     }
 

@@ -318,7 +318,7 @@ impl Receiving {
                                 tracing::info!(run_id, "shared-memory run ended by its actor");
                             }
                         }
-                        Ok(Frame::Chunk(wire)) => self.route(wire.run_id, Ok(wire), origin),
+                        Ok(Frame::Chunk(wire)) => self.route(wire.run_id, Ok(*wire), origin),
                         Err(error) => match run_hint {
                             Some(run_id) => self.route(run_id, Err(error), origin),
                             None => {
@@ -352,7 +352,7 @@ impl Receiving {
     /// previous ingest ended (a malformed chunk ends it, as it ends a gRPC stream).
     fn route(&mut self, run_id: u64, mut item: RunItem, origin: UniquePublisherId) {
         loop {
-            if !self.runs.get(&run_id).is_some_and(|r| !r.tx.is_closed()) {
+            if self.runs.get(&run_id).is_none_or(|r| r.tx.is_closed()) {
                 let Some(run) = self.open_run(origin) else { return };
                 self.runs.insert(run_id, run);
             }
