@@ -143,14 +143,18 @@ fn forced_grpc_and_forced_shared_memory_train_on_the_same_batches() {
         let exit = actor.wait_exit(Duration::from_secs(60)).expect("the actor stops after its episodes");
         assert!(exit.success(), "actor exit: {exit:?}");
         stop(&mut learner, "the learner");
-        runs.push((batches, update_lines(&mut learner)));
+        // The actor stops within 100 ms of its third episode, so a fourth may have completed and
+        // trained too: compare the first UPDATES updates, which used the batches above.
+        let mut updates = update_lines(&mut learner);
+        assert!(updates.len() >= UPDATES, "{updates:?}");
+        updates.truncate(UPDATES);
+        runs.push((batches, updates));
         let _ = std::fs::remove_dir_all(&dir);
     }
     let (grpc, shm) = (&runs[0], &runs[1]);
     assert!(grpc.0.iter().all(|(_, digest, steps)| *digest != 0 && steps == &vec![60]), "{:?}", grpc.0);
     assert_eq!(grpc.0, shm.0, "the batches differ between gRPC and shared memory");
     // Same batches, same seed: the updates themselves agree too.
-    assert_eq!(grpc.1.len(), UPDATES);
     assert_eq!(grpc.1, shm.1, "the update statistics differ");
     eprintln!(
         "forced_grpc_and_forced_shared_memory_train_on_the_same_batches: {:.1} s",
