@@ -100,6 +100,13 @@ impl Child {
         None
     }
 
+    /// Waits up to 60 s for an actor's `started` line and returns its run id.
+    pub fn wait_started(&mut self) -> u64 {
+        let line = self.wait_for_line("\"started\"", std::time::Duration::from_secs(60)).expect("the actor starts");
+        let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
+        value["run_id"].as_u64().expect("a run id")
+    }
+
     /// Sends `signal` (e.g. `libc::SIGTERM`) to the process.
     pub fn signal(&self, signal: i32) {
         // SAFETY: kill(2) with the pid of a child this process spawned and has not reaped.
@@ -128,4 +135,9 @@ impl Drop for Child {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// A single-threaded tokio runtime for the tests' gRPC calls.
+pub fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
 }

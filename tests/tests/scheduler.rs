@@ -12,7 +12,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root};
+use integration_tests::{Child, binary, root, runtime};
 use learner::service::auth::{Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
@@ -21,10 +21,6 @@ use tonic::Code;
 const TOKEN: &str = "test-token-7";
 /// The process tests share the two cores: one at a time.
 static PROCESSES: Mutex<()> = Mutex::new(());
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
-}
 
 /// The address a child printed in its `listening` line.
 fn listening(child: &mut Child, what: &str) -> String {

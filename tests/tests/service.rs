@@ -11,7 +11,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root};
+use integration_tests::{Child, binary, root, runtime};
 use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::auth::{Token, client_interceptor};
 use learner::service::convert::{Chunk, ChunkHeader, chunk_to_wire};
@@ -70,13 +70,8 @@ fn start_actor(url: &str, name: &str, seed: u64, horizon: usize, chunk_steps: us
         ])
         .env("LEARNER_TOKEN", TOKEN);
     let mut actor = Child::spawn(command);
-    let line = actor.wait_for_line("\"started\"", Duration::from_secs(60)).expect("the actor starts");
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    (actor, value["run_id"].as_u64().expect("a run id"))
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
+    let run_id = actor.wait_started();
+    (actor, run_id)
 }
 
 fn status(rt: &tokio::runtime::Runtime, url: &str) -> v1::LearnerStatus {

@@ -10,7 +10,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root};
+use integration_tests::{Child, binary, root, runtime};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
 
@@ -48,13 +48,8 @@ fn start_actor(url: &str, transport: &str, seed: u64, extra: &[&str]) -> (Child,
         .args(extra)
         .env("LEARNER_TOKEN", TOKEN);
     let mut actor = Child::spawn(command);
-    let line = actor.wait_for_line("\"started\"", Duration::from_secs(60)).expect("the actor starts");
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    (actor, value["run_id"].as_u64().expect("a run id"))
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
+    let run_id = actor.wait_started();
+    (actor, run_id)
 }
 
 fn status(rt: &tokio::runtime::Runtime, url: &str) -> Option<v1::LearnerStatus> {
