@@ -141,3 +141,25 @@ impl Drop for Child {
 pub fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a runtime")
 }
+
+/// Calls `fetch` every 50 ms until it returns a value for which `done` holds, and returns that
+/// value; panics after `timeout` naming `what` and the last value fetched.
+pub fn poll_until<T: std::fmt::Debug>(
+    timeout: std::time::Duration,
+    what: &str,
+    mut fetch: impl FnMut() -> Option<T>,
+    done: impl Fn(&T) -> bool,
+) -> T {
+    let deadline = std::time::Instant::now() + timeout;
+    let mut last = None;
+    loop {
+        if let Some(value) = fetch() {
+            if done(&value) {
+                return value;
+            }
+            last = Some(value);
+        }
+        assert!(std::time::Instant::now() < deadline, "timed out waiting for {what}; last status: {last:?}");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}

@@ -12,7 +12,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root, runtime};
+use integration_tests::{Child, binary, poll_until, root, runtime};
 use learner::service::auth::{Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
@@ -92,15 +92,7 @@ fn wait_status(
     what: &str,
     done: impl Fn(&v1::SchedulerStatus) -> bool,
 ) -> v1::SchedulerStatus {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let s = status(rt, url);
-        if done(&s) {
-            return s;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}; last status: {s:?}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    poll_until(timeout, what, || Some(status(rt, url)), done)
 }
 
 fn report(context_len: usize, decision_id: u64) -> v1::WindowReport {

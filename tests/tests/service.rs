@@ -11,7 +11,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root, runtime};
+use integration_tests::{Child, binary, poll_until, root, runtime};
 use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::auth::{Token, client_interceptor};
 use learner::service::convert::{Chunk, ChunkHeader, chunk_to_wire};
@@ -89,15 +89,7 @@ fn wait_status(
     what: &str,
     done: impl Fn(&v1::LearnerStatus) -> bool,
 ) -> v1::LearnerStatus {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let s = status(rt, url);
-        if done(&s) {
-            return s;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}; last status: {s:?}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    poll_until(timeout, what, || Some(status(rt, url)), done)
 }
 
 fn runs_in_batches(s: &v1::LearnerStatus) -> HashSet<u64> {

@@ -10,7 +10,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, root, runtime};
+use integration_tests::{Child, binary, poll_until, root, runtime};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
 
@@ -66,18 +66,7 @@ fn wait_status(
     what: &str,
     done: impl Fn(&v1::LearnerStatus) -> bool,
 ) -> v1::LearnerStatus {
-    let deadline = Instant::now() + timeout;
-    let mut last = None;
-    loop {
-        if let Some(s) = status(rt, url) {
-            if done(&s) {
-                return s;
-            }
-            last = Some(s);
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}; last status: {last:?}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    poll_until(timeout, what, || status(rt, url), done)
 }
 
 fn stop(child: &mut Child, name: &str) {
