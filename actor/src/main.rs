@@ -32,6 +32,31 @@ enum Command {
         #[arg(last = true, required = true)]
         args: Vec<String>,
     },
+    /// A synthetic actor without SUMO: replays chunks recorded by `train-worker --record` to the
+    /// learner from many concurrent runs, as fast as the learner takes them; prints one JSON line.
+    Replay {
+        /// The learner's URL.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        learner: String,
+        /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// The recording (`train-worker --record FILE`).
+        #[arg(long)]
+        chunks: PathBuf,
+        /// Concurrent runs, each on its own connection.
+        #[arg(long, default_value_t = 1)]
+        runs: usize,
+        /// How long to push, wall seconds.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Prefix of the runs' actor ids.
+        #[arg(long, default_value = "replay")]
+        actor_id: String,
+        /// TLS towards the learner (with an `https://` URL).
+        #[command(flatten)]
+        tls: learner::service::tls::ClientTlsArgs,
+    },
     /// Builds the demand groups under configs/scenarios (no SUMO needed).
     Scenarios {
         #[command(subcommand)]
@@ -44,6 +69,7 @@ enum Command {
 
 /// The commands that need the network (and SUMO).
 #[derive(Subcommand)]
+#[allow(clippy::large_enum_variant, reason = "parsed once at start; boxing buys nothing")]
 enum WorldCommand {
     /// Runs a classical controller and prints one JSON line of metrics.
     Simulate {
@@ -155,6 +181,16 @@ enum WorldCommand {
         /// runs wholly with policy version e / N (waits for it). For one actor.
         #[arg(long)]
         lockstep: Option<u64>,
+        /// TLS towards the learner and the scheduler (with `https://` URLs).
+        #[command(flatten)]
+        tls: learner::service::tls::ClientTlsArgs,
+        /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9101`).
+        #[arg(long)]
+        metrics: Option<String>,
+        /// Also write every chunk sent, as it goes over the wire, to this file (for `actor
+        /// replay`; gRPC transport only).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
 }
 
@@ -167,6 +203,16 @@ fn main() -> anyhow::Result<()> {
     let command = match cli.command {
         // Supervision needs no configuration: it only runs this binary again.
         Command::Supervise { max_restarts, args } => return supervise(max_restarts, &args),
+        // The synthetic actor needs neither the network nor SUMO.
+        Command::Replay { learner, token_file, chunks, runs, seconds, actor_id, tls } => {
+            anyhow::ensure!(runs > 0, "--runs must be positive");
+            anyhow::ensure!(seconds > 0.0 && seconds.is_finite(), "--seconds must be positive");
+            let token = learner::service::auth::Token::load(token_file.as_deref())?;
+            let config = actor::worker::replay::ReplayConfig { learner, token, tls, chunks, runs, seconds, actor_id };
+            let report = actor::worker::replay::run(config)?;
+            println!("{}", serde_json::to_string(&report)?);
+            return Ok(());
+        }
         command => command,
     };
     let mut config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
@@ -174,7 +220,8 @@ fn main() -> anyhow::Result<()> {
         config.sumo.backend = backend;
     }
     let command = match command {
-        Command::Supervise { max_restarts, args } => return supervise(max_restarts, &args),
+        // Handled above.
+        Command::Supervise { .. } | Command::Replay { .. } => return Ok(()),
         Command::Scenarios { command } => {
             // The scenario tools need no network and never start SUMO.
             let report = actor::scenarios::cli::run(command, &config)?;
@@ -260,6 +307,9 @@ fn main() -> anyhow::Result<()> {
             frozen_policy,
             transport,
             lockstep,
+            tls,
+            metrics,
+            record,
         } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             anyhow::ensure!(window_s > 0, "--window-s must be positive");
@@ -284,6 +334,9 @@ fn main() -> anyhow::Result<()> {
                 frozen_policy,
                 transport,
                 lockstep,
+                tls,
+                metrics,
+                record,
             };
             let report = actor::worker::run(world, config, episodes)?;
             println!("{}", serde_json::to_string(&report)?);

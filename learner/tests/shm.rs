@@ -146,7 +146,7 @@ fn a_learner_that_falls_behind_makes_the_publisher_wait_and_nothing_is_dropped()
     }
     publisher.join().expect("the publisher finishes");
     learner.book(|b| {
-        assert_eq!((b.chunks_shm, b.chunks_grpc, b.chunks_rejected), (N as u64, 0, 0));
+        assert_eq!((b.shm.chunks, b.grpc.chunks, b.chunks_rejected), (N as u64, 0, 0));
         assert_eq!(b.episodes_received, N as u64);
     });
 }
@@ -183,7 +183,7 @@ fn malformed_chunks_over_shared_memory_are_refused_like_over_grpc() {
     assert!(s.send(&chunk(1, 0, true)).expect("send"));
     let episode = learner.next_episode();
     assert_eq!(episode.episode_id, 1);
-    learner.book(|b| assert_eq!((b.chunks_shm, b.episodes_received), (1, 1)));
+    learner.book(|b| assert_eq!((b.shm.chunks, b.episodes_received), (1, 1)));
     // A clean end of run closes it at once.
     s.send_end_of_run(77);
     learner.wait_book("the run to close", |b| !b.runs[&77].connected);

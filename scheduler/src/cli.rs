@@ -46,6 +46,9 @@ pub struct ServeArgs {
     /// Address to listen on (port 0: any free port; the chosen address is printed).
     #[arg(long, default_value = "127.0.0.1:50061")]
     pub listen: SocketAddr,
+    /// TLS of the gRPC listener.
+    #[command(flatten)]
+    pub tls: learner::service::tls::ServerTlsArgs,
     /// A TOML file with `[scheduler]` and `[estimator]` tables (every field optional).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -220,7 +223,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                         _ = terminate.recv() => {}
                     }
                 };
-                serve(listener, config, token, Some(events_tx), shutdown).await?;
+                serve(listener, config, token, &args.tls, Some(events_tx), shutdown).await?;
                 // The core (and so every event sender) is gone once `serve` returned.
                 let _ = printer.await;
                 Ok(())

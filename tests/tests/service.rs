@@ -253,7 +253,7 @@ fn episode_chunk(steps: usize) -> Chunk {
 fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
     use learner::service::config::{ServeTrainConfig, ServiceConfig};
     use learner::service::shm::TransportChoice;
-    use learner::service::{Mode, serve};
+    use learner::service::{Endpoints, Mode, serve};
     let started = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
     rt.block_on(async {
@@ -267,7 +267,13 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
         let token = Token::new(TOKEN).expect("token");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
         let mode = Mode::Train { learner: Box::new(ppo_learner), checkpoint_dir: None };
-        let server = tokio::spawn(serve(listener, config, mode, token.clone(), TransportChoice::Grpc, None, async {
+        let endpoints = Endpoints {
+            token: token.clone(),
+            transport: TransportChoice::Grpc,
+            tls: Default::default(),
+            metrics: None,
+        };
+        let server = tokio::spawn(serve(listener, config, mode, endpoints, None, async {
             let _ = stopped.await;
         }));
         let channel = tonic::transport::Endpoint::from_shared(url).expect("url").connect().await.expect("connect");

@@ -365,7 +365,10 @@ impl EnvThread {
                 let full = std::mem::replace(&mut chunk, Trajectory::new(n, OBSERVATION_DIM));
                 // Blocks while the link (and so the learner) is behind: backpressure, no drop.
                 if let Some(chunks) = &self.chunks {
+                    let waiting = std::time::Instant::now();
                     chunks.blocking_send(Chunk { header, trajectory: full }).map_err(|_| EpisodeError::Stopped)?;
+                    let waited = waiting.elapsed().as_nanos() as u64;
+                    self.counters.chunk_wait_ns.fetch_add(waited, Ordering::Relaxed);
                     self.counters.chunks.fetch_add(1, Ordering::Relaxed);
                 }
                 window_index += 1;

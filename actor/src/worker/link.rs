@@ -107,12 +107,14 @@ pub async fn watch_policies(
 
 /// Streams the environment thread's chunks to the learner until stopped, reconnecting when the
 /// stream breaks. After a break, chunks are skipped until the next episode starts (window 0):
-/// the learner has discarded the broken episode's start, so its rest would be orphans.
+/// the learner has discarded the broken episode's start, so its rest would be orphans. With
+/// `record`, every chunk sent is also appended to it (see [`crate::worker::replay`]).
 pub async fn push_chunks(
     channel: Channel,
     token: Token,
     mut chunks: mpsc::Receiver<Chunk>,
     counters: Arc<WorkerCounters>,
+    mut record: Option<std::io::BufWriter<std::fs::File>>,
     mut stop: watch::Receiver<bool>,
 ) {
     let mut backoff = Backoff::new();
@@ -146,14 +148,23 @@ pub async fn push_chunks(
                     }
                     need_episode_start = false;
                     // Waits while the learner is behind (flow control), but not past a stop.
+                    let wire = chunk_to_wire(&chunk);
+                    let bytes = prost::Message::encoded_len(&wire);
+                    if let Some(out) = &mut record
+                        && let Err(error) = crate::worker::replay::record(out, &wire).and_then(|()| std::io::Write::flush(out))
+                    {
+                        tracing::error!(%error, "recording failed; recording stops");
+                        record = None;
+                    }
                     let sent = tokio::select! {
                         _ = stopped(&mut stop) => return,
-                        sent = tx.send(chunk_to_wire(&chunk)) => sent,
+                        sent = tx.send(wire) => sent,
                     };
                     if sent.is_err() {
                         counters.skipped_chunks.fetch_add(1, Ordering::Relaxed);
                         break;
                     }
+                    counters.grpc_sent.add(bytes);
                     if !delivered_any {
                         delivered_any = true;
                         backoff.reset();

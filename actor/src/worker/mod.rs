@@ -7,6 +7,8 @@
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
 //! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
 //!   retries and backoff while it is unreachable (the environment waits).
+//! - [`replay`]: `actor replay`, the synthetic actor: recorded chunks pushed from many runs
+//!   without SUMO (the learner-ingest benchmark).
 //! - [`shm_link`]: the same-host alternative to `PushTrajectories`: chunks published on the
 //!   learner's iceoryx2 service (policies still come over `WatchPolicy`); [`shm_link::choose`]
 //!   picks the transport.
@@ -24,6 +26,7 @@ pub mod episode;
 pub mod host;
 pub mod link;
 pub mod mixtures;
+pub mod replay;
 pub mod shm_link;
 
 use std::io::Write;
@@ -71,6 +74,12 @@ pub struct WorkerConfig {
     /// Lockstep with a fresh learner updating every this many episodes: episode e runs wholly
     /// with policy version e / lockstep, waiting for it (reproducible runs; one actor).
     pub lockstep: Option<u64>,
+    /// TLS towards the learner and the scheduler (used with `https://` URLs).
+    pub tls: learner::service::tls::ClientTlsArgs,
+    /// Where to serve Prometheus metrics, if anywhere.
+    pub metrics: Option<String>,
+    /// A file every chunk sent over gRPC is appended to, as it went over the wire.
+    pub record: Option<PathBuf>,
 }
 
 /// Counters shared by the two sides.
@@ -80,6 +89,12 @@ pub struct WorkerCounters {
     pub steps: AtomicU64,
     /// Chunks handed to the link.
     pub chunks: AtomicU64,
+    /// Chunks and bytes delivered over gRPC.
+    pub grpc_sent: SentCounters,
+    /// Chunks and bytes delivered over shared memory.
+    pub shm_sent: SentCounters,
+    /// Wall time the environment waited for the link to take a chunk (flow control), ns.
+    pub chunk_wait_ns: AtomicU64,
     /// Complete episodes.
     pub episodes: AtomicU64,
     /// Episodes abandoned because SUMO failed.
@@ -96,6 +111,79 @@ pub struct WorkerCounters {
     pub scheduler_reports: AtomicU64,
     /// Report attempts retried because the scheduler was unreachable.
     pub scheduler_retries: AtomicU64,
+}
+
+/// What one transport delivered.
+#[derive(Debug, Default)]
+pub struct SentCounters {
+    /// Chunks handed to the transport.
+    pub chunks: AtomicU64,
+    /// Their bytes as they travel (protobuf message or shared-memory frame).
+    pub bytes: AtomicU64,
+}
+
+impl SentCounters {
+    /// Counts one chunk of `bytes`.
+    pub fn add(&self, bytes: usize) {
+        self.chunks.fetch_add(1, Ordering::Relaxed);
+        self.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+    }
+}
+
+impl WorkerCounters {
+    /// The counters in the Prometheus text format (`actor_*`); `started` is the worker's start.
+    pub fn exposition(&self, started: Instant) -> String {
+        let load = |x: &AtomicU64| x.load(Ordering::Relaxed) as f64;
+        let mut page = learner::service::metrics::Exposition::new();
+        page.counter("actor_env_steps_total", "Environment steps (simulated seconds) taken.", load(&self.steps));
+        page.gauge(
+            "actor_env_steps_per_second",
+            "Environment steps per wall second since the worker started.",
+            load(&self.steps) / started.elapsed().as_secs_f64().max(1e-9),
+        );
+        page.counter("actor_episodes_total", "Complete episodes.", load(&self.episodes));
+        page.counter("actor_chunks_total", "Chunks handed to the link.", load(&self.chunks));
+        let sent = [("grpc", &self.grpc_sent), ("shm", &self.shm_sent)];
+        let chunks = sent.map(|(name, s)| (name, load(&s.chunks)));
+        let bytes = sent.map(|(name, s)| (name, load(&s.bytes)));
+        page.labelled("actor_chunks_sent_total", "counter", "Chunks delivered, per transport.", "transport", &chunks);
+        page.labelled(
+            "actor_chunk_bytes_sent_total",
+            "counter",
+            "Bytes delivered, per transport.",
+            "transport",
+            &bytes,
+        );
+        page.counter(
+            "actor_chunk_wait_seconds_total",
+            "Wall time the environment waited for the link to take a chunk (learner behind).",
+            load(&self.chunk_wait_ns) / 1e9,
+        );
+        page.counter(
+            "actor_skipped_chunks_total",
+            "Chunks not sent because their stream broke.",
+            load(&self.skipped_chunks),
+        );
+        page.counter("actor_reconnects_total", "Trajectory stream reconnections.", load(&self.reconnects));
+        page.counter("actor_sumo_restarts_total", "SUMO restarts.", load(&self.sumo_restarts));
+        page.counter(
+            "actor_partial_episodes_total",
+            "Episodes abandoned because SUMO failed.",
+            load(&self.partial_episodes),
+        );
+        page.gauge("actor_policy_version", "Version of the policy in use.", load(&self.policy_version));
+        page.counter(
+            "actor_scheduler_reports_total",
+            "Window reports answered by the scheduler.",
+            load(&self.scheduler_reports),
+        );
+        page.counter(
+            "actor_scheduler_retries_total",
+            "Window reports retried because the scheduler was unreachable.",
+            load(&self.scheduler_retries),
+        );
+        page.finish()
+    }
 }
 
 /// What the worker prints when it stops.
@@ -121,12 +209,20 @@ pub struct WorkerReport {
 /// Errors that end the worker.
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
-    /// The learner address is not a URL.
-    #[error("bad learner address: {0}")]
-    Address(#[from] tonic::transport::Error),
+    /// The learner or scheduler address is not a usable endpoint.
+    #[error(transparent)]
+    Address(#[from] learner::service::tls::TlsError),
     /// Threads or the runtime could not start.
     #[error("{0}")]
     Io(#[from] std::io::Error),
+    /// The recording file cannot be created, or cannot be used with this transport.
+    #[error("--record {path}: {message}")]
+    Record {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        message: String,
+    },
     /// The transport asked for cannot be used with this learner address.
     #[error(transparent)]
     Transport(#[from] shm_link::ChooseError),
@@ -181,10 +277,12 @@ pub fn run(
     let (policy_tx, policy_rx) = watch::channel(None);
     let (chunk_tx, chunk_rx) = mpsc::channel(2);
 
-    let channel = runtime.block_on(async {
-        tonic::transport::Endpoint::from_shared(config.learner.clone())
-            .map(|e| e.connect_timeout(std::time::Duration::from_secs(2)).tcp_nodelay(true).connect_lazy())
-    })?;
+    let channel = runtime
+        .block_on(async { learner::service::tls::endpoint(&config.learner, &config.tls).map(|e| e.connect_lazy()) })?;
+    let metrics = runtime.block_on(learner::service::metrics::bind(config.metrics.as_deref()))?;
+    if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
+        emit(&serde_json::json!({"event": "metrics", "run_id": run_id, "addr": bound.to_string()}));
+    }
     let frozen = match &config.frozen_policy {
         Some(path) => {
             let policy = load_frozen_policy(path)?;
@@ -199,10 +297,8 @@ pub fn run(
     let (demand, mixture_requests) = match &config.scheduler {
         Some(url) => {
             let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
-            let channel = runtime.block_on(async {
-                tonic::transport::Endpoint::from_shared(url.clone())
-                    .map(|e| e.connect_timeout(std::time::Duration::from_secs(2)).tcp_nodelay(true).connect_lazy())
-            })?;
+            let channel = runtime
+                .block_on(async { learner::service::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
             let (client, requests) = mixtures::channel();
             (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
         }
@@ -212,6 +308,18 @@ pub fn run(
     // Chosen before anything starts: a forced transport that cannot work is an error at once.
     let chosen = if streams { shm_link::choose(config.transport, &config.learner)? } else { shm_link::Chosen::Grpc };
     let world_sizes = shm_link::Sizes { agents: world.intersections() };
+    let record = match (&config.record, &chosen) {
+        (None, _) => None,
+        (Some(path), shm_link::Chosen::Grpc) if streams => Some(
+            std::fs::File::create(path)
+                .map(std::io::BufWriter::new)
+                .map_err(|e| WorkerError::Record { path: path.clone(), message: e.to_string() })?,
+        ),
+        (Some(path), _) => {
+            let message = "recording needs chunks streamed over gRPC (--transport grpc, no --frozen-policy)";
+            return Err(WorkerError::Record { path: path.clone(), message: message.to_owned() });
+        }
+    };
     let env_thread = EnvThread {
         world,
         config: config.clone(),
@@ -227,6 +335,11 @@ pub fn run(
 
     runtime.block_on(async {
         let mut tasks = Vec::new();
+        if let Some(listener) = metrics {
+            let counters = counters.clone();
+            let render = move || counters.exposition(started);
+            tasks.push(tokio::spawn(learner::service::metrics::serve_metrics(listener, render, stop_rx.clone())));
+        }
         if streams {
             tasks.push(tokio::spawn(link::watch_policies(
                 channel.clone(),
@@ -241,6 +354,7 @@ pub fn run(
                     config.token.clone(),
                     chunk_rx,
                     counters.clone(),
+                    record,
                     stop_rx.clone(),
                 ))),
                 shm_link::Chosen::Shm { port } => {

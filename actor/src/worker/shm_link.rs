@@ -139,7 +139,7 @@ impl ShmLink {
             }
             sent_generation = Some(generation);
             match s.send(&chunk) {
-                Ok(true) => {}
+                Ok(true) => self.counters.shm_sent.add(learner::service::shm::frame_len(&chunk)),
                 Ok(false) => {
                     tracing::warn!(episode_id = chunk.header.episode_id, "no learner received the chunk");
                     self.counters.skipped_chunks.fetch_add(1, Ordering::Relaxed);

@@ -61,9 +61,12 @@ impl ChunkSource for GrpcSource {
         Transport::Grpc
     }
 
-    async fn next_chunk(&mut self) -> Result<Option<Chunk>, SourceError> {
+    async fn next_chunk(&mut self) -> Result<Option<(Chunk, usize)>, SourceError> {
         match self.stream.message().await {
-            Ok(Some(wire)) => Ok(Some(chunk_from_wire(wire, &self.model)?)),
+            Ok(Some(wire)) => {
+                let bytes = prost::Message::encoded_len(&wire);
+                Ok(Some((chunk_from_wire(wire, &self.model)?, bytes)))
+            }
             Ok(None) => Ok(None),
             Err(status) => Err(SourceError::Broken(status.to_string())),
         }
@@ -220,8 +223,8 @@ impl v1::live_policy_server::LivePolicy for LivePolicyService {
                 })
                 .collect(),
             discarded_partials: book.discarded_partials.iter().map(episode).collect(),
-            chunks_grpc: book.chunks_grpc,
-            chunks_shm: book.chunks_shm,
+            chunks_grpc: book.grpc.chunks,
+            chunks_shm: book.shm.chunks,
             shm_service: book.shm_service.clone().unwrap_or_default(),
         }))
     }

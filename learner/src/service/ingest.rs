@@ -21,6 +21,7 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, watch};
 
 use crate::rollout::Trajectory;
 use crate::service::convert::{Chunk, ChunkError, append};
+use crate::service::metrics::{Exposition, Histogram};
 
 /// The transports that deliver trajectory chunks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -57,8 +58,8 @@ pub enum SourceError {
 pub trait ChunkSource: Send {
     /// Which transport this is (for the counters only: the ingest does not branch on it).
     fn transport(&self) -> Transport;
-    /// The next chunk; waits until one arrives.
-    fn next_chunk(&mut self) -> impl Future<Output = Result<Option<Chunk>, SourceError>> + Send;
+    /// The next chunk and the bytes it travelled in; waits until one arrives.
+    fn next_chunk(&mut self) -> impl Future<Output = Result<Option<(Chunk, usize)>, SourceError>> + Send;
 }
 
 /// Why the ingest of a run ended early.
@@ -133,7 +134,8 @@ impl Drop for RunGuard {
     }
 }
 
-fn lock(book: &Mutex<Book>) -> std::sync::MutexGuard<'_, Book> {
+/// Locks the book.
+pub fn lock(book: &Mutex<Book>) -> std::sync::MutexGuard<'_, Book> {
     // A panic while holding the lock would already have failed the service.
     book.lock().expect("status lock poisoned")
 }
@@ -171,8 +173,8 @@ impl Ingest {
                 _ = stop.wait_for(|s| *s) => return Err(IngestError::ShuttingDown),
                 next = source.next_chunk() => next,
             };
-            let chunk = match next {
-                Ok(Some(chunk)) => chunk,
+            let (chunk, wire_bytes) = match next {
+                Ok(Some(delivered)) => delivered,
                 Ok(None) => break,
                 Err(error) => {
                     if matches!(error, SourceError::Malformed(_)) {
@@ -198,10 +200,9 @@ impl Ingest {
                     tracing::info!(run_id, actor_id, transport = transport.name(), "trajectory stream opened");
                 }
                 book.chunks_accepted += 1;
-                match transport {
-                    Transport::Grpc => book.chunks_grpc += 1,
-                    Transport::Shm => book.chunks_shm += 1,
-                }
+                let counts = book.by_transport(transport);
+                counts.chunks += 1;
+                counts.bytes += wire_bytes as u64;
                 book.steps_received += steps as u64;
                 if let Some(partial) = discarded {
                     book.discarded(partial);
@@ -388,10 +389,10 @@ pub struct Book {
     pub chunks_accepted: u64,
     /// Chunks refused as malformed.
     pub chunks_rejected: u64,
-    /// Chunks accepted over gRPC.
-    pub chunks_grpc: u64,
-    /// Chunks accepted over shared memory.
-    pub chunks_shm: u64,
+    /// Chunks and bytes accepted over gRPC.
+    pub grpc: TransportBook,
+    /// Chunks and bytes accepted over shared memory.
+    pub shm: TransportBook,
     /// The iceoryx2 service offered to same-host actors, when there is one.
     pub shm_service: Option<String>,
     /// Complete episodes received.
@@ -410,6 +411,27 @@ pub struct Book {
     pub recent_batches: VecDeque<BatchBook>,
     /// The newest discarded partial episodes.
     pub discarded_partials: VecDeque<EpisodeRef>,
+    /// Policy lag of the trained samples (agent-steps): the learner's version at the update
+    /// minus the version that acted.
+    pub policy_lag: Histogram,
+    /// Wall time of each PPO update, seconds.
+    pub update_seconds: Histogram,
+    /// Episodes waiting in the batch being filled.
+    pub batch_fill: usize,
+}
+
+/// Upper bounds of the policy-lag histogram, versions.
+pub const POLICY_LAG_BUCKETS: [f64; 7] = [0.0, 1.0, 2.0, 3.0, 4.0, 8.0, 16.0];
+/// Upper bounds of the update-time histogram, seconds.
+pub const UPDATE_SECONDS_BUCKETS: [f64; 8] = [0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+/// What one transport delivered.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TransportBook {
+    /// Chunks accepted.
+    pub chunks: u64,
+    /// Their bytes as they travelled (protobuf message or shared-memory frame).
+    pub bytes: u64,
 }
 
 impl Book {
@@ -421,8 +443,8 @@ impl Book {
             updates,
             chunks_accepted: 0,
             chunks_rejected: 0,
-            chunks_grpc: 0,
-            chunks_shm: 0,
+            grpc: TransportBook::default(),
+            shm: TransportBook::default(),
             shm_service: None,
             episodes_received: 0,
             partial_episodes_discarded: 0,
@@ -432,6 +454,17 @@ impl Book {
             runs: BTreeMap::new(),
             recent_batches: VecDeque::new(),
             discarded_partials: VecDeque::new(),
+            policy_lag: Histogram::new(&POLICY_LAG_BUCKETS),
+            update_seconds: Histogram::new(&UPDATE_SECONDS_BUCKETS),
+            batch_fill: 0,
+        }
+    }
+
+    /// The counters of `transport`.
+    pub fn by_transport(&mut self, transport: Transport) -> &mut TransportBook {
+        match transport {
+            Transport::Grpc => &mut self.grpc,
+            Transport::Shm => &mut self.shm,
         }
     }
 
@@ -450,6 +483,64 @@ impl Book {
     /// Records a batch.
     pub fn batch(&mut self, batch: BatchBook) {
         push_bounded(&mut self.recent_batches, batch);
+    }
+
+    /// Writes the book's metrics (`learner_*`) on `page`.
+    pub fn exposition(&self, page: &mut Exposition) {
+        let elapsed = self.started.elapsed().as_secs_f64().max(1e-9);
+        page.gauge("learner_policy_version", "Current policy version.", self.policy_version as f64);
+        page.counter("learner_updates_total", "PPO updates completed.", self.updates as f64);
+        page.counter("learner_env_steps_total", "Environment steps of accepted chunks.", self.steps_received as f64);
+        page.gauge(
+            "learner_env_steps_per_second",
+            "Environment steps of accepted chunks per wall second since the learner started.",
+            self.steps_received as f64 / elapsed,
+        );
+        let transports = [(Transport::Grpc, &self.grpc), (Transport::Shm, &self.shm)];
+        let per = |f: fn(&TransportBook) -> u64| transports.map(|(t, b)| (t.name(), f(b) as f64));
+        page.labelled(
+            "learner_chunks_total",
+            "counter",
+            "Chunks accepted, per transport.",
+            "transport",
+            &per(|b| b.chunks),
+        );
+        page.labelled(
+            "learner_chunk_bytes_total",
+            "counter",
+            "Bytes of accepted chunks as they travelled, per transport.",
+            "transport",
+            &per(|b| b.bytes),
+        );
+        page.counter("learner_chunks_rejected_total", "Chunks refused as malformed.", self.chunks_rejected as f64);
+        page.counter(
+            "learner_orphan_chunks_total",
+            "Chunks dropped as not continuing an episode.",
+            self.orphan_chunks as f64,
+        );
+        page.counter("learner_episodes_total", "Complete episodes received.", self.episodes_received as f64);
+        page.counter(
+            "learner_partial_episodes_discarded_total",
+            "Partial episodes discarded (restarted or vanished runs).",
+            self.partial_episodes_discarded as f64,
+        );
+        page.counter(
+            "learner_dropped_stale_samples_total",
+            "Agent-steps dropped as older than max_policy_lag.",
+            self.dropped_stale_samples as f64,
+        );
+        page.gauge(
+            "learner_connected_runs",
+            "Actor runs with an open trajectory stream.",
+            self.runs.values().filter(|r| r.connected).count() as f64,
+        );
+        page.gauge("learner_batch_fill_episodes", "Episodes in the batch being filled.", self.batch_fill as f64);
+        page.histogram(
+            "learner_policy_lag",
+            "Policy lag of trained agent-steps: learner version at the update minus the acting version.",
+            &self.policy_lag,
+        );
+        page.histogram("learner_update_seconds", "Wall time of a PPO update.", &self.update_seconds);
     }
 }
 

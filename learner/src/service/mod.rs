@@ -14,9 +14,14 @@
 //! - [`grpc`]: the tonic services `Trainer` and `LivePolicy`; the only place `tonic::Status` is made.
 //! - [`act`]: server-side micro-batching of `Act` across concurrent callers.
 //! - [`auth`]: the bearer token and its interceptor.
+//! - [`tls`]: TLS (rustls) for servers and clients, and the one builder of client endpoints.
+//! - [`metrics`]: the Prometheus text format and its HTTP endpoint (`--metrics ADDR`).
+//! - [`server`]: serving a router until the stop, with the grace period.
 //! - [`config`]: `[service]`, `[model]`, `[ppo]` settings.
 //! - [`run`]: the `serve-train` and `serve` commands.
 //! - [`bench_transport`]: `learner bench-transport`, gRPC against shared memory into the ingest.
+//!
+//! [`auth`], [`tls`], [`metrics`] and [`server`] are shared with the scheduler and the actors.
 //!
 //! [`serve`] wires everything in one function: one `watch` channel says "stop", every task and
 //! stream selects on it, the trainer writes its checkpoint after it, and `serve` returns only
@@ -29,8 +34,11 @@ pub mod config;
 pub mod convert;
 pub mod grpc;
 pub mod ingest;
+pub mod metrics;
 pub mod run;
+pub mod server;
 pub mod shm;
+pub mod tls;
 pub mod trainer;
 
 use std::future::Future;
@@ -43,7 +51,6 @@ use proto::v1::trainer_server::TrainerServer;
 use tokio::net::TcpListener;
 use tokio::sync::{Semaphore, mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 
 use crate::error::LearnerError;
 use crate::inference::Policy;
@@ -52,12 +59,11 @@ use crate::service::act::{ActBatcher, ActBatching};
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
-use crate::service::ingest::{Book, Ingest};
+use crate::service::ingest::{Book, Episode, Ingest};
+use crate::service::metrics::Exposition;
 use crate::service::shm::{ShmReceiver, TransportChoice};
+use crate::service::tls::{ServerTlsArgs, TlsError};
 use crate::service::trainer::{LivePolicy, Trainer};
-
-/// How long open connections may take to close after the stop signal.
-const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Errors of the service's set-up and shutdown.
 #[derive(Debug, thiserror::Error)]
@@ -80,6 +86,21 @@ pub enum ServiceError {
     /// `--transport shm` was asked for but shared memory could not be set up.
     #[error("shared-memory transport: {0}")]
     Shm(#[from] shm::ShmError),
+    /// TLS could not be set up.
+    #[error(transparent)]
+    Tls(#[from] TlsError),
+}
+
+/// How the service meets the network, besides its gRPC listener.
+pub struct Endpoints {
+    /// The bearer token of the write and control RPCs.
+    pub token: Token,
+    /// Which trajectory transports are offered.
+    pub transport: TransportChoice,
+    /// TLS of the gRPC listener.
+    pub tls: ServerTlsArgs,
+    /// The Prometheus endpoint's listener, when there is one.
+    pub metrics: Option<TcpListener>,
 }
 
 /// What the server does besides answering `Act`.
@@ -105,12 +126,13 @@ pub async fn serve(
     listener: TcpListener,
     config: ServeTrainConfig,
     mode: Mode,
-    token: Token,
-    transport: TransportChoice,
+    endpoints: Endpoints,
     events: Option<mpsc::UnboundedSender<String>>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     config.validate().map_err(LearnerError::from)?;
+    let Endpoints { token, transport, tls, metrics } = endpoints;
+    let mut builder = tls::server_builder(&tls)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let (version, updates, policy) = match &mode {
         Mode::Train { learner, .. } => {
@@ -152,6 +174,18 @@ pub async fn serve(
         stop: stop_rx.clone(),
         max_episode_steps: config.service.max_episode_steps,
     });
+    let metrics_task = metrics.map(|listener| {
+        let (book, queue, streams) = (book.clone(), episode_tx.clone(), config.service.max_streams);
+        let open_streams = ingest.as_ref().map(|i| i.streams.clone());
+        let render = move || {
+            let mut page = Exposition::new();
+            crate::service::ingest::lock(&book).exposition(&mut page);
+            queue_metrics(&mut page, queue.as_ref(), open_streams.as_deref(), streams);
+            page.finish()
+        };
+        tokio::spawn(metrics::serve_metrics(listener, render, stop_rx.clone()))
+    });
+
     // The same-host path feeds the same ingest; a learner that serves a checkpoint has none.
     let shm_receiver = match (&ingest, transport) {
         (Some(ingest), TransportChoice::Auto | TransportChoice::Shm) => {
@@ -207,7 +241,6 @@ pub async fn serve(
         .build_v1()?;
 
     tracing::info!(%addr, "learner service listening");
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let stop_on_shutdown = async move {
         shutdown.await;
         tracing::info!("stopping: closing streams, then the final checkpoint");
@@ -215,25 +248,15 @@ pub async fn serve(
         // Receivers may all be gone already; then nothing is left to stop.
         let _ = stop_tx.send(true);
     };
-    let server = tonic::transport::Server::builder()
+    let router = builder
         .add_service(health_service)
         .add_service(reflection)
         .add_service(trainer_server)
-        .add_service(policy_server)
-        .serve_with_incoming_shutdown(incoming, stop_on_shutdown);
-    // Graceful shutdown waits for clients to close their connections; actors that keep retrying
-    // would hold it open, so after the grace period the remaining connections are dropped.
-    let mut grace = stop_rx.clone();
-    let served = tokio::select! {
-        served = server => served,
-        _ = async {
-            let _ = grace.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        } => {
-            tracing::warn!("connections still open {SHUTDOWN_GRACE:?} after the stop; dropping them");
-            Ok(())
-        }
-    };
+        .add_service(policy_server);
+    let served = server::serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
+    if let Some(task) = metrics_task {
+        let _ = task.await;
+    }
     // Whatever ended the server, the trainer must stop and checkpoint: it watches `stop`, whose
     // sender was dropped or set by now. The shared-memory receiver watches it too.
     if let Some(receiver) = shm_receiver {
@@ -249,4 +272,22 @@ pub async fn serve(
     };
     served?;
     trained
+}
+
+/// The queue gauges: episodes waiting for the trainer and trajectory streams open.
+fn queue_metrics(
+    page: &mut Exposition,
+    queue: Option<&mpsc::Sender<Episode>>,
+    open_streams: Option<&Semaphore>,
+    max_streams: usize,
+) {
+    let depth = queue.map_or(0, |q| q.max_capacity() - q.capacity());
+    page.gauge("learner_episode_queue_depth", "Complete episodes waiting for the trainer.", depth as f64);
+    page.gauge(
+        "learner_episode_queue_capacity",
+        "Capacity of the episode queue (streams wait when it is full).",
+        queue.map_or(0, |q| q.max_capacity()) as f64,
+    );
+    let open = open_streams.map_or(0, |s| max_streams.saturating_sub(s.available_permits()));
+    page.gauge("learner_open_streams", "Trajectory streams open, over all transports.", open as f64);
 }

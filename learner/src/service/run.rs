@@ -15,7 +15,8 @@ use crate::ppo::PpoLearner;
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::shm::TransportChoice;
-use crate::service::{Mode, ServiceError, serve};
+use crate::service::tls::ServerTlsArgs;
+use crate::service::{Endpoints, Mode, ServiceError, serve};
 
 /// Options of `learner serve-train`.
 #[derive(Debug, Args)]
@@ -57,6 +58,20 @@ pub struct ServeTrainArgs {
     /// `grpc` only gRPC, `shm` only shared memory (gRPC pushes are refused).
     #[arg(long, value_enum, default_value_t = TransportChoice::Auto)]
     pub transport: TransportChoice,
+    /// The network options shared with `learner serve`.
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+/// The TLS and metrics options of both commands.
+#[derive(Debug, Clone, Default, Args)]
+pub struct NetArgs {
+    /// TLS of the gRPC listener.
+    #[command(flatten)]
+    pub tls: ServerTlsArgs,
+    /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9100`).
+    #[arg(long)]
+    pub metrics: Option<String>,
 }
 
 /// Options of `learner serve`.
@@ -71,6 +86,9 @@ pub struct ServeArgs {
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// TLS and metrics.
+    #[command(flatten)]
+    pub net: NetArgs,
 }
 
 /// Errors of the commands.
@@ -159,14 +177,15 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
         "trajectory memory bound for 9 agents (open streams + queue + batch, each at most max_episode_steps)"
     );
     let mode = Mode::Train { learner: Box::new(learner), checkpoint_dir: args.checkpoint_dir.clone() };
-    run_server(args.listen, config, mode, token, args.transport, stop)
+    run_server(args.listen, config, mode, token, args.transport, args.net, stop)
 }
 
 /// `learner serve`.
 pub fn serve_checkpoint(args: ServeArgs, stop: &AtomicBool) -> Result<(), RunError> {
     let token = Token::load(args.token_file.as_deref())?;
     let (config, policy) = load_checkpoint_policy(&args.checkpoint)?;
-    run_server(args.listen, config, Mode::Serve { policy: Box::new(policy) }, token, TransportChoice::Grpc, stop)
+    let mode = Mode::Serve { policy: Box::new(policy) };
+    run_server(args.listen, config, mode, token, TransportChoice::Grpc, args.net, stop)
 }
 
 /// The policy of a checkpoint (its root, which follows `LATEST`, or one `update-*` directory),
@@ -188,17 +207,23 @@ fn run_server(
     mode: Mode,
     token: Token,
     transport: TransportChoice,
+    net: NetArgs,
     stop: &AtomicBool,
 ) -> Result<(), RunError> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(listen).await?;
         let addr = listener.local_addr()?;
+        let metrics = crate::service::metrics::bind(net.metrics.as_deref()).await?;
+        if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
+            println!("{}", serde_json::json!({"event": "metrics", "addr": bound.to_string()}));
+        }
         println!("{}", serde_json::json!({"event": "listening", "addr": addr.to_string()}));
+        let endpoints = Endpoints { token, transport, tls: net.tls, metrics };
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         // The trainer's lines are printed here: the caller holds stdout's lock on this thread.
         let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel();
-        let server = tokio::spawn(serve(listener, config, mode, token, transport, Some(events_tx), async move {
+        let server = tokio::spawn(serve(listener, config, mode, endpoints, Some(events_tx), async move {
             let _ = stop_rx.await;
         }));
         let mut stop_tx = Some(stop_tx);

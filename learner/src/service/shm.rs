@@ -195,7 +195,7 @@ pub fn learner_offers_shm(port: u16) -> bool {
 // The learner's side.
 
 /// Items handed from the receiver thread to a run's ingest task.
-type RunItem = Result<v1::TrajectoryChunk, FrameError>;
+type RunItem = Result<(v1::TrajectoryChunk, usize), FrameError>;
 
 /// One run's chunks as they came out of shared memory.
 struct ShmSource {
@@ -208,11 +208,11 @@ impl ChunkSource for ShmSource {
         Transport::Shm
     }
 
-    async fn next_chunk(&mut self) -> Result<Option<Chunk>, SourceError> {
+    async fn next_chunk(&mut self) -> Result<Option<(Chunk, usize)>, SourceError> {
         match self.rx.recv().await {
             None => Ok(None),
             Some(Err(frame)) => Err(SourceError::Malformed(ChunkError::Frame(frame))),
-            Some(Ok(wire)) => Ok(Some(chunk_from_wire(wire, &self.model)?)),
+            Some(Ok((wire, bytes))) => Ok(Some((chunk_from_wire(wire, &self.model)?, bytes))),
         }
     }
 }
@@ -309,6 +309,7 @@ impl Receiving {
                     let origin = sample.origin();
                     let payload = sample.payload();
                     let frame = proto::shm::decode(payload);
+                    let frame_bytes = payload.len();
                     let run_hint = payload.get(8..16).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
                     // The sample's slot goes back to the publisher before the ingest waits.
                     drop(sample);
@@ -318,7 +319,7 @@ impl Receiving {
                                 tracing::info!(run_id, "shared-memory run ended by its actor");
                             }
                         }
-                        Ok(Frame::Chunk(wire)) => self.route(wire.run_id, Ok(*wire), origin),
+                        Ok(Frame::Chunk(wire)) => self.route(wire.run_id, Ok((*wire, frame_bytes)), origin),
                         Err(error) => match run_hint {
                             Some(run_id) => self.route(run_id, Err(error), origin),
                             None => {
@@ -534,6 +535,11 @@ impl Drop for ShmSender {
             let _ = watcher.join();
         }
     }
+}
+
+/// Bytes of `chunk`'s frame as it travels.
+pub fn frame_len(chunk: &Chunk) -> usize {
+    with_frame_view(chunk, proto::shm::encoded_len)
 }
 
 /// Bytes of the frame of a `steps`-step chunk of `agents` agents with `obs_dim` features (the

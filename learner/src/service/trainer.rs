@@ -122,6 +122,7 @@ impl Trainer {
                     if batch.len() >= self.config.service.rollouts_per_update {
                         self.update(std::mem::take(&mut batch))?;
                     }
+                    self.lock().batch_fill = batch.len();
                 }
             }
         }
@@ -155,7 +156,10 @@ impl Trainer {
             episodes.iter().map(|e| e.trajectory.len() as f64).sum::<f64>() / episodes.len() as f64;
         let batch = RolloutBatch { trajectories: episodes.into_iter().map(|e| e.trajectory).collect() };
         let digest = batch.digest();
+        let acting_version = self.learner.counters().policy_version;
+        let started = std::time::Instant::now();
         let stats = self.learner.update(&batch)?;
+        let update_s = started.elapsed().as_secs_f64();
         let live = Arc::new(LivePolicy::new(self.learner.policy())?);
         self.publish.send_replace(live);
         let env_steps_per_s = {
@@ -163,6 +167,13 @@ impl Trainer {
             book.policy_version = stats.policy_version;
             book.updates = self.learner.counters().updates;
             book.dropped_stale_samples += stats.dropped_stale as u64;
+            book.update_seconds.observe(update_s);
+            for trajectory in &batch.trajectories {
+                for &v in &trajectory.policy_versions {
+                    let lag = acting_version.saturating_sub(v);
+                    book.policy_lag.observe_n(lag as f64, trajectory.num_agents as u64);
+                }
+            }
             book.batch(BatchBook {
                 policy_version: stats.policy_version,
                 episodes: refs.clone(),

@@ -1,11 +1,9 @@
-//! Prometheus metrics over plain HTTP (`--metrics ADDR`): every request, whatever its path, gets
-//! the text exposition format (version 0.0.4) of the scheduler's status. One task accepts
-//! connections until the stop signal; each connection is answered once and closed.
+//! The scheduler's Prometheus metrics (`--metrics ADDR`): its status in the text exposition
+//! format, served by the learner crate's shared endpoint ([`learner::service::metrics`]).
 
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use learner::service::metrics::Exposition;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
@@ -14,57 +12,25 @@ use crate::service::grpc::lock;
 
 /// The exposition of `status`.
 pub fn render(status: &Status) -> String {
-    let mut out = String::new();
-    let mut metric = |name: &str, kind: &str, help: &str, value: f64| {
-        out.push_str(&format!("# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}\n"));
-    };
-    metric("scheduler_reports_total", "counter", "Window reports accepted.", status.reports as f64);
-    metric("scheduler_reports_rejected_total", "counter", "Window reports refused.", status.reports_rejected as f64);
-    metric("scheduler_tuples_total", "counter", "Decisions closed into (s, w, r) tuples.", status.tuples as f64);
-    metric(
-        "scheduler_tuples_dropped_total",
-        "counter",
-        "Decisions dropped without a reward.",
-        status.tuples_dropped as f64,
-    );
-    metric("scheduler_open_decisions", "gauge", "Decisions handed out and not closed.", status.open_decisions as f64);
-    metric("scheduler_estimator_iterations", "gauge", "Estimator training iterations done.", status.iterations as f64);
-    metric(
+    let mut page = Exposition::new();
+    page.counter("scheduler_reports_total", "Window reports accepted.", status.reports as f64);
+    page.counter("scheduler_reports_rejected_total", "Window reports refused.", status.reports_rejected as f64);
+    page.counter("scheduler_tuples_total", "Decisions closed into (s, w, r) tuples.", status.tuples as f64);
+    page.counter("scheduler_tuples_dropped_total", "Decisions dropped without a reward.", status.tuples_dropped as f64);
+    page.gauge("scheduler_open_decisions", "Decisions handed out and not closed.", status.open_decisions as f64);
+    page.gauge("scheduler_estimator_iterations", "Estimator training iterations done.", status.iterations as f64);
+    page.gauge(
         "scheduler_last_mean_reward_seconds",
-        "gauge",
         "Mean window waiting time of the last iteration's tuples, vehicle-seconds.",
         status.last_mean_reward_s,
     );
-    metric(
-        "scheduler_training_done",
-        "gauge",
-        "1 once training reached its iterations.",
-        f64::from(u8::from(status.done)),
-    );
-    out
+    page.gauge("scheduler_training_done", "1 once training reached its iterations.", f64::from(u8::from(status.done)));
+    page.finish()
 }
 
 /// Answers every connection on `listener` with the metrics of `core` until `stop`.
-pub async fn serve_metrics(listener: TcpListener, core: Arc<Mutex<Core>>, mut stop: watch::Receiver<bool>) {
-    loop {
-        let accepted = tokio::select! {
-            _ = stop.wait_for(|s| *s) => return,
-            accepted = listener.accept() => accepted,
-        };
-        let Ok((mut socket, _)) = accepted else { continue };
-        let body = render(&lock(&core).status());
-        tokio::spawn(async move {
-            // The request itself does not matter; read what arrived (bounded) and answer.
-            let mut buffer = [0u8; 1024];
-            let _ = tokio::time::timeout(Duration::from_secs(1), socket.read(&mut buffer)).await;
-            let response = format!(
-                "HTTP/1.1 200 OK\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                body.len()
-            );
-            let _ = socket.write_all(response.as_bytes()).await;
-            let _ = socket.shutdown().await;
-        });
-    }
+pub async fn serve_metrics(listener: TcpListener, core: Arc<Mutex<Core>>, stop: watch::Receiver<bool>) {
+    learner::service::metrics::serve_metrics(listener, move || render(&lock(&core).status()), stop).await;
 }
 
 #[cfg(test)]

@@ -19,10 +19,11 @@ use std::time::{Duration, Instant};
 
 use learner::rng::Rng;
 use learner::service::auth::Token;
+use learner::service::server::serve_until_stopped;
+use learner::service::tls::{self, ServerTlsArgs, TlsError};
 use proto::v1::scheduler_server::SchedulerServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tonic::transport::server::TcpIncoming;
 
 use crate::checkpoint;
 use crate::config::{FileConfig, ModeKind};
@@ -31,8 +32,6 @@ use crate::estimator::Estimator;
 use crate::service::core::{Chooser, Core, Events};
 use crate::service::grpc::{SchedulerService, lock};
 
-/// How long open connections may take to close after the stop signal.
-const SHUTDOWN_GRACE: Duration = Duration::from_secs(2);
 /// How often silent runs are looked for.
 const SWEEP_EVERY: Duration = Duration::from_secs(1);
 
@@ -57,6 +56,9 @@ pub enum ServiceError {
     /// A blocking task panicked.
     #[error("a scheduler task panicked")]
     Panicked,
+    /// TLS could not be set up.
+    #[error(transparent)]
+    Tls(#[from] TlsError),
 }
 
 /// Builds the chooser of a validated `config`: the fixed demand, the random stream, or the
@@ -115,27 +117,22 @@ pub async fn serve(
     listener: TcpListener,
     config: FileConfig,
     token: Token,
+    tls: &ServerTlsArgs,
     events: Option<Events>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
+    let mut builder = tls::server_builder(tls)?;
     let chooser = tokio::task::spawn_blocking({
         let config = config.clone();
         move || build_chooser(&config)
     })
     .await
     .map_err(|_| ServiceError::Panicked)??;
-    let metrics_listener = match &config.scheduler.metrics {
-        Some(addr) => {
-            let listener = TcpListener::bind(addr.as_str()).await?;
-            let bound = listener.local_addr()?;
-            tracing::info!(%bound, "metrics listening");
-            if let Some(events) = &events {
-                let _ = events.send(serde_json::json!({"event": "metrics", "addr": bound.to_string()}).to_string());
-            }
-            Some(listener)
-        }
-        None => None,
-    };
+    let metrics_listener = learner::service::metrics::bind(config.scheduler.metrics.as_deref()).await?;
+    if let (Some(listener), Some(events)) = (&metrics_listener, &events) {
+        let bound = listener.local_addr()?;
+        let _ = events.send(serde_json::json!({"event": "metrics", "addr": bound.to_string()}).to_string());
+    }
     let core = Arc::new(Mutex::new(Core::new(&config, chooser, events)));
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics_task =
@@ -168,7 +165,6 @@ pub async fn serve(
 
     let addr = listener.local_addr()?;
     tracing::info!(%addr, mode = config.scheduler.mode.name(), "scheduler listening");
-    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
     let stop_on_shutdown = async move {
         shutdown.await;
         tracing::info!("stopping: closing connections, then the final checkpoint");
@@ -176,24 +172,8 @@ pub async fn serve(
         // Receivers may all be gone already; then nothing is left to stop.
         let _ = stop_tx.send(true);
     };
-    let server = tonic::transport::Server::builder()
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(server)
-        .serve_with_incoming_shutdown(incoming, stop_on_shutdown);
-    // Actors that keep their connection open would hold a graceful shutdown forever; after the
-    // grace period the remaining connections are dropped.
-    let mut grace = stop_rx.clone();
-    let served = tokio::select! {
-        served = server => served,
-        _ = async {
-            let _ = grace.wait_for(|s| *s).await;
-            tokio::time::sleep(SHUTDOWN_GRACE).await;
-        } => {
-            tracing::warn!("connections still open {SHUTDOWN_GRACE:?} after the stop; dropping them");
-            Ok(())
-        }
-    };
+    let router = builder.add_service(health_service).add_service(reflection).add_service(server);
+    let served = serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
     let _ = sweeper.await;
     if let Some(task) = metrics_task {
         let _ = task.await;

@@ -1,0 +1,362 @@
+//! `actor replay`: a synthetic actor without SUMO. It loads chunks recorded by
+//! `actor train-worker --record FILE` and pushes them to the learner as fast as its flow control
+//! lets them through, from `runs` concurrent runs, each on its own connection with its own run
+//! id, looping over the recorded episodes with new episode ids. Every step is stamped with the
+//! newest policy version the learner published, so nothing is dropped as stale: the learner
+//! trains on the replayed data as on live data. This measures how many actors one learner keeps
+//! up with (`deploy/bench-ingest.sh`).
+//!
+//! The recording is a sequence of length-delimited `traffic.v1.TrajectoryChunk` messages, as
+//! they went over the wire. Only whole episodes are replayed (from a window-0 chunk to the chunk
+//! that ends its episode).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use learner::service::auth::Token;
+use learner::service::tls::{ClientTlsArgs, TlsError};
+use prost::Message;
+use proto::v1;
+use serde::Serialize;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::worker::link::trainer_client;
+
+/// Settings of a replay.
+#[derive(Debug, Clone)]
+pub struct ReplayConfig {
+    /// The learner's URL.
+    pub learner: String,
+    /// The bearer token.
+    pub token: Token,
+    /// TLS towards the learner.
+    pub tls: ClientTlsArgs,
+    /// The recording.
+    pub chunks: PathBuf,
+    /// Concurrent runs (synthetic actors).
+    pub runs: usize,
+    /// How long to push, wall seconds.
+    pub seconds: f64,
+    /// Prefix of the runs' actor ids (`<prefix>-<i>`).
+    pub actor_id: String,
+}
+
+/// Why a replay could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The recording cannot be read.
+    #[error("cannot read the recording {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A record of the file is not a chunk.
+    #[error("{path}: record {index} (byte {offset}) is not a TrajectoryChunk: {message}")]
+    Record {
+        /// The file.
+        path: PathBuf,
+        /// Its index, from 0.
+        index: usize,
+        /// Where it starts.
+        offset: usize,
+        /// prost's reason.
+        message: String,
+    },
+    /// The file holds no complete episode.
+    #[error("{0}: no complete episode (a window-0 chunk through a last_in_episode chunk)")]
+    NoEpisode(PathBuf),
+    /// The learner's endpoint cannot be built.
+    #[error(transparent)]
+    Endpoint(#[from] TlsError),
+    /// The runtime could not start.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+}
+
+/// The chunks of one recorded episode, in order.
+pub type RecordedEpisode = Vec<v1::TrajectoryChunk>;
+
+/// Reads a recording and keeps its complete episodes.
+pub fn load_recording(path: &Path) -> Result<Vec<RecordedEpisode>, ReplayError> {
+    let bytes = std::fs::read(path).map_err(|source| ReplayError::Read { path: path.to_path_buf(), source })?;
+    let mut rest: &[u8] = &bytes;
+    let (mut episodes, mut current): (Vec<RecordedEpisode>, RecordedEpisode) = (Vec::new(), Vec::new());
+    let mut index = 0;
+    while !rest.is_empty() {
+        let offset = bytes.len() - rest.len();
+        let chunk = v1::TrajectoryChunk::decode_length_delimited(&mut rest).map_err(|e| ReplayError::Record {
+            path: path.to_path_buf(),
+            index,
+            offset,
+            message: e.to_string(),
+        })?;
+        index += 1;
+        let continues = current
+            .last()
+            .is_some_and(|last| last.episode_id == chunk.episode_id && last.window_index + 1 == chunk.window_index);
+        if chunk.window_index == 0 {
+            current = vec![chunk];
+        } else if continues {
+            current.push(chunk);
+        } else {
+            current.clear();
+            continue;
+        }
+        if current.last().is_some_and(|c| c.last_in_episode) {
+            episodes.push(std::mem::take(&mut current));
+        }
+    }
+    if episodes.is_empty() {
+        return Err(ReplayError::NoEpisode(path.to_path_buf()));
+    }
+    Ok(episodes)
+}
+
+/// Appends `chunk` to a recording, as it goes over the wire.
+pub fn record(out: &mut impl std::io::Write, chunk: &v1::TrajectoryChunk) -> std::io::Result<()> {
+    out.write_all(&chunk.encode_length_delimited_to_vec())
+}
+
+/// What one replay did, printed as a JSON line.
+#[derive(Debug, Serialize)]
+pub struct ReplayReport {
+    event: &'static str,
+    runs: usize,
+    wall_s: f64,
+    /// Chunks the learner took.
+    chunks: u64,
+    /// Their environment steps.
+    env_steps: u64,
+    env_steps_per_s: f64,
+    /// Bytes of those chunks as protobuf messages.
+    bytes: u64,
+    mib_per_s: f64,
+    /// Complete episodes pushed.
+    episodes: u64,
+    /// Share of the runs' time spent waiting for the learner to take a chunk (flow control):
+    /// near 0, the learner keeps up; near 1, it is the bottleneck.
+    blocked_share: f64,
+    /// Policy versions published while replaying.
+    policy_versions: u64,
+    /// Streams that ended with an error.
+    failed_streams: u64,
+}
+
+/// Counters shared by the runs.
+#[derive(Default)]
+struct Totals {
+    chunks: AtomicU64,
+    steps: AtomicU64,
+    bytes: AtomicU64,
+    episodes: AtomicU64,
+    blocked_ns: AtomicU64,
+    failed: AtomicU64,
+}
+
+/// Replays the recording from `config.runs` runs for `config.seconds`, then returns the totals.
+pub fn run(config: ReplayConfig) -> Result<ReplayReport, ReplayError> {
+    let episodes = Arc::new(load_recording(&config.chunks)?);
+    let steps_in_recording: usize = episodes.iter().flatten().map(chunk_steps).sum();
+    tracing::info!(episodes = episodes.len(), steps = steps_in_recording, "recording loaded");
+    let endpoint = learner::service::tls::endpoint(&config.learner, &config.tls)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let totals = Arc::new(Totals::default());
+    let version = Arc::new(AtomicU64::new(0));
+    let first_version = Arc::new(AtomicU64::new(u64::MAX));
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let wall_s = runtime.block_on(async {
+        // One policy watch for all runs: they stamp the newest version on what they push.
+        let watcher = tokio::spawn(follow_versions(
+            endpoint.connect_lazy(),
+            config.token.clone(),
+            version.clone(),
+            first_version.clone(),
+            stop_rx.clone(),
+        ));
+        let started = Instant::now();
+        let mut runs = Vec::new();
+        for i in 0..config.runs {
+            // A connection per run, as separate actors would have.
+            let channel = endpoint.connect_lazy();
+            let run = Run {
+                channel,
+                token: config.token.clone(),
+                actor_id: format!("{}-{i}", config.actor_id),
+                run_id: super::new_run_id() ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+                episodes: episodes.clone(),
+                offset: i,
+                version: version.clone(),
+                totals: totals.clone(),
+            };
+            runs.push(tokio::spawn(run.push(stop_rx.clone())));
+        }
+        tokio::time::sleep(Duration::from_secs_f64(config.seconds)).await;
+        let _ = stop_tx.send(true);
+        let wall_s = started.elapsed().as_secs_f64();
+        for run in runs {
+            let _ = run.await;
+        }
+        let _ = watcher.await;
+        wall_s
+    });
+    let load = |x: &AtomicU64| x.load(Ordering::Relaxed);
+    let first = load(&first_version);
+    let policy_versions = if first == u64::MAX { 0 } else { load(&version) - first };
+    Ok(ReplayReport {
+        event: "replay",
+        runs: config.runs,
+        wall_s,
+        chunks: load(&totals.chunks),
+        env_steps: load(&totals.steps),
+        env_steps_per_s: load(&totals.steps) as f64 / wall_s,
+        bytes: load(&totals.bytes),
+        mib_per_s: load(&totals.bytes) as f64 / wall_s / (1024.0 * 1024.0),
+        episodes: load(&totals.episodes),
+        blocked_share: load(&totals.blocked_ns) as f64 / 1e9 / (wall_s * config.runs as f64),
+        policy_versions,
+        failed_streams: load(&totals.failed),
+    })
+}
+
+/// Steps of a wire chunk.
+fn chunk_steps(chunk: &v1::TrajectoryChunk) -> usize {
+    chunk.team_rewards.len()
+}
+
+/// Keeps `version` at the learner's newest policy version until stopped.
+async fn follow_versions(
+    channel: tonic::transport::Channel,
+    token: Token,
+    version: Arc<AtomicU64>,
+    first: Arc<AtomicU64>,
+    mut stop: watch::Receiver<bool>,
+) {
+    let mut client = trainer_client(channel, token);
+    let request = v1::WatchPolicyRequest { actor_id: "replay".to_owned() };
+    let opened = tokio::select! {
+        _ = stop.wait_for(|s| *s) => return,
+        opened = client.watch_policy(request) => opened,
+    };
+    let Ok(response) = opened else {
+        tracing::warn!("cannot watch policies; replayed steps keep version 0");
+        return;
+    };
+    let mut stream = response.into_inner();
+    loop {
+        tokio::select! {
+            _ = stop.wait_for(|s| *s) => return,
+            message = stream.message() => match message {
+                Ok(Some(snapshot)) => {
+                    let _ = first.compare_exchange(u64::MAX, snapshot.version, Ordering::Relaxed, Ordering::Relaxed);
+                    version.store(snapshot.version, Ordering::Relaxed);
+                }
+                _ => return,
+            },
+        }
+    }
+}
+
+/// One synthetic actor.
+struct Run {
+    channel: tonic::transport::Channel,
+    token: Token,
+    actor_id: String,
+    run_id: u64,
+    episodes: Arc<Vec<RecordedEpisode>>,
+    /// Which recorded episode this run starts with (runs differ).
+    offset: usize,
+    version: Arc<AtomicU64>,
+    totals: Arc<Totals>,
+}
+
+impl Run {
+    /// Pushes episodes on one stream until stopped; a partial episode at the stop is discarded
+    /// by the learner, as for a real actor.
+    async fn push(self, mut stop: watch::Receiver<bool>) {
+        let mut client = trainer_client(self.channel.clone(), self.token.clone());
+        let (tx, rx) = mpsc::channel::<v1::TrajectoryChunk>(1);
+        let call = tokio::spawn(async move { client.push_trajectories(ReceiverStream::new(rx)).await });
+        'episodes: for episode_id in 0u64.. {
+            let recorded = &self.episodes[(self.offset + episode_id as usize) % self.episodes.len()];
+            for chunk in recorded {
+                let mut chunk = chunk.clone();
+                chunk.actor_id.clone_from(&self.actor_id);
+                chunk.run_id = self.run_id;
+                chunk.episode_id = episode_id;
+                let version = self.version.load(Ordering::Relaxed);
+                chunk.policy_versions.iter_mut().for_each(|v| *v = version);
+                let (steps, bytes) = (chunk_steps(&chunk) as u64, chunk.encoded_len() as u64);
+                let waiting = Instant::now();
+                let sent = tokio::select! {
+                    _ = stop.wait_for(|s| *s) => break 'episodes,
+                    sent = tx.send(chunk) => sent,
+                };
+                self.totals.blocked_ns.fetch_add(waiting.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                if sent.is_err() {
+                    self.totals.failed.fetch_add(1, Ordering::Relaxed);
+                    break 'episodes;
+                }
+                self.totals.chunks.fetch_add(1, Ordering::Relaxed);
+                self.totals.steps.fetch_add(steps, Ordering::Relaxed);
+                self.totals.bytes.fetch_add(bytes, Ordering::Relaxed);
+            }
+            self.totals.episodes.fetch_add(1, Ordering::Relaxed);
+        }
+        drop(tx);
+        match tokio::time::timeout(Duration::from_secs(5), call).await {
+            Ok(Ok(Ok(_))) => {}
+            Ok(Ok(Err(status))) => {
+                tracing::warn!(run_id = self.run_id, code = ?status.code(), message = status.message(), "stream failed");
+                self.totals.failed.fetch_add(1, Ordering::Relaxed);
+            }
+            _ => {
+                self.totals.failed.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn wire(episode_id: u64, window_index: u32, last: bool) -> v1::TrajectoryChunk {
+        v1::TrajectoryChunk {
+            episode_id,
+            window_index,
+            last_in_episode: last,
+            team_rewards: vec![0.0; 3],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn only_whole_episodes_are_kept_and_bad_records_are_named() {
+        let dir = std::env::temp_dir().join(format!("replay-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("chunks.bin");
+        let mut out = Vec::new();
+        // The tail of an episode whose start was not recorded, one whole episode, a partial one.
+        for chunk in [wire(4, 1, true), wire(5, 0, false), wire(5, 1, true), wire(6, 0, false)] {
+            record(&mut out, &chunk).expect("in memory");
+        }
+        std::fs::write(&path, &out).expect("written");
+        let episodes = load_recording(&path).expect("a recording");
+        assert_eq!(episodes.len(), 1);
+        assert_eq!(episodes[0].iter().map(|c| (c.episode_id, c.window_index)).collect::<Vec<_>>(), [(5, 0), (5, 1)]);
+
+        out.extend_from_slice(&[0x05, 0xFF]);
+        std::fs::write(&path, &out).expect("written");
+        let error = load_recording(&path).expect_err("a truncated record");
+        assert!(error.to_string().contains("record 4 (byte"), "{error}");
+        std::fs::write(&path, b"").expect("written");
+        assert!(matches!(load_recording(&path), Err(ReplayError::NoEpisode(_))));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

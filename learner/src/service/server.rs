@@ -1,0 +1,38 @@
+//! Serving a tonic router until the stop signal, the same way in the learner and the scheduler.
+//!
+//! The caller's `stopping` future resolves when the process is asked to stop and, on its way,
+//! sets the `stop` watch that every task and stream selects on. Graceful shutdown then waits for
+//! clients to close their connections; actors that keep retrying would hold it open forever, so
+//! [`SHUTDOWN_GRACE`] after the stop the remaining connections are dropped.
+
+use std::future::Future;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tonic::transport::server::{Router, TcpIncoming};
+
+/// How long open connections may take to close after the stop signal.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(2);
+
+/// Serves `router` on `listener` until `stopping` has resolved and the connections closed (or
+/// [`SHUTDOWN_GRACE`] passed after `stop` was set).
+pub async fn serve_until_stopped(
+    router: Router,
+    listener: TcpListener,
+    stopping: impl Future<Output = ()> + Send,
+    mut stop: watch::Receiver<bool>,
+) -> Result<(), tonic::transport::Error> {
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    let server = router.serve_with_incoming_shutdown(incoming, stopping);
+    tokio::select! {
+        served = server => served,
+        _ = async {
+            let _ = stop.wait_for(|s| *s).await;
+            tokio::time::sleep(SHUTDOWN_GRACE).await;
+        } => {
+            tracing::warn!("connections still open {SHUTDOWN_GRACE:?} after the stop; dropping them");
+            Ok(())
+        }
+    }
+}
