@@ -418,6 +418,8 @@ pub struct Book {
     pub update_seconds: Histogram,
     /// Episodes waiting in the batch being filled.
     pub batch_fill: usize,
+    /// Full batches dropped untrained (`--ingest-only`).
+    pub batches_dropped: u64,
 }
 
 /// Upper bounds of the policy-lag histogram, versions.
@@ -457,6 +459,7 @@ impl Book {
             policy_lag: Histogram::new(&POLICY_LAG_BUCKETS),
             update_seconds: Histogram::new(&UPDATE_SECONDS_BUCKETS),
             batch_fill: 0,
+            batches_dropped: 0,
         }
     }
 
@@ -535,6 +538,11 @@ impl Book {
             self.runs.values().filter(|r| r.connected).count() as f64,
         );
         page.gauge("learner_batch_fill_episodes", "Episodes in the batch being filled.", self.batch_fill as f64);
+        page.counter(
+            "learner_batches_dropped_total",
+            "Full batches dropped untrained (--ingest-only).",
+            self.batches_dropped as f64,
+        );
         page.histogram(
             "learner_policy_lag",
             "Policy lag of trained agent-steps: learner version at the update minus the acting version.",

@@ -111,6 +111,8 @@ pub enum Mode {
         learner: Box<PpoLearner>,
         /// Where checkpoints go.
         checkpoint_dir: Option<PathBuf>,
+        /// Benchmark the ingest: every full batch is counted and dropped, never trained on.
+        ingest_only: bool,
     },
     /// Serve a fixed policy (a checkpoint) without training; trajectory pushes are refused.
     Serve {
@@ -145,7 +147,7 @@ pub async fn serve(
     let shared = Shared { book: book.clone(), live, stop: stop_rx.clone(), model: config.model.clone() };
 
     let (episode_tx, control_tx, trainer) = match mode {
-        Mode::Train { learner, checkpoint_dir } => {
+        Mode::Train { learner, checkpoint_dir, ingest_only } => {
             let (episode_tx, episode_rx) = mpsc::channel(config.service.queue_episodes);
             let (control_tx, control_rx) = mpsc::channel(4);
             let trainer = Trainer {
@@ -155,6 +157,7 @@ pub async fn serve(
                 book: book.clone(),
                 publish,
                 events,
+                ingest_only,
             };
             let handle = tokio::runtime::Handle::current();
             let stop = stop_rx.clone();

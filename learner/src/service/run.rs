@@ -58,6 +58,10 @@ pub struct ServeTrainArgs {
     /// `grpc` only gRPC, `shm` only shared memory (gRPC pushes are refused).
     #[arg(long, value_enum, default_value_t = TransportChoice::Auto)]
     pub transport: TransportChoice,
+    /// Benchmark the ingest alone: count and drop every full batch instead of training on it
+    /// (`deploy/bench-ingest.sh`). The policy never changes.
+    #[arg(long)]
+    pub ingest_only: bool,
     /// The network options shared with `learner serve`.
     #[command(flatten)]
     pub net: NetArgs,
@@ -176,7 +180,14 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
         bytes = config.memory_bound_bytes(9),
         "trajectory memory bound for 9 agents (open streams + queue + batch, each at most max_episode_steps)"
     );
-    let mode = Mode::Train { learner: Box::new(learner), checkpoint_dir: args.checkpoint_dir.clone() };
+    if args.ingest_only {
+        tracing::warn!("--ingest-only: batches are dropped, nothing is trained");
+    }
+    let mode = Mode::Train {
+        learner: Box::new(learner),
+        checkpoint_dir: args.checkpoint_dir.clone(),
+        ingest_only: args.ingest_only,
+    };
     run_server(args.listen, config, mode, token, args.transport, args.net, stop)
 }
 

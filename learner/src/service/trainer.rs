@@ -79,6 +79,8 @@ pub struct Trainer {
     pub publish: watch::Sender<Arc<LivePolicy>>,
     /// JSON event lines (one per update, one per checkpoint) for whoever prints them.
     pub events: Option<mpsc::UnboundedSender<String>>,
+    /// Count and drop full batches instead of training (benchmarks the ingest).
+    pub ingest_only: bool,
 }
 
 impl Trainer {
@@ -120,7 +122,12 @@ impl Trainer {
                     }
                     batch.push(*episode);
                     if batch.len() >= self.config.service.rollouts_per_update {
-                        self.update(std::mem::take(&mut batch))?;
+                        let full = std::mem::take(&mut batch);
+                        if self.ingest_only {
+                            self.lock().batches_dropped += 1;
+                        } else {
+                            self.update(full)?;
+                        }
                     }
                     self.lock().batch_fill = batch.len();
                 }

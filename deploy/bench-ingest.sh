@@ -1,0 +1,114 @@
+#!/usr/bin/env bash
+# Learner ingest: how many actors one learner keeps up with. One real actor (real SUMO) first
+# records two 900 s episodes as they go over the wire (`actor train-worker --record`); then, for
+# each count in RUNS (default "1 2 4 8 16 32") and each learner in LEARNERS (default "ppo
+# ingest-only"), a fresh learner takes `actor replay --runs N`: N synthetic actors, each on its
+# own gRPC connection, pushing the recording as fast as the learner's flow control lets them, for
+# SECONDS_PER_RUN (default 30). `ppo` is the real learner (configs/learner.toml: a PPO update on
+# every 10 episodes); `ingest-only` drops each full batch untrained, which isolates the gRPC
+# ingest (decode, validation, assembly) from the PPO compute. One JSON line per run: env steps/s
+# the learner took, the share of the synthetic actors' time spent waiting on the learner (near 1:
+# the learner is the bottleneck), the PPO updates done and their mean wall time, and how many
+# real actors that rate would feed at the recording actor's own env steps/s.
+# Needs the release binaries.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin=${BIN_DIR:-${CARGO_TARGET_DIR:-target}/release}
+runs_list=${RUNS:-"1 2 4 8 16 32"}
+learners=${LEARNERS:-"ppo ingest-only"}
+seconds=${SECONDS_PER_RUN:-30}
+work=$(mktemp -d "${TMPDIR:-/tmp}/bench-ingest.XXXXXX")
+recording=${RECORDING:-$work/chunks.bin}
+export LEARNER_TOKEN
+LEARNER_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
+learner_pid=
+cleanup() {
+  [[ -n "$learner_pid" ]] && kill "$learner_pid" 2>/dev/null && wait "$learner_pid" 2>/dev/null || true
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+if [[ -z "${SUMO_HOME:-}" ]] && ! command -v sumo >/dev/null; then
+  SUMO_HOME=$(ls -d "$PWD"/.venv/lib/python3*/site-packages/sumo 2>/dev/null | head -n1 || true)
+  [[ -n "$SUMO_HOME" ]] || { echo "bench-ingest: SUMO not found (make sumo)" >&2; exit 1; }
+  export SUMO_HOME
+fi
+
+# Starts a learner ($2: ppo or ingest-only) on free ports; sets learner_pid, learner_url and
+# metrics_addr.
+start_learner() {
+  local log=$work/learner-$1.log extra=()
+  [[ "${2:-ppo}" == ingest-only ]] && extra=(--ingest-only)
+  "$bin/learner" serve-train --config configs/learner.toml --listen 127.0.0.1:0 --transport grpc \
+    --checkpoint-every 0 --metrics 127.0.0.1:0 "${extra[@]}" >"$log" 2>"$work/learner-$1.err" &
+  learner_pid=$!
+  for _ in $(seq 100); do
+    grep -q '"listening"' "$log" 2>/dev/null && break
+    sleep 0.1
+  done
+  learner_url=http://$(python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    v = json.loads(l)
+    if v.get("event") == "listening": print(v["addr"])' "$log")
+  metrics_addr=$(python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    v = json.loads(l)
+    if v.get("event") == "metrics": print(v["addr"])' "$log")
+}
+
+stop_learner() {
+  kill -TERM "$learner_pid" 2>/dev/null || true
+  wait "$learner_pid" 2>/dev/null || true
+  learner_pid=
+}
+
+# The recording, and the recording actor's own env steps/s (its `stopped` line).
+actor_steps_per_s=null
+if [[ ! -s "$recording" ]]; then
+  start_learner record
+  "$bin/actor" --config configs/actor.toml train-worker --learner "$learner_url" --transport grpc \
+    --horizon 900 --episodes 2 --seed 7 --actor-id recorder --record "$recording" >"$work/recorder.log"
+  stop_learner
+  actor_steps_per_s=$(python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    v = json.loads(l)
+    if v.get("event") == "stopped": print(round(v["steps_per_s"], 1))' "$work/recorder.log")
+fi
+
+for learner in $learners; do
+for runs in $runs_list; do
+  start_learner "$learner-$runs" "$learner"
+  replay=$("$bin/actor" replay --learner "$learner_url" --chunks "$recording" --runs "$runs" --seconds "$seconds")
+  page=$(python3 -c 'import socket,sys
+host, port = sys.argv[1].rsplit(":", 1)
+s = socket.create_connection((host, int(port)), timeout=5)
+s.sendall(b"GET /metrics HTTP/1.1\r\nHost: bench\r\n\r\n")
+data = b""
+while chunk := s.recv(65536):
+    data += chunk
+print(data.decode().split("\r\n\r\n", 1)[1])' "$metrics_addr")
+  stop_learner
+  python3 -c '
+import json, sys
+replay, page, actor_rate, learner = json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+metrics = {}
+for line in page.splitlines():
+    if line and not line.startswith("#"):
+        name, value = line.rsplit(" ", 1)
+        metrics[name] = float(value)
+updates = metrics.get("learner_update_seconds_count", 0.0)
+rate = replay["env_steps_per_s"]
+out = {"bench": "ingest", "learner": learner, "runs": replay["runs"], "seconds": round(replay["wall_s"], 1),
+       "env_steps_per_s": round(rate, 1), "mib_per_s": round(replay["mib_per_s"], 1),
+       "blocked_share": round(replay["blocked_share"], 3), "failed_streams": replay["failed_streams"],
+       "ppo_updates": int(updates), "batches_dropped": int(metrics.get("learner_batches_dropped_total", 0)),
+       "mean_update_s": round(metrics["learner_update_seconds_sum"] / updates, 3) if updates else None,
+       "learner_env_steps_total": int(metrics.get("learner_env_steps_total", 0)),
+       "stale_samples_dropped": int(metrics.get("learner_dropped_stale_samples_total", 0))}
+if actor_rate != "null":
+    out["recording_actor_steps_per_s"] = float(actor_rate)
+    out["real_actors_fed"] = round(rate / float(actor_rate), 1)
+print(json.dumps(out))
+' "$replay" "$page" "$actor_steps_per_s" "$learner"
+done
+done
