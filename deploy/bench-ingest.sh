@@ -8,8 +8,9 @@
 # every 10 episodes); `ingest-only` drops each full batch untrained, which isolates the gRPC
 # ingest (decode, validation, assembly) from the PPO compute. One JSON line per run: env steps/s
 # the learner took, the share of the synthetic actors' time spent waiting on the learner (near 1:
-# the learner is the bottleneck), the PPO updates done and their mean wall time, and how many
-# real actors that rate would feed at the recording actor's own env steps/s.
+# the learner is the bottleneck), the env steps/s it trained on (the rest went stale waiting and
+# was dropped), the PPO updates done and their mean wall time, and how many real actors that
+# rate would feed at the recording actor's own env steps/s.
 # Needs the release binaries.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -98,16 +99,20 @@ for line in page.splitlines():
         metrics[name] = float(value)
 updates = metrics.get("learner_update_seconds_count", 0.0)
 rate = replay["env_steps_per_s"]
+# Every trained agent-step is one observation of the policy-lag histogram.
+trained = metrics.get("learner_policy_lag_count", 0.0) / replay["num_agents"]
 out = {"bench": "ingest", "learner": learner, "runs": replay["runs"], "seconds": round(replay["wall_s"], 1),
-       "env_steps_per_s": round(rate, 1), "mib_per_s": round(replay["mib_per_s"], 1),
+       "env_steps_per_s": round(rate, 1), "trained_env_steps_per_s": round(trained / replay["wall_s"], 1),
+       "mib_per_s": round(replay["mib_per_s"], 1),
        "blocked_share": round(replay["blocked_share"], 3), "failed_streams": replay["failed_streams"],
+       "abandoned_streams": replay["abandoned_streams"],
        "ppo_updates": int(updates), "batches_dropped": int(metrics.get("learner_batches_dropped_total", 0)),
        "mean_update_s": round(metrics["learner_update_seconds_sum"] / updates, 3) if updates else None,
        "learner_env_steps_total": int(metrics.get("learner_env_steps_total", 0)),
        "stale_samples_dropped": int(metrics.get("learner_dropped_stale_samples_total", 0))}
 if actor_rate != "null":
     out["recording_actor_steps_per_s"] = float(actor_rate)
-    out["real_actors_fed"] = round(rate / float(actor_rate), 1)
+    out["real_actors_fed"] = round((trained / replay["wall_s"] if learner == "ppo" else rate) / float(actor_rate), 1)
 print(json.dumps(out))
 ' "$replay" "$page" "$actor_steps_per_s" "$learner"
 done

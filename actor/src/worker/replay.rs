@@ -144,8 +144,13 @@ pub struct ReplayReport {
     blocked_share: f64,
     /// Policy versions published while replaying.
     policy_versions: u64,
-    /// Streams that ended with an error.
+    /// Streams that ended with an error status.
     failed_streams: u64,
+    /// Streams still held by the learner 5 s after the stop (their last episode waiting for
+    /// the learner's queue); the learner discards their partial episodes.
+    abandoned_streams: u64,
+    /// Agents per step in the recording.
+    num_agents: u32,
 }
 
 /// Counters shared by the runs.
@@ -157,6 +162,7 @@ struct Totals {
     episodes: AtomicU64,
     blocked_ns: AtomicU64,
     failed: AtomicU64,
+    abandoned: AtomicU64,
 }
 
 /// Replays the recording from `config.runs` runs for `config.seconds`, then returns the totals.
@@ -221,6 +227,8 @@ pub fn run(config: ReplayConfig) -> Result<ReplayReport, ReplayError> {
         blocked_share: load(&totals.blocked_ns) as f64 / 1e9 / (wall_s * config.runs as f64),
         policy_versions,
         failed_streams: load(&totals.failed),
+        abandoned_streams: load(&totals.abandoned),
+        num_agents: episodes[0][0].num_agents,
     })
 }
 
@@ -315,8 +323,11 @@ impl Run {
                 tracing::warn!(run_id = self.run_id, code = ?status.code(), message = status.message(), "stream failed");
                 self.totals.failed.fetch_add(1, Ordering::Relaxed);
             }
-            _ => {
+            Ok(Err(_)) => {
                 self.totals.failed.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(_) => {
+                self.totals.abandoned.fetch_add(1, Ordering::Relaxed);
             }
         }
     }
