@@ -195,10 +195,14 @@ enum WorldCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    let tuned = learner::alloc::keep_large_buffers();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
+    if !tuned {
+        tracing::warn!("malloc settings refused; large buffers are mmap'd per allocation");
+    }
     let cli = Cli::parse();
     let command = match cli.command {
         // Supervision needs no configuration: it only runs this binary again.

@@ -26,12 +26,16 @@ fn install_stop_handler() {
 }
 
 fn main() -> ExitCode {
+    let tuned = learner::alloc::keep_large_buffers();
     let cli = learner::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")))
         .with_writer(std::io::stderr)
         .init();
     install_stop_handler();
+    if !tuned {
+        tracing::warn!("malloc settings refused; large buffers are mmap'd per allocation");
+    }
     match learner::run(cli, &STOP).map_err(anyhow::Error::from) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {

@@ -129,12 +129,26 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
         stop: stop_rx.clone(),
         max_episode_steps: args.steps,
     };
-    // The drain: the arrival time of every episode, and whether the first one of each
-    // transport came out intact.
-    let (arrival_tx, arrival_rx) = std::sync::mpsc::channel::<(Instant, Episode)>();
+    let template = bench_chunk(args.steps, args.agents, obs_dim, 0);
+    let chunks: Arc<Vec<Chunk>> = Arc::new(
+        (0..args.chunks.max(args.latency_chunks))
+            .map(|i| bench_chunk(args.steps, args.agents, obs_dim, i as u64))
+            .collect(),
+    );
+    // The drain: the arrival time of every episode and whether it came out intact. It drops
+    // each episode at once, as the trainer frees its batches, so the benchmark's memory stays
+    // flat (holding every arrival until the end made it page-fault on fresh memory).
+    let (arrival_tx, arrival_rx) = std::sync::mpsc::channel::<(Instant, bool)>();
+    let expected = chunks.clone();
     runtime.spawn(async move {
         while let Some(episode) = episode_rx.recv().await {
-            if arrival_tx.send((Instant::now(), episode)).is_err() {
+            let at = Instant::now();
+            // One episode in 10 is compared whole, so the check does not take the cores the
+            // transports are measured on.
+            let intact =
+                episode.episode_id % 10 != 0 || episode.trajectory == expected[episode.episode_id as usize].trajectory;
+            drop(episode);
+            if arrival_tx.send((at, intact)).is_err() {
                 break;
             }
         }
@@ -165,7 +179,6 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
     let receiver = ShmReceiver::start(addr.port(), ingest, model.clone(), runtime.handle().clone(), 8)
         .map_err(ServiceError::from)?;
 
-    let template = bench_chunk(args.steps, args.agents, obs_dim, 0);
     let frame_bytes = with_frame_view(&template, proto::shm::encoded_len);
     let grpc_bytes = prost::Message::encoded_len(&chunk_to_wire(&template));
     writeln!(
@@ -174,9 +187,6 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
         serde_json::json!({"bench": "transport", "steps": args.steps, "agents": args.agents,
             "shm_frame_bytes": frame_bytes, "grpc_message_bytes": grpc_bytes})
     )?;
-    let chunks: Vec<Chunk> = (0..args.chunks.max(args.latency_chunks))
-        .map(|i| bench_chunk(args.steps, args.agents, obs_dim, i as u64))
-        .collect();
 
     let mut throughput = Vec::new();
     for transport in ["grpc", "shm"] {
@@ -184,8 +194,8 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
         let receive = |n: usize, intact: &mut bool| -> Vec<Instant> {
             (0..n)
                 .map(|_| {
-                    let (at, episode) = arrival_rx.recv().expect("the drain runs");
-                    *intact &= episode.trajectory == chunks[episode.episode_id as usize].trajectory;
+                    let (at, ok) = arrival_rx.recv().expect("the drain runs");
+                    *intact &= ok;
                     at
                 })
                 .collect()
