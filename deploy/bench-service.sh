@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# End to end: env steps/s through the whole service against the same actor alone, with the same
+# policy, seeds and episodes, so only the service differs. The policy is a fresh learner's
+# version-0 checkpoint. "alone" runs it with `train-worker --frozen-policy` (SUMO, observations,
+# sampled actions; nothing streamed). "grpc" and "shm" run the same actor against a learner
+# resumed from that checkpoint with `--ingest-only` (it takes, validates and assembles every chunk
+# and drops full batches, so the policy, and so the traffic, stays the same as alone), chunks
+# over forced gRPC or forced shared memory. "2 actors" runs two such actors at once (seeds 1, 2;
+# shared memory). REPEATS (default 3) rounds, interleaved; EPISODES (default 6) of 900 s each.
+# One JSON line per run (the actors' own `stopped` lines: steps over their whole run), then one
+# summary line with the medians, the service overhead and the 2-actor speed-up.
+# Needs the release binaries.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin=${BIN_DIR:-${CARGO_TARGET_DIR:-target}/release}
+repeats=${REPEATS:-3}
+episodes=${EPISODES:-6}
+work=$(mktemp -d "${TMPDIR:-/tmp}/bench-service.XXXXXX")
+export LEARNER_TOKEN
+LEARNER_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
+learner_pid=
+cleanup() {
+  [[ -n "$learner_pid" ]] && kill "$learner_pid" 2>/dev/null && wait "$learner_pid" 2>/dev/null || true
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+if [[ -z "${SUMO_HOME:-}" ]] && ! command -v sumo >/dev/null; then
+  SUMO_HOME=$(ls -d "$PWD"/.venv/lib/python3*/site-packages/sumo 2>/dev/null | head -n1 || true)
+  [[ -n "$SUMO_HOME" ]] || { echo "bench-service: SUMO not found (make sumo)" >&2; exit 1; }
+  export SUMO_HOME
+fi
+
+# Starts a learner with the arguments given; sets learner_pid and learner_url.
+start_learner() {
+  local log=$work/learner-$RANDOM.log
+  "$bin/learner" serve-train --listen 127.0.0.1:0 "$@" >"$log" 2>>"$work/learner.err" &
+  learner_pid=$!
+  for _ in $(seq 200); do
+    grep -q '"listening"' "$log" 2>/dev/null && break
+    sleep 0.05
+  done
+  learner_url=http://$(python3 -c 'import json,sys
+for l in open(sys.argv[1]):
+    v = json.loads(l)
+    if v.get("event") == "listening": print(v["addr"])' "$log")
+}
+
+stop_learner() {
+  kill -TERM "$learner_pid" 2>/dev/null || true
+  wait "$learner_pid" 2>/dev/null || true
+  learner_pid=
+}
+
+# One actor; prints its `stopped` line tagged with the setup.
+actor() {
+  local setup=$1 seed=$2
+  shift 2
+  "$bin/actor" --config configs/actor.toml train-worker --horizon 900 --episodes "$episodes" \
+    --seed "$seed" --actor-id "bench-$setup-$seed" "$@" 2>>"$work/actor.err" |
+    python3 -c 'import json,sys
+for l in sys.stdin:
+    v = json.loads(l)
+    if v.get("event") == "stopped":
+        print(json.dumps({"bench": "service", "setup": sys.argv[1], "seed": int(sys.argv[2]),
+                          "steps": v["steps"], "steps_per_s": round(v["steps_per_s"], 1)}))' "$setup" "$seed"
+}
+
+start_learner --config configs/learner.toml --checkpoint-dir "$work/policy"
+stop_learner
+[[ -s "$work/policy/LATEST" ]] || { echo "bench-service: no version-0 checkpoint" >&2; exit 1; }
+
+lines=$work/lines.jsonl
+for _ in $(seq "$repeats"); do
+  actor alone 1 --frozen-policy "$work/policy" | tee -a "$lines"
+  for transport in grpc shm; do
+    start_learner --resume "$work/policy" --ingest-only --transport "$transport"
+    actor "$transport" 1 --learner "$learner_url" --transport "$transport" | tee -a "$lines"
+    stop_learner
+  done
+  start_learner --resume "$work/policy" --ingest-only --transport shm
+  actor "2actors" 1 --learner "$learner_url" --transport shm | tee -a "$lines" &
+  first=$!
+  actor "2actors" 2 --learner "$learner_url" --transport shm | tee -a "$lines"
+  wait "$first"
+  stop_learner
+done
+
+python3 -c '
+import json, statistics, sys
+runs = [json.loads(l) for l in open(sys.argv[1])]
+def med(setup):
+    xs = [r["steps_per_s"] for r in runs if r["setup"] == setup]
+    return round(statistics.median(xs), 1) if xs else None
+alone, grpc, shm = med("alone"), med("grpc"), med("shm")
+two = [r["steps_per_s"] for r in runs if r["setup"] == "2actors"]
+# Each round of two actors: their sum; the median over rounds.
+sums = [two[i] + two[i + 1] for i in range(0, len(two) - 1, 2)]
+two_sum = round(statistics.median(sums), 1) if sums else None
+print(json.dumps({"bench": "service", "summary": True, "alone_steps_per_s": alone,
+    "grpc_steps_per_s": grpc, "shm_steps_per_s": shm,
+    "grpc_overhead": round(1 - grpc / alone, 3), "shm_overhead": round(1 - shm / alone, 3),
+    "two_actors_sum_steps_per_s": two_sum,
+    "two_over_one": round(two_sum / shm, 2) if two_sum else None}))
+' "$lines"
