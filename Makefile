@@ -3,7 +3,7 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy
+.PHONY: run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35 minutes on 2 quiet
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -67,6 +67,16 @@ bench-deploy: image
 ## bench-transport: a 600-step x 9-agent chunk over gRPC and over iceoryx2 shared memory (JSON lines).
 bench-transport: build
 	./target/release/learner bench-transport
+
+## bench-ingest: synthetic actors (recorded chunks, no SUMO) against one learner, with and without
+## PPO: env steps/s taken and trained, time blocked, stale drops (JSON lines).
+bench-ingest: sumo build
+	deploy/bench-ingest.sh
+
+## bench-service: env steps/s through the service (gRPC, shared memory, 2 actors) against the same
+## actor alone, same policy and seeds (JSON lines).
+bench-service: sumo build
+	deploy/bench-service.sh
 
 ## bench-act: live Act queries/s and p50/p99 latency at 1, 8 and 64 concurrent callers (JSON lines).
 bench-act: build

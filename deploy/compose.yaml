@@ -39,6 +39,8 @@ services:
       - --resume-latest
       - --rollouts=${LEARNER_ROLLOUTS:-10}
       - --checkpoint-every=${LEARNER_CHECKPOINT_EVERY:-10}
+      # Prometheus text on the compose network: http://learner:9100/metrics.
+      - --metrics=0.0.0.0:9100
     environment:
       LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
     ports:
@@ -75,6 +77,7 @@ services:
       - --listen=0.0.0.0:50061
       - --mode=fixed
       - --even
+      - --metrics=0.0.0.0:9100
     environment:
       LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
     ports:
@@ -107,6 +110,8 @@ services:
       - --warmup-s=${ACTOR_WARMUP_S:-300}
       # Replicas share this command line: each draws its seed from its container's host name.
       - --seed=host
+      # Each replica's counters, on its own address: http://<container>:9100/metrics.
+      - --metrics=0.0.0.0:9100
     environment:
       LEARNER_TOKEN: ${LEARNER_TOKEN:?set LEARNER_TOKEN to the bearer token}
     # Started after the learner; until it answers, the actors retry with backoff (Swarm ignores

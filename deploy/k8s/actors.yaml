@@ -20,6 +20,9 @@ spec:
       labels:
         app.kubernetes.io/name: actor
         app.kubernetes.io/part-of: dr-marl-traffic
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
     spec:
       terminationGracePeriodSeconds: 20
       securityContext:
@@ -40,6 +43,10 @@ spec:
             - --horizon=900
             - --chunk-steps=600
             - --seed=host
+            - --metrics=0.0.0.0:9100
+          ports:
+            - name: metrics
+              containerPort: 9100
           resources:
             requests:
               cpu: "1"

@@ -40,6 +40,9 @@ spec:
       labels:
         app.kubernetes.io/name: learner
         app.kubernetes.io/part-of: dr-marl-traffic
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
     spec:
       terminationGracePeriodSeconds: 60
       securityContext:
@@ -62,9 +65,12 @@ spec:
             - --rollouts=10
             - --checkpoint-every=10
             - --token-file=/run/secrets/traffic/token
+            - --metrics=0.0.0.0:9100
           ports:
             - name: grpc
               containerPort: 50051
+            - name: metrics
+              containerPort: 9100
               protocol: TCP
           # Kubernetes asks the gRPC health service itself (grpc probes, GA since 1.27).
           readinessProbe:

@@ -35,6 +35,9 @@ spec:
       labels:
         app.kubernetes.io/name: scheduler
         app.kubernetes.io/part-of: dr-marl-traffic
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
     spec:
       terminationGracePeriodSeconds: 20
       securityContext:
@@ -52,9 +55,12 @@ spec:
             - --mode=fixed
             - --even
             - --token-file=/run/secrets/traffic/token
+            - --metrics=0.0.0.0:9100
           ports:
             - name: grpc
               containerPort: 50061
+            - name: metrics
+              containerPort: 9100
               protocol: TCP
           readinessProbe:
             grpc:
