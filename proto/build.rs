@@ -12,6 +12,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .file_descriptor_set_path(out_dir.join("traffic_v1_descriptor.bin"))
         // Policy weights are handed on without a copy.
         .bytes(".traffic.v1.PolicySnapshot.weights")
+        // Trajectory observations leave the receive buffer as slices of it, without a copy.
+        .bytes(".traffic.v1.TrajectoryChunk.observations")
+        .bytes(".traffic.v1.TrajectoryChunk.next_observations")
         .compile_with_config(
             config,
             &["proto/traffic/v1/service.proto", "proto/traffic/v1/scheduler.proto"],

@@ -28,5 +28,23 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("traf
 /// with `OUT_OF_RANGE` (decode side) or `RESOURCE_EXHAUSTED` (encode side).
 pub const MAX_MESSAGE_BYTES: usize = 16 * 1024 * 1024;
 
+/// The values of a little-endian f32 array field (`TrajectoryChunk.observations` and
+/// `next_observations`); none when its length is not a multiple of 4.
+pub fn f32s_from_le(bytes: &[u8]) -> Option<Vec<f32>> {
+    if !bytes.len().is_multiple_of(4) {
+        return None;
+    }
+    Some(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+}
+
+/// The little-endian bytes of `values`, for a `bytes` f32 array field.
+pub fn f32s_to_le(values: &[f32]) -> prost::bytes::Bytes {
+    let mut out = Vec::with_capacity(4 * values.len());
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.into()
+}
+
 /// The metadata key of the bearer token.
 pub const AUTHORIZATION: &str = "authorization";

@@ -202,8 +202,65 @@ pub fn end_of_run(run_id: u64) -> [u8; HEADER_BYTES] {
     out
 }
 
-/// Reads a frame.
-pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
+/// A chunk frame read in place: every array is a slice of the frame's bytes, already checked
+/// for length (and, for flags, for 0/1), so a reader copies each exactly once into its own types.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawChunk<'a> {
+    /// As in [`v1::TrajectoryChunk`].
+    pub actor_id: &'a str,
+    /// As in [`v1::TrajectoryChunk`].
+    pub run_id: u64,
+    /// As in [`v1::TrajectoryChunk`].
+    pub episode_id: u64,
+    /// As in [`v1::TrajectoryChunk`].
+    pub window_index: u32,
+    /// As in [`v1::TrajectoryChunk`], sim-seconds.
+    pub start_time_s: f64,
+    /// As in [`v1::TrajectoryChunk`].
+    pub last_in_episode: bool,
+    /// As in [`v1::TrajectoryChunk`].
+    pub num_agents: u32,
+    /// As in [`v1::TrajectoryChunk`].
+    pub obs_dim: u32,
+    /// Little-endian f32, `[T, N, obs_dim]`.
+    pub observations: &'a [u8],
+    /// Little-endian u32, `[T, N]`.
+    pub actions: &'a [u8],
+    /// Little-endian f32, `[T, N]`.
+    pub behaviour_log_probs: &'a [u8],
+    /// Little-endian f32, `[T, N]`.
+    pub values: &'a [u8],
+    /// Little-endian f32, `[T]`.
+    pub team_rewards: &'a [u8],
+    /// 0/1 bytes, `[T]`.
+    pub terminated: &'a [u8],
+    /// 0/1 bytes, `[T]`.
+    pub truncated: &'a [u8],
+    /// 0/1 bytes, `[T, N]`.
+    pub can_act: &'a [u8],
+    /// Little-endian u64, `[T]`.
+    pub policy_versions: &'a [u8],
+    /// (step, little-endian f32 observations `[N, obs_dim]`) per truncated step.
+    pub final_observations: Vec<(u32, &'a [u8])>,
+    /// Little-endian f32, `[N, obs_dim]` or empty.
+    pub next_observations: &'a [u8],
+}
+
+/// What a frame holds, read in place.
+#[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant, reason = "read and consumed at once, never stored")]
+pub enum RawFrame<'a> {
+    /// A trajectory chunk.
+    Chunk(RawChunk<'a>),
+    /// The run's actor stopped cleanly.
+    EndOfRun {
+        /// The run.
+        run_id: u64,
+    },
+}
+
+/// Reads a frame in place.
+pub fn decode_raw(frame: &[u8]) -> Result<RawFrame<'_>, FrameError> {
     let mut r = Reader { frame, at: 0 };
     let magic: [u8; 4] = r.take("magic", 4)?.try_into().expect("4 bytes");
     if magic != MAGIC {
@@ -213,7 +270,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
     let run_id = r.u64("run_id")?;
     match kind {
         KIND_CHUNK => {}
-        KIND_END_OF_RUN => return Ok(Frame::EndOfRun { run_id }),
+        KIND_END_OF_RUN => return Ok(RawFrame::EndOfRun { run_id }),
         other => return Err(FrameError::Kind(other)),
     }
     let episode_id = r.u64("episode_id")?;
@@ -233,32 +290,27 @@ pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
     }
     let [actor_len, obs, actions, log_probs, values, rewards, terminated, truncated, can_act, versions, finals, next] =
         counts;
-    let actor_id = std::str::from_utf8(r.take("actor_id", actor_len)?).map_err(|_| FrameError::Utf8)?.to_owned();
-    let observations = r.f32s("observations", obs)?;
-    let actions = r.take("actions", 4 * actions)?.chunks_exact(4).map(le_u32).collect();
-    let behaviour_log_probs = r.f32s("behaviour_log_probs", log_probs)?;
-    let values = r.f32s("values", values)?;
-    let team_rewards = r.f32s("team_rewards", rewards)?;
+    let actor_id = std::str::from_utf8(r.take("actor_id", actor_len)?).map_err(|_| FrameError::Utf8)?;
+    let observations = r.words("observations", obs, 4)?;
+    let actions = r.words("actions", actions, 4)?;
+    let behaviour_log_probs = r.words("behaviour_log_probs", log_probs, 4)?;
+    let values = r.words("values", values, 4)?;
+    let team_rewards = r.words("team_rewards", rewards, 4)?;
     let terminated = r.bools("terminated", terminated)?;
     let truncated = r.bools("truncated", truncated)?;
     let can_act = r.bools("can_act", can_act)?;
-    let policy_versions = r
-        .take("policy_versions", 8 * versions)?
-        .chunks_exact(8)
-        .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
-        .collect();
+    let policy_versions = r.words("policy_versions", versions, 8)?;
     let mut final_observations = Vec::with_capacity(finals.min(1024));
     for _ in 0..finals {
         let step = r.u32("final_observations[].step")?;
         let len = r.u32("final_observations[].observations")? as usize;
-        final_observations
-            .push(v1::FinalObservation { step, observations: r.f32s("final_observations[].observations", len)? });
+        final_observations.push((step, r.words("final_observations[].observations", len, 4)?));
     }
-    let next_observations = r.f32s("next_observations", next)?;
+    let next_observations = r.words("next_observations", next, 4)?;
     if r.at != frame.len() {
         return Err(FrameError::Trailing(frame.len() - r.at));
     }
-    Ok(Frame::Chunk(Box::new(v1::TrajectoryChunk {
+    Ok(RawFrame::Chunk(RawChunk {
         actor_id,
         run_id,
         episode_id,
@@ -278,6 +330,59 @@ pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
         policy_versions,
         final_observations,
         next_observations,
+    }))
+}
+
+/// The f32 values of a little-endian slice (a multiple of 4 bytes, as [`decode_raw`] checks).
+pub fn le_f32s(bytes: &[u8]) -> Vec<f32> {
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+/// The u32 values of a little-endian slice.
+pub fn le_u32s(bytes: &[u8]) -> Vec<u32> {
+    bytes.chunks_exact(4).map(le_u32).collect()
+}
+
+/// The u64 values of a little-endian slice.
+pub fn le_u64s(bytes: &[u8]) -> Vec<u64> {
+    bytes.chunks_exact(8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))).collect()
+}
+
+/// The flags of a checked 0/1 slice.
+pub fn flags(bytes: &[u8]) -> Vec<bool> {
+    bytes.iter().map(|&b| b == 1).collect()
+}
+
+/// Reads a frame into the message gRPC would have delivered.
+pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
+    let raw = match decode_raw(frame)? {
+        RawFrame::EndOfRun { run_id } => return Ok(Frame::EndOfRun { run_id }),
+        RawFrame::Chunk(raw) => raw,
+    };
+    Ok(Frame::Chunk(Box::new(v1::TrajectoryChunk {
+        actor_id: raw.actor_id.to_owned(),
+        run_id: raw.run_id,
+        episode_id: raw.episode_id,
+        window_index: raw.window_index,
+        start_time_s: raw.start_time_s,
+        last_in_episode: raw.last_in_episode,
+        num_agents: raw.num_agents,
+        obs_dim: raw.obs_dim,
+        observations: prost::bytes::Bytes::copy_from_slice(raw.observations),
+        actions: le_u32s(raw.actions),
+        behaviour_log_probs: le_f32s(raw.behaviour_log_probs),
+        values: le_f32s(raw.values),
+        team_rewards: le_f32s(raw.team_rewards),
+        terminated: flags(raw.terminated),
+        truncated: flags(raw.truncated),
+        can_act: flags(raw.can_act),
+        policy_versions: le_u64s(raw.policy_versions),
+        final_observations: raw
+            .final_observations
+            .iter()
+            .map(|&(step, obs)| v1::FinalObservation { step, observations: le_f32s(obs) })
+            .collect(),
+        next_observations: prost::bytes::Bytes::copy_from_slice(raw.next_observations),
     })))
 }
 
@@ -344,21 +449,18 @@ impl<'a> Reader<'a> {
         Ok(u64::from_le_bytes(self.take(field, 8)?.try_into().expect("8 bytes")))
     }
 
-    fn f32s(&mut self, field: &'static str, n: usize) -> Result<Vec<f32>, FrameError> {
-        let bytes = self.take(field, n.saturating_mul(4))?;
-        Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
+    /// `n` items of `width` bytes each.
+    fn words(&mut self, field: &'static str, n: usize, width: usize) -> Result<&'a [u8], FrameError> {
+        self.take(field, n.saturating_mul(width))
     }
 
-    fn bools(&mut self, field: &'static str, n: usize) -> Result<Vec<bool>, FrameError> {
-        self.take(field, n)?
-            .iter()
-            .enumerate()
-            .map(|(index, &value)| match value {
-                0 => Ok(false),
-                1 => Ok(true),
-                value => Err(FrameError::Bool { field, index, value }),
-            })
-            .collect()
+    /// `n` flag bytes, each 0 or 1.
+    fn bools(&mut self, field: &'static str, n: usize) -> Result<&'a [u8], FrameError> {
+        let bytes = self.take(field, n)?;
+        match bytes.iter().position(|&b| b > 1) {
+            Some(index) => Err(FrameError::Bool { field, index, value: bytes[index] }),
+            None => Ok(bytes),
+        }
     }
 }
 
@@ -404,7 +506,7 @@ mod tests {
         let Frame::Chunk(chunk) = decode(&out).expect("a valid frame") else { panic!("a chunk frame") };
         assert_eq!((chunk.run_id, chunk.episode_id, chunk.window_index), (42, 3, 1));
         assert_eq!(chunk.actor_id, "actor-0");
-        assert_eq!(chunk.observations, obs);
+        assert_eq!(crate::f32s_from_le(&chunk.observations), Some(obs.clone()));
         assert_eq!(chunk.actions, actions);
         assert_eq!(chunk.can_act, can_act);
         assert_eq!(chunk.policy_versions, versions);

@@ -299,7 +299,8 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
         // A chunk with a short observation array: INVALID_ARGUMENT naming the field.
         let mut client = TrainerClient::with_interceptor(channel.clone(), client_interceptor(token));
         let mut bad = chunk.clone();
-        bad.observations.truncate(bad.observations.len() - 1);
+        // One float short (4 bytes of little-endian f32).
+        bad.observations.truncate(bad.observations.len() - 4);
         let err = client.push_trajectories(tonic::codegen::tokio_stream::iter(vec![bad])).await.expect_err("malformed");
         assert_eq!(err.code(), Code::InvalidArgument);
         assert!(err.message().contains("observations"), "{}", err.message());

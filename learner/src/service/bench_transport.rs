@@ -167,15 +167,14 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
     let check = token.clone();
     let server = InterceptedService::new(server, move |r: tonic::Request<()>| auth::check(&check, &r).map(|()| r));
     let mut stop_server = stop_rx.clone();
-    runtime.spawn(
-        tonic::transport::Server::builder()
-            .initial_stream_window_size(Some(8 << 20))
-            .initial_connection_window_size(Some(16 << 20))
-            .add_service(server)
-            .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async move {
-                let _ = stop_server.wait_for(|s| *s).await;
-            }),
-    );
+    // The product's server and client settings (windows, frame size), without TLS.
+    let mut builder = crate::service::tls::server_builder(&Default::default()).map_err(ServiceError::from)?;
+    runtime.spawn(builder.add_service(server).serve_with_incoming_shutdown(
+        TcpIncoming::from(listener).with_nodelay(Some(true)),
+        async move {
+            let _ = stop_server.wait_for(|s| *s).await;
+        },
+    ));
     let receiver = ShmReceiver::start(addr.port(), ingest, model.clone(), runtime.handle().clone(), 8)
         .map_err(ServiceError::from)?;
 
@@ -205,14 +204,9 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
             let (sent, arrived) = match transport {
                 "grpc" => {
                     let (tx, rx) = mpsc::channel(2);
-                    let channel = runtime.block_on(
-                        tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
-                            .map_err(ServiceError::from)?
-                            .tcp_nodelay(true)
-                            .initial_stream_window_size(Some(8 << 20))
-                            .initial_connection_window_size(Some(16 << 20))
-                            .connect(),
-                    );
+                    let endpoint = crate::service::tls::endpoint(&format!("http://{addr}"), &Default::default())
+                        .map_err(ServiceError::from)?;
+                    let channel = runtime.block_on(endpoint.connect());
                     let channel = channel.map_err(ServiceError::from)?;
                     let mut client = proto::v1::trainer_client::TrainerClient::with_interceptor(
                         channel,

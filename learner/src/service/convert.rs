@@ -52,6 +52,14 @@ pub enum ChunkError {
         /// The offending step.
         step: usize,
     },
+    /// A little-endian f32 array field's length is not a multiple of 4 bytes.
+    #[error("{field} has {bytes} bytes, which is not a whole number of 4-byte floats")]
+    NotF32 {
+        /// The field.
+        field: &'static str,
+        /// Its length.
+        bytes: usize,
+    },
     /// A shared-memory frame could not be read.
     #[error("shared-memory frame: {0}")]
     Frame(#[from] proto::shm::FrameError),
@@ -75,7 +83,7 @@ pub fn chunk_to_wire(chunk: &Chunk) -> v1::TrajectoryChunk {
         last_in_episode: h.last_in_episode,
         num_agents: t.num_agents as u32,
         obs_dim: t.obs_dim as u32,
-        observations: t.observations.clone(),
+        observations: proto::f32s_to_le(&t.observations),
         actions: t.actions.clone(),
         behaviour_log_probs: t.behaviour_log_probs.clone(),
         values: t.values.clone(),
@@ -89,7 +97,7 @@ pub fn chunk_to_wire(chunk: &Chunk) -> v1::TrajectoryChunk {
             .iter()
             .map(|f| v1::FinalObservation { step: f.step as u32, observations: f.observations.clone() })
             .collect(),
-        next_observations: t.next_observations.clone(),
+        next_observations: proto::f32s_to_le(&t.next_observations),
     }
 }
 
@@ -131,10 +139,13 @@ pub fn chunk_from_wire(wire: v1::TrajectoryChunk, model: &ModelConfig) -> Result
         start_time_s: wire.start_time_s,
         last_in_episode: wire.last_in_episode,
     };
+    let floats = |field: &'static str, bytes: &[u8]| {
+        proto::f32s_from_le(bytes).ok_or(ChunkError::NotF32 { field, bytes: bytes.len() })
+    };
     let trajectory = Trajectory {
         num_agents: wire.num_agents as usize,
         obs_dim: wire.obs_dim as usize,
-        observations: wire.observations,
+        observations: floats("observations", &wire.observations)?,
         actions: wire.actions,
         behaviour_log_probs: wire.behaviour_log_probs,
         values: wire.values,
@@ -148,8 +159,48 @@ pub fn chunk_from_wire(wire: v1::TrajectoryChunk, model: &ModelConfig) -> Result
             .into_iter()
             .map(|f| FinalObservation { step: f.step as usize, observations: f.observations })
             .collect(),
-        next_observations: wire.next_observations,
+        next_observations: floats("next_observations", &wire.next_observations)?,
     };
+    validated(header, trajectory, model)
+}
+
+/// Converts and validates a shared-memory frame read in place, copying each array once: the
+/// same checks as [`chunk_from_wire`].
+pub fn chunk_from_frame(raw: &proto::shm::RawChunk<'_>, model: &ModelConfig) -> Result<Chunk, ChunkError> {
+    use proto::shm::{flags, le_f32s, le_u32s, le_u64s};
+    let header = ChunkHeader {
+        actor_id: raw.actor_id.to_owned(),
+        run_id: raw.run_id,
+        episode_id: raw.episode_id,
+        window_index: raw.window_index,
+        start_time_s: raw.start_time_s,
+        last_in_episode: raw.last_in_episode,
+    };
+    let trajectory = Trajectory {
+        num_agents: raw.num_agents as usize,
+        obs_dim: raw.obs_dim as usize,
+        observations: le_f32s(raw.observations),
+        actions: le_u32s(raw.actions),
+        behaviour_log_probs: le_f32s(raw.behaviour_log_probs),
+        values: le_f32s(raw.values),
+        team_rewards: le_f32s(raw.team_rewards),
+        terminated: flags(raw.terminated),
+        truncated: flags(raw.truncated),
+        can_act: flags(raw.can_act),
+        policy_versions: le_u64s(raw.policy_versions),
+        final_observations: raw
+            .final_observations
+            .iter()
+            .map(|&(step, obs)| FinalObservation { step: step as usize, observations: le_f32s(obs) })
+            .collect(),
+        next_observations: le_f32s(raw.next_observations),
+    };
+    validated(header, trajectory, model)
+}
+
+/// The chunk of `header` and `trajectory` if its steps have the learner's shapes and one
+/// episode's flags.
+fn validated(header: ChunkHeader, trajectory: Trajectory, model: &ModelConfig) -> Result<Chunk, ChunkError> {
     if trajectory.is_empty() {
         return Err(ChunkError::Empty);
     }
@@ -277,11 +328,29 @@ mod tests {
     }
 
     #[test]
+    fn observations_as_bytes_are_what_a_packed_repeated_float_sends() {
+        // Field 9 as `repeated float` (packed): tag (9 << 3 | 2), length, the floats' LE bytes.
+        #[derive(Clone, PartialEq, prost::Message)]
+        struct Packed {
+            #[prost(float, repeated, tag = "9")]
+            observations: Vec<f32>,
+        }
+        let values = vec![0.25f32, -1.5, 3.0e-7];
+        let encoded = prost::Message::encode_to_vec(&Packed { observations: values.clone() });
+        let wire = <v1::TrajectoryChunk as prost::Message>::decode(encoded.as_slice()).expect("decodes");
+        assert_eq!(proto::f32s_from_le(&wire.observations), Some(values));
+    }
+
+    #[test]
     fn malformed_chunks_are_refused_with_the_field_named() {
         let mut wire = chunk_to_wire(&sample(5, true));
-        wire.observations.pop();
+        wire.observations.truncate(wire.observations.len() - 4);
         let err = chunk_from_wire(wire, &ModelConfig::default()).expect_err("short observations");
         assert!(err.to_string().contains("observations"), "{err}");
+        let mut wire = chunk_to_wire(&sample(5, false));
+        wire.next_observations.truncate(wire.next_observations.len() - 1);
+        let err = chunk_from_wire(wire, &ModelConfig::default()).expect_err("a torn float");
+        assert_eq!(err.to_string(), "next_observations has 631 bytes, which is not a whole number of 4-byte floats");
         let mut wire = chunk_to_wire(&sample(5, true));
         wire.last_in_episode = false;
         assert!(matches!(chunk_from_wire(wire, &ModelConfig::default()), Err(ChunkError::LastFlag { .. })));

@@ -36,13 +36,12 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use proto::shm::{Frame, FrameError};
-use proto::v1;
+use proto::shm::RawFrame;
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 
 use crate::config::ModelConfig;
-use crate::service::convert::{Chunk, ChunkError, chunk_from_wire, with_frame_view};
+use crate::service::convert::{Chunk, ChunkError, chunk_from_frame, with_frame_view};
 use crate::service::ingest::{ChunkSource, Ingest, SourceError, Transport};
 
 /// Samples the learner's subscriber buffers per publisher before publishers wait.
@@ -195,12 +194,11 @@ pub fn learner_offers_shm(port: u16) -> bool {
 // The learner's side.
 
 /// Items handed from the receiver thread to a run's ingest task.
-type RunItem = Result<(v1::TrajectoryChunk, usize), FrameError>;
+type RunItem = Result<(Chunk, usize), ChunkError>;
 
 /// One run's chunks as they came out of shared memory.
 struct ShmSource {
     rx: mpsc::Receiver<RunItem>,
-    model: ModelConfig,
 }
 
 impl ChunkSource for ShmSource {
@@ -211,8 +209,8 @@ impl ChunkSource for ShmSource {
     async fn next_chunk(&mut self) -> Result<Option<(Chunk, usize)>, SourceError> {
         match self.rx.recv().await {
             None => Ok(None),
-            Some(Err(frame)) => Err(SourceError::Malformed(ChunkError::Frame(frame))),
-            Some(Ok((wire, bytes))) => Ok(Some((chunk_from_wire(wire, &self.model)?, bytes))),
+            Some(Err(error)) => Err(SourceError::Malformed(error)),
+            Some(Ok(delivered)) => Ok(Some(delivered)),
         }
     }
 }
@@ -308,20 +306,26 @@ impl Receiving {
                     idle = 0;
                     let origin = sample.origin();
                     let payload = sample.payload();
-                    let frame = proto::shm::decode(payload);
                     let frame_bytes = payload.len();
+                    // Read in place and copied once, straight into the domain chunk.
+                    let frame = proto::shm::decode_raw(payload).map(|frame| match frame {
+                        RawFrame::EndOfRun { run_id } => Err(run_id),
+                        RawFrame::Chunk(raw) => {
+                            Ok((raw.run_id, chunk_from_frame(&raw, &self.model).map(|c| (c, frame_bytes))))
+                        }
+                    });
                     let run_hint = payload.get(8..16).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")));
                     // The sample's slot goes back to the publisher before the ingest waits.
                     drop(sample);
                     match frame {
-                        Ok(Frame::EndOfRun { run_id }) => {
+                        Ok(Err(run_id)) => {
                             if self.runs.remove(&run_id).is_some() {
                                 tracing::info!(run_id, "shared-memory run ended by its actor");
                             }
                         }
-                        Ok(Frame::Chunk(wire)) => self.route(wire.run_id, Ok((*wire, frame_bytes)), origin),
+                        Ok(Ok((run_id, item))) => self.route(run_id, item, origin),
                         Err(error) => match run_hint {
-                            Some(run_id) => self.route(run_id, Err(error), origin),
+                            Some(run_id) => self.route(run_id, Err(ChunkError::Frame(error)), origin),
                             None => {
                                 self.ingest.book.lock().expect("status lock poisoned").chunks_rejected += 1;
                                 tracing::warn!(%error, "unreadable shared-memory frame refused");
@@ -376,7 +380,7 @@ impl Receiving {
         // Runs beyond `max_streams` wait for a slot (the publishers wait meanwhile, nothing drops).
         let permit = self.runtime.block_on(ingest.admit()).ok()?;
         let (tx, rx) = mpsc::channel(1);
-        let source = ShmSource { rx, model: self.model.clone() };
+        let source = ShmSource { rx };
         self.runtime.spawn(async move {
             match ingest.consume(source, permit).await {
                 Ok(summary) => tracing::info!(chunks = summary.chunks, "shared-memory run closed"),

@@ -17,6 +17,13 @@ use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity, Server,
 
 /// How long a client waits for a TCP connection (and handshake) before retrying.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(2);
+/// HTTP/2 flow-control window of one stream, both ways: a whole 600 s chunk (~1.7 MB) fits, so
+/// a chunk is not held up by WINDOW_UPDATE round trips (h2's default is 64 KiB).
+pub const STREAM_WINDOW_BYTES: u32 = 8 << 20;
+/// HTTP/2 flow-control window of one connection.
+pub const CONNECTION_WINDOW_BYTES: u32 = 16 << 20;
+/// Largest HTTP/2 frame we accept (h2's default is 16 KiB): fewer frames per chunk.
+pub const MAX_FRAME_BYTES: u32 = 1 << 20;
 
 /// Why TLS could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -79,10 +86,14 @@ fn read(what: &'static str, path: &Path) -> Result<Vec<u8>, TlsError> {
     std::fs::read(path).map_err(|source| TlsError::Read { what, path: path.to_path_buf(), source })
 }
 
-/// A server builder, with TLS when both files are given. Unreadable files and a certificate
+/// A server builder with the HTTP/2 windows and frame size above, and TLS when both files are
+/// given. Unreadable files and a certificate
 /// that does not match its key are errors here, before anything listens.
 pub fn server_builder(tls: &ServerTlsArgs) -> Result<Server, TlsError> {
-    let builder = Server::builder();
+    let builder = Server::builder()
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_frame_size(MAX_FRAME_BYTES);
     let (Some(cert), Some(key)) = (&tls.tls_cert, &tls.tls_key) else { return Ok(builder) };
     let identity = Identity::from_pem(read("--tls-cert", cert)?, read("--tls-key", key)?);
     let builder = builder.tls_config(ServerTlsConfig::new().identity(identity)).map_err(|e| TlsError::Identity {
@@ -94,14 +105,18 @@ pub fn server_builder(tls: &ServerTlsArgs) -> Result<Server, TlsError> {
     Ok(builder)
 }
 
-/// The endpoint of `url` with the project's client settings (connect timeout, no Nagle), and
+/// The endpoint of `url` with the project's client settings (connect timeout, no Nagle, the
+/// HTTP/2 windows and frame size above), and
 /// TLS when the URL is `https://`. Nothing is connected yet.
 pub fn endpoint(url: &str, tls: &ClientTlsArgs) -> Result<Endpoint, TlsError> {
     let fail = |message: String| TlsError::Endpoint { url: url.to_owned(), message };
     let endpoint = Endpoint::from_shared(url.to_owned())
         .map_err(|e| fail(format!("not a URL ({})", error_chain(&e))))?
         .connect_timeout(CONNECT_TIMEOUT)
-        .tcp_nodelay(true);
+        .tcp_nodelay(true)
+        .initial_stream_window_size(STREAM_WINDOW_BYTES)
+        .initial_connection_window_size(CONNECTION_WINDOW_BYTES)
+        .max_frame_size(MAX_FRAME_BYTES);
     let https = endpoint.uri().scheme_str() == Some("https");
     if !https {
         if tls.tls_ca.is_some() || tls.tls_domain.is_some() {
