@@ -155,12 +155,15 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let (mut learner, url) = start_learner(&dir, 2);
-    let (mut a, run_a) = start_actor(&url, "actor-a", 3, 300, 50);
+    // A's episodes are long (1 200 steps, about a second), so the kill lands inside one.
+    let (mut a, run_a) = start_actor(&url, "actor-a", 3, 1200, 50);
     let (_b, run_b) = start_actor(&url, "actor-b", 4, 300, 50);
 
-    // Kill actor A with SIGKILL while the learner holds part of one of its episodes.
+    // Kill actor A with SIGKILL while the learner holds part of one of its episodes, with at
+    // least 600 of its steps still to come (a kill just after the status read must not find A
+    // between two episodes).
     wait_status(&rt, &url, Duration::from_secs(120), "actor A mid-episode after an update", |s| {
-        s.policy_version >= 1 && s.runs.iter().any(|r| r.run_id == run_a && r.pending_steps > 0)
+        s.policy_version >= 1 && s.runs.iter().any(|r| r.run_id == run_a && (1..=600).contains(&r.pending_steps))
     });
     a.child.kill().expect("SIGKILL");
     a.child.wait().expect("reaped");
