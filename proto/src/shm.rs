@@ -21,6 +21,7 @@
 //!
 //! An end-of-run frame is the 96-byte header with kind 2 and every count 0.
 
+#[cfg(doc)]
 use crate::v1;
 
 /// First four bytes of every frame.
@@ -71,18 +72,6 @@ pub struct ChunkView<'a> {
     pub final_observations: &'a [(u32, &'a [f32])],
     /// `[N, obs_dim]` or empty.
     pub next_observations: &'a [f32],
-}
-
-/// What a frame holds.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Frame {
-    /// A trajectory chunk, as gRPC would have delivered it.
-    Chunk(Box<v1::TrajectoryChunk>),
-    /// The run's actor stopped cleanly: its partial episode can be discarded now.
-    EndOfRun {
-        /// The run.
-        run_id: u64,
-    },
 }
 
 /// Why a frame could not be decoded.
@@ -249,7 +238,7 @@ pub struct RawChunk<'a> {
 /// What a frame holds, read in place.
 #[derive(Debug, Clone, PartialEq)]
 #[allow(clippy::large_enum_variant, reason = "read and consumed at once, never stored")]
-pub enum RawFrame<'a> {
+pub enum Frame<'a> {
     /// A trajectory chunk.
     Chunk(RawChunk<'a>),
     /// The run's actor stopped cleanly.
@@ -260,7 +249,7 @@ pub enum RawFrame<'a> {
 }
 
 /// Reads a frame in place.
-pub fn decode_raw(frame: &[u8]) -> Result<RawFrame<'_>, FrameError> {
+pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
     let mut r = Reader { frame, at: 0 };
     let magic: [u8; 4] = r.take("magic", 4)?.try_into().expect("4 bytes");
     if magic != MAGIC {
@@ -270,7 +259,7 @@ pub fn decode_raw(frame: &[u8]) -> Result<RawFrame<'_>, FrameError> {
     let run_id = r.u64("run_id")?;
     match kind {
         KIND_CHUNK => {}
-        KIND_END_OF_RUN => return Ok(RawFrame::EndOfRun { run_id }),
+        KIND_END_OF_RUN => return Ok(Frame::EndOfRun { run_id }),
         other => return Err(FrameError::Kind(other)),
     }
     let episode_id = r.u64("episode_id")?;
@@ -310,7 +299,7 @@ pub fn decode_raw(frame: &[u8]) -> Result<RawFrame<'_>, FrameError> {
     if r.at != frame.len() {
         return Err(FrameError::Trailing(frame.len() - r.at));
     }
-    Ok(RawFrame::Chunk(RawChunk {
+    Ok(Frame::Chunk(RawChunk {
         actor_id,
         run_id,
         episode_id,
@@ -333,7 +322,7 @@ pub fn decode_raw(frame: &[u8]) -> Result<RawFrame<'_>, FrameError> {
     }))
 }
 
-/// The f32 values of a little-endian slice (a multiple of 4 bytes, as [`decode_raw`] checks).
+/// The f32 values of a little-endian slice (a multiple of 4 bytes, as [`decode`] checks).
 pub fn le_f32s(bytes: &[u8]) -> Vec<f32> {
     bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
 }
@@ -351,39 +340,6 @@ pub fn le_u64s(bytes: &[u8]) -> Vec<u64> {
 /// The flags of a checked 0/1 slice.
 pub fn flags(bytes: &[u8]) -> Vec<bool> {
     bytes.iter().map(|&b| b == 1).collect()
-}
-
-/// Reads a frame into the message gRPC would have delivered.
-pub fn decode(frame: &[u8]) -> Result<Frame, FrameError> {
-    let raw = match decode_raw(frame)? {
-        RawFrame::EndOfRun { run_id } => return Ok(Frame::EndOfRun { run_id }),
-        RawFrame::Chunk(raw) => raw,
-    };
-    Ok(Frame::Chunk(Box::new(v1::TrajectoryChunk {
-        actor_id: raw.actor_id.to_owned(),
-        run_id: raw.run_id,
-        episode_id: raw.episode_id,
-        window_index: raw.window_index,
-        start_time_s: raw.start_time_s,
-        last_in_episode: raw.last_in_episode,
-        num_agents: raw.num_agents,
-        obs_dim: raw.obs_dim,
-        observations: prost::bytes::Bytes::copy_from_slice(raw.observations),
-        actions: le_u32s(raw.actions),
-        behaviour_log_probs: le_f32s(raw.behaviour_log_probs),
-        values: le_f32s(raw.values),
-        team_rewards: le_f32s(raw.team_rewards),
-        terminated: flags(raw.terminated),
-        truncated: flags(raw.truncated),
-        can_act: flags(raw.can_act),
-        policy_versions: le_u64s(raw.policy_versions),
-        final_observations: raw
-            .final_observations
-            .iter()
-            .map(|&(step, obs)| v1::FinalObservation { step, observations: le_f32s(obs) })
-            .collect(),
-        next_observations: prost::bytes::Bytes::copy_from_slice(raw.next_observations),
-    })))
 }
 
 fn le_u32(b: &[u8]) -> u32 {
@@ -506,11 +462,12 @@ mod tests {
         let Frame::Chunk(chunk) = decode(&out).expect("a valid frame") else { panic!("a chunk frame") };
         assert_eq!((chunk.run_id, chunk.episode_id, chunk.window_index), (42, 3, 1));
         assert_eq!(chunk.actor_id, "actor-0");
-        assert_eq!(crate::f32s_from_le(&chunk.observations), Some(obs.clone()));
-        assert_eq!(chunk.actions, actions);
-        assert_eq!(chunk.can_act, can_act);
-        assert_eq!(chunk.policy_versions, versions);
-        assert_eq!(chunk.final_observations, vec![v1::FinalObservation { step: 2, observations: fin.clone() }]);
+        assert_eq!(le_f32s(chunk.observations), obs);
+        assert_eq!(le_u32s(chunk.actions), actions);
+        assert_eq!(flags(chunk.can_act), can_act);
+        assert_eq!(le_u64s(chunk.policy_versions), versions);
+        let finals: Vec<(u32, Vec<f32>)> = chunk.final_observations.iter().map(|&(s, o)| (s, le_f32s(o))).collect();
+        assert_eq!(finals, vec![(2, fin.clone())]);
         assert!(chunk.last_in_episode && chunk.next_observations.is_empty());
 
         assert!(matches!(decode(&out[..out.len() - 1]), Err(FrameError::Truncated { .. })));

@@ -365,11 +365,24 @@ mod tests {
                 proto::shm::encode(view, &mut out);
                 out
             });
-            let proto::shm::Frame::Chunk(wire) = proto::shm::decode(&frame).expect("a frame") else {
+            let proto::shm::Frame::Chunk(raw) = proto::shm::decode(&frame).expect("a frame") else {
                 panic!("a chunk frame")
             };
-            assert_eq!(*wire, chunk_to_wire(&chunk));
-            assert_eq!(chunk_from_wire(*wire, &ModelConfig::default()).expect("valid"), chunk);
+            assert_eq!(chunk_from_frame(&raw, &ModelConfig::default()).expect("valid"), chunk);
+            // The same validation as over gRPC: a torn episode is refused either way.
+            let mut torn = chunk.clone();
+            torn.trajectory.truncated[0] = true;
+            let frame = with_frame_view(&torn, |view| {
+                let mut out = vec![0u8; proto::shm::encoded_len(view)];
+                proto::shm::encode(view, &mut out);
+                out
+            });
+            let proto::shm::Frame::Chunk(raw) = proto::shm::decode(&frame).expect("a frame") else {
+                panic!("a chunk frame")
+            };
+            let from_frame = chunk_from_frame(&raw, &ModelConfig::default()).expect_err("torn");
+            let from_wire = chunk_from_wire(chunk_to_wire(&torn), &ModelConfig::default()).expect_err("torn");
+            assert_eq!(from_frame.to_string(), from_wire.to_string());
         }
     }
 

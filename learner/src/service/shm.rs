@@ -36,7 +36,7 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
-use proto::shm::RawFrame;
+use proto::shm::Frame;
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 
@@ -308,9 +308,9 @@ impl Receiving {
                     let payload = sample.payload();
                     let frame_bytes = payload.len();
                     // Read in place and copied once, straight into the domain chunk.
-                    let frame = proto::shm::decode_raw(payload).map(|frame| match frame {
-                        RawFrame::EndOfRun { run_id } => Err(run_id),
-                        RawFrame::Chunk(raw) => {
+                    let frame = proto::shm::decode(payload).map(|frame| match frame {
+                        Frame::EndOfRun { run_id } => Err(run_id),
+                        Frame::Chunk(raw) => {
                             Ok((raw.run_id, chunk_from_frame(&raw, &self.model).map(|c| (c, frame_bytes))))
                         }
                     });
