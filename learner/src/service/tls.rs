@@ -1,9 +1,9 @@
-//! TLS (rustls, ring) for every gRPC server and client of the project, and the one place where
+//! TLS (rustls, ring) for the project's gRPC servers and the actors' clients, and the one place where
 //! client endpoints are built.
 //!
 //! - Servers (`learner serve-train`, `learner serve`, `scheduler serve`) speak TLS only when
 //!   `--tls-cert` and `--tls-key` (PEM files) are both given; otherwise plain HTTP/2.
-//! - Clients (actors, `act-bench`, `grpc-health`) speak TLS when the URL is `https://`. They
+//! - Clients (`actor train-worker`, `actor replay`) speak TLS when the URL is `https://`. They
 //!   trust the CA certificate of `--tls-ca` when given, else the system's roots;
 //!   `--tls-domain` overrides the name the certificate must carry (default: the URL's host).
 //!
