@@ -1,5 +1,5 @@
-//! TLS (rustls, ring) for the project's gRPC servers and the actors' clients, and the one place where
-//! client endpoints are built.
+//! TLS (rustls, ring) for the project's gRPC servers and the actors' clients, and the one
+//! place where client endpoints are built.
 //!
 //! - Servers (`learner serve-train`, `learner serve`, `scheduler serve`) speak TLS only when
 //!   `--tls-cert` and `--tls-key` (PEM files) are both given; otherwise plain HTTP/2.
