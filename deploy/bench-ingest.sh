@@ -14,71 +14,29 @@
 # Needs the release binaries.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin=${BIN_DIR:-${CARGO_TARGET_DIR:-target}/release}
+source deploy/bench-lib.sh
 runs_list=${RUNS:-"1 2 4 8 16 32"}
 learners=${LEARNERS:-"ppo ingest-only"}
 seconds=${SECONDS_PER_RUN:-30}
-work=$(mktemp -d "${TMPDIR:-/tmp}/bench-ingest.XXXXXX")
+bench_setup bench-ingest
 recording=${RECORDING:-$work/chunks.bin}
-export LEARNER_TOKEN
-LEARNER_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
-learner_pid=
-cleanup() {
-  [[ -n "$learner_pid" ]] && kill "$learner_pid" 2>/dev/null && wait "$learner_pid" 2>/dev/null || true
-  rm -rf "$work"
-}
-trap cleanup EXIT
-
-if [[ -z "${SUMO_HOME:-}" ]] && ! command -v sumo >/dev/null; then
-  SUMO_HOME=$(ls -d "$PWD"/.venv/lib/python3*/site-packages/sumo 2>/dev/null | head -n1 || true)
-  [[ -n "$SUMO_HOME" ]] || { echo "bench-ingest: SUMO not found (make sumo)" >&2; exit 1; }
-  export SUMO_HOME
-fi
-
-# Starts a learner ($2: ppo or ingest-only) on free ports; sets learner_pid, learner_url and
-# metrics_addr.
-start_learner() {
-  local log=$work/learner-$1.log extra=()
-  [[ "${2:-ppo}" == ingest-only ]] && extra=(--ingest-only)
-  "$bin/learner" serve-train --config configs/learner.toml --listen 127.0.0.1:0 --transport grpc \
-    --checkpoint-every 0 --metrics 127.0.0.1:0 "${extra[@]}" >"$log" 2>"$work/learner-$1.err" &
-  learner_pid=$!
-  for _ in $(seq 100); do
-    grep -q '"listening"' "$log" 2>/dev/null && break
-    sleep 0.1
-  done
-  learner_url=http://$(python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    v = json.loads(l)
-    if v.get("event") == "listening": print(v["addr"])' "$log")
-  metrics_addr=$(python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    v = json.loads(l)
-    if v.get("event") == "metrics": print(v["addr"])' "$log")
-}
-
-stop_learner() {
-  kill -TERM "$learner_pid" 2>/dev/null || true
-  wait "$learner_pid" 2>/dev/null || true
-  learner_pid=
-}
+learner_args=(--config configs/learner.toml --transport grpc --checkpoint-every 0 --metrics 127.0.0.1:0)
 
 # The recording, and the recording actor's own env steps/s (its `stopped` line).
 actor_steps_per_s=null
 if [[ ! -s "$recording" ]]; then
-  start_learner record
+  start_learner "${learner_args[@]}"
   "$bin/actor" --config configs/actor.toml train-worker --learner "$learner_url" --transport grpc \
     --horizon 900 --episodes 2 --seed 7 --actor-id recorder --record "$recording" >"$work/recorder.log"
   stop_learner
-  actor_steps_per_s=$(python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    v = json.loads(l)
-    if v.get("event") == "stopped": print(round(v["steps_per_s"], 1))' "$work/recorder.log")
+  actor_steps_per_s=$(json_field "$work/recorder.log" stopped steps_per_s)
 fi
 
 for learner in $learners; do
 for runs in $runs_list; do
-  start_learner "$learner-$runs" "$learner"
+  extra=()
+  [[ "$learner" == ingest-only ]] && extra=(--ingest-only)
+  start_learner "${learner_args[@]}" "${extra[@]}"
   replay=$("$bin/actor" replay --learner "$learner_url" --chunks "$recording" --runs "$runs" --seconds "$seconds")
   page=$(python3 -c 'import socket,sys
 host, port = sys.argv[1].rsplit(":", 1)
@@ -111,7 +69,7 @@ out = {"bench": "ingest", "learner": learner, "runs": replay["runs"], "seconds":
        "learner_env_steps_total": int(metrics.get("learner_env_steps_total", 0)),
        "stale_samples_dropped": int(metrics.get("learner_dropped_stale_samples_total", 0))}
 if actor_rate != "null":
-    out["recording_actor_steps_per_s"] = float(actor_rate)
+    out["recording_actor_steps_per_s"] = round(float(actor_rate), 1)
     out["real_actors_fed"] = round((trained / replay["wall_s"] if learner == "ppo" else rate) / float(actor_rate), 1)
 print(json.dumps(out))
 ' "$replay" "$page" "$actor_steps_per_s" "$learner"

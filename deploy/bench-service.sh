@@ -13,45 +13,10 @@
 # Needs the release binaries.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin=${BIN_DIR:-${CARGO_TARGET_DIR:-target}/release}
+source deploy/bench-lib.sh
 repeats=${REPEATS:-3}
 episodes=${EPISODES:-6}
-work=$(mktemp -d "${TMPDIR:-/tmp}/bench-service.XXXXXX")
-export LEARNER_TOKEN
-LEARNER_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
-learner_pid=
-cleanup() {
-  [[ -n "$learner_pid" ]] && kill "$learner_pid" 2>/dev/null && wait "$learner_pid" 2>/dev/null || true
-  rm -rf "$work"
-}
-trap cleanup EXIT
-
-if [[ -z "${SUMO_HOME:-}" ]] && ! command -v sumo >/dev/null; then
-  SUMO_HOME=$(ls -d "$PWD"/.venv/lib/python3*/site-packages/sumo 2>/dev/null | head -n1 || true)
-  [[ -n "$SUMO_HOME" ]] || { echo "bench-service: SUMO not found (make sumo)" >&2; exit 1; }
-  export SUMO_HOME
-fi
-
-# Starts a learner with the arguments given; sets learner_pid and learner_url.
-start_learner() {
-  local log=$work/learner-$RANDOM.log
-  "$bin/learner" serve-train --listen 127.0.0.1:0 "$@" >"$log" 2>>"$work/learner.err" &
-  learner_pid=$!
-  for _ in $(seq 200); do
-    grep -q '"listening"' "$log" 2>/dev/null && break
-    sleep 0.05
-  done
-  learner_url=http://$(python3 -c 'import json,sys
-for l in open(sys.argv[1]):
-    v = json.loads(l)
-    if v.get("event") == "listening": print(v["addr"])' "$log")
-}
-
-stop_learner() {
-  kill -TERM "$learner_pid" 2>/dev/null || true
-  wait "$learner_pid" 2>/dev/null || true
-  learner_pid=
-}
+bench_setup bench-service
 
 # One actor; prints its `stopped` line tagged with the setup.
 actor() {
