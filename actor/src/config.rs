@@ -15,6 +15,8 @@ pub enum ConfigError {
     Parse { path: PathBuf, message: String },
     #[error("config field `{field}`: {message}")]
     Invalid { field: &'static str, message: String },
+    #[error("config override `{item}`: {message}")]
+    Override { item: String, message: String },
 }
 
 /// The records of a project CSV file (OD matrices, coordinates): `(line number, trimmed fields)`
@@ -45,12 +47,38 @@ pub struct ActorConfig {
 impl ActorConfig {
     /// Reads and validates a TOML file; relative paths in it become relative to its directory.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
-        let mut config: ActorConfig =
-            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
-        let base = path.parent().unwrap_or(Path::new("."));
-        config.resolve_paths(base);
+        Self::load_with(Some(path), &[])
+    }
+
+    /// Reads a TOML file (none: the defaults), applies `overrides` (`table.field=VALUE`, the
+    /// value in TOML syntax, or else taken as a string: `signal.min_green_s=10`,
+    /// `observation.phase_encoding=one-hot`), then validates. Relative paths in the file become
+    /// relative to its directory.
+    pub fn load_with(path: Option<&Path>, overrides: &[String]) -> Result<Self, ConfigError> {
+        let (mut table, file) = match path {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|source| ConfigError::Read { path: path.to_owned(), source })?;
+                let table: toml::Table = toml::from_str(&text)
+                    .map_err(|e| ConfigError::Parse { path: path.to_owned(), message: e.to_string() })?;
+                (table, path.to_owned())
+            }
+            None => (toml::Table::new(), PathBuf::from("<defaults>")),
+        };
+        for item in overrides {
+            apply_override(&mut table, item)?;
+        }
+        let mut config: ActorConfig = table.try_into().map_err(|e: toml::de::Error| {
+            let message = e.to_string();
+            if overrides.is_empty() {
+                ConfigError::Parse { path: file.clone(), message }
+            } else {
+                ConfigError::Parse { path: file.clone(), message: format!("{message} (with --set {})", overrides.join(" --set ")) }
+            }
+        })?;
+        if let Some(path) = path {
+            config.resolve_paths(path.parent().unwrap_or(Path::new(".")));
+        }
         config.validate()?;
         Ok(config)
     }
@@ -129,6 +157,29 @@ impl ActorConfig {
         }
         Ok(())
     }
+}
+
+/// Sets `a.b.c=VALUE` in `table`, creating the tables on the way.
+fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), ConfigError> {
+    let fail = |message: &str| ConfigError::Override { item: item.to_owned(), message: message.to_owned() };
+    let (key, raw) = item.split_once('=').ok_or_else(|| fail("expected KEY=VALUE, e.g. signal.min_green_s=10"))?;
+    let path: Vec<&str> = key.trim().split('.').collect();
+    if path.iter().any(|p| p.is_empty()) {
+        return Err(fail("the key has an empty part"));
+    }
+    let raw = raw.trim();
+    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+    let (last, tables) = path.split_last().expect("split yields at least one part");
+    let mut at = table;
+    for part in tables {
+        let entry = at.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        at = entry.as_table_mut().ok_or_else(|| fail(&format!("`{part}` is not a table")))?;
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
 }
 
 fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {
@@ -243,7 +294,9 @@ impl Default for SumoConfig {
     }
 }
 
-/// Signal timing shared by every controller.
+/// Signal timing shared by every controller (fixed-time, Webster, max-pressure and the learned
+/// policies all switch under these three numbers, and nothing else sets a green's length), and
+/// the learned policy's action encoding.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SignalConfig {
@@ -251,13 +304,37 @@ pub struct SignalConfig {
     pub yellow_s: u32,
     /// All-red part of the clearance after the yellow, in seconds.
     pub all_red_s: u32,
-    /// Green shown after every clearance before the next decision is taken, in seconds.
+    /// Green shown after every clearance before the next decision is taken, in seconds: the one
+    /// minimum green of every controller.
     pub min_green_s: u32,
+    /// The learned policy's actions: `phases` (the paper's 8, one per phase) or `keep-or-phase`
+    /// (the 8 phases and a 9th, "keep the current phase", so that holding a green is one action).
+    pub actions: ActionEncoding,
+}
+
+/// What the learned policy's action indices mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionEncoding {
+    /// Action k selects phase k (the paper's; picking the current phase keeps it).
+    Phases,
+    /// Actions 0–7 select a phase as in `phases`; action 8 keeps the current phase.
+    KeepOrPhase,
+}
+
+impl ActionEncoding {
+    /// Number of actions.
+    pub fn count(self) -> usize {
+        match self {
+            Self::Phases => crate::signal::PHASE_COUNT,
+            Self::KeepOrPhase => crate::signal::PHASE_COUNT + 1,
+        }
+    }
 }
 
 impl Default for SignalConfig {
     fn default() -> Self {
-        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1 }
+        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1, actions: ActionEncoding::Phases }
     }
 }
 
@@ -274,11 +351,41 @@ pub struct ObservationConfig {
     pub queue_norm_vehicles: f64,
     /// Speed below which a vehicle is halting (queued), in m/s; SUMO's own threshold is 0.1.
     pub halting_speed_mps: f64,
+    /// How the intersection's own phase is given: `ordinal` (the paper's one value,
+    /// (index + 1) / 8; 79 features) or `one-hot` (8 values, 1 for the phase shown or being
+    /// switched to; 86 features). Neighbours' phases stay ordinal.
+    pub phase_encoding: PhaseEncoding,
+}
+
+/// How an observation gives the intersection's own phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PhaseEncoding {
+    /// One feature, (index + 1) / 8.
+    Ordinal,
+    /// Eight features, one per phase.
+    OneHot,
+}
+
+impl ObservationConfig {
+    /// Features of one intersection's observation.
+    pub fn dim(&self) -> usize {
+        match self.phase_encoding {
+            PhaseEncoding::Ordinal => crate::observation::OBSERVATION_DIM,
+            PhaseEncoding::OneHot => crate::observation::OBSERVATION_DIM + crate::signal::PHASE_COUNT - 1,
+        }
+    }
 }
 
 impl Default for ObservationConfig {
     fn default() -> Self {
-        Self { max_phase_time_s: 60.0, jam_spacing_m: 7.5, queue_norm_vehicles: 10.0, halting_speed_mps: 0.1 }
+        Self {
+            max_phase_time_s: 60.0,
+            jam_spacing_m: 7.5,
+            queue_norm_vehicles: 10.0,
+            halting_speed_mps: 0.1,
+            phase_encoding: PhaseEncoding::Ordinal,
+        }
     }
 }
 
@@ -349,9 +456,8 @@ pub struct WebsterConfig {
     /// Longest cycle, used as well when the intersection is oversaturated (Y ≥ 0.95).
     pub max_cycle_s: f64,
     /// Start-up lost time of each phase, in seconds, added to its clearance in Webster's lost time.
+    /// (The shortest green of a plan is `signal.min_green_s`, as for every controller.)
     pub startup_lost_s: f64,
-    /// Shortest green Webster may give a phase, in seconds.
-    pub min_green_s: u32,
 }
 
 impl Default for WebsterConfig {
@@ -361,7 +467,6 @@ impl Default for WebsterConfig {
             min_cycle_s: 40.0,
             max_cycle_s: 150.0,
             startup_lost_s: 2.0,
-            min_green_s: 7,
         }
     }
 }
@@ -371,13 +476,12 @@ impl Default for WebsterConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct MaxPressureConfig {
     /// Saturation flow of one lane, in veh/h of green; a movement's capacity is this times its lanes.
+    /// (Max-pressure decides whenever `signal.min_green_s` allows, as every controller does.)
     pub saturation_flow_vphpl: f64,
-    /// Green a phase keeps before max-pressure may switch away from it, in seconds.
-    pub min_green_s: u32,
 }
 
 impl Default for MaxPressureConfig {
     fn default() -> Self {
-        Self { saturation_flow_vphpl: 1800.0, min_green_s: 10 }
+        Self { saturation_flow_vphpl: 1800.0 }
     }
 }

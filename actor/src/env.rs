@@ -16,7 +16,7 @@ use crate::libsumo::LibsumoSimulation;
 use crate::metrics::StepMetrics;
 use crate::netgen;
 use crate::network::Network;
-use crate::observation::{self, OBSERVATION_DIM};
+use crate::observation;
 use crate::signal::{Phase, PhaseTable, Signal};
 use crate::sim::{SimError, Simulation, TraciSimulation};
 use crate::traffic::{Traffic, TrafficError};
@@ -66,6 +66,16 @@ impl World {
         self.network.intersections.len()
     }
 
+    /// Features of one intersection's observation (79, or 86 with the one-hot own phase).
+    pub fn observation_dim(&self) -> usize {
+        self.config.observation.dim()
+    }
+
+    /// Actions of the learned policy (8 phases, or 9 with the keep action).
+    pub fn action_count(&self) -> usize {
+        self.config.signal.actions.count()
+    }
+
     /// The grid's baseline demand (400 veh/h per origin).
     pub fn baseline_demand(&self) -> OdMatrix {
         OdMatrix::baseline(&self.network.grid)
@@ -75,7 +85,7 @@ impl World {
 /// What one step produced.
 #[derive(Debug, Clone, Default)]
 pub struct StepOutput {
-    /// Row-major intersections × [`OBSERVATION_DIM`].
+    /// Row-major intersections × [`World::observation_dim`].
     pub observations: Vec<f32>,
     /// Local reward of each intersection.
     pub rewards: Vec<f32>,
@@ -153,7 +163,7 @@ impl Environment {
             arrivals: Vec::new(),
             routes: Vec::new(),
             output: StepOutput {
-                observations: vec![0.0; n * OBSERVATION_DIM],
+                observations: vec![0.0; n * world.observation_dim()],
                 rewards: vec![0.0; n],
                 applied: vec![false; n],
                 can_act: vec![true; n],

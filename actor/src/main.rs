@@ -17,6 +17,10 @@ struct Cli {
     /// Overrides the configuration's `sumo.backend` (`auto` prefers libsumo).
     #[arg(long, global = true, value_enum)]
     backend: Option<Backend>,
+    /// Overrides one configuration value, `TABLE.FIELD=VALUE` (repeatable), e.g.
+    /// `--set signal.min_green_s=10 --set observation.phase_encoding=one-hot`.
+    #[arg(long = "set", global = true, value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -166,6 +170,17 @@ enum WorldCommand {
         /// Warm-up before each episode (with --scheduler), simulated seconds; not in the trajectory.
         #[arg(long, default_value_t = 300)]
         warmup_s: usize,
+        /// The demand SUMO starts with and the warm-up runs under (with --scheduler).
+        #[arg(long, value_enum, default_value_t = actor::worker::WarmupDemand::RandomMixture)]
+        warmup_demand: actor::worker::WarmupDemand,
+        /// Run max-pressure beside the policy and send its action at every step, for behaviour
+        /// cloning (`ppo.bc_coef`).
+        #[arg(long)]
+        expert: bool,
+        /// With --expert: episodes that start while the policy version is below N are
+        /// demonstrations, driven by max-pressure.
+        #[arg(long, default_value_t = 0, requires = "expert")]
+        demonstrate_until_version: u64,
         /// The folder of the demand groups `group-0.csv` … `group-8.csv`.
         #[arg(long, default_value = "configs/scenarios")]
         scenarios: PathBuf,
@@ -219,7 +234,7 @@ fn main() -> anyhow::Result<()> {
         }
         command => command,
     };
-    let mut config = run::load_config(cli.config.as_deref()).context("loading the configuration")?;
+    let mut config = run::load_config(cli.config.as_deref(), &cli.overrides).context("loading the configuration")?;
     if let Some(backend) = cli.backend {
         config.sumo.backend = backend;
     }
@@ -307,6 +322,9 @@ fn main() -> anyhow::Result<()> {
             scheduler,
             window_s,
             warmup_s,
+            warmup_demand,
+            expert,
+            demonstrate_until_version,
             scenarios,
             frozen_policy,
             transport,
@@ -334,6 +352,9 @@ fn main() -> anyhow::Result<()> {
                 scheduler,
                 window_s,
                 warmup_s,
+                warmup_demand,
+                expert,
+                demonstrate_until_version,
                 scenarios_dir: scenarios,
                 frozen_policy,
                 transport,

@@ -19,18 +19,22 @@
 //! (phase index + 1) ÷ 8, where the phase is the one shown or, during a clearance, the one being
 //! switched to; and 1 during a clearance, else 0. A missing neighbour at the grid's edge gives
 //! 0, 0, 0 (the phase value 0 is what marks it missing, since a real phase is at least 1/8).
+//! With `observation.phase_encoding = "one-hot"` the intersection's own phase value becomes 8
+//! values, 1 for its phase and 0 for the others (86 features in all), so that "the phase I
+//! show" is one input per phase instead of a position on a scale.
 //!
 //! **Reward** of intersection i: r_i = κ_s·s_i − κ_q·q̄_i, with s_i the mean speed of all vehicles
 //! on its incoming lanes ÷ speed limit, at most 1 (1 when they are empty) and q̄_i the mean of its eight
 //! queue fractions (feature 7). The team reward is Σ_i r_i.
 
-use crate::config::{ObservationConfig, RewardConfig};
+use crate::config::{ObservationConfig, PhaseEncoding, RewardConfig};
 use crate::grid::Side;
 use crate::network::{Intersection, Network};
 use crate::signal::{PHASE_COUNT, Signal};
 use crate::traffic::{LaneStats, Traffic};
 
-/// Features per intersection.
+/// Features per intersection with the paper's (ordinal) phase encoding; see
+/// `ObservationConfig::dim` for the one-hot one.
 pub const OBSERVATION_DIM: usize = 79;
 /// Features per aggregated movement.
 pub const MOVEMENT_FEATURES: usize = 8;
@@ -82,7 +86,7 @@ fn movement(
     (group, network.lanes[edge.lanes[lanes[0]]].length)
 }
 
-/// Writes the observation of every intersection (row-major) into `out` (n × 79) and returns
+/// Writes the observation of every intersection (row-major) into `out` (n × `obs.dim()`) and returns
 /// each intersection's reward into `rewards`.
 #[allow(clippy::too_many_arguments)]
 pub fn observe(
@@ -95,8 +99,9 @@ pub fn observe(
     out: &mut [f32],
     rewards: &mut [f32],
 ) {
+    let dim = obs.dim();
     for (j, intersection) in network.intersections.iter().enumerate() {
-        let o = &mut out[j * OBSERVATION_DIM..(j + 1) * OBSERVATION_DIM];
+        let o = &mut out[j * dim..(j + 1) * dim];
         let mut k = 0;
         let mut all = Group::default();
         let mut queue_sum = 0.0;
@@ -131,6 +136,16 @@ pub fn observe(
         let neighbourhood =
             std::iter::once(Some(j)).chain(Side::ALL.iter().map(|&s| intersection.neighbours[s as usize]));
         for n in neighbourhood {
+            if n == Some(j) && obs.phase_encoding == PhaseEncoding::OneHot {
+                let s = &signals[j];
+                o[k] = (s.since_change() as f64 / obs.max_phase_time_s).min(1.0) as f32;
+                for p in 0..PHASE_COUNT {
+                    o[k + 1 + p] = f32::from(u8::from(s.phase().index() == p));
+                }
+                o[k + 1 + PHASE_COUNT] = f32::from(u8::from(s.in_clearance()));
+                k += 2 + PHASE_COUNT;
+                continue;
+            }
             let features = match n {
                 Some(n) => {
                     let s = &signals[n];
@@ -147,7 +162,7 @@ pub fn observe(
                 k += 1;
             }
         }
-        debug_assert_eq!(k, OBSERVATION_DIM);
+        debug_assert_eq!(k, dim);
         let s = if all.vehicles == 0 { 1.0 } else { (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0) };
         let q = queue_sum / (2 * Side::ALL.len()) as f64;
         rewards[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;

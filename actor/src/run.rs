@@ -248,14 +248,12 @@ pub fn peak_rss_mb() -> f64 {
 }
 
 /// Loads the configuration: the given file, else `configs/actor.toml` if present, else defaults.
-pub fn load_config(path: Option<&Path>) -> Result<ActorConfig, crate::config::ConfigError> {
+pub fn load_config(path: Option<&Path>, overrides: &[String]) -> Result<ActorConfig, crate::config::ConfigError> {
     match path {
-        Some(p) => ActorConfig::load(p),
-        None if Path::new("configs/actor.toml").is_file() => ActorConfig::load(Path::new("configs/actor.toml")),
-        None => {
-            let config = ActorConfig::default();
-            config.validate()?;
-            Ok(config)
+        Some(p) => ActorConfig::load_with(Some(p), overrides),
+        None if Path::new("configs/actor.toml").is_file() => {
+            ActorConfig::load_with(Some(Path::new("configs/actor.toml")), overrides)
         }
+        None => ActorConfig::load_with(None, overrides),
     }
 }

@@ -217,7 +217,7 @@ mod tests {
 
     #[test]
     fn clearance_is_yellow_then_red_with_carryover_green() {
-        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 1 };
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 1, ..SignalConfig::default() };
         let mut s = Signal::new(table(), timing, Phase::North);
         assert!(!s.decide(Phase::East), "the first second of green is its minimum");
         s.advance();
@@ -239,7 +239,7 @@ mod tests {
 
     #[test]
     fn decisions_in_clearance_and_min_green_are_ignored() {
-        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 2 };
+        let timing = SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 2, ..SignalConfig::default() };
         let mut s = Signal::new(table(), timing, Phase::East);
         s.advance();
         s.advance();

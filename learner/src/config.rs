@@ -34,7 +34,7 @@ impl CriticInput {
 
 /// Sizes and initialisation of the shared actor–critic network.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
     /// Length of one agent's local observation vector (79 for the traffic grid).
     pub obs_dim: usize,
@@ -54,6 +54,12 @@ pub struct ModelConfig {
     pub actor_output_init_gain: f64,
     /// Gain of the orthogonal initialisation of the critic's output layer (CleanRL: 1.0).
     pub critic_output_init_gain: f64,
+    /// Initial probability of the last action, set through its output bias (the other actions
+    /// share the rest evenly). With the actor's keep/switch encoding the last action is "keep the
+    /// current phase", so a new policy holds its green instead of switching 7 times in 8. None:
+    /// every output bias is zero (a uniform initial policy, CleanRL's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_last_action_prob: Option<f64>,
 }
 
 impl Default for ModelConfig {
@@ -68,6 +74,7 @@ impl Default for ModelConfig {
             hidden_init_gain: std::f64::consts::SQRT_2,
             actor_output_init_gain: 0.01,
             critic_output_init_gain: 1.0,
+            initial_last_action_prob: None,
         }
     }
 }
@@ -114,7 +121,18 @@ impl ModelConfig {
                 return Err(invalid(field, "must be a positive finite number"));
             }
         }
+        if let Some(p) = self.initial_last_action_prob
+            && !(p > 0.0 && p < 1.0)
+        {
+            return Err(invalid("model.initial_last_action_prob", "must be in (0, 1)"));
+        }
         Ok(())
+    }
+
+    /// The output bias of the last action that gives it probability `p` under otherwise zero
+    /// logits: `e^b / (e^b + K − 1) = p`.
+    pub fn last_action_bias(&self) -> Option<f32> {
+        self.initial_last_action_prob.map(|p| (p * (self.action_count - 1) as f64 / (1.0 - p)).ln() as f32)
     }
 }
 
@@ -165,6 +183,16 @@ pub struct PpoConfig {
     /// Samples produced by a policy more than this many versions older than the learner's are
     /// dropped (and counted in `dropped_stale`).
     pub max_policy_lag: u64,
+    /// Behaviour cloning: weight of the cross-entropy `−log π(a_expert | o)` over the samples
+    /// that carry an expert's action (the actor's `--expert`), added to the PPO loss of samples
+    /// the policy chose; demonstration samples (the expert acted) are cloned with weight 1 and
+    /// never enter the surrogate. 0: no cloning term.
+    pub bc_coef: f64,
+    /// The cloning weight stays `bc_coef` until this many updates are done, then decays
+    /// linearly to 0 at `bc_decay_to_update`.
+    pub bc_decay_from_update: u64,
+    /// The update at which the cloning weight reaches 0 (at or after `bc_decay_from_update`).
+    pub bc_decay_to_update: u64,
 }
 
 impl Default for PpoConfig {
@@ -189,6 +217,9 @@ impl Default for PpoConfig {
             adam_beta2: 0.999,
             adam_epsilon: 1e-5,
             max_policy_lag: 4,
+            bc_coef: 0.0,
+            bc_decay_from_update: 0,
+            bc_decay_to_update: 0,
         }
     }
 }
@@ -228,7 +259,25 @@ impl PpoConfig {
             }
         }
         positive("ppo.adam_epsilon", self.adam_epsilon)?;
+        non_negative("ppo.bc_coef", self.bc_coef)?;
+        if self.bc_decay_to_update < self.bc_decay_from_update {
+            return Err(invalid("ppo.bc_decay_to_update", "must be at or after bc_decay_from_update"));
+        }
         Ok(())
+    }
+
+    /// The behaviour-cloning weight of samples the policy chose, for the update that follows
+    /// `completed_updates` updates.
+    pub fn bc_coef_at(&self, completed_updates: u64) -> f64 {
+        if completed_updates < self.bc_decay_from_update {
+            return self.bc_coef;
+        }
+        let span = self.bc_decay_to_update - self.bc_decay_from_update;
+        if span == 0 {
+            return if completed_updates < self.bc_decay_to_update { self.bc_coef } else { 0.0 };
+        }
+        let frac = 1.0 - (completed_updates - self.bc_decay_from_update) as f64 / span as f64;
+        self.bc_coef * frac.max(0.0)
     }
 
     /// The learning rate for the update that follows `completed_updates` updates.
@@ -280,6 +329,19 @@ mod tests {
         assert_eq!(ppo.learning_rate_at(0), ppo.learning_rate);
         assert!((ppo.learning_rate_at(2) - ppo.learning_rate * 0.5).abs() < 1e-15);
         assert_eq!(ppo.learning_rate_at(9), 0.0);
+    }
+
+    #[test]
+    fn the_cloning_weight_holds_then_decays_to_zero() {
+        let ppo = PpoConfig { bc_coef: 0.8, bc_decay_from_update: 10, bc_decay_to_update: 20, ..PpoConfig::default() };
+        assert_eq!(ppo.bc_coef_at(0), 0.8);
+        assert_eq!(ppo.bc_coef_at(9), 0.8);
+        assert!((ppo.bc_coef_at(15) - 0.4).abs() < 1e-12);
+        assert_eq!(ppo.bc_coef_at(20), 0.0);
+        assert_eq!(ppo.bc_coef_at(99), 0.0);
+        let model = ModelConfig { action_count: 9, initial_last_action_prob: Some(0.9), ..ModelConfig::default() };
+        let b = f64::from(model.last_action_bias().unwrap());
+        assert!((b.exp() / (b.exp() + 8.0) - 0.9).abs() < 1e-6);
     }
 
     #[test]

@@ -73,8 +73,19 @@ impl ModelConfig {
         let mut critic_sizes = vec![self.critic_input_dim()];
         critic_sizes.extend(&self.critic_hidden);
         critic_sizes.push(1);
+        let mut actor = Mlp::init(&actor_sizes, self.hidden_init_gain, self.actor_output_init_gain, device, rng);
+        if let Some(bias) = self.last_action_bias()
+            && let Some(output) = actor.layers.last_mut()
+        {
+            let mut values = vec![0.0f32; self.action_count];
+            values[self.action_count - 1] = bias;
+            output.bias = Some(Param::from_tensor(Tensor::<1>::from_data(
+                TensorData::new(values, [self.action_count]),
+                device,
+            )));
+        }
         ActorCritic {
-            actor: Mlp::init(&actor_sizes, self.hidden_init_gain, self.actor_output_init_gain, device, rng),
+            actor,
             critic: Mlp::init(&critic_sizes, self.hidden_init_gain, self.critic_output_init_gain, device, rng),
         }
     }

@@ -52,6 +52,17 @@ pub struct UpdateStats {
     pub explained_variance: f64,
     /// Global gradient norm before clipping, mean over minibatches.
     pub grad_norm: f64,
+    /// Samples that could act and were demonstrations (the expert acted; cloned, no surrogate).
+    pub samples_demonstration: usize,
+    /// Behaviour-cloning weight of the samples the policy chose (`ppo.bc_coef_at`).
+    pub bc_coef: f64,
+    /// Cross-entropy `−log π(a_expert | o)` over the samples that could act and carry an
+    /// expert action, before weighting; mean over minibatches.
+    pub bc_loss: f64,
+    /// Share of the samples that could act and carry an expert action whose most probable
+    /// action under the policy that receives the batch is the expert's: measured before the
+    /// update's first step, so on decisions the policy was not trained on. None without an expert.
+    pub expert_agreement: Option<f64>,
 }
 
 /// The learner's counters, saved in checkpoints.
@@ -88,6 +99,10 @@ struct Flat {
     advantages: Vec<f32>,
     returns: Vec<f32>,
     can_act: Vec<bool>,
+    /// The expert's action, when the sample carries one.
+    expert_actions: Vec<Option<u32>>,
+    /// The sample is a demonstration (the expert acted).
+    demonstration: Vec<bool>,
 }
 
 impl Flat {
@@ -106,6 +121,7 @@ struct Sums {
     approx_kl: f64,
     clip_fraction: f64,
     grad_norm: f64,
+    bc_loss: f64,
 }
 
 impl PpoLearner {
@@ -199,9 +215,13 @@ impl PpoLearner {
         }
         stats.samples = flat.len();
         stats.samples_can_act = flat.can_act.iter().filter(|&&c| c).count();
+        stats.samples_demonstration =
+            flat.can_act.iter().zip(&flat.demonstration).filter(|&(&c, &d)| c && d).count();
+        stats.bc_coef = self.ppo.bc_coef_at(self.counters.updates);
         stats.policy_lag_max = lags.iter().copied().max().unwrap_or(0);
         stats.policy_lag_mean = lags.iter().map(|&l| l as f64).sum::<f64>() / lags.len() as f64;
         stats.explained_variance = explained_variance(&flat.values, &flat.returns);
+        stats.expert_agreement = self.expert_agreement(&flat)?;
 
         // 4. Epochs × minibatches.
         let lr = stats.learning_rate;
@@ -214,7 +234,7 @@ impl PpoLearner {
             self.rng.shuffle(&mut indices);
             let mut last_kl = 0.0;
             for chunk in indices.chunks(minibatch_size) {
-                last_kl = self.minibatch_step(&flat, chunk, lr, &mut sums)?;
+                last_kl = self.minibatch_step(&flat, chunk, lr, stats.bc_coef, &mut sums)?;
             }
             // 5. Optional KL early stop (CleanRL checks the last minibatch of each epoch).
             if let Some(target) = self.ppo.target_kl
@@ -232,6 +252,7 @@ impl PpoLearner {
         stats.approx_kl = sums.approx_kl / n;
         stats.clip_fraction = sums.clip_fraction / n;
         stats.grad_norm = sums.grad_norm / n;
+        stats.bc_loss = sums.bc_loss / n;
         self.counters.updates += 1;
         self.counters.policy_version += 1;
         self.counters.samples_trained += samples as u64;
@@ -340,6 +361,8 @@ impl PpoLearner {
                     flat.advantages.push(advantages[k]);
                     flat.returns.push(returns[k]);
                     flat.can_act.push(trajectory.can_act[k]);
+                    flat.expert_actions.push(trajectory.expert_actions.get(k).copied());
+                    flat.demonstration.push(trajectory.demonstration);
                     lags.push(version.saturating_sub(sample_version));
                 }
             }
@@ -347,8 +370,48 @@ impl PpoLearner {
         (flat, lags)
     }
 
-    /// One gradient step on the samples `idx` of `flat`. Returns the minibatch's approximate KL.
-    fn minibatch_step(&mut self, flat: &Flat, idx: &[usize], lr: f64, sums: &mut Sums) -> Result<f64, LearnerError> {
+    /// The share of `flat`'s decisions with an expert label on which the current policy's most
+    /// probable action is the expert's.
+    fn expert_agreement(&self, flat: &Flat) -> Result<Option<f64>, LearnerError> {
+        let obs_dim = self.model_config.obs_dim;
+        let actions = self.model_config.action_count;
+        let rows: Vec<(usize, u32)> = (0..flat.len())
+            .filter(|&i| flat.can_act[i])
+            .filter_map(|i| flat.expert_actions[i].map(|a| (i, a)))
+            .collect();
+        if rows.is_empty() {
+            return Ok(None);
+        }
+        let mut obs = Vec::with_capacity(rows.len() * obs_dim);
+        for &(i, _) in &rows {
+            obs.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
+        }
+        let device = Device::flex();
+        let obs = Tensor::<2>::from_data(TensorData::new(obs, [rows.len(), obs_dim]), &device);
+        let logits = self.model.valid().logits(obs).into_data().try_into_vec::<f32>();
+        let logits = logits.map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
+        let agree = rows
+            .iter()
+            .enumerate()
+            .filter(|&(r, &(_, a))| {
+                let row = &logits[r * actions..(r + 1) * actions];
+                let best = (0..actions).fold(0, |best, k| if row[k] > row[best] { k } else { best });
+                best == a as usize
+            })
+            .count();
+        Ok(Some(agree as f64 / rows.len() as f64))
+    }
+
+    /// One gradient step on the samples `idx` of `flat`, with cloning weight `bc_coef` on the
+    /// samples the policy chose. Returns the minibatch's approximate KL.
+    fn minibatch_step(
+        &mut self,
+        flat: &Flat,
+        idx: &[usize],
+        lr: f64,
+        bc_coef: f64,
+        sums: &mut Sums,
+    ) -> Result<f64, LearnerError> {
         let config = &self.model_config;
         let (obs_dim, critic_dim, actions) = (config.obs_dim, config.critic_input_dim(), config.action_count);
         let b = idx.len();
@@ -359,6 +422,12 @@ impl PpoLearner {
         let mut critic_in = Vec::with_capacity(b * critic_dim);
         let mut one_hot = vec![0.0f32; b * actions];
         let mut mask = Vec::with_capacity(b);
+        // The surrogate's mask: could act and chose by the policy (not a demonstration).
+        let mut pg_mask = Vec::with_capacity(b);
+        // Per-sample weight of the cloning term and the expert's action as a one-hot row.
+        let mut bc_weight = Vec::with_capacity(b);
+        let mut expert_one_hot = vec![0.0f32; b * actions];
+        let mut expert_rows = Vec::with_capacity(b);
         let mut old_log_probs = Vec::with_capacity(b);
         let mut old_values = Vec::with_capacity(b);
         let mut advantages = Vec::with_capacity(b);
@@ -368,14 +437,24 @@ impl PpoLearner {
             critic_in.extend_from_slice(&flat.critic_inputs[i * critic_dim..(i + 1) * critic_dim]);
             one_hot[row * actions + flat.actions[i] as usize] = 1.0;
             mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
+            pg_mask.push(if flat.can_act[i] && !flat.demonstration[i] { 1.0f32 } else { 0.0 });
+            match flat.expert_actions[i] {
+                Some(a) if flat.can_act[i] => {
+                    expert_one_hot[row * actions + a as usize] = 1.0;
+                    bc_weight.push(if flat.demonstration[i] { 1.0f32 } else { bc_coef as f32 });
+                    expert_rows.push((row, a));
+                }
+                _ => bc_weight.push(0.0),
+            }
             old_log_probs.push(flat.behaviour_log_probs[i]);
             old_values.push(flat.values[i]);
             advantages.push(flat.advantages[i]);
             returns.push(flat.returns[i]);
         }
         let mask_count: f32 = mask.iter().sum();
+        let pg_count: f32 = pg_mask.iter().sum();
         if self.ppo.norm_adv {
-            normalize_masked(&mut advantages, &mask);
+            normalize_masked(&mut advantages, &pg_mask);
         }
 
         let tensor1 = |xs: Vec<f32>| Tensor::<1>::from_data(TensorData::new(xs, [b]), device);
@@ -383,30 +462,40 @@ impl PpoLearner {
         let critic_in = Tensor::<2>::from_data(TensorData::new(critic_in, [b, critic_dim]), device);
         let one_hot = Tensor::<2>::from_data(TensorData::new(one_hot, [b, actions]), device); // [b, A]
         let mask_t = tensor1(mask.clone());
+        let pg_mask_t = tensor1(pg_mask.clone());
         let old_log_probs_t = tensor1(old_log_probs.clone());
+        let expert_one_hot = Tensor::<2>::from_data(TensorData::new(expert_one_hot, [b, actions]), device);
+        let bc_weight_t = tensor1(bc_weight.clone());
 
         // Forward.
         let log_probs = log_softmax(self.model.logits(obs), 1); // [b, A]
         let new_log_probs = (log_probs.clone() * one_hot).sum_dim(1).squeeze_dim(1); // [b]
         let new_values = self.model.values(critic_in); // [b]
+        let expert_log_probs = (log_probs.clone() * expert_one_hot).sum_dim(1).squeeze_dim(1); // [b]
 
         // Losses. Samples whose agent could not act (clearance interval) are masked out of the
         // policy loss and the entropy: their action was forced, so its log-probability carries
         // no signal about the policy. They stay in the value loss, since the state still has a
         // value and the critic must predict it for the bootstrap of neighbouring steps.
+        // Demonstration samples (the expert acted, not the policy) leave the surrogate too: their
+        // actions were not drawn from π_behaviour. The cloning term −log π(a_expert | o) covers
+        // every sample that could act and carries an expert action, with weight 1 on
+        // demonstrations and `bc_coef` on the policy's own samples (DAgger-style relabelling).
         let clip = self.ppo.clip_coef as f32;
         let pg_loss = clipped_policy_loss(
             new_log_probs.clone(),
             old_log_probs_t,
             tensor1(advantages),
-            mask_t.clone(),
-            mask_count,
+            pg_mask_t,
+            pg_count,
             clip,
         );
         let v_loss = value_loss(new_values, tensor1(old_values), tensor1(returns), self.ppo.clip_vloss.then_some(clip));
-        let entropy = masked_mean(categorical_entropy(log_probs), mask_t, mask_count);
+        let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t, mask_count);
+        let bc_loss = masked_mean(expert_log_probs.clone().neg(), bc_weight_t, expert_rows.len() as f32);
         let loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
-            + v_loss.clone().mul_scalar(self.ppo.vf_coef);
+            + v_loss.clone().mul_scalar(self.ppo.vf_coef)
+            + bc_loss;
 
         let loss_value = f64::from(loss.clone().into_scalar::<f32>());
         if !loss_value.is_finite() {
@@ -425,7 +514,7 @@ impl PpoLearner {
         let new_lp =
             new_log_probs.into_data().try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
         let (mut kl, mut clipped) = (0.0f64, 0.0f64);
-        for ((&new, &old), &m) in new_lp.iter().zip(&old_log_probs).zip(&mask) {
+        for ((&new, &old), &m) in new_lp.iter().zip(&old_log_probs).zip(&pg_mask) {
             if m > 0.0 {
                 let log_ratio = f64::from(new) - f64::from(old);
                 let ratio = log_ratio.exp();
@@ -435,8 +524,16 @@ impl PpoLearner {
                 }
             }
         }
-        let count = f64::from(mask_count.max(1.0));
+        let count = f64::from(pg_count.max(1.0));
         let approx_kl = kl / count;
+        if !expert_rows.is_empty() {
+            let expert_lp = expert_log_probs
+                .into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
+            let ce: f64 = expert_rows.iter().map(|&(row, _)| -f64::from(expert_lp[row])).sum();
+            sums.bc_loss += ce / expert_rows.len() as f64;
+        }
         sums.minibatches += 1;
         sums.policy_loss += f64::from(pg_loss.into_scalar::<f32>());
         sums.value_loss += f64::from(v_loss.into_scalar::<f32>());

@@ -29,6 +29,12 @@ pub struct Trajectory {
     pub observations: Vec<f32>,
     /// `a_t^i`, `[T, N]`.
     pub actions: Vec<u32>,
+    /// An expert controller's action in the same state (max-pressure run alongside, for
+    /// behaviour cloning), `[T, N]`; empty when no expert ran.
+    pub expert_actions: Vec<u32>,
+    /// The actions are the expert's (a demonstration), not sampled from the policy: the update
+    /// clones them and leaves them out of the PPO surrogate.
+    pub demonstration: bool,
     /// `log π_behaviour(a_t^i | o_t^i)`, recorded when the action was chosen, `[T, N]`.
     pub behaviour_log_probs: Vec<f32>,
     /// The behaviour critic's value of the step, `[T, N]`.
@@ -104,6 +110,9 @@ impl Trajectory {
         };
         check("observations", self.observations.len(), steps * n * obs_dim)?;
         check("actions", self.actions.len(), steps * n)?;
+        if !self.expert_actions.is_empty() || self.demonstration {
+            check("expert_actions", self.expert_actions.len(), steps * n)?;
+        }
         check("behaviour_log_probs", self.behaviour_log_probs.len(), steps * n)?;
         check("values", self.values.len(), steps * n)?;
         check("terminated", self.terminated.len(), steps)?;
@@ -121,7 +130,9 @@ impl Trajectory {
                 return Err(BatchError::MissingFinalObservation { trajectory: index, step: t });
             }
         }
-        if let Some(&action) = self.actions.iter().find(|&&a| a as usize >= action_count) {
+        if let Some(&action) =
+            self.actions.iter().chain(&self.expert_actions).find(|&&a| a as usize >= action_count)
+        {
             return Err(BatchError::ActionOutOfRange { trajectory: index, action, action_count });
         }
         let finite = |field: &'static str, xs: &[f32]| {
@@ -167,6 +178,8 @@ impl RolloutBatch {
             h.word(t.obs_dim as u64);
             h.floats(&t.observations);
             h.words(t.actions.iter().map(|&a| u64::from(a)), t.actions.len());
+            h.words(t.expert_actions.iter().map(|&a| u64::from(a)), t.expert_actions.len());
+            h.word(u64::from(t.demonstration));
             h.floats(&t.behaviour_log_probs);
             h.floats(&t.values);
             h.floats(&t.team_rewards);

@@ -132,3 +132,69 @@ fn reward_scale_is_the_same_as_scaled_rewards() {
     assert_eq!(parameter_values(a.model()), parameter_values(b.model()));
     assert_ne!(parameter_values(a.model()), parameter_values(c.model()), "the scale has an effect");
 }
+
+/// `batch` with the expert's action a rule of the observation (the largest of the first
+/// `action_count` features), on every sample; as a demonstration, the actions are the expert's.
+fn with_expert(mut batch: RolloutBatch, actions: usize, demonstration: bool) -> RolloutBatch {
+    for t in &mut batch.trajectories {
+        let d = t.obs_dim;
+        t.expert_actions = t
+            .observations
+            .chunks(d)
+            .map(|o| (0..actions).fold(0, |best, k| if o[k] > o[best] { k } else { best }) as u32)
+            .collect();
+        t.demonstration = demonstration;
+        if demonstration {
+            t.actions = t.expert_actions.clone();
+            t.behaviour_log_probs.iter_mut().for_each(|lp| *lp = 0.0);
+        }
+    }
+    batch
+}
+
+#[test]
+fn demonstrations_are_cloned_and_held_out_agreement_rises() {
+    let (model, ppo, sizes) = small();
+    let ppo = PpoConfig { num_minibatches: 4, update_epochs: 8, learning_rate: 3e-3, anneal_lr: false, ..ppo };
+    let mut learner = PpoLearner::new(model.clone(), ppo, 9).expect("valid config");
+    let mut rng = Rng::seed_from_u64(4);
+    let mut agreement = Vec::new();
+    for _ in 0..8 {
+        // A fresh batch every update: the agreement is measured before the update trains on it.
+        let batch = with_expert(synthetic_batch(&model, &sizes, &mut rng), model.action_count, true);
+        let version = learner.counters().policy_version;
+        let stats = learner.update(&with_version(batch, version)).expect("update");
+        assert_eq!(stats.samples_demonstration, stats.samples_can_act);
+        assert!(stats.bc_loss.is_finite() && stats.bc_loss > 0.0);
+        // Demonstrations never enter the surrogate: no ratio, so no KL and no clipping.
+        assert_eq!((stats.approx_kl, stats.clip_fraction, stats.policy_loss), (0.0, 0.0, 0.0));
+        agreement.push(stats.expert_agreement.expect("the batch has expert actions"));
+    }
+    let (first, last) = (agreement[0], *agreement.last().unwrap());
+    assert!(first < 0.6, "an untrained policy agrees by chance only: {agreement:?}");
+    assert!(last > 0.85, "cloning a simple rule should agree on most fresh decisions: {agreement:?}");
+}
+
+#[test]
+fn the_cloning_term_on_the_policys_own_samples_follows_its_weight() {
+    let (model, ppo, sizes) = small();
+    let batch = with_expert(synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(6)), model.action_count, false);
+    // Weight 0: expert labels change nothing; the update is plain PPO.
+    let mut plain = PpoLearner::new(model.clone(), ppo.clone(), 5).expect("valid config");
+    let mut zero = PpoLearner::new(model.clone(), ppo.clone(), 5).expect("valid config");
+    let mut unlabelled = batch.clone();
+    for t in &mut unlabelled.trajectories {
+        t.expert_actions.clear();
+    }
+    plain.update(&unlabelled).expect("update");
+    let stats = zero.update(&batch).expect("update");
+    assert_eq!(parameter_values(plain.model()), parameter_values(zero.model()));
+    assert_eq!(stats.bc_coef, 0.0);
+    // A positive weight moves the policy towards the expert.
+    let ppo = PpoConfig { bc_coef: 1.0, bc_decay_from_update: 1, bc_decay_to_update: 2, ..ppo };
+    let mut cloning = PpoLearner::new(model, ppo, 5).expect("valid config");
+    let stats = cloning.update(&batch).expect("update");
+    assert_eq!(stats.bc_coef, 1.0);
+    assert!(stats.policy_loss != 0.0, "the policy's own samples stay in the surrogate");
+    assert_ne!(parameter_values(plain.model()), parameter_values(cloning.model()));
+}

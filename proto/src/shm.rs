@@ -16,18 +16,20 @@
 //! | 36 | last_in_episode u32 (0 or 1) |
 //! | 40 | num_agents u32 |
 //! | 44 | obs_dim u32 |
-//! | 48 | 12 u32 counts: actor_id bytes, observations, actions, behaviour_log_probs, values, team_rewards, terminated, truncated, can_act, policy_versions, final_observations, next_observations |
-//! | 96 | the arrays in that order: UTF-8 bytes; f32; u32; f32; f32; f32; u8 (0/1) ×3; u64; per final observation (step u32, length u32, f32 × length); f32 |
+//! | 48 | demonstration u32 (0 or 1) |
+//! | 52 | 13 u32 counts: actor_id bytes, observations, actions, expert_actions, behaviour_log_probs, values, team_rewards, terminated, truncated, can_act, policy_versions, final_observations, next_observations |
+//! | 104 | the arrays in that order: UTF-8 bytes; f32; u32; u32; f32; f32; f32; u8 (0/1) ×3; u64; per final observation (step u32, length u32, f32 × length); f32 |
 //!
-//! An end-of-run frame is the 96-byte header with kind 2 and every count 0.
+//! An end-of-run frame is the 104-byte header with kind 2 and every count 0. (`TRJ1` frames,
+//! without the demonstration flag and the expert actions, are refused by their magic.)
 
 #[cfg(doc)]
 use crate::v1;
 
 /// First four bytes of every frame.
-pub const MAGIC: [u8; 4] = *b"TRJ1";
+pub const MAGIC: [u8; 4] = *b"TRJ2";
 /// Bytes before the arrays.
-pub const HEADER_BYTES: usize = 96;
+pub const HEADER_BYTES: usize = 104;
 const KIND_CHUNK: u32 = 1;
 const KIND_END_OF_RUN: u32 = 2;
 
@@ -54,6 +56,10 @@ pub struct ChunkView<'a> {
     pub observations: &'a [f32],
     /// `[T, N]`.
     pub actions: &'a [u32],
+    /// `[T, N]` or empty.
+    pub expert_actions: &'a [u32],
+    /// As in [`v1::TrajectoryChunk`].
+    pub demonstration: bool,
     /// `[T, N]`, nats.
     pub behaviour_log_probs: &'a [f32],
     /// `[T, N]`.
@@ -119,6 +125,7 @@ pub fn encoded_len(chunk: &ChunkView<'_>) -> usize {
         + chunk.actor_id.len()
         + 4 * (chunk.observations.len()
             + chunk.actions.len()
+            + chunk.expert_actions.len()
             + chunk.behaviour_log_probs.len()
             + chunk.values.len()
             + chunk.team_rewards.len()
@@ -146,10 +153,12 @@ pub fn encode(chunk: &ChunkView<'_>, out: &mut [u8]) {
     w.u32(u32::from(chunk.last_in_episode));
     w.u32(chunk.num_agents);
     w.u32(chunk.obs_dim);
+    w.u32(u32::from(chunk.demonstration));
     for count in [
         chunk.actor_id.len(),
         chunk.observations.len(),
         chunk.actions.len(),
+        chunk.expert_actions.len(),
         chunk.behaviour_log_probs.len(),
         chunk.values.len(),
         chunk.team_rewards.len(),
@@ -165,6 +174,7 @@ pub fn encode(chunk: &ChunkView<'_>, out: &mut [u8]) {
     w.bytes(chunk.actor_id.as_bytes());
     w.f32s(chunk.observations);
     w.words(chunk.actions.iter().map(|x| x.to_le_bytes()), chunk.actions.len());
+    w.words(chunk.expert_actions.iter().map(|x| x.to_le_bytes()), chunk.expert_actions.len());
     w.f32s(chunk.behaviour_log_probs);
     w.f32s(chunk.values);
     w.f32s(chunk.team_rewards);
@@ -215,6 +225,10 @@ pub struct RawChunk<'a> {
     pub observations: &'a [u8],
     /// Little-endian u32, `[T, N]`.
     pub actions: &'a [u8],
+    /// Little-endian u32, `[T, N]` or empty.
+    pub expert_actions: &'a [u8],
+    /// As in [`v1::TrajectoryChunk`].
+    pub demonstration: bool,
     /// Little-endian f32, `[T, N]`.
     pub behaviour_log_probs: &'a [u8],
     /// Little-endian f32, `[T, N]`.
@@ -273,15 +287,34 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
     };
     let num_agents = r.u32("num_agents")?;
     let obs_dim = r.u32("obs_dim")?;
-    let mut counts = [0usize; 12];
+    let demonstration = match r.u32("demonstration")? {
+        0 => false,
+        1 => true,
+        value => return Err(FrameError::Bool { field: "demonstration", index: 0, value: value.min(255) as u8 }),
+    };
+    let mut counts = [0usize; 13];
     for count in &mut counts {
         *count = r.u32("counts")? as usize;
     }
-    let [actor_len, obs, actions, log_probs, values, rewards, terminated, truncated, can_act, versions, finals, next] =
-        counts;
+    let [
+        actor_len,
+        obs,
+        actions,
+        experts,
+        log_probs,
+        values,
+        rewards,
+        terminated,
+        truncated,
+        can_act,
+        versions,
+        finals,
+        next,
+    ] = counts;
     let actor_id = std::str::from_utf8(r.take("actor_id", actor_len)?).map_err(|_| FrameError::Utf8)?;
     let observations = r.words("observations", obs, 4)?;
     let actions = r.words("actions", actions, 4)?;
+    let expert_actions = r.words("expert_actions", experts, 4)?;
     let behaviour_log_probs = r.words("behaviour_log_probs", log_probs, 4)?;
     let values = r.words("values", values, 4)?;
     let team_rewards = r.words("team_rewards", rewards, 4)?;
@@ -310,6 +343,8 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
         obs_dim,
         observations,
         actions,
+        expert_actions,
+        demonstration,
         behaviour_log_probs,
         values,
         team_rewards,
@@ -447,6 +482,8 @@ mod tests {
             obs_dim: 4,
             observations: &obs,
             actions: &actions,
+            expert_actions: &[0, 2, 3, 3, 5, 7],
+            demonstration: true,
             behaviour_log_probs: &[-1.0; 6],
             values: &[0.5; 6],
             team_rewards: &[-3.0, -2.0, -1.0],
@@ -464,6 +501,8 @@ mod tests {
         assert_eq!(chunk.actor_id, "actor-0");
         assert_eq!(le_f32s(chunk.observations), obs);
         assert_eq!(le_u32s(chunk.actions), actions);
+        assert_eq!(le_u32s(chunk.expert_actions), vec![0, 2, 3, 3, 5, 7]);
+        assert!(chunk.demonstration);
         assert_eq!(flags(chunk.can_act), can_act);
         assert_eq!(le_u64s(chunk.policy_versions), versions);
         let finals: Vec<(u32, Vec<f32>)> = chunk.final_observations.iter().map(|&(s, o)| (s, le_f32s(o))).collect();
@@ -478,6 +517,9 @@ mod tests {
         let can_act_at = out.len() - 8 * 3 - (8 + 4 * 8) - 6;
         bad[can_act_at] = 7;
         assert_eq!(decode(&bad), Err(FrameError::Bool { field: "can_act", index: 0, value: 7 }));
+        let mut bad = out.clone();
+        bad[48] = 2;
+        assert_eq!(decode(&bad), Err(FrameError::Bool { field: "demonstration", index: 0, value: 2 }));
         assert_eq!(decode(&end_of_run(9)), Ok(Frame::EndOfRun { run_id: 9 }));
         assert!(matches!(decode(b"nope"), Err(FrameError::Magic(_))));
     }

@@ -50,6 +50,30 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     // DR-MARL continues the baseline's version count (initialised from it).
     assert!(dr["version"].as_u64().unwrap() >= baseline["version"].as_u64().unwrap() + 2, "{dr}");
 
+    // The baseline stage ran the even demand only, from t = 0: every episode line of its actors
+    // says so (no warm-up, every window the baseline), and its first update was a demonstration
+    // of max-pressure (smoke.toml: `init = "max-pressure"`, one demonstration update).
+    let mut episodes = 0;
+    let mut demonstrations = 0;
+    for actor in ["actor-0", "actor-1"] {
+        let log = std::fs::read_to_string(out.join(format!("baseline/logs/{actor}.log"))).unwrap();
+        for line in log.lines().filter(|l| l.contains("\"event\":\"episode\"")) {
+            let e: serde_json::Value = serde_json::from_str(line).unwrap();
+            assert_eq!(e["warmup_s"], 0, "{line}");
+            assert_eq!(e["warmup_demand"], "baseline", "{line}");
+            let windows = e["window_demands"].as_array().unwrap();
+            assert!(!windows.is_empty() && windows.iter().all(|w| w == "baseline"), "{line}");
+            episodes += 1;
+            demonstrations += usize::from(e["demonstration"] == true);
+        }
+    }
+    assert!(episodes >= 6, "the baseline's actors reported {episodes} episodes");
+    assert!(demonstrations >= 2 && demonstrations < episodes, "{demonstrations} of {episodes} were demonstrations");
+    let updates = std::fs::read_to_string(out.join("baseline/updates.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(updates.lines().next().unwrap()).unwrap();
+    assert!(first["samples_demonstration"].as_u64().unwrap() > 0, "{first}");
+    assert!(first["expert_agreement"].as_f64().is_some(), "{first}");
+
     // results.csv: one row per controller, group and rollout (6 controllers × 9 groups × 1).
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();

@@ -14,8 +14,9 @@ use crate::signal::Phase;
 /// vehicle's route) and r(m, p) are the turning ratios on m from the demand (no downstream term
 /// when m leaves the grid). A phase's pressure is Σ c(l, m) · w(l, m) over the movements it
 /// serves, with c the saturation flow (lanes serving the movement × saturation flow per lane).
-/// Every second, each intersection whose current green has lasted `min_green_s` picks the phase
-/// of largest pressure (ties keep the current phase).
+/// Every second, each intersection whose current green has lasted `signal.min_green_s` (the one
+/// minimum green of every controller) picks the phase of largest pressure (ties keep the current
+/// phase).
 pub struct MaxPressure {
     config: MaxPressureConfig,
     /// ratios[e][k]: share of edge e's traffic that takes e.next[k].
@@ -64,7 +65,7 @@ impl Controller for MaxPressure {
         for (j, intersection) in network.intersections.iter().enumerate() {
             let signal = &env.signals()[j];
             decisions[j] = None;
-            if !signal.can_act() || signal.green_elapsed() < self.config.min_green_s {
+            if !signal.can_act() {
                 continue;
             }
             let mut best = (f64::NEG_INFINITY, signal.phase());

@@ -14,7 +14,7 @@ use crate::signal::Phase;
 /// groups (two lanes each: SR on lanes 0–1, LT on lanes 2–3). With Y = Σ y and the lost time
 /// L = 4 × (clearance + start-up lost time), Webster's optimum cycle is C₀ = (1.5 L + 5) / (1 − Y), clamped to the
 /// configured range (the maximum when Y ≥ 0.95), and the effective green C₀ − L is split in
-/// proportion to y, each green at least `min_green_s` (Webster 1958, Road Research Technical Paper 39).
+/// proportion to y, each green at least `signal.min_green_s` (Webster 1958, Road Research Technical Paper 39).
 pub struct Webster {
     inner: FixedTime,
 }
@@ -57,7 +57,7 @@ pub fn webster_plan(
         [Phase::NorthSouthStraightRight, Phase::NorthSouthLeft, Phase::EastWestStraightRight, Phase::EastWestLeft];
     let clearance = (signal.yellow_s + signal.all_red_s) as f64;
     let lost = phases.len() as f64 * (clearance + webster.startup_lost_s);
-    let min_green = webster.min_green_s.max(signal.min_green_s);
+    let min_green = signal.min_green_s;
     network
         .intersections
         .iter()

@@ -26,12 +26,12 @@ use tokio::sync::{mpsc, watch};
 
 use crate::demand::OdMatrix;
 use crate::env::{EnvError, Environment, World};
-use crate::observation::OBSERVATION_DIM;
+use crate::controller::{Controller, MaxPressure};
 use crate::rng::SplitMix64;
 use crate::scenarios::{ScenarioSet, TRAINING_GROUPS};
 use crate::signal::Phase;
 use crate::worker::mixtures::{Demand, MixtureClient, MixtureError, WindowAccumulator, WindowReport, random_mixture};
-use crate::worker::{WorkerConfig, WorkerCounters, emit};
+use crate::worker::{WarmupDemand, WorkerConfig, WorkerCounters, emit};
 
 /// Stream of the actor seed that draws the warm-up mixtures.
 const WARMUP_STREAM: u64 = 0x5741_524D_5550; // "WARMUP"
@@ -132,13 +132,16 @@ impl EnvThread {
                 }
             };
             match self.episode(&mut env, episode_id, &mut policy, &mut rng) {
-                Ok(reward) => {
+                Ok(summary) => {
                     let wall = started.elapsed().as_secs_f64();
                     self.counters.episodes.fetch_add(1, Ordering::Relaxed);
                     emit(&serde_json::json!({
                         "event": "episode", "run_id": self.run_id, "episode_id": episode_id,
-                        "policy_version": policy.version(), "team_reward_sum": reward,
+                        "policy_version": policy.version(), "team_reward_sum": summary.reward_sum,
                         "steps": self.config.horizon, "steps_per_s": self.config.horizon as f64 / wall,
+                        "warmup_s": if matches!(self.demand, DemandSource::Scheduler { .. }) { self.config.warmup_s } else { 0 },
+                        "warmup_demand": summary.warmup_demand, "window_demands": summary.demands,
+                        "demonstration": summary.demonstration,
                     }));
                     if let Err(error) = env.close() {
                         tracing::warn!(%error, "SUMO did not close cleanly");
@@ -163,6 +166,9 @@ impl EnvThread {
     fn initial_demand(&self, rng: &mut Rng) -> Result<OdMatrix, EpisodeError> {
         match &self.demand {
             DemandSource::Baseline => Ok(self.world.baseline_demand()),
+            DemandSource::Scheduler { .. } if self.config.warmup_demand == WarmupDemand::Baseline => {
+                Ok(self.world.baseline_demand())
+            }
             DemandSource::Scheduler { groups, .. } => groups
                 .mix(&random_mixture(TRAINING_GROUPS, rng))
                 .map_err(|e| EpisodeError::Scheduler(format!("warm-up mixture: {e}"))),
@@ -180,11 +186,22 @@ impl EnvThread {
         }
     }
 
-    /// Asks the scheduler (when there is one) and applies its demand; returns the decision id.
-    fn next_window(&self, env: &mut Environment, report: WindowReport) -> Result<u64, EpisodeError> {
+    /// Asks the scheduler (when there is one) and applies its demand; returns the decision id
+    /// and records the kind of demand in `demands`.
+    fn next_window(
+        &self,
+        env: &mut Environment,
+        report: WindowReport,
+        demands: &mut Vec<&'static str>,
+    ) -> Result<u64, EpisodeError> {
         let DemandSource::Scheduler { client, .. } = &self.demand else { return Ok(0) };
         let window = report.window_index;
         let reply = client.ask(report)?;
+        match reply.demand {
+            Demand::Baseline => demands.push("baseline"),
+            Demand::Mixture(_) => demands.push("mixture"),
+            Demand::None => {}
+        }
         if let Some(matrix) = self.matrix_for(&reply.demand)? {
             env.set_demand(matrix)?;
         }
@@ -213,6 +230,13 @@ impl EnvThread {
             }
             let out = env.step(&decisions)?;
             window.add(&out.metrics.intersections, out.metrics.waiting_s);
+        }
+        if self.config.warmup_s == 0 {
+            // No warm-up: the first report's context is the network as it starts.
+            let world = env.world().clone();
+            let mut now = Vec::new();
+            crate::observation::context(&world.network, env.traffic(), world.config.network.speed_limit_mps, &mut now);
+            window.add(&now, 0.0);
         }
         Ok(window.take().0)
     }
@@ -289,10 +313,25 @@ impl EnvThread {
         episode_id: u64,
         policy: &mut Policy,
         rng: &mut Rng,
-    ) -> Result<f64, EpisodeError> {
+    ) -> Result<EpisodeSummary, EpisodeError> {
         let n = env.world().intersections();
+        let obs_dim = env.world().observation_dim();
+        let keep_action = env.world().action_count() > crate::signal::PHASE_COUNT;
         let horizon = self.config.horizon;
-        let mut chunk = Trajectory::new(n, OBSERVATION_DIM);
+        // The expert (max-pressure) decides beside the policy; in a demonstration episode its
+        // decisions are the ones applied. Which kind of episode is fixed at its start.
+        let mut expert = self.config.expert.then(|| MaxPressure::new(env));
+        let demonstration = expert.is_some() && policy.version() < self.config.demonstrate_until_version;
+        let mut expert_decisions: Vec<Option<Phase>> = vec![None; n];
+        let mut expert_actions: Vec<u32> = vec![0; n];
+        let mut chunk = Trajectory::new(n, obs_dim);
+        chunk.demonstration = demonstration;
+        // The kind of demand of every window (and of the warm-up), for the episode's line.
+        let mut demands: Vec<&'static str> = Vec::new();
+        let warmup_demand = match (&self.demand, self.config.warmup_demand) {
+            (DemandSource::Baseline, _) | (_, WarmupDemand::Baseline) => "baseline",
+            (DemandSource::Scheduler { .. }, WarmupDemand::RandomMixture) => "mixture",
+        };
         let (mut window_index, mut chunk_start) = (0u32, 0usize);
         let mut decisions: Vec<Option<Phase>> = vec![None; n];
         let mut reward_sum = 0.0f64;
@@ -302,7 +341,7 @@ impl EnvThread {
         let mut decision = 0u64;
         if scheduled {
             let context = self.warm_up(env, policy, rng)?;
-            decision = self.next_window(env, self.report(episode_id, 0, context))?;
+            decision = self.next_window(env, self.report(episode_id, 0, context), &mut demands)?;
         }
         for t in 0..horizon {
             if scheduled && t > 0 && t % window_s == 0 {
@@ -313,7 +352,7 @@ impl EnvThread {
                     time_s: t as f64,
                     ..self.report(episode_id, (t / window_s) as u32, context)
                 };
-                decision = self.next_window(env, report)?;
+                decision = self.next_window(env, report, &mut demands)?;
             }
             if self.stop.load(Ordering::Relaxed) {
                 return Err(EpisodeError::Stopped);
@@ -327,8 +366,20 @@ impl EnvThread {
             let before = env.output();
             let observations = before.observations.clone();
             let can_act = before.can_act.clone();
-            let d = policy.act(&observations, n, ActionMode::Stochastic, rng)?;
+            let mut d = policy.act(&observations, n, ActionMode::Stochastic, rng)?;
+            if let Some(expert) = &mut expert {
+                expert.decide(env, &mut expert_decisions);
+                for (j, slot) in expert_actions.iter_mut().enumerate() {
+                    *slot = expert_action(expert_decisions[j], env.signals()[j].phase(), keep_action);
+                }
+                chunk.expert_actions.extend_from_slice(&expert_actions);
+                if demonstration {
+                    d.actions.copy_from_slice(&expert_actions);
+                    d.log_probs.iter_mut().for_each(|lp| *lp = 0.0);
+                }
+            }
             for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
+                // Index 8 of the keep-or-phase encoding is no phase: the signal keeps its own.
                 *slot = Phase::from_index(a as usize);
             }
             let out = env.step(&decisions)?;
@@ -362,7 +413,9 @@ impl EnvThread {
                     start_time_s: chunk_start as f64,
                     last_in_episode: truncated,
                 };
-                let full = std::mem::replace(&mut chunk, Trajectory::new(n, OBSERVATION_DIM));
+                let mut next = Trajectory::new(n, obs_dim);
+                next.demonstration = demonstration;
+                let full = std::mem::replace(&mut chunk, next);
                 // Blocks while the link (and so the learner) is behind: backpressure, no drop.
                 if let Some(chunks) = &self.chunks {
                     let waiting = std::time::Instant::now();
@@ -385,9 +438,27 @@ impl EnvThread {
                 episode_end: true,
                 ..self.report(episode_id, windows, context)
             };
-            self.next_window(env, report)?;
+            self.next_window(env, report, &mut demands)?;
         }
-        Ok(reward_sum)
+        Ok(EpisodeSummary { reward_sum, demonstration, warmup_demand, demands })
+    }
+}
+
+/// What an episode's line reports beside its reward.
+struct EpisodeSummary {
+    reward_sum: f64,
+    demonstration: bool,
+    warmup_demand: &'static str,
+    demands: Vec<&'static str>,
+}
+
+/// The action index of the expert's decision: its phase, or with the keep action (index 8) that
+/// one when it keeps the current phase or may not decide now.
+pub fn expert_action(decision: Option<Phase>, current: Phase, keep_action: bool) -> u32 {
+    match decision {
+        Some(p) if !(keep_action && p == current) => p.index() as u32,
+        _ if keep_action => crate::signal::PHASE_COUNT as u32,
+        _ => current.index() as u32,
     }
 }
 

@@ -63,6 +63,14 @@ pub struct WorkerConfig {
     pub window_s: usize,
     /// Warm-up before each episode with a scheduler, simulated seconds (not in the trajectory).
     pub warmup_s: usize,
+    /// The demand SUMO starts with and the warm-up runs under, with a scheduler.
+    pub warmup_demand: WarmupDemand,
+    /// Run max-pressure beside the policy and send its action at every step (`expert_actions`),
+    /// for behaviour cloning.
+    pub expert: bool,
+    /// With `expert`: episodes that start while the policy's version is below this are
+    /// demonstrations (max-pressure's decisions are applied and sent as such).
+    pub demonstrate_until_version: u64,
     /// The folder holding `group-0.csv` … `group-8.csv`.
     pub scenarios_dir: PathBuf,
     /// A learner checkpoint (root or directory) whose policy is used instead of the learner's;
@@ -80,6 +88,16 @@ pub struct WorkerConfig {
     pub metrics: Option<String>,
     /// A file every chunk sent over gRPC is appended to, as it went over the wire.
     pub record: Option<PathBuf>,
+}
+
+/// The demand of the warm-up (and of SUMO's first second) before the scheduler's first window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum WarmupDemand {
+    /// A random mixture of groups 0–7 (Dirichlet(1, …, 1)), drawn per episode.
+    #[default]
+    RandomMixture,
+    /// The grid's even baseline demand (the paper's baseline stage).
+    Baseline,
 }
 
 /// Counters shared by the two sides.
@@ -307,7 +325,7 @@ pub fn run(
     let streams = frozen.is_none();
     // Chosen before anything starts: a forced transport that cannot work is an error at once.
     let chosen = if streams { shm_link::choose(config.transport, &config.learner)? } else { shm_link::Chosen::Grpc };
-    let world_sizes = shm_link::Sizes { agents: world.intersections() };
+    let world_sizes = shm_link::Sizes { agents: world.intersections(), obs_dim: world.observation_dim() };
     let record = match (&config.record, &chosen) {
         (None, _) => None,
         (Some(path), shm_link::Chosen::Grpc) if streams => Some(

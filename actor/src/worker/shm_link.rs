@@ -17,7 +17,6 @@ use learner::service::convert::Chunk;
 use learner::service::shm::{ShmError, ShmSender, TransportChoice, frame_bytes, learner_offers_shm};
 use tokio::sync::mpsc;
 
-use crate::observation::OBSERVATION_DIM;
 use crate::worker::{WorkerConfig, WorkerCounters};
 
 /// The transport [`choose`] picked.
@@ -89,11 +88,13 @@ pub fn choose(choice: TransportChoice, url: &str) -> Result<Chosen, ChooseError>
 pub struct Sizes {
     /// Intersections of the world.
     pub agents: usize,
+    /// Features of one observation.
+    pub obs_dim: usize,
 }
 
 /// The frame size a publisher preallocates: one full chunk.
 pub fn frame_bytes_for(sizes: &Sizes, config: &WorkerConfig) -> usize {
-    frame_bytes(config.chunk_steps.min(config.horizon), sizes.agents, OBSERVATION_DIM, config.actor_id.len())
+    frame_bytes(config.chunk_steps.min(config.horizon), sizes.agents, sizes.obs_dim, config.actor_id.len())
 }
 
 /// The shared-memory link of one run; [`ShmLink::run`] runs on its own thread.

@@ -20,6 +20,10 @@ pub struct PipelineConfig {
     /// `rollouts_per_update` and `max_episode_steps` per stage.
     #[serde(default)]
     pub learner: ServeTrainConfig,
+    /// What every actor of every stage and of the evaluation runs under, beside its
+    /// configuration file: the one signal timing of all controllers and the policy's encodings.
+    #[serde(default)]
+    pub actor: ActorSettings,
     pub baseline: BaselineStage,
     pub estimator: EstimatorStage,
     pub dr_marl: DrMarlStage,
@@ -39,8 +43,78 @@ pub struct RunConfig {
     pub actor_config: PathBuf,
     /// Length of a scheduler window, simulated seconds (the paper: 600).
     pub window_s: usize,
-    /// Warm-up before an episode's first window, under a random mixture, simulated seconds.
+    /// Warm-up before an episode's first window of the estimator and DR-MARL stages, under a
+    /// random mixture, simulated seconds (not trained on; the baseline has its own).
     pub warmup_s: usize,
+}
+
+/// Settings passed to every actor as `--set` overrides of its configuration file; a field left
+/// out keeps the file's value. The learner's `obs_dim` and `action_count` follow from them.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorSettings {
+    /// `signal.min_green_s`: the one minimum green of every controller, seconds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_green_s: Option<u32>,
+    /// `signal.actions`: `phases` (the paper's 8) or `keep-or-phase` (a 9th action keeps the phase).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actions: Option<String>,
+    /// `observation.phase_encoding`: `ordinal` (the paper's 79 features) or `one-hot` (86).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase_encoding: Option<String>,
+}
+
+impl ActorSettings {
+    /// The `--set KEY=VALUE` arguments of an actor command line.
+    pub fn overrides(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(g) = self.min_green_s {
+            out.push(format!("signal.min_green_s={g}"));
+        }
+        if let Some(a) = &self.actions {
+            out.push(format!("signal.actions={a}"));
+        }
+        if let Some(p) = &self.phase_encoding {
+            out.push(format!("observation.phase_encoding={p}"));
+        }
+        out.into_iter().flat_map(|o| ["--set".to_owned(), o]).collect()
+    }
+
+    /// Features of an observation under these settings (the actor's `ObservationConfig::dim`).
+    pub fn obs_dim(&self) -> usize {
+        if self.phase_encoding.as_deref() == Some("one-hot") { 86 } else { 79 }
+    }
+
+    /// Actions of the policy under these settings (the actor's `ActionEncoding::count`).
+    pub fn action_count(&self) -> usize {
+        if self.actions.as_deref() == Some("keep-or-phase") { 9 } else { 8 }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.min_green_s == Some(0) {
+            return Err("`actor.min_green_s` must be at least 1".to_owned());
+        }
+        if let Some(a) = self.actions.as_deref().filter(|a| !["phases", "keep-or-phase"].contains(a)) {
+            return Err(format!("`actor.actions` is `{a}`; known: phases, keep-or-phase"));
+        }
+        if let Some(p) = self.phase_encoding.as_deref().filter(|p| !["ordinal", "one-hot"].contains(p)) {
+            return Err(format!("`actor.phase_encoding` is `{p}`; known: ordinal, one-hot"));
+        }
+        Ok(())
+    }
+}
+
+/// How the baseline policy starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BaselineInit {
+    /// From freshly initialised weights (the paper).
+    #[default]
+    Scratch,
+    /// Cloned from max-pressure: demonstration episodes first (the actors run max-pressure and
+    /// stream its decisions), then PPO with a cloning term on max-pressure's relabelled
+    /// decisions whose weight decays to zero.
+    MaxPressure,
 }
 
 fn default_actor_config() -> PathBuf {
@@ -55,8 +129,25 @@ pub struct BaselineStage {
     pub horizon_s: usize,
     /// Rollouts per PPO iteration (the paper: 10).
     pub rollouts: usize,
-    /// PPO iterations (the paper: 3000).
+    /// PPO iterations (the paper: 3000), demonstration updates included.
     pub updates: u64,
+    /// Warm-up before each episode, under the even demand, simulated seconds (the paper: none).
+    #[serde(default)]
+    pub warmup_s: usize,
+    /// `scratch` (the paper) or `max-pressure` (a warm start cloned from max-pressure).
+    #[serde(default)]
+    pub init: BaselineInit,
+    /// With `max-pressure`: the first updates whose episodes are demonstrations (pure cloning of
+    /// max-pressure's decisions and a critic fitted to its returns).
+    #[serde(default)]
+    pub demonstration_updates: u64,
+    /// With `max-pressure`: weight of the cloning term on the policy's own episodes (each state
+    /// relabelled with max-pressure's decision, as DAgger does) right after the demonstrations.
+    #[serde(default)]
+    pub bc_coef: f64,
+    /// With `max-pressure`: updates over which that weight decays linearly to zero.
+    #[serde(default)]
+    pub bc_decay_updates: u64,
 }
 
 /// Stage 2: the CB-WCE trained against the frozen baseline.
@@ -178,6 +269,21 @@ impl PipelineConfig {
         }
         if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
             return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
+        }
+        self.actor.validate()?;
+        if self.baseline.init == BaselineInit::MaxPressure {
+            if self.baseline.demonstration_updates == 0 {
+                return Err("`baseline.demonstration_updates` must be positive with `init = \"max-pressure\"`".to_owned());
+            }
+            if self.baseline.demonstration_updates >= self.baseline.updates {
+                return Err(format!(
+                    "`baseline.demonstration_updates` ({}) leaves no PPO update of `baseline.updates` ({})",
+                    self.baseline.demonstration_updates, self.baseline.updates
+                ));
+            }
+        }
+        if !(self.baseline.bc_coef.is_finite() && self.baseline.bc_coef >= 0.0) {
+            return Err("`baseline.bc_coef` must be a finite number, 0 or more".to_owned());
         }
         if !(self.evaluation.cvar_alpha > 0.0 && self.evaluation.cvar_alpha <= 1.0) {
             return Err(format!("`evaluation.cvar_alpha` ({}) must be in (0, 1]", self.evaluation.cvar_alpha));

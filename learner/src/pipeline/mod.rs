@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::evaluation::RolloutRecord;
 use cluster::{Cluster, Event};
 pub use config::PipelineConfig;
+use config::BaselineInit;
 
 /// Options of `learner pipeline`.
 #[derive(Debug, Args)]
@@ -203,6 +204,14 @@ impl Pipeline {
         fine_tune: bool,
     ) -> Result<PathBuf, PipelineError> {
         let mut learner = self.config.learner.clone();
+        learner.model.obs_dim = self.config.actor.obs_dim();
+        learner.model.action_count = self.config.actor.action_count();
+        if stage == "baseline" && self.config.baseline.init == BaselineInit::MaxPressure {
+            let b = &self.config.baseline;
+            learner.ppo.bc_coef = b.bc_coef;
+            learner.ppo.bc_decay_from_update = b.demonstration_updates;
+            learner.ppo.bc_decay_to_update = b.demonstration_updates + b.bc_decay_updates;
+        }
         if fine_tune {
             learner.ppo.anneal_lr = false;
             learner.ppo.learning_rate = self.config.dr_marl.learning_rate.unwrap_or(learner.ppo.learning_rate);
@@ -244,20 +253,29 @@ impl Pipeline {
         listening(cluster, "scheduler", stop)
     }
 
-    /// Starts the stage's actors; `extra` are the train-worker arguments of the stage.
+    /// An `actor` command with the run's configuration file and settings.
+    fn actor_command(&self) -> Command {
+        let mut c = self.command("actor");
+        c.arg("--config").arg(&self.config.run.actor_config).args(self.config.actor.overrides());
+        c
+    }
+
+    /// Starts the stage's actors with `warmup_s` of warm-up before each episode; `extra` are
+    /// the train-worker arguments of the stage.
     fn start_actors(
         &self,
         cluster: &mut Cluster,
         horizon: usize,
+        warmup_s: usize,
         extra: &[&std::ffi::OsStr],
     ) -> Result<(), PipelineError> {
         let run = &self.config.run;
         for i in 0..run.actors {
             let name = format!("actor-{i}");
-            let mut c = self.command("actor");
-            c.arg("--config").arg(&run.actor_config).args(["train-worker", "--actor-id", &name]);
+            let mut c = self.actor_command();
+            c.args(["train-worker", "--actor-id", &name]);
             c.args(["--horizon", &horizon.to_string(), "--chunk-steps", &run.window_s.to_string()]);
-            c.args(["--window-s", &run.window_s.to_string(), "--warmup-s", &run.warmup_s.to_string()]);
+            c.args(["--window-s", &run.window_s.to_string(), "--warmup-s", &warmup_s.to_string()]);
             c.args(["--seed", &(run.seed + i as u64).to_string()]).args(extra);
             cluster.spawn(&name, c)?;
         }
@@ -287,11 +305,17 @@ impl Pipeline {
             use std::io::Write;
             let _ = writeln!(log, "{}", e.value);
             let version = e.value["policy_version"].as_u64().unwrap_or(0);
+            let agreement = match e.value["expert_agreement"].as_f64() {
+                Some(a) => format!(" | agrees with max-pressure {:.1} %", 100.0 * a),
+                None => String::new(),
+            };
+            let samples = e.value["samples"].as_f64().unwrap_or(f64::NAN);
             eprintln!(
-                "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1}",
+                "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1} | can act {:.3}{agreement}",
                 started.elapsed().as_secs_f64(),
                 e.value["env_steps_per_s"].as_f64().unwrap_or(f64::NAN),
                 e.value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
+                e.value["samples_can_act"].as_f64().unwrap_or(f64::NAN) / samples,
             );
             (version >= target).then_some(version)
         })
@@ -324,11 +348,22 @@ impl Pipeline {
         let learner = self.start_learner(&mut cluster, stop, &args)?;
         let scheduler =
             self.start_scheduler(&mut cluster, stop, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
-        self.start_actors(
-            &mut cluster,
-            b.horizon_s,
-            &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
-        )?;
+        // The paper's baseline: the even demand from t = 0 (or after a warm-up under it).
+        let demonstrate = b.demonstration_updates.to_string();
+        let mut actor_args: Vec<&std::ffi::OsStr> = vec![
+            "--learner".as_ref(),
+            learner.as_ref(),
+            "--scheduler".as_ref(),
+            scheduler.as_ref(),
+            "--warmup-demand".as_ref(),
+            "baseline".as_ref(),
+        ];
+        if b.init == BaselineInit::MaxPressure {
+            let expert: [&std::ffi::OsStr; 3] =
+                ["--expert".as_ref(), "--demonstrate-until-version".as_ref(), demonstrate.as_ref()];
+            actor_args.extend(expert);
+        }
+        self.start_actors(&mut cluster, b.horizon_s, b.warmup_s, &actor_args)?;
         let reached = self.train_until(stage, &mut cluster, b.updates, stop);
         let simulated = Self::finish(&mut cluster);
         Ok((reached?, simulated))
@@ -362,6 +397,7 @@ impl Pipeline {
         self.start_actors(
             &mut cluster,
             e.horizon_s,
+            self.config.run.warmup_s,
             &["--frozen-policy".as_ref(), baseline.as_os_str(), "--scheduler".as_ref(), scheduler.as_ref()],
         )?;
         let started = Instant::now();
@@ -433,6 +469,7 @@ impl Pipeline {
         self.start_actors(
             &mut cluster,
             d.horizon_s,
+            self.config.run.warmup_s,
             &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
         )?;
         let reached = self.train_until(stage, &mut cluster, target, stop);
@@ -519,8 +556,8 @@ impl Pipeline {
         stop: &AtomicBool,
     ) -> Result<(), PipelineError> {
         let e = &self.config.evaluation;
-        let mut c = self.command("actor");
-        c.arg("--config").arg(&self.config.run.actor_config).arg("evaluate");
+        let mut c = self.actor_command();
+        c.arg("evaluate");
         match policy {
             Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
             None => c.args(["--controller", label]),

@@ -85,6 +85,8 @@ pub fn chunk_to_wire(chunk: &Chunk) -> v1::TrajectoryChunk {
         obs_dim: t.obs_dim as u32,
         observations: proto::f32s_to_le(&t.observations),
         actions: t.actions.clone(),
+        expert_actions: t.expert_actions.clone(),
+        demonstration: t.demonstration,
         behaviour_log_probs: t.behaviour_log_probs.clone(),
         values: t.values.clone(),
         team_rewards: t.team_rewards.clone(),
@@ -117,6 +119,8 @@ pub fn with_frame_view<R>(chunk: &Chunk, f: impl FnOnce(&proto::shm::ChunkView<'
         obs_dim: t.obs_dim as u32,
         observations: &t.observations,
         actions: &t.actions,
+        expert_actions: &t.expert_actions,
+        demonstration: t.demonstration,
         behaviour_log_probs: &t.behaviour_log_probs,
         values: &t.values,
         team_rewards: &t.team_rewards,
@@ -147,6 +151,8 @@ pub fn chunk_from_wire(wire: v1::TrajectoryChunk, model: &ModelConfig) -> Result
         obs_dim: wire.obs_dim as usize,
         observations: floats("observations", &wire.observations)?,
         actions: wire.actions,
+        expert_actions: wire.expert_actions,
+        demonstration: wire.demonstration,
         behaviour_log_probs: wire.behaviour_log_probs,
         values: wire.values,
         team_rewards: wire.team_rewards,
@@ -181,6 +187,8 @@ pub fn chunk_from_frame(raw: &proto::shm::RawChunk<'_>, model: &ModelConfig) -> 
         obs_dim: raw.obs_dim as usize,
         observations: le_f32s(raw.observations),
         actions: le_u32s(raw.actions),
+        expert_actions: le_u32s(raw.expert_actions),
+        demonstration: raw.demonstration,
         behaviour_log_probs: le_f32s(raw.behaviour_log_probs),
         values: le_f32s(raw.values),
         team_rewards: le_f32s(raw.team_rewards),
@@ -222,6 +230,8 @@ pub fn append(episode: &mut Trajectory, next: Trajectory) {
     episode.obs_dim = next.obs_dim;
     episode.observations.extend(next.observations);
     episode.actions.extend(next.actions);
+    episode.expert_actions.extend(next.expert_actions);
+    episode.demonstration = next.demonstration;
     episode.behaviour_log_probs.extend(next.behaviour_log_probs);
     episode.values.extend(next.values);
     episode.team_rewards.extend(next.team_rewards);

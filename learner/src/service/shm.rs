@@ -551,7 +551,7 @@ pub fn frame_len(chunk: &Chunk) -> usize {
 pub fn frame_bytes(steps: usize, agents: usize, obs_dim: usize, actor_id_len: usize) -> usize {
     proto::shm::HEADER_BYTES
         + actor_id_len
-        + steps * agents * (4 * obs_dim + 4 + 4 + 4 + 1)
+        + steps * agents * (4 * obs_dim + 4 + 4 + 4 + 4 + 1)
         + steps * (4 + 1 + 1 + 8)
         + 2 * (8 + 4 * agents * obs_dim)
 }
