@@ -283,7 +283,8 @@ impl Environment {
         m.mean_speed = (totals.running > 0).then(|| totals.speed_sum / totals.running as f64);
         m.waiting_s = totals.halting as f64;
         (m.inserted, m.arrived, m.teleports) = self.totals;
-        m.pending = counts.min_expected.saturating_sub(totals.running);
+        m.collisions += u64::from(counts.colliding.div_ceil(2));
+        m.pending = counts.pending;
         let trips = self.traffic.trips();
         (m.trips, m.travel_time_s) = (trips.trips, trips.travel_time_s);
         observation::context(&network, &self.traffic, network_speed(&self.world), &mut m.intersections);

@@ -5,7 +5,10 @@
 //! arrivals (common random numbers).
 //!
 //! Each rollout becomes one [`RolloutRecord`] (horizon averages, totals, and the queue and
-//! speed series for the figures).
+//! speed series for the figures). A low queue can hide a network so blocked that vehicles
+//! cannot enter it, so every record also carries the insertion backlog (at the end and its
+//! horizon mean) and the collisions SUMO registered; evaluation runs SUMO with collision checks
+//! at junctions (`--collision.check-junctions true`, see [`evaluation_world`]), training does not.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -63,7 +66,35 @@ pub struct Rollout {
     pub sample: bool,
 }
 
-/// Runs one rollout of `evaluated` on `demand`.
+/// SUMO's option that adds junctions to its collision checks.
+pub const CHECK_JUNCTIONS: &str = "--collision.check-junctions";
+
+/// `world` with SUMO's collision checks at junctions on (unless its `sumo.extra_args` already
+/// set the option), sharing its network: the world every evaluation rollout runs in.
+pub fn evaluation_world(world: &Arc<World>) -> Arc<World> {
+    if junction_option(&world.config.sumo.extra_args).is_some() {
+        return world.clone();
+    }
+    let mut config = world.config.clone();
+    config.sumo.extra_args.extend([CHECK_JUNCTIONS.to_owned(), "true".to_owned()]);
+    Arc::new(World {
+        config,
+        install: world.install.clone(),
+        network: world.network.clone(),
+        phases: world.phases.clone(),
+    })
+}
+
+/// The value SUMO's arguments give [`CHECK_JUNCTIONS`] (`--opt value` or `--opt=value`), if any.
+fn junction_option(args: &[String]) -> Option<bool> {
+    let on = |v: &str| !matches!(v, "false" | "0" | "off" | "no");
+    args.iter().enumerate().find_map(|(i, a)| match a.strip_prefix(CHECK_JUNCTIONS)? {
+        "" => Some(args.get(i + 1).is_some_and(|v| on(v))),
+        rest => rest.strip_prefix('=').map(on),
+    })
+}
+
+/// Runs one rollout of `evaluated` on `demand`, in [`evaluation_world`] of `world`.
 pub fn rollout(
     world: &Arc<World>,
     evaluated: &Evaluated,
@@ -74,6 +105,7 @@ pub fn rollout(
         return Err(EvaluateError::SeriesEvery);
     }
     let started = Instant::now();
+    let world = evaluation_world(world);
     let mut env = Environment::start(world.clone(), demand, settings.seed)?;
     let n = env.signals().len();
     let mut decider = match evaluated {
@@ -120,6 +152,10 @@ pub fn rollout(
         throughput: summary.trips,
         inserted: summary.inserted,
         teleports: summary.teleports,
+        backlog: u64::from(summary.pending),
+        mean_backlog: summary.mean_pending,
+        collisions: summary.collisions,
+        junction_collisions_checked: junction_option(&world.config.sumo.extra_args) == Some(true),
         wall_s: started.elapsed().as_secs_f64(),
         series_every_s: settings.series_every_s,
         queue_series,
@@ -177,7 +213,16 @@ impl Series {
 
 #[cfg(test)]
 mod tests {
-    use super::Series;
+    use super::{Series, junction_option};
+
+    #[test]
+    fn the_junction_check_option_is_read_in_both_forms() {
+        let args = |a: &[&str]| a.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(junction_option(&args(&["--seed", "1"])), None);
+        assert_eq!(junction_option(&args(&["--collision.check-junctions", "true"])), Some(true));
+        assert_eq!(junction_option(&args(&["--collision.check-junctions=false"])), Some(false));
+        assert_eq!(junction_option(&args(&["--collision.check-junctions.mingap", "1"])), None);
+    }
 
     #[test]
     fn series_averages_blocks_and_keeps_a_partial_last_block() {

@@ -19,7 +19,11 @@ pub struct StepMetrics {
     pub inserted: u64,
     pub arrived: u64,
     pub teleports: u64,
-    /// Vehicles generated but not yet inserted (no room at their entry).
+    /// Collisions SUMO registered since the start (half its colliding-vehicles number, which
+    /// names both vehicles of a collision). At junctions only when SUMO runs with
+    /// `--collision.check-junctions` (evaluation does, training does not).
+    pub collisions: u64,
+    /// Vehicles generated but not yet inserted (no room at their entry): the insertion backlog.
     pub pending: u32,
     /// Trips completed since the start and their summed travel time, seconds (see
     /// [`crate::traffic::TripTotals`]).
@@ -41,7 +45,10 @@ pub struct Summary {
     pub inserted: u64,
     pub arrived: u64,
     pub teleports: u64,
+    pub collisions: u64,
+    /// The insertion backlog at the end of the horizon, and its mean over steps.
     pub pending: u32,
+    pub mean_pending: f64,
     /// Trips completed (the throughput) and their mean travel time, seconds (0 without trips).
     pub trips: u64,
     pub mean_travel_time_s: f64,
@@ -55,6 +62,7 @@ pub struct Accumulator {
     speed_sum: f64,
     speed_steps: u64,
     waiting: f64,
+    pending_sum: f64,
     last: StepMetrics,
 }
 
@@ -67,6 +75,7 @@ impl Accumulator {
             self.speed_steps += 1;
         }
         self.waiting += m.waiting_s;
+        self.pending_sum += f64::from(m.pending);
         self.last.clone_from(m);
     }
 
@@ -80,7 +89,9 @@ impl Accumulator {
             inserted: self.last.inserted,
             arrived: self.last.arrived,
             teleports: self.last.teleports,
+            collisions: self.last.collisions,
             pending: self.last.pending,
+            mean_pending: mean(self.pending_sum, self.steps),
             trips: self.last.trips,
             mean_travel_time_s: if self.last.trips == 0 {
                 0.0
@@ -88,5 +99,20 @@ impl Accumulator {
                 self.last.travel_time_s / self.last.trips as f64
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Accumulator, StepMetrics};
+
+    #[test]
+    fn the_summary_keeps_the_last_backlog_and_averages_it() {
+        let mut acc = Accumulator::default();
+        for (pending, collisions) in [(4, 0), (0, 1), (2, 3)] {
+            acc.add(&StepMetrics { pending, collisions, ..Default::default() });
+        }
+        let s = acc.summary();
+        assert_eq!((s.pending, s.mean_pending, s.collisions), (2, 2.0, 3));
     }
 }

@@ -26,6 +26,36 @@ pub struct SimulationCounts {
     pub teleports: u32,
     /// Vehicles running plus those still waiting to be inserted.
     pub min_expected: u32,
+    /// Vehicles a collision began for during the step: SUMO's colliding-vehicles number, which
+    /// names both vehicles of each new collision (a collision that goes on is not counted again).
+    pub colliding: u32,
+    /// Vehicles handed to SUMO that it has not inserted yet, after the step: the insertion
+    /// backlog (see [`Backlog`]).
+    pub pending: u32,
+}
+
+/// The insertion backlog, counted the same way on every backend: vehicles the backend handed to
+/// SUMO (`add_vehicle`, departing "now") minus those SUMO reported departed. SUMO keeps trying a
+/// vehicle it could not insert every step (no `--max-depart-delay` is set), so this is exactly
+/// the vehicles waiting at their entry; unlike `min_expected` minus the vehicles seen on a lane,
+/// it does not count teleporting vehicles.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Backlog {
+    added: u64,
+    departed: u64,
+}
+
+impl Backlog {
+    /// One vehicle was handed to SUMO.
+    pub fn added(&mut self) {
+        self.added += 1;
+    }
+
+    /// Counts a step's departures and fills `counts.pending`.
+    pub fn stepped(&mut self, counts: &mut SimulationCounts) {
+        self.departed += u64::from(counts.departed);
+        counts.pending = u32::try_from(self.added.saturating_sub(self.departed)).unwrap_or(u32::MAX);
+    }
 }
 
 /// Receives each vehicle's sample from a step, in any order.
@@ -71,6 +101,7 @@ pub trait Simulation {
 /// SUMO as a child process, driven over TraCI.
 pub struct TraciSimulation {
     process: SumoProcess,
+    backlog: Backlog,
 }
 
 impl TraciSimulation {
@@ -84,7 +115,7 @@ impl TraciSimulation {
         };
         let mut process = SumoProcess::launch(&options)?;
         process.client.subscribe_simulation().map_err(|e| process.explain(e))?;
-        Ok(Self { process })
+        Ok(Self { process, backlog: Backlog::default() })
     }
 }
 
@@ -96,6 +127,7 @@ impl Simulation for TraciSimulation {
 
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
         self.process.client.queue_add_vehicle(id, route, "best", "max");
+        self.backlog.added();
         Ok(())
     }
 
@@ -106,7 +138,9 @@ impl Simulation for TraciSimulation {
 
     fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
         let process = &mut self.process;
-        process.client.step(sink).map_err(|e| process.explain(e).into())
+        let mut counts = process.client.step(sink).map_err(|e| process.explain(e))?;
+        self.backlog.stepped(&mut counts);
+        Ok(counts)
     }
 
     fn signal_state(&mut self, tls: &str) -> Result<String, SimError> {

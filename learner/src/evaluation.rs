@@ -37,6 +37,21 @@ pub struct RolloutRecord {
     pub inserted: u64,
     /// Vehicles SUMO teleported (jams it resolved by force).
     pub teleports: u64,
+    /// Vehicles the demand generated that SUMO had not inserted by the end of the horizon (no
+    /// room at their entry): a blocked network shows here, not in the queue. 0 in older records.
+    #[serde(default)]
+    pub backlog: u64,
+    /// Horizon mean of that insertion backlog, vehicles. 0 in older records.
+    #[serde(default)]
+    pub mean_backlog: f64,
+    /// Collisions SUMO registered over the horizon (on lanes, and at junctions when
+    /// `junction_collisions_checked`). 0 in older records.
+    #[serde(default)]
+    pub collisions: u64,
+    /// Whether SUMO checked collisions at junctions (`--collision.check-junctions`); false in
+    /// older records, whose `collisions` then say nothing about junctions.
+    #[serde(default)]
+    pub junction_collisions_checked: bool,
     /// Wall time of the rollout, seconds.
     pub wall_s: f64,
     /// Seconds per point of the series below.
@@ -202,5 +217,16 @@ mod tests {
         assert_eq!((s.worst, s.j_worst, s.cvar), (0, 10.0, 10.0));
         assert!(aggregate(&[], Metric::Speed, 0.5).is_none());
         assert_eq!(relative_change(80.0, 40.0), -50.0);
+    }
+
+    #[test]
+    fn records_without_backlog_or_collisions_still_read() {
+        let old = r#"{"controller":"webster","group":3,"rollout":0,"seed":7,"seconds":60,"policy_version":null,
+            "mean_queue":1.5,"mean_speed":9.0,"mean_travel_time_s":80.0,"total_waiting_s":90.0,"throughput":20,
+            "inserted":30,"teleports":0,"wall_s":0.5,"series_every_s":10,"queue_series":[1.5],"speed_series":[9.0]}"#;
+        let r: RolloutRecord = serde_json::from_str(old).unwrap();
+        assert_eq!((r.backlog, r.mean_backlog, r.collisions, r.junction_collisions_checked), (0, 0.0, 0, false));
+        let again: RolloutRecord = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+        assert_eq!(again, r);
     }
 }

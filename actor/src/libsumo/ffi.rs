@@ -10,6 +10,7 @@ pub mod bridge {
         departed: i32,
         teleports: i32,
         min_expected: i32,
+        colliding: i32,
     }
 
     unsafe extern "C++" {

@@ -31,6 +31,8 @@ pub struct LibsumoSimulation {
     #[cfg(libsumo)]
     collector: cxx::UniquePtr<ffi::bridge::Collector>,
     open: bool,
+    #[cfg(libsumo)]
+    backlog: crate::sim::Backlog,
 }
 
 #[cfg(libsumo)]
@@ -50,7 +52,9 @@ impl LibsumoSimulation {
         args.extend(crate::traci::process::sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args));
         let started = ffi::bridge::start(&args).map_err(err).and_then(|()| ffi::bridge::version().map_err(err));
         match started {
-            Ok(version) => Ok(Self { version, collector: ffi::bridge::new_collector(), open: true }),
+            Ok(version) => {
+                Ok(Self { version, collector: ffi::bridge::new_collector(), open: true, backlog: Default::default() })
+            }
             Err(e) => {
                 IN_USE.store(false, Ordering::Release);
                 Err(e)
@@ -104,7 +108,9 @@ impl Simulation for LibsumoSimulation {
     }
 
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
-        ffi::bridge::add_vehicle(id, route).map_err(err)
+        ffi::bridge::add_vehicle(id, route).map_err(err)?;
+        self.backlog.added();
+        Ok(())
     }
 
     fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError> {
@@ -128,13 +134,17 @@ impl Simulation for LibsumoSimulation {
             arrived += 1;
         }
         let nonneg = |v: i32| v.max(0) as u32;
-        Ok(SimulationCounts {
+        let mut counts = SimulationCounts {
             time: c.time,
             departed: nonneg(c.departed),
             arrived,
             teleports: nonneg(c.teleports),
             min_expected: nonneg(c.min_expected),
-        })
+            colliding: nonneg(c.colliding),
+            pending: 0,
+        };
+        self.backlog.stepped(&mut counts);
+        Ok(counts)
     }
 
     fn signal_state(&mut self, tls: &str) -> Result<String, SimError> {

@@ -65,6 +65,7 @@ StepCounts Collector::step() {
   counts.departed = libsumo::Simulation::getDepartedNumber();
   counts.teleports = libsumo::Simulation::getStartingTeleportNumber();
   counts.min_expected = libsumo::Simulation::getMinExpectedNumber();
+  counts.colliding = libsumo::Simulation::getCollidingVehiclesNumber();
   return counts;
 }
 

@@ -40,6 +40,7 @@ pub mod var {
     pub const SIM_STARTING_TELEPORT_NUMBER: u8 = 0x75;
     pub const SIM_ARRIVED_IDS: u8 = 0x7a;
     pub const SIM_MIN_EXPECTED_NUMBER: u8 = 0x7d;
+    pub const SIM_COLLIDING_VEHICLES_NUMBER: u8 = 0x80;
 }
 
 /// TraCI's "no value" double, sent for a vehicle that is subscribed but not yet inserted.
@@ -130,16 +131,19 @@ impl Client {
         self.queue(cmd::SUBSCRIBE_VEHICLE, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE));
     }
 
-    /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once).
+    /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once;
+    /// `pending` is counted by the backend, not read from SUMO).
     pub fn subscribe_simulation(&mut self) -> Result<(), TraciError> {
-        self.scratch.f64(0.0).f64(2_147_483_647.0).string("").u8(5);
-        for v in [
+        let variables = [
             var::SIM_TIME,
             var::SIM_DEPARTED_NUMBER,
             var::SIM_ARRIVED_IDS,
             var::SIM_STARTING_TELEPORT_NUMBER,
             var::SIM_MIN_EXPECTED_NUMBER,
-        ] {
+            var::SIM_COLLIDING_VEHICLES_NUMBER,
+        ];
+        self.scratch.f64(0.0).f64(2_147_483_647.0).string("").u8(variables.len() as u8);
+        for v in variables {
             self.scratch.u8(v);
         }
         self.queue(cmd::SUBSCRIBE_SIMULATION, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_SIMULATION));
@@ -332,6 +336,7 @@ fn read_subscription_block(
                     }
                     var::SIM_STARTING_TELEPORT_NUMBER => counts.teleports = nonneg(block.typed_i32()?),
                     var::SIM_MIN_EXPECTED_NUMBER => counts.min_expected = nonneg(block.typed_i32()?),
+                    var::SIM_COLLIDING_VEHICLES_NUMBER => counts.colliding = nonneg(block.typed_i32()?),
                     _ => block.skip_typed()?,
                 }
             }

@@ -1,7 +1,10 @@
 //! The report of a pipeline run, written into its output folder:
 //! - `report.md`: the run's budget, the paper's Table 1 (queue and speed per group, MARL vs
 //!   DR-MARL) and Table 2 (relative change), the worst-case sentence as the paper writes it, and
-//!   the same tables with every controller (mean ± 95 % CI over rollouts; J_avg, J_worst, CVaR);
+//!   the same tables with every controller (mean ± 95 % CI over rollouts; J_avg, J_worst, CVaR),
+//!   the network's state per controller and group (queue, speed, throughput, teleports, the
+//!   insertion backlog and collisions, so that a blocked network cannot pass for a short queue),
+//!   and the controllers ranked by J_worst and J_avg of the queue;
 //! - `results.csv`: every evaluation rollout;
 //! - PNG figures: queue and speed over time per group under each controller (paper Figs 2–5),
 //!   the worst groups of MARL and DR-MARL with min–max bands over rollouts (Figs 6–7), the
@@ -48,6 +51,8 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     for metric in Metric::ALL {
         full_table(&mut md, &records, &order, metric, config.evaluation.cvar_alpha);
     }
+    state_table(&mut md, &records, &order);
+    ranking_section(&mut md, &records, &order);
     let mut figures = Vec::new();
     for name in &order {
         for metric in [Metric::Queue, Metric::Speed] {
@@ -124,13 +129,13 @@ fn controller_order(records: &Records) -> Vec<String> {
 
 fn write_csv(path: &Path, records: &Records) -> Result<(), PipelineError> {
     let mut csv = String::from(
-        "controller,group,rollout,seed,seconds,policy_version,mean_queue,mean_speed,mean_travel_time_s,total_waiting_s,throughput,inserted,teleports\n",
+        "controller,group,rollout,seed,seconds,policy_version,mean_queue,mean_speed,mean_travel_time_s,total_waiting_s,throughput,inserted,teleports,backlog,mean_backlog,collisions,junction_collisions_checked\n",
     );
     for r in records.values().flat_map(|g| g.values()).flatten() {
         let version = r.policy_version.map(|v| v.to_string()).unwrap_or_default();
         let _ = writeln!(
             csv,
-            "{},{},{},{},{},{version},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{version},{},{},{},{},{},{},{},{},{},{},{}",
             r.controller,
             r.group,
             r.rollout,
@@ -142,7 +147,11 @@ fn write_csv(path: &Path, records: &Records) -> Result<(), PipelineError> {
             r.total_waiting_s,
             r.throughput,
             r.inserted,
-            r.teleports
+            r.teleports,
+            r.backlog,
+            r.mean_backlog,
+            r.collisions,
+            r.junction_collisions_checked
         );
     }
     write_atomic(path, csv.as_bytes())
@@ -288,6 +297,170 @@ fn full_table(md: &mut String, records: &Records, order: &[String], metric: Metr
     let _ = writeln!(md, "{}", row("J_avg", &|a| format!("{:.2}", a.0.j_avg)));
     let _ = writeln!(md, "{}", row("J_worst (group)", &|a| format!("{:.2} ({})", a.0.j_worst, a.1)));
     let _ = writeln!(md, "{}\n", row(&format!("CVaR {alpha}"), &|a| format!("{:.2}", a.0.cvar)));
+}
+
+/// Mean over a group's rollouts of `f`.
+fn group_mean(rollouts: &[RolloutRecord], f: impl Fn(&RolloutRecord) -> f64) -> f64 {
+    rollouts.iter().map(f).sum::<f64>() / rollouts.len().max(1) as f64
+}
+
+/// Per controller and group: queue, speed, throughput, teleports, backlog and collisions, each
+/// a mean over rollouts.
+fn state_table(md: &mut String, records: &Records, order: &[String]) {
+    let _ = writeln!(
+        md,
+        "## Network state per controller and group\n\n\
+         Means over rollouts. Backlog = vehicles the demand generated that SUMO could not insert yet (no room \
+         at their entry): at the end of the horizon, and averaged over it. A blocked network keeps its queue \
+         short by keeping vehicles out, so read the queue together with the backlog. Collisions = collisions \
+         SUMO registered, at junctions too where marked `j` (evaluation runs `--collision.check-junctions`); \
+         SUMO's default reaction to a collision teleports its vehicles.\n\n\
+         | Controller | Group | queue | speed (m/s) | throughput | teleports | backlog (end) | backlog (mean) \
+         | collisions |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|"
+    );
+    for name in order {
+        for (g, rollouts) in &records[name] {
+            let m = |f: &dyn Fn(&RolloutRecord) -> f64| group_mean(rollouts, f);
+            let junctions = if rollouts.iter().all(|r| r.junction_collisions_checked) { " j" } else { "" };
+            let _ = writeln!(
+                md,
+                "| {name} | {g} | {:.2} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1}{junctions} |",
+                m(&|r| r.mean_queue),
+                m(&|r| r.mean_speed),
+                m(&|r| r.throughput as f64),
+                m(&|r| r.teleports as f64),
+                m(&|r| r.backlog as f64),
+                m(&|r| r.mean_backlog),
+                m(&|r| r.collisions as f64),
+            );
+        }
+    }
+    let _ = writeln!(md);
+}
+
+/// The classical controllers; every other label is a learned policy.
+const CLASSICAL: [&str; 3] = ["fixed-time", "webster", "max-pressure"];
+
+/// One controller's place in the queue ranking.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ranked {
+    pub controller: String,
+    /// Max over groups of the group's mean queue, and that group.
+    pub j_worst: f64,
+    pub worst_group: u32,
+    /// Mean over groups of the group's mean queue.
+    pub j_avg: f64,
+    /// The largest group mean of the end-of-horizon insertion backlog, and that group.
+    pub worst_backlog: f64,
+    pub worst_backlog_group: u32,
+    pub learned: bool,
+}
+
+/// The controllers evaluated on every group, ranked by J_worst of the queue (ties by J_avg);
+/// the second list holds the controllers that lack a group (not ranked: their J would cover
+/// other groups).
+pub fn rank_by_queue(records: &Records, order: &[String]) -> (Vec<Ranked>, Vec<String>) {
+    let groups = groups_of(records);
+    let (mut ranked, mut partial) = (Vec::new(), Vec::new());
+    for name in order {
+        let Some(by_group) = records.get(name) else { continue };
+        if groups.iter().any(|g| !by_group.contains_key(g)) || groups.is_empty() {
+            partial.push(name.clone());
+            continue;
+        }
+        let means = group_means(records, name, &groups, Metric::Queue);
+        let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+        let Some(a) = aggregate(&values, Metric::Queue, 1.0) else { continue };
+        let (worst_backlog_group, worst_backlog) = by_group
+            .iter()
+            .map(|(&g, rollouts)| (g, group_mean(rollouts, |r| r.backlog as f64)))
+            .fold((groups[0], f64::NEG_INFINITY), |best, x| if x.1 > best.1 { x } else { best });
+        ranked.push(Ranked {
+            controller: name.clone(),
+            j_worst: a.j_worst,
+            worst_group: means[a.worst].0,
+            j_avg: a.j_avg,
+            worst_backlog,
+            worst_backlog_group,
+            learned: !CLASSICAL.contains(&name.as_str()),
+        });
+    }
+    ranked.sort_by(|a, b| a.j_worst.total_cmp(&b.j_worst).then(a.j_avg.total_cmp(&b.j_avg)));
+    (ranked, partial)
+}
+
+/// The sentence naming the best controller by J_worst (and by J_avg when another), and the best
+/// classical controller beside the best learned one; empty without a ranked controller.
+pub fn ranking_sentence(ranked: &[Ranked]) -> String {
+    let Some(best) = ranked.first() else { return String::new() };
+    let by_avg = ranked.iter().min_by(|a, b| a.j_avg.total_cmp(&b.j_avg)).unwrap_or(best);
+    let describe = |r: &Ranked| {
+        format!(
+            "{} (J_worst {:.2} in group {}, J_avg {:.2}; backlog up to {:.1} vehicles, group {})",
+            r.controller, r.j_worst, r.worst_group, r.j_avg, r.worst_backlog, r.worst_backlog_group
+        )
+    };
+    let mut s = format!("**Ranking.** By the worst group's queue (J_worst) the best controller is {}", describe(best));
+    if by_avg.controller != best.controller {
+        let _ = write!(s, "; by the mean over groups (J_avg) it is {} ({:.2})", by_avg.controller, by_avg.j_avg);
+    } else {
+        s.push_str(", also the best by the mean over groups (J_avg)");
+    }
+    s.push('.');
+    let classical = ranked.iter().find(|r| !r.learned);
+    let learned = ranked.iter().find(|r| r.learned);
+    match (classical, learned) {
+        (Some(c), Some(l)) => {
+            let _ = write!(
+                s,
+                " The best classical controller is {}; the best learned one is {} ({:+.1} % J_worst against it).",
+                describe(c),
+                describe(l),
+                relative_change(c.j_worst, l.j_worst)
+            );
+        }
+        (Some(c), None) => {
+            let _ = write!(s, " The best classical controller is {}; no learned controller was ranked.", describe(c));
+        }
+        (None, Some(l)) => {
+            let _ = write!(s, " The best learned controller is {}; no classical controller was ranked.", describe(l));
+        }
+        (None, None) => {}
+    }
+    s
+}
+
+fn ranking_section(md: &mut String, records: &Records, order: &[String]) {
+    let (ranked, partial) = rank_by_queue(records, order);
+    let _ = writeln!(
+        md,
+        "## Ranking by queue\n\n\
+         J_worst = max over groups of the group's mean queue, J_avg = mean over groups; lower is better. \
+         Backlog = the largest group mean of the vehicles still waiting to enter at the end.\n\n\
+         | Rank | Controller | J_worst queue (group) | J_avg queue | rank by J_avg | backlog (end, group) |\n\
+         |---:|---|---:|---:|---:|---:|"
+    );
+    let mut by_avg: Vec<&Ranked> = ranked.iter().collect();
+    by_avg.sort_by(|a, b| a.j_avg.total_cmp(&b.j_avg));
+    for (i, r) in ranked.iter().enumerate() {
+        let avg_rank = by_avg.iter().position(|x| x.controller == r.controller).map_or(0, |p| p + 1);
+        let _ = writeln!(
+            md,
+            "| {} | {}{} | {:.2} ({}) | {:.2} | {avg_rank} | {:.1} ({}) |",
+            i + 1,
+            r.controller,
+            if r.learned { "" } else { " (classical)" },
+            r.j_worst,
+            r.worst_group,
+            r.j_avg,
+            r.worst_backlog,
+            r.worst_backlog_group
+        );
+    }
+    if !partial.is_empty() {
+        let _ = writeln!(md, "\nNot ranked (not evaluated on every group): {}.", partial.join(", "));
+    }
+    let _ = writeln!(md, "\n{}\n", ranking_sentence(&ranked));
 }
 
 const PALETTE: [RGBColor; 10] = [
@@ -496,4 +669,90 @@ fn training_figure(path: &Path, out: &Path) -> Result<(), PipelineError> {
         "team reward / s",
         &lines,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(controller: &str, group: u32, rollout: u32, queue: f64, backlog: u64) -> RolloutRecord {
+        RolloutRecord {
+            controller: controller.into(),
+            group,
+            rollout,
+            seed: 1 + u64::from(rollout),
+            seconds: 60,
+            policy_version: None,
+            mean_queue: queue,
+            mean_speed: 5.0,
+            mean_travel_time_s: 60.0,
+            total_waiting_s: 0.0,
+            throughput: 10,
+            inserted: 20,
+            teleports: 0,
+            backlog,
+            mean_backlog: backlog as f64 / 2.0,
+            collisions: 1,
+            junction_collisions_checked: true,
+            wall_s: 0.1,
+            series_every_s: 10,
+            queue_series: vec![queue],
+            speed_series: vec![5.0],
+        }
+    }
+
+    fn records(rows: &[(&str, u32, f64, u64)]) -> Records {
+        let mut records = Records::new();
+        for (i, &(c, g, q, b)) in rows.iter().enumerate() {
+            records.entry(c.into()).or_default().entry(g).or_default().push(record(c, g, i as u32, q, b));
+        }
+        records
+    }
+
+    #[test]
+    fn controllers_rank_by_worst_group_queue_and_the_sentence_names_the_best_of_each_kind() {
+        // Group means: webster (10, 30) → J_worst 30, J_avg 20; max-pressure (24, 26) → 26, 25;
+        // marl (rollouts 2 and 6 → 4, and 40) → 40, 22; dr-marl (20, 28) → 28, 24; fixed-time lacks group 1.
+        let r = records(&[
+            ("webster", 0, 10.0, 0),
+            ("webster", 1, 30.0, 7),
+            ("max-pressure", 0, 24.0, 3),
+            ("max-pressure", 1, 26.0, 1),
+            ("marl", 0, 2.0, 50),
+            ("marl", 0, 6.0, 70),
+            ("marl", 1, 40.0, 0),
+            ("dr-marl", 0, 20.0, 0),
+            ("dr-marl", 1, 28.0, 0),
+            ("fixed-time", 0, 1.0, 0),
+        ]);
+        let order = controller_order(&r);
+        let (ranked, partial) = rank_by_queue(&r, &order);
+        assert_eq!(partial, vec!["fixed-time".to_string()]);
+        let names: Vec<&str> = ranked.iter().map(|x| x.controller.as_str()).collect();
+        assert_eq!(names, ["max-pressure", "dr-marl", "webster", "marl"]);
+        let marl = &ranked[3];
+        assert_eq!((marl.j_worst, marl.worst_group, marl.j_avg, marl.learned), (40.0, 1, 22.0, true));
+        assert_eq!((marl.worst_backlog, marl.worst_backlog_group), (60.0, 0));
+        assert!(!ranked[0].learned && ranked[1].learned);
+
+        let sentence = ranking_sentence(&ranked);
+        assert!(sentence.starts_with("**Ranking.** By the worst group's queue (J_worst) the best controller is max-pressure (J_worst 26.00 in group 1, J_avg 25.00"), "{sentence}");
+        assert!(sentence.contains("by the mean over groups (J_avg) it is webster (20.00)"), "{sentence}");
+        assert!(sentence.contains("The best classical controller is max-pressure"), "{sentence}");
+        assert!(
+            sentence.contains("the best learned one is dr-marl (J_worst 28.00 in group 1, J_avg 24.00"),
+            "{sentence}"
+        );
+        assert!(sentence.contains("+7.7 % J_worst against it"), "{sentence}");
+
+        let mut md = String::new();
+        ranking_section(&mut md, &r, &order);
+        assert!(md.contains("| 1 | max-pressure (classical) | 26.00 (1) | 25.00 | 4 | 3.0 (0) |"), "{md}");
+        assert!(md.contains("| 4 | marl | 40.00 (1) | 22.00 | 2 | 60.0 (0) |"), "{md}");
+        assert!(md.contains("Not ranked (not evaluated on every group): fixed-time."), "{md}");
+        let mut state = String::new();
+        state_table(&mut state, &r, &order);
+        assert!(state.contains("| marl | 0 | 4.00 | 5.00 | 10.0 | 0.0 | 60.0 | 30.0 | 1.0 j |"), "{state}");
+        assert!(ranking_sentence(&[]).is_empty());
+    }
 }
