@@ -125,6 +125,7 @@ impl ActorConfig {
         positive("observation.jam_spacing_m", o.jam_spacing_m)?;
         positive("observation.queue_norm_vehicles", o.queue_norm_vehicles)?;
         positive("observation.halting_speed_mps", o.halting_speed_mps)?;
+        positive("observation.pressure_scale_vehicles", o.pressure_scale_vehicles)?;
         finite("reward.kappa_speed", self.reward.kappa_speed)?;
         finite("reward.kappa_queue", self.reward.kappa_queue)?;
         positive("sumo.reply_timeout_s", self.sumo.reply_timeout_s)?;
@@ -355,6 +356,12 @@ pub struct ObservationConfig {
     /// (index + 1) / 8; 79 features) or `one-hot` (8 values, 1 for the phase shown or being
     /// switched to; 86 features). Neighbours' phases stay ordinal.
     pub phase_encoding: PhaseEncoding,
+    /// Append each phase's max-pressure (8 features, PressLight's idea: what max-pressure
+    /// decides on, so a policy can match it and learn where to depart from it), squashed as
+    /// tanh(pressure / (saturation flow × `pressure_scale_vehicles`)).
+    pub pressure_features: bool,
+    /// Vehicle-lanes of pressure that map to tanh(1) ≈ 0.76 in the pressure features.
+    pub pressure_scale_vehicles: f64,
 }
 
 /// How an observation gives the intersection's own phase.
@@ -370,6 +377,11 @@ pub enum PhaseEncoding {
 impl ObservationConfig {
     /// Features of one intersection's observation.
     pub fn dim(&self) -> usize {
+        self.base_dim() + if self.pressure_features { crate::signal::PHASE_COUNT } else { 0 }
+    }
+
+    /// Features before the pressure features: the paper's, with the own phase as configured.
+    pub fn base_dim(&self) -> usize {
         match self.phase_encoding {
             PhaseEncoding::Ordinal => crate::observation::OBSERVATION_DIM,
             PhaseEncoding::OneHot => crate::observation::OBSERVATION_DIM + crate::signal::PHASE_COUNT - 1,
@@ -385,6 +397,8 @@ impl Default for ObservationConfig {
             queue_norm_vehicles: 10.0,
             halting_speed_mps: 0.1,
             phase_encoding: PhaseEncoding::Ordinal,
+            pressure_features: false,
+            pressure_scale_vehicles: 20.0,
         }
     }
 }

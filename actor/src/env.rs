@@ -112,6 +112,8 @@ pub struct Environment {
     totals: (u64, u64, u64),
     /// Wall time spent inside the backend's `step` (SUMO plus the round trip).
     backend_wall: std::time::Duration,
+    /// Turn ratios of the current demand, when observations carry the phases' pressures.
+    turn_ratios: Option<Vec<[f64; 4]>>,
 }
 
 impl Environment {
@@ -154,6 +156,11 @@ impl Environment {
             .collect();
         let demand = DemandGenerator::new(Routes::new(&world.network), matrix, seed);
         let traffic = Traffic::new(world.network.clone(), world.config.observation.halting_speed_mps);
+        let turn_ratios = world
+            .config
+            .observation
+            .pressure_features
+            .then(|| crate::controller::turn_ratios(&world.network, &demand));
         let mut env = Self {
             sim,
             signals,
@@ -173,6 +180,7 @@ impl Environment {
             time: 0.0,
             totals: (0, 0, 0),
             backend_wall: std::time::Duration::ZERO,
+            turn_ratios,
         };
         env.refresh_observation();
         Ok(env)
@@ -222,6 +230,9 @@ impl Environment {
     pub fn set_demand(&mut self, matrix: OdMatrix) -> Result<(), EnvError> {
         matrix.validate(&self.world.network.grid)?;
         self.demand.set_matrix(matrix);
+        if self.turn_ratios.is_some() {
+            self.turn_ratios = Some(crate::controller::turn_ratios(&self.world.network, &self.demand));
+        }
         Ok(())
     }
 
@@ -304,6 +315,17 @@ impl Environment {
             &mut self.output.rewards,
         );
         self.output.team_reward = self.output.rewards.iter().sum();
+        if let Some(ratios) = &self.turn_ratios {
+            let (dim, base) = (w.config.observation.dim(), w.config.observation.base_dim());
+            let saturation = w.config.controllers.max_pressure.saturation_flow_vphpl;
+            let scale = saturation * w.config.observation.pressure_scale_vehicles;
+            for j in 0..self.signals.len() {
+                let pressures = crate::controller::phase_pressures(&w.network, &self.traffic, ratios, saturation, j);
+                for (slot, p) in self.output.observations[j * dim + base..(j + 1) * dim].iter_mut().zip(pressures) {
+                    *slot = (p / scale).tanh() as f32;
+                }
+            }
+        }
         for (mask, s) in self.output.can_act.iter_mut().zip(&self.signals) {
             *mask = s.can_act();
         }

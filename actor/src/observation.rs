@@ -21,7 +21,8 @@
 //! 0, 0, 0 (the phase value 0 is what marks it missing, since a real phase is at least 1/8).
 //! With `observation.phase_encoding = "one-hot"` the intersection's own phase value becomes 8
 //! values, 1 for its phase and 0 for the others (86 features in all), so that "the phase I
-//! show" is one input per phase instead of a position on a scale.
+//! show" is one input per phase instead of a position on a scale. With
+//! `observation.pressure_features` the environment appends each phase's max-pressure (8 more).
 //!
 //! **Reward** of intersection i: r_i = κ_s·s_i − κ_q·q̄_i, with s_i the mean speed of all vehicles
 //! on its incoming lanes ÷ speed limit, at most 1 (1 when they are empty) and q̄_i the mean of its eight
@@ -162,7 +163,7 @@ pub fn observe(
                 k += 1;
             }
         }
-        debug_assert_eq!(k, dim);
+        debug_assert_eq!(k, obs.base_dim());
         let s = if all.vehicles == 0 { 1.0 } else { (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0) };
         let q = queue_sum / (2 * Side::ALL.len()) as f64;
         rewards[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;

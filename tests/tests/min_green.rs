@@ -41,9 +41,9 @@ fn run(world: &std::sync::Arc<World>, mut decider: Decider, seconds: u32) -> (u3
         }
         let before: Vec<Interval> = env.signals().iter().map(|s| s.interval()).collect();
         env.step(&decisions).unwrap();
-        for j in 0..n {
+        for (j, &was) in before.iter().enumerate() {
             let after = env.signals()[j].interval();
-            if let (Interval::Green { phase, elapsed }, Interval::Clearance { .. }) = (before[j], after) {
+            if let (Interval::Green { phase, elapsed }, Interval::Clearance { .. }) = (was, after) {
                 // `elapsed` seconds of green were shown before the decision that ended it.
                 switches += 1;
                 shortest = shortest.min(elapsed);

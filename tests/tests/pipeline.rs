@@ -37,7 +37,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert!(stdout.contains("\"report\""), "no report line: {stdout}");
 
     // Every stage finished and recorded what it did.
-    for stage in ["baseline", "estimator", "dr-marl", "dr-marl-cotrain"] {
+    for stage in ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain"] {
         let done: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join(stage).join("done.json")).unwrap()).unwrap();
         assert!(done["simulated_s"].as_u64().unwrap() > 0, "{stage}: {done}");
@@ -50,13 +50,14 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     // DR-MARL continues the baseline's version count (initialised from it).
     assert!(dr["version"].as_u64().unwrap() >= baseline["version"].as_u64().unwrap() + 2, "{dr}");
 
-    // The baseline stage ran the even demand only, from t = 0: every episode line of its actors
-    // says so (no warm-up, every window the baseline), and its first update was a demonstration
-    // of max-pressure (smoke.toml: `init = "max-pressure"`, one demonstration update).
+    // The baseline stage (and its clone part) ran the even demand only, from t = 0: every episode
+    // line of its actors says so (no warm-up, every window the baseline), and the clone's update
+    // trained on max-pressure's demonstrations (smoke.toml: `init = "max-pressure"`, one
+    // demonstration update).
     let mut episodes = 0;
     let mut demonstrations = 0;
-    for actor in ["actor-0", "actor-1"] {
-        let log = std::fs::read_to_string(out.join(format!("baseline/logs/{actor}.log"))).unwrap();
+    for (stage, actor) in [("clone", "actor-0"), ("clone", "actor-1"), ("baseline", "actor-0"), ("baseline", "actor-1")] {
+        let log = std::fs::read_to_string(out.join(format!("{stage}/logs/{actor}.log"))).unwrap();
         for line in log.lines().filter(|l| l.contains("\"event\":\"episode\"")) {
             let e: serde_json::Value = serde_json::from_str(line).unwrap();
             assert_eq!(e["warmup_s"], 0, "{line}");
@@ -69,16 +70,16 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     }
     assert!(episodes >= 6, "the baseline's actors reported {episodes} episodes");
     assert!(demonstrations >= 2 && demonstrations < episodes, "{demonstrations} of {episodes} were demonstrations");
-    let updates = std::fs::read_to_string(out.join("baseline/updates.jsonl")).unwrap();
+    let updates = std::fs::read_to_string(out.join("clone/updates.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(updates.lines().next().unwrap()).unwrap();
     assert!(first["samples_demonstration"].as_u64().unwrap() > 0, "{first}");
     assert!(first["expert_agreement"].as_f64().is_some(), "{first}");
 
-    // results.csv: one row per controller, group and rollout (6 controllers × 9 groups × 1).
+    // results.csv: one row per controller, group and rollout (7 controllers × 9 groups × 1).
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
-    assert_eq!(rows.len(), 6 * 9, "{csv}");
-    for controller in ["fixed-time", "webster", "max-pressure", "marl", "dr-marl", "dr-marl-cotrain"] {
+    assert_eq!(rows.len(), 7 * 9, "{csv}");
+    for controller in ["fixed-time", "webster", "max-pressure", "mp-clone", "marl", "dr-marl", "dr-marl-cotrain"] {
         assert_eq!(rows.iter().filter(|r| r.starts_with(&format!("{controller},"))).count(), 9, "{controller}");
     }
     // The records are real rollouts: traffic moved and was measured.
@@ -119,7 +120,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         figures += 1;
     }
     // Queue and speed per controller (12), worst groups (2), estimator weights, training.
-    assert_eq!(figures, 6 * 2 + 2 + 1 + 1, "{report}");
+    assert_eq!(figures, 7 * 2 + 2 + 1 + 1, "{report}");
     for f in learner::pipeline::report::FIGURES {
         assert!(report.contains(f), "report.md does not show {f}");
     }
@@ -128,7 +129,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     let again = pipeline(&out);
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success(), "{stderr}");
-    assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 4, "{stderr}");
+    assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 5, "{stderr}");
     assert!(stderr.contains("0 jobs to run"), "{stderr}");
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -1,9 +1,11 @@
 use super::Controller;
 use crate::config::MaxPressureConfig;
+use crate::demand::DemandGenerator;
 use crate::env::Environment;
 use crate::grid::Turn;
-use crate::network::EdgeKind;
-use crate::signal::Phase;
+use crate::network::{EdgeKind, Network};
+use crate::signal::{PHASE_COUNT, Phase};
+use crate::traffic::Traffic;
 
 /// Max-pressure control (P. Varaiya, "Max pressure control of a network of signalized
 /// intersections", Transportation Research Part C 36, 2013, 177–195).
@@ -26,28 +28,35 @@ pub struct MaxPressure {
 impl MaxPressure {
     pub fn new(env: &Environment) -> Self {
         let world = env.world();
-        let network = &world.network;
-        let flows = env.demand().routes().turn_flows(env.demand().matrix());
-        let ratios = network
-            .edges
-            .iter()
-            .enumerate()
-            .map(|(e, edge)| {
-                let mut r = [0.0; 4];
-                for (k, &(_, to)) in edge.next.iter().enumerate() {
-                    r[k] = flows.get(&(e, to)).copied().unwrap_or(0.0);
-                }
-                let total: f64 = r.iter().sum();
-                if total > 0.0 {
-                    r.iter_mut().for_each(|x| *x /= total);
-                } else if !edge.next.is_empty() {
-                    r = [1.0 / edge.next.len() as f64; 4];
-                }
-                r
-            })
-            .collect();
-        Self { config: world.config.controllers.max_pressure.clone(), ratios }
+        Self {
+            config: world.config.controllers.max_pressure.clone(),
+            ratios: turn_ratios(&world.network, env.demand()),
+        }
     }
+}
+
+/// `ratios[e][k]`: the share of edge e's traffic that takes `e.next[k]`, from the demand's turn
+/// flows (even shares where the demand sends nothing).
+pub fn turn_ratios(network: &Network, demand: &DemandGenerator) -> Vec<[f64; 4]> {
+    let flows = demand.routes().turn_flows(demand.matrix());
+    network
+        .edges
+        .iter()
+        .enumerate()
+        .map(|(e, edge)| {
+            let mut r = [0.0; 4];
+            for (k, &(_, to)) in edge.next.iter().enumerate() {
+                r[k] = flows.get(&(e, to)).copied().unwrap_or(0.0);
+            }
+            let total: f64 = r.iter().sum();
+            if total > 0.0 {
+                r.iter_mut().for_each(|x| *x /= total);
+            } else if !edge.next.is_empty() {
+                r = [1.0 / edge.next.len() as f64; 4];
+            }
+            r
+        })
+        .collect()
 }
 
 /// Lanes serving each turn (see `netgen::LANE_CONNECTIONS`).
@@ -58,46 +67,64 @@ fn lanes_for(turn: Turn) -> f64 {
     }
 }
 
+/// The pressure of every phase at intersection `j` (see [`MaxPressure`]), in veh/h of
+/// saturation flow × vehicles.
+pub fn phase_pressures(
+    network: &Network,
+    traffic: &Traffic,
+    ratios: &[[f64; 4]],
+    saturation_flow_vphpl: f64,
+    j: usize,
+) -> [f64; PHASE_COUNT] {
+    let intersection = &network.intersections[j];
+    let mut pressures = [0.0; PHASE_COUNT];
+    for (slot, phase) in pressures.iter_mut().zip(Phase::ALL) {
+        let mut pressure = 0.0;
+        for &l in &intersection.incoming {
+            let edge = &network.edges[l];
+            let Some((_, side)) = edge.downstream else {
+                continue;
+            };
+            let queued = traffic.turns(l);
+            for (k, &(turn, m)) in edge.next.iter().enumerate() {
+                if !phase.serves(side, turn) {
+                    continue;
+                }
+                let downstream = match network.edges[m].kind {
+                    EdgeKind::Outbound(_) => 0.0,
+                    _ => {
+                        let x = traffic.turns(m);
+                        (0..network.edges[m].next.len()).map(|p| ratios[m][p] * x[p] as f64).sum()
+                    }
+                };
+                let weight = queued[k] as f64 - downstream;
+                pressure += lanes_for(turn) * saturation_flow_vphpl * weight;
+            }
+        }
+        *slot = pressure;
+    }
+    pressures
+}
+
 impl Controller for MaxPressure {
     fn decide(&mut self, env: &Environment, decisions: &mut [Option<Phase>]) {
         let network = &env.world().network;
-        let traffic = env.traffic();
-        for (j, intersection) in network.intersections.iter().enumerate() {
+        for (j, decision) in decisions.iter_mut().enumerate().take(network.intersections.len()) {
             let signal = &env.signals()[j];
-            decisions[j] = None;
+            *decision = None;
             if !signal.can_act() {
                 continue;
             }
-            let mut best = (f64::NEG_INFINITY, signal.phase());
+            let pressures =
+                phase_pressures(network, env.traffic(), &self.ratios, self.config.saturation_flow_vphpl, j);
             let current = signal.phase();
-            for phase in Phase::ALL {
-                let mut pressure = 0.0;
-                for &l in &intersection.incoming {
-                    let edge = &network.edges[l];
-                    let Some((_, side)) = edge.downstream else {
-                        continue;
-                    };
-                    let queued = traffic.turns(l);
-                    for (k, &(turn, m)) in edge.next.iter().enumerate() {
-                        if !phase.serves(side, turn) {
-                            continue;
-                        }
-                        let downstream = match network.edges[m].kind {
-                            EdgeKind::Outbound(_) => 0.0,
-                            _ => {
-                                let x = traffic.turns(m);
-                                (0..network.edges[m].next.len()).map(|p| self.ratios[m][p] * x[p] as f64).sum()
-                            }
-                        };
-                        let weight = queued[k] as f64 - downstream;
-                        pressure += lanes_for(turn) * self.config.saturation_flow_vphpl * weight;
-                    }
-                }
-                if pressure > best.0 || (pressure == best.0 && phase == current) {
-                    best = (pressure, phase);
+            let mut best = (f64::NEG_INFINITY, current);
+            for (phase, &pressure) in Phase::ALL.iter().zip(&pressures) {
+                if pressure > best.0 || (pressure == best.0 && *phase == current) {
+                    best = (pressure, *phase);
                 }
             }
-            decisions[j] = Some(best.1);
+            *decision = Some(best.1);
         }
     }
 }

@@ -9,7 +9,7 @@ mod max_pressure;
 mod webster;
 
 pub use fixed_time::FixedTime;
-pub use max_pressure::MaxPressure;
+pub use max_pressure::{MaxPressure, phase_pressures, turn_ratios};
 pub use webster::{Webster, webster_plan};
 
 use crate::env::Environment;

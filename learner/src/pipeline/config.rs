@@ -62,6 +62,9 @@ pub struct ActorSettings {
     /// `observation.phase_encoding`: `ordinal` (the paper's 79 features) or `one-hot` (86).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub phase_encoding: Option<String>,
+    /// `observation.pressure_features`: append each phase's max-pressure (8 more features).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pressure_features: Option<bool>,
 }
 
 impl ActorSettings {
@@ -77,12 +80,16 @@ impl ActorSettings {
         if let Some(p) = &self.phase_encoding {
             out.push(format!("observation.phase_encoding={p}"));
         }
+        if let Some(p) = self.pressure_features {
+            out.push(format!("observation.pressure_features={p}"));
+        }
         out.into_iter().flat_map(|o| ["--set".to_owned(), o]).collect()
     }
 
     /// Features of an observation under these settings (the actor's `ObservationConfig::dim`).
     pub fn obs_dim(&self) -> usize {
-        if self.phase_encoding.as_deref() == Some("one-hot") { 86 } else { 79 }
+        let base = if self.phase_encoding.as_deref() == Some("one-hot") { 86 } else { 79 };
+        base + if self.pressure_features == Some(true) { 8 } else { 0 }
     }
 
     /// Actions of the policy under these settings (the actor's `ActionEncoding::count`).
@@ -316,6 +323,11 @@ mod tests {
         assert_eq!((paper.dr_marl.horizon_s, paper.dr_marl.rollouts, paper.dr_marl.updates), (9600, 2, 400));
         assert_eq!((paper.evaluation.rollouts, paper.evaluation.seconds, paper.evaluation.groups.len()), (10, 3600, 9));
         assert_eq!(paper.run.window_s, 600);
+        // The paper's encodings and baseline protocol: 79 features, 8 phase actions, scratch, no
+        // warm-up before the even demand.
+        assert_eq!((paper.actor.obs_dim(), paper.actor.action_count()), (79, 8));
+        assert_eq!((paper.baseline.init, paper.baseline.warmup_s), (BaselineInit::Scratch, 0));
+        assert_eq!(paper.actor.min_green_s, Some(10));
     }
 
     #[test]

@@ -2,7 +2,10 @@
 //! stage run by the real service (a learner, a scheduler and actor processes on this host), then
 //! the report.
 //!
-//! 1. `baseline`: PPO from scratch on the even demand (the scheduler in `fixed --even` mode).
+//! 1. `baseline`: PPO from scratch on the even demand (the scheduler in `fixed --even` mode);
+//!    with `baseline.init = "max-pressure"` first `clone`: `demonstration_updates` updates on
+//!    max-pressure's demonstrations (evaluated as `mp-clone`), from whose checkpoint the baseline
+//!    resumes with a decaying cloning term on max-pressure's relabelled decisions.
 //! 2. `estimator`: the CB-WCE trained by the scheduler (`training` mode) from the window reports
 //!    of actors that run the frozen baseline policy (`--frozen-policy`, nothing streamed).
 //! 3. `dr-marl`: PPO fine-tuning initialised from the baseline (`serve-train --init`) while the
@@ -58,7 +61,7 @@ pub struct ReportArgs {
 /// Rebuilds the report of a pipeline run from its files; returns the report's path.
 pub fn rebuild_report(args: ReportArgs) -> Result<PathBuf, PipelineError> {
     let config = PipelineConfig::load(&args.out.join("pipeline.toml"))?;
-    let stages: Vec<StageDone> = ["baseline", "estimator", "dr-marl", "dr-marl-cotrain"]
+    let stages: Vec<StageDone> = ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain"]
         .iter()
         .map(|s| args.out.join(s))
         .filter(|d| d.join("done.json").is_file())
@@ -131,7 +134,12 @@ pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineErr
         })?,
     };
     let p = Pipeline { config, out, bin_dir, token: random_token()? };
-    let baseline = p.stage("baseline", stop, |p, stop| p.baseline(stop))?;
+    let clone = if p.config.baseline.init == BaselineInit::MaxPressure {
+        Some(p.stage("clone", stop, |p, stop| p.baseline(true, stop))?)
+    } else {
+        None
+    };
+    let baseline = p.stage("baseline", stop, |p, stop| p.baseline(false, stop))?;
     let estimator = p.stage("estimator", stop, |p, stop| p.estimator(stop))?;
     let dr = p.stage("dr-marl", stop, |p, stop| p.dr_marl(false, stop))?;
     let cotrain = if p.config.dr_marl.co_train {
@@ -139,8 +147,9 @@ pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineErr
     } else {
         None
     };
-    p.evaluation(cotrain.is_some(), stop)?;
-    let stages: Vec<StageDone> = [Some(baseline), Some(estimator), Some(dr), cotrain].into_iter().flatten().collect();
+    p.evaluation(clone.is_some(), cotrain.is_some(), stop)?;
+    let stages: Vec<StageDone> =
+        [clone, Some(baseline), Some(estimator), Some(dr), cotrain].into_iter().flatten().collect();
     report::write(&p.out, &p.config, &stages)
 }
 
@@ -206,7 +215,7 @@ impl Pipeline {
         let mut learner = self.config.learner.clone();
         learner.model.obs_dim = self.config.actor.obs_dim();
         learner.model.action_count = self.config.actor.action_count();
-        if stage == "baseline" && self.config.baseline.init == BaselineInit::MaxPressure {
+        if matches!(stage, "clone" | "baseline") && self.config.baseline.init == BaselineInit::MaxPressure {
             let b = &self.config.baseline;
             learner.ppo.bc_coef = b.bc_coef;
             learner.ppo.bc_decay_from_update = b.demonstration_updates;
@@ -332,19 +341,25 @@ impl Pipeline {
         simulated_steps(&cluster.drain())
     }
 
-    fn baseline(&self, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
-        let stage = "baseline";
+    /// Stage 1, or with `init = "max-pressure"` its first part (`clone`: the demonstration
+    /// updates, whose checkpoint the evaluation runs as `mp-clone`) when `clone` is set; the
+    /// baseline then resumes from the clone's checkpoint.
+    fn baseline(&self, clone: bool, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
+        let stage = if clone { "clone" } else { "baseline" };
         let b = &self.config.baseline;
         let checkpoints = self.dir(stage).join("checkpoints");
+        let cloned = self.dir("clone").join("checkpoints");
         let mut cluster = Cluster::new(&self.dir(stage).join("logs"), &self.token)?;
         let config = self.learner_config(stage, b.rollouts, b.horizon_s, false)?;
-        let resume = checkpoints.join("LATEST").is_file();
         let mut args: Vec<&std::ffi::OsStr> = vec!["--checkpoint-dir".as_ref(), checkpoints.as_os_str()];
-        if resume {
+        if checkpoints.join("LATEST").is_file() {
             args.extend(["--resume".as_ref(), checkpoints.as_os_str()]);
+        } else if !clone && cloned.join("LATEST").is_file() {
+            args.extend(["--resume".as_ref(), cloned.as_os_str()]);
         } else {
             args.extend(["--config".as_ref(), config.as_os_str()]);
         }
+        let target = if clone { b.demonstration_updates } else { b.updates };
         let learner = self.start_learner(&mut cluster, stop, &args)?;
         let scheduler =
             self.start_scheduler(&mut cluster, stop, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
@@ -364,7 +379,7 @@ impl Pipeline {
             actor_args.extend(expert);
         }
         self.start_actors(&mut cluster, b.horizon_s, b.warmup_s, &actor_args)?;
-        let reached = self.train_until(stage, &mut cluster, b.updates, stop);
+        let reached = self.train_until(stage, &mut cluster, target, stop);
         let simulated = Self::finish(&mut cluster);
         Ok((reached?, simulated))
     }
@@ -479,11 +494,14 @@ impl Pipeline {
 
     /// Every (controller, group) job; each job's records land in
     /// `DIR/evaluation/<controller>-group-<k>.jsonl` once the job completed.
-    fn evaluation(&self, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
+    fn evaluation(&self, clone: bool, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
         let e = &self.config.evaluation;
         let dir = self.dir("evaluation");
         std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
         let mut controllers: Vec<(String, Option<PathBuf>)> = e.classical.iter().map(|c| (c.clone(), None)).collect();
+        if clone {
+            controllers.push(("mp-clone".into(), Some(self.dir("clone").join("checkpoints"))));
+        }
         controllers.push(("marl".into(), Some(self.dir("baseline").join("checkpoints"))));
         controllers.push(("dr-marl".into(), Some(self.dir("dr-marl").join("checkpoints"))));
         if co_train {

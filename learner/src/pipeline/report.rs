@@ -117,10 +117,11 @@ fn controller_order(records: &Records) -> Vec<String> {
         "fixed-time" => 0,
         "webster" => 1,
         "max-pressure" => 2,
-        "marl" => 3,
-        "dr-marl" => 4,
-        "dr-marl-cotrain" => 5,
-        _ => 6,
+        "mp-clone" => 3,
+        "marl" => 4,
+        "dr-marl" => 5,
+        "dr-marl-cotrain" => 6,
+        _ => 7,
     };
     let mut names: Vec<String> = records.keys().cloned().collect();
     names.sort_by_key(|n| (rank(n), n.clone()));
@@ -168,11 +169,23 @@ fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
          over the horizon; speed = mean speed of the vehicles in the network (m/s), averaged over the horizon.\n",
         e.rollouts, e.seconds, e.seed
     );
-    let _ = writeln!(md, "## Budget\n\n| stage | wall (s) | simulated (s) | version reached |\n|---|---:|---:|---:|");
+    signal_timing(md, config);
+    let _ = writeln!(
+        md,
+        "## Budget\n\n| stage | wall (s) | simulated (s) | version reached | warm-up share of each episode |\n|---|---:|---:|---:|---:|"
+    );
     let mut simulated = 0;
     for s in stages {
         simulated += s.simulated_s;
-        let _ = writeln!(md, "| {} | {:.0} | {} | {} |", s.stage, s.wall_s, s.simulated_s, s.version);
+        // Warm-up seconds are simulated but never trained on (nor estimated from).
+        let (warmup, horizon) = match s.stage.as_str() {
+            "clone" | "baseline" => (config.baseline.warmup_s, config.baseline.horizon_s),
+            "estimator" => (config.run.warmup_s, config.estimator.horizon_s),
+            _ => (config.run.warmup_s, config.dr_marl.horizon_s),
+        };
+        let share = 100.0 * warmup as f64 / (warmup + horizon).max(1) as f64;
+        let _ =
+            writeln!(md, "| {} | {:.0} | {} | {} | {share:.1} % |", s.stage, s.wall_s, s.simulated_s, s.version);
     }
     let _ = writeln!(
         md,
@@ -180,6 +193,37 @@ fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
          (3000 × 10 × 900 s + 50 × 8 × 9600 s + 400 × 2 × 9600 s). Resolved configuration: `pipeline.toml`; \
          checkpoints under `*/checkpoints/`.\n",
         100.0 * simulated as f64 / PAPER_SIMULATED_S as f64
+    );
+}
+
+/// The one signal timing every controller ran under (the actor file with the `[actor]`
+/// settings applied) and the policy's encodings.
+fn signal_timing(md: &mut String, config: &PipelineConfig) {
+    let file = &config.run.actor_config;
+    let table: Option<toml::Table> = std::fs::read_to_string(file).ok().and_then(|t| toml::from_str(&t).ok());
+    let signal = table.as_ref().and_then(|t| t.get("signal")).and_then(|s| s.as_table());
+    let value = |key: &str| signal.and_then(|s| s.get(key)).and_then(|v| v.as_integer());
+    let min_green = config.actor.min_green_s.map(i64::from).or_else(|| value("min_green_s"));
+    let show = |v: Option<i64>| v.map_or_else(|| "the actor's default".to_owned(), |v| format!("{v} s"));
+    let _ = writeln!(
+        md,
+        "Signal timing, the same for every controller (fixed-time, Webster, max-pressure and the learned \
+         policies): minimum green {}, yellow {}, all-red {} (`{}` with the `[actor]` settings). Policy \
+         actions: {}; own phase: {}; pressure features: {}. Baseline start: {}.\n",
+        show(min_green),
+        show(value("yellow_s")),
+        show(value("all_red_s")),
+        file.display(),
+        config.actor.actions.as_deref().unwrap_or("phases"),
+        config.actor.phase_encoding.as_deref().unwrap_or("ordinal"),
+        if config.actor.pressure_features == Some(true) { "yes" } else { "no" },
+        match config.baseline.init {
+            super::config::BaselineInit::Scratch => "from scratch".to_owned(),
+            super::config::BaselineInit::MaxPressure => format!(
+                "cloned from max-pressure ({} demonstration updates, then a cloning weight of {} decaying to 0 over {} updates)",
+                config.baseline.demonstration_updates, config.baseline.bc_coef, config.baseline.bc_decay_updates
+            ),
+        },
     );
 }
 
