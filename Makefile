@@ -3,7 +3,8 @@ SUMO_VERSION := 1.28.0
 VENV := .venv
 CARGO ?= cargo
 
-.PHONY: run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+ABLATION_OUT ?= results/ablation
+.PHONY: ablate run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, about 35 minutes on 2 quiet
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -16,6 +17,12 @@ run: sumo build
 ## smoke: the same pipeline on the smoke budget (about a minute), into results/smoke.
 smoke: sumo build
 	./target/release/learner pipeline --config configs/smoke.toml --out results/smoke
+
+## ablate: the traffic ablation (configs/ablation.toml): each row one change against the quick
+## baseline on a shortened budget, trained and evaluated on groups 0-8; a table and a figure.
+## ROWS=name,name runs a subset.
+ablate: sumo build
+	./target/release/learner ablate --config configs/ablation.toml --out $(ABLATION_OUT) $(if $(ROWS),--rows "$(ROWS)")
 
 ## train: baseline PPO only, with the launcher (a learner, a scheduler and 2 actors), 60 updates.
 train: sumo build

@@ -66,7 +66,8 @@ impl ActorConfig {
             None => (toml::Table::new(), PathBuf::from("<defaults>")),
         };
         for item in overrides {
-            apply_override(&mut table, item)?;
+            learner::config::toml_override(&mut table, item)
+                .map_err(|message| ConfigError::Override { item: item.clone(), message })?;
         }
         let mut config: ActorConfig = table.try_into().map_err(|e: toml::de::Error| {
             let message = e.to_string();
@@ -158,29 +159,6 @@ impl ActorConfig {
         }
         Ok(())
     }
-}
-
-/// Sets `a.b.c=VALUE` in `table`, creating the tables on the way.
-fn apply_override(table: &mut toml::Table, item: &str) -> Result<(), ConfigError> {
-    let fail = |message: &str| ConfigError::Override { item: item.to_owned(), message: message.to_owned() };
-    let (key, raw) = item.split_once('=').ok_or_else(|| fail("expected KEY=VALUE, e.g. signal.min_green_s=10"))?;
-    let path: Vec<&str> = key.trim().split('.').collect();
-    if path.iter().any(|p| p.is_empty()) {
-        return Err(fail("the key has an empty part"));
-    }
-    let raw = raw.trim();
-    let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
-    let (last, tables) = path.split_last().expect("split yields at least one part");
-    let mut at = table;
-    for part in tables {
-        let entry = at.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        at = entry.as_table_mut().ok_or_else(|| fail(&format!("`{part}` is not a table")))?;
-    }
-    at.insert(last.to_string(), value);
-    Ok(())
 }
 
 fn positive(field: &'static str, value: f64) -> Result<(), ConfigError> {

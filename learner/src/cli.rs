@@ -36,6 +36,9 @@ pub enum Command {
     Pipeline(crate::pipeline::PipelineArgs),
     /// Rebuild the report of a pipeline run from its output folder.
     Report(crate::pipeline::ReportArgs),
+    /// The traffic ablation: one row per change against a base pipeline configuration, each
+    /// trained and evaluated on a shortened budget; writes a table and a figure.
+    Ablate(crate::pipeline::ablate::AblateArgs),
     /// A 600-step × 9-agent chunk into the ingest over gRPC and over shared memory: throughput
     /// and latency, JSON lines.
     BenchTransport(crate::service::bench_transport::TransportBenchArgs),
@@ -144,6 +147,10 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
         Command::Pipeline(args) => {
             let report = crate::pipeline::run(args, stop).map_err(std::io::Error::other)?;
             writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+        }
+        Command::Ablate(args) => {
+            let table = crate::pipeline::ablate::run(args, stop).map_err(std::io::Error::other)?;
+            writeln!(out, "{}", serde_json::json!({"event": "ablation", "path": table}))?;
         }
         Command::Report(args) => {
             let report = crate::pipeline::rebuild_report(args).map_err(std::io::Error::other)?;

@@ -141,7 +141,7 @@ impl EnvThread {
                         "steps": self.config.horizon, "steps_per_s": self.config.horizon as f64 / wall,
                         "warmup_s": if matches!(self.demand, DemandSource::Scheduler { .. }) { self.config.warmup_s } else { 0 },
                         "warmup_demand": summary.warmup_demand, "window_demands": summary.demands,
-                        "demonstration": summary.demonstration,
+                        "demonstration": summary.demonstration, "clearance_share": summary.clearance_share,
                     }));
                     if let Err(error) = env.close() {
                         tracing::warn!(%error, "SUMO did not close cleanly");
@@ -328,6 +328,7 @@ impl EnvThread {
         chunk.demonstration = demonstration;
         // The kind of demand of every window (and of the warm-up), for the episode's line.
         let mut demands: Vec<&'static str> = Vec::new();
+        let mut clearance_seconds = 0u64;
         let warmup_demand = match (&self.demand, self.config.warmup_demand) {
             (DemandSource::Baseline, _) | (_, WarmupDemand::Baseline) => "baseline",
             (DemandSource::Scheduler { .. }, WarmupDemand::RandomMixture) => "mixture",
@@ -382,6 +383,8 @@ impl EnvThread {
                 // Index 8 of the keep-or-phase encoding is no phase: the signal keeps its own.
                 *slot = Phase::from_index(a as usize);
             }
+            // Intersections in a clearance during the coming second (decided before the step).
+            clearance_seconds += env.signals().iter().filter(|s| s.in_clearance()).count() as u64;
             let out = env.step(&decisions)?;
             window.add(&out.metrics.intersections, out.metrics.waiting_s);
             let truncated = t + 1 == horizon;
@@ -440,7 +443,8 @@ impl EnvThread {
             };
             self.next_window(env, report, &mut demands)?;
         }
-        Ok(EpisodeSummary { reward_sum, demonstration, warmup_demand, demands })
+        let clearance_share = clearance_seconds as f64 / (horizon * n).max(1) as f64;
+        Ok(EpisodeSummary { reward_sum, demonstration, warmup_demand, demands, clearance_share })
     }
 }
 
@@ -450,6 +454,8 @@ struct EpisodeSummary {
     demonstration: bool,
     warmup_demand: &'static str,
     demands: Vec<&'static str>,
+    /// Share of the episode's intersection-seconds spent in a clearance.
+    clearance_share: f64,
 }
 
 /// The action index of the expert's decision: its phase, or with the keep action (index 8) that

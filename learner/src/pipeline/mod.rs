@@ -19,6 +19,7 @@
 //! written (renamed into place) only when the job completed. `DIR/pipeline.toml` is the resolved
 //! configuration; a second run with a different configuration into the same DIR is refused.
 
+pub mod ablate;
 pub mod cluster;
 pub mod config;
 pub mod report;
@@ -114,26 +115,8 @@ pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineErr
     let config = PipelineConfig::load(&args.config)?;
     let out = args.out.clone();
     std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
-    let resolved = toml::to_string(&config)
-        .map_err(|e| PipelineError::Config { path: args.config.clone(), message: e.to_string() })?;
-    let resolved_path = out.join("pipeline.toml");
-    match std::fs::read_to_string(&resolved_path) {
-        Ok(previous) if previous != resolved => {
-            return Err(PipelineError::Config {
-                path: resolved_path,
-                message: format!("{} was made with another configuration; use a new --out", out.display()),
-            });
-        }
-        Ok(_) => {}
-        Err(_) => write_atomic(&resolved_path, resolved.as_bytes())?,
-    }
-    let bin_dir = match &args.bin_dir {
-        Some(dir) => dir.clone(),
-        None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).ok_or_else(|| {
-            PipelineError::Child { name: "learner".into(), message: "cannot find its own folder".into() }
-        })?,
-    };
-    let p = Pipeline { config, out, bin_dir, token: random_token()? };
+    let p = Pipeline { config, out, bin_dir: bin_dir(args.bin_dir.as_deref())?, token: random_token()? };
+    p.check_resolved()?;
     let clone = if p.config.baseline.init == BaselineInit::MaxPressure {
         Some(p.stage("clone", stop, |p, stop| p.baseline(true, stop))?)
     } else {
@@ -153,11 +136,22 @@ pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineErr
     report::write(&p.out, &p.config, &stages)
 }
 
+#[derive(Clone)]
 struct Pipeline {
     config: PipelineConfig,
     out: PathBuf,
     bin_dir: PathBuf,
     token: String,
+}
+
+/// The folder of the `actor` and `scheduler` binaries: `dir`, or this binary's own.
+fn bin_dir(dir: Option<&Path>) -> Result<PathBuf, PipelineError> {
+    match dir {
+        Some(dir) => Ok(dir.to_path_buf()),
+        None => std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).ok_or_else(|| {
+            PipelineError::Child { name: "learner".into(), message: "cannot find its own folder".into() }
+        }),
+    }
 }
 
 /// The actors' final `stopped` lines: simulated seconds stepped.
@@ -168,6 +162,22 @@ fn simulated_steps(events: &[Event]) -> u64 {
 impl Pipeline {
     fn dir(&self, stage: &str) -> PathBuf {
         self.out.join(stage)
+    }
+
+    /// Writes the resolved configuration to `OUT/pipeline.toml`, or refuses when the folder was
+    /// made with another one.
+    fn check_resolved(&self) -> Result<(), PipelineError> {
+        let resolved_path = self.out.join("pipeline.toml");
+        let resolved = toml::to_string(&self.config)
+            .map_err(|e| PipelineError::Config { path: resolved_path.clone(), message: e.to_string() })?;
+        match std::fs::read_to_string(&resolved_path) {
+            Ok(previous) if previous != resolved => Err(PipelineError::Config {
+                path: resolved_path,
+                message: format!("{} was made with another configuration; use a new --out", self.out.display()),
+            }),
+            Ok(_) => Ok(()),
+            Err(_) => write_atomic(&resolved_path, resolved.as_bytes()),
+        }
     }
 
     /// Runs `body` unless the stage is done; records its `done.json`.
@@ -496,8 +506,6 @@ impl Pipeline {
     /// `DIR/evaluation/<controller>-group-<k>.jsonl` once the job completed.
     fn evaluation(&self, clone: bool, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
         let e = &self.config.evaluation;
-        let dir = self.dir("evaluation");
-        std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
         let mut controllers: Vec<(String, Option<PathBuf>)> = e.classical.iter().map(|c| (c.clone(), None)).collect();
         if clone {
             controllers.push(("mp-clone".into(), Some(self.dir("clone").join("checkpoints"))));
@@ -507,8 +515,17 @@ impl Pipeline {
         if co_train {
             controllers.push(("dr-marl-cotrain".into(), Some(self.dir("dr-marl-cotrain").join("checkpoints"))));
         }
+        self.evaluate(&controllers, stop)
+    }
+
+    /// Evaluates every (label, policy checkpoint or none for a classical controller) on every
+    /// configured group, `evaluation.workers` jobs at once; finished jobs are kept.
+    fn evaluate(&self, controllers: &[(String, Option<PathBuf>)], stop: &AtomicBool) -> Result<(), PipelineError> {
+        let e = &self.config.evaluation;
+        let dir = self.dir("evaluation");
+        std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
         let mut jobs = Vec::new();
-        for (label, policy) in &controllers {
+        for (label, policy) in controllers {
             for &group in &e.groups {
                 let path = dir.join(format!("{label}-group-{group}.jsonl"));
                 if !path.is_file() {

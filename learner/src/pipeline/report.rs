@@ -37,7 +37,7 @@ pub const FIGURES: [&str; 5] = [
 ];
 
 /// Evaluation records by controller, then group.
-type Records = BTreeMap<String, BTreeMap<u32, Vec<RolloutRecord>>>;
+pub(crate) type Records = BTreeMap<String, BTreeMap<u32, Vec<RolloutRecord>>>;
 
 /// Writes `report.md`, `results.csv` and the figures; returns the report's path.
 pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Result<PathBuf, PipelineError> {
@@ -86,7 +86,7 @@ fn register_font() -> Result<(), PipelineError> {
         .map_err(|_| PipelineError::Report("the bundled DejaVu Sans font does not load".into()))
 }
 
-fn load_records(dir: &Path) -> Result<Records, PipelineError> {
+pub(crate) fn load_records(dir: &Path) -> Result<Records, PipelineError> {
     let mut records = Records::new();
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| PipelineError::io(dir, e))?
