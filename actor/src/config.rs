@@ -74,7 +74,10 @@ impl ActorConfig {
             if overrides.is_empty() {
                 ConfigError::Parse { path: file.clone(), message }
             } else {
-                ConfigError::Parse { path: file.clone(), message: format!("{message} (with --set {})", overrides.join(" --set ")) }
+                ConfigError::Parse {
+                    path: file.clone(),
+                    message: format!("{message} (with --set {})", overrides.join(" --set ")),
+                }
             }
         })?;
         if let Some(path) = path {
@@ -454,12 +457,7 @@ pub struct WebsterConfig {
 
 impl Default for WebsterConfig {
     fn default() -> Self {
-        Self {
-            saturation_flow_vphpl: 1800.0,
-            min_cycle_s: 40.0,
-            max_cycle_s: 150.0,
-            startup_lost_s: 2.0,
-        }
+        Self { saturation_flow_vphpl: 1800.0, min_cycle_s: 40.0, max_cycle_s: 150.0, startup_lost_s: 2.0 }
     }
 }
 

@@ -156,11 +156,8 @@ impl Environment {
             .collect();
         let demand = DemandGenerator::new(Routes::new(&world.network), matrix, seed);
         let traffic = Traffic::new(world.network.clone(), world.config.observation.halting_speed_mps);
-        let turn_ratios = world
-            .config
-            .observation
-            .pressure_features
-            .then(|| crate::controller::turn_ratios(&world.network, &demand));
+        let turn_ratios =
+            world.config.observation.pressure_features.then(|| crate::controller::turn_ratios(&world.network, &demand));
         let mut env = Self {
             sim,
             signals,

@@ -79,10 +79,8 @@ impl ModelConfig {
         {
             let mut values = vec![0.0f32; self.action_count];
             values[self.action_count - 1] = bias;
-            output.bias = Some(Param::from_tensor(Tensor::<1>::from_data(
-                TensorData::new(values, [self.action_count]),
-                device,
-            )));
+            output.bias =
+                Some(Param::from_tensor(Tensor::<1>::from_data(TensorData::new(values, [self.action_count]), device)));
         }
         ActorCritic {
             actor,

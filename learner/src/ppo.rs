@@ -215,8 +215,7 @@ impl PpoLearner {
         }
         stats.samples = flat.len();
         stats.samples_can_act = flat.can_act.iter().filter(|&&c| c).count();
-        stats.samples_demonstration =
-            flat.can_act.iter().zip(&flat.demonstration).filter(|&(&c, &d)| c && d).count();
+        stats.samples_demonstration = flat.can_act.iter().zip(&flat.demonstration).filter(|&(&c, &d)| c && d).count();
         stats.bc_coef = self.ppo.bc_coef_at(self.counters.updates);
         stats.policy_lag_max = lags.iter().copied().max().unwrap_or(0);
         stats.policy_lag_mean = lags.iter().map(|&l| l as f64).sum::<f64>() / lags.len() as f64;
@@ -482,14 +481,8 @@ impl PpoLearner {
         // every sample that could act and carries an expert action, with weight 1 on
         // demonstrations and `bc_coef` on the policy's own samples (DAgger-style relabelling).
         let clip = self.ppo.clip_coef as f32;
-        let pg_loss = clipped_policy_loss(
-            new_log_probs.clone(),
-            old_log_probs_t,
-            tensor1(advantages),
-            pg_mask_t,
-            pg_count,
-            clip,
-        );
+        let pg_loss =
+            clipped_policy_loss(new_log_probs.clone(), old_log_probs_t, tensor1(advantages), pg_mask_t, pg_count, clip);
         let v_loss = value_loss(new_values, tensor1(old_values), tensor1(returns), self.ppo.clip_vloss.then_some(clip));
         let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t, mask_count);
         let bc_loss = masked_mean(expert_log_probs.clone().neg(), bc_weight_t, expert_rows.len() as f32);

@@ -130,9 +130,7 @@ impl Trajectory {
                 return Err(BatchError::MissingFinalObservation { trajectory: index, step: t });
             }
         }
-        if let Some(&action) =
-            self.actions.iter().chain(&self.expert_actions).find(|&&a| a as usize >= action_count)
-        {
+        if let Some(&action) = self.actions.iter().chain(&self.expert_actions).find(|&&a| a as usize >= action_count) {
             return Err(BatchError::ActionOutOfRange { trajectory: index, action, action_count });
         }
         let finite = |field: &'static str, xs: &[f32]| {

@@ -52,7 +52,11 @@ fn run(world: &std::sync::Arc<World>, mut decider: Decider, seconds: u32) -> (u3
                     "intersection {j}: phase {phase:?} ended after {elapsed} s of green, below {MIN_GREEN_S}"
                 );
             }
-            if let Interval::Green { phase, .. } = after {
+            // A green held through the step was on show during it (the state of a second is set
+            // before it is simulated).
+            if let (Interval::Green { phase, .. }, Interval::Green { phase: still, .. }) = (was, after)
+                && phase == still
+            {
                 let shown = env.shown_signal_state(j).unwrap();
                 assert_eq!(shown, world.phases[j].green_state(phase), "intersection {j} shows its green");
             }

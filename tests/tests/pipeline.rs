@@ -56,7 +56,8 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     // demonstration update).
     let mut episodes = 0;
     let mut demonstrations = 0;
-    for (stage, actor) in [("clone", "actor-0"), ("clone", "actor-1"), ("baseline", "actor-0"), ("baseline", "actor-1")] {
+    for (stage, actor) in [("clone", "actor-0"), ("clone", "actor-1"), ("baseline", "actor-0"), ("baseline", "actor-1")]
+    {
         let log = std::fs::read_to_string(out.join(format!("{stage}/logs/{actor}.log"))).unwrap();
         for line in log.lines().filter(|l| l.contains("\"event\":\"episode\"")) {
             let e: serde_json::Value = serde_json::from_str(line).unwrap();

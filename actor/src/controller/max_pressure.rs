@@ -115,8 +115,7 @@ impl Controller for MaxPressure {
             if !signal.can_act() {
                 continue;
             }
-            let pressures =
-                phase_pressures(network, env.traffic(), &self.ratios, self.config.saturation_flow_vphpl, j);
+            let pressures = phase_pressures(network, env.traffic(), &self.ratios, self.config.saturation_flow_vphpl, j);
             let current = signal.phase();
             let mut best = (f64::NEG_INFINITY, current);
             for (phase, &pressure) in Phase::ALL.iter().zip(&pressures) {

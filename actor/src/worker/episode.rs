@@ -24,9 +24,9 @@ use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::convert::{Chunk, ChunkHeader};
 use tokio::sync::{mpsc, watch};
 
+use crate::controller::{Controller, MaxPressure};
 use crate::demand::OdMatrix;
 use crate::env::{EnvError, Environment, World};
-use crate::controller::{Controller, MaxPressure};
 use crate::rng::SplitMix64;
 use crate::scenarios::{ScenarioSet, TRAINING_GROUPS};
 use crate::signal::Phase;

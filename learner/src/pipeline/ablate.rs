@@ -133,7 +133,8 @@ fn row_config(base: &PipelineConfig, budget: &toml::Table, set: &toml::Table) ->
 }
 
 fn slug(name: &str) -> String {
-    let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect();
+    let s: String =
+        name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect();
     let s = s.split('-').filter(|p| !p.is_empty()).collect::<Vec<_>>().join("-");
     if s.is_empty() { "base".to_owned() } else { s }
 }
@@ -141,10 +142,8 @@ fn slug(name: &str) -> String {
 /// J_avg and J_worst of `metric` for `controller` over the groups it was evaluated on.
 fn j(records: &super::report::Records, controller: &str, metric: Metric) -> Result<(f64, f64), PipelineError> {
     let groups = records.get(controller).ok_or_else(|| PipelineError::Report(format!("no records of {controller}")))?;
-    let means: Vec<f64> = groups
-        .values()
-        .map(|rs| rs.iter().map(|r| metric.of(r)).sum::<f64>() / rs.len().max(1) as f64)
-        .collect();
+    let means: Vec<f64> =
+        groups.values().map(|rs| rs.iter().map(|r| metric.of(r)).sum::<f64>() / rs.len().max(1) as f64).collect();
     let a = aggregate(&means, metric, 1.0).ok_or_else(|| PipelineError::Report(format!("{controller}: no group")))?;
     Ok((a.j_avg, a.j_worst))
 }
@@ -160,8 +159,11 @@ fn row_result(row: &Row, out: &Path, reference: &Path, wall_s: f64) -> Result<Ro
         line: updates.lines().count(),
         message: e.to_string(),
     })?;
-    let change =
-        if row.set.is_empty() { "(none)".to_owned() } else { row.set.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ") };
+    let change = if row.set.is_empty() {
+        "(none)".to_owned()
+    } else {
+        row.set.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ")
+    };
     Ok(RowResult {
         name: row.name.clone(),
         change,
@@ -186,12 +188,23 @@ fn write_table(out: &Path, config: &Path, rows: &[RowResult]) -> Result<PathBuf,
     md.push_str(
         "| row | change | J_avg queue | J_worst queue | J_avg speed (m/s) | J_worst speed (m/s) | max-pressure J_avg / J_worst queue | can act at the end | wall (s) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
-    let mut csv = String::from("row,change,j_avg_queue,j_worst_queue,j_avg_speed,j_worst_speed,mp_j_avg_queue,mp_j_worst_queue,can_act,wall_s\n");
+    let mut csv = String::from(
+        "row,change,j_avg_queue,j_worst_queue,j_avg_speed,j_worst_speed,mp_j_avg_queue,mp_j_worst_queue,can_act,wall_s\n",
+    );
     for r in rows {
         let _ = writeln!(
             md,
             "| {} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} / {:.1} | {:.3} | {:.0} |",
-            r.name, r.change, r.queue.0, r.queue.1, r.speed.0, r.speed.1, r.reference_queue.0, r.reference_queue.1, r.can_act, r.wall_s
+            r.name,
+            r.change,
+            r.queue.0,
+            r.queue.1,
+            r.speed.0,
+            r.speed.1,
+            r.reference_queue.0,
+            r.reference_queue.1,
+            r.can_act,
+            r.wall_s
         );
         let _ = writeln!(
             csv,
@@ -225,7 +238,10 @@ fn figure(path: &Path, rows: &[RowResult]) -> Result<(), PipelineError> {
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let n = rows.len().max(1) as f64;
     let mut c = ChartBuilder::on(&root)
-        .caption("Traffic ablation: queue over groups 0–8 (bars: J_avg, J_worst; dots: max-pressure)", ("sans-serif", 22))
+        .caption(
+            "Traffic ablation: queue over groups 0–8 (bars: J_avg, J_worst; dots: max-pressure)",
+            ("sans-serif", 22),
+        )
         .margin(12)
         .x_label_area_size(90)
         .y_label_area_size(64)
@@ -240,14 +256,32 @@ fn figure(path: &Path, rows: &[RowResult]) -> Result<(), PipelineError> {
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(&e))?;
-    let avg = rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.48, r.queue.0)], BLUE.filled()));
-    c.draw_series(avg).map_err(|e| err(&e))?.label("J_avg").legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], BLUE.filled()));
-    let worst = rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.52, 0.0), (i as f64 + 0.85, r.queue.1)], RED.filled()));
-    c.draw_series(worst).map_err(|e| err(&e))?.label("J_worst").legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], RED.filled()));
+    let avg = rows
+        .iter()
+        .enumerate()
+        .map(|(i, r)| Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.48, r.queue.0)], BLUE.filled()));
+    c.draw_series(avg)
+        .map_err(|e| err(&e))?
+        .label("J_avg")
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], BLUE.filled()));
+    let worst = rows
+        .iter()
+        .enumerate()
+        .map(|(i, r)| Rectangle::new([(i as f64 + 0.52, 0.0), (i as f64 + 0.85, r.queue.1)], RED.filled()));
+    c.draw_series(worst)
+        .map_err(|e| err(&e))?
+        .label("J_worst")
+        .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], RED.filled()));
     let mp = rows.iter().enumerate().flat_map(|(i, r)| {
-        [Circle::new((i as f64 + 0.315, r.reference_queue.0), 5, BLACK.filled()), Circle::new((i as f64 + 0.685, r.reference_queue.1), 5, BLACK.filled())]
+        [
+            Circle::new((i as f64 + 0.315, r.reference_queue.0), 5, BLACK.filled()),
+            Circle::new((i as f64 + 0.685, r.reference_queue.1), 5, BLACK.filled()),
+        ]
     });
-    c.draw_series(mp).map_err(|e| err(&e))?.label("max-pressure").legend(|(x, y)| Circle::new((x + 7, y), 5, BLACK.filled()));
+    c.draw_series(mp)
+        .map_err(|e| err(&e))?
+        .label("max-pressure")
+        .legend(|(x, y)| Circle::new((x + 7, y), 5, BLACK.filled()));
     c.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw().map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))
 }

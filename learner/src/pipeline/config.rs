@@ -280,7 +280,9 @@ impl PipelineConfig {
         self.actor.validate()?;
         if self.baseline.init == BaselineInit::MaxPressure {
             if self.baseline.demonstration_updates == 0 {
-                return Err("`baseline.demonstration_updates` must be positive with `init = \"max-pressure\"`".to_owned());
+                return Err(
+                    "`baseline.demonstration_updates` must be positive with `init = \"max-pressure\"`".to_owned()
+                );
             }
             if self.baseline.demonstration_updates >= self.baseline.updates {
                 return Err(format!(

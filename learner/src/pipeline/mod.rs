@@ -34,8 +34,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluation::RolloutRecord;
 use cluster::{Cluster, Event};
-pub use config::PipelineConfig;
 use config::BaselineInit;
+pub use config::PipelineConfig;
 
 /// Options of `learner pipeline`.
 #[derive(Debug, Args)]

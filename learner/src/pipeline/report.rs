@@ -184,8 +184,7 @@ fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
             _ => (config.run.warmup_s, config.dr_marl.horizon_s),
         };
         let share = 100.0 * warmup as f64 / (warmup + horizon).max(1) as f64;
-        let _ =
-            writeln!(md, "| {} | {:.0} | {} | {} | {share:.1} % |", s.stage, s.wall_s, s.simulated_s, s.version);
+        let _ = writeln!(md, "| {} | {:.0} | {} | {} | {share:.1} % |", s.stage, s.wall_s, s.simulated_s, s.version);
     }
     let _ = writeln!(
         md,
