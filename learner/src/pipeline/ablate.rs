@@ -115,7 +115,14 @@ pub fn run(args: AblateArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError
         let reference = Pipeline { out: reference_dir.clone(), ..p.clone() };
         std::fs::create_dir_all(&reference_dir).map_err(|e| PipelineError::io(&reference_dir, e))?;
         reference.evaluate(&[("max-pressure".to_owned(), None)], stop)?;
-        let wall_s = started.elapsed().as_secs_f64();
+        eprintln!("[ablate] row `{}` done in {:.0} s", row.name, started.elapsed().as_secs_f64());
+        // Training wall time as the stages recorded it (a resumed row keeps its first run's).
+        let mut wall_s = 0.0;
+        for stage in ["clone", "baseline"] {
+            if let Ok(done) = super::read_done(&p.dir(stage)) {
+                wall_s += done.wall_s;
+            }
+        }
         results.push(row_result(row, &out, &reference_dir, wall_s)?);
     }
     write_table(&args.out, &args.config, &results)
@@ -186,10 +193,10 @@ fn write_table(out: &Path, config: &Path, rows: &[RowResult]) -> Result<PathBuf,
         config.display()
     );
     md.push_str(
-        "| row | change | J_avg queue | J_worst queue | J_avg speed (m/s) | J_worst speed (m/s) | max-pressure J_avg / J_worst queue | can act at the end | wall (s) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| row | change | J_avg queue | J_worst queue | J_avg speed (m/s) | J_worst speed (m/s) | max-pressure J_avg / J_worst queue | can act at the end | training wall (s) |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     let mut csv = String::from(
-        "row,change,j_avg_queue,j_worst_queue,j_avg_speed,j_worst_speed,mp_j_avg_queue,mp_j_worst_queue,can_act,wall_s\n",
+        "row,change,j_avg_queue,j_worst_queue,j_avg_speed,j_worst_speed,mp_j_avg_queue,mp_j_worst_queue,can_act,training_wall_s\n",
     );
     for r in rows {
         let _ = writeln!(
@@ -232,6 +239,7 @@ fn write_table(out: &Path, config: &Path, rows: &[RowResult]) -> Result<PathBuf,
 /// J_avg and J_worst queue per row as grouped bars, max-pressure's J_avg as a mark per row.
 fn figure(path: &Path, rows: &[RowResult]) -> Result<(), PipelineError> {
     use plotters::prelude::*;
+    super::report::register_font()?;
     let err = |e: &dyn std::fmt::Display| PipelineError::Report(format!("{}: {e}", path.display()));
     let top = rows.iter().flat_map(|r| [r.queue.1, r.reference_queue.1]).fold(1.0, f64::max) * 1.1;
     let root = BitMapBackend::new(path, (1100, 620)).into_drawing_area();

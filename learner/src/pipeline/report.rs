@@ -80,7 +80,7 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     Ok(path)
 }
 
-fn register_font() -> Result<(), PipelineError> {
+pub(crate) fn register_font() -> Result<(), PipelineError> {
     static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
     plotters::style::register_font("sans-serif", FontStyle::Normal, FONT)
         .map_err(|_| PipelineError::Report("the bundled DejaVu Sans font does not load".into()))
