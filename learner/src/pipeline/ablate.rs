@@ -79,6 +79,14 @@ struct RowResult {
     wall_s: f64,
 }
 
+impl RowResult {
+    /// The numbers of a table row, in column order.
+    fn figures(&self) -> [f64; 8] {
+        let (q, v, m) = (self.queue, self.speed, self.reference_queue);
+        [q.0, q.1, v.0, v.1, m.0, m.1, self.can_act, self.wall_s]
+    }
+}
+
 /// Runs every row (or `args.rows`) and writes the table; returns the path of `ablation.md`.
 pub fn run(args: AblateArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError> {
     let file_err = |message: String| PipelineError::Config { path: args.config.clone(), message };
@@ -199,34 +207,14 @@ fn write_table(out: &Path, config: &Path, rows: &[RowResult]) -> Result<PathBuf,
         "row,change,j_avg_queue,j_worst_queue,j_avg_speed,j_worst_speed,mp_j_avg_queue,mp_j_worst_queue,can_act,training_wall_s\n",
     );
     for r in rows {
+        let [qa, qw, sa, sw, ma, mw, can_act, wall] = r.figures();
         let _ = writeln!(
             md,
-            "| {} | {} | {:.1} | {:.1} | {:.2} | {:.2} | {:.1} / {:.1} | {:.3} | {:.0} |",
-            r.name,
-            r.change,
-            r.queue.0,
-            r.queue.1,
-            r.speed.0,
-            r.speed.1,
-            r.reference_queue.0,
-            r.reference_queue.1,
-            r.can_act,
-            r.wall_s
+            "| {} | {} | {qa:.1} | {qw:.1} | {sa:.2} | {sw:.2} | {ma:.1} / {mw:.1} | {can_act:.3} | {wall:.0} |",
+            r.name, r.change
         );
-        let _ = writeln!(
-            csv,
-            "{},\"{}\",{},{},{},{},{},{},{},{}",
-            r.name,
-            r.change.replace('"', "'"),
-            r.queue.0,
-            r.queue.1,
-            r.speed.0,
-            r.speed.1,
-            r.reference_queue.0,
-            r.reference_queue.1,
-            r.can_act,
-            r.wall_s
-        );
+        let numbers: Vec<String> = r.figures().iter().map(f64::to_string).collect();
+        let _ = writeln!(csv, "{},\"{}\",{}", r.name, r.change.replace('"', "'"), numbers.join(","));
     }
     md.push_str("\n![fig-ablation.png](fig-ablation.png)\n");
     write_atomic(&out.join("ablation.csv"), csv.as_bytes())?;
