@@ -14,8 +14,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use learner::evaluation::RolloutRecord;
-use learner::inference::{ActionMode, Policy};
-use learner::rng::Rng;
+use policy::inference::{ActionMode, Policy};
+use policy::rng::Rng;
 
 use crate::controller::{self, Controller, ControllerKind};
 use crate::demand::OdMatrix;
@@ -49,7 +49,7 @@ pub enum EvaluateError {
     #[error(transparent)]
     Env(#[from] EnvError),
     #[error("the policy could not act: {0}")]
-    Policy(#[from] learner::LearnerError),
+    Policy(#[from] policy::PolicyError),
     #[error("`series_every_s` must be at least 1")]
     SeriesEvery,
 }

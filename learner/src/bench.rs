@@ -6,12 +6,13 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::config::{ModelConfig, PpoConfig};
+use crate::config::PpoConfig;
 use crate::error::LearnerError;
-use crate::inference::{ActionMode, Policy};
 use crate::ppo::PpoLearner;
-use crate::rng::Rng;
-use crate::rollout::{FinalObservation, RolloutBatch, Trajectory};
+use policy::config::ModelConfig;
+use policy::inference::{ActionMode, Policy};
+use policy::rng::Rng;
+use policy::rollout::{FinalObservation, RolloutBatch, Trajectory};
 
 /// Sizes of the benchmark.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -15,13 +15,14 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint;
-use crate::config::{CriticInput, ModelConfig, PpoConfig};
+use crate::config::PpoConfig;
 use crate::error::{ConfigError, LearnerError};
-use crate::inference::ActionMode;
-use crate::model::parameter_fingerprint;
 use crate::ppo::{PpoLearner, UpdateStats};
-use crate::rng::Rng;
-use crate::rollout::{FinalObservation, RolloutBatch, Trajectory};
+use policy::config::{CriticInput, ModelConfig};
+use policy::inference::ActionMode;
+use policy::model::parameter_fingerprint;
+use policy::rng::Rng;
+use policy::rollout::{FinalObservation, RolloutBatch, Trajectory};
 
 const GRAVITY: f64 = 9.8;
 const MASS_CART: f64 = 1.0;

@@ -12,34 +12,29 @@
 //!     driver.json             the driver's own state (environments, driver RNG, step counter)
 //! ```
 //!
-//! A checkpoint is written into `ROOT/.update-…​.tmp/`, every file synced, then renamed into
-//! place, and only then is `LATEST` replaced (written to `LATEST.tmp` and renamed). A crash at any
-//! point leaves the previous checkpoint and `LATEST` intact. The two newest checkpoints are kept.
+//! A checkpoint is written into `ROOT/.update-…​.tmp/` and published atomically by
+//! [`policy::checkpoint::publish`], which keeps the two newest.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::optim::OptimizerRecord;
 use burn::store::ModuleRecord;
-use burn::tensor::Bytes;
+use policy::checkpoint::{
+    CONFIG_FILE, LEARNER_FILE, MODEL_FILE, publish, read_bytes, read_string, resolve, write_synced,
+};
+use policy::config::ModelConfig;
+use policy::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ModelConfig, PpoConfig};
+use crate::config::PpoConfig;
 use crate::error::{CheckpointError, LearnerError};
 use crate::ppo::{Counters, PpoLearner};
-use crate::rng::Rng;
 
 /// Format version written to `learner.json`.
 const FORMAT_VERSION: u32 = 1;
-/// Checkpoints kept under a root (older ones are deleted after a successful save).
-const KEEP: usize = 2;
-const LATEST: &str = "LATEST";
-const CONFIG_FILE: &str = "config.toml";
-const MODEL_FILE: &str = "model.bpk";
 const OPTIMIZER_FILE: &str = "optimizer.bpk";
-const LEARNER_FILE: &str = "learner.json";
 const DRIVER_FILE: &str = "driver.json";
 
 /// The learner's small state, as stored in `learner.json`.
@@ -97,25 +92,6 @@ pub fn save(root: &Path, learner: &PpoLearner, config_toml: &str, driver_json: &
     publish(root, &tmp, &name, "update-").map_err(LearnerError::from)
 }
 
-/// Resolves `path` to a checkpoint directory: either a root with `LATEST`, or a checkpoint
-/// directory itself.
-pub fn resolve(path: &Path) -> Result<PathBuf, LearnerError> {
-    let latest = path.join(LATEST);
-    if latest.exists() {
-        let name =
-            fs::read_to_string(&latest).map_err(|source| CheckpointError::Io { path: latest.clone(), source })?;
-        return Ok(path.join(name.trim()));
-    }
-    if path.join(LEARNER_FILE).exists() {
-        return Ok(path.to_path_buf());
-    }
-    Err(CheckpointError::Format {
-        path: path.to_path_buf(),
-        message: format!("neither {LATEST} nor {LEARNER_FILE} found"),
-    }
-    .into())
-}
-
 /// Reads the driver's files of the checkpoint at `path` (a root or a checkpoint directory).
 pub fn read_files(path: &Path) -> Result<CheckpointFiles, LearnerError> {
     let dir = resolve(path)?;
@@ -146,70 +122,4 @@ pub fn load_learner(dir: &Path, model_config: ModelConfig, ppo: PpoConfig) -> Re
     let optim_record = OptimizerRecord::from_bytes(read_bytes(&optim_path)?)
         .map_err(|source| CheckpointError::Record { path: optim_path.clone(), source })?;
     PpoLearner::from_parts(model_config, ppo, model_record, optim_record, Rng::from_state(state.rng), state.counters)
-}
-
-fn read_string(path: &Path) -> Result<String, CheckpointError> {
-    fs::read_to_string(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
-}
-
-fn read_bytes(path: &Path) -> Result<Bytes, CheckpointError> {
-    let data = fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
-    Ok(Bytes::from_bytes_vec(data))
-}
-
-/// Writes `data` to `path` and syncs it to disk.
-pub fn write_synced(path: &Path, data: &[u8]) -> Result<(), CheckpointError> {
-    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
-    let mut file = fs::File::create(path).map_err(io)?;
-    file.write_all(data).map_err(io)?;
-    file.sync_all().map_err(io)
-}
-
-fn sync_dir(path: &Path) -> Result<(), CheckpointError> {
-    fs::File::open(path)
-        .and_then(|dir| dir.sync_all())
-        .map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })
-}
-
-/// Makes the fully written checkpoint folder `tmp` the checkpoint `root/name` atomically: syncs
-/// it, renames it into place (replacing a checkpoint of the same name), points `root/LATEST` at it
-/// through a synced temporary file and a rename, and keeps only the `KEEP` newest `prefix*`
-/// folders. The learner and the scheduler's estimator both save through it.
-pub fn publish(root: &Path, tmp: &Path, name: &str, prefix: &str) -> Result<PathBuf, CheckpointError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| CheckpointError::Io { path, source }
-    };
-    sync_dir(tmp)?;
-    let dir = root.join(name);
-    if dir.exists() {
-        // The same version saved twice (a periodic checkpoint, then the shutdown one).
-        fs::remove_dir_all(&dir).map_err(io(&dir))?;
-    }
-    fs::rename(tmp, &dir).map_err(io(&dir))?;
-    let latest_tmp = root.join(format!("{LATEST}.tmp"));
-    write_synced(&latest_tmp, format!("{name}\n").as_bytes())?;
-    let latest = root.join(LATEST);
-    fs::rename(&latest_tmp, &latest).map_err(io(&latest))?;
-    sync_dir(root)?;
-    prune(root, prefix)?;
-    Ok(dir)
-}
-
-/// Deletes all but the `KEEP` newest `prefix*` directories.
-fn prune(root: &Path, prefix: &str) -> Result<(), CheckpointError> {
-    let entries = fs::read_dir(root).map_err(|source| CheckpointError::Io { path: root.to_path_buf(), source })?;
-    let mut names: Vec<String> = entries
-        .filter_map(Result::ok)
-        .filter_map(|e| e.file_name().into_string().ok())
-        .filter(|n| n.starts_with(prefix))
-        .collect();
-    // Zero-padded numbers sort lexicographically.
-    names.sort();
-    let excess = names.len().saturating_sub(KEEP);
-    for name in &names[..excess] {
-        let path = root.join(name);
-        fs::remove_dir_all(&path).map_err(|source| CheckpointError::Io { path, source })?;
-    }
-    Ok(())
 }

@@ -8,8 +8,8 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::bench::{self, BenchSizes};
 use crate::cartpole::{self, CartpoleConfig, CartpoleRun, RunControl};
-use crate::config::CriticInput;
 use crate::error::LearnerError;
+use policy::config::CriticInput;
 
 /// The PPO learner.
 #[derive(Debug, Parser)]

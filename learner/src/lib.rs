@@ -1,12 +1,9 @@
 //! The PPO learner: trains the shared traffic-signal policy from actors' trajectories (burn, CPU).
 //!
 //! Modules, in data-flow order:
-//! - [`config`]: every model and PPO hyperparameter, one field each.
-//! - [`rng`]: a seedable RNG whose state is saved in checkpoints.
-//! - [`model`]: the shared actor (local observation → phase logits) and the critic (local or
-//!   centralised input); no training dependencies.
-//! - [`inference`]: the network without autodiff for actors, loaded from versioned snapshot bytes.
-//! - [`rollout`]: the trajectories the learner consumes (plain domain types, no transport).
+//! The network, its config, inference, the trajectories and the RNG are the `policy` crate's.
+//!
+//! - [`config`]: every PPO hyperparameter, one field each.
 //! - [`gae`]: advantages with terminated and truncated kept apart.
 //! - [`losses`]: the PPO loss terms as small functions.
 //! - [`ppo`]: the update (stale-data filter, GAE, epochs × minibatches, global gradient clipping,
@@ -28,13 +25,9 @@ pub mod config;
 pub mod error;
 pub mod evaluation;
 pub mod gae;
-pub mod inference;
 pub mod losses;
-pub mod model;
 pub mod pipeline;
 pub mod ppo;
-pub mod rng;
-pub mod rollout;
 pub mod service;
 
 pub use cli::{Cli, run};

@@ -1,7 +1,7 @@
 //! The learner reaches CartPole's classic "solved" bound within 100k steps.
 
 use learner::cartpole::{CartpoleConfig, CartpoleRun, RunControl, train};
-use learner::config::CriticInput;
+use policy::config::CriticInput;
 
 /// 195 is CartPole-v0's "solved" threshold; over seeds 1–10 at 100k steps this implementation
 /// scored 241–340 (and 500 at 500k steps), so the bound has a wide margin.

@@ -2,11 +2,12 @@
 //! not move the policy, and the update is deterministic for a seed.
 
 use learner::bench::{BenchSizes, synthetic_batch};
-use learner::config::{ModelConfig, PpoConfig};
-use learner::model::parameter_values;
+use learner::config::PpoConfig;
 use learner::ppo::PpoLearner;
-use learner::rng::Rng;
-use learner::rollout::RolloutBatch;
+use policy::config::ModelConfig;
+use policy::model::parameter_values;
+use policy::rng::Rng;
+use policy::rollout::RolloutBatch;
 
 fn small() -> (ModelConfig, PpoConfig, BenchSizes) {
     let model = ModelConfig {
@@ -98,7 +99,7 @@ fn the_update_is_deterministic_for_a_seed() {
 fn global_gradient_clipping_bounds_the_norm_and_reports_the_raw_one() {
     use burn::optim::GradientsParams;
     use burn::prelude::*;
-    use learner::ppo::clip_global_grad_norm;
+    use policy::grad::clip_global_grad_norm;
 
     let device = Device::flex().autodiff();
     let model = ModelConfig::default().init(&device, &mut Rng::seed_from_u64(1));

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::process::Command;
 
 use learner::cartpole::CartpoleRun;
-use learner::model::parameter_values;
+use policy::model::parameter_values;
 
 const SEED: &str = "7";
 const STEPS: &str = "20480"; // 40 updates of 512 steps, so the LR schedule is not trivial.

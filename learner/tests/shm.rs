@@ -7,11 +7,11 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use learner::config::ModelConfig;
-use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::convert::{Chunk, ChunkHeader};
 use learner::service::ingest::{Book, Episode, Ingest};
 use learner::service::shm::{SUBSCRIBER_BUFFER, ShmReceiver, ShmSender, frame_bytes};
+use policy::config::ModelConfig;
+use policy::rollout::{FinalObservation, Trajectory};
 use tokio::sync::{Semaphore, mpsc, watch};
 
 const STEPS: usize = 10;

@@ -37,7 +37,7 @@ use burn::module::Module;
 use burn::optim::OptimizerRecord;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
-use learner::rng::Rng;
+use policy::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EstimatorConfig;
@@ -114,7 +114,7 @@ pub fn save(root: &Path, estimator: &Estimator) -> Result<PathBuf, EstimatorErro
     let config = toml::to_string(&ConfigFile { estimator: estimator.config.clone() })
         .map_err(crate::error::ConfigError::from)?;
     write_synced(&tmp.join(CONFIG_FILE), config.as_bytes())?;
-    let dir = learner::checkpoint::publish(root, &tmp, &name, PREFIX).map_err(learner::LearnerError::from)?;
+    let dir = policy::checkpoint::publish(root, &tmp, &name, PREFIX).map_err(policy::PolicyError::from)?;
     Ok(dir)
 }
 
@@ -253,5 +253,5 @@ fn read_bytes(path: &Path) -> Result<Bytes, EstimatorError> {
 }
 
 fn write_synced(path: &Path, data: &[u8]) -> Result<(), EstimatorError> {
-    learner::checkpoint::write_synced(path, data).map_err(|e| learner::LearnerError::from(e).into())
+    policy::checkpoint::write_synced(path, data).map_err(|e| policy::PolicyError::from(e).into())
 }

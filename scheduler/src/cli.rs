@@ -238,8 +238,8 @@ fn bench(iterations: u64, seed: u64) -> anyhow::Result<serde_json::Value> {
     use std::time::Instant;
     let config = crate::config::EstimatorConfig::default();
     let mut estimator = Estimator::new(config.clone(), seed)?;
-    let mut rng = learner::rng::Rng::seed_from_u64(seed ^ 0xBE7C);
-    let context = |rng: &mut learner::rng::Rng| -> Vec<f32> {
+    let mut rng = policy::rng::Rng::seed_from_u64(seed ^ 0xBE7C);
+    let context = |rng: &mut policy::rng::Rng| -> Vec<f32> {
         (0..config.context_dim).map(|i| if i % 2 == 0 { 14.0 } else { 130.0 } * rng.next_f64() as f32).collect()
     };
     let (mut answer_s, mut answers, mut iterate_s) = (0.0, 0u64, 0.0);

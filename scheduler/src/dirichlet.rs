@@ -15,7 +15,7 @@
 //! tensor functions take ln w for the same reason.
 
 use burn::prelude::*;
-use learner::rng::Rng;
+use policy::rng::Rng;
 
 use crate::special::{digamma, digamma_tensor, ln_gamma, ln_gamma_tensor};
 

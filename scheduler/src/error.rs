@@ -69,9 +69,9 @@ pub enum EstimatorError {
     /// A tensor could not be read back.
     #[error("tensor read-back: {0}")]
     Tensor(String),
-    /// The learner's shared training helpers failed.
+    /// The policy library's shared training helpers (gradient clipping, checkpoint folders) failed.
     #[error(transparent)]
-    Learner(#[from] learner::LearnerError),
+    Policy(#[from] policy::PolicyError),
     /// A checkpoint file cannot be read or written.
     #[error("checkpoint {path}: {source}")]
     Io {

@@ -22,8 +22,8 @@ use std::collections::VecDeque;
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use learner::ppo::clip_global_grad_norm;
-use learner::rng::Rng;
+use policy::grad::clip_global_grad_norm;
+use policy::rng::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Action, EstimatorConfig};
@@ -526,11 +526,11 @@ mod tests {
         let sa = train_bandit(&mut a, &mut data, 2);
         let sb = train_bandit(&mut b, &mut data_b, 2);
         assert_eq!(sa, sb);
-        let fa = learner::model::parameter_fingerprint(a.net());
-        assert_eq!(fa, learner::model::parameter_fingerprint(b.net()));
+        let fa = policy::model::parameter_fingerprint(a.net());
+        assert_eq!(fa, policy::model::parameter_fingerprint(b.net()));
         // And a fresh estimator with another seed is different, so the fingerprint can tell.
         let other = Estimator::new(EstimatorConfig::default(), 99).expect("estimator");
-        assert_ne!(fa, learner::model::parameter_fingerprint(other.net()));
+        assert_ne!(fa, policy::model::parameter_fingerprint(other.net()));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

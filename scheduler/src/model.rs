@@ -17,8 +17,8 @@ use burn::module::Param;
 use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::softplus;
-use learner::model::orthogonal;
-use learner::rng::Rng;
+use policy::model::orthogonal;
+use policy::rng::Rng;
 
 use crate::config::EstimatorConfig;
 

@@ -12,9 +12,9 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{Child, binary, poll_until, root, runtime};
-use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::auth::{Token, client_interceptor};
 use learner::service::convert::{Chunk, ChunkHeader, chunk_to_wire};
+use policy::rollout::{FinalObservation, Trajectory};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
 use proto::v1::trainer_client::TrainerClient;

@@ -18,10 +18,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use learner::inference::{ActionMode, Policy, PolicySnapshot};
-use learner::rng::Rng;
-use learner::rollout::{FinalObservation, Trajectory};
 use learner::service::convert::{Chunk, ChunkHeader};
+use policy::inference::{ActionMode, Policy, PolicySnapshot};
+use policy::rng::Rng;
+use policy::rollout::{FinalObservation, Trajectory};
 use tokio::sync::{mpsc, watch};
 
 use crate::controller::{Controller, MaxPressure};
@@ -44,7 +44,7 @@ pub enum EpisodeError {
     Env(#[from] EnvError),
     /// The policy could not act (a snapshot that does not fit the environment).
     #[error(transparent)]
-    Policy(#[from] learner::LearnerError),
+    Policy(#[from] policy::PolicyError),
     /// A stop was requested or the link is gone.
     #[error("stopped")]
     Stopped,

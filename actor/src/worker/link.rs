@@ -6,9 +6,9 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use learner::inference::PolicySnapshot;
 use learner::service::auth::{BearerAuth, Token, client_interceptor};
 use learner::service::convert::{Chunk, chunk_to_wire, snapshot_from_wire};
+use policy::inference::PolicySnapshot;
 use proto::MAX_MESSAGE_BYTES;
 use proto::v1;
 use proto::v1::trainer_client::TrainerClient;

@@ -186,7 +186,7 @@ fn retryable(code: tonic::Code) -> bool {
 
 /// A Dirichlet(1, …, 1) draw over `groups` from `rng`: normalised Exp(1) variables, the warm-up's
 /// random mixture.
-pub fn random_mixture(groups: usize, rng: &mut learner::rng::Rng) -> Vec<f64> {
+pub fn random_mixture(groups: usize, rng: &mut policy::rng::Rng) -> Vec<f64> {
     // 1 − u is in (0, 1], so −ln(1 − u) is finite and non-negative.
     let x: Vec<f64> = (0..groups).map(|_| -(1.0 - rng.next_f64()).ln()).collect();
     let sum: f64 = x.iter().sum();
@@ -231,7 +231,7 @@ mod tests {
 
     #[test]
     fn random_mixtures_are_on_the_simplex_and_the_accumulator_averages() {
-        let mut rng = learner::rng::Rng::seed_from_u64(1);
+        let mut rng = policy::rng::Rng::seed_from_u64(1);
         let w = random_mixture(8, &mut rng);
         assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12 && w.iter().all(|x| *x >= 0.0));
         assert_ne!(w, random_mixture(8, &mut rng));

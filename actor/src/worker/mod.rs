@@ -256,7 +256,7 @@ pub enum WorkerError {
 }
 
 /// The policy of a learner checkpoint (a root with LATEST or a checkpoint directory).
-pub fn load_frozen_policy(path: &std::path::Path) -> Result<learner::inference::Policy, learner::LearnerError> {
+pub fn load_frozen_policy(path: &std::path::Path) -> Result<policy::inference::Policy, learner::LearnerError> {
     learner::service::run::load_checkpoint_policy(path).map(|(_, policy)| policy)
 }
 

@@ -164,8 +164,9 @@ fn argmax(row: &[f32]) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{ModelConfig, PpoConfig};
+    use crate::config::PpoConfig;
     use crate::ppo::PpoLearner;
+    use policy::config::ModelConfig;
 
     #[test]
     fn concurrent_callers_share_forward_passes_and_get_their_own_rows() {

@@ -22,9 +22,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
 
-use crate::config::{ModelConfig, PpoConfig};
+use crate::config::PpoConfig;
 use crate::ppo::PpoLearner;
-use crate::rollout::{FinalObservation, Trajectory};
 use crate::service::auth::{self, Token};
 use crate::service::convert::{Chunk, ChunkHeader, chunk_to_wire, with_frame_view};
 use crate::service::grpc::{Shared, TrainerService};
@@ -32,6 +31,8 @@ use crate::service::ingest::{Book, Episode, Ingest};
 use crate::service::shm::{ShmReceiver, ShmSender};
 use crate::service::trainer::LivePolicy;
 use crate::service::{ServiceError, run::RunError};
+use policy::config::ModelConfig;
+use policy::rollout::{FinalObservation, Trajectory};
 
 /// Sizes of the benchmark.
 #[derive(Debug, Clone, clap::Args)]

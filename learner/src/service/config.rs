@@ -3,8 +3,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ModelConfig, PpoConfig};
+use crate::config::PpoConfig;
 use crate::error::ConfigError;
+use policy::config::ModelConfig;
 
 /// Settings of the gRPC learner itself.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -6,10 +6,10 @@
 
 use proto::v1;
 
-use crate::config::ModelConfig;
 use crate::error::BatchError;
-use crate::inference::PolicySnapshot;
-use crate::rollout::{FinalObservation, Trajectory};
+use policy::config::ModelConfig;
+use policy::inference::PolicySnapshot;
+use policy::rollout::{FinalObservation, Trajectory};
 
 /// Where a chunk belongs: which run, episode and window.
 #[derive(Debug, Clone, PartialEq, Default)]

@@ -11,11 +11,11 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::config::ModelConfig;
 use crate::service::act::{ActBatcher, ActError};
 use crate::service::convert::{self, Chunk, chunk_from_wire, validate_act_input};
 use crate::service::ingest::{Book, ChunkSource, Episode, EpisodeRef, Ingest, IngestError, SourceError, Transport};
 use crate::service::trainer::{Control, LivePolicy};
+use policy::config::ModelConfig;
 
 /// What both services share.
 #[derive(Clone)]

@@ -19,9 +19,9 @@ use std::time::Instant;
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, watch};
 
-use crate::rollout::Trajectory;
 use crate::service::convert::{Chunk, ChunkError, append};
 use crate::service::metrics::{Exposition, Histogram};
+use policy::rollout::Trajectory;
 
 /// The transports that deliver trajectory chunks.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -372,7 +372,7 @@ pub struct BatchBook {
     pub dropped_stale: u64,
     /// Mean summed team reward of the episodes.
     pub mean_episode_reward: f64,
-    /// [`crate::rollout::RolloutBatch::digest`] of the batch.
+    /// [`policy::rollout::RolloutBatch::digest`] of the batch.
     pub digest: u64,
 }
 

@@ -53,7 +53,6 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tonic::service::interceptor::InterceptedService;
 
 use crate::error::LearnerError;
-use crate::inference::Policy;
 use crate::ppo::PpoLearner;
 use crate::service::act::{ActBatcher, ActBatching};
 use crate::service::auth::Token;
@@ -64,6 +63,7 @@ use crate::service::metrics::Exposition;
 use crate::service::shm::{ShmReceiver, TransportChoice};
 use crate::service::tls::{ServerTlsArgs, TlsError};
 use crate::service::trainer::{LivePolicy, Trainer};
+use policy::inference::Policy;
 
 /// Errors of the service's set-up and shutdown.
 #[derive(Debug, thiserror::Error)]

@@ -10,13 +10,13 @@ use clap::Args;
 
 use crate::checkpoint;
 use crate::error::{CheckpointError, ConfigError, LearnerError};
-use crate::inference::Policy;
 use crate::ppo::PpoLearner;
 use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::shm::TransportChoice;
 use crate::service::tls::ServerTlsArgs;
 use crate::service::{Endpoints, Mode, ServiceError, serve};
+use policy::inference::Policy;
 
 /// Options of `learner serve-train`.
 #[derive(Debug, Args)]
@@ -117,7 +117,7 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
     let token = Token::load(args.token_file.as_deref())?;
     let resume = match (&args.resume, &args.checkpoint_dir) {
         (Some(path), _) => Some(path.clone()),
-        (None, Some(dir)) if args.resume_latest && checkpoint::resolve(dir).is_ok() => Some(dir.clone()),
+        (None, Some(dir)) if args.resume_latest && policy::checkpoint::resolve(dir).is_ok() => Some(dir.clone()),
         (None, Some(dir)) if args.resume_latest => {
             tracing::info!(dir = %dir.display(), "no checkpoint to resume from yet; starting anew");
             None

@@ -40,9 +40,9 @@ use proto::shm::Frame;
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 
-use crate::config::ModelConfig;
 use crate::service::convert::{Chunk, ChunkError, chunk_from_frame, with_frame_view};
 use crate::service::ingest::{ChunkSource, Ingest, SourceError, Transport};
+use policy::config::ModelConfig;
 
 /// Samples the learner's subscriber buffers per publisher before publishers wait.
 pub const SUBSCRIBER_BUFFER: usize = 2;

@@ -13,11 +13,11 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::checkpoint;
 use crate::error::LearnerError;
-use crate::inference::{Policy, PolicySnapshot};
 use crate::ppo::{PpoLearner, UpdateStats};
-use crate::rollout::RolloutBatch;
 use crate::service::config::ServeTrainConfig;
 use crate::service::ingest::{BatchBook, Book, Episode, EpisodeRef};
+use policy::inference::{Policy, PolicySnapshot};
+use policy::rollout::RolloutBatch;
 
 /// The policy everyone currently sees: the weights for actors and the network for `Act`.
 #[derive(Debug)]

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use learner::rng::Rng;
+use policy::rng::Rng;
 use serde::Serialize;
 
 use crate::checkpoint;

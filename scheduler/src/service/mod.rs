@@ -17,10 +17,10 @@ use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use learner::rng::Rng;
 use learner::service::auth::Token;
 use learner::service::server::serve_until_stopped;
 use learner::service::tls::{self, ServerTlsArgs, TlsError};
+use policy::rng::Rng;
 use proto::v1::scheduler_server::SchedulerServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;

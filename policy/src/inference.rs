@@ -8,7 +8,7 @@ use burn::tensor::Bytes;
 use burn::tensor::activation::log_softmax;
 
 use crate::config::ModelConfig;
-use crate::error::{LearnerError, SnapshotError};
+use crate::error::{PolicyError, SnapshotError};
 use crate::model::{ActorCritic, critic_inputs};
 use crate::rng::Rng;
 
@@ -139,7 +139,7 @@ impl Policy {
         agents: usize,
         mode: ActionMode,
         rng: &mut Rng,
-    ) -> Result<Decisions, LearnerError> {
+    ) -> Result<Decisions, PolicyError> {
         let obs_dim = self.config.obs_dim;
         let actions = self.config.action_count;
         if agents == 0
@@ -147,7 +147,7 @@ impl Policy {
             || observations.is_empty()
             || !observations.len().is_multiple_of(agents * obs_dim)
         {
-            return Err(LearnerError::ObservationShape { actual: observations.len(), agents, obs_dim });
+            return Err(PolicyError::ObservationShape { actual: observations.len(), agents, obs_dim });
         }
         let rows = observations.len() / obs_dim;
         let critic_in = critic_inputs(self.config.critic, observations, agents, obs_dim);
@@ -156,7 +156,7 @@ impl Policy {
             Tensor::<2>::from_data(TensorData::new(critic_in, [rows, self.config.critic_input_dim()]), &self.device);
         let log_probs = log_softmax(self.model.logits(obs), 1); // [rows, A]
         let values = self.model.values(critic_in); // [rows]
-        let read = |t: TensorData| t.try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")));
+        let read = |t: TensorData| t.try_into_vec::<f32>().map_err(|e| PolicyError::Tensor(format!("{e:?}")));
         let log_probs = read(log_probs.into_data())?;
         let values = read(values.into_data())?;
 
@@ -228,6 +228,6 @@ mod tests {
         let config = ModelConfig::default();
         let policy = Policy::new(config.init(&Device::flex(), &mut Rng::seed_from_u64(1)), config, 0);
         let err = policy.act(&[0.0; 10], 9, ActionMode::Deterministic, &mut Rng::seed_from_u64(0));
-        assert!(matches!(err, Err(LearnerError::ObservationShape { .. })));
+        assert!(matches!(err, Err(PolicyError::ObservationShape { .. })));
     }
 }
