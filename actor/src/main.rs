@@ -271,7 +271,7 @@ fn main() -> anyhow::Result<()> {
             use actor::evaluate::{Evaluated, Rollout};
             let evaluated = match (controller, policy) {
                 (EvalController::Policy, Some(dir)) => {
-                    let (_, policy) = learner::service::run::load_checkpoint_policy(&dir)
+                    let policy = policy::checkpoint::load_policy(&dir)
                         .with_context(|| format!("loading the policy of {}", dir.display()))?;
                     Evaluated::Policy { label, policy: Box::new(policy) }
                 }

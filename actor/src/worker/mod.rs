@@ -249,15 +249,15 @@ pub enum WorkerError {
     EnvPanicked,
     /// The frozen policy's checkpoint cannot be loaded.
     #[error("frozen policy: {0}")]
-    FrozenPolicy(#[from] learner::LearnerError),
+    FrozenPolicy(#[from] policy::PolicyError),
     /// The demand groups cannot be loaded.
     #[error("demand groups: {0}")]
     Scenarios(#[from] crate::scenarios::ScenarioError),
 }
 
 /// The policy of a learner checkpoint (a root with LATEST or a checkpoint directory).
-pub fn load_frozen_policy(path: &std::path::Path) -> Result<policy::inference::Policy, learner::LearnerError> {
-    learner::service::run::load_checkpoint_policy(path).map(|(_, policy)| policy)
+pub fn load_frozen_policy(path: &std::path::Path) -> Result<policy::inference::Policy, policy::PolicyError> {
+    policy::checkpoint::load_policy(path)
 }
 
 /// A run id drawn anew at every start (time and process id, mixed).
