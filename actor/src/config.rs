@@ -66,7 +66,7 @@ impl ActorConfig {
             None => (toml::Table::new(), PathBuf::from("<defaults>")),
         };
         for item in overrides {
-            learner::config::toml_override(&mut table, item)
+            plumbing::overrides::toml_override(&mut table, item)
                 .map_err(|message| ConfigError::Override { item: item.clone(), message })?;
         }
         let mut config: ActorConfig = table.try_into().map_err(|e: toml::de::Error| {

@@ -13,7 +13,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use learner::evaluation::RolloutRecord;
+use plumbing::events::RolloutRecord;
 use policy::inference::{ActionMode, Policy};
 use policy::rng::Rng;
 

@@ -59,7 +59,7 @@ enum Command {
         actor_id: String,
         /// TLS towards the learner (with an `https://` URL).
         #[command(flatten)]
-        tls: learner::service::tls::ClientTlsArgs,
+        tls: plumbing::tls::ClientTlsArgs,
     },
     /// Builds the demand groups under configs/scenarios (no SUMO needed).
     Scenarios {
@@ -190,15 +190,15 @@ enum WorldCommand {
         frozen_policy: Option<PathBuf>,
         /// How chunks travel: `auto` (shared memory when the learner is on this host and offers
         /// it), `grpc`, or `shm`. Policies always come over gRPC.
-        #[arg(long, value_enum, default_value_t = learner::service::shm::TransportChoice::Auto)]
-        transport: learner::service::shm::TransportChoice,
+        #[arg(long, value_enum, default_value_t = plumbing::shm::TransportChoice::Auto)]
+        transport: plumbing::shm::TransportChoice,
         /// Reproducible lockstep with a fresh learner that updates every N episodes: episode e
         /// runs wholly with policy version e / N (waits for it). For one actor.
         #[arg(long)]
         lockstep: Option<u64>,
         /// TLS towards the learner and the scheduler (with `https://` URLs).
         #[command(flatten)]
-        tls: learner::service::tls::ClientTlsArgs,
+        tls: plumbing::tls::ClientTlsArgs,
         /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9101`).
         #[arg(long)]
         metrics: Option<String>,
@@ -210,7 +210,7 @@ enum WorldCommand {
 }
 
 fn main() -> anyhow::Result<()> {
-    let tuned = learner::alloc::keep_large_buffers();
+    let tuned = plumbing::alloc::keep_large_buffers();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
@@ -226,7 +226,7 @@ fn main() -> anyhow::Result<()> {
         Command::Replay { learner, token_file, chunks, runs, seconds, actor_id, tls } => {
             anyhow::ensure!(runs > 0, "--runs must be positive");
             anyhow::ensure!(seconds > 0.0 && seconds.is_finite(), "--seconds must be positive");
-            let token = learner::service::auth::Token::load(token_file.as_deref())?;
+            let token = plumbing::auth::Token::load(token_file.as_deref())?;
             let config = actor::worker::replay::ReplayConfig { learner, token, tls, chunks, runs, seconds, actor_id };
             let report = actor::worker::replay::run(config)?;
             println!("{}", serde_json::to_string(&report)?);
@@ -335,7 +335,7 @@ fn main() -> anyhow::Result<()> {
         } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             anyhow::ensure!(window_s > 0, "--window-s must be positive");
-            let token = learner::service::auth::Token::load(token_file.as_deref())?;
+            let token = plumbing::auth::Token::load(token_file.as_deref())?;
             let actor_id = actor_id.unwrap_or_else(|| match actor::worker::host::host_name() {
                 Ok(host) => format!("{host}-{}", std::process::id()),
                 Err(_) => format!("actor-{}", std::process::id()),

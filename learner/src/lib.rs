@@ -16,7 +16,6 @@
 //!
 //! The learner knows nothing about SUMO: it sees observations, actions, rewards and flags.
 
-pub mod alloc;
 pub mod bench;
 pub mod cartpole;
 pub mod checkpoint;

@@ -26,7 +26,7 @@ fn install_stop_handler() {
 }
 
 fn main() -> ExitCode {
-    let tuned = learner::alloc::keep_large_buffers();
+    let tuned = plumbing::alloc::keep_large_buffers();
     let cli = learner::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info")))

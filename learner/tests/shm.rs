@@ -7,9 +7,10 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use learner::service::convert::{Chunk, ChunkHeader};
 use learner::service::ingest::{Book, Episode, Ingest};
-use learner::service::shm::{SUBSCRIBER_BUFFER, ShmReceiver, ShmSender, frame_bytes};
+use learner::service::shm::ShmReceiver;
+use plumbing::convert::{Chunk, ChunkHeader};
+use plumbing::shm::{SUBSCRIBER_BUFFER, ShmSender, frame_bytes};
 use policy::config::ModelConfig;
 use policy::rollout::{FinalObservation, Trajectory};
 use tokio::sync::{Semaphore, mpsc, watch};

@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
-use learner::service::auth::Token;
+use plumbing::auth::Token;
 
 use crate::checkpoint;
 use crate::config::{Action, FileConfig, ModeKind};
@@ -48,7 +48,7 @@ pub struct ServeArgs {
     pub listen: SocketAddr,
     /// TLS of the gRPC listener.
     #[command(flatten)]
-    pub tls: learner::service::tls::ServerTlsArgs,
+    pub tls: plumbing::tls::ServerTlsArgs,
     /// A TOML file with `[scheduler]` and `[estimator]` tables (every field optional).
     #[arg(long)]
     pub config: Option<PathBuf>,

@@ -13,7 +13,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{Child, binary, poll_until, root, runtime};
-use learner::service::auth::{Token, client_interceptor};
+use plumbing::auth::{Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
 use tonic::Code;

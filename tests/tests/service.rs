@@ -12,8 +12,8 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use integration_tests::{Child, binary, poll_until, root, runtime};
-use learner::service::auth::{Token, client_interceptor};
-use learner::service::convert::{Chunk, ChunkHeader, chunk_to_wire};
+use plumbing::auth::{Token, client_interceptor};
+use plumbing::convert::{Chunk, ChunkHeader, chunk_to_wire};
 use policy::rollout::{FinalObservation, Trajectory};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
@@ -255,8 +255,8 @@ fn episode_chunk(steps: usize) -> Chunk {
 #[test]
 fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
     use learner::service::config::{ServeTrainConfig, ServiceConfig};
-    use learner::service::shm::TransportChoice;
     use learner::service::{Endpoints, Mode, serve};
+    use plumbing::shm::TransportChoice;
     let started = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
     rt.block_on(async {

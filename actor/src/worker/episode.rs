@@ -18,7 +18,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use learner::service::convert::{Chunk, ChunkHeader};
+use plumbing::convert::{Chunk, ChunkHeader};
 use policy::inference::{ActionMode, Policy, PolicySnapshot};
 use policy::rng::Rng;
 use policy::rollout::{FinalObservation, Trajectory};

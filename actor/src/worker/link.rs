@@ -6,8 +6,8 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use learner::service::auth::{BearerAuth, Token, client_interceptor};
-use learner::service::convert::{Chunk, chunk_to_wire, snapshot_from_wire};
+use plumbing::auth::{BearerAuth, Token, client_interceptor};
+use plumbing::convert::{Chunk, chunk_to_wire, snapshot_from_wire};
 use policy::inference::PolicySnapshot;
 use proto::MAX_MESSAGE_BYTES;
 use proto::v1;

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use learner::service::auth::{BearerAuth, Token, client_interceptor};
+use plumbing::auth::{BearerAuth, Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
 use tokio::sync::{mpsc, oneshot, watch};

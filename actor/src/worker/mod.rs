@@ -35,7 +35,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Instant, SystemTime};
 
-use learner::service::auth::Token;
+use plumbing::auth::Token;
 use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
@@ -78,12 +78,12 @@ pub struct WorkerConfig {
     pub frozen_policy: Option<PathBuf>,
     /// How chunks travel: gRPC, shared memory, or shared memory when the learner is on this
     /// host and offers it.
-    pub transport: learner::service::shm::TransportChoice,
+    pub transport: plumbing::shm::TransportChoice,
     /// Lockstep with a fresh learner updating every this many episodes: episode e runs wholly
     /// with policy version e / lockstep, waiting for it (reproducible runs; one actor).
     pub lockstep: Option<u64>,
     /// TLS towards the learner and the scheduler (used with `https://` URLs).
-    pub tls: learner::service::tls::ClientTlsArgs,
+    pub tls: plumbing::tls::ClientTlsArgs,
     /// Where to serve Prometheus metrics, if anywhere.
     pub metrics: Option<String>,
     /// A file every chunk sent over gRPC is appended to, as it went over the wire.
@@ -152,7 +152,7 @@ impl WorkerCounters {
     /// The counters in the Prometheus text format (`actor_*`); `started` is the worker's start.
     pub fn exposition(&self, started: Instant) -> String {
         let load = |x: &AtomicU64| x.load(Ordering::Relaxed) as f64;
-        let mut page = learner::service::metrics::Exposition::new();
+        let mut page = plumbing::metrics::Exposition::new();
         page.counter("actor_env_steps_total", "Environment steps (simulated seconds) taken.", load(&self.steps));
         page.gauge(
             "actor_env_steps_per_second",
@@ -229,7 +229,7 @@ pub struct WorkerReport {
 pub enum WorkerError {
     /// The learner or scheduler address is not a usable endpoint.
     #[error(transparent)]
-    Address(#[from] learner::service::tls::TlsError),
+    Address(#[from] plumbing::tls::TlsError),
     /// Threads or the runtime could not start.
     #[error("{0}")]
     Io(#[from] std::io::Error),
@@ -295,9 +295,9 @@ pub fn run(
     let (policy_tx, policy_rx) = watch::channel(None);
     let (chunk_tx, chunk_rx) = mpsc::channel(2);
 
-    let channel = runtime
-        .block_on(async { learner::service::tls::endpoint(&config.learner, &config.tls).map(|e| e.connect_lazy()) })?;
-    let metrics = runtime.block_on(learner::service::metrics::bind(config.metrics.as_deref()))?;
+    let channel =
+        runtime.block_on(async { plumbing::tls::endpoint(&config.learner, &config.tls).map(|e| e.connect_lazy()) })?;
+    let metrics = runtime.block_on(plumbing::metrics::bind(config.metrics.as_deref()))?;
     if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
         emit(&serde_json::json!({"event": "metrics", "run_id": run_id, "addr": bound.to_string()}));
     }
@@ -315,8 +315,8 @@ pub fn run(
     let (demand, mixture_requests) = match &config.scheduler {
         Some(url) => {
             let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
-            let channel = runtime
-                .block_on(async { learner::service::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
+            let channel =
+                runtime.block_on(async { plumbing::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
             let (client, requests) = mixtures::channel();
             (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
         }
@@ -356,7 +356,7 @@ pub fn run(
         if let Some(listener) = metrics {
             let counters = counters.clone();
             let render = move || counters.exposition(started);
-            tasks.push(tokio::spawn(learner::service::metrics::serve_metrics(listener, render, stop_rx.clone())));
+            tasks.push(tokio::spawn(plumbing::metrics::serve_metrics(listener, render, stop_rx.clone())));
         }
         if streams {
             tasks.push(tokio::spawn(link::watch_policies(

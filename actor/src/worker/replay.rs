@@ -15,8 +15,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use learner::service::auth::Token;
-use learner::service::tls::{ClientTlsArgs, TlsError};
+use plumbing::auth::Token;
+use plumbing::tls::{ClientTlsArgs, TlsError};
 use prost::Message;
 use proto::v1;
 use serde::Serialize;
@@ -170,7 +170,7 @@ pub fn run(config: ReplayConfig) -> Result<ReplayReport, ReplayError> {
     let episodes = Arc::new(load_recording(&config.chunks)?);
     let steps_in_recording: usize = episodes.iter().flatten().map(chunk_steps).sum();
     tracing::info!(episodes = episodes.len(), steps = steps_in_recording, "recording loaded");
-    let endpoint = learner::service::tls::endpoint(&config.learner, &config.tls)?;
+    let endpoint = plumbing::tls::endpoint(&config.learner, &config.tls)?;
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let totals = Arc::new(Totals::default());
     let version = Arc::new(AtomicU64::new(0));

@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use learner::service::convert::Chunk;
-use learner::service::shm::{ShmError, ShmSender, TransportChoice, frame_bytes, learner_offers_shm};
+use plumbing::convert::Chunk;
+use plumbing::shm::{ShmError, ShmSender, TransportChoice, frame_bytes, learner_offers_shm};
 use tokio::sync::mpsc;
 
 use crate::worker::{WorkerConfig, WorkerCounters};
@@ -140,7 +140,7 @@ impl ShmLink {
             }
             sent_generation = Some(generation);
             match s.send(&chunk) {
-                Ok(true) => self.counters.shm_sent.add(learner::service::shm::frame_len(&chunk)),
+                Ok(true) => self.counters.shm_sent.add(plumbing::shm::frame_len(&chunk)),
                 Ok(false) => {
                     tracing::warn!(episode_id = chunk.header.episode_id, "no learner received the chunk");
                     self.counters.skipped_chunks.fetch_add(1, Ordering::Relaxed);

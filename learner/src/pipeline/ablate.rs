@@ -140,7 +140,7 @@ pub fn run(args: AblateArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError
 fn row_config(base: &PipelineConfig, budget: &toml::Table, set: &toml::Table) -> Result<PipelineConfig, String> {
     let mut table = toml::Table::try_from(base).map_err(|e| e.to_string())?;
     for (key, value) in budget.iter().chain(set) {
-        crate::config::toml_set(&mut table, key, value.clone())?;
+        plumbing::overrides::toml_set(&mut table, key, value.clone())?;
     }
     let config: PipelineConfig = table.try_into().map_err(|e: toml::de::Error| e.to_string())?;
     config.validate()?;

@@ -24,13 +24,14 @@ use tonic::transport::server::TcpIncoming;
 
 use crate::config::PpoConfig;
 use crate::ppo::PpoLearner;
-use crate::service::auth::{self, Token};
-use crate::service::convert::{Chunk, ChunkHeader, chunk_to_wire, with_frame_view};
 use crate::service::grpc::{Shared, TrainerService};
 use crate::service::ingest::{Book, Episode, Ingest};
-use crate::service::shm::{ShmReceiver, ShmSender};
+use crate::service::shm::ShmReceiver;
 use crate::service::trainer::LivePolicy;
 use crate::service::{ServiceError, run::RunError};
+use plumbing::auth::{self, Token};
+use plumbing::convert::{Chunk, ChunkHeader, chunk_to_wire, with_frame_view};
+use plumbing::shm::ShmSender;
 use policy::config::ModelConfig;
 use policy::rollout::{FinalObservation, Trajectory};
 
@@ -169,7 +170,7 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
     let server = InterceptedService::new(server, move |r: tonic::Request<()>| auth::check(&check, &r).map(|()| r));
     let mut stop_server = stop_rx.clone();
     // The product's server and client settings (windows, frame size), without TLS.
-    let mut builder = crate::service::tls::server_builder(&Default::default()).map_err(ServiceError::from)?;
+    let mut builder = plumbing::tls::server_builder(&Default::default()).map_err(ServiceError::from)?;
     runtime.spawn(builder.add_service(server).serve_with_incoming_shutdown(
         TcpIncoming::from(listener).with_nodelay(Some(true)),
         async move {
@@ -205,7 +206,7 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
             let (sent, arrived) = match transport {
                 "grpc" => {
                     let (tx, rx) = mpsc::channel(2);
-                    let endpoint = crate::service::tls::endpoint(&format!("http://{addr}"), &Default::default())
+                    let endpoint = plumbing::tls::endpoint(&format!("http://{addr}"), &Default::default())
                         .map_err(ServiceError::from)?;
                     let channel = runtime.block_on(endpoint.connect());
                     let channel = channel.map_err(ServiceError::from)?;

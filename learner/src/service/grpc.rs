@@ -12,9 +12,9 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::service::act::{ActBatcher, ActError};
-use crate::service::convert::{self, Chunk, chunk_from_wire, validate_act_input};
 use crate::service::ingest::{Book, ChunkSource, Episode, EpisodeRef, Ingest, IngestError, SourceError, Transport};
 use crate::service::trainer::{Control, LivePolicy};
+use plumbing::convert::{self, Chunk, chunk_from_wire, validate_act_input};
 use policy::config::ModelConfig;
 
 /// What both services share.

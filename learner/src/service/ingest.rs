@@ -19,8 +19,8 @@ use std::time::Instant;
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, watch};
 
-use crate::service::convert::{Chunk, ChunkError, append};
-use crate::service::metrics::{Exposition, Histogram};
+use plumbing::convert::{Chunk, ChunkError, append};
+use plumbing::metrics::{Exposition, Histogram};
 use policy::rollout::Trajectory;
 
 /// The transports that deliver trajectory chunks.
@@ -562,7 +562,7 @@ fn push_bounded<T>(list: &mut VecDeque<T>, item: T) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::service::convert::{Chunk, ChunkHeader};
+    use plumbing::convert::{Chunk, ChunkHeader};
 
     fn chunk(episode_id: u64, window_index: u32, last: bool) -> Chunk {
         let mut t = Trajectory::new(1, 2);

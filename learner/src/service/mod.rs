@@ -2,43 +2,32 @@
 //! queries the live policy.
 //!
 //! Modules, in data-flow order:
-//! - [`convert`]: wire ↔ domain at the edge (the only code here that names `proto::v1` messages
-//!   besides [`grpc`]); validation of chunks and `Act` input.
 //! - [`ingest`]: the one entry point every transport feeds ([`ingest::ChunkSource`] →
 //!   [`ingest::Ingest::consume`]): one run's chunks → complete episodes (partial ones are
 //!   discarded), and the status book.
-//! - [`shm`]: the same-host transport over iceoryx2 shared memory (the learner's subscriber and
-//!   the actors' publisher).
+//! - [`shm`]: the learner's receiver of the same-host transport over iceoryx2 shared memory.
 //! - [`trainer`]: the training thread: bounded episode queue → batch → PPO update → publish →
 //!   checkpoint.
 //! - [`grpc`]: the tonic services `Trainer` and `LivePolicy`; the only place `tonic::Status` is made.
 //! - [`act`]: server-side micro-batching of `Act` across concurrent callers.
-//! - [`auth`]: the bearer token and its interceptor.
-//! - [`tls`]: TLS (rustls) for servers and clients, and the one builder of client endpoints.
-//! - [`metrics`]: the Prometheus text format and its HTTP endpoint (`--metrics ADDR`).
-//! - [`server`]: serving a router until the stop, with the grace period.
 //! - [`config`]: `[service]`, `[model]`, `[ppo]` settings.
 //! - [`run`]: the `serve-train` and `serve` commands.
 //! - [`bench_transport`]: `learner bench-transport`, gRPC against shared memory into the ingest.
 //!
-//! [`auth`], [`tls`], [`metrics`] and [`server`] are shared with the scheduler and the actors.
+//! Wire ↔ domain conversion of chunks, auth, TLS, metrics and serving until stopped are the
+//! `plumbing` crate's, shared with the scheduler and the actors.
 //!
 //! [`serve`] wires everything in one function: one `watch` channel says "stop", every task and
 //! stream selects on it, the trainer writes its checkpoint after it, and `serve` returns only
 //! when the server and the trainer have both finished.
 
 pub mod act;
-pub mod auth;
 pub mod bench_transport;
 pub mod config;
-pub mod convert;
 pub mod grpc;
 pub mod ingest;
-pub mod metrics;
 pub mod run;
-pub mod server;
 pub mod shm;
-pub mod tls;
 pub mod trainer;
 
 use std::future::Future;
@@ -55,14 +44,15 @@ use tonic::service::interceptor::InterceptedService;
 use crate::error::LearnerError;
 use crate::ppo::PpoLearner;
 use crate::service::act::{ActBatcher, ActBatching};
-use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
 use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
 use crate::service::ingest::{Book, Episode, Ingest};
-use crate::service::metrics::Exposition;
-use crate::service::shm::{ShmReceiver, TransportChoice};
-use crate::service::tls::{ServerTlsArgs, TlsError};
+use crate::service::shm::ShmReceiver;
 use crate::service::trainer::{LivePolicy, Trainer};
+use plumbing::auth::Token;
+use plumbing::metrics::Exposition;
+use plumbing::shm::TransportChoice;
+use plumbing::tls::{ServerTlsArgs, TlsError};
 use policy::inference::Policy;
 
 /// Errors of the service's set-up and shutdown.
@@ -85,7 +75,7 @@ pub enum ServiceError {
     Io(#[from] std::io::Error),
     /// `--transport shm` was asked for but shared memory could not be set up.
     #[error("shared-memory transport: {0}")]
-    Shm(#[from] shm::ShmError),
+    Shm(#[from] plumbing::shm::ShmError),
     /// TLS could not be set up.
     #[error(transparent)]
     Tls(#[from] TlsError),
@@ -134,7 +124,7 @@ pub async fn serve(
 ) -> Result<(), ServiceError> {
     config.validate().map_err(LearnerError::from)?;
     let Endpoints { token, transport, tls, metrics } = endpoints;
-    let mut builder = tls::server_builder(&tls)?;
+    let mut builder = plumbing::tls::server_builder(&tls)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let (version, updates, policy) = match &mode {
         Mode::Train { learner, .. } => {
@@ -186,7 +176,7 @@ pub async fn serve(
             queue_metrics(&mut page, queue.as_ref(), open_streams.as_deref(), streams);
             page.finish()
         };
-        tokio::spawn(metrics::serve_metrics(listener, render, stop_rx.clone()))
+        tokio::spawn(plumbing::metrics::serve_metrics(listener, render, stop_rx.clone()))
     });
 
     // The same-host path feeds the same ingest; a learner that serves a checkpoint has none.
@@ -224,7 +214,7 @@ pub async fn serve(
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let token_check = token.clone();
     let trainer_server = InterceptedService::new(trainer_server, move |request: tonic::Request<()>| {
-        auth::check(&token_check, &request).map(|()| request)
+        plumbing::auth::check(&token_check, &request).map(|()| request)
     });
     let batching = ActBatching {
         max_rows: config.service.act_max_batch,
@@ -256,7 +246,7 @@ pub async fn serve(
         .add_service(reflection)
         .add_service(trainer_server)
         .add_service(policy_server);
-    let served = server::serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
+    let served = plumbing::server::serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
     if let Some(task) = metrics_task {
         let _ = task.await;
     }

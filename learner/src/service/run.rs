@@ -11,11 +11,11 @@ use clap::Args;
 use crate::checkpoint;
 use crate::error::{CheckpointError, ConfigError, LearnerError};
 use crate::ppo::PpoLearner;
-use crate::service::auth::Token;
 use crate::service::config::ServeTrainConfig;
-use crate::service::shm::TransportChoice;
-use crate::service::tls::ServerTlsArgs;
 use crate::service::{Endpoints, Mode, ServiceError, serve};
+use plumbing::auth::Token;
+use plumbing::shm::TransportChoice;
+use plumbing::tls::ServerTlsArgs;
 use policy::inference::Policy;
 
 /// Options of `learner serve-train`.
@@ -106,7 +106,7 @@ pub enum RunError {
     Learner(#[from] LearnerError),
     /// No usable token.
     #[error(transparent)]
-    Token(#[from] crate::service::auth::TokenError),
+    Token(#[from] plumbing::auth::TokenError),
     /// The runtime or the socket could not be set up.
     #[error("{0}")]
     Io(#[from] std::io::Error),
@@ -225,7 +225,7 @@ fn run_server(
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(listen).await?;
         let addr = listener.local_addr()?;
-        let metrics = crate::service::metrics::bind(net.metrics.as_deref()).await?;
+        let metrics = plumbing::metrics::bind(net.metrics.as_deref()).await?;
         if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
             println!("{}", serde_json::json!({"event": "metrics", "addr": bound.to_string()}));
         }

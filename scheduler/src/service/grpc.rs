@@ -5,7 +5,7 @@
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use learner::service::auth::{self, Token};
+use plumbing::auth::{self, Token};
 use proto::v1;
 use tonic::{Request, Response, Status};
 

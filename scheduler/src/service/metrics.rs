@@ -1,9 +1,9 @@
 //! The scheduler's Prometheus metrics (`--metrics ADDR`): its status in the text exposition
-//! format, served by the learner crate's shared endpoint ([`learner::service::metrics`]).
+//! format, served by the learner crate's shared endpoint ([`plumbing::metrics`]).
 
 use std::sync::{Arc, Mutex};
 
-use learner::service::metrics::Exposition;
+use plumbing::metrics::Exposition;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 
@@ -30,7 +30,7 @@ pub fn render(status: &Status) -> String {
 
 /// Answers every connection on `listener` with the metrics of `core` until `stop`.
 pub async fn serve_metrics(listener: TcpListener, core: Arc<Mutex<Core>>, stop: watch::Receiver<bool>) {
-    learner::service::metrics::serve_metrics(listener, move || render(&lock(&core).status()), stop).await;
+    plumbing::metrics::serve_metrics(listener, move || render(&lock(&core).status()), stop).await;
 }
 
 #[cfg(test)]

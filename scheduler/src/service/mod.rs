@@ -17,9 +17,9 @@ use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use learner::service::auth::Token;
-use learner::service::server::serve_until_stopped;
-use learner::service::tls::{self, ServerTlsArgs, TlsError};
+use plumbing::auth::Token;
+use plumbing::server::serve_until_stopped;
+use plumbing::tls::{self, ServerTlsArgs, TlsError};
 use policy::rng::Rng;
 use proto::v1::scheduler_server::SchedulerServer;
 use tokio::net::TcpListener;
@@ -128,7 +128,7 @@ pub async fn serve(
     })
     .await
     .map_err(|_| ServiceError::Panicked)??;
-    let metrics_listener = learner::service::metrics::bind(config.scheduler.metrics.as_deref()).await?;
+    let metrics_listener = plumbing::metrics::bind(config.scheduler.metrics.as_deref()).await?;
     if let (Some(listener), Some(events)) = (&metrics_listener, &events) {
         let bound = listener.local_addr()?;
         let _ = events.send(serde_json::json!({"event": "metrics", "addr": bound.to_string()}).to_string());

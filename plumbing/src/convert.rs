@@ -6,8 +6,8 @@
 
 use proto::v1;
 
-use crate::error::BatchError;
 use policy::config::ModelConfig;
+use policy::error::BatchError;
 use policy::inference::PolicySnapshot;
 use policy::rollout::{FinalObservation, Trajectory};
 
