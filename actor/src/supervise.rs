@@ -6,14 +6,8 @@
 //! compose's `restart: on-failure` does in containers. A clean exit (status 0) ends supervision.
 
 use std::process::{Command, ExitStatus};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
-
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_stop(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
 
 /// How a supervised run ended.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -37,11 +31,7 @@ pub struct Policy {
 
 /// Runs `program args…` until it exits cleanly, restarting it on abnormal ends.
 pub fn supervise(program: &std::path::Path, args: &[String], policy: &Policy) -> std::io::Result<Outcome> {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGTERM, on_stop as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGINT, on_stop as *const () as libc::sighandler_t);
-    }
+    let stop = plumbing::process::stop_on_signals()?;
     let mut restarts = 0;
     let mut backoff = policy.backoff;
     loop {
@@ -51,9 +41,8 @@ pub fn supervise(program: &std::path::Path, args: &[String], policy: &Policy) ->
             if let Some(status) = child.try_wait()? {
                 break status;
             }
-            if STOP.load(Ordering::SeqCst) {
-                // SAFETY: sending SIGTERM to our own child process id.
-                unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+            if stop.load(Ordering::SeqCst) {
+                plumbing::process::terminate(&child);
                 let deadline = Instant::now() + Duration::from_secs(10);
                 while child.try_wait()?.is_none() {
                     if Instant::now() > deadline {
@@ -75,7 +64,7 @@ pub fn supervise(program: &std::path::Path, args: &[String], policy: &Policy) ->
         tracing::warn!(status = %last, restarts, "supervised actor died; restarting after {backoff:?}");
         let until = Instant::now() + backoff;
         while Instant::now() < until {
-            if STOP.load(Ordering::SeqCst) {
+            if stop.load(Ordering::SeqCst) {
                 return Ok(Outcome::Stopped { restarts });
             }
             std::thread::sleep(Duration::from_millis(20));

@@ -11,15 +11,15 @@
 //! scheduler reports `done`.
 
 use std::io::{BufRead, BufReader};
-use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitCode, Stdio};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use plumbing::process::{die_with_parent, random_token, reap, stop_on_signals, terminate};
 
 /// Starts a learner and N actors, and stops them all cleanly.
 #[derive(Debug, Parser)]
@@ -85,14 +85,6 @@ struct Args {
     frozen_policy: Option<PathBuf>,
 }
 
-/// Set by SIGINT or SIGTERM.
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn request_stop(_signal: libc::c_int) {
-    // An atomic store is async-signal-safe.
-    STOP.store(true, Ordering::Relaxed);
-}
-
 /// What the output threads tell the main loop.
 enum Note {
     Listening(String),
@@ -112,20 +104,14 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
-    for signal in [libc::SIGINT, libc::SIGTERM] {
-        // SAFETY: the handler only performs an atomic store (async-signal-safe) and has the C
-        // signature `signal` expects.
-        unsafe {
-            libc::signal(signal, request_stop as *const () as libc::sighandler_t);
-        }
-    }
+    let stop = stop_on_signals().context("installing the SIGINT/SIGTERM handler")?;
     let bin_dir = match &args.bin_dir {
         Some(dir) => dir.clone(),
         None => std::env::current_exe()?.parent().context("the launcher has a folder")?.to_path_buf(),
     };
     let token = match std::env::var("LEARNER_TOKEN") {
         Ok(token) => token,
-        Err(_) => random_token()?,
+        Err(_) => random_token().context("reading /dev/urandom for a token")?,
     };
     let (notes_tx, notes) = mpsc::channel();
 
@@ -195,7 +181,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
 
     let version = AtomicU64::new(0);
     let reason = loop {
-        if STOP.load(Ordering::Relaxed) {
+        if stop.load(Ordering::Relaxed) {
             break "stop requested";
         }
         if let Some(learner) = &mut learner
@@ -239,15 +225,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
 /// Spawns a child that dies with the launcher, forwarding its stdout lines with a prefix.
 fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note>) -> anyhow::Result<Child> {
     command.env("LEARNER_TOKEN", token).stdin(Stdio::null()).stdout(Stdio::piped());
-    // SAFETY: prctl and getppid are async-signal-safe, which is all a pre_exec hook may call.
-    unsafe {
-        command.pre_exec(|| {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
+    die_with_parent(&mut command);
     let mut child = command.spawn().with_context(|| format!("starting {name}"))?;
     let stdout = child.stdout.take().context("stdout is piped")?;
     let name = name.to_owned();
@@ -289,34 +267,4 @@ fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note
         }
     });
     Ok(child)
-}
-
-fn terminate(child: &mut Child) {
-    // SAFETY: kill(2) on the pid of a child of this process that has not been reaped.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
-}
-
-/// Waits up to `timeout` for `child`, then kills it.
-fn reap(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Ok(Some(status)) = child.try_wait() {
-            return Some(status);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    eprintln!("[launcher] pid {} did not stop in {timeout:?}; killing it", child.id());
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
-
-/// 32 hex characters from the kernel's random source.
-fn random_token() -> anyhow::Result<String> {
-    use std::io::Read;
-    let mut bytes = [0u8; 16];
-    std::fs::File::open("/dev/urandom")?.read_exact(&mut bytes)?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }

@@ -10,6 +10,8 @@
 //! - [`convert`]: the trajectory chunk and its conversions to and from the wire and shm frames.
 //! - [`shm`]: the same-host iceoryx2 service and the actor's sender.
 //! - [`events`]: the JSON lines processes exchange (rollout records, …), typed for both sides.
+//! - [`process`]: child processes (parent-death signal, terminate, reap), the stop signals and
+//!   random tokens.
 //! - [`overrides`]: `KEY=VALUE` overrides of TOML tables.
 
 pub mod alloc;
@@ -18,6 +20,7 @@ pub mod convert;
 pub mod events;
 pub mod metrics;
 pub mod overrides;
+pub mod process;
 pub mod server;
 pub mod shm;
 pub mod tls;

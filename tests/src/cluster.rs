@@ -75,10 +75,7 @@ pub fn chunks_of(s: &v1::LearnerStatus, prefix: &str) -> Vec<(u64, u64, bool)> {
 
 /// A token of 32 hex characters from the kernel's random source.
 pub fn random_token() -> String {
-    use std::io::Read;
-    let mut bytes = [0u8; 16];
-    std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes)).expect("/dev/urandom reads");
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    plumbing::process::random_token().expect("/dev/urandom reads")
 }
 
 /// The scheduler's `GetStatus` (no token), or the error that kept it from answering (within 5 s).

@@ -1,16 +1,20 @@
 //! The SUMO child process: started on a free port with the run's seed, connected to within
 //! milliseconds, and killed when its owner is dropped, panics or dies.
 //!
-//! On Linux the child also gets `PR_SET_PDEATHSIG = SIGKILL`, so that it dies with its parent
-//! even after a `kill -9` of the actor. The kernel sends that signal when the *thread* that
-//! started the child exits, so an environment must be created on the thread that keeps it.
+//! The child also gets `PR_SET_PDEATHSIG = SIGKILL` ([`plumbing::process::die_with_parent`]), so
+//! that it dies with its parent even after a `kill -9` of the actor. The kernel sends that signal
+//! when the *thread* that started the child exits, so an environment must be created on the
+//! thread that keeps it.
 
-use super::connection::Connection;
-use super::{Client, TraciError};
 use std::net::{Ipv4Addr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
+
+use plumbing::process::{die_with_parent, wait_timeout};
+
+use super::connection::Connection;
+use super::{Client, TraciError};
 
 /// How to start SUMO.
 #[derive(Debug, Clone)]
@@ -95,7 +99,7 @@ impl SumoProcess {
     pub fn explain(&mut self, error: TraciError) -> TraciError {
         match error {
             TraciError::Closed { .. } => {
-                let status = match self.child.wait_timeout(Duration::from_secs(2)) {
+                let status = match wait_timeout(&mut self.child, Duration::from_secs(2)) {
                     Some(status) => format!(": SUMO exited with {status}{}", log_tail(&self.log)),
                     None => String::new(),
                 };
@@ -108,7 +112,7 @@ impl SumoProcess {
     /// Asks SUMO to exit and waits for it; kills it if it does not.
     pub fn close(mut self) -> Result<(), TraciError> {
         let result = self.client.close();
-        if self.child.wait_timeout(Duration::from_secs(5)).is_none() {
+        if wait_timeout(&mut self.child, Duration::from_secs(5)).is_none() {
             let _ = self.child.kill();
             let _ = self.child.wait();
         }
@@ -130,23 +134,6 @@ impl Drop for SumoProcess {
     }
 }
 
-trait WaitTimeout {
-    fn wait_timeout(&mut self, timeout: Duration) -> Option<std::process::ExitStatus>;
-}
-
-impl WaitTimeout for Child {
-    fn wait_timeout(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            match self.try_wait() {
-                Ok(Some(status)) => return Some(status),
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
-                _ => return None,
-            }
-        }
-    }
-}
-
 /// The last 2000 characters SUMO wrote to its standard error.
 fn log_tail(log: &Path) -> String {
     let text = std::fs::read_to_string(log).unwrap_or_default();
@@ -161,24 +148,6 @@ fn log_tail(log: &Path) -> String {
 fn free_port() -> std::io::Result<u16> {
     Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?.local_addr()?.port())
 }
-
-#[cfg(target_os = "linux")]
-fn die_with_parent(command: &mut Command) {
-    use std::os::unix::process::CommandExt;
-    // SAFETY: the closure runs in the forked child before exec and only calls prctl, which is
-    // async-signal-safe; it allocates nothing and touches no lock.
-    unsafe {
-        command.pre_exec(|| {
-            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
-}
-
-#[cfg(not(target_os = "linux"))]
-fn die_with_parent(_command: &mut Command) {}
 
 /// Builds SUMO's command line for the grid.
 pub fn sumo_args(net: &Path, seed: u64, time_to_teleport_s: u32, extra: &[String]) -> Vec<String> {

@@ -8,12 +8,13 @@
 //! grace period.
 
 use std::io::{BufRead, BufReader, Write};
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+
+use plumbing::process::{die_with_parent, reap, terminate};
 
 use super::PipelineError;
 
@@ -66,15 +67,7 @@ impl Cluster {
             .map_err(|e| PipelineError::io(&path, e))?;
         let stderr = log.try_clone().map_err(|e| PipelineError::io(&path, e))?;
         command.env("LEARNER_TOKEN", &self.token).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(stderr);
-        // SAFETY: prctl is async-signal-safe, which is all a pre_exec hook may call.
-        unsafe {
-            command.pre_exec(|| {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
+        die_with_parent(&mut command);
         let program = command.get_program().to_string_lossy().into_owned();
         let mut child =
             command.spawn().map_err(|source| PipelineError::Spawn { name: name.to_owned(), program, source })?;
@@ -158,14 +151,14 @@ impl Cluster {
             members.into_iter().partition(|m| m.name.starts_with("actor"));
         let mut out = Vec::new();
         for a in &mut actors {
-            terminate(&mut a.child);
+            terminate(&a.child);
         }
         for mut a in actors {
             let status = reap(&mut a.child, Duration::from_secs(30));
             out.push((a.name, status));
         }
         while let Some(mut m) = services.pop() {
-            terminate(&mut m.child);
+            terminate(&m.child);
             let status = reap(&mut m.child, Duration::from_secs(120));
             out.push((m.name, status));
         }
@@ -176,27 +169,6 @@ impl Cluster {
     pub fn drain(&mut self) -> Vec<Event> {
         self.events.try_iter().collect()
     }
-}
-
-fn terminate(child: &mut Child) {
-    // SAFETY: kill(2) on the pid of a child of this process that has not been reaped.
-    unsafe {
-        libc::kill(child.id() as i32, libc::SIGTERM);
-    }
-}
-
-/// Waits up to `timeout` for `child`, then kills it.
-fn reap(child: &mut Child, timeout: Duration) -> Option<ExitStatus> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Ok(Some(status)) = child.try_wait() {
-            return Some(status);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
 }
 
 impl Drop for Cluster {

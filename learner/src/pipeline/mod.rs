@@ -651,9 +651,5 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PipelineErro
 
 /// 32 hex characters from the kernel's random source.
 fn random_token() -> Result<String, PipelineError> {
-    use std::io::Read;
-    let mut bytes = [0u8; 16];
-    let path = Path::new("/dev/urandom");
-    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut bytes)).map_err(|e| PipelineError::io(path, e))?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    plumbing::process::random_token().map_err(|e| PipelineError::io(Path::new("/dev/urandom"), e))
 }
