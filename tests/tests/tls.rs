@@ -1,16 +1,16 @@
 //! TLS and the metrics endpoints with real `learner`, `scheduler` and `actor` processes on real
 //! SUMO: a learner and a scheduler with a certificate signed by a test CA; an actor that trusts
 //! that CA trains over `https://`; plain clients and clients trusting another CA are refused; the
-//! learner's and the actor's Prometheus pages count what went over the wire.
+//! learner's and the actor's Prometheus pages count what went over the wire; `grpc-health`, the
+//! containers' health check, passes over TLS.
 //!
 //! Needs the release binaries: `cargo build --release --workspace --bins`.
 
-use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use integration_tests::{Child, binary, poll_until, root, runtime};
+use integration_tests::{Child, binary, poll_until, root, runtime, sample, scrape};
 use proto::v1;
 use proto::v1::live_policy_client::LivePolicyClient;
 use proto::v1::scheduler_client::SchedulerClient;
@@ -70,29 +70,10 @@ fn learner_status(rt: &tokio::runtime::Runtime, endpoint: Endpoint) -> Result<v1
     })
 }
 
-/// The body of an HTTP GET of `addr`'s metrics page.
-fn scrape(addr: &str) -> String {
-    let mut socket = std::net::TcpStream::connect(addr).expect("the metrics endpoint accepts");
-    socket.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout set");
-    socket.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\n\r\n").expect("request sent");
-    let mut response = String::new();
-    socket.read_to_string(&mut response).expect("response read");
-    assert!(response.starts_with("HTTP/1.1 200 OK"), "{response}");
-    response.split_once("\r\n\r\n").map(|(_, body)| body.to_owned()).unwrap_or_default()
-}
-
-/// The value of the sample `name` (with its labels, e.g. `x_total{transport="grpc"}`) on `page`.
-fn sample(page: &str, name: &str) -> f64 {
-    page.lines()
-        .find_map(|line| line.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')))
-        .unwrap_or_else(|| panic!("no sample {name} on the page:\n{page}"))
-        .parse()
-        .expect("a number")
-}
-
 #[test]
 fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
-    let dir = std::env::temp_dir().join(format!("tls-test-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let (ca, cert, key) = write_certificates(&dir, "good");
     let (other_ca, _, _) = write_certificates(&dir, "other");
@@ -138,6 +119,27 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
         SchedulerClient::new(channel).get_status(v1::SchedulerStatusRequest {}).await.map_err(|e| e.to_string())
     });
     assert!(scheduled.is_ok(), "the scheduler answers over TLS: {scheduled:?}");
+
+    // The containers' health check, `grpc-health`, passes over TLS with the CA and fails without.
+    let health = |addr: &str, ca: Option<&Path>| {
+        let mut command = Command::new(binary("grpc-health"));
+        command.args(["--addr", addr, "--timeout-s", "5"]);
+        if let Some(ca) = ca {
+            command.arg("--tls-ca").arg(ca).args(["--tls-domain", "localhost"]);
+        }
+        command.output().expect("grpc-health runs")
+    };
+    for addr in [&learner_addr, &scheduler_addr] {
+        let ok = health(&format!("https://{addr}"), Some(&ca));
+        let stdout = String::from_utf8_lossy(&ok.stdout);
+        assert!(ok.status.success(), "grpc-health over TLS: {stdout} {}", String::from_utf8_lossy(&ok.stderr));
+        assert!(stdout.contains("SERVING"), "{stdout}");
+        let plain = health(&format!("http://{addr}"), None);
+        assert!(!plain.status.success(), "grpc-health over plain HTTP/2 passed against a TLS server");
+        let wrong = health(&format!("https://{addr}"), Some(&other_ca));
+        assert!(!wrong.status.success(), "grpc-health trusted a certificate of another CA");
+        assert!(String::from_utf8_lossy(&wrong.stderr).to_lowercase().contains("certificate"), "{wrong:?}");
+    }
 
     let mut command = Command::new(binary("actor"));
     command
@@ -192,12 +194,12 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
         let exit = child.wait_exit(Duration::from_secs(30)).unwrap_or_else(|| panic!("{name} stops on SIGTERM"));
         assert!(exit.success(), "{name} exit: {exit:?}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_certificate_that_is_not_pem_is_refused_naming_the_files() {
-    let dir = std::env::temp_dir().join(format!("tls-bad-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert, "-----BEGIN CERTIFICATE-----\nnot base64\n").expect("written");
@@ -222,5 +224,4 @@ fn a_certificate_that_is_not_pem_is_refused_naming_the_files() {
         .expect("the learner runs");
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("--tls-key"), "a certificate needs its key");
-    let _ = std::fs::remove_dir_all(&dir);
 }

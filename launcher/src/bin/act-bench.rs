@@ -11,9 +11,11 @@ use proto::v1::live_policy_client::LivePolicyClient;
 /// Times `Act` with one 79-float observation per call.
 #[derive(Debug, Parser)]
 struct Args {
-    /// The learner's URL.
+    /// The learner's URL (`https://` for a learner with TLS on).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     learner: String,
+    #[command(flatten)]
+    tls: plumbing::tls::ClientTlsArgs,
     /// Concurrent callers, one level after another.
     #[arg(long, value_delimiter = ',', default_value = "1,8,64")]
     concurrency: Vec<usize>,
@@ -79,7 +81,7 @@ async fn main() -> anyhow::Result<()> {
     };
     let mut channels = Vec::new();
     for _ in 0..args.connections.max(1) {
-        channels.push(tonic::transport::Endpoint::from_shared(url.clone())?.tcp_nodelay(true).connect().await?);
+        channels.push(plumbing::tls::endpoint(&url, &args.tls)?.connect().await?);
     }
     for &callers in &args.concurrency {
         let deadline = Instant::now() + Duration::from_secs_f64(args.seconds);

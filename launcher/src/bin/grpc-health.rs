@@ -2,11 +2,14 @@
 //! whether a service is serving, and exits 0 when it is, 1 when it is not or does not answer.
 //! The container image carries it for health checks (compose, Swarm, Kubernetes `exec` probes):
 //! the learner and the scheduler both register the health service, and no grpcurl is in the image.
+//! An `https://` URL speaks TLS, with `--tls-ca` and `--tls-domain` as every other client of the
+//! system (`plumbing::tls::endpoint`).
 
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
+use plumbing::tls::{ClientTlsArgs, endpoint, error_chain};
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
@@ -15,9 +18,11 @@ use tonic_health::pb::health_client::HealthClient;
 #[derive(Debug, Parser)]
 #[command(name = "grpc-health", version, about)]
 struct Args {
-    /// The server's URL.
+    /// The server's URL (`https://` for a server with TLS on).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     addr: String,
+    #[command(flatten)]
+    tls: ClientTlsArgs,
     /// The service to ask about (the empty name asks about the server as a whole).
     #[arg(long, default_value = "")]
     service: String,
@@ -56,12 +61,16 @@ fn check(args: &Args) -> anyhow::Result<ServingStatus> {
     let timeout = Duration::from_secs_f64(args.timeout_s);
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     runtime.block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(args.addr.clone())?
+        let channel = endpoint(&args.addr, &args.tls)?
             .connect_timeout(timeout)
             .timeout(timeout)
             .connect()
-            .await?;
-        let reply = HealthClient::new(channel).check(HealthCheckRequest { service: args.service.clone() }).await?;
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot connect: {}", error_chain(&e)))?;
+        let reply = HealthClient::new(channel)
+            .check(HealthCheckRequest { service: args.service.clone() })
+            .await
+            .map_err(|e| anyhow::anyhow!("health check: {}", error_chain(&e)))?;
         let status = reply.into_inner().status;
         ServingStatus::try_from(status).map_err(|_| anyhow::anyhow!("unknown serving status {status}"))
     })
