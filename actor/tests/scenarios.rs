@@ -31,11 +31,9 @@ fn coordinates() -> PathBuf {
     root().join("configs/network/athens_3x3_intersections.csv")
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("actor-scenarios-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+/// A directory removed when the returned guard drops (test passed or failed).
+fn temp_dir(name: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("actor-scenarios-{name}-")).tempdir().expect("a temporary directory")
 }
 
 fn actor(args: &[&str]) -> String {
@@ -97,7 +95,8 @@ fn the_generator_reproduces_groups_0_to_7_byte_for_byte() {
         assert_eq!(g.to_csv(), committed, "group {} differs from its committed file", g.id);
     }
     // The same through the CLI, into a fresh folder.
-    let out = temp_dir("generate");
+    let out_guard = temp_dir("generate");
+    let out = out_guard.path().to_path_buf();
     actor(&["scenarios", "generate", "--out", out.to_str().unwrap()]);
     for k in 0..8 {
         let name = scenarios::group_file_name(k);
@@ -176,7 +175,8 @@ fn the_sioux_falls_derivation_reproduces_group_8_with_the_documented_mapping() {
     assert_eq!(d.total_flow, 360_600.0);
     assert!((d.touching_flow / d.total_flow - 0.8666).abs() < 1e-3, "{}", d.touching_flow);
     // The CLI writes the same bytes.
-    let out = temp_dir("siouxfalls").join("group-8.csv");
+    let out_guard = temp_dir("siouxfalls");
+    let out = out_guard.path().join("group-8.csv");
     actor(&["scenarios", "siouxfalls", "--out", out.to_str().unwrap()]);
     assert_eq!(std::fs::read_to_string(&out).unwrap(), committed);
 }
@@ -190,7 +190,8 @@ fn sioux_falls_inputs_that_do_not_fit_are_errors_naming_the_problem() {
         siouxfalls::Subarea { grid: vec![vec![11, 10, 16], vec![14, 15, 19], vec![23, 22, 21]], mid_block: vec![] };
     let e = siouxfalls::derive_from(&tntp, &bad, "sub.toml", &grid).unwrap_err().to_string();
     assert!(e.contains("16 and 19") && e.contains("not linked"), "{e}");
-    let dir = temp_dir("tntp");
+    let dir_guard = temp_dir("tntp");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::write(
         dir.join("SiouxFalls_net.tntp"),
         "<NUMBER OF LINKS> 1\n<END OF METADATA>\n\t1\t2\t100\t6\tfast\t;\n",
@@ -420,7 +421,8 @@ fn the_study_area_projects_like_the_grid_and_fits_the_athens_block() {
         assert!((at[0] - r).abs() < 1e-9 && (at[1] - c).abs() < 1e-9, "({r}, {c}) came back as {at:?}");
     }
     // Coordinates that are not the grid's are refused (one intersection moved by about 90 m).
-    let dir = temp_dir("coords");
+    let dir_guard = temp_dir("coords");
+    let dir = dir_guard.path().to_path_buf();
     assert!(text.contains("23.7337272"));
     let moved = text.replace("23.7337272", "23.7347272");
     std::fs::write(dir.join("moved.csv"), moved).unwrap();
@@ -433,7 +435,8 @@ fn the_pneuma_loader_recovers_known_od_counts_in_both_layouts() {
     let grid = grid();
     let labels = labels(&grid);
     let area = StudyArea::new(&grid, &coordinates(), 0.5).unwrap();
-    let dir = temp_dir("pneuma");
+    let dir_guard = temp_dir("pneuma");
+    let dir = dir_guard.path().to_path_buf();
     let (a, b) = (vehicles_a(), vehicles_b());
     let file_a = write_file(&dir, "20181024_d1_0830_0900.csv", Layout::Published, &a, &area);
     let file_b = write_file(&dir, "20181024_d1_0900_0930.csv", Layout::Sample2020, &b, &area);
@@ -498,7 +501,8 @@ fn the_pneuma_loader_recovers_known_od_counts_in_both_layouts() {
 fn truncated_or_malformed_pneuma_rows_are_errors_naming_the_file_and_line() {
     let grid = grid();
     let area = StudyArea::new(&grid, &coordinates(), 0.5).unwrap();
-    let dir = temp_dir("pneuma-bad");
+    let dir_guard = temp_dir("pneuma-bad");
+    let dir = dir_guard.path().to_path_buf();
     let points = polyline(&area, &[(1.0, -1.5), (1.0, 3.5)], 0.5);
     let good = row(1, "Car", &points, Layout::Published);
     let check = |name: &str, text: String, wanted: &[&str]| {

@@ -29,9 +29,8 @@ fn params(checkpoint: &Path) -> Vec<Vec<u32>> {
 
 #[test]
 fn resumed_run_matches_uninterrupted_run_bit_for_bit() {
-    let tmp = std::env::temp_dir().join(format!("learner-resume-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let (a, a2, b) = (tmp.join("a"), tmp.join("a2"), tmp.join("b"));
+    let tmp = tempfile::tempdir().expect("a temporary directory");
+    let (a, a2, b) = (tmp.path().join("a"), tmp.path().join("a2"), tmp.path().join("b"));
     let s = |p: &Path| p.to_str().expect("temp paths are UTF-8").to_owned();
 
     // k = 3 updates, checkpoint at shutdown; then resume in a new process for update 4.
@@ -68,34 +67,61 @@ fn resumed_run_matches_uninterrupted_run_bit_for_bit() {
     assert_eq!(resumed["steps"], straight["steps"]);
     assert_eq!(resumed["episodes"], straight["episodes"]);
     assert_eq!(params(&a2), params(&b), "parameters after update 4 are bit-identical");
-
-    let _ = std::fs::remove_dir_all(&tmp);
 }
 
 #[test]
 fn sigterm_stops_training_with_a_checkpoint() {
-    let tmp = std::env::temp_dir().join(format!("learner-sigterm-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let child = Command::new(env!("CARGO_BIN_EXE_learner"))
-        .args(["cartpole", "--steps", "5000000", "--seed", "1", "--log-every", "0"])
-        .args(["--checkpoint-dir", tmp.to_str().expect("temp paths are UTF-8")])
+    use std::io::BufRead;
+    let tmp = tempfile::tempdir().expect("a temporary directory");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_learner"))
+        .args(["cartpole", "--steps", "5000000", "--seed", "1", "--log-every", "1"])
+        .arg("--checkpoint-dir")
+        .arg(tmp.path())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
+        .env("NO_COLOR", "1")
         .spawn()
         .expect("the learner binary starts");
-    std::thread::sleep(std::time::Duration::from_millis(1500));
-    let pid = libc::pid_t::try_from(child.id()).expect("pids fit in pid_t");
-    // SAFETY: sending a signal to our own child process, whose pid we just read.
-    let sent = unsafe { libc::kill(pid, libc::SIGTERM) };
-    assert_eq!(sent, 0, "SIGTERM was delivered");
+    // The signal goes out once the first update has been logged (stderr, `--log-every 1`).
+    let stderr = child.stderr.take().expect("stderr is piped");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let reader = std::thread::spawn(move || {
+        let mut seen = Vec::new();
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            if without_ansi(&line).contains("update=1 ") {
+                let _ = tx.send(());
+            }
+            seen.push(line);
+        }
+        seen
+    });
+    rx.recv_timeout(std::time::Duration::from_secs(120)).expect("the first update is logged within 120 s");
+    assert!(plumbing::process::terminate(&child), "SIGTERM was delivered");
     let output = child.wait_with_output().expect("the learner exits");
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let seen = reader.join().expect("the stderr reader ends");
+    assert!(output.status.success(), "{}", seen.join("\n"));
     let stdout = String::from_utf8(output.stdout).expect("JSON output is UTF-8");
     let report: serde_json::Value = serde_json::from_str(stdout.lines().last().expect("a report line")).expect("JSON");
     let updates = report["updates"].as_u64().expect("updates is a number");
-    // Under heavy load the signal may even arrive before the first update; any early stop counts.
-    assert!(updates < 9765, "stopped early, after {updates} of 9765 updates");
-    let run = CartpoleRun::resume(&tmp).expect("the shutdown checkpoint loads");
+    assert!((1..9765).contains(&updates), "stopped early, after {updates} of 9765 updates (at least the logged one)");
+    let run = CartpoleRun::resume(tmp.path()).expect("the shutdown checkpoint loads");
     assert_eq!(run.learner().counters().updates, updates);
-    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// `line` without ANSI colour sequences (`ESC [ … m`).
+fn without_ansi(line: &str) -> String {
+    let mut out = String::with_capacity(line.len());
+    let mut chars = line.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }

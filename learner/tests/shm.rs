@@ -131,14 +131,26 @@ fn a_learner_that_falls_behind_makes_the_publisher_wait_and_nothing_is_dropped()
             counter.fetch_add(1, Ordering::SeqCst);
         }
     });
-    // Nobody takes episodes: the publisher must stall after the bounded buffers fill.
-    std::thread::sleep(Duration::from_millis(1500));
-    let stalled = sent.load(Ordering::SeqCst);
+    // Nobody takes episodes: the publisher must stall once the bounded buffers are full, that is
+    // when its count has not moved for 500 ms (within 30 s).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let (mut stalled, mut since) = (sent.load(Ordering::SeqCst), Instant::now());
+    while since.elapsed() < Duration::from_millis(500) || stalled == 0 {
+        assert!(Instant::now() < deadline, "the publisher neither sent nor stalled within 30 s: {stalled} sent");
+        std::thread::sleep(Duration::from_millis(20));
+        let now = sent.load(Ordering::SeqCst);
+        if now != stalled {
+            (stalled, since) = (now, Instant::now());
+        }
+    }
+    assert!(stalled < N, "the publisher never stalled: all {N} chunks went out with nobody taking episodes");
     // Queue (1) + the ingest task's episode in hand + run channel (1) + the receiver's item in
     // hand + the subscriber buffer + the publisher's own sample.
     let bound = 1 + 1 + 1 + 1 + SUBSCRIBER_BUFFER + 1;
     assert!(stalled <= bound, "the publisher ran ahead: {stalled} chunks sent, at most {bound} may be buffered");
-    assert!(stalled >= 1, "nothing was sent at all");
+    // The stall is the buffers filling, not a slow start: at least the subscriber's buffer and the
+    // receiver's item in hand were filled.
+    assert!(stalled > SUBSCRIBER_BUFFER, "the publisher stalled after {stalled} chunks, before the buffers filled");
     // Now drain: every chunk arrives, in order, none lost.
     for i in 0..N {
         let episode = learner.next_episode();

@@ -163,7 +163,8 @@ mod tests {
         let error = endpoint("not a url", &none).expect_err("bad URL");
         assert!(error.to_string().contains("endpoint not a url"), "{error}");
 
-        let dir = std::env::temp_dir().join(format!("tls-test-{}", std::process::id()));
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).expect("temp dir");
         let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
         std::fs::write(&cert, "not a certificate").expect("write");
@@ -171,6 +172,5 @@ mod tests {
         let files = ServerTlsArgs { tls_cert: Some(cert), tls_key: Some(key) };
         let error = server_builder(&files).expect_err("garbage PEM");
         assert!(error.to_string().starts_with("TLS identity from "), "{error}");
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }

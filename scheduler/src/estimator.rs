@@ -500,8 +500,8 @@ mod tests {
 
     #[test]
     fn a_checkpoint_resumes_exactly() {
-        let dir = std::env::temp_dir().join(format!("cbwce-resume-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
         let config = EstimatorConfig { batch_tuples: 16, replay_capacity: Some(24), ..EstimatorConfig::default() };
         let mut a = Estimator::new(config, 11).expect("estimator");
         let mut data = Rng::seed_from_u64(12);
@@ -531,6 +531,5 @@ mod tests {
         // And a fresh estimator with another seed is different, so the fingerprint can tell.
         let other = Estimator::new(EstimatorConfig::default(), 99).expect("estimator");
         assert_ne!(fa, policy::model::parameter_fingerprint(other.net()));
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -109,24 +109,12 @@ impl Child {
 
     /// Sends `signal` (e.g. `libc::SIGTERM`) to the process.
     pub fn signal(&self, signal: i32) {
-        // SAFETY: kill(2) with the pid of a child this process spawned and has not reaped.
-        unsafe {
-            libc::kill(self.child.id() as i32, signal);
-        }
+        plumbing::process::signal(&self.child, signal);
     }
 
     /// Waits up to `timeout` for the process to exit; its status if it did.
     pub fn wait_exit(&mut self, timeout: std::time::Duration) -> Option<std::process::ExitStatus> {
-        let deadline = std::time::Instant::now() + timeout;
-        loop {
-            if let Ok(Some(status)) = self.child.try_wait() {
-                return Some(status);
-            }
-            if std::time::Instant::now() > deadline {
-                return None;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        }
+        plumbing::process::wait_timeout(&mut self.child, timeout)
     }
 }
 
@@ -162,4 +150,39 @@ pub fn poll_until<T: std::fmt::Debug>(
         assert!(std::time::Instant::now() < deadline, "timed out waiting for {what}; last status: {last:?}");
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
+}
+
+/// The variable that lets a test whose tool (Docker, root, a validator) is missing pass without
+/// running. `.ci/run` does not set it.
+pub const SKIP_UNAVAILABLE_ENV: &str = "SKIP_UNAVAILABLE_TESTS";
+
+/// `test` cannot run because `why`: it fails, unless `SKIP_UNAVAILABLE_TESTS=1` says to skip, in
+/// which case it prints that it did not run. The caller returns after this.
+pub fn unavailable(test: &str, why: &str) {
+    if std::env::var(SKIP_UNAVAILABLE_ENV).is_ok_and(|v| v == "1") {
+        println!("{test}: DID NOT RUN ({SKIP_UNAVAILABLE_ENV}=1): {why}");
+    } else {
+        panic!("{test} cannot run: {why}. Install what it needs, or set {SKIP_UNAVAILABLE_ENV}=1 to skip it");
+    }
+}
+
+/// The body of an HTTP GET of `addr`'s metrics page.
+pub fn scrape(addr: &str) -> String {
+    use std::io::{Read, Write};
+    let mut socket = std::net::TcpStream::connect(addr).expect("the metrics endpoint accepts");
+    socket.set_read_timeout(Some(std::time::Duration::from_secs(5))).expect("timeout set");
+    socket.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\n\r\n").expect("request sent");
+    let mut response = String::new();
+    socket.read_to_string(&mut response).expect("response read");
+    assert!(response.starts_with("HTTP/1.1 200 OK"), "{response}");
+    response.split_once("\r\n\r\n").map(|(_, body)| body.to_owned()).unwrap_or_default()
+}
+
+/// The value of the sample `name` (with its labels, e.g. `x_total{transport="grpc"}`) on `page`.
+pub fn sample(page: &str, name: &str) -> f64 {
+    page.lines()
+        .find_map(|line| line.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')))
+        .unwrap_or_else(|| panic!("no sample {name} on the page:\n{page}"))
+        .parse()
+        .expect("a number")
 }

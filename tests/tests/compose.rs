@@ -92,20 +92,21 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     let server = match &info {
         Ok(o) if o.status.success() => text(o),
         Ok(o) => {
-            println!(
-                "compose: DID NOT RUN: no Docker engine answers `docker info`: {}",
-                String::from_utf8_lossy(&o.stderr).trim()
+            integration_tests::unavailable(
+                "compose",
+                &format!("no Docker engine answers `docker info`: {}", String::from_utf8_lossy(&o.stderr).trim()),
             );
             return;
         }
         Err(e) => {
-            println!("compose: DID NOT RUN: `docker` cannot be started: {e}");
+            integration_tests::unavailable("compose", &format!("`docker` cannot be started: {e}"));
             return;
         }
     };
     let Some(tool) = compose_tool() else {
-        println!(
-            "compose: DID NOT RUN: Docker {server} answers, but neither `docker compose` nor `docker-compose` does"
+        integration_tests::unavailable(
+            "compose",
+            &format!("Docker {server} answers, but neither `docker compose` nor `docker-compose` does"),
         );
         return;
     };
@@ -246,14 +247,13 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
         .unwrap_or_else(|| panic!("no checkpoint line in the learner's logs:\n{logs}"));
     assert!(checkpoint["policy_version"].as_u64() >= Some(s.policy_version), "{checkpoint}");
     // The checkpoint is in the volume: copied out of the stopped learner, LATEST names it.
-    let copy = std::env::temp_dir().join(format!("compose-checkpoints-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&copy);
+    let copy_guard = tempfile::tempdir().expect("a temporary directory");
+    let copy = copy_guard.path().to_path_buf();
     run(Command::new("docker").args(["cp", &format!("{}:/data/checkpoints", learner[0])]).arg(&copy));
     let latest = std::fs::read_to_string(copy.join("LATEST")).expect("LATEST in the volume");
     let path = checkpoint["path"].as_str().expect("a path");
     assert!(path.ends_with(latest.trim()), "LATEST {latest:?} names the final checkpoint {path}");
     assert!(copy.join(latest.trim()).join("model.bpk").is_file(), "the model is in the volume");
-    let _ = std::fs::remove_dir_all(&copy);
     println!(
         "{}",
         serde_json::json!({"compose": "stopped", "stop_s": stop_s, "learner_exit": exit, "checkpoint": checkpoint})

@@ -86,7 +86,8 @@ fn records_carry_backlog_and_collisions_and_a_saturating_demand_leaves_vehicles_
     // 3000 veh/h per origin is several times what an entry lane takes: the queue inside cannot
     // show that, the backlog does.
     // (Written to a file and read back, as `actor evaluate` below reads it.)
-    let dir = std::env::temp_dir().join(format!("drmarl-eval-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).unwrap();
     let csv = dir.join("heavy.csv");
     std::fs::write(&csv, OdMatrix::uniform(&world.network.grid, 3000.0).to_csv(&["3000 veh/h per origin"])).unwrap();
@@ -137,7 +138,6 @@ fn records_carry_backlog_and_collisions_and_a_saturating_demand_leaves_vehicles_
     let line = String::from_utf8_lossy(&out.stdout);
     let from_libsumo: RolloutRecord = serde_json::from_str(line.lines().next().unwrap()).unwrap();
     assert_eq!(comparable(&from_libsumo), comparable(&jammed), "libsumo and TraCI records differ");
-    let _ = std::fs::remove_dir_all(&dir);
 
     // Collisions are counted, on both backends alike, and junctions add to them only when
     // checked: with every link green, conflicting streams meet inside the junctions.

@@ -160,7 +160,7 @@ fn stack_config(file: &Path) -> Output {
 fn the_compose_file_loads_for_compose_and_swarm_and_a_wrong_key_is_refused() {
     let file = root().join("deploy/compose.yaml");
     let Some(tool) = compose_tool() else {
-        println!("manifests: compose checks DID NOT RUN: neither `docker compose` nor `docker-compose` is installed");
+        integration_tests::unavailable("manifests", "neither `docker compose` nor `docker-compose` is installed");
         return;
     };
     let ok = compose_config(&tool, &file, Some("t"));
@@ -176,7 +176,7 @@ fn the_compose_file_loads_for_compose_and_swarm_and_a_wrong_key_is_refused() {
     // Swarm reads the same file (its loader is in the docker CLI; no swarm needs to be active).
     let stack = stack_config(&file);
     if both(&stack).contains("unknown command") || both(&stack).contains("is not a docker command") {
-        println!("manifests: swarm check DID NOT RUN: this docker CLI has no `stack config`");
+        integration_tests::unavailable("manifests", "this docker CLI has no `stack config`");
         return;
     }
     assert!(stack.status.success(), "docker stack config:\n{}", both(&stack));

@@ -114,7 +114,7 @@ fn missing_requirement() -> Option<String> {
 #[test]
 fn actors_in_their_own_namespaces_train_lose_a_link_and_rejoin() {
     if let Some(why) = missing_requirement() {
-        println!("netns: DID NOT RUN: {why}");
+        integration_tests::unavailable("netns", &why);
         return;
     }
     // setns changes only the calling thread: the body runs on its own thread, so no other test
@@ -138,7 +138,8 @@ fn train_across_namespaces() {
     }
 
     let token = random_token();
-    let dir = std::env::temp_dir().join(format!("netns-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let config = dir.join("learner.toml");
     std::fs::write(&config, "[service]\nrollouts_per_update = 2\nqueue_episodes = 2\ncheckpoint_every = 0\n")
@@ -190,19 +191,30 @@ fn train_across_namespaces() {
     // Cut a1's link. Its chunks stop arriving; the learner trains on a2's episodes.
     hosts.link("a1", false);
     let cut_at = s.policy_version;
-    // Chunks already in flight may still land in the first seconds.
-    std::thread::sleep(Duration::from_secs(3));
-    let before = cluster::status(&url).expect("status");
+    let cut = Instant::now();
     let a1_chunks = |s: &proto::v1::LearnerStatus| chunks_of(s, "a1").iter().map(|r| r.1).sum::<u64>();
-    let frozen = a1_chunks(&before);
+    // Chunks already in flight may still land: a1's count is frozen once it has not moved for 2 s.
+    let (mut frozen, mut since) = (a1_chunks(&cluster::status(&url).expect("status")), Instant::now());
+    while since.elapsed() < Duration::from_secs(2) {
+        assert!(cut.elapsed() < Duration::from_secs(30), "a1's chunks still arrive 30 s after its link was cut");
+        std::thread::sleep(Duration::from_millis(250));
+        let now = a1_chunks(&cluster::status(&url).expect("status"));
+        if now != frozen {
+            (frozen, since) = (now, Instant::now());
+        }
+    }
+    let before = cluster::status(&url).expect("status");
     wait_status(&url, Duration::from_secs(120), "2 more versions while a1 is cut off", |s| {
+        assert_eq!(a1_chunks(s), frozen, "no chunk of a1 crosses a link that is down: {}", summary(s));
         s.policy_version >= before.policy_version + 2
     })
     .unwrap_or_else(|e| panic!("{e}"));
-    // At least 10 s off the network in all, long past TCP's first retransmissions.
-    std::thread::sleep(Duration::from_secs(10).saturating_sub(Duration::from_secs(3)));
-    let s = cluster::status(&url).expect("status");
-    assert_eq!(a1_chunks(&s), frozen, "no chunk of a1 crosses a link that is down: {}", summary(&s));
+    // At least 10 s off the network in all, long past TCP's first retransmissions; checked all along.
+    let s = wait_status(&url, Duration::from_secs(30), "10 s since the cut", |s| {
+        assert_eq!(a1_chunks(s), frozen, "no chunk of a1 crosses a link that is down: {}", summary(s));
+        cut.elapsed() >= Duration::from_secs(10)
+    })
+    .unwrap_or_else(|e| panic!("{e}"));
     assert!(
         chunks_of(&s, "a2").iter().map(|r| r.1).sum::<u64>()
             > chunks_of(&before, "a2").iter().map(|r| r.1).sum::<u64>(),
@@ -266,6 +278,5 @@ fn train_across_namespaces() {
     drop(learner);
     drop(scheduler);
     drop(hosts);
-    let _ = std::fs::remove_dir_all(&dir);
     println!("{}", serde_json::json!({"netns": "done", "wall_s": started.elapsed().as_secs()}));
 }

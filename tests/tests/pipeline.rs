@@ -28,8 +28,8 @@ fn assert_png(path: &std::path::Path) {
 
 #[test]
 fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure() {
-    let out = std::env::temp_dir().join(format!("drmarl-smoke-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out_guard = tempfile::tempdir().expect("a temporary directory");
+    let out = out_guard.path().to_path_buf();
     let run = pipeline(&out);
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "the pipeline failed:\n{stderr}");
@@ -132,5 +132,4 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert!(again.status.success(), "{stderr}");
     assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 5, "{stderr}");
     assert!(stderr.contains("0 jobs to run"), "{stderr}");
-    let _ = std::fs::remove_dir_all(&out);
 }

@@ -12,7 +12,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, poll_until, root, runtime};
+use integration_tests::{Child, binary, poll_until, root, runtime, sample, scrape};
 use plumbing::auth::{Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
@@ -62,6 +62,10 @@ fn start_scheduler_on(listen: &str, args: &[&str]) -> (Child, String) {
 
 /// An actor with a frozen policy asking `scheduler` for its demand, 60 s windows.
 fn start_actor(scheduler: &str, policy: &Path, name: &str, seed: u64, horizon: usize) -> Child {
+    start_actor_with(scheduler, policy, name, seed, horizon, &[])
+}
+
+fn start_actor_with(scheduler: &str, policy: &Path, name: &str, seed: u64, horizon: usize, extra: &[&str]) -> Child {
     let mut command = Command::new(binary("actor"));
     command
         .current_dir(root())
@@ -71,6 +75,7 @@ fn start_actor(scheduler: &str, policy: &Path, name: &str, seed: u64, horizon: u
         .arg(policy)
         .args(["--window-s", "60", "--warmup-s", "30", "--horizon", &horizon.to_string()])
         .args(["--chunk-steps", "60", "--seed", &seed.to_string()])
+        .args(extra)
         .env("LEARNER_TOKEN", TOKEN);
     let mut actor = Child::spawn(command);
     actor.wait_for_line("\"started\"", Duration::from_secs(60)).expect("the actor starts");
@@ -134,8 +139,8 @@ fn http_get(addr: &str) -> String {
 fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
     let started = Instant::now();
-    let dir = std::env::temp_dir().join(format!("scheduler-train-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let policy = initial_policy(&dir);
@@ -223,8 +228,17 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     // first report until the scheduler is up (the environment waits).
     let port = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port").local_addr().expect("addr").port();
     let listen = format!("127.0.0.1:{port}");
-    let mut late = start_actor(&format!("http://{listen}"), &policy, "late", 4, 240);
-    std::thread::sleep(Duration::from_millis(1500));
+    let mut late =
+        start_actor_with(&format!("http://{listen}"), &policy, "late", 4, 240, &["--metrics", "127.0.0.1:0"]);
+    let line = late.wait_for_line("\"metrics\"", Duration::from_secs(10)).expect("the late actor's metrics line");
+    let page: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
+    let page = page["addr"].as_str().expect("an address").to_owned();
+    poll_until(
+        Duration::from_secs(30),
+        "the late actor retries its first report",
+        || Some(sample(&scrape(&page), "actor_scheduler_retries_total")),
+        |&retries| retries >= 1.0,
+    );
     let (mut frozen, url) =
         start_scheduler_on(&listen, &["--mode", "frozen", "--estimator", est, "--metrics", "127.0.0.1:0"]);
     let serving = rt.block_on(async {
@@ -265,6 +279,5 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert!(metrics.contains("scheduler_estimator_iterations 2\n"), "{metrics}");
     frozen.signal(libc::SIGTERM);
     assert!(frozen.wait_exit(Duration::from_secs(20)).expect("stops").success());
-    let _ = std::fs::remove_dir_all(&dir);
     eprintln!("scheduler process test: {:.1} s", started.elapsed().as_secs_f64());
 }

@@ -111,7 +111,8 @@ fn newest_version(actor: &mut Child) -> Option<u64> {
 fn two_actors_and_a_learner_train_three_policy_versions() {
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
     let started = Instant::now();
-    let dir = std::env::temp_dir().join(format!("service-train-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let (mut learner, url) = start_learner(&dir, 2);
@@ -143,7 +144,6 @@ fn two_actors_and_a_learner_train_three_policy_versions() {
         assert!(exit.success(), "actor exit: {exit:?}");
         assert!(actor.drain().iter().any(|l| l.contains("\"stopped\"")));
     }
-    let _ = std::fs::remove_dir_all(&dir);
     eprintln!("two_actors_and_a_learner_train_three_policy_versions: {:.1} s", started.elapsed().as_secs_f64());
 }
 
@@ -151,7 +151,8 @@ fn two_actors_and_a_learner_train_three_policy_versions() {
 fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
     let started = Instant::now();
-    let dir = std::env::temp_dir().join(format!("service-kill-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let (mut learner, url) = start_learner(&dir, 2);
@@ -194,7 +195,6 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     wait_status(&rt, &url, Duration::from_secs(60), "the restarted actor's episodes", |s| {
         s.runs.iter().any(|r| r.run_id == run_a2 && r.episodes >= 1)
     });
-    let _ = std::fs::remove_dir_all(&dir);
     eprintln!("a_killed_actor_loses_only_its_partial_episode: {:.1} s", started.elapsed().as_secs_f64());
 }
 
@@ -202,7 +202,8 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
 fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
     let started = Instant::now();
-    let dir = std::env::temp_dir().join(format!("service-resume-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let (mut learner, url) = start_learner_with(&dir, 2, 1, &[]);
@@ -228,7 +229,6 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
         s.policy_version >= saved + 2 && runs.contains(&run_a) && runs.contains(&run_b)
     });
     assert!(s.recent_batches.iter().all(|b| b.policy_version > saved), "the new learner's batches continue the count");
-    let _ = std::fs::remove_dir_all(&dir);
     eprintln!("a_killed_learner_resumes_from_its_checkpoint: {:.1} s", started.elapsed().as_secs_f64());
 }
 

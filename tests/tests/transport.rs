@@ -98,7 +98,8 @@ fn forced_grpc_and_forced_shared_memory_train_on_the_same_batches() {
     let rt = runtime();
     let mut runs = Vec::new();
     for transport in ["grpc", "shm"] {
-        let dir = std::env::temp_dir().join(format!("transport-same-{transport}-{}", std::process::id()));
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
         std::fs::create_dir_all(&dir).expect("temp dir");
         let (mut learner, url) = start_learner(&dir, transport, "127.0.0.1:0");
         // Lockstep: episode e runs wholly with policy version e, so the run is reproducible.
@@ -133,7 +134,6 @@ fn forced_grpc_and_forced_shared_memory_train_on_the_same_batches() {
         assert!(updates.len() >= UPDATES, "{updates:?}");
         updates.truncate(UPDATES);
         runs.push((batches, updates));
-        let _ = std::fs::remove_dir_all(&dir);
     }
     let (grpc, shm) = (&runs[0], &runs[1]);
     assert!(grpc.0.iter().all(|(_, digest, steps)| *digest != 0 && steps == &vec![60]), "{:?}", grpc.0);
@@ -151,7 +151,8 @@ fn a_kill_9_of_a_process_holding_the_shared_memory_service_leaves_nothing_that_s
     let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
     let started = Instant::now();
     let rt = runtime();
-    let dir = std::env::temp_dir().join(format!("transport-kill-{}", std::process::id()));
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
     let (mut learner, url) = start_learner(&dir, "shm", "127.0.0.1:0");
     let addr = url.trim_start_matches("http://").to_owned();
@@ -195,6 +196,5 @@ fn a_kill_9_of_a_process_holding_the_shared_memory_service_leaves_nothing_that_s
         s.runs.iter().any(|r| r.run_id == run_b && !r.connected)
     });
     stop(&mut learner2, "the new learner");
-    let _ = std::fs::remove_dir_all(&dir);
     eprintln!("a_kill_9_of_a_process_holding_the_shared_memory_service: {:.1} s", started.elapsed().as_secs_f64());
 }

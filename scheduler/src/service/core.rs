@@ -529,8 +529,8 @@ mod tests {
 
     #[test]
     fn reports_close_decisions_into_tuples_and_training_reaches_done() {
-        let dir = std::env::temp_dir().join(format!("sched-core-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
         let mut c = core(&format!(
             "[scheduler]\nmode = \"training\"\ncheckpoint_dir = {:?}\n[estimator]\nbatch_tuples = 2\niterations = 1\n",
             dir.display().to_string()
@@ -559,7 +559,6 @@ mod tests {
         c.report(report("a", 1, 1, 2, 0, 10.0), now).expect("no decision");
         assert_eq!(c.status().tuples, 3);
         assert_eq!(c.status().iterations, 1);
-        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
