@@ -11,18 +11,18 @@ ABLATION_OUT ?= results/ablation
 ## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
 RUN_OUT ?= results/quick
 run: sumo build
-	./target/release/learner pipeline --config configs/quick.toml --out $(RUN_OUT)
+	./target/release/launcher pipeline --config configs/quick.toml --out $(RUN_OUT)
 	@echo "The report: $(RUN_OUT)/report.md (tables), $(RUN_OUT)/results.csv (every rollout), $(RUN_OUT)/*.png (figures)"
 
 ## smoke: the same pipeline on the smoke budget (about a minute), into results/smoke.
 smoke: sumo build
-	./target/release/learner pipeline --config configs/smoke.toml --out results/smoke
+	./target/release/launcher pipeline --config configs/smoke.toml --out results/smoke
 
 ## ablate: the traffic ablation (configs/ablation.toml): each row one change against the quick
 ## baseline on a shortened budget, trained and evaluated on groups 0-8; a table and a figure.
 ## ROWS=name,name runs a subset.
 ablate: sumo build
-	./target/release/learner ablate --config configs/ablation.toml --out $(ABLATION_OUT) $(if $(ROWS),--rows "$(ROWS)")
+	./target/release/launcher ablate --config configs/ablation.toml --out $(ABLATION_OUT) $(if $(ROWS),--rows "$(ROWS)")
 
 ## train: baseline PPO only, with the launcher (a learner, a scheduler and 2 actors), 60 updates.
 train: sumo build

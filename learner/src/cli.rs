@@ -31,14 +31,6 @@ pub enum Command {
     ServeTrain(crate::service::run::ServeTrainArgs),
     /// Serve a checkpoint's policy over gRPC (`Act`, status) without training.
     Serve(crate::service::run::ServeArgs),
-    /// The paper's three stages (baseline, CB-WCE, DR-MARL), the evaluation and the report,
-    /// resumable stage by stage from the output folder.
-    Pipeline(crate::pipeline::PipelineArgs),
-    /// Rebuild the report of a pipeline run from its output folder.
-    Report(crate::pipeline::ReportArgs),
-    /// The traffic ablation: one row per change against a base pipeline configuration, each
-    /// trained and evaluated on a shortened budget; writes a table and a figure.
-    Ablate(crate::pipeline::ablate::AblateArgs),
     /// A 600-step × 9-agent chunk into the ingest over gRPC and over shared memory: throughput
     /// and latency, JSON lines.
     BenchTransport(crate::service::bench_transport::TransportBenchArgs),
@@ -144,18 +136,6 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
         }
         Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,
         Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,
-        Command::Pipeline(args) => {
-            let report = crate::pipeline::run(args, stop).map_err(std::io::Error::other)?;
-            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
-        }
-        Command::Ablate(args) => {
-            let table = crate::pipeline::ablate::run(args, stop).map_err(std::io::Error::other)?;
-            writeln!(out, "{}", serde_json::json!({"event": "ablation", "path": table}))?;
-        }
-        Command::Report(args) => {
-            let report = crate::pipeline::rebuild_report(args).map_err(std::io::Error::other)?;
-            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
-        }
         Command::BenchTransport(args) => {
             crate::service::bench_transport::run(&args, &mut out).map_err(std::io::Error::other)?;
         }

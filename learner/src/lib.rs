@@ -22,10 +22,8 @@ pub mod checkpoint;
 pub mod cli;
 pub mod config;
 pub mod error;
-pub mod evaluation;
 pub mod gae;
 pub mod losses;
-pub mod pipeline;
 pub mod ppo;
 pub mod service;
 

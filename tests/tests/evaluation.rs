@@ -10,7 +10,7 @@ use actor::evaluate::{CHECK_JUNCTIONS, Evaluated, Rollout, evaluation_world, rol
 use actor::libsumo::LibsumoSimulation;
 use actor::sim::{Simulation, TraciSimulation, VehicleSink};
 use integration_tests::{binary, root};
-use learner::evaluation::RolloutRecord;
+use plumbing::events::RolloutRecord;
 use std::process::Command;
 
 fn settings(seed: u64, seconds: u64) -> Rollout {

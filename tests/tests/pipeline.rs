@@ -1,19 +1,19 @@
-//! The smoke pipeline end to end with real processes and real SUMO: `learner pipeline --config
+//! The smoke pipeline end to end with real processes and real SUMO: `launcher pipeline --config
 //! configs/smoke.toml` runs the baseline, the CB-WCE, DR-MARL and its co-trained variant, the
 //! evaluation of every controller on groups 0–8, and writes the report; the test reads every table
 //! and figure back, then runs the command again and checks that every stage is skipped.
 
 use integration_tests::{binary, root};
-use learner::evaluation::RolloutRecord;
+use plumbing::events::RolloutRecord;
 use std::process::Command;
 
 fn pipeline(out: &std::path::Path) -> std::process::Output {
-    Command::new(binary("learner"))
+    Command::new(binary("launcher"))
         .current_dir(root())
         .args(["pipeline", "--config", "configs/smoke.toml", "--out"])
         .arg(out)
         .output()
-        .expect("learner pipeline starts")
+        .expect("launcher pipeline starts")
 }
 
 /// A PNG: the signature, then an IHDR chunk with a non-empty size.
@@ -122,7 +122,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     }
     // Queue and speed per controller (12), worst groups (2), estimator weights, training.
     assert_eq!(figures, 7 * 2 + 2 + 1 + 1, "{report}");
-    for f in learner::pipeline::report::FIGURES {
+    for f in launcher::pipeline::report::FIGURES {
         assert!(report.contains(f), "report.md does not show {f}");
     }
 

@@ -1,4 +1,4 @@
-//! `learner pipeline --config FILE --out DIR`: the paper's three stages and the evaluation, each
+//! `launcher pipeline --config FILE --out DIR`: the paper's three stages and the evaluation, each
 //! stage run by the real service (a learner, a scheduler and actor processes on this host), then
 //! the report.
 //!
@@ -37,7 +37,7 @@ use cluster::{Cluster, Event};
 use config::BaselineInit;
 pub use config::PipelineConfig;
 
-/// Options of `learner pipeline`.
+/// Options of `launcher pipeline`.
 #[derive(Debug, Args)]
 pub struct PipelineArgs {
     /// The pipeline configuration (`configs/quick.toml`, ...).
@@ -51,7 +51,7 @@ pub struct PipelineArgs {
     pub bin_dir: Option<PathBuf>,
 }
 
-/// Options of `learner report`.
+/// Options of `launcher report`.
 #[derive(Debug, Args)]
 pub struct ReportArgs {
     /// A pipeline's output folder (with its `pipeline.toml`, stages and evaluation records).

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::service::config::ServeTrainConfig;
+use learner::service::config::ServeTrainConfig;
 
 use super::PipelineError;
 

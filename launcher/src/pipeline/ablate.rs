@@ -1,4 +1,4 @@
-//! `learner ablate --config FILE --out DIR`: the traffic ablation. Every row is one change
+//! `launcher ablate --config FILE --out DIR`: the traffic ablation. Every row is one change
 //! against a base pipeline configuration (`configs/quick.toml`), trained on the same shortened
 //! budget and seeds: the baseline stage (and its `clone` part when the row clones max-pressure),
 //! then the evaluation of the trained policy (and of max-pressure under the row's actor
@@ -20,7 +20,7 @@ use super::config::PipelineConfig;
 use super::{Pipeline, PipelineError, random_token, write_atomic};
 use crate::evaluation::{Metric, aggregate};
 
-/// Options of `learner ablate`.
+/// Options of `launcher ablate`.
 #[derive(Debug, Args)]
 pub struct AblateArgs {
     /// The ablation file (`configs/ablation.toml`).
@@ -194,7 +194,7 @@ fn write_table(out: &Path, config: &Path, rows: &[RowResult]) -> Result<PathBuf,
     let mut md = String::from("# Traffic ablation\n\n");
     let _ = writeln!(
         md,
-        "Made by `learner ablate --config {}`. Each row trains the baseline (cloning max-pressure first where \
+        "Made by `launcher ablate --config {}`. Each row trains the baseline (cloning max-pressure first where \
          the row does) on the shortened budget of the file and evaluates the greedy policy on every group; \
          J_avg = mean over groups of the group's mean over rollouts, J_worst = the worst group (largest queue, \
          lowest speed). Max-pressure is evaluated under the row's own signal timing.\n",

@@ -1,0 +1,12 @@
+//! Orchestration on one host: everything that starts the system's processes and reads what they
+//! write. The `launcher` binary's commands are thin wrappers around these modules.
+//!
+//! - [`launch`]: a learner, N actors and optionally a scheduler, until Ctrl-C or `--updates`.
+//! - [`pipeline`]: the paper's three stages (baseline PPO, the CB-WCE, DR-MARL), the evaluation
+//!   of every controller on groups 0–8, the report ([`pipeline::report`]) and the traffic
+//!   ablation ([`pipeline::ablate`]).
+//! - [`evaluation`]: the statistics the report draws from the actors' rollout records.
+
+pub mod evaluation;
+pub mod launch;
+pub mod pipeline;
