@@ -364,7 +364,7 @@ fn main() -> anyhow::Result<()> {
                 record,
             };
             let report = actor::worker::run(world, config, episodes)?;
-            println!("{}", serde_json::to_string(&report)?);
+            println!("{}", plumbing::events::Event::Stopped(report).to_line());
         }
     }
     Ok(())

@@ -18,6 +18,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use plumbing::events::Event;
 use plumbing::process::{die_with_parent, random_token, reap, terminate};
 
 /// Starts a learner and N actors, and stops them all cleanly.
@@ -221,30 +222,29 @@ fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note
     let started = Instant::now();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let value: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
-            match value["event"].as_str() {
-                Some("listening") => {
-                    let _ = notes.send(Note::Listening(value["addr"].as_str().unwrap_or_default().to_owned()));
+            match Event::parse(&line) {
+                Some(Event::Listening(address)) => {
+                    let _ = notes.send(Note::Listening(address.addr));
                 }
-                Some("update") => {
-                    let version = value["policy_version"].as_u64().unwrap_or(0);
+                Some(Event::Update(update)) => {
+                    let version = update.stats.policy_version;
                     eprintln!(
                         "[progress] {:>6.0} s | policy version {version} | {:.0} env steps/s | mean episode team reward {:.1}",
                         started.elapsed().as_secs_f64(),
-                        value["env_steps_per_s"].as_f64().unwrap_or(f64::NAN),
-                        value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
+                        update.env_steps_per_s,
+                        update.mean_episode_reward,
                     );
                     let _ = notes.send(Note::Version(version));
                 }
-                Some("iteration") => {
+                Some(Event::Iteration(iteration)) => {
                     eprintln!(
                         "[progress] {:>6.0} s | estimator iteration {} | mean window waiting {:.0} s | mean weights {}",
                         started.elapsed().as_secs_f64(),
-                        value["iteration"].as_u64().unwrap_or(0),
-                        value["mean_reward_s"].as_f64().unwrap_or(f64::NAN),
-                        value["mean_weights"],
+                        iteration.stats.iteration,
+                        iteration.stats.mean_reward_s,
+                        iteration.stats.mean_weights_text(),
                     );
-                    if value["done"].as_bool() == Some(true) {
+                    if iteration.done {
                         let _ = notes.send(Note::SchedulerDone);
                     }
                 }

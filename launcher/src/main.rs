@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use plumbing::events::{Event, PathEvent};
 use tracing_subscriber::EnvFilter;
 
 /// Starts the system's processes on this host: a training cluster, or the paper's pipeline.
@@ -53,15 +54,15 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         None => return launcher::launch::run(cli.launch, &stop),
         Some(Command::Pipeline(args)) => {
             let report = launcher::pipeline::run(args, &stop)?;
-            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+            writeln!(out, "{}", Event::Report(PathEvent { path: report }).to_line())?;
         }
         Some(Command::Ablate(args)) => {
             let table = launcher::pipeline::ablate::run(args, &stop)?;
-            writeln!(out, "{}", serde_json::json!({"event": "ablation", "path": table}))?;
+            writeln!(out, "{}", Event::Ablation(PathEvent { path: table }).to_line())?;
         }
         Some(Command::Report(args)) => {
             let report = launcher::pipeline::rebuild_report(args)?;
-            writeln!(out, "{}", serde_json::json!({"event": "report", "path": report}))?;
+            writeln!(out, "{}", Event::Report(PathEvent { path: report }).to_line())?;
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -6,66 +6,18 @@ use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
-use serde::Serialize;
 
 use crate::config::PpoConfig;
 use crate::error::LearnerError;
 use crate::gae::{GaeSeries, compute_gae};
 use crate::losses::{categorical_entropy, clipped_policy_loss, masked_mean, value_loss};
+use plumbing::events::UpdateStats;
 use policy::config::ModelConfig;
 use policy::grad::clip_global_grad_norm;
 use policy::inference::{Policy, PolicySnapshot};
 use policy::model::{ActorCritic, critic_inputs};
 use policy::rng::Rng;
 use policy::rollout::RolloutBatch;
-
-/// Diagnostics of one update. Losses and KL are means over the minibatches that ran.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct UpdateStats {
-    /// Index of this update (1-based: the first update is 1).
-    pub update: u64,
-    /// The learner's policy version after the update.
-    pub policy_version: u64,
-    /// Samples trained on (after dropping stale ones).
-    pub samples: usize,
-    /// Samples whose agent could act (the ones in the policy loss).
-    pub samples_can_act: usize,
-    /// Samples dropped because their policy was more than `max_policy_lag` versions old.
-    pub dropped_stale: usize,
-    /// Mean of (learner version − behaviour version) over the samples trained on.
-    pub policy_lag_mean: f64,
-    /// Largest policy lag among the samples trained on.
-    pub policy_lag_max: u64,
-    /// Learning rate used.
-    pub learning_rate: f64,
-    /// Epochs that ran (fewer than `update_epochs` after a KL early stop).
-    pub epochs: usize,
-    /// Clipped surrogate loss.
-    pub policy_loss: f64,
-    /// Value loss (without the `vf_coef` weight).
-    pub value_loss: f64,
-    /// Mean policy entropy over samples that could act.
-    pub entropy: f64,
-    /// Approximate KL(behaviour ‖ new), the `(ρ − 1) − log ρ` estimator.
-    pub approx_kl: f64,
-    /// Fraction of samples whose ratio was outside `[1 − ε, 1 + ε]`.
-    pub clip_fraction: f64,
-    /// `1 − Var(R − V_b) / Var(R)` of the behaviour values against the return targets.
-    pub explained_variance: f64,
-    /// Global gradient norm before clipping, mean over minibatches.
-    pub grad_norm: f64,
-    /// Samples that could act and were demonstrations (the expert acted; cloned, no surrogate).
-    pub samples_demonstration: usize,
-    /// Behaviour-cloning weight of the samples the policy chose (`ppo.bc_coef_at`).
-    pub bc_coef: f64,
-    /// Cross-entropy `−log π(a_expert | o)` over the samples that could act and carry an
-    /// expert action, before weighting; mean over minibatches.
-    pub bc_loss: f64,
-    /// Share of the samples that could act and carry an expert action whose most probable
-    /// action under the policy that receives the batch is the expert's: measured before the
-    /// update's first step, so on decisions the policy was not trained on. None without an expert.
-    pub expert_agreement: Option<f64>,
-}
 
 /// The learner's counters, saved in checkpoints.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -1,4 +1,11 @@
-//! The JSON lines one process writes and another reads, as serde types both sides share.
+//! The JSON lines one process writes and another reads, as serde types both sides share: the
+//! writer serialises an [`Event`] (or a [`RolloutRecord`]), the reader parses the same type, so a
+//! renamed field breaks the build, not a run.
+//!
+//! Every event line is an object tagged by its `event` field: `listening` and `metrics` (a
+//! server's address), `update` (the learner, one per PPO update), `checkpoint`, `iteration` (the
+//! scheduler, one per estimator iteration), `stopped` (an actor's final counters). Lines of other
+//! kinds parse as [`Event::Other`].
 //!
 //! `actor evaluate` writes one [`RolloutRecord`] per rollout; the pipeline's report reads them
 //! back. A rollout runs one controller on one demand group for a fixed horizon with a fixed
@@ -60,4 +67,282 @@ pub struct RolloutRecord {
     pub queue_series: Vec<f64>,
     /// Mean speed averaged over each `series_every_s` seconds (m/s).
     pub speed_series: Vec<f64>,
+}
+
+/// One JSON line on a process's stdout, tagged by `event`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    /// A gRPC server listens (learner, scheduler).
+    Listening(Address),
+    /// A Prometheus endpoint listens (learner, scheduler, actor).
+    Metrics(Address),
+    /// The learner finished a PPO update.
+    Update(UpdateEvent),
+    /// The learner or the scheduler wrote a checkpoint.
+    Checkpoint(CheckpointEvent),
+    /// The scheduler finished an estimator iteration.
+    Iteration(IterationEvent),
+    /// An actor's train worker started.
+    Started(Started),
+    /// An actor's train worker acts with a new policy version.
+    Policy(PolicyEvent),
+    /// An actor's train worker stopped.
+    Stopped(WorkerReport),
+    /// `launcher pipeline` or `launcher report` wrote a report.
+    Report(PathEvent),
+    /// `launcher ablate` wrote its table.
+    Ablation(PathEvent),
+    /// A line of another kind (episodes, policies, …).
+    #[serde(other)]
+    Other,
+}
+
+impl Event {
+    /// Parses one line; `None` when it is not a JSON object with a known shape.
+    pub fn parse(line: &str) -> Option<Self> {
+        serde_json::from_str(line).ok()
+    }
+
+    /// The line as JSON (`{"event": …, …}`).
+    pub fn to_line(&self) -> String {
+        // Every field is a number, a string, a list or an option: serialisation cannot fail.
+        serde_json::to_string(self).unwrap_or_default()
+    }
+}
+
+/// Where a server listens.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Address {
+    /// `host:port`.
+    pub addr: String,
+    /// The scheduler's mode (`listening` of a scheduler).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
+    /// The actor's run id (`metrics` of an actor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run_id: Option<u64>,
+}
+
+impl Address {
+    /// Just an address.
+    pub fn of(addr: impl ToString) -> Self {
+        Self { addr: addr.to_string(), mode: None, run_id: None }
+    }
+}
+
+/// An actor's train worker started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Started {
+    /// The run's id (new for every start).
+    pub run_id: u64,
+    /// The actor's name.
+    pub actor_id: String,
+    /// The process id.
+    pub pid: u32,
+}
+
+/// The policy an actor acts with from now on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyEvent {
+    /// The run's id.
+    pub run_id: u64,
+    /// The policy version.
+    pub version: u64,
+    /// A frozen policy (a checkpoint, never updated).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub frozen: bool,
+}
+
+/// A file written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PathEvent {
+    /// The file.
+    pub path: std::path::PathBuf,
+}
+
+/// A checkpoint written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointEvent {
+    /// Its directory.
+    pub path: std::path::PathBuf,
+    /// The learner's policy version it holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_version: Option<u64>,
+    /// The scheduler's estimator version it holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator_version: Option<u64>,
+}
+
+/// The learner's line after each PPO update.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UpdateEvent {
+    /// Episodes in the batch.
+    pub episodes: usize,
+    /// Summed team reward of an episode, averaged over the batch's episodes.
+    pub mean_episode_reward: f64,
+    /// Steps of an episode, averaged over the batch's episodes.
+    pub mean_episode_steps: f64,
+    /// Environment steps received per second since the learner started.
+    pub env_steps_per_s: f64,
+    /// The batch's digest, hexadecimal (equal for equal batches, whatever the transport).
+    pub batch_digest: String,
+    /// The update's diagnostics.
+    #[serde(flatten)]
+    pub stats: UpdateStats,
+}
+
+/// The scheduler's line after each estimator iteration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationEvent {
+    /// The iteration's statistics.
+    #[serde(flatten)]
+    pub stats: IterationStats,
+    /// A training scheduler reached its iterations.
+    pub done: bool,
+}
+
+/// Diagnostics of one update. Losses and KL are means over the minibatches that ran.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Index of this update (1-based: the first update is 1).
+    pub update: u64,
+    /// The learner's policy version after the update.
+    pub policy_version: u64,
+    /// Samples trained on (after dropping stale ones).
+    pub samples: usize,
+    /// Samples whose agent could act (the ones in the policy loss).
+    pub samples_can_act: usize,
+    /// Samples dropped because their policy was more than `max_policy_lag` versions old.
+    pub dropped_stale: usize,
+    /// Mean of (learner version − behaviour version) over the samples trained on.
+    pub policy_lag_mean: f64,
+    /// Largest policy lag among the samples trained on.
+    pub policy_lag_max: u64,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// Epochs that ran (fewer than `update_epochs` after a KL early stop).
+    pub epochs: usize,
+    /// Clipped surrogate loss.
+    pub policy_loss: f64,
+    /// Value loss (without the `vf_coef` weight).
+    pub value_loss: f64,
+    /// Mean policy entropy over samples that could act.
+    pub entropy: f64,
+    /// Approximate KL(behaviour ‖ new), the `(ρ − 1) − log ρ` estimator.
+    pub approx_kl: f64,
+    /// Fraction of samples whose ratio was outside `[1 − ε, 1 + ε]`.
+    pub clip_fraction: f64,
+    /// `1 − Var(R − V_b) / Var(R)` of the behaviour values against the return targets.
+    pub explained_variance: f64,
+    /// Global gradient norm before clipping, mean over minibatches.
+    pub grad_norm: f64,
+    /// Samples that could act and were demonstrations (the expert acted; cloned, no surrogate).
+    pub samples_demonstration: usize,
+    /// Behaviour-cloning weight of the samples the policy chose (`ppo.bc_coef_at`).
+    pub bc_coef: f64,
+    /// Cross-entropy `−log π(a_expert | o)` over the samples that could act and carry an
+    /// expert action, before weighting; mean over minibatches.
+    pub bc_loss: f64,
+    /// Share of the samples that could act and carry an expert action whose most probable
+    /// action under the policy that receives the batch is the expert's: measured before the
+    /// update's first step, so on decisions the policy was not trained on. None without an expert.
+    pub expert_agreement: Option<f64>,
+}
+
+/// What one iteration did. Also one row of `training.csv` (see `scheduler::checkpoint`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IterationStats {
+    /// Iteration number (1-based) = the estimator version after it.
+    pub iteration: u64,
+    /// New tuples this iteration took in.
+    pub tuples: usize,
+    /// Tuples trained on (the replay buffer).
+    pub trained_on: usize,
+    /// Mean reward of the new tuples, vehicle-seconds.
+    pub mean_reward_s: f64,
+    /// Mean mixture weights of the new tuples (the decisions since the last iteration).
+    pub mean_weights: Vec<f64>,
+    /// Mean Dirichlet entropy over the minibatches (before each step), nats.
+    pub entropy: f64,
+    /// Mean loss over the minibatches.
+    pub loss: f64,
+    /// Running reward mean and standard deviation after step 1, vehicle-seconds.
+    pub reward_mean_s: f64,
+    /// See `reward_mean_s`.
+    pub reward_std_s: f64,
+    /// Mean global gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+impl IterationStats {
+    /// The mean weights as `[0.125, 0.250, …]`, three decimals each.
+    pub fn mean_weights_text(&self) -> String {
+        let weights: Vec<String> = self.mean_weights.iter().map(|w| format!("{w:.3}")).collect();
+        format!("[{}]", weights.join(", "))
+    }
+}
+
+/// What an actor's train worker prints when it stops (`"event": "stopped"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerReport {
+    /// The worker's run id (new for every start).
+    pub run_id: u64,
+    /// The actor's name.
+    pub actor_id: String,
+    /// Wall time of the run, seconds.
+    pub wall_s: f64,
+    /// Simulated seconds stepped.
+    pub steps: u64,
+    /// `steps / wall_s`.
+    pub steps_per_s: f64,
+    /// Trajectory chunks sent.
+    pub chunks: u64,
+    /// Complete episodes.
+    pub episodes: u64,
+    /// Episodes cut short (SUMO failed or the worker stopped).
+    pub partial_episodes: u64,
+    /// SUMO restarts after a failure.
+    pub sumo_restarts: u64,
+    /// Chunks not sent (the learner was gone).
+    pub skipped_chunks: u64,
+    /// Reconnections to the learner.
+    pub reconnects: u64,
+    /// The last policy version acted with.
+    pub policy_version: u64,
+    /// Window reports the scheduler took.
+    pub scheduler_reports: u64,
+    /// Scheduler calls retried.
+    pub scheduler_retries: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_round_trip_and_unknown_kinds_are_other() {
+        let update = Event::Update(UpdateEvent {
+            episodes: 2,
+            mean_episode_reward: -3.5,
+            mean_episode_steps: 900.0,
+            env_steps_per_s: 410.0,
+            batch_digest: "00ff".into(),
+            stats: UpdateStats { update: 7, policy_version: 7, expert_agreement: Some(0.8), ..UpdateStats::default() },
+        });
+        let line = update.to_line();
+        assert!(line.starts_with(r#"{"event":"update","episodes":2"#), "{line}");
+        assert!(line.contains(r#""policy_version":7"#), "the stats are flattened: {line}");
+        assert_eq!(Event::parse(&line), Some(update));
+        let listening = Event::parse(r#"{"event":"listening","addr":"127.0.0.1:5","mode":"fixed"}"#);
+        assert_eq!(
+            listening,
+            Some(Event::Listening(Address { addr: "127.0.0.1:5".into(), mode: Some("fixed".into()), run_id: None }))
+        );
+        assert_eq!(Event::parse(r#"{"event":"episode","run_id":1}"#), Some(Event::Other));
+        let policy = Event::Policy(PolicyEvent { run_id: 3, version: 9, frozen: false });
+        assert_eq!(policy.to_line(), r#"{"event":"policy","run_id":3,"version":9}"#);
+        assert_eq!(Event::parse("not json"), None);
+        assert_eq!(Event::parse(r#"{"event":"update","episodes":"two"}"#), None);
+    }
 }

@@ -42,8 +42,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::EstimatorConfig;
 use crate::error::EstimatorError;
-use crate::estimator::{Counters, Estimator, IterationStats, RunningStats, Tuple, adam};
+use crate::estimator::{Counters, Estimator, RunningStats, Tuple, adam};
 use crate::model::EstimatorNet;
+use plumbing::events::IterationStats;
 
 const FORMAT_VERSION: u32 = 1;
 const LATEST: &str = "LATEST";

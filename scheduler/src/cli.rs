@@ -2,6 +2,7 @@
 //! untrained estimator checkpoint, e.g. to serve Dirichlet(1, …, 1) through frozen mode or to
 //! fix a training run's starting weights).
 
+use plumbing::events::{Address, CheckpointEvent, Event};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
@@ -191,7 +192,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             };
             let estimator = Estimator::new(config, args.seed)?;
             let dir = checkpoint::save(&args.out, &estimator)?;
-            println!("{}", serde_json::json!({"event": "checkpoint", "path": dir, "estimator_version": 0}));
+            let line =
+                Event::Checkpoint(CheckpointEvent { path: dir, policy_version: None, estimator_version: Some(0) });
+            println!("{}", line.to_line());
             Ok(())
         }
         Command::Bench { iterations, seed } => {
@@ -206,10 +209,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             runtime.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(args.listen).await?;
                 let addr = listener.local_addr()?;
-                println!(
-                    "{}",
-                    serde_json::json!({"event": "listening", "addr": addr.to_string(), "mode": config.scheduler.mode.name()})
-                );
+                let mode = Some(config.scheduler.mode.name().to_owned());
+                println!("{}", Event::Listening(Address { addr: addr.to_string(), mode, run_id: None }).to_line());
                 let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel::<String>();
                 let printer = tokio::spawn(async move {
                     while let Some(line) = events.recv().await {

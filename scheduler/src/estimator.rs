@@ -18,6 +18,7 @@
 //! 4. The version (= iterations done) increases; the iteration's statistics are returned and
 //!    kept for the status.
 
+use plumbing::events::IterationStats;
 use std::collections::VecDeque;
 
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -66,31 +67,6 @@ impl RunningStats {
     pub fn std(&self) -> f64 {
         if self.count < 2 { 0.0 } else { (self.m2 / self.count as f64).sqrt() }
     }
-}
-
-/// What one iteration did. Also one row of `training.csv` (see [`crate::checkpoint`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct IterationStats {
-    /// Iteration number (1-based) = the estimator version after it.
-    pub iteration: u64,
-    /// New tuples this iteration took in.
-    pub tuples: usize,
-    /// Tuples trained on (the replay buffer).
-    pub trained_on: usize,
-    /// Mean reward of the new tuples, vehicle-seconds.
-    pub mean_reward_s: f64,
-    /// Mean mixture weights of the new tuples (the decisions since the last iteration).
-    pub mean_weights: Vec<f64>,
-    /// Mean Dirichlet entropy over the minibatches (before each step), nats.
-    pub entropy: f64,
-    /// Mean loss over the minibatches.
-    pub loss: f64,
-    /// Running reward mean and standard deviation after step 1, vehicle-seconds.
-    pub reward_mean_s: f64,
-    /// See `reward_mean_s`.
-    pub reward_std_s: f64,
-    /// Mean global gradient norm before clipping.
-    pub grad_norm: f64,
 }
 
 /// Counters saved in checkpoints.

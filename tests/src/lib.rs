@@ -26,10 +26,11 @@ pub fn world() -> Arc<World> {
     World::build(config()).expect("the default world builds")
 }
 
-/// A release binary of the workspace (`actor`, `learner`), found next to this test executable
-/// (`target/release/deps/..` → `target/release/`). Cargo builds a package's binaries only for
-/// that package's own tests, so build them first: `cargo build --release -p actor -p learner`
-/// (`make test` runs `cargo test --release --workspace`, which builds every binary first).
+/// A release binary of the workspace (`actor`, `learner`, `scheduler`, `launcher`, `grpc-health`),
+/// found next to this test executable (`target/release/deps/..` → `target/release/`). Cargo builds
+/// a package's binaries only for that package's own integration tests, and the scheduler and the
+/// launcher have none, so build them all first: `cargo build --release --workspace --bins` (as
+/// `make test` does before `cargo test`).
 pub fn binary(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("the test executable has a path");
     // target/release/deps/<test> → target/release.
@@ -37,7 +38,7 @@ pub fn binary(name: &str) -> PathBuf {
     let path = dir.join(name);
     assert!(
         path.is_file(),
-        "{} is missing: build it first with `cargo build --release -p actor -p learner`",
+        "{} is missing: build it first with `cargo build --release --workspace --bins`",
         path.display()
     );
     path
@@ -103,8 +104,10 @@ impl Child {
     /// Waits up to 60 s for an actor's `started` line and returns its run id.
     pub fn wait_started(&mut self) -> u64 {
         let line = self.wait_for_line("\"started\"", std::time::Duration::from_secs(60)).expect("the actor starts");
-        let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-        value["run_id"].as_u64().expect("a run id")
+        match plumbing::events::Event::parse(&line) {
+            Some(plumbing::events::Event::Started(started)) => started.run_id,
+            other => panic!("not a started line: {line} ({other:?})"),
+        }
     }
 
     /// Sends `signal` (e.g. `libc::SIGTERM`) to the process.

@@ -242,27 +242,31 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     let checkpoint = logs
         .lines()
         .filter_map(|l| l.split_once('{').map(|(_, rest)| format!("{{{rest}")))
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(&l).ok())
-        .rfind(|v| v["event"] == "checkpoint")
+        .filter_map(|l| match plumbing::events::Event::parse(&l) {
+            Some(plumbing::events::Event::Checkpoint(checkpoint)) => Some(checkpoint),
+            _ => None,
+        })
+        .next_back()
         .unwrap_or_else(|| panic!("no checkpoint line in the learner's logs:\n{logs}"));
-    assert!(checkpoint["policy_version"].as_u64() >= Some(s.policy_version), "{checkpoint}");
+    assert!(checkpoint.policy_version >= Some(s.policy_version), "{checkpoint:?}");
     // The checkpoint is in the volume: copied out of the stopped learner, LATEST names it.
+    // `docker cp` into a path that does not exist yet creates it as the copy of the folder.
     let copy_guard = tempfile::tempdir().expect("a temporary directory");
-    let copy = copy_guard.path().to_path_buf();
+    let copy = copy_guard.path().join("checkpoints");
     run(Command::new("docker").args(["cp", &format!("{}:/data/checkpoints", learner[0])]).arg(&copy));
     let latest = std::fs::read_to_string(copy.join("LATEST")).expect("LATEST in the volume");
-    let path = checkpoint["path"].as_str().expect("a path");
+    let path = checkpoint.path.to_string_lossy().into_owned();
     assert!(path.ends_with(latest.trim()), "LATEST {latest:?} names the final checkpoint {path}");
     assert!(copy.join(latest.trim()).join("model.bpk").is_file(), "the model is in the volume");
     println!(
         "{}",
-        serde_json::json!({"compose": "stopped", "stop_s": stop_s, "learner_exit": exit, "checkpoint": checkpoint})
+        serde_json::json!({"compose": "stopped", "stop_s": stop_s, "learner_exit": exit, "checkpoint": path})
     );
 
     // 4. Started again (`--resume-latest`), the learner continues from that checkpoint.
     project.run(&["start", "learner"]);
     let url = format!("http://{}", project.run(&["port", "learner", "50051"]));
-    let saved = checkpoint["policy_version"].as_u64().expect("a version");
+    let saved = checkpoint.policy_version.expect("the learner's checkpoint line has a version");
     let s =
         wait_status(&url, Duration::from_secs(60), "the restarted learner", |_| true).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(s.policy_version, saved, "the restarted learner resumes at the checkpoint's version");

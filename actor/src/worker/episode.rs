@@ -14,6 +14,7 @@
 //! SUMO is started on this thread and stays on it (a TraCI child gets `PR_SET_PDEATHSIG` bound
 //! to the thread that spawned it; libsumo holds one simulation per process).
 
+use plumbing::events::{Event, PolicyEvent};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -296,7 +297,7 @@ impl EnvThread {
         match Policy::from_snapshot(&snapshot) {
             Ok(policy) => {
                 self.counters.policy_version.store(policy.version(), Ordering::Relaxed);
-                emit(&serde_json::json!({"event": "policy", "run_id": self.run_id, "version": policy.version()}));
+                emit(&Event::Policy(PolicyEvent { run_id: self.run_id, version: policy.version(), frozen: false }));
                 Some(policy)
             }
             Err(error) => {

@@ -29,6 +29,7 @@ pub mod mixtures;
 pub mod replay;
 pub mod shm_link;
 
+use plumbing::events::{Address, Event, PolicyEvent, Started, WorkerReport};
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -204,26 +205,6 @@ impl WorkerCounters {
     }
 }
 
-/// What the worker prints when it stops.
-#[derive(Debug, Serialize)]
-pub struct WorkerReport {
-    event: &'static str,
-    run_id: u64,
-    actor_id: String,
-    wall_s: f64,
-    steps: u64,
-    steps_per_s: f64,
-    chunks: u64,
-    episodes: u64,
-    partial_episodes: u64,
-    sumo_restarts: u64,
-    skipped_chunks: u64,
-    reconnects: u64,
-    policy_version: u64,
-    scheduler_reports: u64,
-    scheduler_retries: u64,
-}
-
 /// Errors that end the worker.
 #[derive(Debug, thiserror::Error)]
 pub enum WorkerError {
@@ -285,9 +266,7 @@ pub fn run(
 ) -> Result<WorkerReport, WorkerError> {
     let started = Instant::now();
     let run_id = new_run_id();
-    emit(
-        &serde_json::json!({"event": "started", "run_id": run_id, "actor_id": config.actor_id, "pid": std::process::id()}),
-    );
+    emit(&Event::Started(Started { run_id, actor_id: config.actor_id.clone(), pid: std::process::id() }));
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let counters = Arc::new(WorkerCounters::default());
     let stop_flag = Arc::new(AtomicBool::new(false));
@@ -299,15 +278,13 @@ pub fn run(
         runtime.block_on(async { plumbing::tls::endpoint(&config.learner, &config.tls).map(|e| e.connect_lazy()) })?;
     let metrics = runtime.block_on(plumbing::metrics::bind(config.metrics.as_deref()))?;
     if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
-        emit(&serde_json::json!({"event": "metrics", "run_id": run_id, "addr": bound.to_string()}));
+        emit(&Event::Metrics(Address { addr: bound.to_string(), mode: None, run_id: Some(run_id) }));
     }
     let frozen = match &config.frozen_policy {
         Some(path) => {
             let policy = load_frozen_policy(path)?;
             counters.policy_version.store(policy.version(), Ordering::Relaxed);
-            emit(
-                &serde_json::json!({"event": "policy", "run_id": run_id, "version": policy.version(), "frozen": true}),
-            );
+            emit(&Event::Policy(PolicyEvent { run_id, version: policy.version(), frozen: true }));
             Some(policy)
         }
         None => None,
@@ -427,7 +404,6 @@ pub fn run(
     let load = |x: &AtomicU64| x.load(Ordering::Relaxed);
     let wall_s = started.elapsed().as_secs_f64();
     Ok(WorkerReport {
-        event: "stopped",
         run_id,
         actor_id: config.actor_id,
         wall_s,

@@ -18,20 +18,15 @@ use plumbing::process::{die_with_parent, reap, terminate};
 
 use super::PipelineError;
 
-/// One JSON line a child printed on stdout.
+/// One event line a child printed on stdout.
 #[derive(Debug, Clone)]
 pub struct Event {
     /// The child's name (`learner`, `scheduler`, `actor-0`, …).
     pub from: String,
-    /// The parsed line.
-    pub value: serde_json::Value,
-}
-
-impl Event {
-    /// The line's `event` field.
-    pub fn kind(&self) -> &str {
-        self.value["event"].as_str().unwrap_or("")
-    }
+    /// The parsed line ([`plumbing::events::Event::Other`] for lines that are no event).
+    pub event: plumbing::events::Event,
+    /// The line as printed.
+    pub line: String,
 }
 
 struct Member {
@@ -80,11 +75,9 @@ impl Cluster {
             let mut log = log;
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 let _ = writeln!(log, "{line}");
-                if let Ok(value) = serde_json::from_str::<serde_json::Value>(&line)
-                    && value.is_object()
-                {
-                    let _ = tx.send(Event { from: from.clone(), value });
-                }
+                // Event lines are typed; other lines (rollout records) are read by their waiter.
+                let event = plumbing::events::Event::parse(&line).unwrap_or(plumbing::events::Event::Other);
+                let _ = tx.send(Event { from: from.clone(), event, line });
             }
         });
         self.members.push(Member { name: name.to_owned(), child });

@@ -36,6 +36,7 @@ use crate::evaluation::RolloutRecord;
 use cluster::{Cluster, Event};
 use config::BaselineInit;
 pub use config::PipelineConfig;
+use plumbing::events;
 
 /// Options of `launcher pipeline`.
 #[derive(Debug, Args)]
@@ -156,7 +157,13 @@ fn bin_dir(dir: Option<&Path>) -> Result<PathBuf, PipelineError> {
 
 /// The actors' final `stopped` lines: simulated seconds stepped.
 fn simulated_steps(events: &[Event]) -> u64 {
-    events.iter().filter(|e| e.kind() == "stopped").map(|e| e.value["steps"].as_u64().unwrap_or(0)).sum()
+    events
+        .iter()
+        .map(|e| match &e.event {
+            events::Event::Stopped(report) => report.steps,
+            _ => 0,
+        })
+        .sum()
 }
 
 impl Pipeline {
@@ -318,23 +325,24 @@ impl Pipeline {
             .map_err(|e| PipelineError::io(&path, e))?;
         let started = Instant::now();
         cluster.wait_for(None, stop, |e| {
-            if e.from != "learner" || e.kind() != "update" {
+            let events::Event::Update(update) = &e.event else { return None };
+            if e.from != "learner" {
                 return None;
             }
             use std::io::Write;
-            let _ = writeln!(log, "{}", e.value);
-            let version = e.value["policy_version"].as_u64().unwrap_or(0);
-            let agreement = match e.value["expert_agreement"].as_f64() {
+            let _ = writeln!(log, "{}", e.line);
+            let stats = &update.stats;
+            let version = stats.policy_version;
+            let agreement = match stats.expert_agreement {
                 Some(a) => format!(" | agrees with max-pressure {:.1} %", 100.0 * a),
                 None => String::new(),
             };
-            let samples = e.value["samples"].as_f64().unwrap_or(f64::NAN);
             eprintln!(
                 "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1} | can act {:.3}{agreement}",
                 started.elapsed().as_secs_f64(),
-                e.value["env_steps_per_s"].as_f64().unwrap_or(f64::NAN),
-                e.value["mean_episode_reward"].as_f64().unwrap_or(f64::NAN),
-                e.value["samples_can_act"].as_f64().unwrap_or(f64::NAN) / samples,
+                update.env_steps_per_s,
+                update.mean_episode_reward,
+                stats.samples_can_act as f64 / stats.samples as f64,
             );
             (version >= target).then_some(version)
         })
@@ -427,16 +435,17 @@ impl Pipeline {
         )?;
         let started = Instant::now();
         let reached = cluster.wait_for(None, stop, |ev| {
-            if ev.from != "scheduler" || ev.kind() != "iteration" {
+            let events::Event::Iteration(it) = &ev.event else { return None };
+            if ev.from != "scheduler" {
                 return None;
             }
-            let iteration = ev.value["iteration"].as_u64().unwrap_or(0);
+            let iteration = it.stats.iteration;
             eprintln!(
                 "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window waiting {:.0} veh·s | mean weights {}",
                 started.elapsed().as_secs_f64(),
                 e.iterations,
-                ev.value["mean_reward_s"].as_f64().unwrap_or(f64::NAN),
-                ev.value["mean_weights"],
+                it.stats.mean_reward_s,
+                it.stats.mean_weights_text(),
             );
             (iteration >= e.iterations).then_some(iteration)
         });
@@ -612,7 +621,7 @@ impl Pipeline {
         cluster.spawn(&name, c)?;
         let mut records = Vec::new();
         let outcome = cluster.wait_for(None, stop, |ev| {
-            if let Ok(record) = serde_json::from_value::<RolloutRecord>(ev.value.clone()) {
+            if let Ok(record) = serde_json::from_str::<RolloutRecord>(&ev.line) {
                 records.push(record);
             }
             (records.len() == e.rollouts as usize).then_some(())
@@ -630,9 +639,9 @@ impl Pipeline {
 
 /// Waits for `name`'s `listening` line and returns its URL.
 fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<String, PipelineError> {
-    cluster.wait_for(Some(Duration::from_secs(120)), stop, |e| {
-        (e.from == name && e.kind() == "listening")
-            .then(|| format!("http://{}", e.value["addr"].as_str().unwrap_or("")))
+    cluster.wait_for(Some(Duration::from_secs(120)), stop, |e| match &e.event {
+        events::Event::Listening(address) if e.from == name => Some(format!("http://{}", address.addr)),
+        _ => None,
     })
 }
 

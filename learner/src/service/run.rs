@@ -1,6 +1,7 @@
 //! The `learner serve-train` and `learner serve` commands: parse settings, build or resume the
 //! learner, bind, print the address as a JSON line, and serve until the stop flag is set.
 
+use plumbing::events::{Address, Event};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -227,9 +228,9 @@ fn run_server(
         let addr = listener.local_addr()?;
         let metrics = plumbing::metrics::bind(net.metrics.as_deref()).await?;
         if let Some(bound) = metrics.as_ref().map(|m| m.local_addr()).transpose()? {
-            println!("{}", serde_json::json!({"event": "metrics", "addr": bound.to_string()}));
+            println!("{}", Event::Metrics(Address::of(bound)).to_line());
         }
-        println!("{}", serde_json::json!({"event": "listening", "addr": addr.to_string()}));
+        println!("{}", Event::Listening(Address::of(addr)).to_line());
         let endpoints = Endpoints { token, transport, tls: net.tls, metrics };
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         // The trainer's lines are printed here: the caller holds stdout's lock on this thread.

@@ -5,6 +5,7 @@
 //! burn's update is synchronous CPU work, so it runs on its own thread; the thread waits on
 //! the async channels through the runtime's handle, selecting on the stop signal every time.
 
+use plumbing::events::{self, CheckpointEvent, UpdateEvent};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -13,7 +14,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::checkpoint;
 use crate::error::LearnerError;
-use crate::ppo::{PpoLearner, UpdateStats};
+use crate::ppo::PpoLearner;
 use crate::service::config::ServeTrainConfig;
 use crate::service::ingest::{BatchBook, Book, Episode, EpisodeRef};
 use policy::inference::{Policy, PolicySnapshot};
@@ -47,22 +48,6 @@ enum Event {
     Stop,
     Episode(Box<Episode>),
     Control(Control),
-}
-
-/// One JSON line on stdout per update.
-#[derive(Serialize)]
-struct UpdateLine<'a> {
-    event: &'static str,
-    episodes: usize,
-    /// Summed team reward of an episode, averaged over the batch's episodes.
-    mean_episode_reward: f64,
-    /// Steps of an episode, averaged over the batch's episodes.
-    mean_episode_steps: f64,
-    env_steps_per_s: f64,
-    /// The batch's digest, hexadecimal (equal for equal batches, whatever the transport).
-    batch_digest: String,
-    #[serde(flatten)]
-    stats: &'a UpdateStats,
 }
 
 /// The trainer's state.
@@ -134,7 +119,11 @@ impl Trainer {
             }
         }
         if let Some((path, version)) = self.checkpoint()? {
-            self.event(&serde_json::json!({"event": "checkpoint", "path": path, "policy_version": version}));
+            self.event(&events::Event::Checkpoint(CheckpointEvent {
+                path: path.clone(),
+                policy_version: Some(version),
+                estimator_version: None,
+            }));
             tracing::info!(path = %path.display(), "final checkpoint written");
         }
         Ok(())
@@ -190,15 +179,14 @@ impl Trainer {
             });
             book.steps_received as f64 / book.started.elapsed().as_secs_f64()
         };
-        self.event(&UpdateLine {
-            event: "update",
+        self.event(&events::Event::Update(UpdateEvent {
             episodes: refs.len(),
             mean_episode_reward,
             mean_episode_steps,
             env_steps_per_s,
             batch_digest: format!("{digest:016x}"),
-            stats: &stats,
-        });
+            stats,
+        }));
         let every = self.config.service.checkpoint_every;
         if every > 0 && self.learner.counters().updates.is_multiple_of(every) {
             self.checkpoint()?;

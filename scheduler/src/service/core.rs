@@ -9,6 +9,7 @@
 //! later episode (the actor abandoned the episode after a SUMO failure), or when their run has
 //! sent nothing for `decision_timeout_s` wall seconds (the actor died).
 
+use plumbing::events::{CheckpointEvent, Event, IterationEvent};
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -20,7 +21,8 @@ use crate::checkpoint;
 use crate::config::{Action, FileConfig, ModeKind};
 use crate::dirichlet;
 use crate::error::EstimatorError;
-use crate::estimator::{Estimator, IterationStats, Tuple};
+use crate::estimator::{Estimator, Tuple};
+use plumbing::events::IterationStats;
 
 /// A window report, as the domain sees it (converted from the wire in [`super::grpc`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -292,7 +294,11 @@ impl Core {
         let version = estimator.version();
         let path = checkpoint::save(&root, estimator)?;
         self.status.last_checkpoint = Some(path.clone());
-        self.emit(&serde_json::json!({"event": "checkpoint", "path": path, "estimator_version": version}));
+        self.emit(&Event::Checkpoint(CheckpointEvent {
+            path: path.clone(),
+            policy_version: None,
+            estimator_version: Some(version),
+        }));
         Ok((path, version))
     }
 
@@ -405,10 +411,7 @@ impl Core {
         if let Some(root) = &self.checkpoint_dir {
             checkpoint::append_training_log(root, stats)?;
         }
-        let mut line = serde_json::to_value(stats).unwrap_or_default();
-        line["event"] = "iteration".into();
-        line["done"] = self.status.done.into();
-        self.emit(&line);
+        self.emit(&Event::Iteration(IterationEvent { stats: stats.clone(), done: self.status.done }));
         if self.checkpoints() {
             self.checkpoint().map_err(|e| match e {
                 CoreError::Estimator(e) => e,
@@ -473,10 +476,10 @@ impl Core {
         id
     }
 
-    fn emit(&self, value: &serde_json::Value) {
-        if let Some(events) = &self.events {
+    fn emit<T: serde::Serialize>(&self, value: &T) {
+        if let (Some(events), Ok(line)) = (&self.events, serde_json::to_string(value)) {
             // The printer may be gone at shutdown; the line is then lost, nothing else.
-            let _ = events.send(value.to_string());
+            let _ = events.send(line);
         }
     }
 }

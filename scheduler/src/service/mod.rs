@@ -131,7 +131,7 @@ pub async fn serve(
     let metrics_listener = plumbing::metrics::bind(config.scheduler.metrics.as_deref()).await?;
     if let (Some(listener), Some(events)) = (&metrics_listener, &events) {
         let bound = listener.local_addr()?;
-        let _ = events.send(serde_json::json!({"event": "metrics", "addr": bound.to_string()}).to_string());
+        let _ = events.send(plumbing::events::Event::Metrics(plumbing::events::Address::of(bound)).to_line());
     }
     let core = Arc::new(Mutex::new(Core::new(&config, chooser, events)));
     let (stop_tx, stop_rx) = watch::channel(false);
