@@ -1,10 +1,11 @@
 //! `actor scenarios …`: the tools that (re)build the committed demand groups. They need the grid
 //! only, never SUMO.
 
+use super::GeneratedGroup;
 use super::pneuma::{LoaderOptions, PneumaCounts, TripStats};
 use super::siouxfalls::{Feeder, ZoneRoads};
 use super::study_area::StudyArea;
-use super::synthetic::{GeneratedGroup, GeneratorConfig};
+use super::synthetic::GeneratorConfig;
 use super::{ScenarioError, labels};
 use crate::config::{ActorConfig, Geometry};
 use crate::grid::Grid;

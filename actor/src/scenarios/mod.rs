@@ -251,6 +251,23 @@ pub(crate) fn read_file(path: &Path) -> Result<String, ScenarioError> {
     std::fs::read_to_string(path).map_err(|source| ScenarioError::Read { path: path.display().to_string(), source })
 }
 
+/// One generated group, ready to be written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GeneratedGroup {
+    pub id: usize,
+    pub matrix: OdMatrix,
+    /// Header lines (without the leading `# `).
+    pub comments: Vec<String>,
+}
+
+impl GeneratedGroup {
+    /// The file's exact text.
+    pub fn to_csv(&self) -> String {
+        let comments: Vec<&str> = self.comments.iter().map(String::as_str).collect();
+        self.matrix.to_csv(&comments)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

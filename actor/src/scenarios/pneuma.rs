@@ -23,8 +23,8 @@
 //! recorded hours: the number of distinct recording windows (date and slot; several drones
 //! filming the same slot count once) times their length. Normalized to 5000 veh/h, that is group 7.
 
+use super::GeneratedGroup;
 use super::study_area::StudyArea;
-use super::synthetic::GeneratedGroup;
 use super::{GROUPS, ScenarioError, normalize};
 use crate::demand::OdMatrix;
 use serde::Serialize;

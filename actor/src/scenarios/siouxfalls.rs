@@ -23,7 +23,8 @@
 //! exception, the many trips between zone 10 and the north would be U-turns at N1.) The resulting
 //! flows are normalized to 5000 veh/h.
 
-use super::synthetic::{GeneratedGroup, stub};
+use super::GeneratedGroup;
+use super::synthetic::stub;
 use super::{GROUPS, ScenarioError, labels, normalize, read_file};
 use crate::demand::OdMatrix;
 use crate::grid::{Grid, Side};

@@ -13,7 +13,7 @@
 //! away from it, as on the real one-way avenues. The table of edges is
 //! `configs/scenarios/pneuma-standin.toml`.
 
-use super::synthetic::GeneratedGroup;
+use super::GeneratedGroup;
 use super::{GROUPS, ScenarioError, labels, normalize, read_file};
 use crate::demand::OdMatrix;
 use crate::grid::Grid;

@@ -2,7 +2,7 @@
 //! (the patterns are defined in the [module documentation](super)), and the generator that also
 //! writes the group-7 stand-in.
 
-use super::{DECIMALS, GROUPS, ScenarioError, TOTAL_VEH_H, labels, normalize, read_file, standin};
+use super::{DECIMALS, GROUPS, GeneratedGroup, ScenarioError, TOTAL_VEH_H, labels, normalize, read_file, standin};
 use crate::demand::OdMatrix;
 use crate::grid::{Grid, OuterRoad, Side};
 use crate::rng::SplitMix64;
@@ -170,23 +170,6 @@ impl GeneratorConfig {
             }
         }
         Ok(())
-    }
-}
-
-/// One generated group, ready to be written.
-#[derive(Debug, Clone, PartialEq)]
-pub struct GeneratedGroup {
-    pub id: usize,
-    pub matrix: OdMatrix,
-    /// Header lines (without the leading `# `).
-    pub comments: Vec<String>,
-}
-
-impl GeneratedGroup {
-    /// The file's exact text.
-    pub fn to_csv(&self) -> String {
-        let comments: Vec<&str> = self.comments.iter().map(String::as_str).collect();
-        self.matrix.to_csv(&comments)
     }
 }
 
