@@ -6,17 +6,16 @@ use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use plumbing::auth::{BearerAuth, Token, client_interceptor};
+use plumbing::auth::Token;
 use plumbing::convert::{Chunk, chunk_to_wire, snapshot_from_wire};
 use policy::inference::PolicySnapshot;
-use proto::MAX_MESSAGE_BYTES;
 use proto::v1;
-use proto::v1::trainer_client::TrainerClient;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::transport::Channel;
 
 use crate::worker::WorkerCounters;
+use crate::worker::clients::trainer_client;
 
 /// First and largest wait between reconnection attempts.
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
@@ -48,16 +47,6 @@ impl Backoff {
 /// Resolves once the stop signal is set (or its sender is gone).
 async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
-}
-
-/// A `Trainer` client whose requests carry the token.
-pub type AuthedTrainerClient = TrainerClient<tonic::service::interceptor::InterceptedService<Channel, BearerAuth>>;
-
-/// A client of the learner's `Trainer` service carrying the token and the size limits.
-pub fn trainer_client(channel: Channel, token: Token) -> AuthedTrainerClient {
-    TrainerClient::with_interceptor(channel, client_interceptor(token))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES)
 }
 
 /// Follows `WatchPolicy`, publishing each snapshot to the environment thread, until stopped.
@@ -108,7 +97,7 @@ pub async fn watch_policies(
 /// Streams the environment thread's chunks to the learner until stopped, reconnecting when the
 /// stream breaks. After a break, chunks are skipped until the next episode starts (window 0):
 /// the learner has discarded the broken episode's start, so its rest would be orphans. With
-/// `record`, every chunk sent is also appended to it (see [`crate::worker::replay`]).
+/// `record`, every chunk sent is also appended to it (see [`crate::worker::recording`]).
 pub async fn push_chunks(
     channel: Channel,
     token: Token,
@@ -151,7 +140,7 @@ pub async fn push_chunks(
                     let wire = chunk_to_wire(&chunk);
                     let bytes = prost::Message::encoded_len(&wire);
                     if let Some(out) = &mut record
-                        && let Err(error) = crate::worker::replay::record(out, &wire).and_then(|()| std::io::Write::flush(out))
+                        && let Err(error) = crate::worker::recording::record(out, &wire).and_then(|()| std::io::Write::flush(out))
                     {
                         tracing::error!(%error, "recording failed; recording stops");
                         record = None;

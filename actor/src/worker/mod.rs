@@ -1,5 +1,6 @@
 //! `actor train-worker`: one SUMO, the current policy, trajectories streamed to the learner.
 //!
+//! - [`clients`]: the gRPC clients with the token and the size limits.
 //! - [`episode`]: the environment thread (synchronous): episodes of `horizon` steps with the
 //!   learner's inference `Policy` (stochastic), chunked every `chunk_steps`, truncated at the
 //!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
@@ -7,6 +8,7 @@
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
 //! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
 //!   retries and backoff while it is unreachable (the environment waits).
+//! - [`recording`]: the file of chunks `--record` writes and `actor replay` reads.
 //! - [`replay`]: `actor replay`, the synthetic actor: recorded chunks pushed from many runs
 //!   without SUMO (the learner-ingest benchmark).
 //! - [`shm_link`]: the same-host alternative to `PushTrajectories`: chunks published on the
@@ -22,10 +24,12 @@
 //! Stop: SIGINT/SIGTERM set one flag and one `watch`; the environment thread closes SUMO, the
 //! link closes its streams, and [`run`] returns the counters.
 
+pub mod clients;
 pub mod episode;
 pub mod host;
 pub mod link;
 pub mod mixtures;
+pub mod recording;
 pub mod replay;
 pub mod shm_link;
 
