@@ -6,6 +6,14 @@
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// Number of phases at every intersection (the signal's phase table has this many).
+pub const PHASE_COUNT: usize = 8;
+
+/// Features per intersection with the paper's (ordinal) phase encoding; see
+/// [`ObservationConfig::dim`] for the one-hot one. `config` depends on no other module of the
+/// crate, so the sizes every module agrees on are defined here.
+pub const OBSERVATION_DIM: usize = 79;
+
 /// A configuration value that is out of its range, or a file that could not be read or parsed.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -139,7 +147,7 @@ impl ActorConfig {
             return Err(invalid("controllers.fixed_time.plan", "the plan needs at least one phase"));
         }
         for entry in &c.fixed_time.plan {
-            if entry.phase >= crate::signal::PHASE_COUNT {
+            if entry.phase >= PHASE_COUNT {
                 return Err(invalid(
                     "controllers.fixed_time.plan.phase",
                     format!("phase {} is not one of 0..8", entry.phase),
@@ -308,8 +316,8 @@ impl ActionEncoding {
     /// Number of actions.
     pub fn count(self) -> usize {
         match self {
-            Self::Phases => crate::signal::PHASE_COUNT,
-            Self::KeepOrPhase => crate::signal::PHASE_COUNT + 1,
+            Self::Phases => PHASE_COUNT,
+            Self::KeepOrPhase => PHASE_COUNT + 1,
         }
     }
 }
@@ -358,14 +366,14 @@ pub enum PhaseEncoding {
 impl ObservationConfig {
     /// Features of one intersection's observation.
     pub fn dim(&self) -> usize {
-        self.base_dim() + if self.pressure_features { crate::signal::PHASE_COUNT } else { 0 }
+        self.base_dim() + if self.pressure_features { PHASE_COUNT } else { 0 }
     }
 
     /// Features before the pressure features: the paper's, with the own phase as configured.
     pub fn base_dim(&self) -> usize {
         match self.phase_encoding {
-            PhaseEncoding::Ordinal => crate::observation::OBSERVATION_DIM,
-            PhaseEncoding::OneHot => crate::observation::OBSERVATION_DIM + crate::signal::PHASE_COUNT - 1,
+            PhaseEncoding::Ordinal => OBSERVATION_DIM,
+            PhaseEncoding::OneHot => OBSERVATION_DIM + PHASE_COUNT - 1,
         }
     }
 }

@@ -34,9 +34,7 @@ use crate::network::{Intersection, Network};
 use crate::signal::{PHASE_COUNT, Signal};
 use crate::traffic::{LaneStats, Traffic};
 
-/// Features per intersection with the paper's (ordinal) phase encoding; see
-/// `ObservationConfig::dim` for the one-hot one.
-pub const OBSERVATION_DIM: usize = 79;
+pub use crate::config::OBSERVATION_DIM;
 /// Features per aggregated movement.
 pub const MOVEMENT_FEATURES: usize = 8;
 /// Lanes of the SR and the LT movement.

@@ -13,8 +13,7 @@ use crate::config::SignalConfig;
 use crate::grid::{Side, Turn};
 use crate::network::Intersection;
 
-/// Number of phases at every intersection.
-pub const PHASE_COUNT: usize = 8;
+pub use crate::config::PHASE_COUNT;
 
 /// The 8 phases, in action order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
