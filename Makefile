@@ -30,7 +30,7 @@ train: sumo build
 
 ## test: every test of the workspace, on real SUMO (installed first if missing). The deployment
 ## tests need the manifest validator (installed below), root for network namespaces and a Docker
-## engine for the compose test; without the last two they say plainly that they did not run.
+## engine for the compose test; without the last two they fail, unless SKIP_UNAVAILABLE_TESTS=1.
 test: sumo deploy-tools
 	$(CARGO) fmt --all -- --check
 	# The multi-process tests start the workspace's binaries (the launcher's `grpc-health` and the
