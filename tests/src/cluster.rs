@@ -13,16 +13,20 @@ fn once<T>(call: impl std::future::Future<Output = Result<T, String>>) -> Result
     rt.block_on(async { tokio::time::timeout(Duration::from_secs(5), call).await.map_err(|_| "timed out".to_owned())? })
 }
 
+/// A plain channel to `url` (2 s to connect).
+async fn connect(url: &str) -> Result<tonic::transport::Channel, String> {
+    tonic::transport::Endpoint::from_shared(url.to_owned())
+        .map_err(|e| e.to_string())?
+        .connect_timeout(Duration::from_secs(2))
+        .connect()
+        .await
+        .map_err(|e| format!("connect {url}: {e}"))
+}
+
 /// The learner's `GetStatus` (no token), or the error that kept it from answering (within 5 s).
 pub fn status(url: &str) -> Result<v1::LearnerStatus, String> {
     once(async {
-        let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
-            .map_err(|e| e.to_string())?
-            .connect_timeout(Duration::from_secs(2))
-            .connect()
-            .await
-            .map_err(|e| format!("connect {url}: {e}"))?;
-        LivePolicyClient::new(channel)
+        LivePolicyClient::new(connect(url).await?)
             .get_status(v1::StatusRequest {})
             .await
             .map(|r| r.into_inner())
@@ -81,13 +85,7 @@ pub fn random_token() -> String {
 /// The scheduler's `GetStatus` (no token), or the error that kept it from answering (within 5 s).
 pub fn scheduler_status(url: &str) -> Result<v1::SchedulerStatus, String> {
     once(async {
-        let channel = tonic::transport::Endpoint::from_shared(url.to_owned())
-            .map_err(|e| e.to_string())?
-            .connect_timeout(Duration::from_secs(2))
-            .connect()
-            .await
-            .map_err(|e| format!("connect {url}: {e}"))?;
-        proto::v1::scheduler_client::SchedulerClient::new(channel)
+        proto::v1::scheduler_client::SchedulerClient::new(connect(url).await?)
             .get_status(v1::SchedulerStatusRequest {})
             .await
             .map(|r| r.into_inner())

@@ -12,7 +12,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, poll_until, root, runtime, sample, scrape};
+use integration_tests::{Child, binary, cluster, poll_until, root, runtime, sample, scrape};
 use plumbing::auth::{Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
@@ -82,22 +82,18 @@ fn start_actor_with(scheduler: &str, policy: &Path, name: &str, seed: u64, horiz
     actor
 }
 
-fn status(rt: &tokio::runtime::Runtime, url: &str) -> v1::SchedulerStatus {
-    rt.block_on(async {
-        // GetStatus needs no token.
-        let mut client = SchedulerClient::connect(url.to_owned()).await.expect("the scheduler answers");
-        client.get_status(v1::SchedulerStatusRequest {}).await.expect("status").into_inner()
-    })
+/// The scheduler's status (`integration_tests::cluster::scheduler_status`, no token).
+fn status(url: &str) -> v1::SchedulerStatus {
+    cluster::scheduler_status(url).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn wait_status(
-    rt: &tokio::runtime::Runtime,
     url: &str,
     timeout: Duration,
     what: &str,
     done: impl Fn(&v1::SchedulerStatus) -> bool,
 ) -> v1::SchedulerStatus {
-    poll_until(timeout, what, || Some(status(rt, url)), done)
+    poll_until(timeout, what, || cluster::scheduler_status(url).ok(), done)
 }
 
 fn report(context_len: usize, decision_id: u64) -> v1::WindowReport {
@@ -162,7 +158,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     ]);
     let mut a = start_actor(&url, &policy, "actor-a", 1, 240);
     let mut b = start_actor(&url, &policy, "actor-b", 2, 240);
-    let s = wait_status(&rt, &url, Duration::from_secs(90), "2 iterations with tuples from both actors", |s| {
+    let s = wait_status(&url, Duration::from_secs(90), "2 iterations with tuples from both actors", |s| {
         s.done && s.iterations >= 2 && s.tuples_by_actor.len() == 2
     });
     assert_eq!(s.mode, "training");
@@ -188,7 +184,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
 
     // Stopped mid-episode, their last decisions stay open until their runs are silent for the
     // decision timeout (3 s), then they are dropped.
-    let s = wait_status(&rt, &url, Duration::from_secs(20), "the stopped actors' decisions to drop", |s| {
+    let s = wait_status(&url, Duration::from_secs(20), "the stopped actors' decisions to drop", |s| {
         s.open_by_actor.is_empty()
     });
     assert!(s.tuples_dropped >= 1, "{s:?}");
@@ -196,12 +192,12 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     // 2. kill -9 of an actor that holds an open decision: the decision is dropped and counted.
     let dropped_before = s.tuples_dropped;
     let mut victim = start_actor(&url, &policy, "victim", 3, 6000);
-    wait_status(&rt, &url, Duration::from_secs(60), "the victim to hold a decision", |s| {
+    wait_status(&url, Duration::from_secs(60), "the victim to hold a decision", |s| {
         s.open_by_actor.get("victim").copied().unwrap_or(0) >= 1 && s.tuples_by_actor.contains_key("victim")
     });
     victim.child.kill().expect("SIGKILL");
     victim.child.wait().expect("reaped");
-    let s = wait_status(&rt, &url, Duration::from_secs(20), "the victim's decision to be dropped", |s| {
+    let s = wait_status(&url, Duration::from_secs(20), "the victim's decision to be dropped", |s| {
         !s.open_by_actor.contains_key("victim")
     });
     assert_eq!(s.tuples_dropped, dropped_before + 1, "{s:?}");
@@ -215,7 +211,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let short = ask(&rt, &url, report(17, 0)).expect_err("17 values");
     assert_eq!(short.code(), Code::InvalidArgument);
     assert!(short.message().contains("context"), "{}", short.message());
-    let rejected = status(&rt, &url).reports_rejected;
+    let rejected = status(&url).reports_rejected;
     assert!(rejected >= 1);
 
     // A clean stop writes the final checkpoint.
@@ -249,7 +245,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
         health.check(request).await.expect("health").into_inner().status
     });
     assert_eq!(serving, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
-    wait_status(&rt, &url, Duration::from_secs(30), "the late actor's windows", |s| {
+    wait_status(&url, Duration::from_secs(30), "the late actor's windows", |s| {
         s.tuples_by_actor.get("late").copied().unwrap_or(0) >= 2
     });
     late.signal(libc::SIGTERM);
@@ -257,8 +253,8 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let stopped = late.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
     let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
     assert!(v["scheduler_retries"].as_u64().unwrap_or(0) >= 1, "{stopped}");
-    let tuples_before = status(&rt, &url).tuples;
-    let s = status(&rt, &url);
+    let tuples_before = status(&url).tuples;
+    let s = status(&url);
     assert_eq!((s.mode.as_str(), s.iterations, s.done), ("frozen", 2, false));
     let reply = ask(&rt, &url, report(18, 0)).expect("a mixture");
     assert_eq!(reply.mode, "frozen");
@@ -269,7 +265,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let next = ask(&rt, &url, v1::WindowReport { total_waiting_time_s: 500.0, ..report(18, reply.decision_id) })
         .expect("the decision closes");
     assert_ne!(next.decision_id, reply.decision_id);
-    let s = status(&rt, &url);
+    let s = status(&url);
     assert_eq!((s.tuples, s.iterations), (tuples_before + 1, 2), "frozen mode counts tuples, does not train: {s:?}");
     let line = frozen.wait_for_line("\"metrics\"", Duration::from_secs(5)).expect("a metrics address");
     let value: serde_json::Value = serde_json::from_str(&line).expect("JSON");

@@ -11,7 +11,7 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use integration_tests::{Child, binary, poll_until, root, runtime};
+use integration_tests::{Child, binary, cluster, root};
 use plumbing::auth::{Token, client_interceptor};
 use plumbing::convert::{Chunk, ChunkHeader, chunk_to_wire};
 use policy::rollout::{FinalObservation, Trajectory};
@@ -74,22 +74,19 @@ fn start_actor(url: &str, name: &str, seed: u64, horizon: usize, chunk_steps: us
     (actor, run_id)
 }
 
-fn status(rt: &tokio::runtime::Runtime, url: &str) -> v1::LearnerStatus {
-    rt.block_on(async {
-        let mut client = LivePolicyClient::connect(url.to_owned()).await.expect("the learner answers");
-        client.get_status(v1::StatusRequest {}).await.expect("status").into_inner()
-    })
+/// The learner's status (`integration_tests::cluster::status`); a learner that does not answer fails.
+fn status(url: &str) -> v1::LearnerStatus {
+    cluster::status(url).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Polls the status until `done` holds, failing after `timeout`.
 fn wait_status(
-    rt: &tokio::runtime::Runtime,
     url: &str,
     timeout: Duration,
     what: &str,
     done: impl Fn(&v1::LearnerStatus) -> bool,
 ) -> v1::LearnerStatus {
-    poll_until(timeout, what, || Some(status(rt, url)), done)
+    cluster::wait_status(url, timeout, what, done).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn runs_in_batches(s: &v1::LearnerStatus) -> HashSet<u64> {
@@ -114,13 +111,12 @@ fn two_actors_and_a_learner_train_three_policy_versions() {
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
-    let rt = runtime();
     let (mut learner, url) = start_learner(&dir, 2);
     let (mut a, run_a) = start_actor(&url, "actor-a", 1, 120, 50);
     let (mut b, run_b) = start_actor(&url, "actor-b", 2, 120, 50);
     assert_ne!(run_a, run_b);
 
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "3 versions with data from both actors", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "3 versions with data from both actors", |s| {
         let runs = runs_in_batches(s);
         s.policy_version >= 3 && runs.contains(&run_a) && runs.contains(&run_b)
     });
@@ -154,7 +150,6 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
-    let rt = runtime();
     let (mut learner, url) = start_learner(&dir, 2);
     // A's episodes are long (1 200 steps, about a second), so the kill lands inside one.
     let (mut a, run_a) = start_actor(&url, "actor-a", 3, 1200, 50);
@@ -163,13 +158,13 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     // Kill actor A with SIGKILL while the learner holds part of one of its episodes, with at
     // least 600 of its steps still to come (a kill just after the status read must not find A
     // between two episodes).
-    wait_status(&rt, &url, Duration::from_secs(120), "actor A mid-episode after an update", |s| {
+    wait_status(&url, Duration::from_secs(120), "actor A mid-episode after an update", |s| {
         s.policy_version >= 1 && s.runs.iter().any(|r| r.run_id == run_a && (1..=600).contains(&r.pending_steps))
     });
     a.child.kill().expect("SIGKILL");
     a.child.wait().expect("reaped");
 
-    let s = wait_status(&rt, &url, Duration::from_secs(30), "A's stream to close", |s| {
+    let s = wait_status(&url, Duration::from_secs(30), "A's stream to close", |s| {
         s.runs.iter().any(|r| r.run_id == run_a && !r.connected)
     });
     let lost: Vec<u64> = s.discarded_partials.iter().filter(|e| e.run_id == run_a).map(|e| e.episode_id).collect();
@@ -177,7 +172,7 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     let version = s.policy_version;
 
     // The learner and actor B go on; no batch ever holds A's lost episode.
-    let s = wait_status(&rt, &url, Duration::from_secs(120), "2 more versions from actor B", |s| {
+    let s = wait_status(&url, Duration::from_secs(120), "2 more versions from actor B", |s| {
         s.policy_version >= version + 2
     });
     assert!(learner.child.try_wait().expect("try_wait").is_none(), "the learner still runs");
@@ -192,7 +187,7 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     // A restarted actor joins as a new run.
     let (_a2, run_a2) = start_actor(&url, "actor-a", 3, 300, 50);
     assert_ne!(run_a2, run_a, "a restart draws a new run id");
-    wait_status(&rt, &url, Duration::from_secs(60), "the restarted actor's episodes", |s| {
+    wait_status(&url, Duration::from_secs(60), "the restarted actor's episodes", |s| {
         s.runs.iter().any(|r| r.run_id == run_a2 && r.episodes >= 1)
     });
     eprintln!("a_killed_actor_loses_only_its_partial_episode: {:.1} s", started.elapsed().as_secs_f64());
@@ -205,11 +200,10 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
     std::fs::create_dir_all(&dir).expect("temp dir");
-    let rt = runtime();
     let (mut learner, url) = start_learner_with(&dir, 2, 1, &[]);
     let (_a, run_a) = start_actor(&url, "actor-a", 5, 120, 50);
     let (_b, run_b) = start_actor(&url, "actor-b", 6, 120, 50);
-    wait_status(&rt, &url, Duration::from_secs(120), "2 versions", |s| s.policy_version >= 2);
+    wait_status(&url, Duration::from_secs(120), "2 versions", |s| s.policy_version >= 2);
 
     learner.child.kill().expect("SIGKILL");
     learner.child.wait().expect("reaped");
@@ -222,9 +216,9 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
     let checkpoints = dir.join("checkpoints");
     let resume = checkpoints.to_str().expect("a UTF-8 path");
     let (_learner, url2) = start_learner_with(&dir, 2, 1, &["--resume", resume, "--listen", &addr]);
-    let first = status(&rt, &url2);
+    let first = status(&url2);
     assert!(first.policy_version >= saved, "resumed at version {} < checkpoint {saved}", first.policy_version);
-    let s = wait_status(&rt, &url2, Duration::from_secs(60), "2 more versions from both reconnected actors", |s| {
+    let s = wait_status(&url2, Duration::from_secs(60), "2 more versions from both reconnected actors", |s| {
         let runs = runs_in_batches(s);
         s.policy_version >= saved + 2 && runs.contains(&run_a) && runs.contains(&run_b)
     });
