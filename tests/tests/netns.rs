@@ -140,7 +140,6 @@ fn train_across_namespaces() {
     let token = random_token();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let config = dir.join("learner.toml");
     std::fs::write(&config, "[service]\nrollouts_per_update = 2\nqueue_episodes = 2\ncheckpoint_every = 0\n")
         .expect("config written");

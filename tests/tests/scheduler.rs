@@ -137,7 +137,6 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let started = Instant::now();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let rt = runtime();
     let policy = initial_policy(&dir);
     let estimator_dir = dir.join("estimator");

@@ -110,7 +110,6 @@ fn two_actors_and_a_learner_train_three_policy_versions() {
     let started = Instant::now();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (mut learner, url) = start_learner(&dir, 2);
     let (mut a, run_a) = start_actor(&url, "actor-a", 1, 120, 50);
     let (mut b, run_b) = start_actor(&url, "actor-b", 2, 120, 50);
@@ -149,7 +148,6 @@ fn a_killed_actor_loses_only_its_partial_episode_and_the_rest_goes_on() {
     let started = Instant::now();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (mut learner, url) = start_learner(&dir, 2);
     // A's episodes are long (1 200 steps, about a second), so the kill lands inside one.
     let (mut a, run_a) = start_actor(&url, "actor-a", 3, 1200, 50);
@@ -199,7 +197,6 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_the_actors_reconnect() {
     let started = Instant::now();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (mut learner, url) = start_learner_with(&dir, 2, 1, &[]);
     let (_a, run_a) = start_actor(&url, "actor-a", 5, 120, 50);
     let (_b, run_b) = start_actor(&url, "actor-b", 6, 120, 50);

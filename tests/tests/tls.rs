@@ -74,7 +74,6 @@ fn learner_status(rt: &tokio::runtime::Runtime, endpoint: Endpoint) -> Result<v1
 fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (ca, cert, key) = write_certificates(&dir, "good");
     let (other_ca, _, _) = write_certificates(&dir, "other");
     let config = dir.join("learner.toml");
@@ -200,7 +199,6 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
 fn a_certificate_that_is_not_pem_is_refused_naming_the_files() {
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
     std::fs::write(&cert, "-----BEGIN CERTIFICATE-----\nnot base64\n").expect("written");
     std::fs::write(&key, "").expect("written");

@@ -100,7 +100,6 @@ fn forced_grpc_and_forced_shared_memory_train_on_the_same_batches() {
     for transport in ["grpc", "shm"] {
         let dir_guard = tempfile::tempdir().expect("a temporary directory");
         let dir = dir_guard.path().to_path_buf();
-        std::fs::create_dir_all(&dir).expect("temp dir");
         let (mut learner, url) = start_learner(&dir, transport, "127.0.0.1:0");
         // Lockstep: episode e runs wholly with policy version e, so the run is reproducible.
         let (mut actor, run_id) = start_actor(
@@ -153,7 +152,6 @@ fn a_kill_9_of_a_process_holding_the_shared_memory_service_leaves_nothing_that_s
     let rt = runtime();
     let dir_guard = tempfile::tempdir().expect("a temporary directory");
     let dir = dir_guard.path().to_path_buf();
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let (mut learner, url) = start_learner(&dir, "shm", "127.0.0.1:0");
     let addr = url.trim_start_matches("http://").to_owned();
     let long = ["--horizon", "300", "--chunk-steps", "50"];
