@@ -98,7 +98,7 @@ pub fn learner_node_name(port: u16) -> String {
 }
 
 /// iceoryx2 logs a warning on every start when no config file exists; keep only errors.
-pub fn quiet_logs() {
+fn quiet_logs() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error));
 }
@@ -152,7 +152,7 @@ pub fn open_service(
 }
 
 /// The id of the live node of the learner on port `port`, if there is one.
-pub fn live_learner(port: u16) -> Option<UniqueIdKey> {
+fn live_learner(port: u16) -> Option<UniqueIdKey> {
     quiet_logs();
     let wanted = learner_node_name(port);
     let mut found = None;
@@ -170,7 +170,7 @@ pub fn live_learner(port: u16) -> Option<UniqueIdKey> {
 
 /// A node id in comparable form.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct UniqueIdKey(String);
+struct UniqueIdKey(String);
 
 /// Whether a live learner on port `port` of this host offers the shared-memory service.
 pub fn learner_offers_shm(port: u16) -> bool {
