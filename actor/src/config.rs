@@ -140,6 +140,9 @@ impl ActorConfig {
         positive("observation.pressure_scale_vehicles", o.pressure_scale_vehicles)?;
         finite("reward.kappa_speed", self.reward.kappa_speed)?;
         finite("reward.kappa_queue", self.reward.kappa_queue)?;
+        finite("reward.kappa_backlog", self.reward.kappa_backlog)?;
+        positive("reward.backlog_norm_vehicles", self.reward.backlog_norm_vehicles)?;
+        finite("reward.neighbour_weight", self.reward.neighbour_weight)?;
         positive("sumo.reply_timeout_s", self.sumo.reply_timeout_s)?;
         positive("sumo.connect_timeout_s", self.sumo.connect_timeout_s)?;
         let c = &self.controllers;
@@ -339,6 +342,11 @@ pub struct ObservationConfig {
     pub jam_spacing_m: f64,
     /// Halting vehicles that make a full queue (the paper's 10-vehicle queue).
     pub queue_norm_vehicles: f64,
+    /// What a movement's queue fraction (feature 7, and so the reward's queue term) divides the
+    /// halting vehicles by: `cap` (the paper: `queue_norm_vehicles`, clipped to 1) or `storage`
+    /// (the vehicles its lanes hold when jammed, lane length × lanes ÷ `jam_spacing_m`), which
+    /// keeps responding once more than 10 vehicles queue.
+    pub queue_normalisation: QueueNormalisation,
     /// Speed below which a vehicle is halting (queued), in m/s; SUMO's own threshold is 0.1.
     pub halting_speed_mps: f64,
     /// How the intersection's own phase is given: `ordinal` (the paper's one value,
@@ -351,6 +359,33 @@ pub struct ObservationConfig {
     pub pressure_features: bool,
     /// Vehicle-lanes of pressure that map to tanh(1) ≈ 0.76 in the pressure features.
     pub pressure_scale_vehicles: f64,
+    /// What each phase's pressure is measured from before it is squashed: `zero` (the pressure
+    /// itself) or `max` (its distance below the intersection's largest pressure, so the phase
+    /// max-pressure picks reads 0 and the others stay apart in heavy traffic, where every
+    /// absolute pressure squashes to about 1).
+    pub pressure_reference: PressureReference,
+}
+
+/// The reference of the pressure features (see [`ObservationConfig::pressure_reference`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PressureReference {
+    /// tanh(p_k / scale).
+    #[default]
+    Zero,
+    /// tanh((p_k − max_j p_j) / scale), in (−1, 0].
+    Max,
+}
+
+/// The denominator of the queue fraction (see [`ObservationConfig::queue_normalisation`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QueueNormalisation {
+    /// Halting vehicles ÷ `queue_norm_vehicles`, at most 1 (the paper).
+    #[default]
+    Cap,
+    /// Halting vehicles ÷ the movement's jammed storage.
+    Storage,
 }
 
 /// How an observation gives the intersection's own phase.
@@ -384,15 +419,17 @@ impl Default for ObservationConfig {
             max_phase_time_s: 60.0,
             jam_spacing_m: 7.5,
             queue_norm_vehicles: 10.0,
+            queue_normalisation: QueueNormalisation::Cap,
             halting_speed_mps: 0.1,
             phase_encoding: PhaseEncoding::Ordinal,
             pressure_features: false,
             pressure_scale_vehicles: 20.0,
+            pressure_reference: PressureReference::Zero,
         }
     }
 }
 
-/// Weights of the local reward r_i = κ_s·s_i − κ_q·q̄_i.
+/// The local reward r_i = κ_s·s_i − κ_q·q̄_i − κ_b·b / (B·N), and how agents share it in training.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardConfig {
@@ -400,12 +437,45 @@ pub struct RewardConfig {
     pub kappa_speed: f64,
     /// κ_q, weight of the normalized queue on incoming lanes.
     pub kappa_queue: f64,
+    /// κ_b, weight of the insertion backlog b: vehicles due to enter the network that SUMO could
+    /// not insert yet (they wait outside, where no queue feature sees them). 0 (the paper) turns
+    /// it off. The backlog is one count for the whole grid, split evenly over the N
+    /// intersections, so the team reward carries −κ_b·b / B.
+    pub kappa_backlog: f64,
+    /// B, the backlog that costs κ_b of team reward per second, vehicles. Not clipped, so the
+    /// penalty keeps growing with the backlog.
+    pub backlog_norm_vehicles: f64,
+    /// Which reward each agent trains on: `team` (the paper: Σ_i r_i for every agent), `local`
+    /// (its own r_i) or `neighbourhood` (r_i + β·Σ_{j ∈ N(i)} r_j over its grid neighbours).
+    pub sharing: RewardSharing,
+    /// β of the neighbourhood reward.
+    pub neighbour_weight: f64,
 }
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        Self { kappa_speed: 1.0, kappa_queue: 1.0 }
+        Self {
+            kappa_speed: 1.0,
+            kappa_queue: 1.0,
+            kappa_backlog: 0.0,
+            backlog_norm_vehicles: 100.0,
+            sharing: RewardSharing::Team,
+            neighbour_weight: 0.5,
+        }
     }
+}
+
+/// Which reward an agent trains on (see [`RewardConfig::sharing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardSharing {
+    /// Σ_i r_i, the same for every agent (the paper).
+    #[default]
+    Team,
+    /// r_i.
+    Local,
+    /// r_i + β·Σ_{j ∈ N(i)} r_j.
+    Neighbourhood,
 }
 
 /// The classical controllers.

@@ -8,7 +8,7 @@
 //! Episodes end only on a time horizon, which the caller sets: traffic never *terminates*, so
 //! every episode end is a *truncation* and the learner bootstraps from the final observation.
 
-use crate::config::{ActorConfig, Backend};
+use crate::config::{ActorConfig, Backend, PressureReference};
 use crate::demand::{Arrival, DemandGenerator, OdMatrix, Routes};
 use crate::grid::Grid;
 use crate::install::SumoInstall;
@@ -91,6 +91,9 @@ pub struct StepOutput {
     pub rewards: Vec<f32>,
     /// Σ of the local rewards: the team reward every agent's sample carries.
     pub team_reward: f32,
+    /// The reward each agent trains on under `reward.sharing` (local or neighbourhood); empty
+    /// under the paper's team reward.
+    pub agent_rewards: Vec<f32>,
     /// Whether each intersection's decision in this step was applied.
     pub applied: Vec<bool>,
     /// Whether each intersection's next decision will be applied: the decision mask.
@@ -179,7 +182,7 @@ impl Environment {
             backend_wall: std::time::Duration::ZERO,
             turn_ratios,
         };
-        env.refresh_observation();
+        env.refresh_observation(0);
         Ok(env)
     }
 
@@ -282,7 +285,7 @@ impl Environment {
         self.totals.0 += counts.departed as u64;
         self.totals.1 += counts.arrived as u64;
         self.totals.2 += counts.teleports as u64;
-        self.refresh_observation();
+        self.refresh_observation(counts.pending);
         let totals = self.traffic.totals();
         let m = &mut self.output.metrics;
         m.time = counts.time;
@@ -299,7 +302,9 @@ impl Environment {
         Ok(&self.output)
     }
 
-    fn refresh_observation(&mut self) {
+    /// The observations, rewards and decision mask after a step that leaves `pending` vehicles
+    /// waiting to enter.
+    fn refresh_observation(&mut self, pending: u32) {
         let w = &self.world;
         observation::observe(
             &w.network,
@@ -311,15 +316,26 @@ impl Environment {
             &mut self.output.observations,
             &mut self.output.rewards,
         );
+        let reward = &w.config.reward;
+        if reward.kappa_backlog != 0.0 {
+            let n = self.output.rewards.len() as f64;
+            let penalty = (reward.kappa_backlog * f64::from(pending) / (reward.backlog_norm_vehicles * n)) as f32;
+            self.output.rewards.iter_mut().for_each(|r| *r -= penalty);
+        }
         self.output.team_reward = self.output.rewards.iter().sum();
+        observation::agent_rewards(&w.network, reward, &self.output.rewards, &mut self.output.agent_rewards);
         if let Some(ratios) = &self.turn_ratios {
             let (dim, base) = (w.config.observation.dim(), w.config.observation.base_dim());
             let saturation = w.config.controllers.max_pressure.saturation_flow_vphpl;
             let scale = saturation * w.config.observation.pressure_scale_vehicles;
             for j in 0..self.signals.len() {
                 let pressures = crate::controller::phase_pressures(&w.network, &self.traffic, ratios, saturation, j);
+                let reference = match w.config.observation.pressure_reference {
+                    PressureReference::Zero => 0.0,
+                    PressureReference::Max => pressures.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                };
                 for (slot, p) in self.output.observations[j * dim + base..(j + 1) * dim].iter_mut().zip(pressures) {
-                    *slot = (p / scale).tanh() as f32;
+                    *slot = ((p - reference) / scale).tanh() as f32;
                 }
             }
         }

@@ -12,7 +12,7 @@
 //! | 4 | speed of the second-closest vehicle | as 2 |
 //! | 5 | lane density | vehicles ÷ (lanes × lane length ÷ jam spacing), clipped to [0, 1] |
 //! | 6 | mean speed | ÷ speed limit, clipped to [0, 1]; 1 (free flow) when the movement's lanes are empty |
-//! | 7 | queue fraction | halting vehicles (v < 0.1 m/s) ÷ 10, clipped to [0, 1] |
+//! | 7 | queue fraction | halting vehicles (v < 0.1 m/s) ÷ 10, clipped to [0, 1]; with `observation.queue_normalisation = "storage"`, ÷ the lanes' jammed storage instead |
 //!
 //! **Signal features (15)**: for the intersection itself, then its neighbours on the N, E, S and
 //! W sides, three values: time since the last phase change ÷ `max_phase_time_s` (clipped to 1);
@@ -26,9 +26,11 @@
 //!
 //! **Reward** of intersection i: r_i = κ_s·s_i − κ_q·q̄_i, with s_i the mean speed of all vehicles
 //! on its incoming lanes ÷ speed limit, at most 1 (1 when they are empty) and q̄_i the mean of its eight
-//! queue fractions (feature 7). The team reward is Σ_i r_i.
+//! queue fractions (feature 7). The team reward is Σ_i r_i. Options beyond the paper (see
+//! `RewardConfig`): a penalty on the insertion backlog, −κ_b·b / (B·N) on every r_i, and local
+//! or neighbourhood rewards per agent in place of the team reward.
 
-use crate::config::{ObservationConfig, PhaseEncoding, RewardConfig};
+use crate::config::{ObservationConfig, PhaseEncoding, QueueNormalisation, RewardConfig, RewardSharing};
 use crate::grid::Side;
 use crate::network::{Intersection, Network};
 use crate::signal::{PHASE_COUNT, Signal};
@@ -110,7 +112,11 @@ pub fn observe(
                 let distance = |v: Option<(f64, f64)>| v.map_or(1.0, |(d, _)| (d / length).clamp(0.0, 1.0));
                 let speed = |v: Option<(f64, f64)>| v.map_or(0.0, |(_, s)| (s / speed_limit).clamp(0.0, 1.0));
                 let capacity = g.lane_length / obs.jam_spacing_m;
-                let queue = (g.halting as f64 / obs.queue_norm_vehicles).min(1.0);
+                let queue = match obs.queue_normalisation {
+                    QueueNormalisation::Cap => g.halting as f64 / obs.queue_norm_vehicles,
+                    QueueNormalisation::Storage => g.halting as f64 / capacity,
+                }
+                .min(1.0);
                 let mean_speed =
                     if g.vehicles == 0 { 1.0 } else { (g.speed_sum / g.vehicles as f64 / speed_limit).clamp(0.0, 1.0) };
                 let features = [
@@ -165,6 +171,22 @@ pub fn observe(
         let s = if all.vehicles == 0 { 1.0 } else { (all.speed_sum / all.vehicles as f64 / speed_limit).min(1.0) };
         let q = queue_sum / (2 * Side::ALL.len()) as f64;
         rewards[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;
+    }
+}
+
+/// The reward each agent trains on under `reward.sharing`, from the local rewards (after any
+/// backlog penalty): empty for `team`, where every agent carries the team reward instead.
+pub fn agent_rewards(network: &Network, reward: &RewardConfig, local: &[f32], out: &mut Vec<f32>) {
+    out.clear();
+    match reward.sharing {
+        RewardSharing::Team => {}
+        RewardSharing::Local => out.extend_from_slice(local),
+        RewardSharing::Neighbourhood => {
+            let beta = reward.neighbour_weight as f32;
+            out.extend(network.intersections.iter().zip(local).map(|(intersection, &r)| {
+                r + beta * intersection.neighbours.iter().flatten().map(|&n| local[n]).sum::<f32>()
+            }));
+        }
     }
 }
 

@@ -68,6 +68,10 @@ pub struct PpoConfig {
     pub bc_decay_from_update: u64,
     /// The update at which the cloning weight reaches 0 (at or after `bc_decay_from_update`).
     pub bc_decay_to_update: u64,
+    /// Learning rate of an update whose batch is all demonstrations (the warm start's cloning
+    /// updates, which have no surrogate to keep within a trust region), instead of the
+    /// schedule's. None: the schedule's.
+    pub demonstration_learning_rate: Option<f64>,
 }
 
 impl Default for PpoConfig {
@@ -95,6 +99,7 @@ impl Default for PpoConfig {
             bc_coef: 0.0,
             bc_decay_from_update: 0,
             bc_decay_to_update: 0,
+            demonstration_learning_rate: None,
         }
     }
 }
@@ -135,6 +140,9 @@ impl PpoConfig {
         }
         positive("ppo.adam_epsilon", self.adam_epsilon)?;
         non_negative("ppo.bc_coef", self.bc_coef)?;
+        if let Some(lr) = self.demonstration_learning_rate {
+            positive("ppo.demonstration_learning_rate", lr)?;
+        }
         if self.bc_decay_to_update < self.bc_decay_from_update {
             return Err(invalid("ppo.bc_decay_to_update", "must be at or after bc_decay_from_update"));
         }

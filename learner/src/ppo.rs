@@ -155,10 +155,15 @@ impl PpoLearner {
             trajectory.validate(i, &self.model_config)?;
         }
         let version = self.counters.policy_version;
+        let all_demonstrations = !batch.trajectories.is_empty() && batch.trajectories.iter().all(|t| t.demonstration);
+        let learning_rate = match self.ppo.demonstration_learning_rate {
+            Some(lr) if all_demonstrations => lr,
+            _ => self.ppo.learning_rate_at(self.counters.updates),
+        };
         let mut stats = UpdateStats {
             update: self.counters.updates + 1,
             policy_version: version,
-            learning_rate: self.ppo.learning_rate_at(self.counters.updates),
+            learning_rate,
             ..UpdateStats::default()
         };
 
@@ -262,21 +267,23 @@ impl PpoLearner {
             let last_values: Vec<f32> =
                 if has_next { boot_values[boot_steps.len() * n..].to_vec() } else { vec![0.0; n] };
 
-            // GAE per agent over the (scaled) team reward.
-            let scaled_rewards: Vec<f32>;
-            let rewards: &[f32] = if self.ppo.reward_scale == 1.0 {
-                &trajectory.team_rewards
-            } else {
-                let scale = self.ppo.reward_scale as f32;
-                scaled_rewards = trajectory.team_rewards.iter().map(|r| r * scale).collect();
-                &scaled_rewards
-            };
+            // GAE per agent over the (scaled) team reward, or over the agent's own reward when
+            // the actor sends one per agent (local or neighbourhood sharing).
+            let scale = self.ppo.reward_scale as f32;
+            let team_rewards: Vec<f32> = trajectory.team_rewards.iter().map(|r| r * scale).collect();
             let mut advantages = vec![0.0f32; steps * n];
             let mut returns = vec![0.0f32; steps * n];
             for agent in 0..n {
                 let column = |xs: &[f32]| -> Vec<f32> { (0..steps).map(|t| xs[t * n + agent]).collect() };
                 let values = column(&trajectory.values);
                 let trunc = column(&truncation_values);
+                let agent_rewards: Vec<f32>;
+                let rewards: &[f32] = if trajectory.agent_rewards.is_empty() {
+                    &team_rewards
+                } else {
+                    agent_rewards = column(&trajectory.agent_rewards).iter().map(|r| r * scale).collect();
+                    &agent_rewards
+                };
                 let out = compute_gae(
                     &GaeSeries {
                         rewards,

@@ -134,6 +134,38 @@ fn reward_scale_is_the_same_as_scaled_rewards() {
     assert_ne!(parameter_values(a.model()), parameter_values(c.model()), "the scale has an effect");
 }
 
+#[test]
+fn agent_rewards_replace_the_team_reward_in_each_agents_advantages() {
+    let (model, ppo, sizes) = small();
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(5));
+    // Every agent's own reward equal to the team reward: the same update as the team reward.
+    let mut copied = batch.clone();
+    for t in &mut copied.trajectories {
+        t.agent_rewards = t.team_rewards.iter().flat_map(|&r| std::iter::repeat_n(r, t.num_agents)).collect();
+    }
+    // Agent 0 alone carries the reward: another update.
+    let mut local = batch.clone();
+    for t in &mut local.trajectories {
+        let n = t.num_agents;
+        t.agent_rewards =
+            t.team_rewards.iter().flat_map(|&r| (0..n).map(move |i| if i == 0 { r } else { 0.0 })).collect();
+    }
+    let run = |b: &RolloutBatch| {
+        let mut learner = PpoLearner::new(model.clone(), ppo.clone(), 7).expect("valid config");
+        learner.update(b).expect("update");
+        parameter_values(learner.model())
+    };
+    let team = run(&batch);
+    assert_eq!(run(&copied), team);
+    assert_ne!(run(&local), team, "per-agent rewards reach the advantages");
+    // A column of the wrong length is refused with the field's name.
+    let mut short = batch.clone();
+    short.trajectories[0].agent_rewards = vec![0.0; 3];
+    let mut learner = PpoLearner::new(model.clone(), ppo.clone(), 7).expect("valid config");
+    let error = learner.update(&short).expect_err("a short agent_rewards is refused").to_string();
+    assert!(error.contains("agent_rewards"), "{error}");
+}
+
 /// `batch` with the expert's action a rule of the observation (the largest of the first
 /// `action_count` features), on every sample; as a demonstration, the actions are the expert's.
 fn with_expert(mut batch: RolloutBatch, actions: usize, demonstration: bool) -> RolloutBatch {
@@ -198,4 +230,22 @@ fn the_cloning_term_on_the_policys_own_samples_follows_its_weight() {
     assert_eq!(stats.bc_coef, 1.0);
     assert!(stats.policy_loss != 0.0, "the policy's own samples stay in the surrogate");
     assert_ne!(parameter_values(plain.model()), parameter_values(cloning.model()));
+}
+
+#[test]
+fn a_batch_of_demonstrations_takes_the_demonstration_learning_rate() {
+    let (model, ppo, sizes) = small();
+    let ppo = PpoConfig { demonstration_learning_rate: Some(1e-3), ..ppo };
+    let scheduled = ppo.learning_rate_at(0);
+    let mut learner = PpoLearner::new(model.clone(), ppo, 5).expect("valid config");
+    let demonstration = with_expert(synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(6)), 3, true);
+    assert_eq!(learner.update(&demonstration).expect("update").learning_rate, 1e-3);
+    let own = with_expert(synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(7)), 3, false);
+    let own = with_version(own, learner.counters().policy_version);
+    let stats = learner.update(&own).expect("update");
+    assert!(
+        stats.learning_rate < scheduled && stats.learning_rate > 0.0,
+        "the schedule again: {}",
+        stats.learning_rate
+    );
 }

@@ -90,6 +90,7 @@ pub fn chunk_to_wire(chunk: &Chunk) -> v1::TrajectoryChunk {
         behaviour_log_probs: t.behaviour_log_probs.clone(),
         values: t.values.clone(),
         team_rewards: t.team_rewards.clone(),
+        agent_rewards: t.agent_rewards.clone(),
         terminated: t.terminated.clone(),
         truncated: t.truncated.clone(),
         can_act: t.can_act.clone(),
@@ -124,6 +125,7 @@ pub fn with_frame_view<R>(chunk: &Chunk, f: impl FnOnce(&proto::shm::ChunkView<'
         behaviour_log_probs: &t.behaviour_log_probs,
         values: &t.values,
         team_rewards: &t.team_rewards,
+        agent_rewards: &t.agent_rewards,
         terminated: &t.terminated,
         truncated: &t.truncated,
         can_act: &t.can_act,
@@ -156,6 +158,7 @@ pub fn chunk_from_wire(wire: v1::TrajectoryChunk, model: &ModelConfig) -> Result
         behaviour_log_probs: wire.behaviour_log_probs,
         values: wire.values,
         team_rewards: wire.team_rewards,
+        agent_rewards: wire.agent_rewards,
         terminated: wire.terminated,
         truncated: wire.truncated,
         can_act: wire.can_act,
@@ -192,6 +195,7 @@ pub fn chunk_from_frame(raw: &proto::shm::RawChunk<'_>, model: &ModelConfig) -> 
         behaviour_log_probs: le_f32s(raw.behaviour_log_probs),
         values: le_f32s(raw.values),
         team_rewards: le_f32s(raw.team_rewards),
+        agent_rewards: le_f32s(raw.agent_rewards),
         terminated: flags(raw.terminated),
         truncated: flags(raw.truncated),
         can_act: flags(raw.can_act),
@@ -235,6 +239,7 @@ pub fn append(episode: &mut Trajectory, next: Trajectory) {
     episode.behaviour_log_probs.extend(next.behaviour_log_probs);
     episode.values.extend(next.values);
     episode.team_rewards.extend(next.team_rewards);
+    episode.agent_rewards.extend(next.agent_rewards);
     episode.terminated.extend(next.terminated);
     episode.truncated.extend(next.truncated);
     episode.can_act.extend(next.can_act);

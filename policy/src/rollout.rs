@@ -41,6 +41,9 @@ pub struct Trajectory {
     pub values: Vec<f32>,
     /// Team reward `r_t = Σ_i r_t^i`, shared by every agent of the step, `[T]`.
     pub team_rewards: Vec<f32>,
+    /// Each agent's own training reward `r_t^i` (local or neighbourhood sharing), `[T, N]`;
+    /// empty when every agent trains on the team reward.
+    pub agent_rewards: Vec<f32>,
     /// The episode reached a terminal state after step t (no bootstrap), `[T]`.
     pub terminated: Vec<bool>,
     /// The episode was cut off by a time limit after step t (bootstrap from the final
@@ -115,6 +118,9 @@ impl Trajectory {
         }
         check("behaviour_log_probs", self.behaviour_log_probs.len(), steps * n)?;
         check("values", self.values.len(), steps * n)?;
+        if !self.agent_rewards.is_empty() {
+            check("agent_rewards", self.agent_rewards.len(), steps * n)?;
+        }
         check("terminated", self.terminated.len(), steps)?;
         check("truncated", self.truncated.len(), steps)?;
         check("can_act", self.can_act.len(), steps * n)?;
@@ -144,6 +150,7 @@ impl Trajectory {
         finite("behaviour_log_probs", &self.behaviour_log_probs)?;
         finite("values", &self.values)?;
         finite("team_rewards", &self.team_rewards)?;
+        finite("agent_rewards", &self.agent_rewards)?;
         finite("next_observations", &self.next_observations)?;
         for fin in &self.final_observations {
             finite("final_observations[].observations", &fin.observations)?;
@@ -181,6 +188,7 @@ impl RolloutBatch {
             h.floats(&t.behaviour_log_probs);
             h.floats(&t.values);
             h.floats(&t.team_rewards);
+            h.floats(&t.agent_rewards);
             for flags in [&t.terminated, &t.truncated, &t.can_act] {
                 h.words(flags.iter().map(|&b| u64::from(b)), flags.len());
             }

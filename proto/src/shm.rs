@@ -7,7 +7,7 @@
 //!
 //! | offset | field |
 //! |---|---|
-//! | 0 | magic `b"TRJ1"` |
+//! | 0 | magic `b"TRJ3"` |
 //! | 4 | kind: u32, 1 = chunk, 2 = end of run (the actor stopped cleanly) |
 //! | 8 | run_id u64 |
 //! | 16 | episode_id u64 |
@@ -17,19 +17,20 @@
 //! | 40 | num_agents u32 |
 //! | 44 | obs_dim u32 |
 //! | 48 | demonstration u32 (0 or 1) |
-//! | 52 | 13 u32 counts: actor_id bytes, observations, actions, expert_actions, behaviour_log_probs, values, team_rewards, terminated, truncated, can_act, policy_versions, final_observations, next_observations |
-//! | 104 | the arrays in that order: UTF-8 bytes; f32; u32; u32; f32; f32; f32; u8 (0/1) ×3; u64; per final observation (step u32, length u32, f32 × length); f32 |
+//! | 52 | 14 u32 counts: actor_id bytes, observations, actions, expert_actions, behaviour_log_probs, values, team_rewards, agent_rewards, terminated, truncated, can_act, policy_versions, final_observations, next_observations |
+//! | 108 | the arrays in that order: UTF-8 bytes; f32; u32; u32; f32; f32; f32; f32; u8 (0/1) ×3; u64; per final observation (step u32, length u32, f32 × length); f32 |
 //!
-//! An end-of-run frame is the 104-byte header with kind 2 and every count 0. (`TRJ1` frames,
-//! without the demonstration flag and the expert actions, are refused by their magic.)
+//! An end-of-run frame is the 108-byte header with kind 2 and every count 0. (Older frames are
+//! refused by their magic: `TRJ1`, without the demonstration flag and the expert actions, and
+//! `TRJ2`, without the agent rewards.)
 
 #[cfg(doc)]
 use crate::v1;
 
 /// First four bytes of every frame.
-pub const MAGIC: [u8; 4] = *b"TRJ2";
+pub const MAGIC: [u8; 4] = *b"TRJ3";
 /// Bytes before the arrays.
-pub const HEADER_BYTES: usize = 104;
+pub const HEADER_BYTES: usize = 108;
 const KIND_CHUNK: u32 = 1;
 const KIND_END_OF_RUN: u32 = 2;
 
@@ -66,6 +67,8 @@ pub struct ChunkView<'a> {
     pub values: &'a [f32],
     /// `[T]`.
     pub team_rewards: &'a [f32],
+    /// `[T, N]` or empty.
+    pub agent_rewards: &'a [f32],
     /// `[T]`.
     pub terminated: &'a [bool],
     /// `[T]`.
@@ -129,6 +132,7 @@ pub fn encoded_len(chunk: &ChunkView<'_>) -> usize {
             + chunk.behaviour_log_probs.len()
             + chunk.values.len()
             + chunk.team_rewards.len()
+            + chunk.agent_rewards.len()
             + chunk.next_observations.len())
         + chunk.terminated.len()
         + chunk.truncated.len()
@@ -162,6 +166,7 @@ pub fn encode(chunk: &ChunkView<'_>, out: &mut [u8]) {
         chunk.behaviour_log_probs.len(),
         chunk.values.len(),
         chunk.team_rewards.len(),
+        chunk.agent_rewards.len(),
         chunk.terminated.len(),
         chunk.truncated.len(),
         chunk.can_act.len(),
@@ -178,6 +183,7 @@ pub fn encode(chunk: &ChunkView<'_>, out: &mut [u8]) {
     w.f32s(chunk.behaviour_log_probs);
     w.f32s(chunk.values);
     w.f32s(chunk.team_rewards);
+    w.f32s(chunk.agent_rewards);
     for flags in [chunk.terminated, chunk.truncated, chunk.can_act] {
         w.words(flags.iter().map(|&b| [u8::from(b)]), flags.len());
     }
@@ -235,6 +241,8 @@ pub struct RawChunk<'a> {
     pub values: &'a [u8],
     /// Little-endian f32, `[T]`.
     pub team_rewards: &'a [u8],
+    /// Little-endian f32, `[T, N]` or empty.
+    pub agent_rewards: &'a [u8],
     /// 0/1 bytes, `[T]`.
     pub terminated: &'a [u8],
     /// 0/1 bytes, `[T]`.
@@ -292,7 +300,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
         1 => true,
         value => return Err(FrameError::Bool { field: "demonstration", index: 0, value: value.min(255) as u8 }),
     };
-    let mut counts = [0usize; 13];
+    let mut counts = [0usize; 14];
     for count in &mut counts {
         *count = r.u32("counts")? as usize;
     }
@@ -304,6 +312,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
         log_probs,
         values,
         rewards,
+        agent_rewards,
         terminated,
         truncated,
         can_act,
@@ -318,6 +327,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
     let behaviour_log_probs = r.words("behaviour_log_probs", log_probs, 4)?;
     let values = r.words("values", values, 4)?;
     let team_rewards = r.words("team_rewards", rewards, 4)?;
+    let agent_rewards = r.words("agent_rewards", agent_rewards, 4)?;
     let terminated = r.bools("terminated", terminated)?;
     let truncated = r.bools("truncated", truncated)?;
     let can_act = r.bools("can_act", can_act)?;
@@ -348,6 +358,7 @@ pub fn decode(frame: &[u8]) -> Result<Frame<'_>, FrameError> {
         behaviour_log_probs,
         values,
         team_rewards,
+        agent_rewards,
         terminated,
         truncated,
         can_act,
@@ -487,6 +498,7 @@ mod tests {
             behaviour_log_probs: &[-1.0; 6],
             values: &[0.5; 6],
             team_rewards: &[-3.0, -2.0, -1.0],
+            agent_rewards: &[-1.5, -1.5, -1.0, -1.0, -0.5, -0.5],
             terminated: &[false; 3],
             truncated: &[false, false, true],
             can_act: &can_act,
@@ -503,6 +515,7 @@ mod tests {
         assert_eq!(le_u32s(chunk.actions), actions);
         assert_eq!(le_u32s(chunk.expert_actions), vec![0, 2, 3, 3, 5, 7]);
         assert!(chunk.demonstration);
+        assert_eq!(le_f32s(chunk.agent_rewards), vec![-1.5, -1.5, -1.0, -1.0, -0.5, -0.5]);
         assert_eq!(flags(chunk.can_act), can_act);
         assert_eq!(le_u64s(chunk.policy_versions), versions);
         let finals: Vec<(u32, Vec<f32>)> = chunk.final_observations.iter().map(|&(s, o)| (s, le_f32s(o))).collect();

@@ -89,3 +89,75 @@ fn a_two_by_three_regular_grid_runs_with_ten_outer_roads() {
     assert!(env.output().metrics.inserted > 100);
     env.close().unwrap();
 }
+
+/// Every step's output of `seconds` of max-pressure under 3000 veh/h per origin (a saturating
+/// demand that leaves vehicles waiting to enter), with `configure` applied to the actor config.
+fn saturated(configure: impl Fn(&mut actor::config::ActorConfig), seconds: u64) -> Vec<actor::env::StepOutput> {
+    let mut config = integration_tests::config();
+    configure(&mut config);
+    let world = World::build(config).unwrap();
+    let demand = actor::demand::OdMatrix::uniform(&world.network.grid, 3000.0);
+    let mut env = Environment::start(world.clone(), demand, 9).unwrap();
+    let mut c = controller::build(ControllerKind::MaxPressure, &env);
+    let mut decisions = vec![None; env.signals().len()];
+    let mut outputs = Vec::new();
+    for _ in 0..seconds {
+        c.decide(&env, &mut decisions);
+        outputs.push(env.step(&decisions).unwrap().clone());
+    }
+    env.close().unwrap();
+    outputs
+}
+
+#[test]
+fn reward_options_penalise_the_backlog_share_rewards_and_normalise_queues_by_storage() {
+    use actor::config::{QueueNormalisation, RewardSharing};
+    let seconds = 250;
+    let paper = saturated(|_| {}, seconds);
+    let backlog = saturated(|c| c.reward.kappa_backlog = 2.0, seconds);
+    let local = saturated(|c| c.reward.sharing = RewardSharing::Local, seconds);
+    let beta = 0.25;
+    let neighbourhood = saturated(
+        |c| {
+            c.reward.sharing = RewardSharing::Neighbourhood;
+            c.reward.neighbour_weight = beta;
+        },
+        seconds,
+    );
+    let storage = saturated(|c| c.observation.queue_normalisation = QueueNormalisation::Storage, seconds);
+    let network = &integration_tests::world().network;
+    let n = network.intersections.len();
+    let norm = actor::config::RewardConfig::default().backlog_norm_vehicles as f32;
+    let mut max_pending = 0;
+    let (mut capped, mut beyond_cap) = (0, 0);
+    for t in 0..seconds as usize {
+        let (p, b) = (&paper[t], &backlog[t]);
+        // The reward does not change the traffic: the same simulation under every option.
+        assert_eq!(p.metrics, b.metrics, "t={t}");
+        assert!(p.agent_rewards.is_empty(), "the team reward sends no per-agent rewards");
+        let pending = p.metrics.pending as f32;
+        max_pending = max_pending.max(p.metrics.pending);
+        let expected = p.team_reward - 2.0 * pending / norm;
+        assert!((b.team_reward - expected).abs() < 1e-3, "t={t}: {} vs {expected}", b.team_reward);
+        assert_eq!(local[t].agent_rewards, local[t].rewards, "t={t}");
+        for (i, intersection) in network.intersections.iter().enumerate() {
+            let r = &neighbourhood[t].rewards;
+            let want = r[i] + beta as f32 * intersection.neighbours.iter().flatten().map(|&j| r[j]).sum::<f32>();
+            assert!((neighbourhood[t].agent_rewards[i] - want).abs() < 1e-5, "t={t} agent {i}");
+        }
+        // Queue fractions (feature 7 of each movement): the paper's cap saturates, storage does not.
+        for j in 0..n {
+            for m in 0..8 {
+                let k = j * OBSERVATION_DIM + m * 8 + 7;
+                let (cap, stored) = (paper[t].observations[k], storage[t].observations[k]);
+                assert!((0.0..=1.0).contains(&stored), "t={t}: storage fraction {stored}");
+                if cap == 1.0 {
+                    capped += 1;
+                    beyond_cap += usize::from(stored < 1.0 && stored > 0.0);
+                }
+            }
+        }
+    }
+    assert!(max_pending > 100, "the demand saturates the entries: at most {max_pending} waiting");
+    assert!(capped > 0 && beyond_cap > 0, "capped queues {capped}, of which below storage {beyond_cap}");
+}

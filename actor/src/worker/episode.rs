@@ -395,6 +395,7 @@ impl EnvThread {
             chunk.values.extend_from_slice(&d.values);
             chunk.can_act.extend_from_slice(&can_act);
             chunk.team_rewards.push(out.team_reward);
+            chunk.agent_rewards.extend_from_slice(&out.agent_rewards);
             chunk.terminated.push(false);
             chunk.truncated.push(truncated);
             chunk.policy_versions.push(policy.version());

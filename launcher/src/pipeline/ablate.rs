@@ -118,8 +118,9 @@ pub fn run(args: AblateArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError
         p.stage("baseline", stop, |p, stop| p.baseline(false, stop))?;
         let policy = vec![("marl".to_owned(), Some(p.dir("baseline").join("checkpoints")))];
         p.evaluate(&policy, stop)?;
-        // Max-pressure once per distinct actor settings, in a folder named after them.
-        let reference_dir = args.out.join(format!("reference-{}", slug(&p.config.actor.overrides().join(" "))));
+        // Max-pressure once per distinct signal timing, in a folder named after it (the
+        // observation, action and reward settings do not change its decisions).
+        let reference_dir = args.out.join(format!("reference-{}", slug(&p.config.actor.signal_overrides().join(" "))));
         let reference = Pipeline { out: reference_dir.clone(), ..p.clone() };
         std::fs::create_dir_all(&reference_dir).map_err(|e| PipelineError::io(&reference_dir, e))?;
         reference.evaluate(&[("max-pressure".to_owned(), None)], stop)?;
