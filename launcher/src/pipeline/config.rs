@@ -2,6 +2,7 @@
 //! `configs/smoke.toml`), every table required so that a budget is always written down, every
 //! field checked with an error that names it.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -65,6 +66,11 @@ pub struct ActorSettings {
     /// `observation.pressure_features`: append each phase's max-pressure (8 more features).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pressure_features: Option<bool>,
+    /// Any other field of the actors' configuration, as nested tables in its own layout
+    /// (`[actor.set.reward] kappa_backlog = 0.5`). These must not change the observation's or the
+    /// action's size, which follow from the fields above.
+    #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
+    pub set: toml::Table,
 }
 
 impl ActorSettings {
@@ -83,7 +89,15 @@ impl ActorSettings {
         if let Some(p) = self.pressure_features {
             out.push(format!("observation.pressure_features={p}"));
         }
+        flatten("", &self.set, &mut out);
         out.into_iter().flat_map(|o| ["--set".to_owned(), o]).collect()
+    }
+
+    /// The overrides that change how the signals may switch (the minimum green), which is all
+    /// that a classical controller's decisions depend on.
+    pub fn signal_overrides(&self) -> Vec<String> {
+        let timing = ActorSettings { min_green_s: self.min_green_s, ..Default::default() };
+        timing.overrides()
     }
 
     /// Features of an observation under these settings (the actor's `ObservationConfig::dim`).
@@ -107,7 +121,32 @@ impl ActorSettings {
         if let Some(p) = self.phase_encoding.as_deref().filter(|p| !["ordinal", "one-hot"].contains(p)) {
             return Err(format!("`actor.phase_encoding` is `{p}`; known: ordinal, one-hot"));
         }
+        let mut set = Vec::new();
+        flatten("", &self.set, &mut set);
+        for item in set {
+            let key = item.split_once('=').map_or(item.as_str(), |(k, _)| k);
+            if SIZED.contains(&key) {
+                return Err(format!(
+                    "`actor.set.{key}` changes the observation or action size: use its own `actor` field"
+                ));
+            }
+        }
         Ok(())
+    }
+}
+
+/// Actor fields with their own `ActorSettings` field, since the learner's sizes follow from them.
+const SIZED: [&str; 4] =
+    ["signal.min_green_s", "signal.actions", "observation.phase_encoding", "observation.pressure_features"];
+
+/// `table`'s leaves as `a.b.c=VALUE` items, the value in TOML syntax.
+fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
+    for (key, value) in table {
+        let key = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        match value {
+            toml::Value::Table(t) => flatten(&key, t, out),
+            v => out.push(format!("{key}={v}")),
+        }
     }
 }
 
@@ -197,6 +236,10 @@ pub struct EvaluationStage {
     pub groups: Vec<u32>,
     /// Rollouts per controller and group (the paper: 10).
     pub rollouts: u32,
+    /// Fewer (or more) rollouts for the controllers named here, e.g. `{ fixed-time = 2 }`: the
+    /// controllers that gridlock run slowest and are far from the contest.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub rollouts_of: BTreeMap<String, u32>,
     /// Horizon of a rollout, simulated seconds (the paper: 3600).
     pub seconds: u64,
     /// Rollout r uses seed `seed + r` under every controller.
@@ -219,6 +262,13 @@ fn default_series_every() -> u64 {
 
 fn default_cvar_alpha() -> f64 {
     0.25
+}
+
+impl EvaluationStage {
+    /// Rollouts of the controller (or policy) `label` per group.
+    pub fn rollouts_for(&self, label: &str) -> u32 {
+        self.rollouts_of.get(label).copied().unwrap_or(self.rollouts)
+    }
 }
 
 /// Classical controllers `actor evaluate` knows.
@@ -276,6 +326,9 @@ impl PipelineConfig {
         }
         if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
             return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
+        }
+        if let Some((c, _)) = self.evaluation.rollouts_of.iter().find(|(_, n)| **n == 0) {
+            return Err(format!("`evaluation.rollouts_of.{c}` must be positive"));
         }
         self.actor.validate()?;
         if self.baseline.init == BaselineInit::MaxPressure {

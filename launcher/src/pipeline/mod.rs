@@ -606,11 +606,12 @@ impl Pipeline {
             Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
             None => c.args(["--controller", label]),
         };
+        let rollouts = e.rollouts_for(label);
         c.args([
             "--group",
             &group.to_string(),
             "--rollouts",
-            &e.rollouts.to_string(),
+            &rollouts.to_string(),
             "--seconds",
             &e.seconds.to_string(),
         ]);
@@ -624,7 +625,7 @@ impl Pipeline {
             if let Ok(record) = serde_json::from_str::<RolloutRecord>(&ev.line) {
                 records.push(record);
             }
-            (records.len() == e.rollouts as usize).then_some(())
+            (records.len() == rollouts as usize).then_some(())
         });
         cluster.stop();
         outcome?;

@@ -169,6 +169,10 @@ fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
          over the horizon; speed = mean speed of the vehicles in the network (m/s), averaged over the horizon.\n",
         e.rollouts, e.seconds, e.seed
     );
+    if !e.rollouts_of.is_empty() {
+        let others: Vec<String> = e.rollouts_of.iter().map(|(c, n)| format!("{c} {n}")).collect();
+        let _ = writeln!(md, "Rollouts per group where they differ: {}.\n", others.join(", "));
+    }
     signal_timing(md, config);
     let _ = writeln!(
         md,
