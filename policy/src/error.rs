@@ -15,6 +15,15 @@ pub enum ConfigError {
         /// Why the value was refused.
         reason: String,
     },
+    /// The file cannot be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
     /// The TOML text does not parse into the config structure.
     #[error("cannot parse config {path}: {source}")]
     Parse {
@@ -27,6 +36,13 @@ pub enum ConfigError {
     /// The config could not be written as TOML.
     #[error("cannot serialise config: {0}")]
     Serialize(#[from] toml::ser::Error),
+}
+
+impl ConfigError {
+    /// A field with a bad value.
+    pub fn invalid(field: &'static str, reason: impl Into<String>) -> Self {
+        Self::Invalid { field, reason: reason.into() }
+    }
 }
 
 /// A rollout batch that does not have the shape the learner needs.

@@ -3,46 +3,9 @@
 
 use std::path::PathBuf;
 
-/// A setting that cannot be used, or a config file that cannot be read.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// A field holds a value outside its valid range.
-    #[error("config field `{field}` is invalid: {reason}")]
-    Invalid {
-        /// The field as written in the TOML file.
-        field: &'static str,
-        /// Why it was refused.
-        reason: String,
-    },
-    /// The file cannot be read.
-    #[error("cannot read config {path}: {source}")]
-    Read {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        #[source]
-        source: std::io::Error,
-    },
-    /// The TOML does not parse into the config (the message names the field and line).
-    #[error("cannot parse config {path}: {source}")]
-    Parse {
-        /// The file.
-        path: PathBuf,
-        /// The parser's error.
-        #[source]
-        source: toml::de::Error,
-    },
-    /// The config could not be written as TOML.
-    #[error("cannot serialise config: {0}")]
-    Serialize(#[from] toml::ser::Error),
-}
-
-impl ConfigError {
-    /// A field with a bad value.
-    pub fn invalid(field: &'static str, reason: impl Into<String>) -> Self {
-        Self::Invalid { field, reason: reason.into() }
-    }
-}
+/// A setting that cannot be used, or a config file that cannot be read: the one config error
+/// of every crate, from `policy`.
+pub use policy::error::ConfigError;
 
 /// Failures of the estimator: training, inference and checkpoints.
 #[derive(Debug, thiserror::Error)]
