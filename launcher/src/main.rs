@@ -53,8 +53,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         None => return launcher::launch::run(cli.launch, &stop),
         Some(Command::Pipeline(args)) => {
-            let report = launcher::pipeline::run(args, &stop)?;
-            writeln!(out, "{}", Event::Report(PathEvent { path: report }).to_line())?;
+            let partial = args.until.is_some();
+            let path = launcher::pipeline::run(args, &stop)?;
+            if partial {
+                eprintln!("[pipeline] stopped after the stage in {}", path.display());
+            } else {
+                writeln!(out, "{}", Event::Report(PathEvent { path }).to_line())?;
+            }
         }
         Some(Command::Ablate(args)) => {
             let table = launcher::pipeline::ablate::run(args, &stop)?;

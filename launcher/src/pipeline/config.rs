@@ -89,8 +89,15 @@ impl ActorSettings {
         if let Some(p) = self.pressure_features {
             out.push(format!("observation.pressure_features={p}"));
         }
-        flatten("", &self.set, &mut out);
+        out.extend(self.set_overrides());
         out.into_iter().flat_map(|o| ["--set".to_owned(), o]).collect()
+    }
+
+    /// The `[actor.set]` fields as `KEY=VALUE` items.
+    pub fn set_overrides(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        flatten("", &self.set, &mut out);
+        out
     }
 
     /// The overrides that change how the signals may switch (the minimum green), which is all
@@ -121,9 +128,7 @@ impl ActorSettings {
         if let Some(p) = self.phase_encoding.as_deref().filter(|p| !["ordinal", "one-hot"].contains(p)) {
             return Err(format!("`actor.phase_encoding` is `{p}`; known: ordinal, one-hot"));
         }
-        let mut set = Vec::new();
-        flatten("", &self.set, &mut set);
-        for item in set {
+        for item in self.set_overrides() {
             let key = item.split_once('=').map_or(item.as_str(), |(k, _)| k);
             if SIZED.contains(&key) {
                 return Err(format!(
@@ -398,5 +403,35 @@ mod tests {
             .replace("[baseline]", "[baseline]\nhorizon = 3");
         let error = toml::from_str::<PipelineConfig>(&text).unwrap_err().to_string();
         assert!(error.contains("horizon"), "{error}");
+        let mut c = PipelineConfig::load(&root().join("configs/smoke.toml")).unwrap();
+        c.evaluation.rollouts_of.insert("webster".into(), 0);
+        assert!(c.validate().unwrap_err().contains("evaluation.rollouts_of.webster"));
+    }
+
+    #[test]
+    fn actor_set_becomes_overrides_and_refuses_the_sized_fields() {
+        let text = "min_green_s = 10\n[set.reward]\nsharing = \"local\"\nkappa_backlog = 0.5\n";
+        let actor: ActorSettings = toml::from_str(text).unwrap();
+        assert_eq!(
+            actor.overrides(),
+            [
+                "--set",
+                "signal.min_green_s=10",
+                "--set",
+                "reward.kappa_backlog=0.5",
+                "--set",
+                "reward.sharing=\"local\""
+            ]
+        );
+        assert_eq!(actor.signal_overrides(), ["--set", "signal.min_green_s=10"]);
+        assert!(actor.validate().is_ok());
+        let sized: ActorSettings = toml::from_str("[set.observation]\nphase_encoding = \"one-hot\"\n").unwrap();
+        let error = sized.validate().unwrap_err();
+        assert!(error.contains("actor.set.observation.phase_encoding"), "{error}");
+        let mut quick = PipelineConfig::load(&root().join("configs/quick.toml")).unwrap();
+        assert_eq!(quick.evaluation.rollouts_for("webster"), 2);
+        assert_eq!(quick.evaluation.rollouts_for("marl"), quick.evaluation.rollouts);
+        quick.evaluation.rollouts_of.clear();
+        assert_eq!(quick.evaluation.rollouts_for("webster"), quick.evaluation.rollouts);
     }
 }

@@ -50,6 +50,23 @@ pub struct PipelineArgs {
     /// Folder holding the `actor` and `scheduler` binaries (default: this binary's folder).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    /// Stop after this training stage, before evaluation and the report (`clone`, `baseline`,
+    /// `estimator`, `dr-marl`); a later run into the same folder goes on from there.
+    #[arg(long, value_enum)]
+    pub until: Option<Until>,
+}
+
+/// The training stage `launcher pipeline --until` stops after.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Until {
+    /// The max-pressure warm start (only with `baseline.init = "max-pressure"`).
+    Clone,
+    /// Baseline PPO.
+    Baseline,
+    /// The worst-case estimator.
+    Estimator,
+    /// DR-MARL fine-tuning (and its co-trained variant).
+    DrMarl,
 }
 
 /// Options of `launcher report`.
@@ -112,25 +129,41 @@ pub struct StageDone {
 }
 
 /// Runs the pipeline; returns the path of the report.
+///
+/// Returns the report's path, or with `--until` the folder of the last stage run.
 pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError> {
     let config = PipelineConfig::load(&args.config)?;
     let out = args.out.clone();
     std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
     let p = Pipeline { config, out, bin_dir: bin_dir(args.bin_dir.as_deref())?, token: random_token()? };
     p.check_resolved()?;
-    let clone = if p.config.baseline.init == BaselineInit::MaxPressure {
-        Some(p.stage("clone", stop, |p, stop| p.baseline(true, stop))?)
-    } else {
-        None
-    };
+    let cloning = p.config.baseline.init == BaselineInit::MaxPressure;
+    if args.until == Some(Until::Clone) && !cloning {
+        let message = "`--until clone` needs `baseline.init = \"max-pressure\"`".to_owned();
+        return Err(PipelineError::Config { path: args.config.clone(), message });
+    }
+    let until = |stage: Until, name: &str| (args.until == Some(stage)).then(|| p.dir(name));
+    let clone = if cloning { Some(p.stage("clone", stop, |p, stop| p.baseline(true, stop))?) } else { None };
+    if let Some(dir) = until(Until::Clone, "clone") {
+        return Ok(dir);
+    }
     let baseline = p.stage("baseline", stop, |p, stop| p.baseline(false, stop))?;
+    if let Some(dir) = until(Until::Baseline, "baseline") {
+        return Ok(dir);
+    }
     let estimator = p.stage("estimator", stop, |p, stop| p.estimator(stop))?;
+    if let Some(dir) = until(Until::Estimator, "estimator") {
+        return Ok(dir);
+    }
     let dr = p.stage("dr-marl", stop, |p, stop| p.dr_marl(false, stop))?;
     let cotrain = if p.config.dr_marl.co_train {
         Some(p.stage("dr-marl-cotrain", stop, |p, stop| p.dr_marl(true, stop))?)
     } else {
         None
     };
+    if let Some(dir) = until(Until::DrMarl, "dr-marl") {
+        return Ok(dir);
+    }
     p.evaluation(clone.is_some(), cotrain.is_some(), stop)?;
     let stages: Vec<StageDone> =
         [clone, Some(baseline), Some(estimator), Some(dr), cotrain].into_iter().flatten().collect();

@@ -228,6 +228,10 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
             ),
         },
     );
+    let set = config.actor.set_overrides();
+    if !set.is_empty() {
+        let _ = writeln!(md, "Other actor settings (`[actor.set]`): {}.\n", set.join(", "));
+    }
 }
 
 fn stats(records: &Records, controller: &str, group: u32, metric: Metric) -> Option<MeanCi> {
