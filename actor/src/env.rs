@@ -316,14 +316,9 @@ impl Environment {
             &mut self.output.observations,
             &mut self.output.rewards,
         );
-        let reward = &w.config.reward;
-        if reward.kappa_backlog != 0.0 {
-            let n = self.output.rewards.len() as f64;
-            let penalty = (reward.kappa_backlog * f64::from(pending) / (reward.backlog_norm_vehicles * n)) as f32;
-            self.output.rewards.iter_mut().for_each(|r| *r -= penalty);
-        }
-        self.output.team_reward = self.output.rewards.iter().sum();
-        observation::agent_rewards(&w.network, reward, &self.output.rewards, &mut self.output.agent_rewards);
+        let out = &mut self.output;
+        observation::share_rewards(&w.network, &w.config.reward, pending, &mut out.rewards, &mut out.agent_rewards);
+        out.team_reward = out.rewards.iter().sum();
         if let Some(ratios) = &self.turn_ratios {
             let (dim, base) = (w.config.observation.dim(), w.config.observation.base_dim());
             let saturation = w.config.controllers.max_pressure.saturation_flow_vphpl;

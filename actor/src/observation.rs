@@ -174,9 +174,16 @@ pub fn observe(
     }
 }
 
-/// The reward each agent trains on under `reward.sharing`, from the local rewards (after any
-/// backlog penalty): empty for `team`, where every agent carries the team reward instead.
-pub fn agent_rewards(network: &Network, reward: &RewardConfig, local: &[f32], out: &mut Vec<f32>) {
+/// Applies the backlog penalty of `pending` vehicles waiting to enter to the `local` rewards
+/// (−κ_b·b / (B·N) each), then writes into `out` the reward each agent trains on under
+/// `reward.sharing`: empty for `team`, where every agent carries the team reward instead.
+pub fn share_rewards(network: &Network, reward: &RewardConfig, pending: u32, local: &mut [f32], out: &mut Vec<f32>) {
+    if reward.kappa_backlog != 0.0 {
+        let n = local.len() as f64;
+        let penalty = (reward.kappa_backlog * f64::from(pending) / (reward.backlog_norm_vehicles * n)) as f32;
+        local.iter_mut().for_each(|r| *r -= penalty);
+    }
+    let local = &*local;
     out.clear();
     match reward.sharing {
         RewardSharing::Team => {}

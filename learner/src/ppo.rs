@@ -270,7 +270,9 @@ impl PpoLearner {
             // GAE per agent over the (scaled) team reward, or over the agent's own reward when
             // the actor sends one per agent (local or neighbourhood sharing).
             let scale = self.ppo.reward_scale as f32;
-            let team_rewards: Vec<f32> = trajectory.team_rewards.iter().map(|r| r * scale).collect();
+            let scaled = |xs: &[f32]| -> Vec<f32> { xs.iter().map(|r| r * scale).collect() };
+            let per_agent = !trajectory.agent_rewards.is_empty();
+            let team_rewards = if per_agent { Vec::new() } else { scaled(&trajectory.team_rewards) };
             let mut advantages = vec![0.0f32; steps * n];
             let mut returns = vec![0.0f32; steps * n];
             for agent in 0..n {
@@ -278,11 +280,11 @@ impl PpoLearner {
                 let values = column(&trajectory.values);
                 let trunc = column(&truncation_values);
                 let agent_rewards: Vec<f32>;
-                let rewards: &[f32] = if trajectory.agent_rewards.is_empty() {
-                    &team_rewards
-                } else {
-                    agent_rewards = column(&trajectory.agent_rewards).iter().map(|r| r * scale).collect();
+                let rewards: &[f32] = if per_agent {
+                    agent_rewards = scaled(&column(&trajectory.agent_rewards));
                     &agent_rewards
+                } else {
+                    &team_rewards
                 };
                 let out = compute_gae(
                     &GaeSeries {

@@ -93,11 +93,11 @@ impl ActorSettings {
         out.into_iter().flat_map(|o| ["--set".to_owned(), o]).collect()
     }
 
-    /// The `[actor.set]` fields as `KEY=VALUE` items.
+    /// The `[actor.set]` fields as `KEY=VALUE` items, the value in TOML syntax.
     pub fn set_overrides(&self) -> Vec<String> {
-        let mut out = Vec::new();
-        flatten("", &self.set, &mut out);
-        out
+        let mut leaves = Vec::new();
+        leaves_of("", &self.set, &mut leaves);
+        leaves.into_iter().map(|(key, value)| format!("{key}={value}")).collect()
     }
 
     /// The overrides that change how the signals may switch (the minimum green), which is all
@@ -128,9 +128,10 @@ impl ActorSettings {
         if let Some(p) = self.phase_encoding.as_deref().filter(|p| !["ordinal", "one-hot"].contains(p)) {
             return Err(format!("`actor.phase_encoding` is `{p}`; known: ordinal, one-hot"));
         }
-        for item in self.set_overrides() {
-            let key = item.split_once('=').map_or(item.as_str(), |(k, _)| k);
-            if SIZED.contains(&key) {
+        let mut leaves = Vec::new();
+        leaves_of("", &self.set, &mut leaves);
+        for (key, _) in leaves {
+            if SIZED.contains(&key.as_str()) {
                 return Err(format!(
                     "`actor.set.{key}` changes the observation or action size: use its own `actor` field"
                 ));
@@ -144,13 +145,13 @@ impl ActorSettings {
 const SIZED: [&str; 4] =
     ["signal.min_green_s", "signal.actions", "observation.phase_encoding", "observation.pressure_features"];
 
-/// `table`'s leaves as `a.b.c=VALUE` items, the value in TOML syntax.
-fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
+/// `table`'s leaves with their dotted keys (`a.b.c`).
+fn leaves_of<'a>(prefix: &str, table: &'a toml::Table, out: &mut Vec<(String, &'a toml::Value)>) {
     for (key, value) in table {
         let key = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
         match value {
-            toml::Value::Table(t) => flatten(&key, t, out),
-            v => out.push(format!("{key}={v}")),
+            toml::Value::Table(t) => leaves_of(&key, t, out),
+            v => out.push((key, v)),
         }
     }
 }
