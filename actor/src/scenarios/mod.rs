@@ -66,7 +66,8 @@
 //! - [`standin`]: the group-7 stand-in from OpenStreetMap road classes and lane counts.
 //! - [`pneuma`]: the pNEUMA trajectory loader and OD counter that replaces the stand-in.
 //! - [`study_area`]: the Athens block's projection and the fractional grid coordinates of a point.
-//! - [`siouxfalls`]: the TNTP reader and the derivation of group 8 from a 3 × 3 subnetwork.
+//! - [`tntp`]: the readers of the TNTP tables (network, trips, node coordinates).
+//! - [`siouxfalls`]: the derivation of group 8 from a 3 × 3 subnetwork of those tables.
 //! - [`mix`](mod@mix): mixtures of the training groups.
 //! - [`cli`]: the `actor scenarios …` subcommands.
 
@@ -77,6 +78,7 @@ pub mod siouxfalls;
 pub mod standin;
 pub mod study_area;
 pub mod synthetic;
+pub mod tntp;
 
 pub use mix::{MixError, SUM_TOLERANCE, mix};
 
