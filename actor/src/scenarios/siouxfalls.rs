@@ -92,12 +92,72 @@ pub struct Derivation {
     pub dropped_flow: f64,
 }
 
+/// The TNTP graph: node ids in table order and each node's outgoing links by free-flow time.
+struct Graph {
+    ids: Vec<u32>,
+    adjacency: Vec<Vec<(usize, f64)>>,
+}
+
+impl Graph {
+    fn new(tntp: &Tntp, name: &str) -> Result<Self, ScenarioError> {
+        let ids: Vec<u32> = tntp.nodes.iter().map(|n| n.0).collect();
+        let mut graph = Self { adjacency: vec![Vec::new(); ids.len()], ids };
+        for l in &tntp.links {
+            let (from, to) = (graph.index(l.from, name)?, graph.index(l.to, name)?);
+            graph.adjacency[from].push((to, l.free_flow_time));
+        }
+        Ok(graph)
+    }
+
+    fn len(&self) -> usize {
+        self.ids.len()
+    }
+
+    fn index(&self, id: u32, name: &str) -> Result<usize, ScenarioError> {
+        self.ids.iter().position(|&x| x == id).ok_or_else(|| error(name, format!("node {id} is not in the network")))
+    }
+
+    /// Whether `a` and `b` are joined both ways.
+    fn linked(&self, a: usize, b: usize) -> bool {
+        self.adjacency[a].iter().any(|&(x, _)| x == b) && self.adjacency[b].iter().any(|&(x, _)| x == a)
+    }
+}
+
+/// An error in the subarea file `name`.
+fn error(name: &str, message: String) -> ScenarioError {
+    ScenarioError::File { path: name.to_owned(), message }
+}
+
 /// The subarea resolved against the graph.
 struct Area {
     /// Node index → fractional grid position (row, col), for nodes inside.
     cell: Vec<Option<[f64; 2]>>,
     /// Node index → the intersections (row, col) whose outer roads it may feed.
     home: Vec<Vec<(usize, usize)>>,
+    /// `at[row][col]`: the node index of each intersection.
+    at: Vec<Vec<usize>>,
+}
+
+impl Area {
+    fn inside(&self, k: usize) -> bool {
+        self.cell[k].is_some()
+    }
+
+    /// The outer roads nearest to inside node `k` in grid units, other than `exclude`, with
+    /// equal shares among ties (none for a node outside). `stubs` are the roads' grid positions.
+    fn nearest(&self, stubs: &[[f64; 2]], k: usize, exclude: Option<usize>) -> Vec<(usize, f64)> {
+        let Some(p) = self.cell[k] else { return Vec::new() };
+        let d: Vec<(usize, f64)> = stubs
+            .iter()
+            .enumerate()
+            .filter(|&(r, _)| Some(r) != exclude)
+            .map(|(r, s)| (r, (s[0] - p[0]).hypot(s[1] - p[1])))
+            .collect();
+        let min = d.iter().map(|x| x.1).fold(f64::INFINITY, f64::min);
+        let best: Vec<usize> = d.iter().filter(|x| x.1 - min < 1e-9).map(|x| x.0).collect();
+        let share = 1.0 / best.len() as f64;
+        best.into_iter().map(|r| (r, share)).collect()
+    }
 }
 
 /// Derives group 8 from the TNTP tables and `subarea.toml` in `dir`.
@@ -109,46 +169,69 @@ pub fn derive(dir: &Path, grid: &Grid) -> Result<Derivation, ScenarioError> {
 }
 
 /// Derives group 8 from already read tables; `subarea_name` is cited in errors.
+///
+/// In five steps: the subarea on the graph (`resolve_area`), the grid's axes on the map
+/// (`GridAxes::new`), the outer road of every boundary link (`feeders`), the roads of the inside
+/// zones (`Area::nearest`), and the assignment of every OD flow (`assign`).
 pub fn derive_from(
     tntp: &Tntp,
     subarea: &Subarea,
     subarea_name: &str,
     grid: &Grid,
 ) -> Result<Derivation, ScenarioError> {
-    let err = |message: String| ScenarioError::File { path: subarea_name.to_owned(), message };
-    let ids: Vec<u32> = tntp.nodes.iter().map(|n| n.0).collect();
-    let index =
-        |id: u32| ids.iter().position(|&x| x == id).ok_or_else(|| err(format!("node {id} is not in the network")));
-    let n = ids.len();
-    let mut adjacency: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
-    for l in &tntp.links {
-        adjacency[index(l.from)?].push((index(l.to)?, l.free_flow_time));
-    }
-    let linked =
-        |a: usize, b: usize| adjacency[a].iter().any(|&(x, _)| x == b) && adjacency[b].iter().any(|&(x, _)| x == a);
+    let graph = Graph::new(tntp, subarea_name)?;
+    let area = resolve_area(&graph, subarea, subarea_name, grid)?;
+    let axes = GridAxes::new(tntp, &area, grid);
+    let labels = labels(grid);
+    let (feeds, feeders) = feeders(tntp, &graph, &area, &axes, grid, &labels, subarea_name)?;
+    let stubs: Vec<[f64; 2]> = grid.outer.iter().map(|r| stub(r, grid.rows, grid.cols)).collect();
+    let zones: Vec<ZoneRoads> = (0..graph.len())
+        .filter(|&k| area.inside(k))
+        .map(|k| ZoneRoads {
+            zone: graph.ids[k],
+            roads: area.nearest(&stubs, k, None).into_iter().map(|(r, s)| (labels[r].clone(), s)).collect(),
+        })
+        .collect();
+    let flows = assign(tntp, &graph, &area, &feeds, &stubs, subarea_name)?;
+    let rates = normalize(&flows.matrix, super::TOTAL_VEH_H, super::DECIMALS, "Sioux Falls group")?;
+    let comments = comments(subarea, &feeders, &flows);
+    Ok(Derivation {
+        group: GeneratedGroup { id: GROUP, matrix: OdMatrix { labels, rates }, comments },
+        feeders,
+        zones,
+        total_flow: flows.total,
+        touching_flow: flows.touching,
+        dropped_flow: flows.dropped,
+    })
+}
 
-    // The subarea: shape, nodes, and the links between neighbours.
+/// Step 1: the subarea's shape, its intersections and mid-block nodes on the graph, and the
+/// check that grid neighbours are linked both ways (directly or through a mid-block node).
+fn resolve_area(graph: &Graph, subarea: &Subarea, name: &str, grid: &Grid) -> Result<Area, ScenarioError> {
+    let err = |message: String| error(name, message);
     if subarea.grid.len() != grid.rows || subarea.grid.iter().any(|r| r.len() != grid.cols) {
         return Err(err(format!("`grid` must be {} rows of {} nodes, like the configured grid", grid.rows, grid.cols)));
     }
-    let mut area = Area { cell: vec![None; n], home: vec![Vec::new(); n] };
-    let mut at = vec![vec![0usize; grid.cols]; grid.rows];
+    let n = graph.len();
+    let mut area = Area { cell: vec![None; n], home: vec![Vec::new(); n], at: vec![vec![0usize; grid.cols]; grid.rows] };
     for (r, row) in subarea.grid.iter().enumerate() {
         for (c, &id) in row.iter().enumerate() {
-            let k = index(id)?;
+            let k = graph.index(id, name)?;
             if area.cell[k].replace([r as f64, c as f64]).is_some() {
                 return Err(err(format!("node {id} appears twice")));
             }
             area.home[k].push((r, c));
-            at[r][c] = k;
+            area.at[r][c] = k;
         }
     }
+    let at = area.at.clone();
     let cell_of =
         |k: usize| (0..grid.rows).flat_map(|r| (0..grid.cols).map(move |c| (r, c))).find(|&(r, c)| at[r][c] == k);
+    // Mid-block nodes as (node, one intersection, the other).
     let mut mids: Vec<(usize, usize, usize)> = Vec::new();
     for m in &subarea.mid_block {
-        let k = index(m.node)?;
-        let (a, b) = (index(m.between[0])?, index(m.between[1])?);
+        let k = graph.index(m.node, name)?;
+        let (a, b) = (graph.index(m.between[0], name)?, graph.index(m.between[1], name)?);
         let (ca, cb) = match (cell_of(a), cell_of(b)) {
             (Some(ca), Some(cb)) if ca.0.abs_diff(cb.0) + ca.1.abs_diff(cb.1) == 1 => (ca, cb),
             _ => {
@@ -158,7 +241,7 @@ pub fn derive_from(
                 )));
             }
         };
-        if !linked(a, k) || !linked(k, b) {
+        if !graph.linked(a, k) || !graph.linked(k, b) {
             return Err(err(format!(
                 "mid-block node {} is not linked both ways to {} and {}",
                 m.node, m.between[0], m.between[1]
@@ -178,54 +261,89 @@ pub fn derive_from(
                 }
                 let (a, b) = (at[r][c], at[r2][c2]);
                 let via = mids.iter().any(|&(_, x, y)| (x, y) == (a, b) || (x, y) == (b, a));
-                if !linked(a, b) && !via {
+                if !graph.linked(a, b) && !via {
                     return Err(err(format!(
                         "intersections {} and {} are neighbours in the grid but not linked both ways (directly or by a mid-block node)",
-                        ids[a], ids[b]
+                        graph.ids[a], graph.ids[b]
                     )));
                 }
             }
         }
     }
+    Ok(area)
+}
 
-    // Geometry: positions on the tangent plane at the centroid of the intersections, grid axes.
-    let lon_lat: Vec<[f64; 2]> = tntp.nodes.iter().map(|&(_, x, y)| [x, y]).collect();
-    let corners: Vec<usize> = at.iter().flatten().copied().collect();
-    let lat0 = corners.iter().map(|&k| lon_lat[k][1]).sum::<f64>() / corners.len() as f64;
-    let lon0 = corners.iter().map(|&k| lon_lat[k][0]).sum::<f64>() / corners.len() as f64;
-    let pos: Vec<[f64; 2]> = lon_lat.iter().map(|p| [(p[0] - lon0) * lat0.to_radians().cos(), p[1] - lat0]).collect();
-    let unit = |v: [f64; 2]| {
-        let len = v[0].hypot(v[1]);
-        [v[0] / len, v[1] / len]
-    };
-    let (mut north, mut east) = ([0.0; 2], [0.0; 2]);
-    for r in 0..grid.rows {
-        for c in 0..grid.cols {
-            if r > 0 {
-                let (a, b) = (pos[at[r][c]], pos[at[r - 1][c]]);
-                north = [north[0] + b[0] - a[0], north[1] + b[1] - a[1]];
-            }
-            if c + 1 < grid.cols {
-                let (a, b) = (pos[at[r][c]], pos[at[r][c + 1]]);
-                east = [east[0] + b[0] - a[0], east[1] + b[1] - a[1]];
+/// Step 2: node positions on the tangent plane at the centroid of the intersections, and the
+/// grid's north and east as unit vectors there (the mean of the row and column steps).
+struct GridAxes {
+    pos: Vec<[f64; 2]>,
+    north: [f64; 2],
+    east: [f64; 2],
+}
+
+fn unit(v: [f64; 2]) -> [f64; 2] {
+    let len = v[0].hypot(v[1]);
+    [v[0] / len, v[1] / len]
+}
+
+impl GridAxes {
+    fn new(tntp: &Tntp, area: &Area, grid: &Grid) -> Self {
+        let lon_lat: Vec<[f64; 2]> = tntp.nodes.iter().map(|&(_, x, y)| [x, y]).collect();
+        let at = &area.at;
+        let corners: Vec<usize> = at.iter().flatten().copied().collect();
+        let lat0 = corners.iter().map(|&k| lon_lat[k][1]).sum::<f64>() / corners.len() as f64;
+        let lon0 = corners.iter().map(|&k| lon_lat[k][0]).sum::<f64>() / corners.len() as f64;
+        let pos: Vec<[f64; 2]> =
+            lon_lat.iter().map(|p| [(p[0] - lon0) * lat0.to_radians().cos(), p[1] - lat0]).collect();
+        let (mut north, mut east) = ([0.0; 2], [0.0; 2]);
+        for r in 0..grid.rows {
+            for c in 0..grid.cols {
+                if r > 0 {
+                    let (a, b) = (pos[at[r][c]], pos[at[r - 1][c]]);
+                    north = [north[0] + b[0] - a[0], north[1] + b[1] - a[1]];
+                }
+                if c + 1 < grid.cols {
+                    let (a, b) = (pos[at[r][c]], pos[at[r][c + 1]]);
+                    east = [east[0] + b[0] - a[0], east[1] + b[1] - a[1]];
+                }
             }
         }
+        Self { pos, north: unit(north), east: unit(east) }
     }
-    let (north, east) = (unit(north), unit(east));
-    let outward = |side: Side| match side {
-        Side::North => north,
-        Side::South => [-north[0], -north[1]],
-        Side::East => east,
-        Side::West => [-east[0], -east[1]],
-    };
-    let labels = labels(grid);
 
-    // Which outer road each boundary link feeds.
+    /// The outward direction of an outer road on `side`.
+    fn outward(&self, side: Side) -> [f64; 2] {
+        let (north, east) = (self.north, self.east);
+        match side {
+            Side::North => north,
+            Side::South => [-north[0], -north[1]],
+            Side::East => east,
+            Side::West => [-east[0], -east[1]],
+        }
+    }
+}
+
+/// `feeds[a][b]`: the outer road (index into `grid.outer`) that the boundary link a → b feeds.
+type Feeds = Vec<Vec<Option<usize>>>;
+
+/// Step 3: the outer road each boundary link feeds, the one of its inside node's intersections
+/// whose outward direction is closest to the link's bearing; and the feeders as listed.
+fn feeders(
+    tntp: &Tntp,
+    graph: &Graph,
+    area: &Area,
+    axes: &GridAxes,
+    grid: &Grid,
+    labels: &[String],
+    name: &str,
+) -> Result<(Feeds, Vec<Feeder>), ScenarioError> {
+    let n = graph.len();
+    let pos = &axes.pos;
     let mut feeds = vec![vec![None; n]; n];
-    let mut feeders = Vec::new();
+    let mut listed = Vec::new();
     for l in &tntp.links {
-        let (a, b) = (index(l.from)?, index(l.to)?);
-        let (inside, outside) = match (area.cell[a].is_some(), area.cell[b].is_some()) {
+        let (a, b) = (graph.index(l.from, name)?, graph.index(l.to, name)?);
+        let (inside, outside) = match (area.inside(a), area.inside(b)) {
             (true, false) => (a, b),
             (false, true) => (b, a),
             _ => continue,
@@ -234,7 +352,7 @@ pub fn derive_from(
         let mut best: Option<(f64, usize)> = None;
         for (k, road) in grid.outer.iter().enumerate() {
             if area.home[inside].contains(&(road.row, road.col)) {
-                let o = outward(road.side);
+                let o = axes.outward(road.side);
                 let score = o[0] * dir[0] + o[1] * dir[1];
                 if best.is_none_or(|(s, _)| score > s + 1e-12) {
                     best = Some((score, k));
@@ -242,44 +360,49 @@ pub fn derive_from(
             }
         }
         let (_, road) = best.ok_or_else(|| {
-            err(format!("link {}-{} leaves the subarea from {}, which has no outer road", l.from, l.to, ids[inside]))
+            error(
+                name,
+                format!(
+                    "link {}-{} leaves the subarea from {}, which has no outer road",
+                    l.from, l.to, graph.ids[inside]
+                ),
+            )
         })?;
         feeds[a][b] = Some(road);
         if inside == a {
-            feeders.push((road, ids[inside], ids[outside]));
+            listed.push((road, graph.ids[inside], graph.ids[outside]));
         }
     }
-    feeders.sort_unstable();
-    let feeders: Vec<Feeder> = feeders
+    listed.sort_unstable();
+    let feeders = listed
         .into_iter()
         .map(|(road, inside, outside)| Feeder { inside, outside, road: labels[road].clone() })
         .collect();
+    Ok((feeds, feeders))
+}
 
-    // Nearest outer roads of an inside node, in grid units, excluding one road.
-    let stubs: Vec<[f64; 2]> = grid.outer.iter().map(|r| stub(r, grid.rows, grid.cols)).collect();
-    let nearest = |k: usize, exclude: Option<usize>| -> Vec<(usize, f64)> {
-        let Some(p) = area.cell[k] else { return Vec::new() };
-        let d: Vec<(usize, f64)> = stubs
-            .iter()
-            .enumerate()
-            .filter(|&(r, _)| Some(r) != exclude)
-            .map(|(r, s)| (r, (s[0] - p[0]).hypot(s[1] - p[1])))
-            .collect();
-        let min = d.iter().map(|x| x.1).fold(f64::INFINITY, f64::min);
-        let best: Vec<usize> = d.iter().filter(|x| x.1 - min < 1e-9).map(|x| x.0).collect();
-        let share = 1.0 / best.len() as f64;
-        best.into_iter().map(|r| (r, share)).collect()
-    };
-    let zones: Vec<ZoneRoads> = (0..n)
-        .filter(|&k| area.cell[k].is_some())
-        .map(|k| ZoneRoads {
-            zone: ids[k],
-            roads: nearest(k, None).into_iter().map(|(r, s)| (labels[r].clone(), s)).collect(),
-        })
-        .collect();
+/// The assigned flows: the OD matrix over the outer roads before normalization, and the table's
+/// total flow, the part that touches the subarea and the part dropped (same road in and out).
+struct Flows {
+    matrix: Vec<Vec<f64>>,
+    total: f64,
+    touching: f64,
+    dropped: f64,
+}
 
-    // Assignment.
-    let roads = labels.len();
+/// Step 5: every OD flow along all its shortest paths (ties split equally); each maximal run of
+/// a path inside the subarea is one trip between the roads it enters and leaves by, or the
+/// nearest other road for a trip that starts or ends inside.
+fn assign(
+    tntp: &Tntp,
+    graph: &Graph,
+    area: &Area,
+    feeds: &Feeds,
+    stubs: &[[f64; 2]],
+    name: &str,
+) -> Result<Flows, ScenarioError> {
+    let roads = stubs.len();
+    let nearest = |k: usize, exclude: Option<usize>| area.nearest(stubs, k, exclude);
     let mut m = vec![vec![0.0; roads]; roads];
     let (mut total, mut touching, mut dropped) = (0.0, 0.0, 0.0);
     for &(o, d, flow) in &tntp.trips {
@@ -287,12 +410,12 @@ pub fn derive_from(
         if o == d || flow <= 0.0 {
             continue;
         }
-        let (oi, di) = (index(o)?, index(d)?);
-        let paths =
-            shortest_paths(&adjacency, oi, di).ok_or_else(|| err(format!("zone {d} cannot be reached from {o}")))?;
+        let (oi, di) = (graph.index(o, name)?, graph.index(d, name)?);
+        let paths = shortest_paths(&graph.adjacency, oi, di)
+            .ok_or_else(|| error(name, format!("zone {d} cannot be reached from {o}")))?;
         let per_path = flow / paths.len() as f64;
         for path in &paths {
-            let inside: Vec<bool> = path.iter().map(|&k| area.cell[k].is_some()).collect();
+            let inside: Vec<bool> = path.iter().map(|&k| area.inside(k)).collect();
             if inside.iter().any(|&x| x) {
                 touching += per_path;
             }
@@ -325,14 +448,18 @@ pub fn derive_from(
             }
         }
     }
-    let rates = normalize(&m, super::TOTAL_VEH_H, super::DECIMALS, "Sioux Falls group")?;
+    Ok(Flows { matrix: m, total, touching, dropped })
+}
 
+/// The OD file's comment lines: the source, the subarea and how the flows were assigned.
+fn comments(subarea: &Subarea, feeders: &[Feeder], flows: &Flows) -> Vec<String> {
+    let &Flows { total, touching, dropped, .. } = flows;
     let grid_text: Vec<String> =
         subarea.grid.iter().map(|r| r.iter().map(u32::to_string).collect::<Vec<_>>().join(" ")).collect();
     let mid_text: Vec<String> =
         subarea.mid_block.iter().map(|m| format!("{} ({}-{})", m.node, m.between[0], m.between[1])).collect();
     let feeder_text: Vec<String> = feeders.iter().map(|f| format!("{} {}-{}", f.road, f.inside, f.outside)).collect();
-    let comments = vec![
+    vec![
         format!(
             "Demand group {GROUP} of {GROUPS}: Sioux Falls subnetwork - EVALUATION ONLY, never used in training or in mixtures. veh/h, rows = origins, columns = destinations."
         ),
@@ -357,15 +484,7 @@ pub fn derive_from(
             super::TOTAL_VEH_H,
             super::DECIMALS
         ),
-    ];
-    Ok(Derivation {
-        group: GeneratedGroup { id: GROUP, matrix: OdMatrix { labels, rates }, comments },
-        feeders,
-        zones,
-        total_flow: total,
-        touching_flow: touching,
-        dropped_flow: dropped,
-    })
+    ]
 }
 
 /// Every shortest path from `o` to `d` by link time (Dijkstra, then all tied predecessors), as
