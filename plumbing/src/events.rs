@@ -4,8 +4,8 @@
 //!
 //! Every event line is an object tagged by its `event` field: `listening` and `metrics` (a
 //! server's address), `update` (the learner, one per PPO update), `checkpoint`, `iteration` (the
-//! scheduler, one per estimator iteration), `stopped` (an actor's final counters). Lines of other
-//! kinds parse as [`Event::Other`].
+//! scheduler, one per estimator iteration), `dropped` (decisions the scheduler dropped),
+//! `stopped` (an actor's final counters). Lines of other kinds parse as [`Event::Other`].
 //!
 //! `actor evaluate` writes one [`RolloutRecord`] per rollout; the pipeline's report reads them
 //! back. A rollout runs one controller on one demand group for a fixed horizon with a fixed
@@ -83,6 +83,8 @@ pub enum Event {
     Checkpoint(CheckpointEvent),
     /// The scheduler finished an estimator iteration.
     Iteration(IterationEvent),
+    /// The scheduler dropped open decisions (a restart, a later episode, or silence).
+    Dropped(DroppedEvent),
     /// An actor's train worker started.
     Started(Started),
     /// An actor's train worker acts with a new policy version.
@@ -152,6 +154,15 @@ pub struct PolicyEvent {
     /// A frozen policy (a checkpoint, never updated).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub frozen: bool,
+}
+
+/// Open decisions the scheduler dropped at once, never to be trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DroppedEvent {
+    /// How many.
+    pub decisions: u64,
+    /// Why (the actor restarted, the run started a later episode, or it fell silent).
+    pub reason: String,
 }
 
 /// A file written.
@@ -342,6 +353,10 @@ mod tests {
         assert_eq!(Event::parse(r#"{"event":"episode","run_id":1}"#), Some(Event::Other));
         let policy = Event::Policy(PolicyEvent { run_id: 3, version: 9, frozen: false });
         assert_eq!(policy.to_line(), r#"{"event":"policy","run_id":3,"version":9}"#);
+        // The scheduler's dropped decisions keep the line they had before they were typed.
+        let dropped = Event::Dropped(DroppedEvent { decisions: 2, reason: "the actor restarted (new run id)".into() });
+        assert_eq!(dropped.to_line(), r#"{"event":"dropped","decisions":2,"reason":"the actor restarted (new run id)"}"#);
+        assert_eq!(Event::parse(&dropped.to_line()), Some(dropped));
         assert_eq!(Event::parse("not json"), None);
         assert_eq!(Event::parse(r#"{"event":"update","episodes":"two"}"#), None);
     }

@@ -1,5 +1,6 @@
-//! The scheduler's state, without any transport: open decisions, how reports close them into
-//! tuples, the mode's chooser, training iterations and checkpoints, and the counters.
+//! The scheduler's state, without any transport: how reports close decisions into tuples (the
+//! decisions themselves are in [`super::ledger`]), the mode's chooser, training iterations and
+//! checkpoints, and the counters.
 //!
 //! A **decision** is a mixture handed out for window τ of one episode of one run. The next
 //! report of that run and episode names it (`decision_id`) and carries the window's total
@@ -9,8 +10,8 @@
 //! later episode (the actor abandoned the episode after a SUMO failure), or when their run has
 //! sent nothing for `decision_timeout_s` wall seconds (the actor died).
 
-use plumbing::events::{CheckpointEvent, Event, IterationEvent};
-use std::collections::{BTreeMap, HashMap};
+use plumbing::events::{CheckpointEvent, DroppedEvent, Event, IterationEvent};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -23,6 +24,8 @@ use crate::dirichlet;
 use crate::error::EstimatorError;
 use crate::estimator::{Estimator, Tuple};
 use plumbing::events::IterationStats;
+
+use super::ledger::{Decision, Dropped, Ledger};
 
 /// A window report, as the domain sees it (converted from the wire in [`super::grpc`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -141,24 +144,17 @@ pub enum Chooser {
     },
 }
 
-/// One open decision.
-#[derive(Debug, Clone)]
-struct Decision {
-    actor_id: String,
-    run_id: u64,
-    episode_id: u64,
-    /// The window the mixture is for.
-    window_index: u32,
-    context: Vec<f32>,
+/// The mixture chosen for one window.
+#[derive(Debug, Clone, PartialEq)]
+struct Choice {
+    /// Mixture weights; empty for the baseline demand.
+    weights: Vec<f32>,
+    /// ln of the weights (what the estimator's tuple keeps); empty for the baseline demand.
     log_weights: Vec<f32>,
-}
-
-/// What a run last did.
-#[derive(Debug, Clone)]
-struct RunState {
-    actor_id: String,
-    episode_id: u64,
-    last_seen: Instant,
+    /// The even baseline demand instead of a mixture.
+    baseline: bool,
+    /// The estimator version that chose (0 without an estimator).
+    estimator_version: u64,
 }
 
 /// Something to print as a JSON line (iterations, checkpoints, drops).
@@ -171,12 +167,8 @@ pub struct Core {
     target_iterations: u64,
     continue_training: bool,
     checkpoint_dir: Option<PathBuf>,
-    timeout: Duration,
-    open: HashMap<u64, Decision>,
-    runs: HashMap<u64, RunState>,
-    /// The current run of each actor id.
-    actors: HashMap<String, u64>,
-    next_id: u64,
+    /// The open decisions and their runs.
+    ledger: Ledger,
     status: Status,
     events: Option<Events>,
 }
@@ -191,11 +183,7 @@ impl Core {
             target_iterations: config.estimator.iterations,
             continue_training: s.continue_training,
             checkpoint_dir: s.checkpoint_dir.clone(),
-            timeout: Duration::from_secs_f64(s.decision_timeout_s),
-            open: HashMap::new(),
-            runs: HashMap::new(),
-            actors: HashMap::new(),
-            next_id: first_decision_id(),
+            ledger: Ledger::new(Duration::from_secs_f64(s.decision_timeout_s), first_decision_id()),
             status: Status { mode: s.mode.name(), ..Status::default() },
             events,
         };
@@ -213,8 +201,8 @@ impl Core {
     /// Counters and state.
     pub fn status(&self) -> Status {
         let mut status = self.status.clone();
-        status.open_decisions = self.open.len() as u64;
-        for d in self.open.values() {
+        status.open_decisions = self.ledger.open_decisions().count() as u64;
+        for d in self.ledger.open_decisions() {
             *status.open_by_actor.entry(d.actor_id.clone()).or_default() += 1;
         }
         status
@@ -229,10 +217,11 @@ impl Core {
         }
         self.status.reports += 1;
         self.sweep(now);
-        self.track_run(&report, now);
+        let dropped = self.ledger.track(&report, now);
+        self.count_dropped(dropped);
 
         if report.decision_id != 0 {
-            match self.open.remove(&report.decision_id) {
+            match self.ledger.close(report.decision_id) {
                 None => self.status.unknown_decisions += 1,
                 Some(decision) => {
                     self.status.tuples += 1;
@@ -249,38 +238,23 @@ impl Core {
         if report.episode_end {
             return Ok(Reply { weights: Vec::new(), baseline: false, decision_id: 0, estimator_version: 0 });
         }
-        let (weights, log_weights, baseline, version) = self.choose(&report.context).map_err(ReportOutcome::Failed)?;
-        let decision_id = self.new_decision_id();
-        self.open.insert(
-            decision_id,
-            Decision {
-                actor_id: report.actor_id,
-                run_id: report.run_id,
-                episode_id: report.episode_id,
-                window_index: report.window_index,
-                context: report.context,
-                log_weights,
-            },
-        );
-        Ok(Reply { weights, baseline, decision_id, estimator_version: version })
+        let Choice { weights, log_weights, baseline, estimator_version } =
+            self.choose(&report.context).map_err(ReportOutcome::Failed)?;
+        let decision_id = self.ledger.open(Decision {
+            actor_id: report.actor_id,
+            run_id: report.run_id,
+            episode_id: report.episode_id,
+            window_index: report.window_index,
+            context: report.context,
+            log_weights,
+        });
+        Ok(Reply { weights, baseline, decision_id, estimator_version })
     }
 
     /// Drops decisions whose run has been silent for longer than the timeout.
     pub fn sweep(&mut self, now: Instant) {
-        let silent: Vec<u64> = self
-            .runs
-            .iter()
-            .filter(|(_, run)| now.duration_since(run.last_seen) > self.timeout)
-            .map(|(&id, _)| id)
-            .collect();
-        for run_id in silent {
-            if let Some(run) = self.runs.remove(&run_id) {
-                if self.actors.get(&run.actor_id) == Some(&run_id) {
-                    self.actors.remove(&run.actor_id);
-                }
-                self.drop_decisions(|d| d.run_id == run_id, "run silent past the decision timeout");
-            }
-        }
+        let dropped = self.ledger.sweep(now);
+        self.count_dropped(dropped);
     }
 
     /// Writes a checkpoint of the estimator now.
@@ -334,60 +308,15 @@ impl Core {
                 message: format!("is {wait}, not a finite non-negative number"),
             });
         }
-        if let Some(d) = self.open.get(&report.decision_id) {
-            if d.run_id != report.run_id || d.episode_id != report.episode_id {
-                return Err(ReportError {
-                    field: "decision_id",
-                    message: format!(
-                        "decision {} belongs to run {} episode {}, not run {} episode {}",
-                        report.decision_id, d.run_id, d.episode_id, report.run_id, report.episode_id
-                    ),
-                });
-            }
-            if d.window_index + 1 != report.window_index {
-                return Err(ReportError {
-                    field: "window_index",
-                    message: format!(
-                        "is {}, but decision {} was for window {}",
-                        report.window_index, report.decision_id, d.window_index
-                    ),
-                });
-            }
-        }
-        Ok(())
+        self.ledger.check(report)
     }
 
-    /// Records the run's activity; drops what a restart or a new episode orphaned.
-    fn track_run(&mut self, report: &Report, now: Instant) {
-        let run_id = report.run_id;
-        if let Some(old) = self.actors.insert(report.actor_id.clone(), run_id)
-            && old != run_id
-        {
-            self.runs.remove(&old);
-            self.drop_decisions(|d| d.run_id == old, "the actor restarted (new run id)");
-        }
-        let episode = report.episode_id;
-        let state = self.runs.entry(run_id).or_insert_with(|| RunState {
-            actor_id: report.actor_id.clone(),
-            episode_id: episode,
-            last_seen: now,
-        });
-        state.last_seen = now;
-        if episode > state.episode_id {
-            state.episode_id = episode;
-            self.drop_decisions(|d| d.run_id == run_id && d.episode_id < episode, "the run started a later episode");
-        }
-    }
-
-    fn drop_decisions(&mut self, matches: impl Fn(&Decision) -> bool, reason: &'static str) {
-        let ids: Vec<u64> = self.open.iter().filter(|(_, d)| matches(d)).map(|(&id, _)| id).collect();
-        for id in &ids {
-            self.open.remove(id);
-        }
-        if !ids.is_empty() {
-            self.status.tuples_dropped += ids.len() as u64;
-            tracing::info!(count = ids.len(), reason, "open decisions dropped");
-            self.emit(&serde_json::json!({"event": "dropped", "decisions": ids.len(), "reason": reason}));
+    /// Counts and announces decisions the ledger dropped.
+    fn count_dropped(&mut self, dropped: Vec<Dropped>) {
+        for Dropped { decisions, reason } in dropped {
+            self.status.tuples_dropped += decisions as u64;
+            tracing::info!(count = decisions, reason, "open decisions dropped");
+            self.emit(&Event::Dropped(DroppedEvent { decisions: decisions as u64, reason: reason.to_owned() }));
         }
     }
 
@@ -452,28 +381,23 @@ impl Core {
         }
     }
 
-    /// The mixture for `context`: (weights, ln weights, baseline, estimator version).
-    fn choose(&mut self, context: &[f32]) -> Result<(Vec<f32>, Vec<f32>, bool, u64), EstimatorError> {
+    /// The mixture for `context`.
+    fn choose(&mut self, context: &[f32]) -> Result<Choice, EstimatorError> {
         Ok(match &mut self.chooser {
-            Chooser::Baseline => (Vec::new(), Vec::new(), true, 0),
+            Chooser::Baseline => Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 },
             Chooser::Mixture(w) => {
-                (w.iter().map(|&x| x as f32).collect(), w.iter().map(|&x| x.ln() as f32).collect(), false, 0)
+                let ln: Vec<f64> = w.iter().map(|&x| x.ln()).collect();
+                mixture(w, &ln, 0)
             }
             Chooser::Random(rng) => {
                 let draw = dirichlet::sample(&[1.0; crate::config::GROUPS], rng);
-                (to_f32(&draw.weights), to_f32(&draw.log_weights), false, 0)
+                mixture(&draw.weights, &draw.log_weights, 0)
             }
             Chooser::Estimator { estimator, action, .. } => {
                 let draw = estimator.choose(context, *action)?;
-                (to_f32(&draw.weights), to_f32(&draw.log_weights), false, estimator.version())
+                mixture(&draw.weights, &draw.log_weights, estimator.version())
             }
         })
-    }
-
-    fn new_decision_id(&mut self) -> u64 {
-        let id = self.next_id;
-        self.next_id = self.next_id.wrapping_add(1).max(1);
-        id
     }
 
     fn emit<T: serde::Serialize>(&self, value: &T) {
@@ -491,6 +415,11 @@ pub enum ReportOutcome {
     Invalid(ReportError),
     /// The scheduler failed (INTERNAL).
     Failed(EstimatorError),
+}
+
+/// A mixture (not the baseline demand) as handed out.
+fn mixture(weights: &[f64], log_weights: &[f64], estimator_version: u64) -> Choice {
+    Choice { weights: to_f32(weights), log_weights: to_f32(log_weights), baseline: false, estimator_version }
 }
 
 fn to_f32(xs: &[f64]) -> Vec<f32> {

@@ -1,6 +1,8 @@
 //! The scheduler as a gRPC service.
 //!
-//! - [`core`]: decisions, tuples, the mode's chooser, training and checkpoints (no transport).
+//! - [`core`]: reports into tuples, the mode's chooser, training and checkpoints (no transport).
+//! - [`ledger`]: the open decisions and their runs; what a restart, a later episode or silence
+//!   drops.
 //! - [`grpc`]: the tonic `Scheduler` service; wire ↔ domain at the edge; `tonic::Status`.
 //! - [`metrics`]: Prometheus text over plain HTTP (`--metrics ADDR`).
 //!
@@ -11,6 +13,7 @@
 
 pub mod core;
 pub mod grpc;
+pub mod ledger;
 pub mod metrics;
 
 use std::future::Future;
