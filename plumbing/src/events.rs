@@ -294,6 +294,65 @@ impl IterationStats {
     }
 }
 
+/// The groups an estimator mixes (its weights per decision), the columns `w0`…`w7` of
+/// [`TrainingRow`].
+pub const MIXED_GROUPS: usize = 8;
+
+/// One row of the scheduler's `training.csv`: an [`IterationStats`] with the mean weights as
+/// the columns `w0`…`w7`. The scheduler writes it and the pipeline's report reads it, both
+/// through the `csv` crate. The fields mean what [`IterationStats`]' do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingRow {
+    pub iteration: u64,
+    pub tuples: usize,
+    pub trained_on: usize,
+    pub mean_reward_s: f64,
+    pub w0: f64,
+    pub w1: f64,
+    pub w2: f64,
+    pub w3: f64,
+    pub w4: f64,
+    pub w5: f64,
+    pub w6: f64,
+    pub w7: f64,
+    pub entropy: f64,
+    pub loss: f64,
+    pub reward_mean_s: f64,
+    pub reward_std_s: f64,
+    pub grad_norm: f64,
+}
+
+impl TrainingRow {
+    /// The row of `stats`; `None` unless it has [`MIXED_GROUPS`] mean weights.
+    pub fn of(stats: &IterationStats) -> Option<Self> {
+        let &[w0, w1, w2, w3, w4, w5, w6, w7] = stats.mean_weights.as_slice() else { return None };
+        Some(Self {
+            iteration: stats.iteration,
+            tuples: stats.tuples,
+            trained_on: stats.trained_on,
+            mean_reward_s: stats.mean_reward_s,
+            w0,
+            w1,
+            w2,
+            w3,
+            w4,
+            w5,
+            w6,
+            w7,
+            entropy: stats.entropy,
+            loss: stats.loss,
+            reward_mean_s: stats.reward_mean_s,
+            reward_std_s: stats.reward_std_s,
+            grad_norm: stats.grad_norm,
+        })
+    }
+
+    /// The mean weights of groups 0–7.
+    pub fn weights(&self) -> [f64; MIXED_GROUPS] {
+        [self.w0, self.w1, self.w2, self.w3, self.w4, self.w5, self.w6, self.w7]
+    }
+}
+
 /// What an actor's train worker prints when it stops (`"event": "stopped"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WorkerReport {
@@ -355,7 +414,10 @@ mod tests {
         assert_eq!(policy.to_line(), r#"{"event":"policy","run_id":3,"version":9}"#);
         // The scheduler's dropped decisions keep the line they had before they were typed.
         let dropped = Event::Dropped(DroppedEvent { decisions: 2, reason: "the actor restarted (new run id)".into() });
-        assert_eq!(dropped.to_line(), r#"{"event":"dropped","decisions":2,"reason":"the actor restarted (new run id)"}"#);
+        assert_eq!(
+            dropped.to_line(),
+            r#"{"event":"dropped","decisions":2,"reason":"the actor restarted (new run id)"}"#
+        );
         assert_eq!(Event::parse(&dropped.to_line()), Some(dropped));
         assert_eq!(Event::parse("not json"), None);
         assert_eq!(Event::parse(r#"{"event":"update","episodes":"two"}"#), None);

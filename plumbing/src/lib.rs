@@ -13,6 +13,7 @@
 //! - [`process`]: child processes (parent-death signal, terminate, reap), the stop signals and
 //!   random tokens.
 //! - [`overrides`]: `KEY=VALUE` overrides of TOML tables.
+//! - [`window`]: the window report the actor sends and the scheduler reads, and its wire form.
 
 pub mod alloc;
 pub mod auth;
@@ -24,3 +25,4 @@ pub mod process;
 pub mod server;
 pub mod shm;
 pub mod tls;
+pub mod window;

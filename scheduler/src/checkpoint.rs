@@ -30,7 +30,6 @@
 
 use std::collections::VecDeque;
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
@@ -44,7 +43,7 @@ use crate::config::EstimatorConfig;
 use crate::error::EstimatorError;
 use crate::estimator::{Counters, Estimator, RunningStats, Tuple, adam};
 use crate::model::EstimatorNet;
-use plumbing::events::IterationStats;
+use plumbing::events::{IterationStats, MIXED_GROUPS, TrainingRow};
 
 const FORMAT_VERSION: u32 = 1;
 const LATEST: &str = "LATEST";
@@ -185,47 +184,23 @@ pub fn load(path: &Path) -> Result<(Estimator, PathBuf), EstimatorError> {
     Ok((estimator, dir))
 }
 
-/// The header of `training.csv`.
-pub fn training_log_header(groups: usize) -> String {
-    let weights: Vec<String> = (0..groups).map(|k| format!("w{k}")).collect();
-    format!(
-        "iteration,tuples,trained_on,mean_reward_s,{},entropy,loss,reward_mean_s,reward_std_s,grad_norm",
-        weights.join(",")
-    )
-}
-
-/// One row of `training.csv`.
-pub fn training_log_row(stats: &IterationStats) -> String {
-    let weights: Vec<String> = stats.mean_weights.iter().map(|w| format!("{w:.6}")).collect();
-    format!(
-        "{},{},{},{:.3},{},{:.6},{:.6},{:.3},{:.3},{:.6}",
-        stats.iteration,
-        stats.tuples,
-        stats.trained_on,
-        stats.mean_reward_s,
-        weights.join(","),
-        stats.entropy,
-        stats.loss,
-        stats.reward_mean_s,
-        stats.reward_std_s,
-        stats.grad_norm
-    )
-}
-
 /// Appends `stats` to `ROOT/training.csv` (writing the header first when the file is new).
 pub fn append_training_log(root: &Path, stats: &IterationStats) -> Result<(), EstimatorError> {
     fs::create_dir_all(root).map_err(io(root))?;
     let path = root.join(TRAINING_LOG);
+    let row = TrainingRow::of(stats).ok_or_else(|| EstimatorError::Format {
+        path: path.clone(),
+        message: format!(
+            "iteration {} has {} mean weights, the log has {MIXED_GROUPS}",
+            stats.iteration,
+            stats.mean_weights.len()
+        ),
+    })?;
     let new = !path.exists();
-    let mut file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
-    let mut text = String::new();
-    if new {
-        text.push_str(&training_log_header(stats.mean_weights.len()));
-        text.push('\n');
-    }
-    text.push_str(&training_log_row(stats));
-    text.push('\n');
-    file.write_all(text.as_bytes()).map_err(io(&path))?;
+    let file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
+    let mut writer = csv::WriterBuilder::new().has_headers(new).from_writer(file);
+    writer.serialize(&row).map_err(|e| csv_error(&path, e))?;
+    let file = writer.into_inner().map_err(|e| io(&path)(e.into_error()))?;
     file.sync_data().map_err(io(&path))
 }
 
@@ -235,18 +210,34 @@ pub fn truncate_training_log(root: &Path, iteration: u64) -> Result<(), Estimato
     if !path.exists() {
         return Ok(());
     }
-    let text = fs::read_to_string(&path).map_err(io(&path))?;
-    let mut kept = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let keep = i == 0 || line.split(',').next().and_then(|v| v.parse::<u64>().ok()).is_some_and(|v| v <= iteration);
-        if keep {
-            kept.push_str(line);
-            kept.push('\n');
+    let mut kept = Vec::new();
+    for row in csv::Reader::from_path(&path).map_err(|e| csv_error(&path, e))?.deserialize::<TrainingRow>() {
+        let row = row.map_err(|e| csv_error(&path, e))?;
+        if row.iteration <= iteration {
+            kept.push(row);
         }
     }
+    let mut writer = csv::Writer::from_writer(Vec::new());
+    for row in &kept {
+        writer.serialize(row).map_err(|e| csv_error(&path, e))?;
+    }
+    let text = writer.into_inner().map_err(|e| io(&path)(e.into_error()))?;
+    if kept.is_empty() {
+        // No row, so no header from serde: the log starts over.
+        return fs::remove_file(&path).map_err(io(&path));
+    }
     let tmp = root.join(format!("{TRAINING_LOG}.tmp"));
-    write_synced(&tmp, kept.as_bytes())?;
+    write_synced(&tmp, &text)?;
     fs::rename(&tmp, &path).map_err(io(&path))
+}
+
+/// A `training.csv` error, with the line where there is one.
+fn csv_error(path: &Path, error: csv::Error) -> EstimatorError {
+    let message = match error.position() {
+        Some(p) => format!("line {}: {error}", p.line()),
+        None => error.to_string(),
+    };
+    EstimatorError::Format { path: path.to_path_buf(), message }
 }
 
 fn read_bytes(path: &Path) -> Result<Bytes, EstimatorError> {
@@ -255,4 +246,65 @@ fn read_bytes(path: &Path) -> Result<Bytes, EstimatorError> {
 
 fn write_synced(path: &Path, data: &[u8]) -> Result<(), EstimatorError> {
     policy::checkpoint::write_synced(path, data).map_err(|e| policy::PolicyError::from(e).into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats(iteration: u64) -> IterationStats {
+        IterationStats {
+            iteration,
+            tuples: 4,
+            trained_on: 8,
+            mean_reward_s: 1000.0 + iteration as f64,
+            mean_weights: vec![0.125; MIXED_GROUPS],
+            entropy: -3.0,
+            loss: 0.5,
+            reward_mean_s: 900.0,
+            reward_std_s: 50.0,
+            grad_norm: 0.25,
+        }
+    }
+
+    #[test]
+    fn the_training_log_appends_rows_and_a_resume_cuts_it_back() {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        for i in 1..=3 {
+            append_training_log(dir.path(), &stats(i)).unwrap();
+        }
+        let path = dir.path().join(TRAINING_LOG);
+        let text = fs::read_to_string(&path).unwrap();
+        assert!(
+            text.starts_with("iteration,tuples,trained_on,mean_reward_s,w0,w1,w2,w3,w4,w5,w6,w7,entropy,loss,"),
+            "{text}"
+        );
+        assert_eq!(text.lines().count(), 4, "one header and three rows: {text}");
+
+        truncate_training_log(dir.path(), 2).unwrap();
+        let rows: Vec<TrainingRow> =
+            csv::Reader::from_path(&path).unwrap().deserialize().collect::<Result<_, _>>().unwrap();
+        assert_eq!(rows.iter().map(|r| r.iteration).collect::<Vec<_>>(), vec![1, 2]);
+        assert_eq!(rows[1], TrainingRow::of(&stats(2)).unwrap());
+        assert_eq!(rows[0].weights(), [0.125; MIXED_GROUPS]);
+
+        // A row that is not a number is named by its line.
+        fs::write(
+            &path,
+            format!(
+                "{}
+x,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1
+",
+                text.lines().next().unwrap()
+            ),
+        )
+        .unwrap();
+        let error = truncate_training_log(dir.path(), 2).unwrap_err().to_string();
+        assert!(error.contains("training.csv") && error.contains("line 2"), "{error}");
+
+        // Weights of another length are refused, not written.
+        let mut odd = stats(4);
+        odd.mean_weights.pop();
+        assert!(append_training_log(dir.path(), &odd).unwrap_err().to_string().contains("7 mean weights"));
+    }
 }

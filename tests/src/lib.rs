@@ -101,6 +101,18 @@ impl Child {
         None
     }
 
+    /// Waits up to 60 s for the process's `event` line (`listening` or `metrics`) and returns
+    /// the address it names.
+    pub fn wait_address(&mut self, event: &str) -> String {
+        let line = self
+            .wait_for_line(&format!("\"{event}\""), std::time::Duration::from_secs(60))
+            .unwrap_or_else(|| panic!("no {event} line; seen: {:?}", self.seen));
+        match plumbing::events::Event::parse(&line) {
+            Some(plumbing::events::Event::Listening(a) | plumbing::events::Event::Metrics(a)) => a.addr,
+            other => panic!("not an address line: {line} ({other:?})"),
+        }
+    }
+
     /// Waits up to 60 s for an actor's `started` line and returns its run id.
     pub fn wait_started(&mut self) -> u64 {
         let line = self.wait_for_line("\"started\"", std::time::Duration::from_secs(60)).expect("the actor starts");

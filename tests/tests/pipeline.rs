@@ -72,9 +72,12 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert!(episodes >= 6, "the baseline's actors reported {episodes} episodes");
     assert!(demonstrations >= 2 && demonstrations < episodes, "{demonstrations} of {episodes} were demonstrations");
     let updates = std::fs::read_to_string(out.join("clone/updates.jsonl")).unwrap();
-    let first: serde_json::Value = serde_json::from_str(updates.lines().next().unwrap()).unwrap();
-    assert!(first["samples_demonstration"].as_u64().unwrap() > 0, "{first}");
-    assert!(first["expert_agreement"].as_f64().is_some(), "{first}");
+    let first = updates.lines().next().unwrap();
+    let Some(plumbing::events::Event::Update(update)) = plumbing::events::Event::parse(first) else {
+        panic!("not an update line: {first}")
+    };
+    assert!(update.stats.samples_demonstration > 0, "{first}");
+    assert!(update.stats.expert_agreement.is_some(), "{first}");
 
     // results.csv: one row per controller, group and rollout (7 controllers × 9 groups × 1).
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();

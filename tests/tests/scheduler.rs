@@ -24,10 +24,8 @@ static PROCESSES: Mutex<()> = Mutex::new(());
 
 /// The address a child printed in its `listening` line.
 fn listening(child: &mut Child, what: &str) -> String {
-    let line =
-        child.wait_for_line("\"listening\"", Duration::from_secs(30)).unwrap_or_else(|| panic!("{what} listens"));
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    format!("http://{}", value["addr"].as_str().expect("an address"))
+    eprintln!("waiting for the {what} to listen");
+    format!("http://{}", child.wait_address("listening"))
 }
 
 /// A freshly initialised policy checkpoint: a learner started and stopped at once writes

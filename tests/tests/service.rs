@@ -42,9 +42,7 @@ fn start_learner_with(dir: &Path, rollouts: usize, checkpoint_every: u64, extra:
     }
     command.args(extra).env("LEARNER_TOKEN", TOKEN);
     let mut learner = Child::spawn(command);
-    let line = learner.wait_for_line("\"listening\"", Duration::from_secs(30)).expect("the learner listens");
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    let addr = value["addr"].as_str().expect("an address").to_owned();
+    let addr = learner.wait_address("listening");
     (learner, format!("http://{addr}"))
 }
 
@@ -98,9 +96,10 @@ fn newest_version(actor: &mut Child) -> Option<u64> {
     actor
         .drain()
         .iter()
-        .filter(|l| l.contains("\"policy\""))
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["version"].as_u64())
+        .filter_map(|l| match plumbing::events::Event::parse(l) {
+            Some(plumbing::events::Event::Policy(p)) => Some(p.version),
+            _ => None,
+        })
         .max()
 }
 

@@ -40,15 +40,6 @@ fn write_certificates(dir: &Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
     paths
 }
 
-/// The address in the JSON line of `event` that `child` prints.
-fn address(child: &mut Child, event: &str) -> String {
-    let line = child.wait_for_line(&format!("\"{event}\""), Duration::from_secs(60)).unwrap_or_else(|| {
-        panic!("no {event} line; seen: {:?}", child.seen);
-    });
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    value["addr"].as_str().expect("an address").to_owned()
-}
-
 /// An `https://` endpoint of `addr` that trusts `ca` and expects the name `localhost`.
 fn tls_endpoint(addr: &str, ca: &Path) -> Endpoint {
     let ca = Certificate::from_pem(std::fs::read(ca).expect("CA read"));
@@ -90,8 +81,8 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
         .arg(&key)
         .env("LEARNER_TOKEN", TOKEN);
     let mut learner = Child::spawn(command);
-    let learner_metrics = address(&mut learner, "metrics");
-    let learner_addr = address(&mut learner, "listening");
+    let learner_metrics = learner.wait_address("metrics");
+    let learner_addr = learner.wait_address("listening");
 
     let mut command = Command::new(binary("scheduler"));
     command
@@ -102,7 +93,7 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
         .arg(&key)
         .env("LEARNER_TOKEN", TOKEN);
     let mut scheduler = Child::spawn(command);
-    let scheduler_addr = address(&mut scheduler, "listening");
+    let scheduler_addr = scheduler.wait_address("listening");
 
     let rt = runtime();
     // TLS with the right CA answers; plain HTTP/2 and a client trusting another CA do not.
@@ -154,7 +145,7 @@ fn an_actor_trains_over_tls_and_the_metrics_count_the_wire() {
         .env("LEARNER_TOKEN", TOKEN);
     let mut actor = Child::spawn(command);
     let run_id = actor.wait_started();
-    let actor_metrics = address(&mut actor, "metrics");
+    let actor_metrics = actor.wait_address("metrics");
 
     let s = poll_until(
         Duration::from_secs(180),

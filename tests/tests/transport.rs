@@ -32,9 +32,8 @@ fn start_learner(dir: &Path, transport: &str, listen: &str) -> (Child, String) {
         .args(["--listen", listen, "--transport", transport])
         .env("LEARNER_TOKEN", TOKEN);
     let mut learner = Child::spawn(command);
-    let line = learner.wait_for_line("\"listening\"", Duration::from_secs(30)).expect("the learner listens");
-    let value: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
-    (learner, format!("http://{}", value["addr"].as_str().expect("an address")))
+    let addr = learner.wait_address("listening");
+    (learner, format!("http://{addr}"))
 }
 
 fn start_actor(url: &str, transport: &str, seed: u64, extra: &[&str]) -> (Child, u64) {

@@ -213,7 +213,8 @@ fn resolve_area(graph: &Graph, subarea: &Subarea, name: &str, grid: &Grid) -> Re
         return Err(err(format!("`grid` must be {} rows of {} nodes, like the configured grid", grid.rows, grid.cols)));
     }
     let n = graph.len();
-    let mut area = Area { cell: vec![None; n], home: vec![Vec::new(); n], at: vec![vec![0usize; grid.cols]; grid.rows] };
+    let mut area =
+        Area { cell: vec![None; n], home: vec![Vec::new(); n], at: vec![vec![0usize; grid.cols]; grid.rows] };
     for (r, row) in subarea.grid.iter().enumerate() {
         for (c, &id) in row.iter().enumerate() {
             let k = graph.index(id, name)?;

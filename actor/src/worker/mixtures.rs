@@ -21,32 +21,11 @@ use tonic::transport::Channel;
 
 use crate::worker::WorkerCounters;
 
+pub use plumbing::window::WindowReport;
+
 /// First and largest wait between attempts.
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(5);
-
-/// One window report (see `proto/traffic/v1/scheduler.proto` for every field's unit).
-#[derive(Debug, Clone, PartialEq)]
-pub struct WindowReport {
-    /// The actor's stable name.
-    pub actor_id: String,
-    /// The run id.
-    pub run_id: u64,
-    /// The episode.
-    pub episode_id: u64,
-    /// Index of the window about to start (the number of windows at the episode's end).
-    pub window_index: u32,
-    /// Mean speed (m/s) and density (veh/km/lane) per intersection, interleaved.
-    pub context: Vec<f32>,
-    /// Vehicle-seconds of waiting in the window that ended.
-    pub total_waiting_time_s: f64,
-    /// The decision applied in the window that ended (0 for the warm-up).
-    pub decision_id: u64,
-    /// Simulated seconds since the episode started (the warm-up not counted).
-    pub time_s: f64,
-    /// The episode's last report.
-    pub episode_end: bool,
-}
 
 /// The demand the scheduler chose.
 #[derive(Debug, Clone, PartialEq)]
@@ -103,20 +82,6 @@ pub fn channel() -> (MixtureClient, mpsc::Receiver<Request>) {
     (MixtureClient { requests }, rx)
 }
 
-fn to_wire(r: WindowReport) -> v1::WindowReport {
-    v1::WindowReport {
-        actor_id: r.actor_id,
-        run_id: r.run_id,
-        episode_id: r.episode_id,
-        window_index: r.window_index,
-        context: r.context,
-        total_waiting_time_s: r.total_waiting_time_s,
-        decision_id: r.decision_id,
-        time_s: r.time_s,
-        episode_end: r.episode_end,
-    }
-}
-
 fn from_wire(r: v1::MixtureReply) -> Result<MixtureReply, MixtureError> {
     let demand = if r.baseline {
         Demand::Baseline
@@ -150,7 +115,7 @@ pub async fn serve_requests(
             request = requests.recv() => request,
         };
         let Some((report, reply)) = request else { return };
-        let wire = to_wire(report);
+        let wire = v1::WindowReport::from(report);
         let mut delay = BACKOFF_MIN;
         let outcome = loop {
             let call = tokio::select! {

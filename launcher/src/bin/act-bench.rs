@@ -64,9 +64,10 @@ fn spawn_learner(
     let learner = SpawnedLearner(child);
     let mut line = String::new();
     std::io::BufReader::new(stdout).read_line(&mut line)?;
-    let value: serde_json::Value = serde_json::from_str(&line)?;
-    let addr = value["addr"].as_str().ok_or_else(|| anyhow::anyhow!("the learner printed no address: {line}"))?;
-    Ok((learner, format!("http://{addr}")))
+    let Some(plumbing::events::Event::Listening(address)) = plumbing::events::Event::parse(&line) else {
+        anyhow::bail!("the learner's first line is not its address: {line}");
+    };
+    Ok((learner, format!("http://{}", address.addr)))
 }
 
 #[tokio::main(flavor = "current_thread")]

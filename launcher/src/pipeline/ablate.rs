@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
 use clap::Args;
+use plumbing::events::Event;
 use serde::Deserialize;
 
 use super::config::PipelineConfig;
@@ -58,13 +59,6 @@ struct Row {
     /// Dotted-key overrides of this row, after the budget.
     #[serde(default)]
     set: toml::Table,
-}
-
-/// The fields of the learner's update line the table reads.
-#[derive(Debug, Deserialize)]
-struct UpdateShares {
-    samples: usize,
-    samples_can_act: usize,
 }
 
 /// One row's figures.
@@ -169,12 +163,15 @@ fn row_result(row: &Row, out: &Path, reference: &Path, wall_s: f64) -> Result<Ro
     let reference = super::report::load_records(&reference.join("evaluation"))?;
     let updates_path = out.join("baseline/updates.jsonl");
     let updates = std::fs::read_to_string(&updates_path).map_err(|e| PipelineError::io(&updates_path, e))?;
-    let last = updates.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("{}");
-    let line: UpdateShares = serde_json::from_str(last).map_err(|e| PipelineError::Record {
-        path: updates_path.clone(),
-        line: updates.lines().count(),
-        message: e.to_string(),
-    })?;
+    let last = updates.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("");
+    let Some(Event::Update(update)) = Event::parse(last) else {
+        return Err(PipelineError::Record {
+            path: updates_path.clone(),
+            line: updates.lines().count(),
+            message: "the last line is not an update event".into(),
+        });
+    };
+    let line = &update.stats;
     let change = if row.set.is_empty() {
         "(none)".to_owned()
     } else {

@@ -18,6 +18,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
+use plumbing::events::{Event, TrainingRow};
 
 use crate::evaluation::{MeanCi, Metric, RolloutRecord, aggregate, mean_ci, relative_change};
 
@@ -658,20 +659,18 @@ fn estimator_log(out: &Path) -> Result<Vec<(String, WeightLog)>, PipelineError> 
         ("stage 2", out.join("estimator/checkpoints/training.csv")),
         ("co-train", out.join("dr-marl-cotrain/estimator/training.csv")),
     ] {
-        let Ok(text) = std::fs::read_to_string(&path) else { continue };
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-        let column = |name: &str| header.iter().position(|h| *h == name);
-        let bad = |line: usize, message: String| PipelineError::Record { path: path.clone(), line, message };
-        let iteration = column("iteration").ok_or_else(|| bad(1, "no `iteration` column".into()))?;
-        let weights: Vec<usize> = (0..8).filter_map(|k| column(&format!("w{k}"))).collect();
+        if !path.exists() {
+            continue;
+        }
+        let bad = |e: csv::Error| PipelineError::Record {
+            path: path.clone(),
+            line: e.position().map_or(0, |p| p.line() as usize),
+            message: e.to_string(),
+        };
         let mut rows = Vec::new();
-        for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let cells: Vec<&str> = line.split(',').collect();
-            let number = |c: usize| cells.get(c).and_then(|x| x.trim().parse::<f64>().ok());
-            let it = number(iteration).ok_or_else(|| bad(i + 2, "`iteration` is not a number".into()))?;
-            let w: Option<Vec<f64>> = weights.iter().map(|&c| number(c)).collect();
-            rows.push((it as u64, w.ok_or_else(|| bad(i + 2, "a weight is not a number".into()))?));
+        for row in csv::Reader::from_path(&path).map_err(bad)?.deserialize::<TrainingRow>() {
+            let row = row.map_err(bad)?;
+            rows.push((row.iteration, row.weights().to_vec()));
         }
         logs.push((label.to_owned(), rows));
     }
@@ -700,15 +699,15 @@ fn training_figure(path: &Path, out: &Path) -> Result<(), PipelineError> {
         let Ok(text) = std::fs::read_to_string(&file) else { continue };
         let mut points = Vec::new();
         for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let v: serde_json::Value = serde_json::from_str(line).map_err(|e| PipelineError::Record {
+            let event = Event::parse(line).ok_or_else(|| PipelineError::Record {
                 path: file.clone(),
                 line: i + 1,
-                message: e.to_string(),
+                message: "not an event line".into(),
             })?;
-            if let (Some(version), Some(reward)) = (v["policy_version"].as_u64(), v["mean_episode_reward"].as_f64()) {
+            if let Event::Update(update) = event {
                 // Per simulated second, so that 900 s and 9600 s episodes share an axis.
-                let steps = v["mean_episode_steps"].as_f64().unwrap_or(1.0).max(1.0);
-                points.push((version as f64, reward / steps));
+                let steps = update.mean_episode_steps.max(1.0);
+                points.push((update.stats.policy_version as f64, update.mean_episode_reward / steps));
             }
         }
         lines.push(Line { label: stage.to_owned(), points, band: None });

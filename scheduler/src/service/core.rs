@@ -27,26 +27,8 @@ use plumbing::events::IterationStats;
 
 use super::ledger::{Decision, Dropped, Ledger};
 
-/// A window report, as the domain sees it (converted from the wire in [`super::grpc`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Report {
-    /// The actor's stable name.
-    pub actor_id: String,
-    /// The actor run.
-    pub run_id: u64,
-    /// The episode within the run.
-    pub episode_id: u64,
-    /// Index of the window about to start (the number of windows, for an episode end).
-    pub window_index: u32,
-    /// The raw context, `context_dim` values.
-    pub context: Vec<f32>,
-    /// Total waiting time of the window that ended, vehicle-seconds.
-    pub total_waiting_time_s: f64,
-    /// The decision applied in the window that ended; 0 for none.
-    pub decision_id: u64,
-    /// No new mixture wanted.
-    pub episode_end: bool,
-}
+/// A window report, as the domain sees it (the type the actor sends, `plumbing::window`).
+pub type Report = plumbing::window::WindowReport;
 
 /// The demand for the next window.
 #[derive(Debug, Clone, PartialEq)]
@@ -384,7 +366,9 @@ impl Core {
     /// The mixture for `context`.
     fn choose(&mut self, context: &[f32]) -> Result<Choice, EstimatorError> {
         Ok(match &mut self.chooser {
-            Chooser::Baseline => Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 },
+            Chooser::Baseline => {
+                Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 }
+            }
             Chooser::Mixture(w) => {
                 let ln: Vec<f64> = w.iter().map(|&x| x.ln()).collect();
                 mixture(w, &ln, 0)
@@ -449,6 +433,7 @@ mod tests {
             context: (0..18).map(|i| if i % 2 == 0 { 8.0 } else { 30.0 + i as f32 }).collect(),
             total_waiting_time_s: wait,
             decision_id,
+            time_s: 600.0 * window_index as f64,
             episode_end: false,
         }
     }

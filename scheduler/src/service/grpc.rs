@@ -31,20 +31,6 @@ fn check_token<T>(token: &Token, request: &Request<T>) -> Result<(), Status> {
     auth::check(token, &bare)
 }
 
-/// The wire report as a domain report.
-pub fn report_from_wire(report: v1::WindowReport) -> Report {
-    Report {
-        actor_id: report.actor_id,
-        run_id: report.run_id,
-        episode_id: report.episode_id,
-        window_index: report.window_index,
-        context: report.context,
-        total_waiting_time_s: report.total_waiting_time_s,
-        decision_id: report.decision_id,
-        episode_end: report.episode_end,
-    }
-}
-
 fn status_to_wire(s: CoreStatus) -> v1::SchedulerStatus {
     v1::SchedulerStatus {
         mode: s.mode.to_owned(),
@@ -73,7 +59,7 @@ fn status_to_wire(s: CoreStatus) -> v1::SchedulerStatus {
 impl v1::scheduler_server::Scheduler for SchedulerService {
     async fn report_window(&self, request: Request<v1::WindowReport>) -> Result<Response<v1::MixtureReply>, Status> {
         check_token(&self.token, &request)?;
-        let report = report_from_wire(request.into_inner());
+        let report = Report::from(request.into_inner());
         let span = tracing::info_span!(
             "report",
             run_id = report.run_id,

@@ -174,6 +174,7 @@ mod tests {
             context: Vec::new(),
             total_waiting_time_s: 0.0,
             decision_id,
+            time_s: 0.0,
             episode_end: false,
         }
     }
