@@ -105,6 +105,9 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         "## All controllers — travel time",
         "J_worst (group)",
         "CVaR",
+        "## Paired differences over the same seeds",
+        "### dr-marl − marl",
+        "- J_worst queue: no bootstrap",
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
     }

@@ -20,7 +20,10 @@ use std::path::{Path, PathBuf};
 use plotters::prelude::*;
 use plumbing::events::{Event, TrainingRow};
 
-use crate::evaluation::{MeanCi, Metric, RolloutRecord, aggregate, mean_ci, relative_change};
+use crate::evaluation::{
+    BOOTSTRAP_RESAMPLES, BootstrapCi, MeanCi, Metric, RolloutRecord, aggregate, mean_ci, paired_difference,
+    paired_diffs, relative_change, rollouts_to_resolve, sample_sd, worst_case_bootstrap,
+};
 
 use super::config::PipelineConfig;
 use super::{PipelineError, StageDone, write_atomic};
@@ -49,6 +52,7 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     header(&mut md, config, stages);
     let order = controller_order(&records);
     paper_tables(&mut md, &records, config.evaluation.cvar_alpha);
+    paired_section(&mut md, &records, config.evaluation.cvar_alpha);
     for metric in Metric::ALL {
         full_table(&mut md, &records, &order, metric, config.evaluation.cvar_alpha);
     }
@@ -323,6 +327,101 @@ pub fn worst_case_sentence(records: &Records, groups: &[u32], alpha: f64) -> Str
         verb(q, "reduces the worst observed average queue length", "increases the worst observed average queue length"),
         verb(s, "decreases the worst observed average speed", "increases the worst observed average speed"),
     )
+}
+
+/// The pairs compared seed by seed: (a, b) for the difference b − a.
+const PAIRS: [(&str, &str); 4] =
+    [("marl", "dr-marl"), ("max-pressure", "dr-marl"), ("max-pressure", "marl"), ("marl", "dr-marl-cotrain")];
+
+/// The relative worst-case difference the evaluation should resolve (issue 15: 15 %).
+const RESOLVE: f64 = 0.15;
+
+fn fmt_boot(b: &BootstrapCi) -> String {
+    format!(
+        "{:+.2} [{:+.2}, {:+.2}]{}",
+        b.point,
+        b.low,
+        b.high,
+        if b.separates() { " (separates from 0)" } else { " (does not separate from 0)" }
+    )
+}
+
+/// Per-group paired differences (same seeds) for each pair of [`PAIRS`] that was evaluated, and
+/// the bootstrap intervals of the J_worst and CVaR differences.
+fn paired_section(md: &mut String, records: &Records, alpha: f64) {
+    let pairs: Vec<(&str, &str)> =
+        PAIRS.iter().copied().filter(|(a, b)| records.contains_key(*a) && records.contains_key(*b)).collect();
+    if pairs.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "## Paired differences over the same seeds\n\n\
+         Rollout r of every controller runs the same seed, so each difference below is taken seed by seed \
+         (b − a, then averaged; 95 % Student-t intervals over the seeds both ran). **Bold** marks a queue difference \
+         whose interval excludes 0. J_worst and CVaR_{alpha} differences carry 95 % intervals from a paired, \
+         stratified bootstrap ({BOOTSTRAP_RESAMPLES} resamples of the seeds within each group, both controllers \
+         keeping the drawn seeds).\n"
+    );
+    let groups = groups_of(records);
+    for (a, b) in pairs {
+        let _ = writeln!(md, "### {b} − {a}\n\n| Group | queue (veh) | speed (m/s) | seeds |\n|---|---:|---:|---:|");
+        for &g in &groups {
+            let (Some(ra), Some(rb)) = (records[a].get(&g), records[b].get(&g)) else { continue };
+            let (q, v) = (paired_difference(ra, rb, Metric::Queue), paired_difference(ra, rb, Metric::Speed));
+            let cell = |d: Option<MeanCi>, bold: bool| match d {
+                Some(d) if bold && d.n > 1 && (d.mean - d.half_width > 0.0 || d.mean + d.half_width < 0.0) => {
+                    format!("**{:+.2} ± {:.2}**", d.mean, d.half_width)
+                }
+                Some(d) if d.n > 1 => format!("{:+.2} ± {:.2}", d.mean, d.half_width),
+                Some(d) => format!("{:+.2}", d.mean),
+                None => "–".into(),
+            };
+            let n = q.map_or(0, |d| d.n);
+            let _ = writeln!(md, "| {g} | {} | {} | {n} |", cell(q, true), cell(v, false));
+        }
+        let _ = writeln!(md);
+        for (metric, name) in [(Metric::Queue, "queue"), (Metric::Speed, "speed")] {
+            match worst_case_bootstrap(&records[a], &records[b], metric, alpha, 0x5eed) {
+                Some(w) => {
+                    let (worst, cvar) = (fmt_boot(&w.j_worst), fmt_boot(&w.cvar));
+                    let _ = writeln!(md, "- J_worst {name}: {worst}; CVaR_{alpha} {name}: {cvar}.");
+                }
+                None => {
+                    let _ = writeln!(md, "- J_worst {name}: no bootstrap (a group has fewer than 2 shared seeds).");
+                }
+            }
+        }
+        let _ = writeln!(md);
+    }
+    let _ = writeln!(md, "{}\n", resolution_sentence(records, &groups));
+}
+
+/// How many rollouts per group resolve a [`RESOLVE`] difference on MARL's worst group, from the
+/// measured spread of the DR-MARL − MARL differences there.
+fn resolution_sentence(records: &Records, groups: &[u32]) -> String {
+    let (Some(ma), Some(mb)) = (records.get("marl"), records.get("dr-marl")) else { return String::new() };
+    let means = group_means(records, "marl", groups, Metric::Queue);
+    let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+    let Some(worst) = aggregate(&values, Metric::Queue, 1.0) else { return String::new() };
+    let (g, base) = means[worst.worst];
+    let (Some(ra), Some(rb)) = (ma.get(&g), mb.get(&g)) else { return String::new() };
+    let diffs = paired_diffs(ra, rb, Metric::Queue);
+    let sd = sample_sd(&diffs);
+    let seeds = diffs.len();
+    match rollouts_to_resolve(sd, base, RESOLVE) {
+        Some(n) => format!(
+            "**Rollouts needed.** On MARL's worst group ({g}, mean queue {base:.2}) the DR-MARL − MARL differences \
+             have a standard deviation of {sd:.2} over {seeds} seeds; a {:.0} % difference ({:.2} vehicles) is \
+             resolved by a 95 % paired interval from {n} rollouts per group on.",
+            100.0 * RESOLVE,
+            RESOLVE * base
+        ),
+        None => format!(
+            "**Rollouts needed.** On MARL's worst group ({g}) the paired differences have no measurable spread \
+             ({seeds} seeds)."
+        ),
+    }
 }
 
 fn full_table(md: &mut String, records: &Records, order: &[String], metric: Metric, alpha: f64) {
