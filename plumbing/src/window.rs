@@ -16,8 +16,10 @@ pub struct WindowReport {
     pub window_index: u32,
     /// Mean speed (m/s) and density (veh/km/lane) per intersection, interleaved.
     pub context: Vec<f32>,
-    /// Vehicle-seconds of waiting in the window that ended.
+    /// Vehicle-seconds of waiting in the window that ended (vehicles in the network).
     pub total_waiting_time_s: f64,
+    /// Vehicle-seconds spent waiting to enter in the window that ended (the insertion backlog).
+    pub entry_waiting_time_s: f64,
     /// The decision applied in the window that ended (0 for none, as in the warm-up).
     pub decision_id: u64,
     /// Simulated seconds since the episode started (the warm-up not counted).
@@ -35,6 +37,7 @@ impl From<WindowReport> for v1::WindowReport {
             window_index: r.window_index,
             context: r.context,
             total_waiting_time_s: r.total_waiting_time_s,
+            entry_waiting_time_s: r.entry_waiting_time_s,
             decision_id: r.decision_id,
             time_s: r.time_s,
             episode_end: r.episode_end,
@@ -51,6 +54,7 @@ impl From<v1::WindowReport> for WindowReport {
             window_index: r.window_index,
             context: r.context,
             total_waiting_time_s: r.total_waiting_time_s,
+            entry_waiting_time_s: r.entry_waiting_time_s,
             decision_id: r.decision_id,
             time_s: r.time_s,
             episode_end: r.episode_end,
@@ -71,6 +75,7 @@ mod tests {
             window_index: 5,
             context: vec![8.0, 30.5],
             total_waiting_time_s: 1234.5,
+            entry_waiting_time_s: 40.0,
             decision_id: 77,
             time_s: 3000.0,
             episode_end: true,

@@ -83,6 +83,10 @@ pub struct ServeArgs {
     /// `scheduler.decision_timeout_s`.
     #[arg(long)]
     pub decision_timeout_s: Option<f64>,
+    /// `scheduler.even_share`: the share of windows given the even demand instead of the
+    /// estimator's mixture (frozen and training modes).
+    #[arg(long)]
+    pub even_share: Option<f64>,
     /// `estimator.iterations`.
     #[arg(long)]
     pub iterations: Option<u64>,
@@ -151,6 +155,9 @@ impl ServeArgs {
         s.continue_training |= self.continue_training;
         if let Some(seed) = self.seed {
             s.seed = seed;
+        }
+        if let Some(share) = self.even_share {
+            s.even_share = share;
         }
         if let Some(t) = self.decision_timeout_s {
             s.decision_timeout_s = t;

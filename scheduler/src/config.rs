@@ -66,8 +66,69 @@ pub struct EstimatorConfig {
     /// Adam ε.
     pub adam_epsilon: f64,
     /// Rewards are normalised as (r − mean) / max(std, reward_std_floor_s) with the running
-    /// statistics; the floor (vehicle-seconds) only matters before the rewards vary.
+    /// statistics (or the batch's, see `baseline`); the floor (vehicle-seconds) only matters
+    /// before the rewards vary.
     pub reward_std_floor_s: f64,
+    /// What a window's reward r_τ counts: `waiting` (the paper: the waiting time of the vehicles
+    /// in the network) or `delay` (that plus the time vehicles spent waiting to enter).
+    pub reward: WindowReward,
+    /// The policy-gradient step: `reinforce` (the paper's −A·log π on every minibatch) or
+    /// `clipped` (PPO's clipped ratio against the distribution that chose, so that the
+    /// `epochs` × `minibatches` steps after the first stay near it).
+    pub update: PolicyUpdate,
+    /// ε of the `clipped` update: the ratio π_ψ / π_old is clipped to [1 − ε, 1 + ε].
+    pub clip_ratio: f64,
+    /// The reward baseline: `running` (the mean and deviation of every reward so far) or `batch`
+    /// (of the rewards trained on this iteration, so the baseline does not lag as they rise).
+    pub baseline: RewardBaseline,
+    /// Upper bound of every concentration (none: unbounded). With a bound, α is softly capped
+    /// as α_max − softplus(α_max − α), so the Dirichlet cannot concentrate without limit on
+    /// one vertex.
+    pub alpha_max: Option<f64>,
+}
+
+/// What a window's reward counts (see [`EstimatorConfig::reward`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WindowReward {
+    /// Σ over the window's steps of the halting vehicles in the network (the paper).
+    #[default]
+    Waiting,
+    /// `waiting` plus Σ over the window's steps of the vehicles waiting to enter: a window
+    /// that blocks the entries keeps counting the vehicles it holds outside.
+    Delay,
+}
+
+impl WindowReward {
+    /// r_τ from a report's two waiting times, vehicle-seconds.
+    pub fn of(self, waiting_s: f64, entry_waiting_s: f64) -> f64 {
+        match self {
+            Self::Waiting => waiting_s,
+            Self::Delay => waiting_s + entry_waiting_s,
+        }
+    }
+}
+
+/// The estimator's gradient step (see [`EstimatorConfig::update`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyUpdate {
+    /// −A·log π_ψ(w | s) (the paper's REINFORCE).
+    #[default]
+    Reinforce,
+    /// −min(ρA, clip(ρ, 1 − ε, 1 + ε)A), ρ = π_ψ(w | s) / π_old(w | s).
+    Clipped,
+}
+
+/// The reward baseline (see [`EstimatorConfig::baseline`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardBaseline {
+    /// Running (Welford) mean and deviation over every reward taken in.
+    #[default]
+    Running,
+    /// Mean and deviation of the rewards trained on in this iteration.
+    Batch,
 }
 
 impl Default for EstimatorConfig {
@@ -94,6 +155,11 @@ impl Default for EstimatorConfig {
             adam_beta2: 0.999,
             adam_epsilon: 1e-8,
             reward_std_floor_s: 1e-6,
+            reward: WindowReward::Waiting,
+            update: PolicyUpdate::Reinforce,
+            clip_ratio: 0.2,
+            baseline: RewardBaseline::Running,
+            alpha_max: None,
         }
     }
 }
@@ -146,6 +212,14 @@ impl EstimatorConfig {
         }
         positive("estimator.adam_epsilon", self.adam_epsilon)?;
         positive("estimator.reward_std_floor_s", self.reward_std_floor_s)?;
+        if !(self.clip_ratio.is_finite() && self.clip_ratio > 0.0 && self.clip_ratio < 1.0) {
+            return Err(ConfigError::invalid("estimator.clip_ratio", "must be in (0, 1)"));
+        }
+        if let Some(max) = self.alpha_max
+            && !(max.is_finite() && max > self.alpha_init)
+        {
+            return Err(ConfigError::invalid("estimator.alpha_max", "must be greater than alpha_init"));
+        }
         Ok(())
     }
 
@@ -216,6 +290,11 @@ pub struct SchedulerConfig {
     pub seed: u64,
     /// An open decision whose run sends nothing for this long (wall seconds) is dropped.
     pub decision_timeout_s: f64,
+    /// `frozen` and `training`: the share of windows (drawn at random) that get the grid's even
+    /// baseline demand instead of the estimator's mixture, so that fine-tuning keeps seeing the
+    /// traffic the baseline was trained on (the paper's λ_mix view of the worst case as a
+    /// mixture). Such windows are never training tuples. 0 (the paper) disables it.
+    pub even_share: f64,
     /// Serve Prometheus metrics over HTTP on this address (e.g. "127.0.0.1:9161"; port 0 picks
     /// one, printed as a `metrics` JSON line).
     pub metrics: Option<String>,
@@ -234,6 +313,7 @@ impl Default for SchedulerConfig {
             continue_training: false,
             seed: 1,
             decision_timeout_s: 600.0,
+            even_share: 0.0,
             metrics: None,
         }
     }
@@ -262,6 +342,9 @@ impl FileConfig {
         self.estimator.validate()?;
         if !(s.decision_timeout_s.is_finite() && s.decision_timeout_s > 0.0) {
             return Err(ConfigError::invalid("scheduler.decision_timeout_s", "must be a positive number"));
+        }
+        if !(0.0..1.0).contains(&s.even_share) {
+            return Err(ConfigError::invalid("scheduler.even_share", "must be in [0, 1)"));
         }
         match s.mode {
             ModeKind::Fixed => {
@@ -345,6 +428,34 @@ mod tests {
         assert!(file.validate().unwrap_err().to_string().contains("scheduler.group"));
         file.scheduler.group = Some(7);
         file.validate().expect("group 7 is a training group");
+        file.scheduler.even_share = 1.0;
+        assert!(file.validate().unwrap_err().to_string().contains("scheduler.even_share"));
+        c = EstimatorConfig { clip_ratio: 1.5, ..EstimatorConfig::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("estimator.clip_ratio"));
+        c = EstimatorConfig { alpha_max: Some(0.5), ..EstimatorConfig::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("estimator.alpha_max"));
+    }
+
+    #[test]
+    fn the_robust_options_parse_and_the_delay_counts_the_entries() {
+        let text = "[estimator]\nreward = \"delay\"\nupdate = \"clipped\"\nbaseline = \"batch\"\nalpha_max = 20.0\n";
+        let file: FileConfig = toml::from_str(text).expect("valid file");
+        let e = &file.estimator;
+        assert_eq!(
+            (e.reward, e.update, e.baseline, e.alpha_max),
+            (WindowReward::Delay, PolicyUpdate::Clipped, RewardBaseline::Batch, Some(20.0))
+        );
+        assert_eq!(WindowReward::Delay.of(100.0, 40.0), 140.0);
+        assert_eq!(WindowReward::Waiting.of(100.0, 40.0), 100.0);
+        // The paper's choices are the defaults.
+        let paper = EstimatorConfig::default();
+        assert_eq!(
+            (paper.reward, paper.update, paper.baseline, paper.alpha_max),
+            (WindowReward::Waiting, PolicyUpdate::Reinforce, RewardBaseline::Running, None)
+        );
+        assert!(
+            toml::from_str::<FileConfig>("[estimator]\nupdate = \"ppo\"\n").unwrap_err().to_string().contains("update")
+        );
     }
 
     #[test]

@@ -10,11 +10,18 @@
 //!    A_τ = (r_τ − μ) / max(σ, reward_std_floor_s). Subtracting μ is the baseline (it leaves the
 //!    expected gradient unchanged and cuts its variance); dividing by σ makes the step
 //!    independent of the reward's unit and scale (a test checks that the gradient for r and for
-//!    c·r + d is the same).
+//!    c·r + d is the same). With `baseline = "running"` (the default) μ and σ are the running
+//!    statistics; with `"batch"` they are those of the rewards trained on now, so the baseline
+//!    does not lag behind rewards that rise as the estimator improves.
 //! 3. `epochs` passes over D_w in `minibatches` shuffled minibatches, each a step of Adam on
 //!    L(ψ) = −(1/|B|) Σ_B A_τ log π_ψ(w_τ | s_τ) − entropy_coef · (1/|B|) Σ_B H(π_ψ(· | s_τ)),
 //!    i.e. ascent on the paper's J_CB with the normalised reward in place of r_τ; the gradient
 //!    is clipped to a global norm of `max_grad_norm`. The estimator *maximises* the waiting time.
+//!    Every step after the first is off-policy for REINFORCE; with `update = "clipped"` the
+//!    surrogate is PPO's −min(ρA, clip(ρ, 1 − ε, 1 + ε)A), ρ = π_ψ(w | s) / π_old(w | s), with
+//!    π_old the network that answered before this iteration (for older replayed tuples an
+//!    approximation), so that the later steps stay near it. `alpha_max` caps every α softly
+//!    (see [`crate::model`]).
 //! 4. The version (= iterations done) increases; the iteration's statistics are returned and
 //!    kept for the status.
 
@@ -27,7 +34,7 @@ use policy::grad::clip_global_grad_norm;
 use policy::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Action, EstimatorConfig};
+use crate::config::{Action, EstimatorConfig, PolicyUpdate, RewardBaseline};
 use crate::dirichlet::{self, Draw, entropy_tensor, log_density_tensor};
 use crate::error::EstimatorError;
 use crate::model::{EstimatorNet, normalise_contexts};
@@ -137,7 +144,8 @@ impl Estimator {
 
     /// Replaces the training settings (not the network's) with those of `other`: batch_tuples,
     /// iterations, replay_capacity, epochs, minibatches, learning_rate, entropy_coef,
-    /// max_grad_norm, reward_std_floor_s. Adam's β and ε stay (its state depends on them).
+    /// max_grad_norm, reward_std_floor_s, reward, update, clip_ratio, baseline. Adam's β and ε
+    /// stay (its state depends on them), and so does `alpha_max` (part of the network's output).
     pub fn set_training_settings(&mut self, other: &EstimatorConfig) -> Result<(), EstimatorError> {
         let mut config = self.config.clone();
         config.batch_tuples = other.batch_tuples;
@@ -149,6 +157,10 @@ impl Estimator {
         config.entropy_coef = other.entropy_coef;
         config.max_grad_norm = other.max_grad_norm;
         config.reward_std_floor_s = other.reward_std_floor_s;
+        config.reward = other.reward;
+        config.update = other.update;
+        config.clip_ratio = other.clip_ratio;
+        config.baseline = other.baseline;
         config.validate()?;
         self.config = config;
         Ok(())
@@ -197,7 +209,7 @@ impl Estimator {
         }
         let x = normalise_contexts(&self.config, context);
         let x = Tensor::<2>::from_data(TensorData::new(x, [1, dim]), &Device::flex());
-        let alpha = self.inference.concentrations(x, self.config.alpha_min);
+        let alpha = self.inference.concentrations(x, self.config.alpha_min, self.config.alpha_max);
         let alpha = alpha.into_data().try_into_vec::<f32>().map_err(|e| EstimatorError::Tensor(format!("{e:?}")))?;
         Ok(alpha.into_iter().map(f64::from).collect())
     }
@@ -243,7 +255,18 @@ impl Estimator {
         }
         let fresh = self.fresh.max(1) as f64;
         mean_weights.iter_mut().for_each(|m| *m /= fresh);
-        let advantages = self.advantages(self.buffer.iter().map(|t| t.reward_s));
+        let advantages = match self.config.baseline {
+            RewardBaseline::Running => self.advantages(self.buffer.iter().map(|t| t.reward_s)),
+            RewardBaseline::Batch => batch_advantages(
+                &self.buffer.iter().map(|t| t.reward_s).collect::<Vec<_>>(),
+                self.config.reward_std_floor_s,
+            ),
+        };
+        // The clipped update's π_old: the distribution before this iteration's first step.
+        let behaviour = match self.config.update {
+            PolicyUpdate::Reinforce => None,
+            PolicyUpdate::Clipped => Some(self.behaviour_log_probs()?),
+        };
 
         let n = self.buffer.len();
         let minibatch = n.div_ceil(self.config.minibatches);
@@ -252,7 +275,7 @@ impl Estimator {
         for _ in 0..self.config.epochs {
             self.train_rng.shuffle(&mut indices);
             for chunk in indices.chunks(minibatch) {
-                let (loss, entropy) = self.loss(chunk, &advantages);
+                let (loss, entropy) = self.loss(chunk, &advantages, behaviour.as_deref());
                 let loss_value = f64::from(loss.clone().into_scalar::<f32>());
                 if !loss_value.is_finite() {
                     return Err(EstimatorError::NonFinite { iteration, what: "loss" });
@@ -296,8 +319,24 @@ impl Estimator {
         rewards.map(|r| ((r - self.rewards.mean) / std) as f32).collect()
     }
 
-    /// The minibatch loss (with autodiff) and its mean entropy, for the buffer rows `rows`.
-    fn loss(&self, rows: &[usize], advantages: &[f32]) -> (Tensor<1>, f64) {
+    /// log π_ψ(w_τ | s_τ) of every buffer tuple under the answering network (no autodiff).
+    fn behaviour_log_probs(&self) -> Result<Vec<f32>, EstimatorError> {
+        let (dim, groups, b) = (self.config.context_dim, self.config.groups, self.buffer.len());
+        let contexts: Vec<f32> = self.buffer.iter().flat_map(|t| t.context.iter().copied()).collect();
+        let log_weights: Vec<f32> = self.buffer.iter().flat_map(|t| t.log_weights.iter().copied()).collect();
+        let device = Device::flex();
+        let x = Tensor::<2>::from_data(TensorData::new(normalise_contexts(&self.config, &contexts), [b, dim]), &device);
+        let log_w = Tensor::<2>::from_data(TensorData::new(log_weights, [b, groups]), &device);
+        let alpha = self.inference.concentrations(x, self.config.alpha_min, self.config.alpha_max);
+        log_density_tensor(alpha, log_w)
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| EstimatorError::Tensor(format!("{e:?}")))
+    }
+
+    /// The minibatch loss (with autodiff) and its mean entropy, for the buffer rows `rows`;
+    /// `behaviour` (the clipped update) holds every buffer row's log π_old.
+    fn loss(&self, rows: &[usize], advantages: &[f32], behaviour: Option<&[f32]>) -> (Tensor<1>, f64) {
         let (dim, groups, b) = (self.config.context_dim, self.config.groups, rows.len());
         let mut contexts = Vec::with_capacity(b * dim);
         let mut log_weights = Vec::with_capacity(b * groups);
@@ -313,13 +352,32 @@ impl Estimator {
         );
         let log_w = Tensor::<2>::from_data(TensorData::new(log_weights, [b, groups]), &self.device);
         let adv = Tensor::<1>::from_data(TensorData::new(adv, [b]), &self.device);
-        let alpha = self.net.concentrations(x, self.config.alpha_min); // [b, K]
+        let alpha = self.net.concentrations(x, self.config.alpha_min, self.config.alpha_max); // [b, K]
         let log_p = log_density_tensor(alpha.clone(), log_w); // [b]
         let entropy = entropy_tensor(alpha).mean(); // [1]
         let entropy_value = f64::from(entropy.clone().into_scalar::<f32>());
-        let loss = (adv * log_p).mean().neg() - entropy.mul_scalar(self.config.entropy_coef); // [1]
+        let surrogate = match behaviour {
+            None => adv * log_p, // [b]
+            Some(old) => {
+                let old: Vec<f32> = rows.iter().map(|&i| old[i]).collect();
+                let old = Tensor::<1>::from_data(TensorData::new(old, [b]), &self.device);
+                let eps = self.config.clip_ratio as f32;
+                let ratio = (log_p - old).exp(); // [b]
+                let clipped = ratio.clone().clamp(1.0 - eps, 1.0 + eps); // [b]
+                (adv.clone() * ratio).min_pair(adv * clipped) // [b]
+            }
+        };
+        let loss = surrogate.mean().neg() - entropy.mul_scalar(self.config.entropy_coef); // [1]
         (loss, entropy_value)
     }
+}
+
+/// A_τ = (r_τ − mean) / max(std, floor) with the mean and population deviation of `rewards`.
+pub fn batch_advantages(rewards: &[f64], floor: f64) -> Vec<f32> {
+    let n = rewards.len().max(1) as f64;
+    let mean = rewards.iter().sum::<f64>() / n;
+    let std = (rewards.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt().max(floor);
+    rewards.iter().map(|r| ((r - mean) / std) as f32).collect()
 }
 
 /// Adam as configured.
@@ -417,8 +475,80 @@ mod tests {
     /// from 0.125 before; the threshold leaves a wide margin below that.
     const BANDIT_THRESHOLD: f64 = 0.6;
 
-    /// Every gradient value of the minibatch loss over the whole buffer, in parameter order.
+    /// The robust estimator of issue 15: a clipped-ratio update (4 × 4 steps that stay near the
+    /// distribution that chose), the batch's own baseline, an entropy bonus and a cap on α.
+    fn robust_config() -> EstimatorConfig {
+        EstimatorConfig {
+            update: PolicyUpdate::Clipped,
+            baseline: RewardBaseline::Batch,
+            entropy_coef: ROBUST_ENTROPY,
+            alpha_max: Some(ROBUST_ALPHA_MAX),
+            ..bandit_config()
+        }
+    }
+
+    /// The entropy coefficient and the concentration cap `robust_config` uses (and documents).
+    const ROBUST_ENTROPY: f64 = 0.001;
+    const ROBUST_ALPHA_MAX: f64 = 20.0;
+
+    /// Mean of `xs[range]` of the iterations' mean rewards.
+    fn mean_reward(stats: &[IterationStats], range: std::ops::Range<usize>) -> f64 {
+        let n = range.len() as f64;
+        stats[range].iter().map(|s| s.mean_reward_s).sum::<f64>() / n
+    }
+
+    #[test]
+    fn the_robust_update_learns_both_cases_and_does_not_collapse() {
+        let mut estimator = Estimator::new(robust_config(), 7).expect("estimator");
+        let stats = train_bandit(&mut estimator, &mut Rng::seed_from_u64(8), 60);
+        let after = (mean_weight_on_worst(&estimator, true), mean_weight_on_worst(&estimator, false));
+        let quarters: Vec<f64> = (0..4).map(|q| mean_reward(&stats, 15 * q..15 * (q + 1))).collect();
+        eprintln!(
+            "robust: mean weight on the worst group (congested, free) {after:?}; mean reward per quarter {quarters:.1?}"
+        );
+        assert!(after.0 >= 0.85 && after.1 >= 0.85, "{after:?}");
+        // The objective of the last quarter is within 5 % of the best quarter's.
+        let best = quarters.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        assert!(quarters[3] >= 0.95 * best, "{quarters:?}");
+        // The cap holds: no concentration above it.
+        let mut rng = Rng::seed_from_u64(5);
+        for d in [10.0, 120.0] {
+            let alpha = estimator.concentrations(&context(&mut rng, d)).expect("alpha");
+            assert!(alpha.iter().all(|&a| a <= ROBUST_ALPHA_MAX), "{alpha:?}");
+        }
+    }
+
+    #[test]
+    fn the_clipped_update_starts_as_reinforce_and_the_batch_baseline_centres_the_batch() {
+        // At the first step π_ψ = π_old, so the clipped surrogate's gradient is REINFORCE's.
+        let mut data = Rng::seed_from_u64(3);
+        let config = EstimatorConfig { batch_tuples: 32, ..EstimatorConfig::default() };
+        let mut e = Estimator::new(config, 1).expect("estimator");
+        for _ in 0..32 {
+            let s = random_context(&mut data);
+            let draw = e.choose(&s, Action::Sample).expect("choose");
+            let log_weights = draw.log_weights.iter().map(|&l| l as f32).collect();
+            e.push(Tuple { context: s, log_weights, reward_s: 3000.0 * data.next_f64() });
+        }
+        let rewards: Vec<f64> = e.buffer.iter().map(|t| t.reward_s).collect();
+        let advantages = batch_advantages(&rewards, 1e-6);
+        let mean = advantages.iter().map(|&a| f64::from(a)).sum::<f64>() / 32.0;
+        let var = advantages.iter().map(|&a| (f64::from(a) - mean).powi(2)).sum::<f64>() / 32.0;
+        assert!(mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-4, "mean {mean}, variance {var}");
+        let reinforce = gradient(&e, &advantages);
+        let behaviour = e.behaviour_log_probs().expect("log-probs");
+        let clipped = gradient_with(&e, &advantages, Some(&behaviour));
+        let diff: Vec<f32> = reinforce.iter().zip(&clipped).map(|(a, b)| a - b).collect();
+        assert!(norm(&diff) < 1e-3 * norm(&reinforce), "{} against {}", norm(&diff), norm(&reinforce));
+    }
+
+    /// Every gradient value of the REINFORCE loss over the whole buffer, in parameter order.
     fn gradient(estimator: &Estimator, advantages: &[f32]) -> Vec<f32> {
+        gradient_with(estimator, advantages, None)
+    }
+
+    /// The same for the loss with `behaviour` log-probs (the clipped update) when given.
+    fn gradient_with(estimator: &Estimator, advantages: &[f32], behaviour: Option<&[f32]>) -> Vec<f32> {
         struct Collect<'a>(&'a GradientsParams, Vec<f32>);
         impl ModuleVisitor for Collect<'_> {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
@@ -427,7 +557,7 @@ mod tests {
             }
         }
         let rows: Vec<usize> = (0..estimator.buffer.len()).collect();
-        let (loss, _) = estimator.loss(&rows, advantages);
+        let (loss, _) = estimator.loss(&rows, advantages, behaviour);
         let grads = GradientsParams::from_grads(loss.backward(), &estimator.net);
         let mut collect = Collect(&grads, Vec::new());
         estimator.net.visit(&mut collect);

@@ -6,6 +6,7 @@
 //!   → x = [speed / speed_scale_mps, density / density_scale_veh_per_km] per intersection
 //!   → Linear 18→64, tanh → Linear 64→64, tanh → Linear 64→8 (the head h)
 //!   → α = softplus(h) + alpha_min                          (every α_k > alpha_min > 0)
+//!   → with alpha_max: α ← alpha_max − softplus(alpha_max − α)   (a soft cap, α_k < alpha_max)
 //! π_ψ(· | s) = Dirichlet(α)
 //! ```
 //!
@@ -56,8 +57,11 @@ impl EstimatorNet {
     }
 
     /// Concentrations α. `inputs: [batch, context_dim]` (already normalised, see
-    /// [`normalise_contexts`]) → `[batch, groups]`, every entry > `alpha_min`.
-    pub fn concentrations(&self, inputs: Tensor<2>, alpha_min: f64) -> Tensor<2> {
+    /// [`normalise_contexts`]) → `[batch, groups]`, every entry > `alpha_min` (up to
+    /// e^−(alpha_max − alpha_min) below it with a cap) and, with `alpha_max`, below it:
+    /// α = alpha_max − softplus(alpha_max − α_raw), which is α_raw to within
+    /// e^−(alpha_max − α_raw) well below the cap and tends to the cap above.
+    pub fn concentrations(&self, inputs: Tensor<2>, alpha_min: f64, alpha_max: Option<f64>) -> Tensor<2> {
         let last = self.layers.len() - 1;
         let mut x = inputs;
         for (i, layer) in self.layers.iter().enumerate() {
@@ -66,7 +70,11 @@ impl EstimatorNet {
                 x = x.tanh();
             }
         }
-        softplus(x, 1.0).add_scalar(alpha_min) // [batch, groups]
+        let alpha = softplus(x, 1.0).add_scalar(alpha_min); // [batch, groups]
+        match alpha_max {
+            None => alpha,
+            Some(max) => softplus(alpha.neg().add_scalar(max), 1.0).neg().add_scalar(max), // [batch, groups]
+        }
     }
 }
 
@@ -95,11 +103,40 @@ mod tests {
         let raw: Vec<f32> =
             (0..5 * 18).map(|i| if i % 2 == 0 { 14.0 } else { 130.0 } * rng.next_f64() as f32).collect();
         let x = Tensor::<2>::from_data(TensorData::new(normalise_contexts(&config, &raw), [5, 18]), &device);
-        let alpha = net.concentrations(x, config.alpha_min).into_data().try_into_vec::<f32>().expect("f32");
+        let alpha =
+            net.concentrations(x.clone(), config.alpha_min, None).into_data().try_into_vec::<f32>().expect("f32");
         assert_eq!(alpha.len(), 5 * 8);
         for a in alpha {
             assert!((f64::from(a) - config.alpha_init).abs() < 0.05, "α = {a}");
         }
         assert!((inverse_softplus(0.9).exp().ln_1p() - 0.9).abs() < 1e-12);
+        // A cap far above leaves the start unchanged.
+        let capped =
+            net.concentrations(x, config.alpha_min, Some(20.0)).into_data().try_into_vec::<f32>().expect("f32");
+        for a in capped {
+            assert!((f64::from(a) - config.alpha_init).abs() < 0.05, "α = {a}");
+        }
+    }
+
+    #[test]
+    fn the_cap_bounds_large_concentrations_and_keeps_small_ones() {
+        let config = EstimatorConfig::default();
+        let device = Device::flex();
+        let mut net = EstimatorNet::init(&config, &device, &mut Rng::seed_from_u64(2));
+        // Push the head's bias so that the raw α of group 0 is huge and that of group 1 tiny.
+        let last = net.layers.len() - 1;
+        let bias = net.layers[last].bias.take().expect("the head has a bias");
+        let mut b = bias.val().into_data().try_into_vec::<f32>().expect("f32");
+        b[0] = 50.0;
+        b[1] = -50.0;
+        net.layers[last].bias =
+            Some(burn::module::Param::from_tensor(Tensor::<1>::from_data(TensorData::new(b, [8]), &device)));
+        let x = Tensor::<2>::zeros([1, 18], &device);
+        let raw = net.concentrations(x.clone(), config.alpha_min, None).into_data().try_into_vec::<f32>().expect("f32");
+        let capped =
+            net.concentrations(x, config.alpha_min, Some(20.0)).into_data().try_into_vec::<f32>().expect("f32");
+        assert!(raw[0] > 40.0, "{raw:?}");
+        assert!(capped[0] <= 20.0 && capped[0] > 19.9, "{capped:?}");
+        assert!((capped[1] - raw[1]).abs() < 1e-4 && capped[1] > 0.0, "{raw:?} {capped:?}");
     }
 }

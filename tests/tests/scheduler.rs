@@ -102,6 +102,7 @@ fn report(context_len: usize, decision_id: u64) -> v1::WindowReport {
         window_index: u32::from(decision_id != 0),
         context: (0..context_len).map(|i| if i % 2 == 0 { 9.0 } else { 25.0 }).collect(),
         total_waiting_time_s: 0.0,
+        entry_waiting_time_s: 0.0,
         decision_id,
         time_s: 0.0,
         episode_end: false,

@@ -230,16 +230,16 @@ impl EnvThread {
                 *slot = Phase::from_index(a as usize);
             }
             let out = env.step(&decisions)?;
-            window.add(&out.metrics.intersections, out.metrics.waiting_s);
+            window.add(&out.metrics.intersections, out.metrics.waiting_s, out.metrics.pending);
         }
         if self.config.warmup_s == 0 {
             // No warm-up: the first report's context is the network as it starts.
             let world = env.world().clone();
             let mut now = Vec::new();
             crate::observation::context(&world.network, env.traffic(), world.config.network.speed_limit_mps, &mut now);
-            window.add(&now, 0.0);
+            window.add(&now, 0.0, 0);
         }
-        Ok(window.take().0)
+        Ok(window.take().context)
     }
 
     /// The report of window `window_index` of `episode_id` with the window's `context`; the
@@ -252,6 +252,7 @@ impl EnvThread {
             window_index,
             context,
             total_waiting_time_s: 0.0,
+            entry_waiting_time_s: 0.0,
             decision_id: 0,
             time_s: 0.0,
             episode_end: false,
@@ -347,12 +348,13 @@ impl EnvThread {
         }
         for t in 0..horizon {
             if scheduled && t > 0 && t % window_s == 0 {
-                let (context, waiting) = window.take();
+                let totals = window.take();
                 let report = WindowReport {
-                    total_waiting_time_s: waiting,
+                    total_waiting_time_s: totals.waiting_s,
+                    entry_waiting_time_s: totals.entry_waiting_s,
                     decision_id: decision,
                     time_s: t as f64,
-                    ..self.report(episode_id, (t / window_s) as u32, context)
+                    ..self.report(episode_id, (t / window_s) as u32, totals.context)
                 };
                 decision = self.next_window(env, report, &mut demands)?;
             }
@@ -387,7 +389,7 @@ impl EnvThread {
             // Intersections in a clearance during the coming second (decided before the step).
             clearance_seconds += env.signals().iter().filter(|s| s.in_clearance()).count() as u64;
             let out = env.step(&decisions)?;
-            window.add(&out.metrics.intersections, out.metrics.waiting_s);
+            window.add(&out.metrics.intersections, out.metrics.waiting_s, out.metrics.pending);
             let truncated = t + 1 == horizon;
             chunk.observations.extend_from_slice(&observations);
             chunk.actions.extend_from_slice(&d.actions);
@@ -434,14 +436,15 @@ impl EnvThread {
             }
         }
         if scheduled {
-            let (context, waiting) = window.take();
+            let totals = window.take();
             let windows = horizon.div_ceil(window_s) as u32;
             let report = WindowReport {
-                total_waiting_time_s: waiting,
+                total_waiting_time_s: totals.waiting_s,
+                entry_waiting_time_s: totals.entry_waiting_s,
                 decision_id: decision,
                 time_s: horizon as f64,
                 episode_end: true,
-                ..self.report(episode_id, windows, context)
+                ..self.report(episode_id, windows, totals.context)
             };
             self.next_window(env, report, &mut demands)?;
         }

@@ -164,11 +164,24 @@ pub struct WindowAccumulator {
     sums: Vec<[f64; 2]>,
     steps: u64,
     waiting_s: f64,
+    entry_waiting_s: f64,
+}
+
+/// What a window accumulated: its context and the two waiting times (vehicle-seconds).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowTotals {
+    /// Mean [speed, density] per intersection, interleaved.
+    pub context: Vec<f32>,
+    /// Waiting of the vehicles in the network.
+    pub waiting_s: f64,
+    /// Waiting of the vehicles not yet inserted (the insertion backlog, one second per step).
+    pub entry_waiting_s: f64,
 }
 
 impl WindowAccumulator {
-    /// Adds one step's per-intersection [speed, density] and its waiting vehicle-seconds.
-    pub fn add(&mut self, intersections: &[[f64; 2]], waiting_s: f64) {
+    /// Adds one step's per-intersection [speed, density], its waiting vehicle-seconds and its
+    /// insertion backlog (vehicles).
+    pub fn add(&mut self, intersections: &[[f64; 2]], waiting_s: f64, backlog: u32) {
         if self.sums.len() != intersections.len() {
             self.sums = vec![[0.0; 2]; intersections.len()];
         }
@@ -178,15 +191,16 @@ impl WindowAccumulator {
         }
         self.steps += 1;
         self.waiting_s += waiting_s;
+        self.entry_waiting_s += f64::from(backlog);
     }
 
-    /// The window's context (means over its steps, interleaved) and total waiting time; resets.
-    pub fn take(&mut self) -> (Vec<f32>, f64) {
+    /// The window's context (means over its steps, interleaved) and waiting times; resets.
+    pub fn take(&mut self) -> WindowTotals {
         let n = self.steps.max(1) as f64;
         let context = self.sums.iter().flat_map(|s| [(s[0] / n) as f32, (s[1] / n) as f32]).collect();
-        let waiting = self.waiting_s;
+        let totals = WindowTotals { context, waiting_s: self.waiting_s, entry_waiting_s: self.entry_waiting_s };
         *self = Self::default();
-        (context, waiting)
+        totals
     }
 }
 
@@ -201,12 +215,12 @@ mod tests {
         assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12 && w.iter().all(|x| *x >= 0.0));
         assert_ne!(w, random_mixture(8, &mut rng));
         let mut acc = WindowAccumulator::default();
-        acc.add(&[[10.0, 20.0], [2.0, 0.0]], 3.0);
-        acc.add(&[[12.0, 40.0], [4.0, 10.0]], 5.0);
-        let (context, waiting) = acc.take();
-        assert_eq!(context, vec![11.0, 30.0, 3.0, 5.0]);
-        assert_eq!(waiting, 8.0);
-        assert_eq!(acc.take().1, 0.0);
+        acc.add(&[[10.0, 20.0], [2.0, 0.0]], 3.0, 0);
+        acc.add(&[[12.0, 40.0], [4.0, 10.0]], 5.0, 7);
+        let totals = acc.take();
+        assert_eq!(totals.context, vec![11.0, 30.0, 3.0, 5.0]);
+        assert_eq!((totals.waiting_s, totals.entry_waiting_s), (8.0, 7.0));
+        assert_eq!(acc.take().waiting_s, 0.0);
     }
 
     #[test]

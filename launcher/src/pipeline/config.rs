@@ -212,6 +212,12 @@ pub struct EstimatorStage {
     pub rollouts: usize,
     /// Estimator iterations (the paper: 50).
     pub iterations: u64,
+    /// Fields of the scheduler's `[estimator]` table for this stage and the co-trained one
+    /// (`reward`, `update`, `baseline`, `alpha_max`, `entropy_coef`, `epochs`, …; see
+    /// `scheduler::config::EstimatorConfig`); empty: the paper's estimator. The scheduler checks
+    /// them and names a bad field when the stage starts.
+    #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
+    pub settings: toml::Table,
 }
 
 /// Stage 3: DR-MARL, PPO fine-tuning from the baseline under the frozen estimator's mixtures.
@@ -232,6 +238,11 @@ pub struct DrMarlStage {
     /// policy (the paper's future work), for the same budget.
     #[serde(default)]
     pub co_train: bool,
+    /// The share of fine-tuning windows that get the even baseline demand instead of the
+    /// estimator's mixture (the scheduler's `even_share`): a guard against trading the traffic
+    /// the baseline learned, and unseen traffic like group 8, for the worst case. 0: the paper.
+    #[serde(default)]
+    pub even_share: f64,
 }
 
 /// Stage 4: evaluation.
@@ -332,6 +343,9 @@ impl PipelineConfig {
         }
         if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
             return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
+        }
+        if !(0.0..1.0).contains(&self.dr_marl.even_share) {
+            return Err("`dr_marl.even_share` must be in [0, 1)".to_owned());
         }
         if let Some((c, _)) = self.evaluation.rollouts_of.iter().find(|(_, n)| **n == 0) {
             return Err(format!("`evaluation.rollouts_of.{c}` must be positive"));

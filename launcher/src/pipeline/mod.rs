@@ -300,6 +300,16 @@ impl Pipeline {
     }
 
     /// Starts the scheduler (`serve` with `args`) and returns its URL.
+    /// Writes `DIR/<stage>/scheduler.toml`, the `[estimator]` table of `estimator.settings`.
+    fn estimator_settings(&self, stage: &str) -> Result<PathBuf, PipelineError> {
+        let mut file = toml::Table::new();
+        file.insert("estimator".into(), toml::Value::Table(self.config.estimator.settings.clone()));
+        let text = toml::to_string(&file).map_err(|e| PipelineError::Report(e.to_string()))?;
+        let path = self.dir(stage).join("scheduler.toml");
+        write_atomic(&path, text.as_bytes())?;
+        Ok(path)
+    }
+
     fn start_scheduler(
         &self,
         cluster: &mut Cluster,
@@ -444,7 +454,10 @@ impl Pipeline {
         let batch = (e.rollouts * self.config.estimator_windows()).to_string();
         let iterations = e.iterations.to_string();
         let seed = self.config.run.seed.to_string();
+        let settings = self.estimator_settings(stage)?;
         let mut args: Vec<&std::ffi::OsStr> = vec![
+            "--config".as_ref(),
+            settings.as_os_str(),
             "--mode".as_ref(),
             "training".as_ref(),
             "--checkpoint-dir".as_ref(),
@@ -505,9 +518,13 @@ impl Pipeline {
         let estimator_out = self.dir(stage).join("estimator");
         let batch = (self.config.estimator.rollouts * self.config.estimator_windows()).to_string();
         let seed = (self.config.run.seed + 100).to_string();
-        let scheduler_args: Vec<&std::ffi::OsStr> = if co_train {
+        let settings = self.estimator_settings(stage)?;
+        let even_share = d.even_share.to_string();
+        let mut scheduler_args: Vec<&std::ffi::OsStr> = if co_train {
             let from = if estimator_out.join("LATEST").is_file() { &estimator_out } else { &estimator };
             vec![
+                "--config".as_ref(),
+                settings.as_os_str(),
                 "--mode".as_ref(),
                 "training".as_ref(),
                 "--continue".as_ref(),
@@ -532,6 +549,7 @@ impl Pipeline {
                 seed.as_ref(),
             ]
         };
+        scheduler_args.extend(["--even-share".as_ref(), even_share.as_ref()]);
         let scheduler = self.start_scheduler(&mut cluster, stop, &scheduler_args)?;
         self.start_actors(
             &mut cluster,

@@ -237,6 +237,18 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
     if !set.is_empty() {
         let _ = writeln!(md, "Other actor settings (`[actor.set]`): {}.\n", set.join(", "));
     }
+    let estimator = &config.estimator.settings;
+    let settings = if estimator.is_empty() {
+        "the paper's (REINFORCE, running-mean baseline, waiting-time reward)".to_owned()
+    } else {
+        estimator.iter().map(|(k, v)| format!("{k} = {v}")).collect::<Vec<_>>().join(", ")
+    };
+    let _ = writeln!(
+        md,
+        "Estimator settings (`[estimator.settings]`): {settings}. DR-MARL windows given the even demand \
+         (`dr_marl.even_share`): {:.0} %.\n",
+        100.0 * config.dr_marl.even_share
+    );
 }
 
 fn stats(records: &Records, controller: &str, group: u32, metric: Metric) -> Option<MeanCi> {

@@ -19,7 +19,7 @@ use policy::rng::Rng;
 use serde::Serialize;
 
 use crate::checkpoint;
-use crate::config::{Action, FileConfig, ModeKind};
+use crate::config::{Action, FileConfig, ModeKind, WindowReward};
 use crate::dirichlet;
 use crate::error::EstimatorError;
 use crate::estimator::{Estimator, Tuple};
@@ -105,6 +105,8 @@ pub struct Status {
     pub tuples_by_actor: BTreeMap<String, u64>,
     /// Open decisions per actor id.
     pub open_by_actor: BTreeMap<String, u64>,
+    /// Windows given the even demand instead of the estimator's mixture (`even_share`).
+    pub even_windows: u64,
 }
 
 /// How mixtures are chosen.
@@ -151,6 +153,10 @@ pub struct Core {
     checkpoint_dir: Option<PathBuf>,
     /// The open decisions and their runs.
     ledger: Ledger,
+    /// The share of windows given the even demand instead of the estimator's mixture, and the
+    /// draws that pick them.
+    even_share: f64,
+    even_rng: Rng,
     status: Status,
     events: Option<Events>,
 }
@@ -166,6 +172,9 @@ impl Core {
             continue_training: s.continue_training,
             checkpoint_dir: s.checkpoint_dir.clone(),
             ledger: Ledger::new(Duration::from_secs_f64(s.decision_timeout_s), first_decision_id()),
+            even_share: s.even_share,
+            // Its own stream, so that the mixtures drawn stay those of a run without it.
+            even_rng: Rng::seed_from_u64(s.seed ^ 0x00e7_e75a_a2e0),
             status: Status { mode: s.mode.name(), ..Status::default() },
             events,
         };
@@ -205,13 +214,19 @@ impl Core {
         if report.decision_id != 0 {
             match self.ledger.close(report.decision_id) {
                 None => self.status.unknown_decisions += 1,
+                // A window given the even demand (`even_share`) chose no mixture: no tuple.
+                Some(decision) if decision.log_weights.is_empty() => {}
                 Some(decision) => {
                     self.status.tuples += 1;
                     *self.status.tuples_by_actor.entry(decision.actor_id).or_default() += 1;
+                    let reward = match &self.chooser {
+                        Chooser::Estimator { estimator, .. } => estimator.config().reward,
+                        _ => WindowReward::Waiting,
+                    };
                     let tuple = Tuple {
                         context: decision.context,
                         log_weights: decision.log_weights,
-                        reward_s: report.total_waiting_time_s,
+                        reward_s: reward.of(report.total_waiting_time_s, report.entry_waiting_time_s),
                     };
                     self.learn(tuple).map_err(ReportOutcome::Failed)?;
                 }
@@ -283,12 +298,13 @@ impl Core {
                 message: format!("value {i} is {}, not a finite non-negative number", report.context[i]),
             });
         }
-        let wait = report.total_waiting_time_s;
-        if !(wait.is_finite() && wait >= 0.0) {
-            return Err(ReportError {
-                field: "total_waiting_time_s",
-                message: format!("is {wait}, not a finite non-negative number"),
-            });
+        for (field, wait) in [
+            ("total_waiting_time_s", report.total_waiting_time_s),
+            ("entry_waiting_time_s", report.entry_waiting_time_s),
+        ] {
+            if !(wait.is_finite() && wait >= 0.0) {
+                return Err(ReportError { field, message: format!("is {wait}, not a finite non-negative number") });
+            }
         }
         self.ledger.check(report)
     }
@@ -365,10 +381,16 @@ impl Core {
 
     /// The mixture for `context`.
     fn choose(&mut self, context: &[f32]) -> Result<Choice, EstimatorError> {
+        let even = Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 };
+        if matches!(self.chooser, Chooser::Estimator { .. })
+            && self.even_share > 0.0
+            && self.even_rng.next_f64() < self.even_share
+        {
+            self.status.even_windows += 1;
+            return Ok(even);
+        }
         Ok(match &mut self.chooser {
-            Chooser::Baseline => {
-                Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 }
-            }
+            Chooser::Baseline => even,
             Chooser::Mixture(w) => {
                 let ln: Vec<f64> = w.iter().map(|&x| x.ln()).collect();
                 mixture(w, &ln, 0)
@@ -432,6 +454,7 @@ mod tests {
             window_index,
             context: (0..18).map(|i| if i % 2 == 0 { 8.0 } else { 30.0 + i as f32 }).collect(),
             total_waiting_time_s: wait,
+            entry_waiting_time_s: 0.0,
             decision_id,
             time_s: 600.0 * window_index as f64,
             episode_end: false,

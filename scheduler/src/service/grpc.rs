@@ -52,6 +52,7 @@ fn status_to_wire(s: CoreStatus) -> v1::SchedulerStatus {
         last_checkpoint: s.last_checkpoint.map(|p| p.display().to_string()).unwrap_or_default(),
         tuples_by_actor: s.tuples_by_actor.into_iter().collect(),
         open_by_actor: s.open_by_actor.into_iter().collect(),
+        even_windows: s.even_windows,
     }
 }
 

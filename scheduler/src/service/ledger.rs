@@ -173,6 +173,7 @@ mod tests {
             window_index,
             context: Vec::new(),
             total_waiting_time_s: 0.0,
+            entry_waiting_time_s: 0.0,
             decision_id,
             time_s: 0.0,
             episode_end: false,

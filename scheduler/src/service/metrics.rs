@@ -18,6 +18,11 @@ pub fn render(status: &Status) -> String {
     page.counter("scheduler_tuples_total", "Decisions closed into (s, w, r) tuples.", status.tuples as f64);
     page.counter("scheduler_tuples_dropped_total", "Decisions dropped without a reward.", status.tuples_dropped as f64);
     page.gauge("scheduler_open_decisions", "Decisions handed out and not closed.", status.open_decisions as f64);
+    page.counter(
+        "scheduler_even_windows_total",
+        "Windows given the even demand instead of the estimator's mixture (even_share).",
+        status.even_windows as f64,
+    );
     page.gauge("scheduler_estimator_iterations", "Estimator training iterations done.", status.iterations as f64);
     page.gauge(
         "scheduler_last_mean_reward_seconds",
