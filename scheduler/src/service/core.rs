@@ -502,6 +502,33 @@ mod tests {
     }
 
     #[test]
+    fn the_delay_reward_counts_the_entries_and_even_windows_are_no_tuples() {
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
+        let mut c = core(&format!(
+            "[scheduler]\nmode = \"training\"\neven_share = 0.5\ncheckpoint_dir = {:?}\n\
+             [estimator]\nbatch_tuples = 1000\nreward = \"delay\"\n",
+            dir.display().to_string()
+        ));
+        let now = Instant::now();
+        let (mut even, mut mixtures) = (0u64, 0u64);
+        let mut open = c.report(report("a", 1, 0, 0, 0, 0.0), now).expect("window 0");
+        for w in 1..=200u32 {
+            if open.baseline { even += 1 } else { mixtures += 1 }
+            let next = Report { entry_waiting_time_s: 50.0, ..report("a", 1, 0, w, open.decision_id, 100.0) };
+            open = c.report(next, now).expect("a window");
+        }
+        // About half of the windows got the even demand; only the others became tuples.
+        assert!((70..=130).contains(&even), "{even} even windows of 200");
+        let s = c.status();
+        assert_eq!((s.tuples, s.even_windows), (mixtures, even + u64::from(open.baseline)));
+        // Each tuple's reward is the waiting time plus the entry waiting time.
+        let Chooser::Estimator { estimator, .. } = &c.chooser else { panic!("an estimator") };
+        assert!(estimator.buffer.iter().all(|t| t.reward_s == 150.0), "the delay reward");
+        assert_eq!(estimator.buffer.len() as u64, mixtures);
+    }
+
+    #[test]
     fn bad_reports_are_refused_naming_the_field_and_change_nothing() {
         let mut c = core("[scheduler]\nmode = \"random\"\n");
         let now = Instant::now();
@@ -514,6 +541,7 @@ mod tests {
             (short, "context"),
             (nan, "context"),
             (report("a", 1, 0, 1, d, -1.0), "total_waiting_time_s"),
+            (Report { entry_waiting_time_s: f64::INFINITY, ..report("a", 1, 0, 1, d, 5.0) }, "entry_waiting_time_s"),
             (report("b", 2, 0, 1, d, 5.0), "decision_id"),
             (report("a", 1, 0, 3, d, 5.0), "window_index"),
         ];
