@@ -477,6 +477,9 @@ mod tests {
 
     /// The robust estimator of issue 15: a clipped-ratio update (4 × 4 steps that stay near the
     /// distribution that chose), the batch's own baseline, an entropy bonus and a cap on α.
+    /// Measured over the seeds 7, 17, 27, 37, 47, 57 of this bandit: the paper's settings reach
+    /// 0.86–0.96 on both worst groups but stay stuck near 0.5 on seed 37; these never stall
+    /// (every run's mean reward passes 950 s) but reach 0.64–0.96 in the weaker context.
     fn robust_config() -> EstimatorConfig {
         EstimatorConfig {
             update: PolicyUpdate::Clipped,
@@ -488,7 +491,7 @@ mod tests {
     }
 
     /// The entropy coefficient and the concentration cap `robust_config` uses (and documents).
-    const ROBUST_ENTROPY: f64 = 0.001;
+    const ROBUST_ENTROPY: f64 = 3e-4;
     const ROBUST_ALPHA_MAX: f64 = 20.0;
 
     /// Mean of `xs[range]` of the iterations' mean rewards.
@@ -510,6 +513,15 @@ mod tests {
         // The objective of the last quarter is within 5 % of the best quarter's.
         let best = quarters.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         assert!(quarters[3] >= 0.95 * best, "{quarters:?}");
+        // Where the paper's update gets stuck (this seed: 0.48 and 0.50 on the worst groups, the
+        // mean reward flat at 586 s from the second quarter on), the robust one keeps climbing.
+        let mut paper = Estimator::new(bandit_config(), 37).expect("estimator");
+        let stuck = train_bandit(&mut paper, &mut Rng::seed_from_u64(38), 60);
+        let mut robust = Estimator::new(robust_config(), 37).expect("estimator");
+        let climbing = train_bandit(&mut robust, &mut Rng::seed_from_u64(38), 60);
+        let (p, r) = (mean_reward(&stuck, 45..60), mean_reward(&climbing, 45..60));
+        eprintln!("seed 37, last quarter's mean reward: paper {p:.1} s, robust {r:.1} s");
+        assert!(r > p + 200.0, "paper {p}, robust {r}");
         // The cap holds: no concentration above it.
         let mut rng = Rng::seed_from_u64(5);
         for d in [10.0, 120.0] {

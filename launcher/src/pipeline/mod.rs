@@ -549,7 +549,8 @@ impl Pipeline {
                 seed.as_ref(),
             ]
         };
-        scheduler_args.extend(["--even-share".as_ref(), even_share.as_ref()]);
+        let even: [&std::ffi::OsStr; 2] = ["--even-share".as_ref(), even_share.as_ref()];
+        scheduler_args.extend(even);
         let scheduler = self.start_scheduler(&mut cluster, stop, &scheduler_args)?;
         self.start_actors(
             &mut cluster,

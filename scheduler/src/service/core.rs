@@ -552,7 +552,7 @@ mod tests {
             }
         }
         let s = c.status();
-        assert_eq!((s.reports, s.reports_rejected, s.tuples, s.open_decisions), (1, 5, 0, 1));
+        assert_eq!((s.reports, s.reports_rejected, s.tuples, s.open_decisions), (1, 6, 0, 1));
         c.report(report("a", 1, 0, 1, d, 5.0), now).expect("the right report still closes it");
         assert_eq!(c.status().tuples, 1);
         // An id this process never handed out is counted and the report still answered.

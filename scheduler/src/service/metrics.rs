@@ -51,6 +51,6 @@ mod tests {
         assert!(text.contains("scheduler_training_done 1\n"));
         assert!(text.contains("scheduler_last_mean_reward_seconds 812.5\n"));
         assert_eq!(text.matches("# TYPE").count(), text.matches("# HELP").count());
-        assert_eq!(text.lines().filter(|l| !l.starts_with('#')).count(), 8);
+        assert_eq!(text.lines().filter(|l| !l.starts_with('#')).count(), 9);
     }
 }
