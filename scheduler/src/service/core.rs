@@ -214,8 +214,6 @@ impl Core {
         if report.decision_id != 0 {
             match self.ledger.close(report.decision_id) {
                 None => self.status.unknown_decisions += 1,
-                // A window given the even demand (`even_share`) chose no mixture: no tuple.
-                Some(decision) if decision.log_weights.is_empty() => {}
                 Some(decision) => {
                     self.status.tuples += 1;
                     *self.status.tuples_by_actor.entry(decision.actor_id).or_default() += 1;
@@ -228,7 +226,10 @@ impl Core {
                         log_weights: decision.log_weights,
                         reward_s: reward.of(report.total_waiting_time_s, report.entry_waiting_time_s),
                     };
-                    self.learn(tuple).map_err(ReportOutcome::Failed)?;
+                    // A window given the even demand chose no mixture: nothing to learn from.
+                    if !tuple.log_weights.is_empty() {
+                        self.learn(tuple).map_err(ReportOutcome::Failed)?;
+                    }
                 }
             }
         }
@@ -502,7 +503,7 @@ mod tests {
     }
 
     #[test]
-    fn the_delay_reward_counts_the_entries_and_even_windows_are_no_tuples() {
+    fn the_delay_reward_counts_the_entries_and_even_windows_are_not_trained_on() {
         let dir_guard = tempfile::tempdir().expect("a temporary directory");
         let dir = dir_guard.path().to_path_buf();
         let mut c = core(&format!(
@@ -514,14 +515,18 @@ mod tests {
         let (mut even, mut mixtures) = (0u64, 0u64);
         let mut open = c.report(report("a", 1, 0, 0, 0, 0.0), now).expect("window 0");
         for w in 1..=200u32 {
-            if open.baseline { even += 1 } else { mixtures += 1 }
+            if open.baseline {
+                even += 1
+            } else {
+                mixtures += 1
+            }
             let next = Report { entry_waiting_time_s: 50.0, ..report("a", 1, 0, w, open.decision_id, 100.0) };
             open = c.report(next, now).expect("a window");
         }
-        // About half of the windows got the even demand; only the others became tuples.
+        // About half of the windows got the even demand; only the others are trained on.
         assert!((70..=130).contains(&even), "{even} even windows of 200");
         let s = c.status();
-        assert_eq!((s.tuples, s.even_windows), (mixtures, even + u64::from(open.baseline)));
+        assert_eq!((s.tuples, s.even_windows), (200, even + u64::from(open.baseline)));
         // Each tuple's reward is the waiting time plus the entry waiting time.
         let Chooser::Estimator { estimator, .. } = &c.chooser else { panic!("an estimator") };
         assert!(estimator.buffer.iter().all(|t| t.reward_s == 150.0), "the delay reward");
