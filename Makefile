@@ -6,7 +6,7 @@ CARGO ?= cargo
 ABLATION_OUT ?= results/ablation
 .PHONY: ablate run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
-## run: the paper's pipeline on the quick budget (configs/quick.toml, about 46 minutes on 2
+## run: the paper's pipeline on the quick budget (configs/quick.toml, about 27 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
 ## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
 RUN_OUT ?= results/quick
@@ -35,15 +35,19 @@ test: sumo deploy-tools
 	$(CARGO) fmt --all -- --check
 	# The multi-process tests start the workspace's binaries (the launcher's `grpc-health` and the
 	# scheduler have no integration tests of their own, so `cargo test` alone would not build them).
-	$(CARGO) build --release --workspace --bins
+	# `--tests` gives this build the features `cargo test` unifies (dev-dependencies on): without it
+	# burn and its dependencies are compiled twice, once for the binaries and once for the tests.
+	$(CARGO) build --release --workspace --bins --tests
 	$(CARGO) test --release --workspace
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
 sumo:
 	@deploy/ensure-sumo.sh $(SUMO_VERSION) $(VENV)
 
+## build: the release binaries, with the same features as `make test` (so that neither rebuilds
+## the other's dependencies).
 build:
-	$(CARGO) build --release --workspace
+	$(CARGO) build --release --workspace --bins --tests
 
 lint:
 	$(CARGO) fmt --all -- --check
