@@ -373,7 +373,9 @@ fn paired_section(md: &mut String, records: &Records, alpha: f64) {
          (b − a, then averaged; 95 % Student-t intervals over the seeds both ran). **Bold** marks a queue difference \
          whose interval excludes 0. J_worst and CVaR_{alpha} differences carry 95 % intervals from a paired, \
          stratified bootstrap ({BOOTSTRAP_RESAMPLES} resamples of the seeds within each group, both controllers \
-         keeping the drawn seeds).\n"
+         keeping the drawn seeds). With few seeds per group (under about 10) the percentile bootstrap is too \
+         narrow, most of all when one seed gridlocks and the others do not: read it beside the t-interval of the \
+         worst group in the table, and trust a difference when both exclude 0.\n"
     );
     let groups = groups_of(records);
     for (a, b) in pairs {
