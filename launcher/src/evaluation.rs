@@ -77,8 +77,7 @@ pub fn mean_ci(values: &[f64]) -> MeanCi {
     if n == 1 {
         return MeanCi { mean, half_width: 0.0, n };
     }
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    MeanCi { mean, half_width: student_t_975(n - 1) * (var / n as f64).sqrt(), n }
+    MeanCi { mean, half_width: student_t_975(n - 1) * sample_sd(values) / (n as f64).sqrt(), n }
 }
 
 /// The 0.975 quantile of Student's t with `dof` degrees of freedom (table to 30, then the
@@ -140,7 +139,7 @@ pub fn relative_change(from: f64, to: f64) -> f64 {
 /// The per-seed differences `b − a` of `metric` over the rollouts both controllers ran with the
 /// same seed (common random numbers), with their 95 % interval; `None` without a shared seed.
 pub fn paired_difference(a: &[RolloutRecord], b: &[RolloutRecord], metric: Metric) -> Option<MeanCi> {
-    let diffs: Vec<f64> = paired_values(a, b, metric).into_iter().map(|(x, y)| y - x).collect();
+    let diffs = paired_diffs(a, b, metric);
     (!diffs.is_empty()).then(|| mean_ci(&diffs))
 }
 
@@ -204,7 +203,7 @@ pub fn worst_case_bootstrap(
             let n = pairs.len();
             let (mut x, mut y) = (0.0, 0.0);
             for i in 0..n {
-                let (xa, yb) = pairs[draw(k, i) % n];
+                let (xa, yb) = pairs[draw(k, i)];
                 x += xa;
                 y += yb;
             }
