@@ -4,13 +4,13 @@ VENV := .venv
 CARGO ?= cargo
 
 ABLATION_OUT ?= results/ablation
-.PHONY: ablate run smoke train test sumo build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+.PHONY: ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
-## run: the paper's pipeline on the quick budget (configs/quick.toml, about 27 minutes on 2
+## run: the paper's pipeline on the quick budget (configs/quick.toml, about 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
 ## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
 RUN_OUT ?= results/quick
-run: sumo build
+run: sumo xvfb build
 	./target/release/launcher pipeline --config configs/quick.toml --out $(RUN_OUT)
 	@echo "The report: $(RUN_OUT)/report.md (tables), $(RUN_OUT)/results.csv (every rollout), $(RUN_OUT)/*.png (figures)"
 
@@ -31,7 +31,7 @@ train: sumo build
 ## test: every test of the workspace, on real SUMO (installed first if missing). The deployment
 ## tests need the manifest validator (installed below), root for network namespaces and a Docker
 ## engine for the compose test; without the last two they fail, unless SKIP_UNAVAILABLE_TESTS=1.
-test: sumo deploy-tools
+test: sumo deploy-tools xvfb
 	$(CARGO) fmt --all -- --check
 	# The multi-process tests start the workspace's binaries (the launcher's `grpc-health` and the
 	# scheduler have no integration tests of their own, so `cargo test` alone would not build them).
@@ -66,6 +66,10 @@ bench: sumo build
 ## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.
 image: sumo
 	CARGO="$(CARGO)" deploy/build-image.sh
+
+## xvfb: a virtual display for sumo-gui (Debian's xvfb, installed when missing and run as root).
+xvfb:
+	@deploy/ensure-xvfb.sh
 
 ## deploy-tools: the pinned Kubernetes manifest validator in .venv (tests/tests/manifests.rs).
 deploy-tools:

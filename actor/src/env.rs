@@ -51,6 +51,19 @@ pub struct World {
 }
 
 impl World {
+    /// This world with its configuration changed by `change` (SUMO options, timeouts), sharing
+    /// the network, phases and installation: no netconvert, nothing read again.
+    pub fn with_config(&self, change: impl FnOnce(&mut ActorConfig)) -> Arc<Self> {
+        let mut config = self.config.clone();
+        change(&mut config);
+        Arc::new(World {
+            config,
+            install: self.install.clone(),
+            network: self.network.clone(),
+            phases: self.phases.clone(),
+        })
+    }
+
     /// Finds SUMO, generates (or reuses) the network and reads it back.
     pub fn build(config: ActorConfig) -> Result<Arc<Self>, EnvError> {
         config.validate()?;

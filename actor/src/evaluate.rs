@@ -10,10 +10,11 @@
 //! horizon mean) and the collisions SUMO registered; evaluation runs SUMO with collision checks
 //! at junctions (`--collision.check-junctions true`, see [`evaluation_world`]), training does not.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use plumbing::events::RolloutRecord;
+use plumbing::events::{RolloutRecord, TripRow};
 use policy::inference::{ActionMode, Policy};
 use policy::rng::Rng;
 
@@ -52,6 +53,8 @@ pub enum EvaluateError {
     Policy(#[from] policy::PolicyError),
     #[error("`series_every_s` must be at least 1")]
     SeriesEvery,
+    #[error("SUMO's trips {path}: {message}")]
+    Tripinfo { path: PathBuf, message: String },
 }
 
 /// One rollout's settings.
@@ -75,14 +78,7 @@ pub fn evaluation_world(world: &Arc<World>) -> Arc<World> {
     if junction_option(&world.config.sumo.extra_args).is_some() {
         return world.clone();
     }
-    let mut config = world.config.clone();
-    config.sumo.extra_args.extend([CHECK_JUNCTIONS.to_owned(), "true".to_owned()]);
-    Arc::new(World {
-        config,
-        install: world.install.clone(),
-        network: world.network.clone(),
-        phases: world.phases.clone(),
-    })
+    world.with_config(|c| c.sumo.extra_args.extend([CHECK_JUNCTIONS.to_owned(), "true".to_owned()]))
 }
 
 /// The value SUMO's arguments give [`CHECK_JUNCTIONS`] (`--opt value` or `--opt=value`), if any.
@@ -101,12 +97,97 @@ pub fn rollout(
     demand: OdMatrix,
     settings: Rollout,
 ) -> Result<RolloutRecord, EvaluateError> {
+    rollout_with_trips(world, evaluated, demand, settings, None)
+}
+
+/// [`rollout`], and with `trips` also every vehicle's trip ([`TripRow`], from SUMO's tripinfo
+/// output, vehicles still on their way at the end included) written to that CSV file.
+pub fn rollout_with_trips(
+    world: &Arc<World>,
+    evaluated: &Evaluated,
+    demand: OdMatrix,
+    settings: Rollout,
+    trips: Option<&Path>,
+) -> Result<RolloutRecord, EvaluateError> {
+    let started = Instant::now();
+    let mut world = evaluation_world(world);
+    // SUMO writes its tripinfo XML when it closes; it becomes the CSV, then goes.
+    let tripinfo = trips.map(|csv| csv.with_extension("tripinfo.xml"));
+    if let Some(xml) = &tripinfo {
+        world = world.with_config(|c| {
+            c.sumo.extra_args.extend([
+                "--tripinfo-output".to_owned(),
+                xml.display().to_string(),
+                "--tripinfo-output.write-unfinished".to_owned(),
+                "true".to_owned(),
+            ])
+        });
+    }
+    let env = Environment::start(world.clone(), demand, settings.seed)?;
+    let record = drive(&world, env, evaluated, settings, started, &mut |_| {})?;
+    if let (Some(xml), Some(csv)) = (&tripinfo, trips) {
+        let rows = read_tripinfo(xml)?;
+        write_trips(csv, &rows)?;
+        let _ = std::fs::remove_file(xml);
+    }
+    Ok(record)
+}
+
+/// The trips of SUMO's tripinfo output `path` (`<tripinfo>` elements; unfinished vehicles have
+/// `arrival="-1"`).
+pub fn read_tripinfo(path: &Path) -> Result<Vec<TripRow>, EvaluateError> {
+    let bad = |message: String| EvaluateError::Tripinfo { path: path.to_owned(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut reader = quick_xml::Reader::from_str(&text);
+    let mut rows = Vec::new();
+    loop {
+        let at = reader.buffer_position();
+        match reader.read_event().map_err(|e| bad(format!("byte {at}: {e}")))? {
+            quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e)
+                if e.name().as_ref().as_bytes() == b"tripinfo" =>
+            {
+                let attrs = crate::network::Attrs::read(&e).map_err(|m| bad(format!("byte {at}: {m}")))?;
+                let get = |name: &str| attrs.number(name).map_err(|m| bad(format!("byte {at}: {m}")));
+                rows.push(TripRow {
+                    depart_s: get("depart")?,
+                    travel_time_s: get("duration")?,
+                    waiting_time_s: get("waitingTime")?,
+                    time_loss_s: get("timeLoss")?,
+                    arrived: get("arrival")? >= 0.0,
+                });
+            }
+            quick_xml::events::Event::Eof => break,
+            _ => {}
+        }
+    }
+    Ok(rows)
+}
+
+fn write_trips(path: &Path, rows: &[TripRow]) -> Result<(), EvaluateError> {
+    let bad = |e: csv::Error| EvaluateError::Tripinfo { path: path.to_owned(), message: e.to_string() };
+    let mut w = csv::Writer::from_path(path).map_err(bad)?;
+    for row in rows {
+        w.serialize(row).map_err(bad)?;
+    }
+    w.flush().map_err(|e| bad(e.into()))
+}
+
+/// Runs a started rollout environment of `world` (an [`evaluation_world`]) for
+/// `settings.seconds` under `evaluated`, closes it and returns the record (`started`: when the
+/// rollout began, for its wall time). `each_step` sees the environment after every step.
+/// `actor evaluate` and `actor watch` both drive their rollouts through here, so a watched
+/// rollout takes the decisions the measured one took.
+pub fn drive(
+    world: &Arc<World>,
+    mut env: Environment,
+    evaluated: &Evaluated,
+    settings: Rollout,
+    started: Instant,
+    each_step: &mut dyn FnMut(&Environment),
+) -> Result<RolloutRecord, EvaluateError> {
     if settings.series_every_s == 0 {
         return Err(EvaluateError::SeriesEvery);
     }
-    let started = Instant::now();
-    let world = evaluation_world(world);
-    let mut env = Environment::start(world.clone(), demand, settings.seed)?;
     let n = env.signals().len();
     let mut decider = match evaluated {
         Evaluated::Classical(kind) => Decider::Classical(controller::build(*kind, &env)),
@@ -118,6 +199,7 @@ pub fn rollout(
     let mut decisions: Vec<Option<Phase>> = vec![None; n];
     let mut acc = Accumulator::default();
     let mut series = Series::new(settings.series_every_s);
+    let mut intersection_queue = vec![0.0; n];
     for _ in 0..settings.seconds {
         match &mut decider {
             Decider::Classical(c) => c.decide(&env, &mut decisions),
@@ -131,7 +213,11 @@ pub fn rollout(
         let out = env.step(&decisions)?;
         acc.add(&out.metrics);
         series.add(f64::from(out.metrics.queue), out.metrics.mean_speed);
+        add_intersection_queues(&env, &mut intersection_queue);
+        each_step(&env);
     }
+    let steps = settings.seconds.max(1) as f64;
+    intersection_queue.iter_mut().for_each(|q| *q /= steps);
     env.close()?;
     let summary = acc.summary();
     let (queue_series, speed_series) = series.finish();
@@ -160,7 +246,22 @@ pub fn rollout(
         series_every_s: settings.series_every_s,
         queue_series,
         speed_series,
+        intersection_queue,
     })
+}
+
+/// Adds the halting vehicles on each intersection's incoming lanes to `sums`, row-major.
+fn add_intersection_queues(env: &Environment, sums: &mut [f64]) {
+    let network = &env.world().network;
+    for j in &network.intersections {
+        let halting: u32 = j
+            .incoming
+            .iter()
+            .flat_map(|&edge| &network.edges[edge].lanes)
+            .map(|&lane| env.traffic().lane(lane).halting)
+            .sum();
+        sums[network.grid.index(j.row, j.col)] += f64::from(halting);
+    }
 }
 
 enum Decider<'a> {

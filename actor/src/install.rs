@@ -27,6 +27,11 @@ impl SumoInstall {
         self.home.join("bin").join("sumo")
     }
 
+    /// SUMO's GUI (in the pinned wheel beside `sumo`).
+    pub fn sumo_gui(&self) -> PathBuf {
+        self.home.join("bin").join("sumo-gui")
+    }
+
     pub fn netconvert(&self) -> PathBuf {
         self.home.join("bin").join("netconvert")
     }

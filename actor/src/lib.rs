@@ -21,6 +21,7 @@
 //! - [`supervise`]: restarts an actor process that died (e.g. a fatal abort inside libsumo).
 //! - [`run`]: the `simulate` and `bench` jobs behind the CLI.
 //! - [`worker`]: `train-worker`: episodes with the learner's policy, streamed to it over gRPC.
+//! - [`watch`]: `actor watch`: an evaluation rollout shown in sumo-gui, with its phases and screenshots.
 //! - [`scenarios`]: the nine demand groups (synthetic, pNEUMA-based, Sioux Falls), their tools and mixtures.
 
 pub mod config;
@@ -43,4 +44,5 @@ pub mod sim;
 pub mod supervise;
 pub mod traci;
 pub mod traffic;
+pub mod watch;
 pub mod worker;

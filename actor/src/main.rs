@@ -91,20 +91,8 @@ enum WorldCommand {
     /// Rollouts of one controller on one fixed demand group, as the paper evaluates (a learned
     /// policy acts greedily); one JSON line (`learner::evaluation::RolloutRecord`) per rollout.
     Evaluate {
-        #[arg(long, value_enum)]
-        controller: EvalController,
-        /// The learner checkpoint (root or `update-*` directory) of `--controller policy`.
-        #[arg(long, required_if_eq("controller", "policy"))]
-        policy: Option<PathBuf>,
-        /// Name of the policy in the records (e.g. `marl`, `dr-marl`).
-        #[arg(long, default_value = "policy")]
-        label: String,
-        /// Demand group (0–8): `configs/scenarios/group-<K>.csv` unless `--demand` is given.
-        #[arg(long)]
-        group: u32,
-        /// An OD matrix CSV to use instead of the group's file.
-        #[arg(long)]
-        demand: Option<PathBuf>,
+        #[command(flatten)]
+        rollout: RolloutOf,
         #[arg(long, default_value_t = 10)]
         rollouts: u32,
         /// Horizon of each rollout, simulated seconds.
@@ -120,6 +108,33 @@ enum WorldCommand {
         /// the paper evaluates deterministic actions).
         #[arg(long)]
         sample: bool,
+        /// Write every rollout's trips (SUMO's tripinfo: travel time, waiting time, time loss
+        /// per vehicle) to `DIR/<label>-group-<K>-r<R>.trips.csv`.
+        #[arg(long, value_name = "DIR")]
+        trips: Option<PathBuf>,
+    },
+    /// One evaluation rollout shown in sumo-gui: the world, demand, signal timing and decisions
+    /// of `evaluate`, each intersection's phase beside it; prints the rollout's record (the same
+    /// as `evaluate`'s for the seed) unless the window is closed first. Needs a display
+    /// (`xvfb-run -a actor watch …` gives a virtual one).
+    Watch {
+        #[command(flatten)]
+        rollout: RolloutOf,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 3600)]
+        seconds: u64,
+        /// The rollout's seed (`evaluate`'s rollout r runs seed + r).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Milliseconds sumo-gui waits between steps.
+        #[arg(long, default_value_t = 100)]
+        delay: u32,
+        /// Save a screenshot of the view here (PNG by the extension).
+        #[arg(long)]
+        screenshot: Option<PathBuf>,
+        /// The simulated second the screenshot shows (default: the last).
+        #[arg(long, requires = "screenshot")]
+        screenshot_at: Option<u64>,
     },
     /// Prints the Webster plan of every intersection for a demand, as JSON.
     WebsterPlan {
@@ -257,33 +272,20 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(&report)?);
         }
         WorldCommand::Evaluate {
-            controller,
-            policy,
-            label,
-            group,
-            demand,
+            rollout: RolloutOf { controller, policy, label, group, demand },
             rollouts,
             seconds,
             seed,
             series_every,
             sample,
+            trips,
         } => {
-            use actor::evaluate::{Evaluated, Rollout};
-            let evaluated = match (controller, policy) {
-                (EvalController::Policy, Some(dir)) => {
-                    let policy = policy::checkpoint::load_policy(&dir)
-                        .with_context(|| format!("loading the policy of {}", dir.display()))?;
-                    Evaluated::Policy { label, policy: Box::new(policy) }
-                }
-                (EvalController::Policy, None) => anyhow::bail!("--controller policy needs --policy DIR"),
-                (EvalController::FixedTime, _) => Evaluated::Classical(ControllerKind::FixedTime),
-                (EvalController::Webster, _) => Evaluated::Classical(ControllerKind::Webster),
-                (EvalController::MaxPressure, _) => Evaluated::Classical(ControllerKind::MaxPressure),
-            };
-            let path = demand.unwrap_or_else(|| PathBuf::from(format!("configs/scenarios/group-{group}.csv")));
-            let matrix = DemandSource::File(path.clone())
-                .load(&world)
-                .with_context(|| format!("loading the demand of group {group} from {}", path.display()))?;
+            use actor::evaluate::Rollout;
+            let evaluated = evaluated(controller, policy, label)?;
+            let matrix = group_demand(&world, group, demand)?;
+            if let Some(dir) = &trips {
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            }
             for r in 0..rollouts {
                 let settings = Rollout {
                     group,
@@ -293,8 +295,42 @@ fn main() -> anyhow::Result<()> {
                     series_every_s: series_every,
                     sample,
                 };
-                let record = actor::evaluate::rollout(&world, &evaluated, matrix.clone(), settings)?;
+                let file =
+                    trips.as_ref().map(|d| d.join(format!("{}-group-{group}-r{r}.trips.csv", evaluated.label())));
+                let record =
+                    actor::evaluate::rollout_with_trips(&world, &evaluated, matrix.clone(), settings, file.as_deref())?;
                 println!("{}", serde_json::to_string(&record)?);
+            }
+        }
+        WorldCommand::Watch {
+            rollout: RolloutOf { controller, policy, label, group, demand },
+            seconds,
+            seed,
+            delay,
+            screenshot,
+            screenshot_at,
+        } => {
+            use actor::watch::{WatchOptions, Watched};
+            let evaluated = evaluated(controller, policy, label)?;
+            let matrix = group_demand(&world, group, demand)?;
+            let settings =
+                actor::evaluate::Rollout { group, rollout: 0, seed, seconds, series_every_s: 10, sample: false };
+            let options = WatchOptions {
+                delay_ms: delay,
+                screenshot: screenshot.clone(),
+                screenshot_at_s: screenshot_at,
+                ..WatchOptions::default()
+            };
+            match actor::watch::watch(&world, &evaluated, matrix, settings, &options)? {
+                Watched::Finished(record) => {
+                    if let Some(path) = &screenshot {
+                        eprintln!("screenshot: {}", path.display());
+                    }
+                    println!("{}", serde_json::to_string(&record)?);
+                }
+                Watched::Closed { at_s } => {
+                    eprintln!("sumo-gui was closed at t = {at_s} s: the rollout stopped there (no record)");
+                }
             }
         }
         WorldCommand::WebsterPlan { demand } => {
@@ -370,6 +406,25 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Who decides, on which demand: the arguments `evaluate` and `watch` share.
+#[derive(clap::Args)]
+struct RolloutOf {
+    #[arg(long, value_enum)]
+    controller: EvalController,
+    /// The learner checkpoint (root or `update-*` directory) of `--controller policy`.
+    #[arg(long, required_if_eq("controller", "policy"))]
+    policy: Option<PathBuf>,
+    /// Name of the policy in the records and the window (e.g. `marl`, `dr-marl`).
+    #[arg(long, default_value = "policy")]
+    label: String,
+    /// Demand group (0–8): `configs/scenarios/group-<K>.csv` unless `--demand` is given.
+    #[arg(long)]
+    group: u32,
+    /// An OD matrix CSV to use instead of the group's file.
+    #[arg(long)]
+    demand: Option<PathBuf>,
+}
+
 /// The controllers `actor evaluate` runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum EvalController {
@@ -378,6 +433,34 @@ enum EvalController {
     MaxPressure,
     /// A learned policy from a checkpoint (`--policy`).
     Policy,
+}
+
+/// Who `evaluate` and `watch` run: a classical controller, or the policy of a checkpoint.
+fn evaluated(
+    controller: EvalController,
+    policy: Option<PathBuf>,
+    label: String,
+) -> anyhow::Result<actor::evaluate::Evaluated> {
+    use actor::evaluate::Evaluated;
+    Ok(match (controller, policy) {
+        (EvalController::Policy, Some(dir)) => {
+            let policy = policy::checkpoint::load_policy(&dir)
+                .with_context(|| format!("loading the policy of {}", dir.display()))?;
+            Evaluated::Policy { label, policy: Box::new(policy) }
+        }
+        (EvalController::Policy, None) => anyhow::bail!("--controller policy needs --policy DIR"),
+        (EvalController::FixedTime, _) => Evaluated::Classical(ControllerKind::FixedTime),
+        (EvalController::Webster, _) => Evaluated::Classical(ControllerKind::Webster),
+        (EvalController::MaxPressure, _) => Evaluated::Classical(ControllerKind::MaxPressure),
+    })
+}
+
+/// The demand of `group` (`configs/scenarios/group-<K>.csv`), or the file given instead.
+fn group_demand(world: &World, group: u32, file: Option<PathBuf>) -> anyhow::Result<actor::demand::OdMatrix> {
+    let path = file.unwrap_or_else(|| PathBuf::from(format!("configs/scenarios/group-{group}.csv")));
+    DemandSource::File(path.clone())
+        .load(world)
+        .with_context(|| format!("loading the demand of group {group} from {}", path.display()))
 }
 
 /// Supervision needs no world: it only runs this same binary again.

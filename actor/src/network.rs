@@ -338,10 +338,10 @@ fn read_raw(path: &Path) -> Result<RawNet, NetworkError> {
 }
 
 /// The attributes of one element, as strings.
-struct Attrs(Vec<(String, String)>);
+pub(crate) struct Attrs(Vec<(String, String)>);
 
 impl Attrs {
-    fn read(e: &BytesStart<'_>) -> Result<Self, String> {
+    pub(crate) fn read(e: &BytesStart<'_>) -> Result<Self, String> {
         let mut out = Vec::new();
         for attr in e.attributes() {
             let attr = attr.map_err(|err| err.to_string())?;
@@ -360,7 +360,7 @@ impl Attrs {
         self.get(key).ok_or_else(|| format!("missing attribute `{key}`"))
     }
 
-    fn number(&self, key: &str) -> Result<f64, String> {
+    pub(crate) fn number(&self, key: &str) -> Result<f64, String> {
         let v = self.need(key)?;
         v.parse().map_err(|_| format!("attribute `{key}`=`{v}` is not a number"))
     }

@@ -53,6 +53,20 @@ impl Phase {
         self as usize
     }
 
+    /// A short name for people (sumo-gui's labels, logs).
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::NorthSouthStraightRight => "N-S straight",
+            Phase::EastWestStraightRight => "E-W straight",
+            Phase::NorthSouthLeft => "N-S left",
+            Phase::EastWestLeft => "E-W left",
+            Phase::North => "north all",
+            Phase::East => "east all",
+            Phase::South => "south all",
+            Phase::West => "west all",
+        }
+    }
+
     /// Whether this phase gives green to `turn` from `approach`.
     pub fn serves(self, approach: Side, turn: Turn) -> bool {
         let straight_right = matches!(turn, Turn::Straight | Turn::Right);

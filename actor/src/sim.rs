@@ -106,16 +106,42 @@ pub struct TraciSimulation {
 
 impl TraciSimulation {
     pub fn start(install: &SumoInstall, net: &Path, seed: u64, config: &SumoConfig) -> Result<Self, SimError> {
+        Self::start_binary(install, &install.sumo(), net, seed, config, &[])
+    }
+
+    /// Starts `binary` (`sumo` or `sumo-gui` of `install`) with the grid's arguments followed
+    /// by `extra` (options of that binary only, such as sumo-gui's `--start`).
+    pub fn start_binary(
+        install: &SumoInstall,
+        binary: &Path,
+        net: &Path,
+        seed: u64,
+        config: &SumoConfig,
+        extra: &[String],
+    ) -> Result<Self, SimError> {
+        let mut args = sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args);
+        args.extend(extra.iter().cloned());
         let options = LaunchOptions {
-            binary: install.sumo(),
+            binary: binary.to_path_buf(),
             home: install.home.clone(),
-            args: sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args),
+            args,
             connect_timeout: Duration::from_secs_f64(config.connect_timeout_s),
             reply_timeout: Duration::from_secs_f64(config.reply_timeout_s),
         };
         let mut process = SumoProcess::launch(&options)?;
         process.client.subscribe_simulation().map_err(|e| process.explain(e))?;
         Ok(Self { process, backlog: Backlog::default() })
+    }
+
+    /// The TraCI client, for commands beyond the [`Simulation`] trait (sumo-gui's view, points
+    /// of interest); what it queues goes with the next step.
+    pub fn client(&mut self) -> &mut crate::traci::Client {
+        &mut self.process.client
+    }
+
+    /// Adds SUMO's exit status and last error output to a client error.
+    pub fn explain(&mut self, error: TraciError) -> TraciError {
+        self.process.explain(error)
     }
 }
 

@@ -67,6 +67,26 @@ pub struct RolloutRecord {
     pub queue_series: Vec<f64>,
     /// Mean speed averaged over each `series_every_s` seconds (m/s).
     pub speed_series: Vec<f64>,
+    /// Horizon-averaged halting vehicles on each intersection's incoming lanes, row-major over
+    /// the grid (row 0 the northmost, column 0 the westmost). Empty in older records.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub intersection_queue: Vec<f64>,
+}
+
+/// One vehicle's trip in an evaluation rollout, from SUMO's tripinfo output: a row of the
+/// rollout's `*.trips.csv` beside its record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TripRow {
+    /// Simulated second it entered the network.
+    pub depart_s: f64,
+    /// Insertion to arrival, or to the end of the horizon when it had not arrived, seconds.
+    pub travel_time_s: f64,
+    /// Seconds it stood (speed below 0.1 m/s) on the way.
+    pub waiting_time_s: f64,
+    /// Seconds lost against driving at its desired speed.
+    pub time_loss_s: f64,
+    /// Whether it reached its destination within the horizon.
+    pub arrived: bool,
 }
 
 /// One JSON line on a process's stdout, tagged by `event`.

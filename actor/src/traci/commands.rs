@@ -20,6 +20,10 @@ pub mod cmd {
     pub const SET_TL: u8 = 0xc2;
     pub const SET_VEHICLE: u8 = 0xc4;
     pub const SET_ROUTE: u8 = 0xc6;
+    pub const SET_POI: u8 = 0xc7;
+    pub const SET_GUI: u8 = 0xcc;
+    pub const GET_JUNCTION: u8 = 0xa9;
+    pub const RESPONSE_GET_JUNCTION: u8 = 0xb9;
     pub const SUBSCRIBE_VEHICLE: u8 = 0xd4;
     pub const SUBSCRIBE_SIMULATION: u8 = 0xdb;
     pub const RESPONSE_GET_TL: u8 = 0xb2;
@@ -41,6 +45,10 @@ pub mod var {
     pub const SIM_ARRIVED_IDS: u8 = 0x7a;
     pub const SIM_MIN_EXPECTED_NUMBER: u8 = 0x7d;
     pub const SIM_COLLIDING_VEHICLES_NUMBER: u8 = 0x80;
+    pub const POSITION: u8 = 0x42;
+    pub const POI_TYPE: u8 = 0x4f;
+    pub const POI_ADD: u8 = 0x80;
+    pub const GUI_SCREENSHOT: u8 = 0xa5;
 }
 
 /// TraCI's "no value" double, sent for a vehicle that is subscribed but not yet inserted.
@@ -172,20 +180,68 @@ impl Client {
         decode_step_reply(reply?, &expected, sink)
     }
 
-    /// Reads a traffic light's current state string (one round trip).
-    pub fn signal_state(&mut self, tls: &str) -> Result<String, TraciError> {
+    /// Sends one GET of `variable` of object `id` on its own (after the queued commands) and
+    /// returns the reply's value, past its variable and id (one round trip).
+    fn get(&mut self, command: u8, response: u8, variable: u8, id: &str) -> Result<Reader<'_>, TraciError> {
         self.flush()?;
         let mut w = Writer::default();
         let mut payload = Writer::default();
-        payload.u8(var::TL_RED_YELLOW_GREEN_STATE).string(tls);
-        w.command(cmd::GET_TL, &payload.buf);
+        payload.u8(variable).string(id);
+        w.command(command, &payload.buf);
         let reply = self.connection.exchange(&w.buf)?;
         let mut r = Reader::new(reply);
-        read_status(&mut r, cmd::GET_TL)?;
-        let mut block = read_block(&mut r, cmd::RESPONSE_GET_TL)?;
+        read_status(&mut r, command)?;
+        let mut block = read_block(&mut r, response)?;
         let _var = block.u8()?;
         let _id = block.string()?;
-        Ok(block.typed_string()?.to_owned())
+        Ok(block)
+    }
+
+    /// Reads a traffic light's current state string (one round trip).
+    pub fn signal_state(&mut self, tls: &str) -> Result<String, TraciError> {
+        let mut value = self.get(cmd::GET_TL, cmd::RESPONSE_GET_TL, var::TL_RED_YELLOW_GREEN_STATE, tls)?;
+        Ok(value.typed_string()?.to_owned())
+    }
+
+    /// A junction's position in network coordinates, metres (one round trip).
+    pub fn junction_position(&mut self, junction: &str) -> Result<(f64, f64), TraciError> {
+        let mut value = self.get(cmd::GET_JUNCTION, cmd::RESPONSE_GET_JUNCTION, var::POSITION, junction)?;
+        let at = value.position();
+        let found = value.u8()?;
+        if found != ty::POSITION_2D {
+            return Err(DecodeError::WrongType { at, expected: ty::POSITION_2D, found }.into());
+        }
+        Ok((value.f64()?, value.f64()?))
+    }
+
+    /// Queues a point of interest `id` at (`x`, `y`) whose type is `kind` (sumo-gui can draw a
+    /// POI's type as text beside it), coloured `rgba`, on `layer`.
+    pub fn queue_poi_add(&mut self, id: &str, (x, y): (f64, f64), rgba: [u8; 4], kind: &str, layer: i32) {
+        self.scratch.u8(var::POI_ADD).string(id).u8(ty::COMPOUND).i32(9);
+        self.scratch.typed_string(kind).u8(ty::COLOR);
+        for c in rgba {
+            self.scratch.u8(c);
+        }
+        self.scratch.typed_i32(layer).u8(ty::POSITION_2D).f64(x).f64(y).typed_string("");
+        for size in [1.0, 1.0, 0.0] {
+            self.scratch.u8(ty::DOUBLE).f64(size);
+        }
+        self.scratch.typed_string("");
+        self.queue(cmd::SET_POI, Expect::Status(cmd::SET_POI));
+    }
+
+    /// Queues a new type (the text sumo-gui shows) for the point of interest `id`.
+    pub fn queue_poi_type(&mut self, id: &str, kind: &str) {
+        self.scratch.u8(var::POI_TYPE).string(id).typed_string(kind);
+        self.queue(cmd::SET_POI, Expect::Status(cmd::SET_POI));
+    }
+
+    /// Queues a screenshot of sumo-gui's view `view` into `file` (the format from its
+    /// extension), taken when the next step has been drawn; `width`, `height` −1: the view's.
+    pub fn queue_screenshot(&mut self, view: &str, file: &str, width: i32, height: i32) {
+        self.scratch.u8(var::GUI_SCREENSHOT).string(view).u8(ty::COMPOUND).i32(3);
+        self.scratch.typed_string(file).typed_i32(width).typed_i32(height);
+        self.queue(cmd::SET_GUI, Expect::Status(cmd::SET_GUI));
     }
 
     /// Asks SUMO to end the simulation and exit.
