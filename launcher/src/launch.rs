@@ -238,7 +238,7 @@ fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note
                 }
                 Some(Event::Iteration(iteration)) => {
                     eprintln!(
-                        "[progress] {:>6.0} s | estimator iteration {} | mean window waiting {:.0} s | mean weights {}",
+                        "[progress] {:>6.0} s | estimator iteration {} | mean window reward {:.0} veh·s | mean weights {}",
                         started.elapsed().as_secs_f64(),
                         iteration.stats.iteration,
                         iteration.stats.mean_reward_s,

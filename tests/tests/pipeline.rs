@@ -126,8 +126,30 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert_png(&out.join(file));
         figures += 1;
     }
-    // Queue and speed per controller (12), worst groups (2), estimator weights, training.
-    assert_eq!(figures, 7 * 2 + 2 + 1 + 1, "{report}");
+    // Queue and speed per controller (14), worst groups (2), estimator weights and objective,
+    // training, travel time on the worst group and the even demand (one figure when they are the
+    // same group), the per-intersection heat map, and the 3 sumo-gui snapshots.
+    let worst_is_even = report.contains("### Group 0 (the worst group)");
+    assert_eq!(figures, 7 * 2 + 2 + 2 + 1 + if worst_is_even { 1 } else { 2 } + 1 + 3, "{report}");
+    for needle in [
+        "## CB-WCE training",
+        "## Trips",
+        "waited > 120 s",
+        "fig-travel-time-group-0.png",
+        "fig-intersection-queue.png",
+        "## Snapshots",
+        "evaluation/snapshots/max-pressure-group-",
+        "evaluation/snapshots/dr-marl-group-",
+    ] {
+        assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
+    }
+    // Every rollout left its trips beside its record, and the record its per-intersection queues.
+    assert_eq!(record.intersection_queue.len(), 9, "{record:?}");
+    let trips = std::fs::read_to_string(out.join("evaluation/trips/marl-group-7-r0.trips.csv")).unwrap();
+    let mut rows = trips.lines();
+    assert_eq!(rows.next(), Some("depart_s,travel_time_s,waiting_time_s,time_loss_s,arrived"));
+    let arrived = rows.filter(|l| l.ends_with(",true")).count() as u64;
+    assert_eq!(arrived, record.throughput, "the trips that arrived are the record's throughput");
     for f in launcher::pipeline::report::FIGURES {
         assert!(report.contains(f), "report.md does not show {f}");
     }

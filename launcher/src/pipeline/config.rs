@@ -257,6 +257,11 @@ pub struct EvaluationStage {
     /// controllers that gridlock run slowest and are far from the contest.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub rollouts_of: BTreeMap<String, u32>,
+    /// More (or fewer) rollouts on the groups named here, e.g. `{ 1 = 35 }`, for every
+    /// controller not in `rollouts_of`: a group whose rollouts spread widely (some seeds
+    /// gridlock) needs more seeds for its paired differences to resolve.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub rollouts_of_group: BTreeMap<String, u32>,
     /// Horizon of a rollout, simulated seconds (the paper: 3600).
     pub seconds: u64,
     /// Rollout r uses seed `seed + r` under every controller.
@@ -271,6 +276,33 @@ pub struct EvaluationStage {
     /// α of the CVaR over groups (mean of the worst ⌈α·K⌉ groups).
     #[serde(default = "default_cvar_alpha")]
     pub cvar_alpha: f64,
+    /// Write every rollout's trips (SUMO's tripinfo, `evaluation/trips/*.trips.csv`) for the
+    /// report's travel-time and waiting figures. Default: on.
+    #[serde(default = "default_trips")]
+    pub trips: bool,
+    /// sumo-gui snapshots of the worst group, one per controller at the same moment, in the
+    /// report (under a virtual display when none is set). Default: none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub snapshots: Option<Snapshots>,
+}
+
+/// `[evaluation.snapshots]`: what `actor watch --screenshot` shows for the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Snapshots {
+    /// The simulated second every snapshot shows (of rollout 0's seed).
+    pub at_s: u64,
+    /// The controllers shown side by side (labels as evaluated).
+    #[serde(default = "default_snapshot_controllers")]
+    pub controllers: Vec<String>,
+}
+
+fn default_trips() -> bool {
+    true
+}
+
+fn default_snapshot_controllers() -> Vec<String> {
+    ["max-pressure", "marl", "dr-marl"].map(String::from).to_vec()
 }
 
 fn default_series_every() -> u64 {
@@ -283,8 +315,12 @@ fn default_cvar_alpha() -> f64 {
 
 impl EvaluationStage {
     /// Rollouts of the controller (or policy) `label` per group.
-    pub fn rollouts_for(&self, label: &str) -> u32 {
-        self.rollouts_of.get(label).copied().unwrap_or(self.rollouts)
+    pub fn rollouts_for(&self, label: &str, group: u32) -> u32 {
+        self.rollouts_of
+            .get(label)
+            .or_else(|| self.rollouts_of_group.get(&group.to_string()))
+            .copied()
+            .unwrap_or(self.rollouts)
     }
 }
 
@@ -347,8 +383,27 @@ impl PipelineConfig {
         if !(0.0..1.0).contains(&self.dr_marl.even_share) {
             return Err("`dr_marl.even_share` must be in [0, 1)".to_owned());
         }
+        if let Some(snap) = &self.evaluation.snapshots {
+            if !(1..=self.evaluation.seconds).contains(&snap.at_s) {
+                return Err(format!(
+                    "`evaluation.snapshots.at_s` ({}) must be within the rollout's 1..={} s",
+                    snap.at_s, self.evaluation.seconds
+                ));
+            }
+            if snap.controllers.is_empty() {
+                return Err("`evaluation.snapshots.controllers` is empty".to_owned());
+            }
+        }
         if let Some((c, _)) = self.evaluation.rollouts_of.iter().find(|(_, n)| **n == 0) {
             return Err(format!("`evaluation.rollouts_of.{c}` must be positive"));
+        }
+        for (g, &n) in &self.evaluation.rollouts_of_group {
+            if !g.parse::<u32>().is_ok_and(|g| self.evaluation.groups.contains(&g)) {
+                return Err(format!("`evaluation.rollouts_of_group.{g}` names no evaluated group"));
+            }
+            if n == 0 {
+                return Err(format!("`evaluation.rollouts_of_group.{g}` must be positive"));
+            }
         }
         self.actor.validate()?;
         if self.baseline.init == BaselineInit::MaxPressure {
@@ -444,9 +499,14 @@ mod tests {
         let error = sized.validate().unwrap_err();
         assert!(error.contains("actor.set.observation.phase_encoding"), "{error}");
         let mut quick = PipelineConfig::load(&root().join("configs/quick.toml")).unwrap();
-        assert_eq!(quick.evaluation.rollouts_for("webster"), 2);
-        assert_eq!(quick.evaluation.rollouts_for("marl"), quick.evaluation.rollouts);
+        assert_eq!(quick.evaluation.rollouts_for("webster", 1), 2);
+        assert_eq!(quick.evaluation.rollouts_for("marl", 0), quick.evaluation.rollouts);
+        quick.evaluation.rollouts_of_group.insert("1".into(), 35);
+        assert_eq!(quick.evaluation.rollouts_for("marl", 1), 35);
+        assert_eq!(quick.evaluation.rollouts_for("webster", 1), 2, "a controller's own count comes first");
         quick.evaluation.rollouts_of.clear();
-        assert_eq!(quick.evaluation.rollouts_for("webster"), quick.evaluation.rollouts);
+        assert_eq!(quick.evaluation.rollouts_for("webster", 0), quick.evaluation.rollouts);
+        quick.evaluation.rollouts_of_group.insert("9".into(), 5);
+        assert!(quick.validate().unwrap_err().contains("evaluation.rollouts_of_group.9"));
     }
 }

@@ -23,6 +23,7 @@ pub mod ablate;
 pub mod cluster;
 pub mod config;
 pub mod report;
+pub mod trips;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -106,6 +107,8 @@ pub enum PipelineError {
     Record { path: PathBuf, line: usize, message: String },
     #[error("the report: {0}")]
     Report(String),
+    #[error("the sumo-gui snapshot of {label}: {message}")]
+    Snapshot { label: String, message: String },
     #[error("stopped on request; run the same command again to resume")]
     Stopped,
 }
@@ -487,7 +490,7 @@ impl Pipeline {
             }
             let iteration = it.stats.iteration;
             eprintln!(
-                "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window waiting {:.0} veh·s | mean weights {}",
+                "[estimator] {:>6.0} s | iteration {iteration}/{} | mean window reward {:.0} veh·s | mean weights {}",
                 started.elapsed().as_secs_f64(),
                 e.iterations,
                 it.stats.mean_reward_s,
@@ -566,6 +569,16 @@ impl Pipeline {
     /// Every (controller, group) job; each job's records land in
     /// `DIR/evaluation/<controller>-group-<k>.jsonl` once the job completed.
     fn evaluation(&self, clone: bool, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
+        let controllers = self.evaluated(clone, co_train);
+        self.evaluate(&controllers, stop)?;
+        if self.config.evaluation.snapshots.is_some() {
+            self.snapshots(&controllers, stop)?;
+        }
+        Ok(())
+    }
+
+    /// Every evaluated controller: (label, policy checkpoint, or none for a classical one).
+    fn evaluated(&self, clone: bool, co_train: bool) -> Vec<(String, Option<PathBuf>)> {
         let e = &self.config.evaluation;
         let mut controllers: Vec<(String, Option<PathBuf>)> = e.classical.iter().map(|c| (c.clone(), None)).collect();
         if clone {
@@ -576,7 +589,76 @@ impl Pipeline {
         if co_train {
             controllers.push(("dr-marl-cotrain".into(), Some(self.dir("dr-marl-cotrain").join("checkpoints"))));
         }
-        self.evaluate(&controllers, stop)
+        controllers
+    }
+
+    /// sumo-gui screenshots (`actor watch --screenshot`) of the worst group under each of
+    /// `evaluation.snapshots.controllers`, all at the same simulated second of rollout 0's seed,
+    /// into `evaluation/snapshots/` ([`report::snapshot_file`]); under `xvfb-run` when no
+    /// display is set. Snapshots already there are kept.
+    fn snapshots(&self, controllers: &[(String, Option<PathBuf>)], stop: &AtomicBool) -> Result<(), PipelineError> {
+        let e = &self.config.evaluation;
+        let Some(snap) = &e.snapshots else { return Ok(()) };
+        let records = report::load_records(&self.dir("evaluation"))?;
+        let shown: Vec<&str> = snap.controllers.iter().map(String::as_str).collect();
+        let Some(group) = report::worst_group_of(&records, &shown) else { return Ok(()) };
+        let dir = self.dir("evaluation").join("snapshots");
+        std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
+        let display = std::env::var_os("DISPLAY").is_some_and(|d| !d.is_empty());
+        if !display && !on_path("xvfb-run") {
+            // Snapshots are an extra of the report: a run of an hour does not fail for them.
+            eprintln!(
+                "[evaluation] no snapshots: no display (DISPLAY) and no xvfb-run on PATH; \
+                 `make xvfb` installs Debian's xvfb"
+            );
+            return Ok(());
+        }
+        for label in &snap.controllers {
+            if stop.load(Ordering::Relaxed) {
+                return Err(PipelineError::Stopped);
+            }
+            let Some((_, policy)) = controllers.iter().find(|(l, _)| l == label) else { continue };
+            let file = dir.join(report::snapshot_file(label, group, snap.at_s));
+            if file.is_file() {
+                continue;
+            }
+            let actor = self.actor_command();
+            let mut c = if display {
+                actor
+            } else {
+                let mut x = Command::new("xvfb-run");
+                x.current_dir(actor.get_current_dir().unwrap_or(Path::new(".")));
+                x.args(["-a", "-s", "-screen 0 1280x1024x24"]).arg(actor.get_program()).args(actor.get_args());
+                x
+            };
+            c.arg("watch");
+            match policy {
+                Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
+                None => c.args(["--controller", label]),
+            };
+            c.args(["--group", &group.to_string(), "--seconds", &snap.at_s.to_string()]);
+            c.args(["--seed", &e.seed.to_string(), "--delay", "0", "--screenshot"]).arg(&file);
+            let started = Instant::now();
+            let out = c.output().map_err(|err| PipelineError::Snapshot {
+                label: label.clone(),
+                message: format!("cannot start {:?} (a virtual display needs Debian's xvfb): {err}", c.get_program()),
+            })?;
+            if !out.status.success() || !file.is_file() {
+                let stderr = String::from_utf8_lossy(&out.stderr);
+                let tail: String = stderr.chars().rev().take(1500).collect::<Vec<_>>().into_iter().rev().collect();
+                return Err(PipelineError::Snapshot {
+                    label: label.clone(),
+                    message: format!("{}: {tail}", out.status),
+                });
+            }
+            eprintln!(
+                "[evaluation] snapshot of {label} on group {group} at {} s: {} ({:.0} s)",
+                snap.at_s,
+                file.display(),
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Ok(())
     }
 
     /// Evaluates every (label, policy checkpoint or none for a classical controller) on every
@@ -658,7 +740,7 @@ impl Pipeline {
             Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
             None => c.args(["--controller", label]),
         };
-        let rollouts = e.rollouts_for(label);
+        let rollouts = e.rollouts_for(label, group);
         c.args([
             "--group",
             &group.to_string(),
@@ -668,6 +750,9 @@ impl Pipeline {
             &e.seconds.to_string(),
         ]);
         c.args(["--seed", &e.seed.to_string(), "--series-every", &e.series_every_s.to_string()]);
+        if e.trips {
+            c.arg("--trips").arg(self.dir("evaluation").join("trips"));
+        }
         let logs = self.dir("evaluation").join("logs");
         let name = format!("{label}-group-{group}");
         let mut cluster = Cluster::new(&logs, &self.token)?;
@@ -688,6 +773,11 @@ impl Pipeline {
         }
         write_atomic(path, text.as_bytes())
     }
+}
+
+/// Whether `program` is an executable file in a directory of `PATH`.
+fn on_path(program: &str) -> bool {
+    std::env::var_os("PATH").is_some_and(|paths| std::env::split_paths(&paths).any(|d| d.join(program).is_file()))
 }
 
 /// Waits for `name`'s `listening` line and returns its URL.

@@ -32,10 +32,11 @@ use super::{PipelineError, StageDone, write_atomic};
 pub const PAPER_SIMULATED_S: u64 = 3000 * 10 * 900 + 50 * 8 * 9600 + 400 * 2 * 9600;
 
 /// Files a report consists of, relative to the output folder (a test checks each exists).
-pub const FIGURES: [&str; 5] = [
+pub const FIGURES: [&str; 6] = [
     "fig-worst-queue.png",
     "fig-worst-speed.png",
     "fig-estimator-weights.png",
+    "fig-estimator-objective.png",
     "fig-training.png",
     "fig-queue-marl.png",
 ];
@@ -58,7 +59,18 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     }
     state_table(&mut md, &records, &order);
     ranking_section(&mut md, &records, &order);
+    let estimator = estimator_log(out)?;
+    estimator_section(&mut md, &estimator);
     let mut figures = Vec::new();
+    // The trips' worst group is the snapshots' (the pipeline took them there), else the learned
+    // controllers'.
+    let snapshots = config.evaluation.snapshots.as_ref().map(|s| (s.at_s, s.controllers.as_slice()));
+    let shown: Vec<&str> = snapshots.map_or(&[][..], |s| s.1).iter().map(String::as_str).collect();
+    let learned: Vec<&str> =
+        order.iter().map(String::as_str).filter(|c| !super::config::CLASSICAL.contains(c)).collect();
+    if let Some(worst) = worst_group_of(&records, &shown).or_else(|| worst_group_of(&records, &learned)) {
+        figures.extend(super::trips::section(&mut md, out, &records, &order, worst, snapshots)?);
+    }
     for name in &order {
         for metric in [Metric::Queue, Metric::Speed] {
             let file = format!("fig-{}-{name}.png", metric.key());
@@ -71,9 +83,10 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
         worst_figure(&out.join(&file), &records, metric)?;
         figures.push(file);
     }
-    let weights = estimator_log(out)?;
-    weights_figure(&out.join("fig-estimator-weights.png"), &weights)?;
+    weights_figure(&out.join("fig-estimator-weights.png"), &estimator)?;
     figures.push("fig-estimator-weights.png".into());
+    objective_figure(&out.join("fig-estimator-objective.png"), &estimator)?;
+    figures.push("fig-estimator-objective.png".into());
     training_figure(&out.join("fig-training.png"), out)?;
     figures.push("fig-training.png".into());
     let _ = writeln!(md, "## Figures\n");
@@ -83,6 +96,32 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     let path = out.join("report.md");
     write_atomic(&path, md.as_bytes())?;
     Ok(path)
+}
+
+/// The file name of `label`'s sumo-gui snapshot of `group` at `at_s` (under
+/// `evaluation/snapshots/`).
+pub fn snapshot_file(label: &str, group: u32, at_s: u64) -> String {
+    format!("{label}-group-{group}-t{at_s}.png")
+}
+
+/// The group whose mean queue, averaged over `controllers` (those evaluated), is largest: where
+/// they struggle most. None when none of them was evaluated.
+pub fn worst_group_of(records: &Records, controllers: &[&str]) -> Option<u32> {
+    let present: Vec<&BTreeMap<u32, Vec<RolloutRecord>>> = controllers.iter().filter_map(|c| records.get(*c)).collect();
+    let groups = groups_of(records);
+    groups
+        .iter()
+        .filter_map(|&g| {
+            let means: Vec<f64> = present
+                .iter()
+                .filter_map(|by_group| by_group.get(&g))
+                .filter(|r| !r.is_empty())
+                .map(|r| group_mean(r, |x| x.mean_queue))
+                .collect();
+            (!means.is_empty()).then(|| (g, means.iter().sum::<f64>() / means.len() as f64))
+        })
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(g, _)| g)
 }
 
 pub(crate) fn register_font() -> Result<(), PipelineError> {
@@ -174,6 +213,10 @@ fn header(md: &mut String, config: &PipelineConfig, stages: &[StageDone]) {
          over the horizon; speed = mean speed of the vehicles in the network (m/s), averaged over the horizon.\n",
         e.rollouts, e.seconds, e.seed
     );
+    if !e.rollouts_of_group.is_empty() {
+        let groups: Vec<String> = e.rollouts_of_group.iter().map(|(g, n)| format!("group {g} {n}")).collect();
+        let _ = writeln!(md, "Rollouts per controller where the group differs: {}.\n", groups.join(", "));
+    }
     if !e.rollouts_of.is_empty() {
         let others: Vec<String> = e.rollouts_of.iter().map(|(c, n)| format!("{c} {n}")).collect();
         let _ = writeln!(md, "Rollouts per group where they differ: {}.\n", others.join(", "));
@@ -628,7 +671,7 @@ fn ranking_section(md: &mut String, records: &Records, order: &[String]) {
     let _ = writeln!(md, "\n{}\n", ranking_sentence(&ranked));
 }
 
-const PALETTE: [RGBColor; 10] = [
+pub(crate) const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -761,12 +804,9 @@ fn worst_figure(path: &Path, records: &Records, metric: Metric) -> Result<(), Pi
     )
 }
 
-/// (iteration, mean weights of groups 0–7) per estimator iteration.
-type WeightLog = Vec<(u64, Vec<f64>)>;
-
-/// The estimator's per-iteration mean mixture weights: the scheduler's `training.csv` (columns
-/// `iteration` and `w0`…`w7`), from stage 2 and, when present, the co-trained run.
-fn estimator_log(out: &Path) -> Result<Vec<(String, WeightLog)>, PipelineError> {
+/// The estimator's per-iteration rows: the scheduler's `training.csv` (its objective
+/// `mean_reward_s` and mean weights `w0`…`w7`), from stage 2 and, when present, the co-trained run.
+fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<TrainingRow>)>, PipelineError> {
     let mut logs = Vec::new();
     for (label, path) in [
         ("stage 2", out.join("estimator/checkpoints/training.csv")),
@@ -782,27 +822,96 @@ fn estimator_log(out: &Path) -> Result<Vec<(String, WeightLog)>, PipelineError> 
         };
         let mut rows = Vec::new();
         for row in csv::Reader::from_path(&path).map_err(bad)?.deserialize::<TrainingRow>() {
-            let row = row.map_err(bad)?;
-            rows.push((row.iteration, row.weights().to_vec()));
+            rows.push(row.map_err(bad)?);
         }
         logs.push((label.to_owned(), rows));
     }
     Ok(logs)
 }
 
-fn weights_figure(path: &Path, logs: &[(String, WeightLog)]) -> Result<(), PipelineError> {
+fn weights_figure(path: &Path, logs: &[(String, Vec<TrainingRow>)]) -> Result<(), PipelineError> {
     let Some((_, rows)) = logs.first() else {
         return chart(path, "CB-WCE mean mixture weights (no training log found)", "iteration", "weight", &[]);
     };
-    let k = rows.iter().map(|r| r.1.len()).max().unwrap_or(0);
-    let lines: Vec<Line> = (0..k)
+    let lines: Vec<Line> = (0..plumbing::events::MIXED_GROUPS)
         .map(|j| Line {
             label: format!("group {j}"),
-            points: rows.iter().filter_map(|(it, w)| w.get(j).map(|&x| (*it as f64, x))).collect(),
+            points: rows.iter().map(|r| (r.iteration as f64, r.weights()[j])).collect(),
             band: None,
         })
         .collect();
     chart(path, "CB-WCE mean mixture weights over its training (stage 2)", "iteration", "mean weight", &lines)
+}
+
+/// The estimator's objective (mean window reward of each iteration's fresh decisions) per
+/// iteration, one line per training log.
+fn objective_figure(path: &Path, logs: &[(String, Vec<TrainingRow>)]) -> Result<(), PipelineError> {
+    let lines: Vec<Line> = logs
+        .iter()
+        .map(|(label, rows)| Line {
+            label: label.clone(),
+            points: rows.iter().map(|r| (r.iteration as f64, r.mean_reward_s)).collect(),
+            band: None,
+        })
+        .collect();
+    chart(path, "CB-WCE objective: mean window reward per iteration", "iteration", "window reward (veh·s)", &lines)
+}
+
+/// Means of `values` over four consecutive quarters (the last ones take the remainder);
+/// `None` with fewer than four values.
+pub fn quarter_means(values: &[f64]) -> Option<[f64; 4]> {
+    let n = values.len();
+    if n < 4 {
+        return None;
+    }
+    let bound = |q: usize| q * n / 4;
+    let mut out = [0.0; 4];
+    for (q, m) in out.iter_mut().enumerate() {
+        let part = &values[bound(q)..bound(q + 1)];
+        *m = part.iter().sum::<f64>() / part.len() as f64;
+    }
+    Some(out)
+}
+
+/// The estimator's objective by quarter of its iterations, and how far the last quarter is
+/// from the best (a collapse shows as a last quarter well below the best).
+fn estimator_section(md: &mut String, logs: &[(String, Vec<TrainingRow>)]) {
+    if logs.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "## CB-WCE training\n\nObjective = mean window reward of an iteration's fresh decisions (the \
+         estimator maximises it); by quarter of the iterations. `fig-estimator-objective.png` and \
+         `fig-estimator-weights.png` show it and the mean weights per iteration.\n\n\
+         | log | iterations | Q1 | Q2 | Q3 | Q4 | last vs best quarter | final mean weights (w0…w7) |\n\
+         |---|---:|---:|---:|---:|---:|---:|---|"
+    );
+    for (label, rows) in logs {
+        let objective: Vec<f64> = rows.iter().map(|r| r.mean_reward_s).collect();
+        let last = rows
+            .last()
+            .map_or(String::new(), |r| r.weights().iter().map(|w| format!("{w:.2}")).collect::<Vec<_>>().join(" "));
+        match quarter_means(&objective) {
+            Some(q) => {
+                let best = q.iter().copied().fold(f64::MIN, f64::max);
+                let gap = 100.0 * (q[3] - best) / best.abs().max(f64::MIN_POSITIVE);
+                let _ = writeln!(
+                    md,
+                    "| {label} | {} | {:.0} | {:.0} | {:.0} | {:.0} | {gap:+.1} % | {last} |",
+                    rows.len(),
+                    q[0],
+                    q[1],
+                    q[2],
+                    q[3]
+                );
+            }
+            None => {
+                let _ = writeln!(md, "| {label} | {} | | | | | (fewer than 4 iterations) | {last} |", rows.len());
+            }
+        }
+    }
+    md.push('\n');
 }
 
 fn training_figure(path: &Path, out: &Path) -> Result<(), PipelineError> {
@@ -861,6 +970,7 @@ mod tests {
             series_every_s: 10,
             queue_series: vec![queue],
             speed_series: vec![5.0],
+            intersection_queue: Vec::new(),
         }
     }
 
@@ -917,5 +1027,37 @@ mod tests {
         state_table(&mut state, &r, &order);
         assert!(state.contains("| marl | 0 | 4.00 | 5.00 | 10.0 | 0.0 | 60.0 | 30.0 | 1.0 j |"), "{state}");
         assert!(ranking_sentence(&[]).is_empty());
+    }
+
+    #[test]
+    fn quarters_split_the_iterations_in_order_and_the_section_reports_the_gap_to_the_best() {
+        assert_eq!(quarter_means(&[1.0, 2.0, 3.0]), None);
+        assert_eq!(quarter_means(&[1.0, 2.0, 3.0, 4.0]), Some([1.0, 2.0, 3.0, 4.0]));
+        // 6 values: quarters of 1, 2, 1, 2 (bounds 0, 1, 3, 4, 6).
+        assert_eq!(quarter_means(&[1.0, 2.0, 4.0, 5.0, 6.0, 8.0]), Some([1.0, 3.0, 5.0, 7.0]));
+        let row = |iteration: u64, objective: f64| TrainingRow {
+            iteration,
+            tuples: 8,
+            trained_on: 8,
+            mean_reward_s: objective,
+            w0: 0.5,
+            w1: 0.5,
+            w2: 0.0,
+            w3: 0.0,
+            w4: 0.0,
+            w5: 0.0,
+            w6: 0.0,
+            w7: 0.0,
+            entropy: 0.0,
+            loss: 0.0,
+            reward_mean_s: 0.0,
+            reward_std_s: 0.0,
+            grad_norm: 0.0,
+        };
+        // Best quarter 200 (Q2), last quarter 150: 25 % below it.
+        let rows = vec![row(1, 100.0), row(2, 200.0), row(3, 180.0), row(4, 150.0)];
+        let mut md = String::new();
+        estimator_section(&mut md, &[("stage 2".into(), rows)]);
+        assert!(md.contains("| stage 2 | 4 | 100 | 200 | 180 | 150 | -25.0 % | 0.50 0.50 0.00"), "{md}");
     }
 }
