@@ -10,6 +10,8 @@
 //!     optimizer.bpk           Adam's state, keyed by parameter id
 //!     learner.json            policy version, update and sample counters, learner RNG state
 //!     driver.json             the driver's own state (environments, driver RNG, step counter)
+//!     anchor.bpk              the frozen anchor policy's parameters, when the run has one
+//!                             (`ppo.anchor_coef`)
 //! ```
 //!
 //! A checkpoint is written into `ROOT/.update-…​.tmp/` and published atomically by
@@ -36,6 +38,7 @@ use crate::ppo::{Counters, PpoLearner};
 const FORMAT_VERSION: u32 = 1;
 const OPTIMIZER_FILE: &str = "optimizer.bpk";
 const DRIVER_FILE: &str = "driver.json";
+const ANCHOR_FILE: &str = "anchor.bpk";
 
 /// The learner's small state, as stored in `learner.json`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -81,6 +84,11 @@ pub fn save(root: &Path, learner: &PpoLearner, config_toml: &str, driver_json: &
     let optim_path = tmp.join(OPTIMIZER_FILE);
     let optim_bytes = learner.optimizer().into_bytes().map_err(record_err(&optim_path))?;
     write_synced(&optim_path, &optim_bytes)?;
+    if let Some(anchor) = learner.anchor() {
+        let anchor_path = tmp.join(ANCHOR_FILE);
+        let anchor_bytes = anchor.clone().into_record().into_bytes().map_err(record_err(&anchor_path))?;
+        write_synced(&anchor_path, &anchor_bytes)?;
+    }
     let state =
         LearnerState { format_version: FORMAT_VERSION, counters: learner.counters(), rng: learner.rng().state() };
     let state_path = tmp.join(LEARNER_FILE);
@@ -121,5 +129,26 @@ pub fn load_learner(dir: &Path, model_config: ModelConfig, ppo: PpoConfig) -> Re
     let optim_path = dir.join(OPTIMIZER_FILE);
     let optim_record = OptimizerRecord::from_bytes(read_bytes(&optim_path)?)
         .map_err(|source| CheckpointError::Record { path: optim_path.clone(), source })?;
-    PpoLearner::from_parts(model_config, ppo, model_record, optim_record, Rng::from_state(state.rng), state.counters)
+    let anchor_path = dir.join(ANCHOR_FILE);
+    let anchor = if anchor_path.is_file() {
+        let record = ModuleRecord::from_bytes(read_bytes(&anchor_path)?)
+            .map_err(|source| CheckpointError::Record { path: anchor_path.clone(), source })?;
+        // The initial weights are overwritten by the record, so their RNG stream is throw-away.
+        let anchor = model_config.init(&burn::prelude::Device::flex(), &mut Rng::seed_from_u64(0));
+        Some(anchor.try_load_record(record)?)
+    } else {
+        None
+    };
+    let mut learner = PpoLearner::from_parts(
+        model_config,
+        ppo,
+        model_record,
+        optim_record,
+        Rng::from_state(state.rng),
+        state.counters,
+    )?;
+    if let Some(anchor) = anchor {
+        learner.set_anchor(anchor);
+    }
+    Ok(learner)
 }

@@ -72,6 +72,14 @@ pub struct PpoConfig {
     /// updates, which have no surrogate to keep within a trust region), instead of the
     /// schedule's. None: the schedule's.
     pub demonstration_learning_rate: Option<f64>,
+    /// Weight of the anchor term `KL(π_anchor(·|o) ‖ π(·|o))`, averaged over the samples that
+    /// could act, where π_anchor is a frozen copy of the weights the run started from (`learner
+    /// serve-train --init`: the baseline that DR-MARL fine-tunes; kept in the checkpoint as
+    /// `anchor.bpk`). It holds the fine-tuned policy near the baseline on every state it visits,
+    /// so that training on the estimator's mixtures does not trade away traffic no training step
+    /// sees. 0: no anchor term (an `--init` run still reports its KL to the checkpoint it
+    /// started from, as `anchor_kl`).
+    pub anchor_coef: f64,
 }
 
 impl Default for PpoConfig {
@@ -100,6 +108,7 @@ impl Default for PpoConfig {
             bc_decay_from_update: 0,
             bc_decay_to_update: 0,
             demonstration_learning_rate: None,
+            anchor_coef: 0.0,
         }
     }
 }
@@ -140,6 +149,7 @@ impl PpoConfig {
         }
         positive("ppo.adam_epsilon", self.adam_epsilon)?;
         non_negative("ppo.bc_coef", self.bc_coef)?;
+        non_negative("ppo.anchor_coef", self.anchor_coef)?;
         if let Some(lr) = self.demonstration_learning_rate {
             positive("ppo.demonstration_learning_rate", lr)?;
         }

@@ -30,8 +30,8 @@ pub struct Counters {
     pub samples_trained: u64,
 }
 
-/// The PPO learner: the network with autodiff, its Adam state, an RNG for minibatch shuffles and
-/// the counters.
+/// The PPO learner: the network with autodiff, its Adam state, an RNG for minibatch shuffles,
+/// the counters, and the frozen anchor policy when `ppo.anchor_coef` is set.
 pub struct PpoLearner {
     ppo: PpoConfig,
     model_config: ModelConfig,
@@ -40,6 +40,8 @@ pub struct PpoLearner {
     optim: ModuleOptimizer,
     rng: Rng,
     counters: Counters,
+    /// The weights the run started from, without autodiff (see `PpoConfig::anchor_coef`).
+    anchor: Option<ActorCritic>,
 }
 
 /// The flattened samples of one update (structure of arrays), in trajectory/step/agent order.
@@ -76,6 +78,7 @@ struct Sums {
     clip_fraction: f64,
     grad_norm: f64,
     bc_loss: f64,
+    anchor_kl: f64,
 }
 
 impl PpoLearner {
@@ -87,7 +90,7 @@ impl PpoLearner {
         let mut rng = Rng::seed_from_u64(seed);
         let model = model_config.init(&device, &mut rng);
         let optim = adam(&ppo);
-        Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default() })
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default(), anchor: None })
     }
 
     /// Rebuilds a learner from checkpointed parts (see [`crate::checkpoint`]).
@@ -106,7 +109,23 @@ impl PpoLearner {
         let model = model_config.init(&device, &mut Rng::seed_from_u64(0));
         let model = model.try_load_record(model_record)?;
         let optim = adam(&ppo).load_record(optim_record);
-        Ok(Self { ppo, model_config, device, model, optim, rng, counters })
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters, anchor: None })
+    }
+
+    /// Freezes the current weights as the anchor policy (what `--init` does: the anchor is the
+    /// checkpoint the run fine-tunes). With `ppo.anchor_coef` 0 its KL is only measured.
+    pub fn anchor_to_current(&mut self) {
+        self.anchor = Some(self.model.valid());
+    }
+
+    /// Sets the anchor policy (a checkpoint's `anchor.bpk`, see [`crate::checkpoint`]).
+    pub(crate) fn set_anchor(&mut self, anchor: ActorCritic) {
+        self.anchor = Some(anchor);
+    }
+
+    /// The frozen anchor policy, if any.
+    pub fn anchor(&self) -> Option<&ActorCritic> {
+        self.anchor.as_ref()
     }
 
     /// The PPO hyperparameters.
@@ -181,6 +200,11 @@ impl PpoLearner {
         stats.explained_variance = explained_variance(&flat.values, &flat.returns);
         stats.expert_agreement = self.expert_agreement(&flat)?;
 
+        // An anchored run without a loaded anchor anchors to the weights it starts from.
+        if self.ppo.anchor_coef > 0.0 && self.anchor.is_none() {
+            self.anchor_to_current();
+        }
+
         // 4. Epochs × minibatches.
         let lr = stats.learning_rate;
         let samples = flat.len();
@@ -211,6 +235,7 @@ impl PpoLearner {
         stats.clip_fraction = sums.clip_fraction / n;
         stats.grad_norm = sums.grad_norm / n;
         stats.bc_loss = sums.bc_loss / n;
+        stats.anchor_kl = self.anchored().then_some(sums.anchor_kl / n);
         self.counters.updates += 1;
         self.counters.policy_version += 1;
         self.counters.samples_trained += samples as u64;
@@ -364,6 +389,22 @@ impl PpoLearner {
         Ok(Some(agree as f64 / rows.len() as f64))
     }
 
+    /// The learner has an anchor policy: its KL is measured, and trained on when
+    /// `ppo.anchor_coef` is positive.
+    fn anchored(&self) -> bool {
+        self.anchor.is_some()
+    }
+
+    /// The anchor policy's log-probabilities of the `b` observations `obs`, as a constant on the
+    /// training device (`[b, A]`); None without an anchor.
+    fn anchor_log_probs(&self, obs: &[f32], b: usize) -> Option<Tensor<2>> {
+        let anchor = self.anchor.as_ref()?;
+        let inner = Device::flex();
+        let obs = Tensor::<2>::from_data(TensorData::new(obs.to_vec(), [b, self.model_config.obs_dim]), &inner);
+        let log_probs = log_softmax(anchor.logits(obs), 1).into_data();
+        Some(Tensor::<2>::from_data(log_probs, &self.device))
+    }
+
     /// One gradient step on the samples `idx` of `flat`, with cloning weight `bc_coef` on the
     /// samples the policy chose. Returns the minibatch's approximate KL.
     fn minibatch_step(
@@ -419,6 +460,7 @@ impl PpoLearner {
             normalize_masked(&mut advantages, &pg_mask);
         }
 
+        let anchor_log_probs = self.anchor_log_probs(&obs, b);
         let tensor1 = |xs: Vec<f32>| Tensor::<1>::from_data(TensorData::new(xs, [b]), device);
         let obs = Tensor::<2>::from_data(TensorData::new(obs, [b, obs_dim]), device); // [b, obs_dim]
         let critic_in = Tensor::<2>::from_data(TensorData::new(critic_in, [b, critic_dim]), device);
@@ -447,11 +489,20 @@ impl PpoLearner {
         let pg_loss =
             clipped_policy_loss(new_log_probs.clone(), old_log_probs_t, tensor1(advantages), pg_mask_t, pg_count, clip);
         let v_loss = value_loss(new_values, tensor1(old_values), tensor1(returns), self.ppo.clip_vloss.then_some(clip));
-        let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t, mask_count);
+        let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t.clone(), mask_count);
         let bc_loss = masked_mean(expert_log_probs.clone().neg(), bc_weight_t, expert_rows.len() as f32);
-        let loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
+        let mut loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
             + v_loss.clone().mul_scalar(self.ppo.vf_coef)
             + bc_loss;
+        // The anchor term: KL(π_anchor ‖ π) = Σ_a π_anchor(a) (log π_anchor(a) − log π(a)) per
+        // sample that could act (forced clearance actions carry no choice to hold).
+        let anchor_kl = anchor_log_probs.map(|anchor_lp| {
+            let per_sample = (anchor_lp.clone().exp() * (anchor_lp - log_probs.clone())).sum_dim(1).squeeze_dim(1); // [b]
+            masked_mean(per_sample, mask_t, mask_count)
+        });
+        if let Some(kl) = anchor_kl.as_ref().filter(|_| self.ppo.anchor_coef > 0.0) {
+            loss = loss + kl.clone().mul_scalar(self.ppo.anchor_coef);
+        }
 
         let loss_value = f64::from(loss.clone().into_scalar::<f32>());
         if !loss_value.is_finite() {
@@ -489,6 +540,9 @@ impl PpoLearner {
                 .map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
             let ce: f64 = expert_rows.iter().map(|&(row, _)| -f64::from(expert_lp[row])).sum();
             sums.bc_loss += ce / expert_rows.len() as f64;
+        }
+        if let Some(kl) = anchor_kl {
+            sums.anchor_kl += f64::from(kl.into_scalar::<f32>());
         }
         sums.minibatches += 1;
         sums.policy_loss += f64::from(pg_loss.into_scalar::<f32>());

@@ -1,6 +1,7 @@
 //! Properties of the PPO update: stale data is dropped and counted, clearance-interval samples do
 //! not move the policy, and the update is deterministic for a seed.
 
+use burn::module::Module;
 use learner::bench::{BenchSizes, synthetic_batch};
 use learner::config::PpoConfig;
 use learner::ppo::PpoLearner;
@@ -248,4 +249,72 @@ fn a_batch_of_demonstrations_takes_the_demonstration_learning_rate() {
         "the schedule again: {}",
         stats.learning_rate
     );
+}
+
+/// Mean KL(p ‖ q) over the observations of `batch`, of two networks' action distributions.
+fn mean_kl(
+    p: &policy::model::ActorCritic,
+    q: &policy::model::ActorCritic,
+    batch: &RolloutBatch,
+    obs_dim: usize,
+) -> f64 {
+    use burn::prelude::*;
+    use burn::tensor::activation::log_softmax;
+    let obs: Vec<f32> = batch.trajectories.iter().flat_map(|t| t.observations.iter().copied()).collect();
+    let rows = obs.len() / obs_dim;
+    let device = Device::flex();
+    let log_probs = |m: &policy::model::ActorCritic| -> Vec<f32> {
+        let x = Tensor::<2>::from_data(TensorData::new(obs.clone(), [rows, obs_dim]), &device);
+        log_softmax(m.logits(x), 1).into_data().try_into_vec::<f32>().expect("f32 logits")
+    };
+    let (lp, lq) = (log_probs(p), log_probs(q));
+    let kl: f64 = lp.iter().zip(&lq).map(|(&a, &b)| f64::from(a).exp() * f64::from(a - b)).sum();
+    kl / rows as f64
+}
+
+#[test]
+fn the_anchor_holds_the_policy_near_the_weights_it_started_from() {
+    let (model, ppo, sizes) = small();
+    let ppo = PpoConfig { learning_rate: 3e-3, anneal_lr: false, update_epochs: 8, ..ppo };
+    let batch = synthetic_batch(&model, &sizes, &mut Rng::seed_from_u64(8));
+    let train = |anchor_coef: f64, measure: bool| {
+        let mut learner = PpoLearner::new(model.clone(), PpoConfig { anchor_coef, ..ppo.clone() }, 5).expect("valid");
+        if measure {
+            learner.anchor_to_current();
+        }
+        let start = learner.model().valid();
+        let mut reported = Vec::new();
+        for _ in 0..6 {
+            let version = learner.counters().policy_version;
+            reported.push(learner.update(&with_version(batch.clone(), version)).expect("update").anchor_kl);
+        }
+        let drift = mean_kl(&start, &learner.model().valid(), &batch, model.obs_dim);
+        (learner, drift, reported)
+    };
+    let (free_learner, free, reported) = train(0.0, false);
+    assert!(reported.iter().all(Option::is_none), "no anchor, no anchor KL: {reported:?}");
+    // An anchor with weight 0 (what `--init` sets up) only measures: the same weights as without.
+    let (measured, _, measured_kl) = train(0.0, true);
+    assert_eq!(parameter_values(measured.model()), parameter_values(free_learner.model()));
+    let last = measured_kl[5].expect("a measuring anchor reports its KL");
+    assert!((last - free).abs() < 0.5 * free, "the reported KL tracks the drift: {last} vs {free}");
+    let (anchored, held, reported) = train(5.0, false);
+    let reported: Vec<f64> = reported.into_iter().map(|kl| kl.expect("an anchored update reports its KL")).collect();
+    // The first minibatch of the first update starts at the anchor (KL 0); later ones have moved.
+    assert!(reported.iter().all(|kl| kl.is_finite() && *kl >= 0.0), "{reported:?}");
+    assert!(reported[5] > 0.0, "the policy moves away from the anchor at all: {reported:?}");
+    assert!(free > 0.01, "six updates at a high learning rate move a free policy: KL {free}");
+    assert!(held < 0.5 * free, "the anchor holds the policy: KL {held} anchored vs {free} free");
+
+    // The anchor survives a checkpoint: the reloaded learner keeps the weights it started from,
+    // not its current ones.
+    let tmp = tempfile::tempdir().expect("a temporary directory");
+    let dir = learner::checkpoint::save(tmp.path(), &anchored, "", "{}").expect("checkpoint");
+    let anchored_ppo = PpoConfig { anchor_coef: 5.0, ..ppo };
+    let reloaded = learner::checkpoint::load_learner(&dir, model.clone(), anchored_ppo).expect("reload");
+    let original = anchored.anchor().expect("anchored");
+    assert_eq!(parameter_values(reloaded.anchor().expect("the anchor is reloaded")), parameter_values(original));
+    assert_ne!(parameter_values(original), parameter_values(&reloaded.model().valid()));
+    let fresh = PpoLearner::new(model, PpoConfig::default(), 5).expect("valid");
+    assert_eq!(parameter_values(original), parameter_values(&fresh.model().valid()), "the anchor is the start");
 }

@@ -279,6 +279,11 @@ pub struct UpdateStats {
     /// action under the policy that receives the batch is the expert's: measured before the
     /// update's first step, so on decisions the policy was not trained on. None without an expert.
     pub expert_agreement: Option<f64>,
+    /// `KL(π_anchor ‖ π)` over the samples that could act, mean over minibatches, measured before
+    /// each step: how far the policy is from the checkpoint an `--init` run started from (trained
+    /// on with weight `ppo.anchor_coef`). None without an anchor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor_kl: Option<f64>,
 }
 
 /// What one iteration did. Also one row of `training.csv` (see `scheduler::checkpoint`).

@@ -243,6 +243,12 @@ pub struct DrMarlStage {
     /// the baseline learned, and unseen traffic like group 8, for the worst case. 0: the paper.
     #[serde(default)]
     pub even_share: f64,
+    /// Weight of the anchor term `KL(π_baseline ‖ π)` in the fine-tuning loss (the learner's
+    /// `ppo.anchor_coef`, anchored to the baseline checkpoint): the second guard, which holds the
+    /// policy near the baseline on every state it visits, not only on even-demand windows.
+    /// 0: the paper (no anchor).
+    #[serde(default)]
+    pub anchor_coef: f64,
 }
 
 /// Stage 4: evaluation.
@@ -379,6 +385,9 @@ impl PipelineConfig {
         }
         if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
             return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
+        }
+        if !(self.dr_marl.anchor_coef.is_finite() && self.dr_marl.anchor_coef >= 0.0) {
+            return Err("`dr_marl.anchor_coef` must be a finite number, 0 or more".to_owned());
         }
         if !(0.0..1.0).contains(&self.dr_marl.even_share) {
             return Err("`dr_marl.even_share` must be in [0, 1)".to_owned());

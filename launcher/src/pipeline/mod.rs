@@ -277,6 +277,7 @@ impl Pipeline {
         if fine_tune {
             learner.ppo.anneal_lr = false;
             learner.ppo.learning_rate = self.config.dr_marl.learning_rate.unwrap_or(learner.ppo.learning_rate);
+            learner.ppo.anchor_coef = self.config.dr_marl.anchor_coef;
         }
         learner.service.rollouts_per_update = rollouts;
         learner.service.max_episode_steps = learner.service.max_episode_steps.max(horizon);
@@ -383,8 +384,12 @@ impl Pipeline {
                 Some(a) => format!(" | agrees with max-pressure {:.1} %", 100.0 * a),
                 None => String::new(),
             };
+            let anchor = match stats.anchor_kl {
+                Some(kl) => format!(" | KL to the baseline {kl:.4}"),
+                None => String::new(),
+            };
             eprintln!(
-                "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1} | can act {:.3}{agreement}",
+                "[{stage}] {:>6.0} s | policy version {version}/{target} | {:.0} env steps/s | mean episode team reward {:.1} | can act {:.3}{agreement}{anchor}",
                 started.elapsed().as_secs_f64(),
                 update.env_steps_per_s,
                 update.mean_episode_reward,

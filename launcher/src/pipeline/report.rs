@@ -289,8 +289,10 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
     let _ = writeln!(
         md,
         "Estimator settings (`[estimator.settings]`): {settings}. DR-MARL windows given the even demand \
-         (`dr_marl.even_share`): {:.0} %.\n",
-        100.0 * config.dr_marl.even_share
+         (`dr_marl.even_share`): {:.0} %. Anchor to the baseline, the weight of KL(π_baseline ‖ π) in the \
+         fine-tuning loss (`dr_marl.anchor_coef`): {}.\n",
+        100.0 * config.dr_marl.even_share,
+        config.dr_marl.anchor_coef
     );
 }
 

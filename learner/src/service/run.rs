@@ -168,8 +168,12 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
                         .into());
                     }
                     let files = checkpoint::read_files(path)?;
-                    let learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
-                    tracing::info!(path = %files.path.display(), version = learner.counters().policy_version, "initialised");
+                    let mut learner = checkpoint::load_learner(&files.path, config.model.clone(), config.ppo.clone())?;
+                    // The anchor is the policy this run fine-tunes, not the one the checkpoint
+                    // itself may have been anchored to. With `ppo.anchor_coef` 0 it only
+                    // measures how far fine-tuning moves (`anchor_kl` in the update stats).
+                    learner.anchor_to_current();
+                    tracing::info!(path = %files.path.display(), version = learner.counters().policy_version, anchor_coef = config.ppo.anchor_coef, "initialised");
                     learner
                 }
                 None => PpoLearner::new(config.model.clone(), config.ppo.clone(), config.service.seed)?,
