@@ -249,6 +249,19 @@ pub struct DrMarlStage {
     /// 0: the paper (no anchor).
     #[serde(default)]
     pub anchor_coef: f64,
+    /// Actors of this stage (default: `run.actors`). With R rollouts per update and A actors
+    /// the learner updates about A / R times while one actor runs an episode, so the paper's 2
+    /// rollouts of 9600 s stay within `learner.ppo.max_policy_lag` only with few actors (see
+    /// [`PipelineConfig::validate`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actors: Option<usize>,
+}
+
+impl DrMarlStage {
+    /// The actors of the stage.
+    pub fn actors(&self, run: &RunConfig) -> usize {
+        self.actors.unwrap_or(run.actors)
+    }
 }
 
 /// Stage 4: evaluation.
@@ -386,6 +399,16 @@ impl PipelineConfig {
         if let Some(c) = self.evaluation.classical.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
             return Err(format!("`evaluation.classical` holds `{c}`; known: {}", CLASSICAL.join(", ")));
         }
+        if self.dr_marl.actors == Some(0) {
+            return Err("`dr_marl.actors` must be positive".to_owned());
+        }
+        let lag = self.learner.ppo.max_policy_lag;
+        for (stage, actors, rollouts) in [
+            ("baseline", self.run.actors, self.baseline.rollouts),
+            ("dr_marl", self.dr_marl.actors(&self.run), self.dr_marl.rollouts),
+        ] {
+            stale_by_design(stage, actors, rollouts, lag)?;
+        }
         if !(self.dr_marl.anchor_coef.is_finite() && self.dr_marl.anchor_coef >= 0.0) {
             return Err("`dr_marl.anchor_coef` must be a finite number, 0 or more".to_owned());
         }
@@ -443,6 +466,27 @@ impl PipelineConfig {
     }
 }
 
+/// Refuses a training stage whose actors and rollouts per update make the learner drop part of
+/// every episode as stale even when it keeps up. A actors run their episodes side by side and the
+/// learner updates once per R finished episodes, so it updates about A / R times while one
+/// episode runs: the steps an actor simulated more than `max_policy_lag` updates before its
+/// episode reached the learner (the first 1 − lag·R/A of it) would be simulated for nothing.
+fn stale_by_design(stage: &str, actors: usize, rollouts: usize, lag: u64) -> Result<(), String> {
+    let updates_per_episode = actors as f64 / rollouts.max(1) as f64;
+    if updates_per_episode <= lag as f64 {
+        return Ok(());
+    }
+    let actors_field = if stage == "baseline" { "run.actors".to_owned() } else { format!("{stage}.actors") };
+    Err(format!(
+        "`{actors_field}` ({actors}) with `{stage}.rollouts` ({rollouts}): the learner updates about {updates_per_episode:.1} \
+         times while one actor runs an episode, so about {:.0} % of every episode would be older than \
+         `learner.ppo.max_policy_lag` ({lag}) when it arrives and be dropped; use at most {} actors, more rollouts \
+         per update, or a larger lag",
+        100.0 * (1.0 - lag as f64 / updates_per_episode),
+        lag as usize * rollouts
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -467,6 +511,23 @@ mod tests {
         assert_eq!((paper.actor.obs_dim(), paper.actor.action_count()), (79, 8));
         assert_eq!((paper.baseline.init, paper.baseline.warmup_s), (BaselineInit::Scratch, 0));
         assert_eq!(paper.actor.min_green_s, Some(10));
+    }
+
+    #[test]
+    fn a_stage_that_drops_part_of_every_episode_as_stale_is_refused() {
+        let mut c = PipelineConfig::load(&root().join("configs/paper.toml")).unwrap();
+        c.dr_marl.actors = None; // the paper's 10 actors, 2 rollouts per update, lag 4
+        let error = c.validate().unwrap_err();
+        assert!(error.contains("`dr_marl.actors` (10)") && error.contains("`dr_marl.rollouts` (2)"), "{error}");
+        assert!(error.contains("about 5.0 times") && error.contains("about 20 %"), "{error}");
+        assert!(error.contains("at most 8 actors"), "{error}");
+        c.dr_marl.actors = Some(8);
+        c.validate().unwrap();
+        c.learner.ppo.max_policy_lag = 3;
+        assert!(c.validate().unwrap_err().contains("max_policy_lag` (3)"));
+        let mut c = PipelineConfig::load(&root().join("configs/paper.toml")).unwrap();
+        c.baseline.rollouts = 2;
+        assert!(c.validate().unwrap_err().contains("`run.actors` (10) with `baseline.rollouts` (2)"));
     }
 
     #[test]

@@ -282,7 +282,8 @@ impl Pipeline {
         learner.service.rollouts_per_update = rollouts;
         learner.service.max_episode_steps = learner.service.max_episode_steps.max(horizon);
         // Long episodes: fewer buffered streams and queued episodes keep the bound small.
-        learner.service.max_streams = learner.service.max_streams.min(self.config.run.actors.max(1) * 2);
+        let actors = self.config.run.actors.max(self.config.dr_marl.actors(&self.config.run));
+        learner.service.max_streams = learner.service.max_streams.min(actors.max(1) * 2);
         learner.service.queue_episodes = learner.service.queue_episodes.min(rollouts.max(2));
         let text = toml::to_string(&learner).map_err(|e| PipelineError::Report(e.to_string()))?;
         let path = self.dir(stage).join("learner.toml");
@@ -333,17 +334,18 @@ impl Pipeline {
         c
     }
 
-    /// Starts the stage's actors with `warmup_s` of warm-up before each episode; `extra` are
+    /// Starts the stage's `actors` with `warmup_s` of warm-up before each episode; `extra` are
     /// the train-worker arguments of the stage.
     fn start_actors(
         &self,
         cluster: &mut Cluster,
+        actors: usize,
         horizon: usize,
         warmup_s: usize,
         extra: &[&std::ffi::OsStr],
     ) -> Result<(), PipelineError> {
         let run = &self.config.run;
-        for i in 0..run.actors {
+        for i in 0..actors {
             let name = format!("actor-{i}");
             let mut c = self.actor_command();
             c.args(["train-worker", "--actor-id", &name]);
@@ -447,7 +449,7 @@ impl Pipeline {
                 ["--expert".as_ref(), "--demonstrate-until-version".as_ref(), demonstrate.as_ref()];
             actor_args.extend(expert);
         }
-        self.start_actors(&mut cluster, b.horizon_s, b.warmup_s, &actor_args)?;
+        self.start_actors(&mut cluster, self.config.run.actors, b.horizon_s, b.warmup_s, &actor_args)?;
         let reached = self.train_until(stage, &mut cluster, target, stop);
         let simulated = Self::finish(&mut cluster);
         Ok((reached?, simulated))
@@ -483,6 +485,7 @@ impl Pipeline {
         let scheduler = self.start_scheduler(&mut cluster, stop, &args)?;
         self.start_actors(
             &mut cluster,
+            self.config.run.actors,
             e.horizon_s,
             self.config.run.warmup_s,
             &["--frozen-policy".as_ref(), baseline.as_os_str(), "--scheduler".as_ref(), scheduler.as_ref()],
@@ -562,6 +565,7 @@ impl Pipeline {
         let scheduler = self.start_scheduler(&mut cluster, stop, &scheduler_args)?;
         self.start_actors(
             &mut cluster,
+            d.actors(&self.config.run),
             d.horizon_s,
             self.config.run.warmup_s,
             &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
