@@ -179,6 +179,11 @@ enum WorldCommand {
         /// every window's demand. Without it: the even baseline demand, no warm-up.
         #[arg(long)]
         scheduler: Option<String>,
+        /// Wall seconds a window boundary waits for the scheduler; past it the window runs on the
+        /// demand it has, the report stays in flight (retried), and the actor reports again once
+        /// the scheduler is back.
+        #[arg(long, default_value_t = 5.0)]
+        scheduler_patience_s: f64,
         /// Window length, simulated seconds (one scheduler report per window).
         #[arg(long, default_value_t = 600)]
         window_s: usize,
@@ -356,6 +361,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             episodes,
             scheduler,
+            scheduler_patience_s,
             window_s,
             warmup_s,
             warmup_demand,
@@ -371,6 +377,10 @@ fn main() -> anyhow::Result<()> {
         } => {
             anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
             anyhow::ensure!(window_s > 0, "--window-s must be positive");
+            anyhow::ensure!(
+                scheduler_patience_s.is_finite() && scheduler_patience_s > 0.0,
+                "--scheduler-patience-s must be a positive number of seconds"
+            );
             let token = plumbing::auth::Token::load(token_file.as_deref())?;
             let actor_id = actor_id.unwrap_or_else(|| match actor::worker::host::host_name() {
                 Ok(host) => format!("{host}-{}", std::process::id()),
@@ -386,6 +396,7 @@ fn main() -> anyhow::Result<()> {
                 chunk_steps,
                 seed,
                 scheduler,
+                scheduler_patience_s,
                 window_s,
                 warmup_s,
                 warmup_demand,

@@ -409,6 +409,12 @@ pub struct WorkerReport {
     pub scheduler_reports: u64,
     /// Scheduler calls retried.
     pub scheduler_retries: u64,
+    /// Windows that kept their demand because the scheduler had not answered in time.
+    #[serde(default)]
+    pub scheduler_unanswered: u64,
+    /// Scheduler replies that came after their window had passed (discarded).
+    #[serde(default)]
+    pub scheduler_late_replies: u64,
 }
 
 #[cfg(test)]

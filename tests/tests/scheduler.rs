@@ -1,7 +1,9 @@
 //! The scheduler on loopback with real processes: a `scheduler` in training mode fed by two real
 //! `actor train-worker --frozen-policy` processes on real SUMO, then frozen mode serving the
 //! estimator it wrote (health and metrics included), the refusal paths, an actor that retries
-//! until the scheduler is up, and a `kill -9` of an actor with an open decision.
+//! until the scheduler is up, and a `kill -9` of an actor with an open decision; then a
+//! `kill -9` of a training scheduler, which the actors run through and which resumes from its
+//! checkpoint.
 //!
 //! Needs the release binaries: `cargo build --release -p actor -p learner -p scheduler`
 //! (`make test` builds them as part of `cargo test --release --workspace`). The tests run one
@@ -219,7 +221,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert!(scheduler.drain().iter().any(|l| l.contains("\"checkpoint\"")));
 
     // 4. Frozen mode serves the checkpoint's estimator. An actor started before it retries its
-    // first report until the scheduler is up (the environment waits).
+    // first report until the scheduler is up (its windows run on meanwhile).
     let port = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port").local_addr().expect("addr").port();
     let listen = format!("127.0.0.1:{port}");
     let mut late =
@@ -274,4 +276,86 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     frozen.signal(libc::SIGTERM);
     assert!(frozen.wait_exit(Duration::from_secs(20)).expect("stops").success());
     eprintln!("scheduler process test: {:.1} s", started.elapsed().as_secs_f64());
+}
+
+#[test]
+fn a_killed_scheduler_does_not_stop_the_actors_and_training_resumes_from_its_checkpoint() {
+    let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
+    let policy = initial_policy(&dir);
+    let est = dir.join("estimator");
+    let est = est.to_str().expect("utf-8 path");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port").local_addr().expect("addr").port();
+    let listen = format!("127.0.0.1:{port}");
+    // Windows of 60 s pass in well under a second of wall time: a budget no test run reaches.
+    let training = ["--mode", "training", "--batch-tuples", "4", "--iterations", "100000", "--checkpoint-dir", est];
+    let (mut scheduler, url) = start_scheduler_on(&listen, &training);
+    // One long episode (100 windows of 60 s) per actor, so the kill lands inside an episode.
+    let extra = ["--metrics", "127.0.0.1:0", "--scheduler-patience-s", "1"];
+    let mut actors: Vec<(Child, String)> = ["steady-a", "steady-b"]
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let mut actor = start_actor_with(&url, &policy, name, 10 + i as u64, 6000, &extra);
+            let line = actor.wait_for_line("\"metrics\"", Duration::from_secs(10)).expect("a metrics line");
+            let v: serde_json::Value = serde_json::from_str(&line).expect("a JSON line");
+            let page = v["addr"].as_str().expect("an address").to_owned();
+            (actor, page)
+        })
+        .collect();
+    let before = wait_status(&url, Duration::from_secs(90), "2 checkpointed iterations from both actors", |s| {
+        s.iterations >= 2 && s.tuples_by_actor.len() == 2
+    });
+
+    // kill -9 mid-window: no clean stop, no final checkpoint.
+    scheduler.child.kill().expect("SIGKILL");
+    scheduler.child.wait().expect("reaped");
+    let killed_at = Instant::now();
+    let steps = |page: &str| sample(&scrape(page), "actor_env_steps_total");
+    let steps_at_kill: Vec<f64> = actors.iter().map(|(_, page)| steps(page)).collect();
+    for ((actor, page), at_kill) in actors.iter_mut().zip(&steps_at_kill) {
+        // The environment runs on: windows keep their demand, the report stays in flight.
+        poll_until(
+            Duration::from_secs(60),
+            "the actor to step on through 3 windows the scheduler did not answer",
+            || Some((steps(page), sample(&scrape(page), "actor_scheduler_unanswered_total"))),
+            |&(now, unanswered)| now >= at_kill + 180.0 && unanswered >= 3.0,
+        );
+        assert!(actor.child.try_wait().expect("status").is_none(), "the actor is still running");
+    }
+    let down_for = killed_at.elapsed();
+
+    // Back on the same address, training resumes from the newest checkpoint.
+    let (mut scheduler, url) = start_scheduler_on(&listen, &[&training[..], &["--estimator", est]].concat());
+    let resumed = status(&url);
+    assert_eq!(resumed.mode, "training");
+    // Every iteration is checkpointed before its status shows it.
+    assert!(resumed.iterations >= before.iterations, "{resumed:?} after {before:?}");
+    assert_eq!(resumed.estimator_version, resumed.iterations, "{resumed:?}");
+    let after = wait_status(&url, Duration::from_secs(90), "both actors' tuples and a new iteration", |s| {
+        s.iterations > resumed.iterations
+            && ["steady-a", "steady-b"].iter().all(|a| s.tuples_by_actor.get(*a).copied().unwrap_or(0) >= 1)
+    });
+    assert!(after.estimator_version > resumed.estimator_version, "{after:?}");
+    for (actor, _) in &mut actors {
+        actor.signal(libc::SIGTERM);
+        let exit = actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
+        assert!(exit.success(), "actor exit: {exit:?}");
+        let stopped = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
+        let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+        assert!(v["scheduler_unanswered"].as_u64().unwrap_or(0) >= 3, "{stopped}");
+        assert!(v["scheduler_retries"].as_u64().unwrap_or(0) >= 1, "{stopped}");
+        assert_eq!(v["partial_episodes"].as_u64(), Some(0), "no episode was abandoned: {stopped}");
+        assert_eq!(v["sumo_restarts"].as_u64(), Some(0), "{stopped}");
+    }
+    scheduler.signal(libc::SIGTERM);
+    assert!(scheduler.wait_exit(Duration::from_secs(20)).expect("stops").success());
+    eprintln!(
+        "scheduler down for {:.1} s; iterations {} before the kill, {} resumed, {} at the end",
+        down_for.as_secs_f64(),
+        before.iterations,
+        resumed.iterations,
+        after.iterations
+    );
 }

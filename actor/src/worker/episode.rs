@@ -31,7 +31,9 @@ use crate::env::{EnvError, Environment, World};
 use crate::rng::SplitMix64;
 use crate::scenarios::{ScenarioSet, TRAINING_GROUPS};
 use crate::signal::Phase;
-use crate::worker::mixtures::{Demand, MixtureClient, MixtureError, WindowAccumulator, WindowReport, random_mixture};
+use crate::worker::mixtures::{
+    Answer, Demand, MixtureClient, MixtureError, WindowAccumulator, WindowReport, random_mixture,
+};
 use crate::worker::{WarmupDemand, WorkerConfig, WorkerCounters, emit};
 
 /// Stream of the actor seed that draws the warm-up mixtures.
@@ -188,7 +190,8 @@ impl EnvThread {
     }
 
     /// Asks the scheduler (when there is one) and applies its demand; returns the decision id
-    /// and records the kind of demand in `demands`.
+    /// and records the kind of demand in `demands`. Unanswered (the scheduler is down), the
+    /// window keeps the demand it has under no decision (id 0), recorded as "kept".
     fn next_window(
         &self,
         env: &mut Environment,
@@ -197,7 +200,16 @@ impl EnvThread {
     ) -> Result<u64, EpisodeError> {
         let DemandSource::Scheduler { client, .. } = &self.demand else { return Ok(0) };
         let window = report.window_index;
-        let reply = client.ask(report)?;
+        let episode_end = report.episode_end;
+        let reply = match client.ask(report)? {
+            Answer::Reply(reply) => reply,
+            Answer::Unanswered => {
+                if !episode_end {
+                    demands.push("kept");
+                }
+                return Ok(0);
+            }
+        };
         match reply.demand {
             Demand::Baseline => demands.push("baseline"),
             Demand::Mixture(_) => demands.push("mixture"),

@@ -1,22 +1,32 @@
 //! The worker's side of the scheduler: window reports out, demand mixtures in (paper §3.3).
 //!
-//! The environment thread holds a [`MixtureClient`] and asks it synchronously at every window
-//! boundary ([`MixtureClient::ask`] blocks: the simulation waits for its next demand). An async
+//! The environment thread holds a [`MixtureClient`] and asks it at every window boundary
+//! ([`MixtureClient::ask`] waits up to the worker's patience for the next demand). An async
 //! task ([`serve_requests`]) makes the `ReportWindow` call; when the scheduler cannot be reached
 //! it retries the same report with exponential backoff (100 ms doubling to 5 s) until it answers
 //! or the worker stops, counting each retry in `scheduler_retries`. A refusal
 //! (INVALID_ARGUMENT, UNAUTHENTICATED, …) is not retried: the episode is abandoned.
 //!
+//! A scheduler that is down does not stop the simulation. When no reply comes within the
+//! patience the report stays in flight and the answer is [`Answer::Unanswered`]: the environment
+//! keeps the demand it has for the next window, under no decision (decision id 0). While that
+//! report is still unanswered, later window reports are not sent (their windows ran on a kept
+//! demand and no decision). When it is answered, its reply is for a window that has passed: it is
+//! discarded (`scheduler_late_replies`; the scheduler drops the decision it opened when it times
+//! out) and the next window's report goes out as usual. A scheduler restarted from its
+//! checkpoint (`--estimator`) thus gets reports again from the first window boundary after it
+//! is back.
+//!
 //! Wire types of the scheduler appear only in this file.
 
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, mpsc as std_mpsc};
 use std::time::Duration;
 
 use plumbing::auth::{BearerAuth, Token, client_interceptor};
 use proto::v1;
 use proto::v1::scheduler_client::SchedulerClient;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{mpsc, watch};
 use tonic::transport::Channel;
 
 use crate::worker::WorkerCounters;
@@ -60,26 +70,73 @@ pub enum MixtureError {
     Refused(String),
 }
 
-type Request = (WindowReport, oneshot::Sender<Result<MixtureReply, MixtureError>>);
+type ReplySender = std_mpsc::SyncSender<Result<MixtureReply, MixtureError>>;
+type ReplyReceiver = std_mpsc::Receiver<Result<MixtureReply, MixtureError>>;
+type Request = (WindowReport, ReplySender);
+
+/// What [`MixtureClient::ask`] got.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Answer {
+    /// The scheduler's reply to this report.
+    Reply(MixtureReply),
+    /// No reply within the patience (or an earlier report is still unanswered): keep the
+    /// current demand for the next window, under no decision.
+    Unanswered,
+}
 
 /// The environment thread's handle.
 pub struct MixtureClient {
     requests: mpsc::Sender<Request>,
+    /// How long a window boundary waits for the scheduler before the window runs on.
+    patience: Duration,
+    /// The reply channel of a report still in flight past its patience.
+    pending: Mutex<Option<ReplyReceiver>>,
+    counters: Arc<WorkerCounters>,
 }
 
 impl MixtureClient {
-    /// Sends `report` and waits for the reply (blocking; call from the environment thread).
-    pub fn ask(&self, report: WindowReport) -> Result<MixtureReply, MixtureError> {
-        let (tx, rx) = oneshot::channel();
+    /// Sends `report` and waits up to the patience for the reply (blocking; call from the
+    /// environment thread). See the module doc for what happens while the scheduler is down.
+    pub fn ask(&self, report: WindowReport) -> Result<Answer, MixtureError> {
+        let mut pending = self.pending.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(rx) = pending.as_ref() {
+            match rx.try_recv() {
+                Err(std_mpsc::TryRecvError::Empty) => {
+                    self.counters.scheduler_unanswered.fetch_add(1, Ordering::Relaxed);
+                    return Ok(Answer::Unanswered);
+                }
+                Err(std_mpsc::TryRecvError::Disconnected) => return Err(MixtureError::Stopped),
+                Ok(Err(error)) => {
+                    *pending = None;
+                    return Err(error);
+                }
+                Ok(Ok(late)) => {
+                    tracing::info!(decision = late.decision_id, "the scheduler answered a past window; discarded");
+                    self.counters.scheduler_late_replies.fetch_add(1, Ordering::Relaxed);
+                    *pending = None;
+                }
+            }
+        }
+        let (tx, rx) = std_mpsc::sync_channel(1);
         self.requests.blocking_send((report, tx)).map_err(|_| MixtureError::Stopped)?;
-        rx.blocking_recv().map_err(|_| MixtureError::Stopped)?
+        match rx.recv_timeout(self.patience) {
+            Ok(reply) => reply.map(Answer::Reply),
+            Err(std_mpsc::RecvTimeoutError::Disconnected) => Err(MixtureError::Stopped),
+            Err(std_mpsc::RecvTimeoutError::Timeout) => {
+                tracing::warn!(patience = ?self.patience, "no reply from the scheduler; the window keeps its demand");
+                self.counters.scheduler_unanswered.fetch_add(1, Ordering::Relaxed);
+                *pending = Some(rx);
+                Ok(Answer::Unanswered)
+            }
+        }
     }
 }
 
-/// A client and its request queue, for [`serve_requests`].
-pub fn channel() -> (MixtureClient, mpsc::Receiver<Request>) {
+/// A client that waits up to `patience` per window, and its request queue, for
+/// [`serve_requests`].
+pub fn channel(patience: Duration, counters: Arc<WorkerCounters>) -> (MixtureClient, mpsc::Receiver<Request>) {
     let (requests, rx) = mpsc::channel(1);
-    (MixtureClient { requests }, rx)
+    (MixtureClient { requests, patience, pending: Mutex::new(None), counters }, rx)
 }
 
 fn from_wire(r: v1::MixtureReply) -> Result<MixtureReply, MixtureError> {

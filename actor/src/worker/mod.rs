@@ -38,7 +38,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Instant, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 use plumbing::auth::Token;
 use serde::Serialize;
@@ -64,6 +64,9 @@ pub struct WorkerConfig {
     pub seed: u64,
     /// The scheduler's URL; none: the even baseline demand, no warm-up.
     pub scheduler: Option<String>,
+    /// How long a window boundary waits for the scheduler's reply before the window runs on
+    /// the demand it has (wall seconds).
+    pub scheduler_patience_s: f64,
     /// Window length, simulated seconds (a report at every multiple).
     pub window_s: usize,
     /// Warm-up before each episode with a scheduler, simulated seconds (not in the trajectory).
@@ -134,6 +137,10 @@ pub struct WorkerCounters {
     pub scheduler_reports: AtomicU64,
     /// Report attempts retried because the scheduler was unreachable.
     pub scheduler_retries: AtomicU64,
+    /// Windows that ran on the demand they had because the scheduler had not answered.
+    pub scheduler_unanswered: AtomicU64,
+    /// Replies that came after their window had passed (discarded).
+    pub scheduler_late_replies: AtomicU64,
 }
 
 /// What one transport delivered.
@@ -204,6 +211,16 @@ impl WorkerCounters {
             "actor_scheduler_retries_total",
             "Window reports retried because the scheduler was unreachable.",
             load(&self.scheduler_retries),
+        );
+        page.counter(
+            "actor_scheduler_unanswered_total",
+            "Windows that kept their demand because the scheduler had not answered in time.",
+            load(&self.scheduler_unanswered),
+        );
+        page.counter(
+            "actor_scheduler_late_replies_total",
+            "Scheduler replies that came after their window had passed (discarded).",
+            load(&self.scheduler_late_replies),
         );
         page.finish()
     }
@@ -298,7 +315,8 @@ pub fn run(
             let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
             let channel =
                 runtime.block_on(async { plumbing::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
-            let (client, requests) = mixtures::channel();
+            let patience = Duration::from_secs_f64(config.scheduler_patience_s);
+            let (client, requests) = mixtures::channel(patience, counters.clone());
             (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
         }
         None => (DemandSource::Baseline, None),
@@ -422,5 +440,7 @@ pub fn run(
         policy_version: load(&c.policy_version),
         scheduler_reports: load(&c.scheduler_reports),
         scheduler_retries: load(&c.scheduler_retries),
+        scheduler_unanswered: load(&c.scheduler_unanswered),
+        scheduler_late_replies: load(&c.scheduler_late_replies),
     })
 }
