@@ -6,7 +6,7 @@ CARGO ?= cargo
 ABLATION_OUT ?= results/ablation
 .PHONY: ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
-## run: the paper's pipeline on the quick budget (configs/quick.toml, about 50 minutes on 2
+## run: the paper's pipeline on the quick budget (configs/quick.toml, 40 to 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
 ## controller on groups 0-8, and the report. Ctrl-C stops cleanly; `make run` again resumes.
 RUN_OUT ?= results/quick
