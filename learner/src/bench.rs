@@ -88,37 +88,24 @@ pub fn synthetic_batch(config: &ModelConfig, sizes: &BenchSizes, rng: &mut Rng) 
     RolloutBatch { trajectories }
 }
 
-/// Runs the benchmark and writes one JSON line per measurement to `out`.
-pub fn run(sizes: &BenchSizes, out: &mut impl Write) -> Result<(), LearnerError> {
+/// Runs the benchmark and writes one JSON line per measurement to `out`: `sizes.updates` timed
+/// updates for each count in `minibatches` (a fresh learner each), then the inference timings
+/// (with the last learner's policy).
+pub fn run(sizes: &BenchSizes, minibatches: &[usize], out: &mut impl Write) -> Result<(), LearnerError> {
     let model = ModelConfig::default();
-    let ppo = PpoConfig::default();
     let mut rng = Rng::seed_from_u64(1);
     let batch = synthetic_batch(&model, sizes, &mut rng);
-    let mut learner = PpoLearner::new(model.clone(), ppo.clone(), 1)?;
-    for update in 0..sizes.updates {
-        let start = Instant::now();
-        // The synthetic batch is from version 0; later updates would see it as stale, so every
-        // update uses a copy tagged with the learner's current version.
-        let mut fresh = batch.clone();
-        let version = learner.counters().policy_version;
-        for t in &mut fresh.trajectories {
-            t.policy_versions.iter_mut().for_each(|v| *v = version);
-        }
-        let stats = learner.update(&fresh)?;
-        let wall_s = start.elapsed().as_secs_f64();
-        let line = UpdateLine {
-            bench: "ppo_update",
-            update: update + 1,
-            samples: stats.samples,
-            obs_dim: model.obs_dim,
-            epochs: stats.epochs,
-            minibatches: ppo.num_minibatches,
-            wall_s,
-            samples_per_s_per_epoch: stats.samples as f64 * stats.epochs as f64 / wall_s,
-            approx_kl: stats.approx_kl,
-        };
-        writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
+    let mut last = None;
+    for &num_minibatches in minibatches {
+        let ppo = PpoConfig { num_minibatches, ..PpoConfig::default() };
+        let mut learner = PpoLearner::new(model.clone(), ppo, 1)?;
+        time_updates(&mut learner, &batch, sizes.updates, out)?;
+        last = Some(learner);
     }
+    let learner = match last {
+        Some(learner) => learner,
+        None => PpoLearner::new(model.clone(), PpoConfig::default(), 1)?,
+    };
 
     let policy: Policy = learner.policy();
     let obs: Vec<f32> = (0..sizes.agents * model.obs_dim).map(|_| rng.normal() as f32).collect();
@@ -147,5 +134,40 @@ pub fn run(sizes: &BenchSizes, out: &mut impl Write) -> Result<(), LearnerError>
         };
         writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
     }
+    Ok(())
+}
+
+/// Times `updates` updates of `learner` on `batch` and writes a line per update.
+fn time_updates(
+    learner: &mut PpoLearner,
+    batch: &RolloutBatch,
+    updates: usize,
+    out: &mut impl Write,
+) -> Result<(), LearnerError> {
+    for update in 0..updates {
+        let start = Instant::now();
+        // The synthetic batch is from version 0; later updates would see it as stale, so every
+        // update uses a copy tagged with the learner's current version.
+        let mut fresh = batch.clone();
+        let version = learner.counters().policy_version;
+        for t in &mut fresh.trajectories {
+            t.policy_versions.iter_mut().for_each(|v| *v = version);
+        }
+        let stats = learner.update(&fresh)?;
+        let wall_s = start.elapsed().as_secs_f64();
+        let line = UpdateLine {
+            bench: "ppo_update",
+            update: update + 1,
+            samples: stats.samples,
+            obs_dim: learner.model_config().obs_dim,
+            epochs: stats.epochs,
+            minibatches: learner.ppo_config().num_minibatches,
+            wall_s,
+            samples_per_s_per_epoch: stats.samples as f64 * stats.epochs as f64 / wall_s,
+            approx_kl: stats.approx_kl,
+        };
+        writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
+    }
+
     Ok(())
 }

@@ -90,6 +90,10 @@ pub struct BenchArgs {
     /// Inference calls to time per mode.
     #[arg(long, default_value_t = 20_000)]
     pub inference_calls: usize,
+    /// Minibatches per epoch to time the update with, one set of lines each (the traffic
+    /// configs use 32; CleanRL's default is 4).
+    #[arg(long, value_delimiter = ',', default_value = "32,8,4")]
+    pub minibatches: Vec<usize>,
 }
 
 /// Runs a parsed command, writing its JSON lines to stdout (logs go to stderr).
@@ -132,7 +136,13 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
                 updates: args.updates,
                 inference_calls: args.inference_calls,
             };
-            bench::run(&sizes, &mut out)?;
+            if args.minibatches.contains(&0) {
+                return Err(LearnerError::from(crate::error::ConfigError::Invalid {
+                    field: "--minibatches",
+                    reason: "every count must be positive".to_owned(),
+                }));
+            }
+            bench::run(&sizes, &args.minibatches, &mut out)?;
         }
         Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,
         Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,
