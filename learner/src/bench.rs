@@ -89,25 +89,20 @@ pub fn synthetic_batch(config: &ModelConfig, sizes: &BenchSizes, rng: &mut Rng) 
 }
 
 /// Runs the benchmark and writes one JSON line per measurement to `out`: `sizes.updates` timed
-/// updates for each count in `minibatches` (a fresh learner each), then the inference timings
-/// (with the last learner's policy).
+/// updates for each count in `minibatches` (a fresh learner each), then the inference timings.
 pub fn run(sizes: &BenchSizes, minibatches: &[usize], out: &mut impl Write) -> Result<(), LearnerError> {
     let model = ModelConfig::default();
     let mut rng = Rng::seed_from_u64(1);
     let batch = synthetic_batch(&model, sizes, &mut rng);
-    let mut last = None;
     for &num_minibatches in minibatches {
+        // `new` validates the count (`ppo.num_minibatches` must be positive).
         let ppo = PpoConfig { num_minibatches, ..PpoConfig::default() };
         let mut learner = PpoLearner::new(model.clone(), ppo, 1)?;
         time_updates(&mut learner, &batch, sizes.updates, out)?;
-        last = Some(learner);
     }
-    let learner = match last {
-        Some(learner) => learner,
-        None => PpoLearner::new(model.clone(), PpoConfig::default(), 1)?,
-    };
 
-    let policy: Policy = learner.policy();
+    // Inference costs the same for any weights of the network.
+    let policy: Policy = PpoLearner::new(model.clone(), PpoConfig::default(), 1)?.policy();
     let obs: Vec<f32> = (0..sizes.agents * model.obs_dim).map(|_| rng.normal() as f32).collect();
     for (mode, name) in [(ActionMode::Deterministic, "deterministic"), (ActionMode::Stochastic, "stochastic")] {
         // Warm-up calls are not timed.

@@ -123,32 +123,23 @@ pub fn load_learner(dir: &Path, model_config: ModelConfig, ppo: PpoConfig) -> Re
         }
         .into());
     }
-    let model_path = dir.join(MODEL_FILE);
-    let model_record = ModuleRecord::from_bytes(read_bytes(&model_path)?)
-        .map_err(|source| CheckpointError::Record { path: model_path.clone(), source })?;
+    let read_record = |path: &Path| -> Result<ModuleRecord, LearnerError> {
+        let record = ModuleRecord::from_bytes(read_bytes(path)?);
+        Ok(record.map_err(|source| CheckpointError::Record { path: path.to_path_buf(), source })?)
+    };
+    let model_record = read_record(&dir.join(MODEL_FILE))?;
     let optim_path = dir.join(OPTIMIZER_FILE);
     let optim_record = OptimizerRecord::from_bytes(read_bytes(&optim_path)?)
         .map_err(|source| CheckpointError::Record { path: optim_path.clone(), source })?;
     let anchor_path = dir.join(ANCHOR_FILE);
-    let anchor = if anchor_path.is_file() {
-        let record = ModuleRecord::from_bytes(read_bytes(&anchor_path)?)
-            .map_err(|source| CheckpointError::Record { path: anchor_path.clone(), source })?;
-        // The initial weights are overwritten by the record, so their RNG stream is throw-away.
-        let anchor = model_config.init(&burn::prelude::Device::flex(), &mut Rng::seed_from_u64(0));
-        Some(anchor.try_load_record(record)?)
-    } else {
-        None
-    };
-    let mut learner = PpoLearner::from_parts(
+    let anchor_record = anchor_path.is_file().then(|| read_record(&anchor_path)).transpose()?;
+    PpoLearner::from_parts(
         model_config,
         ppo,
         model_record,
         optim_record,
+        anchor_record,
         Rng::from_state(state.rng),
         state.counters,
-    )?;
-    if let Some(anchor) = anchor {
-        learner.set_anchor(anchor);
-    }
-    Ok(learner)
+    )
 }

@@ -136,12 +136,6 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
                 updates: args.updates,
                 inference_calls: args.inference_calls,
             };
-            if args.minibatches.contains(&0) {
-                return Err(LearnerError::from(crate::error::ConfigError::Invalid {
-                    field: "--minibatches",
-                    reason: "every count must be positive".to_owned(),
-                }));
-            }
             bench::run(&sizes, &args.minibatches, &mut out)?;
         }
         Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,

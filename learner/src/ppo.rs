@@ -93,12 +93,14 @@ impl PpoLearner {
         Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default(), anchor: None })
     }
 
-    /// Rebuilds a learner from checkpointed parts (see [`crate::checkpoint`]).
+    /// Rebuilds a learner from checkpointed parts (see [`crate::checkpoint`]), with its anchor
+    /// policy when the checkpoint has one.
     pub(crate) fn from_parts(
         model_config: ModelConfig,
         ppo: PpoConfig,
         model_record: burn::store::ModuleRecord,
         optim_record: burn::optim::OptimizerRecord,
+        anchor_record: Option<burn::store::ModuleRecord>,
         rng: Rng,
         counters: Counters,
     ) -> Result<Self, LearnerError> {
@@ -106,21 +108,18 @@ impl PpoLearner {
         ppo.validate()?;
         let device = Device::flex().autodiff();
         // The initial weights are overwritten by the record, so their RNG stream is throw-away.
-        let model = model_config.init(&device, &mut Rng::seed_from_u64(0));
-        let model = model.try_load_record(model_record)?;
+        let from_record =
+            |record, device: &Device| model_config.init(device, &mut Rng::seed_from_u64(0)).try_load_record(record);
+        let model = from_record(model_record, &device)?;
+        let anchor = anchor_record.map(|record| from_record(record, &Device::flex())).transpose()?;
         let optim = adam(&ppo).load_record(optim_record);
-        Ok(Self { ppo, model_config, device, model, optim, rng, counters, anchor: None })
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters, anchor })
     }
 
     /// Freezes the current weights as the anchor policy (what `--init` does: the anchor is the
     /// checkpoint the run fine-tunes). With `ppo.anchor_coef` 0 its KL is only measured.
     pub fn anchor_to_current(&mut self) {
         self.anchor = Some(self.model.valid());
-    }
-
-    /// Sets the anchor policy (a checkpoint's `anchor.bpk`, see [`crate::checkpoint`]).
-    pub(crate) fn set_anchor(&mut self, anchor: ActorCritic) {
-        self.anchor = Some(anchor);
     }
 
     /// The frozen anchor policy, if any.
@@ -235,7 +234,7 @@ impl PpoLearner {
         stats.clip_fraction = sums.clip_fraction / n;
         stats.grad_norm = sums.grad_norm / n;
         stats.bc_loss = sums.bc_loss / n;
-        stats.anchor_kl = self.anchored().then_some(sums.anchor_kl / n);
+        stats.anchor_kl = self.anchor.is_some().then_some(sums.anchor_kl / n);
         self.counters.updates += 1;
         self.counters.policy_version += 1;
         self.counters.samples_trained += samples as u64;
@@ -387,12 +386,6 @@ impl PpoLearner {
             })
             .count();
         Ok(Some(agree as f64 / rows.len() as f64))
-    }
-
-    /// The learner has an anchor policy: its KL is measured, and trained on when
-    /// `ppo.anchor_coef` is positive.
-    fn anchored(&self) -> bool {
-        self.anchor.is_some()
     }
 
     /// The anchor policy's log-probabilities of the `b` observations `obs`, as a constant on the

@@ -82,6 +82,17 @@ fn start_actor_with(scheduler: &str, policy: &Path, name: &str, seed: u64, horiz
     actor
 }
 
+/// Stops `actor` with SIGTERM, checks it exits cleanly, and returns its stop report (the line
+/// and its JSON).
+fn stop_actor(actor: &mut Child) -> (String, serde_json::Value) {
+    actor.signal(libc::SIGTERM);
+    let exit = actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
+    assert!(exit.success(), "actor exit: {exit:?}");
+    let stopped = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
+    let v = serde_json::from_str(&stopped).expect("JSON");
+    (stopped, v)
+}
+
 /// The scheduler's status (`integration_tests::cluster::scheduler_status`, no token).
 fn status(url: &str) -> v1::SchedulerStatus {
     cluster::scheduler_status(url).unwrap_or_else(|e| panic!("{e}"))
@@ -173,11 +184,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     assert!(log.starts_with("iteration,tuples,trained_on,mean_reward_s,w0,"), "{log}");
     assert!(log.lines().count() >= 3, "a header and two iterations: {log}");
     for actor in [&mut a, &mut b] {
-        actor.signal(libc::SIGTERM);
-        let exit = actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
-        assert!(exit.success(), "actor exit: {exit:?}");
-        let stopped = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
-        let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+        let (stopped, v) = stop_actor(actor);
         assert!(v["scheduler_reports"].as_u64().unwrap_or(0) >= 5, "{stopped}");
         assert_eq!(v["chunks"].as_u64(), Some(0), "a frozen-policy actor streams nothing: {stopped}");
     }
@@ -248,10 +255,7 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     wait_status(&url, Duration::from_secs(30), "the late actor's windows", |s| {
         s.tuples_by_actor.get("late").copied().unwrap_or(0) >= 2
     });
-    late.signal(libc::SIGTERM);
-    assert!(late.wait_exit(Duration::from_secs(20)).expect("stops").success());
-    let stopped = late.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
-    let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+    let (stopped, v) = stop_actor(&mut late);
     assert!(v["scheduler_retries"].as_u64().unwrap_or(0) >= 1, "{stopped}");
     let tuples_before = status(&url).tuples;
     let s = status(&url);
@@ -339,11 +343,7 @@ fn a_killed_scheduler_does_not_stop_the_actors_and_training_resumes_from_its_che
     });
     assert!(after.estimator_version > resumed.estimator_version, "{after:?}");
     for (actor, _) in &mut actors {
-        actor.signal(libc::SIGTERM);
-        let exit = actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
-        assert!(exit.success(), "actor exit: {exit:?}");
-        let stopped = actor.drain().iter().find(|l| l.contains("\"stopped\"")).cloned().expect("a stop report");
-        let v: serde_json::Value = serde_json::from_str(&stopped).expect("JSON");
+        let (stopped, v) = stop_actor(actor);
         assert!(v["scheduler_unanswered"].as_u64().unwrap_or(0) >= 3, "{stopped}");
         assert!(v["scheduler_retries"].as_u64().unwrap_or(0) >= 1, "{stopped}");
         assert_eq!(v["partial_episodes"].as_u64(), Some(0), "no episode was abandoned: {stopped}");
