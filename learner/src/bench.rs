@@ -1,12 +1,13 @@
 //! Timings on a paper-sized batch: a full PPO update on 10 rollouts × 900 steps × 9 agents
-//! (81 000 samples of 79 features) with the default config, and batch-9 inference latency.
+//! (81 000 samples of 79 features) with the default config, per gradient engine, thread count
+//! and minibatch count, and batch-9 inference latency.
 
 use std::io::Write;
 use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::config::PpoConfig;
+use crate::config::{GradientEngine, PpoConfig};
 use crate::error::LearnerError;
 use crate::ppo::PpoLearner;
 use policy::config::ModelConfig;
@@ -38,12 +39,14 @@ impl Default for BenchSizes {
 #[derive(Serialize)]
 struct UpdateLine {
     bench: &'static str,
+    gradients: GradientEngine,
+    threads: usize,
     update: usize,
     samples: usize,
     obs_dim: usize,
     epochs: usize,
     minibatches: usize,
-    wall_s: f64,
+    update_s: f64,
     samples_per_s_per_epoch: f64,
     approx_kl: f64,
 }
@@ -88,17 +91,34 @@ pub fn synthetic_batch(config: &ModelConfig, sizes: &BenchSizes, rng: &mut Rng) 
     RolloutBatch { trajectories }
 }
 
+/// What the update is timed with: every combination is one set of lines.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct UpdateGrid {
+    /// Gradient engines.
+    pub gradients: Vec<GradientEngine>,
+    /// Thread counts (used by the manual engine; autodiff is timed once, on one thread).
+    pub threads: Vec<usize>,
+    /// Minibatches per epoch.
+    pub minibatches: Vec<usize>,
+}
+
 /// Runs the benchmark and writes one JSON line per measurement to `out`: `sizes.updates` timed
-/// updates for each count in `minibatches` (a fresh learner each), then the inference timings.
-pub fn run(sizes: &BenchSizes, minibatches: &[usize], out: &mut impl Write) -> Result<(), LearnerError> {
+/// updates for each engine × thread count × minibatch count of `grid` (a fresh learner each),
+/// then the inference timings.
+pub fn run(sizes: &BenchSizes, grid: &UpdateGrid, out: &mut impl Write) -> Result<(), LearnerError> {
     let model = ModelConfig::default();
     let mut rng = Rng::seed_from_u64(1);
     let batch = synthetic_batch(&model, sizes, &mut rng);
-    for &num_minibatches in minibatches {
-        // `new` validates the count (`ppo.num_minibatches` must be positive).
-        let ppo = PpoConfig { num_minibatches, ..PpoConfig::default() };
-        let mut learner = PpoLearner::new(model.clone(), ppo, 1)?;
-        time_updates(&mut learner, &batch, sizes.updates, out)?;
+    for &gradients in &grid.gradients {
+        let threads: &[usize] = if gradients == GradientEngine::Autodiff { &[1] } else { &grid.threads };
+        for &threads in threads {
+            for &num_minibatches in &grid.minibatches {
+                // `new` validates the count (`ppo.num_minibatches` must be positive).
+                let ppo = PpoConfig { num_minibatches, gradients, threads, ..PpoConfig::default() };
+                let mut learner = PpoLearner::new(model.clone(), ppo, 1)?;
+                time_updates(&mut learner, &batch, sizes.updates, out)?;
+            }
+        }
     }
 
     // Inference costs the same for any weights of the network.
@@ -149,16 +169,19 @@ fn time_updates(
             t.policy_versions.iter_mut().for_each(|v| *v = version);
         }
         let stats = learner.update(&fresh)?;
-        let wall_s = start.elapsed().as_secs_f64();
+        let update_s = start.elapsed().as_secs_f64();
+        let ppo = learner.ppo_config();
         let line = UpdateLine {
             bench: "ppo_update",
+            gradients: ppo.gradients,
+            threads: if ppo.gradients == GradientEngine::Manual { ppo.gradient_threads() } else { 1 },
             update: update + 1,
             samples: stats.samples,
             obs_dim: learner.model_config().obs_dim,
             epochs: stats.epochs,
             minibatches: learner.ppo_config().num_minibatches,
-            wall_s,
-            samples_per_s_per_epoch: stats.samples as f64 * stats.epochs as f64 / wall_s,
+            update_s,
+            samples_per_s_per_epoch: stats.samples as f64 * stats.epochs as f64 / update_s,
             approx_kl: stats.approx_kl,
         };
         writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;

@@ -94,6 +94,13 @@ pub struct BenchArgs {
     /// configs use 32; CleanRL's default is 4).
     #[arg(long, value_delimiter = ',', default_value = "32,8,4")]
     pub minibatches: Vec<usize>,
+    /// Threads of the manual gradient engine, one set of lines each (default: 1 up to the
+    /// cores present).
+    #[arg(long, value_delimiter = ',')]
+    pub threads: Vec<usize>,
+    /// Gradient engines to time (`manual`, `autodiff`).
+    #[arg(long, value_delimiter = ',', default_value = "manual,autodiff")]
+    pub gradients: Vec<crate::config::GradientEngine>,
 }
 
 /// Runs a parsed command, writing its JSON lines to stdout (logs go to stderr).
@@ -136,7 +143,15 @@ pub fn run(cli: Cli, stop: &AtomicBool) -> Result<(), LearnerError> {
                 updates: args.updates,
                 inference_calls: args.inference_calls,
             };
-            bench::run(&sizes, &args.minibatches, &mut out)?;
+            let cores = std::thread::available_parallelism().map_or(1, usize::from);
+            let threads = if args.threads.is_empty() { (1..=cores).collect() } else { args.threads.clone() };
+            if let Some(&zero) = threads.iter().find(|&&t| t == 0) {
+                let reason = format!("{zero} is not a thread count (give 1 or more)");
+                return Err(policy::config::invalid("--threads", &reason).into());
+            }
+            let grid =
+                bench::UpdateGrid { gradients: args.gradients.clone(), threads, minibatches: args.minibatches.clone() };
+            bench::run(&sizes, &grid, &mut out)?;
         }
         Command::ServeTrain(args) => crate::service::run::serve_train(args, stop).map_err(std::io::Error::other)?,
         Command::Serve(args) => crate::service::run::serve_checkpoint(args, stop).map_err(std::io::Error::other)?,

@@ -80,6 +80,24 @@ pub struct PpoConfig {
     /// sees. 0: no anchor term (an `--init` run still reports its KL to the checkpoint it
     /// started from, as `anchor_kl`).
     pub anchor_coef: f64,
+    /// How minibatch gradients are computed: `manual` (the network's backward pass written out,
+    /// over blocks of rows on `threads` threads; `learner::backprop`) or `autodiff` (burn's
+    /// autodiff on one thread, the reference). Both give the same loss to float rounding.
+    pub gradients: GradientEngine,
+    /// Threads for `manual` gradients; 0: one per core the process may use. The result does not
+    /// depend on it (rows are summed in fixed blocks), so a resume may use another count.
+    pub threads: usize,
+}
+
+/// How the PPO update computes its minibatch gradients (`ppo.gradients`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum GradientEngine {
+    /// The tanh MLPs' backward pass by hand, multi-threaded (`learner::backprop`).
+    #[default]
+    Manual,
+    /// burn's autodiff, single-threaded.
+    Autodiff,
 }
 
 impl Default for PpoConfig {
@@ -109,6 +127,8 @@ impl Default for PpoConfig {
             bc_decay_to_update: 0,
             demonstration_learning_rate: None,
             anchor_coef: 0.0,
+            gradients: GradientEngine::Manual,
+            threads: 0,
         }
     }
 }
@@ -171,6 +191,11 @@ impl PpoConfig {
         }
         let frac = 1.0 - (completed_updates - self.bc_decay_from_update) as f64 / span as f64;
         self.bc_coef * frac.max(0.0)
+    }
+
+    /// The number of threads `manual` gradients use: `threads`, or the cores available.
+    pub fn gradient_threads(&self) -> usize {
+        if self.threads > 0 { self.threads } else { std::thread::available_parallelism().map_or(1, usize::from) }
     }
 
     /// The learning rate for the update that follows `completed_updates` updates.

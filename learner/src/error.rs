@@ -35,6 +35,9 @@ pub enum LearnerError {
     /// Reading tensor data back from burn failed.
     #[error("tensor read-back failed: {0}")]
     Tensor(String),
+    /// The update's threads could not start, or one of them died.
+    #[error("gradient threads: {0}")]
+    Threads(String),
     /// Writing the run's output failed.
     #[error("cannot write output: {0}")]
     Output(#[from] std::io::Error),

@@ -6,6 +6,7 @@
 //! - [`config`]: every PPO hyperparameter, one field each.
 //! - [`gae`]: advantages with terminated and truncated kept apart.
 //! - [`losses`]: the PPO loss terms as small functions.
+//! - [`backprop`]: the minibatch loss's gradient by hand, over row blocks on several threads.
 //! - [`ppo`]: the update (stale-data filter, GAE, epochs × minibatches, global gradient clipping,
 //!   Adam, diagnostics).
 //! - [`checkpoint`]: atomic checkpoints and exact resume.
@@ -16,6 +17,7 @@
 //!
 //! The learner knows nothing about SUMO: it sees observations, actions, rewards and flags.
 
+pub mod backprop;
 pub mod bench;
 pub mod cartpole;
 pub mod checkpoint;

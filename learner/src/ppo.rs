@@ -7,7 +7,8 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 
-use crate::config::PpoConfig;
+use crate::backprop::{self, BlockPool, Coefficients, Minibatch, Net, Terms, Weights};
+use crate::config::{GradientEngine, PpoConfig};
 use crate::error::LearnerError;
 use crate::gae::{GaeSeries, compute_gae};
 use crate::losses::{categorical_entropy, clipped_policy_loss, masked_mean, value_loss};
@@ -18,6 +19,7 @@ use policy::inference::{Policy, PolicySnapshot};
 use policy::model::{ActorCritic, critic_inputs};
 use policy::rng::Rng;
 use policy::rollout::RolloutBatch;
+use std::sync::Arc;
 
 /// The learner's counters, saved in checkpoints.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -42,6 +44,8 @@ pub struct PpoLearner {
     counters: Counters,
     /// The weights the run started from, without autodiff (see `PpoConfig::anchor_coef`).
     anchor: Option<ActorCritic>,
+    /// The threads of the manual gradients (`ppo.threads`).
+    pool: BlockPool,
 }
 
 /// The flattened samples of one update (structure of arrays), in trajectory/step/agent order.
@@ -90,7 +94,8 @@ impl PpoLearner {
         let mut rng = Rng::seed_from_u64(seed);
         let model = model_config.init(&device, &mut rng);
         let optim = adam(&ppo);
-        Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default(), anchor: None })
+        let pool = BlockPool::new(ppo.gradient_threads())?;
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters: Counters::default(), anchor: None, pool })
     }
 
     /// Rebuilds a learner from checkpointed parts (see [`crate::checkpoint`]), with its anchor
@@ -113,7 +118,8 @@ impl PpoLearner {
         let model = from_record(model_record, &device)?;
         let anchor = anchor_record.map(|record| from_record(record, &Device::flex())).transpose()?;
         let optim = adam(&ppo).load_record(optim_record);
-        Ok(Self { ppo, model_config, device, model, optim, rng, counters, anchor })
+        let pool = BlockPool::new(ppo.gradient_threads())?;
+        Ok(Self { ppo, model_config, device, model, optim, rng, counters, anchor, pool })
     }
 
     /// Freezes the current weights as the anchor policy (what `--init` does: the anchor is the
@@ -206,6 +212,11 @@ impl PpoLearner {
 
         // 4. Epochs × minibatches.
         let lr = stats.learning_rate;
+        // The manual backward pass reads the frozen anchor's actor once per update.
+        let anchor = match (&self.anchor, self.ppo.gradients) {
+            (Some(anchor), GradientEngine::Manual) => Some(Arc::new(Weights::of(anchor, &self.model_config)?.actor)),
+            _ => None,
+        };
         let samples = flat.len();
         let minibatch_size = samples.div_ceil(self.ppo.num_minibatches);
         let mut indices: Vec<usize> = (0..samples).collect();
@@ -215,7 +226,7 @@ impl PpoLearner {
             self.rng.shuffle(&mut indices);
             let mut last_kl = 0.0;
             for chunk in indices.chunks(minibatch_size) {
-                last_kl = self.minibatch_step(&flat, chunk, lr, stats.bc_coef, &mut sums)?;
+                last_kl = self.minibatch_step(&flat, chunk, lr, stats.bc_coef, anchor.as_ref(), &mut sums)?;
             }
             // 5. Optional KL early stop (CleanRL checks the last minibatch of each epoch).
             if let Some(target) = self.ppo.target_kl
@@ -398,6 +409,61 @@ impl PpoLearner {
         Some(Tensor::<2>::from_data(log_probs, &self.device))
     }
 
+    /// Gathers the samples `idx` of `flat` into a minibatch, with cloning weight `bc_coef` on
+    /// the samples the policy chose, and normalises its advantages if the config says so.
+    fn gather(&self, flat: &Flat, idx: &[usize], bc_coef: f64) -> Minibatch {
+        let config = &self.model_config;
+        let (obs_dim, critic_dim) = (config.obs_dim, config.critic_input_dim());
+        let b = idx.len();
+        let mut mb = Minibatch {
+            observations: Vec::with_capacity(b * obs_dim),
+            critic_inputs: Vec::with_capacity(b * critic_dim),
+            ..Minibatch::default()
+        };
+        for &i in idx {
+            mb.observations.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
+            mb.critic_inputs.extend_from_slice(&flat.critic_inputs[i * critic_dim..(i + 1) * critic_dim]);
+            mb.actions.push(flat.actions[i]);
+            mb.mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
+            // The surrogate's mask: could act and chosen by the policy (not a demonstration).
+            mb.pg_mask.push(if flat.can_act[i] && !flat.demonstration[i] { 1.0f32 } else { 0.0 });
+            // The cloning term covers the samples that could act and carry an expert's action.
+            match flat.expert_actions[i] {
+                Some(a) if flat.can_act[i] => {
+                    mb.expert_actions.push(Some(a));
+                    mb.bc_weight.push(if flat.demonstration[i] { 1.0f32 } else { bc_coef as f32 });
+                }
+                _ => {
+                    mb.expert_actions.push(None);
+                    mb.bc_weight.push(0.0);
+                }
+            }
+            mb.behaviour_log_probs.push(flat.behaviour_log_probs[i]);
+            mb.behaviour_values.push(flat.values[i]);
+            mb.advantages.push(flat.advantages[i]);
+            mb.returns.push(flat.returns[i]);
+        }
+        if self.ppo.norm_adv {
+            normalize_masked(&mut mb.advantages, &mb.pg_mask);
+        }
+        mb
+    }
+
+    /// The loss's coefficients and `mb`'s counts.
+    fn coefficients(&self, mb: &Minibatch) -> Coefficients {
+        let clip = self.ppo.clip_coef as f32;
+        Coefficients {
+            clip,
+            value_clip: self.ppo.clip_vloss.then_some(clip),
+            ent_coef: self.ppo.ent_coef as f32,
+            vf_coef: self.ppo.vf_coef as f32,
+            anchor_coef: self.ppo.anchor_coef as f32,
+            pg_count: mb.pg_mask.iter().sum(),
+            mask_count: mb.mask.iter().sum(),
+            bc_count: mb.expert_actions.iter().filter(|a| a.is_some()).count() as f32,
+        }
+    }
+
     /// One gradient step on the samples `idx` of `flat`, with cloning weight `bc_coef` on the
     /// samples the policy chose. Returns the minibatch's approximate KL.
     fn minibatch_step(
@@ -406,63 +472,88 @@ impl PpoLearner {
         idx: &[usize],
         lr: f64,
         bc_coef: f64,
+        anchor: Option<&Arc<Net>>,
         sums: &mut Sums,
     ) -> Result<f64, LearnerError> {
-        let config = &self.model_config;
-        let (obs_dim, critic_dim, actions) = (config.obs_dim, config.critic_input_dim(), config.action_count);
-        let b = idx.len();
-        let device = &self.device;
-
-        // Gather the minibatch.
-        let mut obs = Vec::with_capacity(b * obs_dim);
-        let mut critic_in = Vec::with_capacity(b * critic_dim);
-        let mut one_hot = vec![0.0f32; b * actions];
-        let mut mask = Vec::with_capacity(b);
-        // The surrogate's mask: could act and chose by the policy (not a demonstration).
-        let mut pg_mask = Vec::with_capacity(b);
-        // Per-sample weight of the cloning term and the expert's action as a one-hot row.
-        let mut bc_weight = Vec::with_capacity(b);
-        let mut expert_one_hot = vec![0.0f32; b * actions];
-        let mut expert_rows = Vec::with_capacity(b);
-        let mut old_log_probs = Vec::with_capacity(b);
-        let mut old_values = Vec::with_capacity(b);
-        let mut advantages = Vec::with_capacity(b);
-        let mut returns = Vec::with_capacity(b);
-        for (row, &i) in idx.iter().enumerate() {
-            obs.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
-            critic_in.extend_from_slice(&flat.critic_inputs[i * critic_dim..(i + 1) * critic_dim]);
-            one_hot[row * actions + flat.actions[i] as usize] = 1.0;
-            mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
-            pg_mask.push(if flat.can_act[i] && !flat.demonstration[i] { 1.0f32 } else { 0.0 });
-            match flat.expert_actions[i] {
-                Some(a) if flat.can_act[i] => {
-                    expert_one_hot[row * actions + a as usize] = 1.0;
-                    bc_weight.push(if flat.demonstration[i] { 1.0f32 } else { bc_coef as f32 });
-                    expert_rows.push((row, a));
-                }
-                _ => bc_weight.push(0.0),
+        let mb = Arc::new(self.gather(flat, idx, bc_coef));
+        let coefficients = self.coefficients(&mb);
+        let step = match self.ppo.gradients {
+            GradientEngine::Manual => {
+                let weights = Arc::new(Weights::of(&self.model, &self.model_config)?);
+                let out = backprop::evaluate(&weights, anchor, &mb, &coefficients, &self.pool)?;
+                let loss = out.terms.loss(&coefficients, self.anchor.is_some());
+                // The gradients live on the inner (non-autodiff) device, as burn's own do.
+                let grads = out.gradient.into_params(&self.model, &Device::flex())?;
+                Step { grads, terms: out.terms, loss, log_probs: out.log_probs, expert_log_probs: out.expert_log_probs }
             }
-            old_log_probs.push(flat.behaviour_log_probs[i]);
-            old_values.push(flat.values[i]);
-            advantages.push(flat.advantages[i]);
-            returns.push(flat.returns[i]);
-        }
-        let mask_count: f32 = mask.iter().sum();
-        let pg_count: f32 = pg_mask.iter().sum();
-        if self.ppo.norm_adv {
-            normalize_masked(&mut advantages, &pg_mask);
+            GradientEngine::Autodiff => self.autodiff_gradients(&mb, &coefficients)?,
+        };
+        if !step.loss.is_finite() {
+            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "loss" });
         }
 
-        let anchor_log_probs = self.anchor_log_probs(&obs, b);
-        let tensor1 = |xs: Vec<f32>| Tensor::<1>::from_data(TensorData::new(xs, [b]), device);
-        let obs = Tensor::<2>::from_data(TensorData::new(obs, [b, obs_dim]), device); // [b, obs_dim]
-        let critic_in = Tensor::<2>::from_data(TensorData::new(critic_in, [b, critic_dim]), device);
-        let one_hot = Tensor::<2>::from_data(TensorData::new(one_hot, [b, actions]), device); // [b, A]
-        let mask_t = tensor1(mask.clone());
-        let pg_mask_t = tensor1(pg_mask.clone());
-        let old_log_probs_t = tensor1(old_log_probs.clone());
-        let expert_one_hot = Tensor::<2>::from_data(TensorData::new(expert_one_hot, [b, actions]), device);
-        let bc_weight_t = tensor1(bc_weight.clone());
+        // Global gradient clipping, Adam.
+        let (grads, grad_norm) = clip_global_grad_norm(step.grads, &self.model, self.ppo.max_grad_norm)?;
+        if !grad_norm.is_finite() {
+            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "gradient norm" });
+        }
+        self.model = self.optim.step(lr, self.model.clone(), grads);
+
+        // Diagnostics from the pre-step forward pass.
+        let (mut kl, mut clipped) = (0.0f64, 0.0f64);
+        for ((&new, &old), &m) in step.log_probs.iter().zip(&mb.behaviour_log_probs).zip(&mb.pg_mask) {
+            if m > 0.0 {
+                let log_ratio = f64::from(new) - f64::from(old);
+                let ratio = log_ratio.exp();
+                kl += (ratio - 1.0) - log_ratio;
+                if (ratio - 1.0).abs() > self.ppo.clip_coef {
+                    clipped += 1.0;
+                }
+            }
+        }
+        let count = f64::from(coefficients.pg_count.max(1.0));
+        let approx_kl = kl / count;
+        let labelled: Vec<f32> =
+            mb.expert_actions.iter().zip(&step.expert_log_probs).filter_map(|(a, &lp)| a.map(|_| lp)).collect();
+        if !labelled.is_empty() {
+            let ce: f64 = labelled.iter().map(|&lp| -f64::from(lp)).sum();
+            sums.bc_loss += ce / labelled.len() as f64;
+        }
+        if self.anchor.is_some() {
+            sums.anchor_kl += step.terms.anchor_kl;
+        }
+        sums.minibatches += 1;
+        sums.policy_loss += step.terms.policy;
+        sums.value_loss += step.terms.value;
+        sums.entropy += step.terms.entropy;
+        sums.approx_kl += approx_kl;
+        sums.clip_fraction += clipped / count;
+        sums.grad_norm += grad_norm;
+        Ok(approx_kl)
+    }
+
+    /// The loss of `mb` and its gradient through burn's autodiff (`ppo.gradients =
+    /// "autodiff"`, the reference the manual backward pass is tested against).
+    fn autodiff_gradients(&self, mb: &Minibatch, c: &Coefficients) -> Result<Step, LearnerError> {
+        let actions = self.model_config.action_count;
+        let b = mb.actions.len();
+        let device = &self.device;
+        let mut one_hot = vec![0.0f32; b * actions];
+        let mut expert_one_hot = vec![0.0f32; b * actions];
+        for row in 0..b {
+            one_hot[row * actions + mb.actions[row] as usize] = 1.0;
+            if let Some(a) = mb.expert_actions[row] {
+                expert_one_hot[row * actions + a as usize] = 1.0;
+            }
+        }
+        let anchor_log_probs = self.anchor_log_probs(&mb.observations, b);
+        let tensor1 = |xs: &[f32]| Tensor::<1>::from_data(TensorData::new(xs.to_vec(), [b]), device);
+        let matrix = |xs: Vec<f32>, cols: usize| Tensor::<2>::from_data(TensorData::new(xs, [b, cols]), device);
+        let obs = matrix(mb.observations.clone(), self.model_config.obs_dim); // [b, obs_dim]
+        let critic_in = matrix(mb.critic_inputs.clone(), self.model_config.critic_input_dim());
+        let one_hot = matrix(one_hot, actions); // [b, A]
+        let expert_one_hot = matrix(expert_one_hot, actions); // [b, A]
+        let mask_t = tensor1(&mb.mask);
 
         // Forward.
         let log_probs = log_softmax(self.model.logits(obs), 1); // [b, A]
@@ -478,74 +569,57 @@ impl PpoLearner {
         // actions were not drawn from π_behaviour. The cloning term −log π(a_expert | o) covers
         // every sample that could act and carries an expert action, with weight 1 on
         // demonstrations and `bc_coef` on the policy's own samples (DAgger-style relabelling).
-        let clip = self.ppo.clip_coef as f32;
-        let pg_loss =
-            clipped_policy_loss(new_log_probs.clone(), old_log_probs_t, tensor1(advantages), pg_mask_t, pg_count, clip);
-        let v_loss = value_loss(new_values, tensor1(old_values), tensor1(returns), self.ppo.clip_vloss.then_some(clip));
-        let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t.clone(), mask_count);
-        let bc_loss = masked_mean(expert_log_probs.clone().neg(), bc_weight_t, expert_rows.len() as f32);
+        let pg_loss = clipped_policy_loss(
+            new_log_probs.clone(),
+            tensor1(&mb.behaviour_log_probs),
+            tensor1(&mb.advantages),
+            tensor1(&mb.pg_mask),
+            c.pg_count,
+            c.clip,
+        );
+        let v_loss = value_loss(new_values, tensor1(&mb.behaviour_values), tensor1(&mb.returns), c.value_clip);
+        let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t.clone(), c.mask_count);
+        let bc_loss = masked_mean(expert_log_probs.clone().neg(), tensor1(&mb.bc_weight), c.bc_count);
         let mut loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
             + v_loss.clone().mul_scalar(self.ppo.vf_coef)
-            + bc_loss;
+            + bc_loss.clone();
         // The anchor term: KL(π_anchor ‖ π) = Σ_a π_anchor(a) (log π_anchor(a) − log π(a)) per
         // sample that could act (forced clearance actions carry no choice to hold).
         let anchor_kl = anchor_log_probs.map(|anchor_lp| {
             let per_sample = (anchor_lp.clone().exp() * (anchor_lp - log_probs.clone())).sum_dim(1).squeeze_dim(1); // [b]
-            masked_mean(per_sample, mask_t, mask_count)
+            masked_mean(per_sample, mask_t, c.mask_count)
         });
         if let Some(kl) = anchor_kl.as_ref().filter(|_| self.ppo.anchor_coef > 0.0) {
             loss = loss + kl.clone().mul_scalar(self.ppo.anchor_coef);
         }
-
         let loss_value = f64::from(loss.clone().into_scalar::<f32>());
-        if !loss_value.is_finite() {
-            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "loss" });
-        }
-
-        // Backward, global gradient clipping, Adam.
         let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-        let (grads, grad_norm) = clip_global_grad_norm(grads, &self.model, self.ppo.max_grad_norm)?;
-        if !grad_norm.is_finite() {
-            return Err(LearnerError::NonFinite { update: self.counters.updates, what: "gradient norm" });
-        }
-        self.model = self.optim.step(lr, self.model.clone(), grads);
-
-        // Diagnostics from the pre-step forward pass.
-        let new_lp =
-            new_log_probs.into_data().try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
-        let (mut kl, mut clipped) = (0.0f64, 0.0f64);
-        for ((&new, &old), &m) in new_lp.iter().zip(&old_log_probs).zip(&pg_mask) {
-            if m > 0.0 {
-                let log_ratio = f64::from(new) - f64::from(old);
-                let ratio = log_ratio.exp();
-                kl += (ratio - 1.0) - log_ratio;
-                if (ratio - 1.0).abs() > self.ppo.clip_coef {
-                    clipped += 1.0;
-                }
-            }
-        }
-        let count = f64::from(pg_count.max(1.0));
-        let approx_kl = kl / count;
-        if !expert_rows.is_empty() {
-            let expert_lp = expert_log_probs
-                .into_data()
-                .try_into_vec::<f32>()
-                .map_err(|e| LearnerError::Tensor(format!("{e:?}")))?;
-            let ce: f64 = expert_rows.iter().map(|&(row, _)| -f64::from(expert_lp[row])).sum();
-            sums.bc_loss += ce / expert_rows.len() as f64;
-        }
-        if let Some(kl) = anchor_kl {
-            sums.anchor_kl += f64::from(kl.into_scalar::<f32>());
-        }
-        sums.minibatches += 1;
-        sums.policy_loss += f64::from(pg_loss.into_scalar::<f32>());
-        sums.value_loss += f64::from(v_loss.into_scalar::<f32>());
-        sums.entropy += f64::from(entropy.into_scalar::<f32>());
-        sums.approx_kl += approx_kl;
-        sums.clip_fraction += clipped / count;
-        sums.grad_norm += grad_norm;
-        Ok(approx_kl)
+        let read =
+            |t: Tensor<1>| t.into_data().try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")));
+        let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
+        Ok(Step {
+            grads,
+            terms: Terms {
+                policy: scalar(pg_loss),
+                value: scalar(v_loss),
+                entropy: scalar(entropy),
+                cloning: scalar(bc_loss),
+                anchor_kl: anchor_kl.map_or(0.0, scalar),
+            },
+            loss: loss_value,
+            log_probs: read(new_log_probs)?,
+            expert_log_probs: read(expert_log_probs)?,
+        })
     }
+}
+
+/// A minibatch's gradient before clipping, its loss terms and the per-row log-probabilities.
+struct Step {
+    grads: GradientsParams,
+    terms: Terms,
+    loss: f64,
+    log_probs: Vec<f32>,
+    expert_log_probs: Vec<f32>,
 }
 
 /// Adam as configured.
@@ -605,4 +679,190 @@ pub fn explained_variance(values: &[f32], returns: &[f32]) -> f64 {
     }
     let var_residual = var(&mut values.iter().zip(returns).map(|(&v, &r)| f64::from(r) - f64::from(v)));
     1.0 - var_residual / var_returns
+}
+
+#[cfg(test)]
+mod tests {
+    //! The manual backward pass against burn's autodiff, on the same minibatch.
+
+    use super::*;
+    use crate::bench::{BenchSizes, synthetic_batch};
+    use burn::module::{ModuleVisitor, Param};
+    use policy::config::CriticInput;
+
+    /// Every parameter's gradient in the model's visiting order.
+    fn gradient_values(grads: &GradientsParams, model: &ActorCritic) -> Vec<Vec<f32>> {
+        struct Read<'a>(&'a GradientsParams, Vec<Vec<f32>>);
+        impl ModuleVisitor for Read<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let values = self.0.get::<D>(param.id).map(|g| g.into_data().try_into_vec::<f32>().expect("f32"));
+                self.1.push(values.expect("every parameter has a gradient"));
+            }
+        }
+        let mut read = Read(grads, Vec::new());
+        model.visit(&mut read);
+        read.1
+    }
+
+    struct Case {
+        name: &'static str,
+        critic: CriticInput,
+        clip_vloss: bool,
+        anchor_coef: f64,
+        bc_coef: f64,
+    }
+
+    /// A learner one autodiff update away from its initial weights (so an anchor to the initial
+    /// weights has a KL to pull on), a batch, and its flattened samples.
+    fn setup(case: &Case) -> (PpoLearner, Flat) {
+        let model_config = ModelConfig { critic: case.critic, joint_agents: 3, ..ModelConfig::default() };
+        let ppo = PpoConfig {
+            clip_vloss: case.clip_vloss,
+            anchor_coef: case.anchor_coef,
+            bc_coef: case.bc_coef,
+            gradients: GradientEngine::Autodiff,
+            learning_rate: 3e-3,
+            num_minibatches: 2,
+            ..PpoConfig::default()
+        };
+        let mut learner = PpoLearner::new(model_config.clone(), ppo, 11).expect("valid config");
+        let sizes = BenchSizes { rollouts: 2, steps: 120, agents: 3, updates: 1, inference_calls: 1 };
+        let mut batch = synthetic_batch(&model_config, &sizes, &mut Rng::seed_from_u64(4));
+        if case.bc_coef > 0.0 {
+            for (k, t) in batch.trajectories.iter_mut().enumerate() {
+                t.expert_actions = t.actions.iter().map(|&a| (a + 1) % 8).collect();
+                t.demonstration = k == 1;
+            }
+        }
+        learner.update(&batch).expect("update");
+        for t in &mut batch.trajectories {
+            t.policy_versions.iter_mut().for_each(|v| *v = 1);
+        }
+        let (flat, _) = learner.flatten(&batch, &mut UpdateStats::default());
+        (learner, flat)
+    }
+
+    #[test]
+    fn the_manual_gradient_is_burns_autodiff_gradient() {
+        let cases = [
+            Case {
+                name: "centralized, clipped value",
+                critic: CriticInput::Centralized,
+                clip_vloss: true,
+                anchor_coef: 0.0,
+                bc_coef: 0.0,
+            },
+            Case {
+                name: "local, plain value",
+                critic: CriticInput::Local,
+                clip_vloss: false,
+                anchor_coef: 0.0,
+                bc_coef: 0.0,
+            },
+            Case {
+                name: "joint, anchor, cloning",
+                critic: CriticInput::Joint,
+                clip_vloss: true,
+                anchor_coef: 0.7,
+                bc_coef: 0.3,
+            },
+        ];
+        for case in &cases {
+            let (learner, flat) = setup(case);
+            // 600 rows: two full blocks and a partial one, in shuffled order.
+            let mut idx: Vec<usize> = (0..flat.len()).collect();
+            Rng::seed_from_u64(9).shuffle(&mut idx);
+            let mb = learner.gather(&flat, &idx[..600], case.bc_coef);
+            let c = learner.coefficients(&mb);
+            let reference = learner.autodiff_gradients(&mb, &c).expect("autodiff");
+            let expected = gradient_values(&reference.grads, &learner.model);
+            let anchor =
+                learner.anchor().map(|a| Arc::new(Weights::of(a, learner.model_config()).expect("weights").actor));
+            assert_eq!(anchor.is_some(), case.anchor_coef > 0.0, "{}", case.name);
+            let weights = Arc::new(Weights::of(&learner.model, learner.model_config()).expect("weights"));
+            let mb = Arc::new(mb);
+            let mut first: Option<Vec<Vec<f32>>> = None;
+            for threads in [1, 2, 3] {
+                let pool = BlockPool::new(threads).expect("threads start");
+                let out = backprop::evaluate(&weights, anchor.as_ref(), &mb, &c, &pool).expect("evaluated");
+                let loss = out.terms.loss(&c, anchor.is_some());
+                assert!(
+                    (loss - reference.loss).abs() <= 1e-5 * (1.0 + reference.loss.abs()),
+                    "{}: loss {loss} vs {}",
+                    case.name,
+                    reference.loss
+                );
+                let pairs = [
+                    ("policy", out.terms.policy, reference.terms.policy),
+                    ("value", out.terms.value, reference.terms.value),
+                    ("entropy", out.terms.entropy, reference.terms.entropy),
+                    ("cloning", out.terms.cloning, reference.terms.cloning),
+                    ("anchor_kl", out.terms.anchor_kl, reference.terms.anchor_kl),
+                ];
+                for (what, got, want) in pairs {
+                    assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()), "{}: {what} {got} vs {want}", case.name);
+                }
+                for (got, want) in out.log_probs.iter().zip(&reference.log_probs) {
+                    assert!((got - want).abs() <= 1e-5, "{}: log-prob {got} vs {want}", case.name);
+                }
+                let got = gradient_values(
+                    &out.gradient.into_params(&learner.model, &Device::flex()).expect("ids"),
+                    &learner.model,
+                );
+                for (k, (g, e)) in got.iter().zip(&expected).enumerate() {
+                    let scale = e.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                    assert!(scale > 0.0, "{}: parameter {k} has no gradient to compare", case.name);
+                    let worst = g.iter().zip(e).fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+                    assert!(
+                        worst <= 2e-4 * scale + 1e-7,
+                        "{}: parameter {k}: off by {worst} at scale {scale}",
+                        case.name
+                    );
+                }
+                // Blocks are summed in a fixed order: any thread count gives the same bits.
+                match &first {
+                    None => first = Some(got),
+                    Some(first) => assert_eq!(first, &got, "{}: {threads} threads", case.name),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_manual_update_matches_an_autodiff_update_and_ignores_the_thread_count() {
+        let model_config = ModelConfig::default();
+        let sizes = BenchSizes { rollouts: 2, steps: 100, agents: 3, updates: 1, inference_calls: 1 };
+        let batch = synthetic_batch(&model_config, &sizes, &mut Rng::seed_from_u64(2));
+        let run = |gradients, threads| {
+            let ppo = PpoConfig { gradients, threads, num_minibatches: 2, ..PpoConfig::default() };
+            let mut learner = PpoLearner::new(model_config.clone(), ppo, 5).expect("valid config");
+            let stats = learner.update(&batch).expect("update");
+            (
+                stats,
+                policy::model::parameter_fingerprint(learner.model()),
+                policy::model::parameter_values(learner.model()),
+            )
+        };
+        let (one, fingerprint_one, weights_one) = run(GradientEngine::Manual, 1);
+        let (two, fingerprint_two, _) = run(GradientEngine::Manual, 2);
+        assert_eq!(fingerprint_one, fingerprint_two, "the thread count changed the weights");
+        assert_eq!(one.policy_loss.to_bits(), two.policy_loss.to_bits());
+        let (reference, _, weights_reference) = run(GradientEngine::Autodiff, 1);
+        for (what, got, want) in [
+            ("policy_loss", one.policy_loss, reference.policy_loss),
+            ("value_loss", one.value_loss, reference.value_loss),
+            ("entropy", one.entropy, reference.entropy),
+            ("grad_norm", one.grad_norm, reference.grad_norm),
+        ] {
+            assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{what}: {got} vs {want}");
+        }
+        // Adam moves a weight by up to lr (2.5e-4) per step, 2e-3 over these 8 steps; the engines
+        // agree within 1e-4 (a gradient near 0 next to Adam's ε amplifies rounding).
+        let worst = weights_one
+            .iter()
+            .flatten()
+            .zip(weights_reference.iter().flatten())
+            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(worst < 1e-4, "weights differ by {worst} after one update");
+    }
 }
