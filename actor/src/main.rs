@@ -57,6 +57,9 @@ enum Command {
         /// Prefix of the runs' actor ids.
         #[arg(long, default_value = "replay")]
         actor_id: String,
+        /// Push episodes without asking `AdmitEpisode` first (actors before admission).
+        #[arg(long)]
+        no_admission: bool,
         /// TLS towards the learner (with an `https://` URL).
         #[command(flatten)]
         tls: plumbing::tls::ClientTlsArgs,
@@ -243,11 +246,20 @@ fn main() -> anyhow::Result<()> {
         // Supervision needs no configuration: it only runs this binary again.
         Command::Supervise { max_restarts, args } => return supervise(max_restarts, &args),
         // The synthetic actor needs neither the network nor SUMO.
-        Command::Replay { learner, token_file, chunks, runs, seconds, actor_id, tls } => {
+        Command::Replay { learner, token_file, chunks, runs, seconds, actor_id, no_admission, tls } => {
             anyhow::ensure!(runs > 0, "--runs must be positive");
             anyhow::ensure!(seconds > 0.0 && seconds.is_finite(), "--seconds must be positive");
             let token = plumbing::auth::Token::load(token_file.as_deref())?;
-            let config = actor::worker::replay::ReplayConfig { learner, token, tls, chunks, runs, seconds, actor_id };
+            let config = actor::worker::replay::ReplayConfig {
+                learner,
+                token,
+                tls,
+                chunks,
+                runs,
+                seconds,
+                actor_id,
+                admission: !no_admission,
+            };
             let report = actor::worker::replay::run(config)?;
             println!("{}", serde_json::to_string(&report)?);
             return Ok(());

@@ -74,6 +74,7 @@ impl Learner {
             streams: Arc::new(Semaphore::new(4)),
             stop: stop_rx,
             max_episode_steps: 1000,
+            admission: Arc::new(learner::service::admission::Admission::new(usize::MAX, Duration::from_secs(120))),
         };
         let receiver = ShmReceiver::start(port, ingest, ModelConfig::default(), rt.handle().clone(), 4)
             .expect("the receiver starts");

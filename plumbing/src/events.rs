@@ -401,6 +401,9 @@ pub struct WorkerReport {
     pub sumo_restarts: u64,
     /// Chunks not sent (the learner was gone).
     pub skipped_chunks: u64,
+    /// Wall seconds the environment waited for the learner to admit an episode.
+    #[serde(default)]
+    pub admission_wait_s: f64,
     /// Reconnections to the learner.
     pub reconnects: u64,
     /// The last policy version acted with.

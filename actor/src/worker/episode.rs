@@ -88,6 +88,8 @@ pub struct EnvThread {
     pub run_id: u64,
     /// The newest policy snapshot from the learner.
     pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    /// Asks the learner before every episode; none with a frozen policy.
+    pub admission: Option<crate::worker::link::AdmissionClient>,
     /// Chunks to the link (bounded: the thread waits when the learner is behind); none with a
     /// frozen policy (nothing is streamed).
     pub chunks: Option<mpsc::Sender<Chunk>>,
@@ -114,6 +116,12 @@ impl EnvThread {
             if let Some(every) = self.config.lockstep {
                 let Some(current) = self.wait_for_version(policy, episode_id / every) else { return };
                 policy = current;
+            }
+            // Nothing is simulated until the learner can train it in time.
+            if let Some(admission) = &mut self.admission
+                && !admission.admit(episode_id)
+            {
+                return;
             }
             let sumo_seed = mix(self.config.seed, episode_id) % (i32::MAX as u64);
             let started = Instant::now();

@@ -168,3 +168,76 @@ pub async fn push_chunks(
         }
     }
 }
+
+/// The environment thread's handle for `AdmitEpisode`: it asks before every episode and waits
+/// for the grant (retrying with backoff while the learner is unreachable), so that the actor
+/// simulates nothing the learner would train too late to keep.
+pub struct AdmissionClient {
+    /// The worker's runtime (the environment thread is not one of its threads).
+    pub runtime: tokio::runtime::Handle,
+    /// The learner.
+    pub channel: Channel,
+    /// The bearer token.
+    pub token: Token,
+    /// This run.
+    pub run_id: u64,
+    /// This actor's name.
+    pub actor_id: String,
+    /// The stop signal.
+    pub stop: watch::Receiver<bool>,
+    /// Where the waiting time is counted.
+    pub counters: Arc<WorkerCounters>,
+    /// Cleared when the learner does not offer admission (an older learner): then no more asks.
+    pub supported: bool,
+}
+
+impl AdmissionClient {
+    /// Waits until the learner admits `episode_id`; false when stopped first.
+    pub fn admit(&mut self, episode_id: u64) -> bool {
+        if !self.supported {
+            return true;
+        }
+        let started = std::time::Instant::now();
+        let mut stop = self.stop.clone();
+        let request = v1::AdmitEpisodeRequest { run_id: self.run_id, episode_id, actor_id: self.actor_id.clone() };
+        let mut client = trainer_client(self.channel.clone(), self.token.clone());
+        let outcome = self.runtime.block_on(async {
+            let mut backoff = Backoff::new();
+            loop {
+                let reply = tokio::select! {
+                    _ = stopped(&mut stop) => return None,
+                    reply = client.admit_episode(request.clone()) => reply,
+                };
+                match reply {
+                    Ok(reply) => return Some(Some(reply.into_inner())),
+                    Err(status) if status.code() == tonic::Code::Unimplemented => return Some(None),
+                    Err(status) => {
+                        tracing::debug!(code = ?status.code(), message = status.message(), episode_id, "admission not answered; retrying");
+                        if !backoff.wait(&mut stop).await {
+                            return None;
+                        }
+                    }
+                }
+            }
+        });
+        self.counters.admission_wait_ns.fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        match outcome {
+            None => false,
+            Some(None) => {
+                tracing::warn!("the learner does not offer AdmitEpisode; episodes start without admission");
+                self.supported = false;
+                true
+            }
+            Some(Some(reply)) => {
+                tracing::debug!(
+                    episode_id,
+                    outstanding = reply.outstanding,
+                    budget = reply.budget,
+                    version = reply.policy_version,
+                    "episode admitted"
+                );
+                true
+            }
+        }
+    }
+}

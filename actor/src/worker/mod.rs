@@ -121,6 +121,8 @@ pub struct WorkerCounters {
     pub shm_sent: SentCounters,
     /// Wall time the environment waited for the link to take a chunk (flow control), ns.
     pub chunk_wait_ns: AtomicU64,
+    /// Wall time the environment waited for the learner to admit an episode, ns.
+    pub admission_wait_ns: AtomicU64,
     /// Complete episodes.
     pub episodes: AtomicU64,
     /// Episodes abandoned because SUMO failed.
@@ -188,6 +190,11 @@ impl WorkerCounters {
             "actor_chunk_wait_seconds_total",
             "Wall time the environment waited for the link to take a chunk (learner behind).",
             load(&self.chunk_wait_ns) / 1e9,
+        );
+        page.counter(
+            "actor_admission_wait_seconds_total",
+            "Wall time the environment waited for the learner to admit an episode (learner behind).",
+            load(&self.admission_wait_ns) / 1e9,
         );
         page.counter(
             "actor_skipped_chunks_total",
@@ -337,10 +344,21 @@ pub fn run(
             return Err(WorkerError::Record { path: path.clone(), message: message.to_owned() });
         }
     };
+    let admission = streams.then(|| link::AdmissionClient {
+        runtime: runtime.handle().clone(),
+        channel: channel.clone(),
+        token: config.token.clone(),
+        run_id,
+        actor_id: config.actor_id.clone(),
+        stop: stop_rx.clone(),
+        counters: counters.clone(),
+        supported: true,
+    });
     let env_thread = EnvThread {
         world,
         config: config.clone(),
         run_id,
+        admission,
         policies: policy_rx,
         chunks: streams.then_some(chunk_tx),
         frozen,
@@ -436,6 +454,7 @@ pub fn run(
         partial_episodes: load(&c.partial_episodes),
         sumo_restarts: load(&c.sumo_restarts),
         skipped_chunks: load(&c.skipped_chunks),
+        admission_wait_s: load(&c.admission_wait_ns) as f64 / 1e9,
         reconnects: load(&c.reconnects),
         policy_version: load(&c.policy_version),
         scheduler_reports: load(&c.scheduler_reports),

@@ -2,8 +2,9 @@
 //! `actor train-worker --record FILE` and pushes them to the learner as fast as its flow control
 //! lets them through, from `runs` concurrent runs, each on its own connection with its own run
 //! id, looping over the recorded episodes with new episode ids. Every step is stamped with the
-//! newest policy version the learner published, so nothing is dropped as stale: the learner
-//! trains on the replayed data as on live data. This measures how many actors one learner keeps
+//! newest policy version the learner published when it is sent, as if it had just been
+//! simulated, and every episode waits for `AdmitEpisode` as a real actor's does (unless
+//! `--no-admission`): what is still dropped as stale went stale inside the learner. This measures how many actors one learner keeps
 //! up with (`deploy/bench-ingest.sh`).
 //!
 //! The recording ([`crate::worker::recording`]) holds the chunks as they went over the wire. Only
@@ -42,6 +43,9 @@ pub struct ReplayConfig {
     pub seconds: f64,
     /// Prefix of the runs' actor ids (`<prefix>-<i>`).
     pub actor_id: String,
+    /// Ask `AdmitEpisode` before every episode, as a real actor does (false: push regardless,
+    /// as actors did before admission).
+    pub admission: bool,
 }
 
 /// Why a replay could not run.
@@ -77,6 +81,10 @@ pub struct ReplayReport {
     /// Share of the runs' time spent waiting for the learner to take a chunk (flow control):
     /// near 0, the learner keeps up; near 1, it is the bottleneck.
     blocked_share: f64,
+    /// Share of the runs' time spent waiting for an episode's admission.
+    admission_share: f64,
+    /// Whether the runs asked for admission.
+    admission: bool,
     /// Policy versions published while replaying.
     policy_versions: u64,
     /// Streams that ended with an error status.
@@ -96,6 +104,7 @@ struct Totals {
     bytes: AtomicU64,
     episodes: AtomicU64,
     blocked_ns: AtomicU64,
+    admission_ns: AtomicU64,
     failed: AtomicU64,
     abandoned: AtomicU64,
 }
@@ -134,6 +143,7 @@ pub fn run(config: ReplayConfig) -> Result<ReplayReport, ReplayError> {
                 offset: i,
                 version: version.clone(),
                 totals: totals.clone(),
+                admission: config.admission,
             };
             runs.push(tokio::spawn(run.push(stop_rx.clone())));
         }
@@ -160,6 +170,8 @@ pub fn run(config: ReplayConfig) -> Result<ReplayReport, ReplayError> {
         mib_per_s: load(&totals.bytes) as f64 / wall_s / (1024.0 * 1024.0),
         episodes: load(&totals.episodes),
         blocked_share: load(&totals.blocked_ns) as f64 / 1e9 / (wall_s * config.runs as f64),
+        admission_share: load(&totals.admission_ns) as f64 / 1e9 / (wall_s * config.runs as f64),
+        admission: config.admission,
         policy_versions,
         failed_streams: load(&totals.failed),
         abandoned_streams: load(&totals.abandoned),
@@ -216,6 +228,7 @@ struct Run {
     offset: usize,
     version: Arc<AtomicU64>,
     totals: Arc<Totals>,
+    admission: bool,
 }
 
 impl Run {
@@ -223,9 +236,24 @@ impl Run {
     /// by the learner, as for a real actor.
     async fn push(self, mut stop: watch::Receiver<bool>) {
         let mut client = trainer_client(self.channel.clone(), self.token.clone());
+        let mut admission = self.admission.then(|| client.clone());
         let (tx, rx) = mpsc::channel::<v1::TrajectoryChunk>(1);
         let call = tokio::spawn(async move { client.push_trajectories(ReceiverStream::new(rx)).await });
         'episodes: for episode_id in 0u64.. {
+            if let Some(admitter) = &mut admission {
+                let request =
+                    v1::AdmitEpisodeRequest { run_id: self.run_id, episode_id, actor_id: self.actor_id.clone() };
+                let waiting = Instant::now();
+                let reply = tokio::select! {
+                    _ = stop.wait_for(|s| *s) => break 'episodes,
+                    reply = admitter.admit_episode(request) => reply,
+                };
+                self.totals.admission_ns.fetch_add(waiting.elapsed().as_nanos() as u64, Ordering::Relaxed);
+                if let Err(status) = reply {
+                    tracing::warn!(run_id = self.run_id, code = ?status.code(), message = status.message(), "admission refused; pushing without it");
+                    admission = None;
+                }
+            }
             let recorded = &self.episodes[(self.offset + episode_id as usize) % self.episodes.len()];
             for chunk in recorded {
                 let mut chunk = chunk.clone();

@@ -130,6 +130,7 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
         streams: Arc::new(Semaphore::new(8)),
         stop: stop_rx.clone(),
         max_episode_steps: args.steps,
+        admission: Arc::new(crate::service::admission::Admission::new(usize::MAX, Duration::from_secs(120))),
     };
     let template = bench_chunk(args.steps, args.agents, obs_dim, 0);
     let chunks: Arc<Vec<Chunk>> = Arc::new(

@@ -29,6 +29,16 @@ pub struct ServiceConfig {
     /// How long the first `Act` request of a batch waits for others, µs (0: take only what is
     /// already waiting, so a lone caller never waits).
     pub act_batch_window_us: u64,
+    /// Admit episodes (`AdmitEpisode`, `learner::service::admission`): actors wait before an
+    /// episode while the admitted ones would not all be trained within `ppo.max_policy_lag`.
+    /// false: every request is granted at once (the learner then only stops reading full
+    /// streams, and late data is dropped as stale).
+    pub admission: bool,
+    /// Admitted episodes allowed at once; 0: `rollouts_per_update × (max_policy_lag − 1)`, at
+    /// least `rollouts_per_update`.
+    pub admission_episodes: usize,
+    /// A ticket of a run that opened no stream closes this long after its grant, wall seconds.
+    pub admission_timeout_s: f64,
 }
 
 impl Default for ServiceConfig {
@@ -42,6 +52,9 @@ impl Default for ServiceConfig {
             seed: 1,
             act_max_batch: 256,
             act_batch_window_us: 0,
+            admission: true,
+            admission_episodes: 0,
+            admission_timeout_s: 120.0,
         }
     }
 }
@@ -73,8 +86,28 @@ impl ServeTrainConfig {
                 return Err(ConfigError::Invalid { field, reason: "must be positive".to_owned() });
             }
         }
+        if !(s.admission_timeout_s.is_finite() && s.admission_timeout_s > 0.0) {
+            return Err(ConfigError::Invalid {
+                field: "service.admission_timeout_s",
+                reason: "must be a positive number of seconds".to_owned(),
+            });
+        }
         self.model.validate()?;
         self.ppo.validate()
+    }
+
+    /// The admission budget in episodes: `admission_episodes`, or the default (see the field);
+    /// unlimited without admission.
+    pub fn admission_budget(&self) -> usize {
+        let s = &self.service;
+        match (s.admission, s.admission_episodes) {
+            (false, _) => usize::MAX,
+            (true, 0) => {
+                let lag = usize::try_from(self.ppo.max_policy_lag).unwrap_or(usize::MAX);
+                s.rollouts_per_update.saturating_mul(lag.saturating_sub(1).max(1))
+            }
+            (true, n) => n,
+        }
     }
 
     /// Upper bound of the trajectory bytes the learner holds for `agents` agents per step:

@@ -151,6 +151,34 @@ impl v1::trainer_server::Trainer for TrainerService {
             .map_err(Status::failed_precondition)?;
         Ok(Response::new(v1::CheckpointReply { path: path.display().to_string(), version }))
     }
+
+    async fn admit_episode(
+        &self,
+        request: Request<v1::AdmitEpisodeRequest>,
+    ) -> Result<Response<v1::AdmitEpisodeReply>, Status> {
+        let Some(ingest) = &self.ingest else {
+            return Err(Status::failed_precondition("this learner serves a fixed checkpoint and does not train"));
+        };
+        let request = request.into_inner();
+        let mut stop = self.shared.stop.clone();
+        let grant = ingest
+            .admission
+            .admit(request.run_id, request.episode_id, &mut stop)
+            .await
+            .ok_or_else(|| Status::unavailable("the learner is shutting down"))?;
+        tracing::debug!(
+            run_id = request.run_id,
+            episode_id = request.episode_id,
+            actor_id = request.actor_id,
+            outstanding = grant.outstanding,
+            "episode admitted"
+        );
+        Ok(Response::new(v1::AdmitEpisodeReply {
+            policy_version: self.shared.live.borrow().snapshot.version,
+            outstanding: u32::try_from(grant.outstanding).unwrap_or(u32::MAX),
+            budget: u64::try_from(grant.budget).unwrap_or(u64::MAX),
+        }))
+    }
 }
 
 /// The `LivePolicy` service (no token needed).

@@ -5,6 +5,8 @@
 //! - [`ingest`]: the one entry point every transport feeds ([`ingest::ChunkSource`] →
 //!   [`ingest::Ingest::consume`]): one run's chunks → complete episodes (partial ones are
 //!   discarded), and the status book.
+//! - [`admission`]: `AdmitEpisode`'s tickets: actors start an episode only while the admitted
+//!   ones will be trained within `max_policy_lag`.
 //! - [`shm`]: the learner's receiver of the same-host transport over iceoryx2 shared memory.
 //! - [`trainer`]: the training thread: bounded episode queue → batch → PPO update → publish →
 //!   checkpoint.
@@ -22,6 +24,7 @@
 //! when the server and the trainer have both finished.
 
 pub mod act;
+pub mod admission;
 pub mod bench_transport;
 pub mod config;
 pub mod grpc;
@@ -44,6 +47,7 @@ use tonic::service::interceptor::InterceptedService;
 use crate::error::LearnerError;
 use crate::ppo::PpoLearner;
 use crate::service::act::{ActBatcher, ActBatching};
+use crate::service::admission::Admission;
 use crate::service::config::ServeTrainConfig;
 use crate::service::grpc::{LivePolicyService, Shared, TrainerService};
 use crate::service::ingest::{Book, Episode, Ingest};
@@ -134,6 +138,10 @@ pub async fn serve(
     };
     let (publish, live) = watch::channel(Arc::new(LivePolicy::new(policy)?));
     let book = Arc::new(Mutex::new(Book::new(version, updates)));
+    let admission = Arc::new(Admission::new(
+        config.admission_budget(),
+        std::time::Duration::from_secs_f64(config.service.admission_timeout_s),
+    ));
     let shared = Shared { book: book.clone(), live, stop: stop_rx.clone(), model: config.model.clone() };
 
     let (episode_tx, control_tx, trainer) = match mode {
@@ -148,6 +156,7 @@ pub async fn serve(
                 publish,
                 events,
                 ingest_only,
+                admission: admission.clone(),
             };
             let handle = tokio::runtime::Handle::current();
             let stop = stop_rx.clone();
@@ -166,13 +175,31 @@ pub async fn serve(
         streams: Arc::new(Semaphore::new(config.service.max_streams)),
         stop: stop_rx.clone(),
         max_episode_steps: config.service.max_episode_steps,
+        admission: admission.clone(),
+    });
+    // Tickets of runs that never streamed expire; checked every second until the stop.
+    let expiry_task = ingest.is_some().then(|| {
+        let (admission, mut stop) = (admission.clone(), stop_rx.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(std::time::Duration::from_secs(1));
+            loop {
+                tokio::select! {
+                    _ = stop.wait_for(|s| *s) => break,
+                    _ = tick.tick() => admission.expire(std::time::Instant::now()),
+                }
+            }
+        })
     });
     let metrics_task = metrics.map(|listener| {
         let (book, queue, streams) = (book.clone(), episode_tx.clone(), config.service.max_streams);
         let open_streams = ingest.as_ref().map(|i| i.streams.clone());
+        let admission = ingest.as_ref().map(|i| i.admission.clone());
         let render = move || {
             let mut page = Exposition::new();
             crate::service::ingest::lock(&book).exposition(&mut page);
+            if let Some(admission) = &admission {
+                admission.exposition(&mut page);
+            }
             queue_metrics(&mut page, queue.as_ref(), open_streams.as_deref(), streams);
             page.finish()
         };
@@ -247,7 +274,7 @@ pub async fn serve(
         .add_service(trainer_server)
         .add_service(policy_server);
     let served = plumbing::server::serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
-    if let Some(task) = metrics_task {
+    for task in metrics_task.into_iter().chain(expiry_task) {
         let _ = task.await;
     }
     // Whatever ended the server, the trainer must stop and checkpoint: it watches `stop`, whose

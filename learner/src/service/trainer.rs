@@ -15,6 +15,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 use crate::checkpoint;
 use crate::error::LearnerError;
 use crate::ppo::PpoLearner;
+use crate::service::admission::Admission;
 use crate::service::config::ServeTrainConfig;
 use crate::service::ingest::{BatchBook, Book, Episode, EpisodeRef};
 use policy::inference::{Policy, PolicySnapshot};
@@ -66,6 +67,8 @@ pub struct Trainer {
     pub events: Option<mpsc::UnboundedSender<String>>,
     /// Count and drop full batches instead of training (benchmarks the ingest).
     pub ingest_only: bool,
+    /// The admission whose ticket closes as each episode is taken.
+    pub admission: Arc<Admission>,
 }
 
 impl Trainer {
@@ -95,6 +98,8 @@ impl Trainer {
                     let _ = reply.send(result.and_then(|p| p.ok_or_else(|| "no --checkpoint-dir set".to_owned())));
                 }
                 Event::Episode(episode) => {
+                    // Taken, into the batch or as stale: either way it is no longer under way.
+                    self.admission.retire(episode.run_id, episode.episode_id);
                     if self.is_stale(&episode) {
                         let samples = (episode.trajectory.len() * episode.trajectory.num_agents) as u64;
                         self.lock().dropped_stale_samples += samples;

@@ -23,6 +23,8 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, watch};
 
 use plumbing::convert::{Chunk, ChunkError};
 
+use crate::service::admission::Admission;
+
 mod assembler;
 mod book;
 
@@ -115,12 +117,16 @@ pub struct Ingest {
     pub stop: watch::Receiver<bool>,
     /// Longest episode accepted, steps.
     pub max_episode_steps: usize,
+    /// The episodes actors may have under way (closes the tickets of discarded episodes and
+    /// of runs whose stream ended).
+    pub admission: Arc<Admission>,
 }
 
 /// Marks a run disconnected and discards its partial episode however the run's ingest ends
 /// (including when a gRPC handler is dropped because its connection died).
 struct RunGuard {
     book: Arc<Mutex<Book>>,
+    admission: Arc<Admission>,
     assembler: StreamAssembler,
     run_id: Option<u64>,
     transport: Transport,
@@ -135,6 +141,10 @@ impl Drop for RunGuard {
         }
         if let Some(partial) = self.assembler.discard() {
             book.discarded(partial);
+        }
+        drop(book);
+        if let Some(run_id) = self.run_id {
+            self.admission.stream_closed(run_id);
         }
         tracing::info!(run_id = self.run_id, transport = self.transport.name(), "trajectory stream closed");
     }
@@ -171,8 +181,13 @@ impl Ingest {
     ) -> Result<IngestSummary, IngestError> {
         let transport = source.transport();
         let mut stop = self.stop.clone();
-        let mut guard =
-            RunGuard { book: self.book.clone(), assembler: StreamAssembler::default(), run_id: None, transport };
+        let mut guard = RunGuard {
+            book: self.book.clone(),
+            admission: self.admission.clone(),
+            assembler: StreamAssembler::default(),
+            run_id: None,
+            transport,
+        };
         let mut summary = IngestSummary::default();
         loop {
             let next = tokio::select! {
@@ -203,6 +218,7 @@ impl Ingest {
                 let mut book = lock(&self.book);
                 if guard.run_id.is_none() {
                     guard.run_id = Some(run_id);
+                    self.admission.stream_opened(run_id);
                     tracing::info!(run_id, actor_id, transport = transport.name(), "trajectory stream opened");
                 }
                 book.chunks_accepted += 1;
@@ -211,6 +227,7 @@ impl Ingest {
                 counts.bytes += wire_bytes as u64;
                 book.steps_received += steps as u64;
                 if let Some(partial) = discarded {
+                    self.admission.retire(partial.run_id, partial.episode_id);
                     book.discarded(partial);
                 }
                 if matches!(pushed, Pushed::Orphan) {
