@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests: the project's configuration and a built world.
 
 pub mod cluster;
+pub mod docker;
 
 use actor::config::ActorConfig;
 use actor::env::World;

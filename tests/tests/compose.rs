@@ -9,11 +9,12 @@
 //! prints plainly that it did not run and returns. Its JSON lines (prefixed `compose:`) say what
 //! it saw: versions reached, the actors the learner saw, what each kill did.
 
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use integration_tests::cluster::{self, chunks_of, random_token, summary, wait_status};
-use integration_tests::{binary, root};
+use integration_tests::docker::{build_image, engine, inspect, run, text};
+use integration_tests::root;
 
 /// `docker compose` (the plugin) or `docker-compose` (the standalone tool), whichever answers.
 fn compose_tool() -> Option<Vec<String>> {
@@ -26,22 +27,6 @@ fn compose_tool() -> Option<Vec<String>> {
         return Some(vec!["docker-compose".into()]);
     }
     None
-}
-
-fn run(command: &mut Command) -> Output {
-    let output = command.output().unwrap_or_else(|e| panic!("{command:?} did not start: {e}"));
-    assert!(
-        output.status.success(),
-        "{command:?} failed ({}):\n{}\n{}",
-        output.status,
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    output
-}
-
-fn text(output: &Output) -> String {
-    String::from_utf8_lossy(&output.stdout).trim().to_owned()
 }
 
 /// One compose project of this test; `down -v` (containers, network, volume) and the test's
@@ -81,25 +66,13 @@ impl Drop for Project {
     }
 }
 
-fn inspect(container: &str, format: &str) -> String {
-    text(&run(Command::new("docker").args(["inspect", "--format", format, container])))
-}
-
 #[test]
 fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
     let started = Instant::now();
-    let info = Command::new("docker").args(["info", "--format", "{{.ServerVersion}}"]).output();
-    let server = match &info {
-        Ok(o) if o.status.success() => text(o),
-        Ok(o) => {
-            integration_tests::unavailable(
-                "compose",
-                &format!("no Docker engine answers `docker info`: {}", String::from_utf8_lossy(&o.stderr).trim()),
-            );
-            return;
-        }
-        Err(e) => {
-            integration_tests::unavailable("compose", &format!("`docker` cannot be started: {e}"));
+    let server = match engine() {
+        Ok(server) => server,
+        Err(why) => {
+            integration_tests::unavailable("compose", &why);
             return;
         }
     };
@@ -114,12 +87,7 @@ fn compose_trains_survives_actor_kills_and_checkpoints_on_down() {
 
     // The image, from the release binaries this test run was built with.
     let image = format!("dr-marl-traffic:compose-test-{}", std::process::id());
-    let bin_dir = binary("actor").parent().expect("target/release").to_path_buf();
-    let built = run(Command::new(root().join("deploy/build-image.sh"))
-        .args(["--tag", &image, "--bin-dir"])
-        .arg(&bin_dir)
-        .current_dir(root()));
-    println!("compose: {}", text(&built));
+    println!("compose: {}", build_image(&image));
 
     let project = Project {
         tool,
