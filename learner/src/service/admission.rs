@@ -14,9 +14,11 @@
 //! discarded, when its run's stream ends (the actor died or reconnected; either way the episode
 //! is lost), or, for a run that never opened a stream, `timeout` after the grant (an actor
 //! killed between the grant and its first chunk). The budget defaults to
-//! `rollouts_per_update × (max_policy_lag − 1)` episodes (at least one batch): an admitted
-//! episode has at most that many ahead of it, so it is in one of the next `max_policy_lag − 1`
-//! batches, one version short of the limit to spare for episodes that finish out of order.
+//! `rollouts_per_update × (max_policy_lag − 2)` episodes (at least one batch): an admitted
+//! episode has at most that many ahead of it, so it is in one of the next `max_policy_lag − 2`
+//! batches, two versions short of the limit to spare for episodes that finish out of order or
+//! wait behind their run's earlier episodes in a stream (with `− 1`, 8 synthetic actors still
+//! lost 2.8 % of their steps as stale; with `− 2`, none: issue 17's note).
 //! Granting is idempotent per (run, episode), so an actor that retries after a lost reply does
 //! not take two tickets.
 //!

@@ -34,7 +34,7 @@ pub struct ServiceConfig {
     /// false: every request is granted at once (the learner then only stops reading full
     /// streams, and late data is dropped as stale).
     pub admission: bool,
-    /// Admitted episodes allowed at once; 0: `rollouts_per_update × (max_policy_lag − 1)`, at
+    /// Admitted episodes allowed at once; 0: `rollouts_per_update × (max_policy_lag − 2)`, at
     /// least `rollouts_per_update`.
     pub admission_episodes: usize,
     /// A ticket of a run that opened no stream closes this long after its grant, wall seconds.
@@ -104,7 +104,7 @@ impl ServeTrainConfig {
             (false, _) => usize::MAX,
             (true, 0) => {
                 let lag = usize::try_from(self.ppo.max_policy_lag).unwrap_or(usize::MAX);
-                s.rollouts_per_update.saturating_mul(lag.saturating_sub(1).max(1))
+                s.rollouts_per_update.saturating_mul(lag.saturating_sub(2).max(1))
             }
             (true, n) => n,
         }
