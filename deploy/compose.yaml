@@ -10,6 +10,9 @@
 #   TRAFFIC_IMAGE        dr-marl-traffic:latest
 #   LEARNER_URL          http://learner:50051 (what the actors dial; another host's learner works too)
 #   SCHEDULER_URL        http://scheduler:50061; SCHEDULER_PUBLISH 127.0.0.1:50061 (as LEARNER_PUBLISH)
+#                        Under Swarm on a kernel without IPVS (no /proc/net/ip_vs: service VIPs
+#                        and the routing mesh time out) use http://tasks.learner:50051 and
+#                        http://tasks.scheduler:50061, DNS round robin to the tasks themselves
 #   LEARNER_PUBLISH      127.0.0.1:50051, the host address the learner is published on; `50051`
 #                        publishes it on every interface, for actors on other hosts;
 #                        `127.0.0.1:` picks a free loopback port

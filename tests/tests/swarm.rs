@@ -6,6 +6,13 @@
 //! `docker swarm leave --force`, so the engine is left as found (an engine that was already in a
 //! swarm keeps it; only the stack is removed).
 //!
+//! Service discovery: Swarm's virtual IPs and its routing mesh need the kernel's IPVS. On a
+//! kernel without it (`/proc/net/ip_vs` absent, as on this project's Firecracker machines) a
+//! connection to `learner:50051` or to a published port times out, while the overlay network
+//! itself works; the test then points the actors at `tasks.learner` and `tasks.scheduler` (DNS
+//! round robin to the task's own address, `LEARNER_URL` and `SCHEDULER_URL` in the compose
+//! file) and reads the learner's status at its container's address on `docker_gwbridge`.
+//!
 //! Needs a Docker engine; where none answers the test fails, unless SKIP_UNAVAILABLE_TESTS=1.
 //! Its JSON lines (prefixed `swarm:`) say what it saw.
 
@@ -53,6 +60,28 @@ fn free_port() -> u16 {
     socket.local_addr().expect("its address").port()
 }
 
+/// The learner task's address on `docker_gwbridge` (every task's link to the host), once the
+/// task runs.
+fn gateway_url(stack: &str) -> String {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        if let Some(container) = tasks(stack, "learner").first() {
+            let format = "{{range $id, $c := .Containers}}{{$id}} {{$c.IPv4Address}}\n{{end}}";
+            let members = docker(&["network", "inspect", "docker_gwbridge", "--format", format]);
+            let address = members
+                .lines()
+                .find(|line| line.starts_with(container.as_str()))
+                .and_then(|line| line.split_whitespace().nth(1))
+                .and_then(|cidr| cidr.split('/').next());
+            if let Some(ip) = address {
+                return format!("http://{ip}:50051");
+            }
+        }
+        assert!(Instant::now() < deadline, "the learner task never showed up on docker_gwbridge");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+}
+
 /// The runs that are connected and have sent chunks, by actor id.
 fn streaming(s: &v1::LearnerStatus) -> BTreeSet<(String, u64)> {
     s.runs.iter().filter(|r| r.connected && r.chunks > 0).map(|r| (r.actor_id.clone(), r.run_id)).collect()
@@ -92,7 +121,15 @@ fn swarm_deploys_the_stack_scales_actors_and_reschedules_a_killed_one() {
 
     // The routing mesh publishes the ports on every interface; the test reads them on loopback.
     let (learner_port, scheduler_port) = (free_port(), free_port());
+    let ipvs = std::path::Path::new("/proc/net/ip_vs").exists();
+    let (learner_url, scheduler_url) = if ipvs {
+        ("http://learner:50051", "http://scheduler:50061")
+    } else {
+        ("http://tasks.learner:50051", "http://tasks.scheduler:50061")
+    };
     let env = [
+        ("LEARNER_URL", learner_url.to_owned()),
+        ("SCHEDULER_URL", scheduler_url.to_owned()),
         ("LEARNER_TOKEN", random_token()),
         ("TRAFFIC_IMAGE", image.clone()),
         ("LEARNER_PUBLISH", learner_port.to_string()),
@@ -110,8 +147,12 @@ fn swarm_deploys_the_stack_scales_actors_and_reschedules_a_killed_one() {
         .arg(root().join("deploy/compose.yaml"))
         .arg(&stack)
         .envs(env.iter().map(|(k, v)| (*k, v.as_str()))));
-    println!("{}", serde_json::json!({"swarm": "deployed", "stack": stack, "output": text(&deployed)}));
-    let url = format!("http://127.0.0.1:{learner_port}");
+    println!(
+        "{}",
+        serde_json::json!({"swarm": "deployed", "stack": stack, "ipvs": ipvs, "actors_dial": learner_url,
+            "output": text(&deployed)})
+    );
+    let url = if ipvs { format!("http://127.0.0.1:{learner_port}") } else { gateway_url(&stack) };
     let logs = |service: &str| {
         let out =
             Command::new("docker").args(["service", "logs", "--tail", "30", &format!("{stack}_{service}")]).output();
