@@ -4,13 +4,20 @@
 //! which writes its final checkpoint. Children get `PR_SET_PDEATHSIG`, so even a `kill -9` of the
 //! launcher leaves no orphan (and an actor's SUMO dies with its actor the same way).
 //!
+//! With `--restart` a child that exits on its own (a `kill -9`, a crash) is started again: an
+//! actor as a new run, the learner with `--resume-latest` from `--checkpoint-dir`, the scheduler
+//! with its own arguments (a training scheduler resumes from its checkpoint). Without it the
+//! learner or the scheduler exiting stops everything, and a dead actor stays dead. `--log-dir`
+//! keeps every child's stdout lines, all incarnations appended, in `DIR/NAME.jsonl`
+//! (`launcher/src/soak.rs` reads them).
+//!
 //! With `--scheduler-mode` it also starts `scheduler serve` (before the actors, stopped after the
 //! learner, so a training scheduler writes its final checkpoint last) and passes `--scheduler`
 //! to every actor. With `--frozen-policy DIR` no learner is started: the actors run that policy
 //! and stream nothing (the CB-WCE training stage); the launcher then stops once a training
 //! scheduler reports `done`.
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -82,6 +89,17 @@ pub struct LaunchArgs {
     /// Actors run this learner checkpoint's policy and no learner is started.
     #[arg(long)]
     frozen_policy: Option<PathBuf>,
+    /// Start a child again when it exits on its own: an actor as a new run, the learner with
+    /// `--resume-latest`, the scheduler with the same arguments.
+    #[arg(long)]
+    restart: bool,
+    /// Checkpoint every N updates (the learner's `--checkpoint-every`; default: its config's).
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    /// Append every child's stdout lines to `DIR/NAME.jsonl` (NAME: learner, scheduler,
+    /// actor-0, …), every incarnation in one file.
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
 }
 
 /// What the output threads tell the main loop.
@@ -104,87 +122,118 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
         Err(_) => random_token().context("reading /dev/urandom for a token")?,
     };
     let (notes_tx, notes) = mpsc::channel();
+    if let Some(dir) = &args.log_dir {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let spawner = Spawner { token, notes: notes_tx, log_dir: args.log_dir.clone() };
 
     let mut scheduler = None;
     let mut scheduler_url = None;
     if let Some(mode) = &args.scheduler_mode {
-        let mut cmd = Command::new(bin_dir.join("scheduler"));
-        cmd.args(["serve", "--listen", &args.scheduler_listen, "--mode", mode])
-            .args(args.scheduler_args.split_whitespace());
-        scheduler = Some(spawn("scheduler", cmd, &token, notes_tx.clone())?);
+        let command = {
+            let (program, listen, mode) = (bin_dir.join("scheduler"), args.scheduler_listen.clone(), mode.clone());
+            let extra: Vec<String> = args.scheduler_args.split_whitespace().map(str::to_owned).collect();
+            move |_again: bool| {
+                let mut cmd = Command::new(&program);
+                cmd.args(["serve", "--listen", &listen, "--mode", &mode]).args(&extra);
+                cmd
+            }
+        };
+        let member = Member::start("scheduler", Box::new(command), &spawner)?;
         scheduler_url = match notes.recv_timeout(Duration::from_secs(60)) {
             Ok(Note::Listening(addr)) => Some(format!("http://{addr}")),
             _ => bail!("the scheduler did not start listening"),
         };
         eprintln!("[launcher] scheduler ({mode}) at {}", scheduler_url.as_deref().unwrap_or_default());
+        scheduler = Some(member);
     }
     let mut learner = None;
     let mut url = None;
     if args.frozen_policy.is_none() {
-        let mut learner_cmd = Command::new(bin_dir.join("learner"));
-        learner_cmd
-            .args(["serve-train", "--listen", &args.listen, "--rollouts", &args.rollouts.to_string()])
-            .arg("--checkpoint-dir")
-            .arg(&args.checkpoint_dir);
-        if let Some(resume) = &args.resume {
-            learner_cmd.arg("--resume").arg(resume);
-        } else if args.learner_config.is_file() {
-            learner_cmd.arg("--config").arg(&args.learner_config);
-        } else {
-            eprintln!("[launcher] {} not found: the learner uses its defaults", args.learner_config.display());
-        }
-        learner = Some(spawn("learner", learner_cmd, &token, notes_tx.clone())?);
+        let command = {
+            let program = bin_dir.join("learner");
+            let (listen, rollouts, dir) = (args.listen.clone(), args.rollouts.to_string(), args.checkpoint_dir.clone());
+            let (resume, config, every) = (args.resume.clone(), args.learner_config.clone(), args.checkpoint_every);
+            move |again: bool| {
+                let mut cmd = Command::new(&program);
+                cmd.args(["serve-train", "--listen", &listen, "--rollouts", &rollouts])
+                    .arg("--checkpoint-dir")
+                    .arg(&dir);
+                if let Some(every) = every {
+                    cmd.args(["--checkpoint-every", &every.to_string()]);
+                }
+                // A restart continues from the newest checkpoint of this run; until one is
+                // written, it starts as the first incarnation did.
+                let latest = again && policy::checkpoint::resolve(&dir).is_ok();
+                if latest {
+                    cmd.arg("--resume-latest");
+                }
+                if let (Some(resume), false) = (&resume, latest) {
+                    cmd.arg("--resume").arg(resume);
+                } else if config.is_file() {
+                    cmd.arg("--config").arg(&config);
+                } else if !again {
+                    eprintln!("[launcher] {} not found: the learner uses its defaults", config.display());
+                }
+                cmd
+            }
+        };
+        let member = Member::start("learner", Box::new(command), &spawner)?;
         let learner_url = match notes.recv_timeout(Duration::from_secs(60)) {
             Ok(Note::Listening(addr)) => format!("http://{addr}"),
             _ => bail!("the learner did not start listening"),
         };
         eprintln!("[launcher] learner at {learner_url}");
         url = Some(learner_url);
+        learner = Some(member);
     }
     eprintln!("[launcher] starting {} actors", args.actors);
     let mut actors = Vec::new();
     for i in 0..args.actors {
         let name = format!("actor-{i}");
-        let mut cmd = Command::new(bin_dir.join("actor"));
-        cmd.arg("--config")
-            .arg(&args.actor_config)
-            .args(["train-worker", "--actor-id", &name])
-            .args(["--horizon", &args.horizon.to_string(), "--chunk-steps", &args.chunk_steps.to_string()])
-            .args(["--seed", &(args.seed + i as u64).to_string()]);
-        if let Some(url) = &url {
-            cmd.args(["--learner", url]);
-        }
-        if let Some(scheduler_url) = &scheduler_url {
-            cmd.args(["--scheduler", scheduler_url]).args([
-                "--window-s",
-                &args.window_s.to_string(),
-                "--warmup-s",
-                &args.warmup_s.to_string(),
-            ]);
-        }
-        if let Some(policy) = &args.frozen_policy {
-            cmd.arg("--frozen-policy").arg(policy);
-        }
-        actors.push(spawn(&name, cmd, &token, notes_tx.clone())?);
+        let command = {
+            let (program, config, name) = (bin_dir.join("actor"), args.actor_config.clone(), name.clone());
+            let (horizon, chunk_steps, seed) =
+                (args.horizon.to_string(), args.chunk_steps.to_string(), args.seed + i as u64);
+            let (url, scheduler_url, policy) = (url.clone(), scheduler_url.clone(), args.frozen_policy.clone());
+            let (window_s, warmup_s) = (args.window_s.to_string(), args.warmup_s.to_string());
+            move |_again: bool| {
+                let mut cmd = Command::new(&program);
+                cmd.arg("--config")
+                    .arg(&config)
+                    .args(["train-worker", "--actor-id", &name])
+                    .args(["--horizon", &horizon, "--chunk-steps", &chunk_steps])
+                    .args(["--seed", &seed.to_string()]);
+                if let Some(url) = &url {
+                    cmd.args(["--learner", url]);
+                }
+                if let Some(scheduler_url) = &scheduler_url {
+                    cmd.args(["--scheduler", scheduler_url, "--window-s", &window_s, "--warmup-s", &warmup_s]);
+                }
+                if let Some(policy) = &policy {
+                    cmd.arg("--frozen-policy").arg(policy);
+                }
+                cmd
+            }
+        };
+        actors.push(Member::start(&name, Box::new(command), &spawner)?);
     }
-    drop(notes_tx);
 
     let version = AtomicU64::new(0);
-    let reason = loop {
+    let reason = 'run: loop {
         if stop.load(Ordering::Relaxed) {
             break "stop requested";
         }
-        if let Some(learner) = &mut learner
-            && let Some(status) = learner.try_wait()?
-        {
-            eprintln!("[launcher] the learner exited on its own: {status}");
-            break "learner exited";
-        }
-        if let Some(scheduler) = &mut scheduler
-            && let Some(status) = scheduler.try_wait()?
-        {
-            eprintln!("[launcher] the scheduler exited on its own: {status}");
-            break "scheduler exited";
+        for member in learner.iter_mut().chain(scheduler.iter_mut()).chain(actors.iter_mut()) {
+            let Some(status) = member.child.try_wait()? else { continue };
+            if !args.restart {
+                if member.name == "learner" || member.name == "scheduler" {
+                    eprintln!("[launcher] the {} exited on its own: {status}", member.name);
+                    break 'run if member.name == "learner" { "learner exited" } else { "scheduler exited" };
+                }
+                continue;
+            }
+            member.restart(status, &spawner)?;
         }
         match notes.recv_timeout(Duration::from_millis(100)) {
             Ok(Note::Version(v)) => version.store(v, Ordering::Relaxed),
@@ -198,30 +247,82 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
     };
     eprintln!("[launcher] stopping ({reason}): actors first, then the learner and the scheduler (final checkpoints)");
     for actor in &mut actors {
-        terminate(actor);
+        terminate(&actor.child);
     }
     for actor in &mut actors {
-        reap(actor, Duration::from_secs(20));
+        reap(&mut actor.child, Duration::from_secs(20));
     }
     let mut success = true;
-    for child in [learner.as_mut(), scheduler.as_mut()].into_iter().flatten() {
-        terminate(child);
-        success &= reap(child, Duration::from_secs(60)).is_some_and(|s| s.success());
+    for member in [learner.as_mut(), scheduler.as_mut()].into_iter().flatten() {
+        terminate(&member.child);
+        success &= reap(&mut member.child, Duration::from_secs(60)).is_some_and(|s| s.success());
     }
     eprintln!("[launcher] all stopped; checkpoints in {}", args.checkpoint_dir.display());
     Ok(if success { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
+/// What every child is started with: the token, the main loop's channel, the log folder.
+struct Spawner {
+    token: String,
+    notes: mpsc::Sender<Note>,
+    log_dir: Option<PathBuf>,
+}
+
+/// One supervised child: its name, how to build its command line (`true`: a restart), and its
+/// current incarnation.
+struct Member {
+    name: String,
+    command: Box<dyn Fn(bool) -> Command>,
+    child: Child,
+    restarts: u32,
+}
+
+impl Member {
+    fn start(name: &str, command: Box<dyn Fn(bool) -> Command>, spawner: &Spawner) -> anyhow::Result<Self> {
+        let child = spawn(name, command(false), spawner)?;
+        Ok(Self { name: name.to_owned(), command, child, restarts: 0 })
+    }
+
+    /// Starts the child again after it exited with `status` (one second later, so that a child
+    /// that cannot start does not spin).
+    fn restart(&mut self, status: std::process::ExitStatus, spawner: &Spawner) -> anyhow::Result<()> {
+        self.restarts += 1;
+        eprintln!("[launcher] {} exited on its own ({status}); restart {}", self.name, self.restarts);
+        std::thread::sleep(Duration::from_secs(1));
+        self.child = spawn(&self.name, (self.command)(true), spawner)?;
+        Ok(())
+    }
+}
+
 /// Spawns a child that dies with the launcher, forwarding its stdout lines with a prefix.
-fn spawn(name: &str, mut command: Command, token: &str, notes: mpsc::Sender<Note>) -> anyhow::Result<Child> {
-    command.env("LEARNER_TOKEN", token).stdin(Stdio::null()).stdout(Stdio::piped());
+fn spawn(name: &str, mut command: Command, spawner: &Spawner) -> anyhow::Result<Child> {
+    command.env("LEARNER_TOKEN", &spawner.token).stdin(Stdio::null()).stdout(Stdio::piped());
     die_with_parent(&mut command);
     let mut child = command.spawn().with_context(|| format!("starting {name}"))?;
     let stdout = child.stdout.take().context("stdout is piped")?;
     let name = name.to_owned();
     let started = Instant::now();
+    let notes = spawner.notes.clone();
+    let mut log = match &spawner.log_dir {
+        Some(dir) => {
+            let path = dir.join(format!("{name}.jsonl"));
+            let file = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .with_context(|| format!("opening {}", path.display()))?;
+            Some(file)
+        }
+        None => None,
+    };
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(file) = &mut log
+                && let Err(error) = writeln!(file, "{line}")
+            {
+                eprintln!("[launcher] {name}'s log: {error}; it stops");
+                log = None;
+            }
             match Event::parse(&line) {
                 Some(Event::Listening(address)) => {
                     let _ = notes.send(Note::Listening(address.addr));

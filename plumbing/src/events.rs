@@ -218,9 +218,24 @@ pub struct UpdateEvent {
     pub env_steps_per_s: f64,
     /// The batch's digest, hexadecimal (equal for equal batches, whatever the transport).
     pub batch_digest: String,
+    /// The episodes in the batch, by run and number, with their step counts: what a check
+    /// compares against the episodes the actors finished (`launcher/src/soak.rs`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub batch: Vec<BatchEpisode>,
     /// The update's diagnostics.
     #[serde(flatten)]
     pub stats: UpdateStats,
+}
+
+/// One episode of a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BatchEpisode {
+    /// The actor run that produced it.
+    pub run_id: u64,
+    /// Its number within the run.
+    pub episode_id: u64,
+    /// Its steps.
+    pub steps: usize,
 }
 
 /// The scheduler's line after each estimator iteration.
@@ -432,11 +447,13 @@ mod tests {
             mean_episode_steps: 900.0,
             env_steps_per_s: 410.0,
             batch_digest: "00ff".into(),
+            batch: vec![BatchEpisode { run_id: 11, episode_id: 3, steps: 900 }],
             stats: UpdateStats { update: 7, policy_version: 7, expert_agreement: Some(0.8), ..UpdateStats::default() },
         });
         let line = update.to_line();
         assert!(line.starts_with(r#"{"event":"update","episodes":2"#), "{line}");
         assert!(line.contains(r#""policy_version":7"#), "the stats are flattened: {line}");
+        assert!(line.contains(r#""batch":[{"run_id":11,"episode_id":3,"steps":900}]"#), "{line}");
         assert_eq!(Event::parse(&line), Some(update));
         let listening = Event::parse(r#"{"event":"listening","addr":"127.0.0.1:5","mode":"fixed"}"#);
         assert_eq!(

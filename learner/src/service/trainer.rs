@@ -190,11 +190,22 @@ impl Trainer {
             mean_episode_steps,
             env_steps_per_s,
             batch_digest: format!("{digest:016x}"),
+            batch: refs
+                .iter()
+                .map(|r| events::BatchEpisode { run_id: r.run_id, episode_id: r.episode_id, steps: r.steps })
+                .collect(),
             stats,
         }));
         let every = self.config.service.checkpoint_every;
-        if every > 0 && self.learner.counters().updates.is_multiple_of(every) {
-            self.checkpoint()?;
+        if every > 0
+            && self.learner.counters().updates.is_multiple_of(every)
+            && let Some((path, version)) = self.checkpoint()?
+        {
+            self.event(&events::Event::Checkpoint(CheckpointEvent {
+                path,
+                policy_version: Some(version),
+                estimator_version: None,
+            }));
         }
         Ok(())
     }
