@@ -4,7 +4,7 @@ VENV := .venv
 CARGO ?= cargo
 
 ABLATION_OUT ?= results/ablation
-.PHONY: ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+.PHONY: soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, 40 to 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -39,6 +39,14 @@ test: sumo deploy-tools xvfb
 	# burn and its dependencies are compiled twice, once for the binaries and once for the tests.
 	$(CARGO) build --release --workspace --bins --tests
 	$(CARGO) test --release --workspace
+
+## soak: the chaos soak (SOAK_MINUTES, default 20, plus a few minutes to stop and judge):
+## trains through the launcher while kill -9 hits an actor about every 60 s, one SUMO, the
+## scheduler and the learner (restarted with --resume-latest), beside an undisturbed twin run at
+## the same time; prints its checks as JSON lines and draws target/soak/soak.png.
+SOAK_MINUTES ?= 20
+soak: sumo build
+	./target/release/soak --minutes $(SOAK_MINUTES) --out target/soak
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
 sumo:

@@ -5,8 +5,11 @@
 //! - [`pipeline`]: the paper's three stages (baseline PPO, the CB-WCE, DR-MARL), the evaluation
 //!   of every controller on groups 0–8, the report ([`pipeline::report`]) and the traffic
 //!   ablation ([`pipeline::ablate`]).
+//! - [`soak`]: the chaos soak (`kill -9` of actors, SUMO, the scheduler and the learner while
+//!   training, against an undisturbed twin).
 //! - [`evaluation`]: the statistics the report draws from the actors' rollout records.
 
 pub mod evaluation;
 pub mod launch;
 pub mod pipeline;
+pub mod soak;

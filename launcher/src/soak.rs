@@ -1,0 +1,815 @@
+//! The chaos soak (`soak`, `make soak`): trains through the real launcher for a set time while
+//! `kill -9` hits its processes, beside an undisturbed twin of the same length and seeds, then
+//! checks what must survive and draws both learning curves with the kills marked.
+//!
+//! The disturbed run is `launcher --restart --log-dir …` with a training scheduler. Its kills:
+//! - an actor's train worker about every `--actor-kill-every-s` (±25 %, seeded), actors in turn;
+//! - the scheduler once, at 30 % of the time; the learner once, at 50 % (the launcher restarts it
+//!   with `--resume-latest`); one SUMO process under an actor (TraCI backend) at 70 %.
+//!
+//! The twin is the same launcher command without kills, on other ports, at the same time
+//! (`--twin parallel`, both runs share the cores) or after it (`--twin after`).
+//!
+//! Checks, from the children's logs (`DIR/{chaos,twin}/logs/NAME.jsonl`):
+//! - **complete episodes only**: every episode of every batch (the update lines' `batch`) was
+//!   finished by its actor (an `episode` line of that run and number) and has the full step count,
+//!   so no batch holds steps of an incarnation that died mid-episode;
+//! - **versions continue**: the learner's first update after its restart is the version of the
+//!   last checkpoint before the kill plus one;
+//! - **rejoined**: after every kill aimed at an actor (its worker or its SUMO) a batch trains an
+//!   episode that actor finished after the kill; after the scheduler's kill it listens again and
+//!   finishes another estimator iteration;
+//! - **the curve**: in every bin of trained env steps both runs reach, the disturbed run's mean
+//!   episode reward per step lies within the twin's mean ± 2 standard deviations of its updates.
+//!
+//! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use plotters::prelude::*;
+use plumbing::events::{Event, UpdateEvent};
+use plumbing::process::{die_with_parent, reap, terminate};
+use serde_json::{Value, json};
+
+/// When the twin runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Twin {
+    /// At the same time as the disturbed run (both share the machine).
+    Parallel,
+    /// After the disturbed run.
+    After,
+}
+
+/// Options of `soak`.
+#[derive(Debug, clap::Parser)]
+#[command(
+    about = "Chaos soak: train through the launcher while kill -9 hits its processes, beside an undisturbed twin"
+)]
+pub struct SoakArgs {
+    /// Training time of each run, minutes.
+    #[arg(long, default_value_t = 20.0)]
+    pub minutes: f64,
+    /// Output folder (replaced).
+    #[arg(long, default_value = "target/soak")]
+    pub out: PathBuf,
+    /// Actors per run.
+    #[arg(long, default_value_t = 3)]
+    pub actors: usize,
+    /// Seed of the kill times and of the runs (actor i gets seed + i).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Mean time between two actor kills, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    pub actor_kill_every_s: f64,
+    /// Episode length, simulated seconds (whole windows).
+    #[arg(long, default_value_t = 1200)]
+    pub horizon: usize,
+    /// Episodes per update.
+    #[arg(long, default_value_t = 2)]
+    pub rollouts: usize,
+    /// The learner checkpoints every N updates.
+    #[arg(long, default_value_t = 2)]
+    pub checkpoint_every: u64,
+    /// When the undisturbed twin runs.
+    #[arg(long, value_enum, default_value_t = Twin::Parallel)]
+    pub twin: Twin,
+    /// The actor configuration the runs start from (the soak switches it to the TraCI backend,
+    /// so that every actor has a SUMO process to kill).
+    #[arg(long, default_value = "configs/actor.toml")]
+    pub actor_config: PathBuf,
+    /// The learner configuration.
+    #[arg(long, default_value = "configs/learner.toml")]
+    pub learner_config: PathBuf,
+    /// First of four consecutive local ports (learner and scheduler of each run).
+    #[arg(long, default_value_t = 52051)]
+    pub port_base: u16,
+    /// Folder holding `launcher`, `learner`, `actor` and `scheduler` (default: this binary's).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// What a kill aimed at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Target {
+    Actor(usize),
+    Sumo(usize),
+    Scheduler,
+    Learner,
+}
+
+impl Target {
+    fn label(self) -> String {
+        match self {
+            Target::Actor(i) => format!("actor-{i}"),
+            Target::Sumo(i) => format!("sumo of actor-{i}"),
+            Target::Scheduler => "scheduler".into(),
+            Target::Learner => "learner".into(),
+        }
+    }
+}
+
+/// A kill that was made.
+#[derive(Debug, Clone)]
+struct Kill {
+    t: f64,
+    target: Target,
+    pid: u32,
+    /// The actor run it ended (actor kills), or the run whose SUMO died.
+    run_id: Option<u64>,
+}
+
+/// A line of a child's log, with the soak's clock when it was read.
+#[derive(Debug, Clone)]
+struct Line {
+    t: f64,
+    from: String,
+    value: Value,
+}
+
+/// Follows the growing `*.jsonl` files of one log folder.
+struct Logs {
+    dir: PathBuf,
+    offsets: HashMap<PathBuf, (u64, String)>,
+    lines: Vec<Line>,
+}
+
+impl Logs {
+    fn new(dir: PathBuf) -> Self {
+        Self { dir, offsets: HashMap::new(), lines: Vec::new() }
+    }
+
+    /// Reads what was appended since the last call.
+    fn poll(&mut self, t: f64) -> anyhow::Result<()> {
+        let Ok(entries) = std::fs::read_dir(&self.dir) else { return Ok(()) };
+        let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        paths.sort();
+        for path in paths.into_iter().filter(|p| p.extension().is_some_and(|e| e == "jsonl")) {
+            let from = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let (offset, partial) = self.offsets.entry(path.clone()).or_default();
+            let mut file = std::fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
+            file.seek(SeekFrom::Start(*offset))?;
+            let mut text = String::new();
+            let read = file.read_to_string(&mut text).with_context(|| format!("reading {}", path.display()))?;
+            *offset += read as u64;
+            partial.push_str(&text);
+            while let Some(end) = partial.find('\n') {
+                let line: String = partial.drain(..=end).collect();
+                if let Ok(value) = serde_json::from_str::<Value>(line.trim()) {
+                    self.lines.push(Line { t, from: from.clone(), value });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn events<'a>(&'a self, kind: &'a str) -> impl Iterator<Item = &'a Line> + 'a {
+        self.lines.iter().filter(move |l| l.value["event"] == kind)
+    }
+
+    /// The newest train-worker pid and run id of `actor`.
+    fn current_worker(&self, actor: &str) -> Option<(u32, u64)> {
+        self.events("started")
+            .filter(|l| l.from == actor)
+            .last()
+            .and_then(|l| Some((u32::try_from(l.value["pid"].as_u64()?).ok()?, l.value["run_id"].as_u64()?)))
+    }
+
+    /// Run id → actor name, over every incarnation.
+    fn run_owners(&self) -> HashMap<u64, String> {
+        self.events("started").filter_map(|l| Some((l.value["run_id"].as_u64()?, l.from.clone()))).collect()
+    }
+
+    fn updates(&self) -> Vec<(f64, UpdateEvent)> {
+        self.lines
+            .iter()
+            .filter(|l| l.from == "learner")
+            .filter_map(|l| match serde_json::from_value::<Event>(l.value.clone()) {
+                Ok(Event::Update(u)) => Some((l.t, u)),
+                _ => None,
+            })
+            .collect()
+    }
+}
+
+/// One launcher run (disturbed or twin).
+struct Run {
+    name: &'static str,
+    dir: PathBuf,
+    child: Child,
+    logs: Logs,
+}
+
+impl Run {
+    fn start(
+        name: &'static str,
+        args: &SoakArgs,
+        bin_dir: &Path,
+        actor_config: &Path,
+        ports: (u16, u16),
+    ) -> anyhow::Result<Self> {
+        let dir = args.out.join(name);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let log = std::fs::File::create(dir.join("launcher.log")).context("creating launcher.log")?;
+        let mut cmd = Command::new(bin_dir.join("launcher"));
+        cmd.arg("--restart")
+            .arg("--log-dir")
+            .arg(dir.join("logs"))
+            .arg("--checkpoint-dir")
+            .arg(dir.join("checkpoints"))
+            .args(["--checkpoint-every", &args.checkpoint_every.to_string()])
+            .args(["--actors", &args.actors.to_string(), "--horizon", &args.horizon.to_string()])
+            .args(["--rollouts", &args.rollouts.to_string(), "--seed", &args.seed.to_string()])
+            .args(["--listen", &format!("127.0.0.1:{}", ports.0)])
+            .args(["--scheduler-listen", &format!("127.0.0.1:{}", ports.1), "--scheduler-mode", "training"])
+            .arg("--scheduler-args")
+            .arg(format!(
+                "--batch-tuples 8 --iterations 1000000 --seed {} --checkpoint-dir {}",
+                args.seed,
+                dir.join("scheduler").display()
+            ))
+            .arg("--actor-config")
+            .arg(actor_config)
+            .arg("--learner-config")
+            .arg(&args.learner_config)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log);
+        die_with_parent(&mut cmd);
+        let child = cmd.spawn().context("starting the launcher")?;
+        Ok(Self { name, logs: Logs::new(dir.join("logs")), dir, child })
+    }
+
+    fn stop(&mut self, t: f64) -> anyhow::Result<()> {
+        terminate(&self.child);
+        if reap(&mut self.child, Duration::from_secs(180)).is_none() {
+            eprintln!("[soak] the {} launcher did not stop in 180 s and was killed", self.name);
+        }
+        self.logs.poll(t)
+    }
+}
+
+/// A small deterministic generator for the kill times (xorshift64*).
+struct Rng(u64);
+
+impl Rng {
+    fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// The kills of a run of `seconds`, in time order.
+fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
+    let mut rng = Rng(args.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    let mut plan = vec![(0.3 * seconds, Target::Scheduler), (0.5 * seconds, Target::Learner)];
+    plan.push((0.7 * seconds, Target::Sumo(args.actors.saturating_sub(1))));
+    let mut t = 0.0;
+    let mut actor = 0;
+    loop {
+        t += args.actor_kill_every_s * (0.75 + 0.5 * rng.uniform());
+        // The last minute is left quiet, so that the last victim can be seen to rejoin.
+        if t > seconds - 60.0 {
+            break;
+        }
+        plan.push((t, Target::Actor(actor % args.actors.max(1))));
+        actor += 1;
+    }
+    plan.sort_by(|a, b| a.0.total_cmp(&b.0));
+    plan
+}
+
+/// Processes whose parent is `parent`, with their command's first word.
+fn children_of(parent: u32) -> Vec<(u32, String)> {
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter_map(|pid| {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+            // The fields after the command (which is in parentheses and may hold spaces).
+            let rest = &stat[stat.rfind(')')? + 2..];
+            let ppid: u32 = rest.split(' ').nth(1)?.parse().ok()?;
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+            let first = cmdline.split(|&b| b == 0).next()?;
+            let name = Path::new(std::str::from_utf8(first).ok()?).file_name()?.to_string_lossy().into_owned();
+            (ppid == parent).then_some((pid, name))
+        })
+        .collect()
+}
+
+fn kill9(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else { return false };
+    // SAFETY: kill(2) with a pid read from /proc a moment ago, of a process of this soak's tree.
+    unsafe { libc::kill(pid, libc::SIGKILL) == 0 }
+}
+
+/// Makes the kill aimed at `target` in `run`, if its process exists now.
+fn strike(run: &Run, target: Target, actors: usize, t: f64) -> Option<Kill> {
+    let launcher = run.child.id();
+    match target {
+        Target::Actor(i) => {
+            let (pid, run_id) = run.logs.current_worker(&format!("actor-{i}"))?;
+            // Only a live child of this launcher (the newest incarnation may not have started).
+            children_of(launcher).iter().any(|&(p, _)| p == pid).then_some(())?;
+            kill9(pid).then_some(Kill { t, target, pid, run_id: Some(run_id) })
+        }
+        Target::Sumo(want) => (0..actors).map(|k| (want + k) % actors).find_map(|i| {
+            let (worker, run_id) = run.logs.current_worker(&format!("actor-{i}"))?;
+            let (pid, _) = children_of(worker).into_iter().find(|(_, name)| name.starts_with("sumo"))?;
+            kill9(pid).then_some(Kill { t, target: Target::Sumo(i), pid, run_id: Some(run_id) })
+        }),
+        Target::Scheduler | Target::Learner => {
+            let name = if target == Target::Learner { "learner" } else { "scheduler" };
+            let (pid, _) = children_of(launcher).into_iter().find(|(_, n)| n == name)?;
+            kill9(pid).then_some(Kill { t, target, pid, run_id: None })
+        }
+    }
+}
+
+/// Writes the actor configuration with the TraCI backend.
+fn traci_config(from: &Path, to: &Path) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(from).with_context(|| format!("reading {}", from.display()))?;
+    let mut value: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", from.display()))?;
+    let sumo = value.entry("sumo").or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    let toml::Value::Table(sumo) = sumo else { bail!("{}: [sumo] is not a table", from.display()) };
+    sumo.insert("backend".into(), toml::Value::String("traci".into()));
+    std::fs::write(to, toml::to_string(&value)?).with_context(|| format!("writing {}", to.display()))
+}
+
+/// Runs the soak; `Ok(true)` when every check passed.
+pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
+    let bin_dir = match &args.bin_dir {
+        Some(dir) => dir.clone(),
+        None => std::env::current_exe()?.parent().context("the soak binary has a folder")?.to_path_buf(),
+    };
+    if args.out.exists() {
+        std::fs::remove_dir_all(&args.out).with_context(|| format!("removing {}", args.out.display()))?;
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let actor_config = args.out.join("actor.toml");
+    traci_config(&args.actor_config, &actor_config)?;
+    let seconds = args.minutes * 60.0;
+    let p = args.port_base;
+
+    let started = Instant::now();
+    let mut chaos = Run::start("chaos", &args, &bin_dir, &actor_config, (p, p + 1))?;
+    let mut twin = match args.twin {
+        Twin::Parallel => Some(Run::start("twin", &args, &bin_dir, &actor_config, (p + 2, p + 3))?),
+        Twin::After => None,
+    };
+    let mut pending = plan(&args, seconds).into_iter().peekable();
+    let mut kills = Vec::new();
+    while started.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(250));
+        let t = started.elapsed().as_secs_f64();
+        chaos.logs.poll(t)?;
+        if let Some(twin) = &mut twin {
+            twin.logs.poll(t)?;
+        }
+        if let Some(status) = chaos.child.try_wait()? {
+            bail!(
+                "the disturbed run's launcher exited at {t:.0} s ({status}): see {}",
+                chaos.dir.join("launcher.log").display()
+            );
+        }
+        while let Some(&(at, target)) = pending.peek() {
+            if at > t {
+                break;
+            }
+            // A target that is down (restarting) is tried again on the next tick, up to 30 s late.
+            match strike(&chaos, target, args.actors, t) {
+                Some(kill) => {
+                    println!(
+                        "{}",
+                        json!({"soak": "kill", "t_s": round1(kill.t), "target": kill.target.label(), "pid": kill.pid, "run_id": kill.run_id})
+                    );
+                    kills.push(kill);
+                    pending.next();
+                }
+                None if t - at > 30.0 => {
+                    println!(
+                        "{}",
+                        json!({"soak": "kill skipped", "t_s": round1(t), "target": target.label(), "why": "no such process for 30 s"})
+                    );
+                    pending.next();
+                }
+                None => break,
+            }
+        }
+    }
+    let t = started.elapsed().as_secs_f64();
+    chaos.stop(t)?;
+    let twin = match twin {
+        Some(mut twin) => {
+            twin.stop(t)?;
+            twin
+        }
+        None => {
+            let twin_start = Instant::now();
+            let mut twin = Run::start("twin", &args, &bin_dir, &actor_config, (p + 2, p + 3))?;
+            while twin_start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(500));
+                twin.logs.poll(twin_start.elapsed().as_secs_f64())?;
+            }
+            twin.stop(twin_start.elapsed().as_secs_f64())?;
+            twin
+        }
+    };
+    let verdict = judge(&args, &chaos, &twin, &kills);
+    draw(&args.out.join("soak.png"), &chaos, &twin, &kills, &verdict)?;
+    let all = verdict.checks.iter().all(|c| c.passed);
+    let summary = json!({
+        "soak": "summary",
+        "passed": all,
+        "minutes": args.minutes,
+        "kills": kills.iter().map(|k| json!({"t_s": round1(k.t), "target": k.target.label(), "pid": k.pid, "run_id": k.run_id})).collect::<Vec<_>>(),
+        "checks": verdict.checks.iter().map(|c| json!({"check": c.name, "passed": c.passed, "detail": c.detail})).collect::<Vec<_>>(),
+        "chaos": verdict.chaos_summary,
+        "twin": verdict.twin_summary,
+        "figure": args.out.join("soak.png"),
+    });
+    for check in &verdict.checks {
+        println!("{}", json!({"soak": "check", "check": check.name, "passed": check.passed, "detail": check.detail}));
+    }
+    println!("{}", json!({"soak": "runs", "chaos": verdict.chaos_summary, "twin": verdict.twin_summary}));
+    std::fs::write(args.out.join("soak.json"), serde_json::to_string_pretty(&summary)?)?;
+    Ok(all)
+}
+
+fn round1(x: f64) -> f64 {
+    (x * 10.0).round() / 10.0
+}
+
+struct Check {
+    name: &'static str,
+    passed: bool,
+    detail: Value,
+}
+
+struct Verdict {
+    checks: Vec<Check>,
+    /// Per-bin (x0, x1, twin mean, twin sd, chaos mean).
+    bins: Vec<(f64, f64, f64, f64, f64)>,
+    chaos_summary: Value,
+    twin_summary: Value,
+}
+
+/// (trained env steps so far, mean episode reward per step) after each update.
+fn curve(updates: &[(f64, UpdateEvent)]) -> Vec<(f64, f64, f64)> {
+    let mut steps = 0.0;
+    updates
+        .iter()
+        .map(|(t, u)| {
+            steps += u.episodes as f64 * u.mean_episode_steps;
+            (steps, u.mean_episode_reward / u.mean_episode_steps.max(1.0), *t)
+        })
+        .collect()
+}
+
+fn run_summary(run: &Run) -> Value {
+    let updates = run.logs.updates();
+    let last = curve(&updates).last().map(|p| p.0).unwrap_or(0.0);
+    json!({
+        "updates": updates.len(),
+        "last_version": updates.last().map(|(_, u)| u.stats.policy_version),
+        "trained_env_steps": last,
+        "actor_runs": run.logs.events("started").count(),
+        "episodes_finished": run.logs.events("episode").count(),
+        "stale_samples_dropped": updates.iter().map(|(_, u)| u.stats.dropped_stale).sum::<usize>(),
+    })
+}
+
+fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
+    let mut checks = Vec::new();
+    let updates = chaos.logs.updates();
+    let owners = chaos.logs.run_owners();
+
+    // Kills made.
+    let count = |f: fn(&Target) -> bool| kills.iter().filter(|k| f(&k.target)).count();
+    let (actor_kills, sumo_kills) = (count(|t| matches!(t, Target::Actor(_))), count(|t| matches!(t, Target::Sumo(_))));
+    let (scheduler_kills, learner_kills) = (count(|t| *t == Target::Scheduler), count(|t| *t == Target::Learner));
+    let wanted_actor_kills = ((args.minutes * 60.0 - 60.0) / args.actor_kill_every_s * 0.8).floor() as usize;
+    checks.push(Check {
+        name: "kills made",
+        passed: actor_kills >= wanted_actor_kills.max(1) && sumo_kills == 1 && scheduler_kills == 1 && learner_kills == 1,
+        detail: json!({"actor": actor_kills, "sumo": sumo_kills, "scheduler": scheduler_kills, "learner": learner_kills, "actor_kills_wanted_at_least": wanted_actor_kills.max(1)}),
+    });
+
+    // Complete episodes only.
+    let finished: HashMap<(u64, u64), u64> = chaos
+        .logs
+        .events("episode")
+        .filter_map(|l| {
+            Some(((l.value["run_id"].as_u64()?, l.value["episode_id"].as_u64()?), l.value["steps"].as_u64()?))
+        })
+        .collect();
+    let mut step_counts: BTreeMap<usize, usize> = BTreeMap::new();
+    for (_, u) in &updates {
+        for e in &u.batch {
+            *step_counts.entry(e.steps).or_default() += 1;
+        }
+    }
+    let full = step_counts.iter().max_by_key(|(_, n)| **n).map(|(s, _)| *s).unwrap_or(0);
+    let killed_runs: BTreeSet<u64> =
+        kills.iter().filter(|k| matches!(k.target, Target::Actor(_))).filter_map(|k| k.run_id).collect();
+    let mut unfinished = Vec::new();
+    let mut short = Vec::new();
+    let (mut trained, mut from_killed_runs, mut unlisted) = (0usize, 0usize, 0usize);
+    for (_, u) in &updates {
+        if u.batch.is_empty() {
+            unlisted += 1;
+        }
+        for e in &u.batch {
+            trained += 1;
+            if !finished.contains_key(&(e.run_id, e.episode_id)) {
+                unfinished.push(json!([e.run_id, e.episode_id, u.stats.policy_version]));
+            }
+            if e.steps != full {
+                short.push(json!([e.run_id, e.episode_id, e.steps]));
+            }
+            from_killed_runs += usize::from(killed_runs.contains(&e.run_id));
+        }
+    }
+    checks.push(Check {
+        name: "complete episodes only",
+        passed: unfinished.is_empty() && short.is_empty() && unlisted == 0 && trained > 0,
+        detail: json!({"episodes_trained": trained, "full_steps": full, "from_runs_later_killed": from_killed_runs,
+            "not_finished_by_their_actor": unfinished, "short": short, "updates_without_batch_list": unlisted}),
+    });
+
+    // Versions continue across the learner's restart.
+    let learner_kill = kills.iter().find(|k| k.target == Target::Learner);
+    let versions = match learner_kill {
+        Some(kill) => {
+            // The learner's lines in the order it printed them, cut into incarnations at each
+            // `listening` line (the clock of a line is only when the soak read it).
+            let mut incarnations: Vec<Vec<&Line>> = Vec::new();
+            for line in chaos.logs.lines.iter().filter(|l| l.from == "learner") {
+                if line.value["event"] == "listening" || incarnations.is_empty() {
+                    incarnations.push(Vec::new());
+                }
+                if let Some(incarnation) = incarnations.last_mut() {
+                    incarnation.push(line);
+                }
+            }
+            let killed = incarnations.iter().rposition(|i| i.first().is_some_and(|l| l.t <= kill.t));
+            let version_of = |l: &&Line, kind: &str| {
+                (l.value["event"] == kind).then(|| l.value["policy_version"].as_u64()).flatten()
+            };
+            let old = killed.map(|k| &incarnations[k]);
+            let new = killed.and_then(|k| incarnations.get(k + 1));
+            let checkpoint_before = old.and_then(|i| i.iter().filter_map(|l| version_of(l, "checkpoint")).max());
+            let before = old.and_then(|i| i.iter().filter_map(|l| version_of(l, "update")).max());
+            let after: Vec<u64> =
+                new.map(|i| i.iter().filter_map(|l| version_of(l, "update")).collect()).unwrap_or_default();
+            let first_after = after.first().copied();
+            let passed = checkpoint_before.is_some_and(|c| c >= 1 && first_after == Some(c + 1))
+                && after.last().copied() > before;
+            Check {
+                name: "versions continue",
+                passed,
+                detail: json!({"last_version_before_kill": before, "last_checkpoint_before_kill": checkpoint_before,
+                    "first_version_after_restart": first_after, "last_version": after.last(),
+                    "learner_incarnations": incarnations.len()}),
+            }
+        }
+        None => {
+            Check { name: "versions continue", passed: false, detail: json!({"why": "the learner was never killed"}) }
+        }
+    };
+    checks.push(versions);
+
+    // Every victim rejoined.
+    let mut rejoins = Vec::new();
+    let mut all_rejoined = true;
+    for kill in kills {
+        let (rejoined, detail) = match kill.target {
+            Target::Actor(i) | Target::Sumo(i) => {
+                let actor = format!("actor-{i}");
+                let later_episodes: BTreeSet<(u64, u64)> = chaos
+                    .logs
+                    .events("episode")
+                    // A second's margin: a line printed just before the kill is read after it.
+                    .filter(|l| l.from == actor && l.t > kill.t + 1.0)
+                    .filter_map(|l| Some((l.value["run_id"].as_u64()?, l.value["episode_id"].as_u64()?)))
+                    .collect();
+                let trained_at = updates
+                    .iter()
+                    .filter(|(t, _)| *t > kill.t)
+                    .find(|(_, u)| u.batch.iter().any(|e| later_episodes.contains(&(e.run_id, e.episode_id))))
+                    .map(|(t, _)| *t);
+                let new_run = chaos
+                    .logs
+                    .events("started")
+                    .find(|l| l.from == actor && l.t > kill.t)
+                    .and_then(|l| l.value["run_id"].as_u64());
+                let ok = trained_at.is_some()
+                    && (matches!(kill.target, Target::Sumo(_)) || new_run.is_some_and(|r| Some(r) != kill.run_id));
+                (ok, json!({"new_run_id": new_run, "trained_again_after_s": trained_at.map(|t| round1(t - kill.t))}))
+            }
+            Target::Scheduler => {
+                let back = chaos.logs.events("listening").find(|l| l.from == "scheduler" && l.t > kill.t).map(|l| l.t);
+                let iteration = chaos
+                    .logs
+                    .events("iteration")
+                    .find(|l| l.from == "scheduler" && back.is_some_and(|b| l.t >= b))
+                    .map(|l| (l.t, l.value["iteration"].as_u64()));
+                (
+                    back.is_some() && iteration.is_some(),
+                    json!({"listening_again_after_s": back.map(|b| round1(b - kill.t)),
+                        "next_iteration": iteration.map(|i| json!({"after_s": round1(i.0 - kill.t), "iteration": i.1}))}),
+                )
+            }
+            Target::Learner => {
+                let back = chaos.logs.events("listening").find(|l| l.from == "learner" && l.t > kill.t).map(|l| l.t);
+                let trained = updates.iter().find(|(t, _)| *t > kill.t).map(|(t, _)| *t);
+                let runs_after: BTreeSet<String> = updates
+                    .iter()
+                    .filter(|(t, _)| *t > kill.t)
+                    .flat_map(|(_, u)| u.batch.iter().filter_map(|e| owners.get(&e.run_id).cloned()))
+                    .collect();
+                (
+                    back.is_some() && trained.is_some() && runs_after.len() == args.actors,
+                    json!({"listening_again_after_s": back.map(|b| round1(b - kill.t)),
+                        "first_update_after_s": trained.map(|t| round1(t - kill.t)), "actors_trained_after": runs_after}),
+                )
+            }
+        };
+        all_rejoined &= rejoined;
+        rejoins.push(
+            json!({"target": kill.target.label(), "t_s": round1(kill.t), "rejoined": rejoined, "detail": detail}),
+        );
+    }
+    checks.push(Check {
+        name: "every victim rejoined",
+        passed: all_rejoined && !kills.is_empty(),
+        detail: json!(rejoins),
+    });
+
+    // The learning curve against the twin's spread.
+    let (c, w) = (curve(&updates), curve(&twin.logs.updates()));
+    let reach = c.last().map(|p| p.0).unwrap_or(0.0).min(w.last().map(|p| p.0).unwrap_or(0.0));
+    let mut bins = Vec::new();
+    let mut outside = Vec::new();
+    const BINS: usize = 8;
+    for b in 0..BINS {
+        let (x0, x1) = (reach * b as f64 / BINS as f64, reach * (b + 1) as f64 / BINS as f64);
+        let inside = |p: &&(f64, f64, f64)| p.0 > x0 && p.0 <= x1;
+        let tw: Vec<f64> = w.iter().filter(inside).map(|p| p.1).collect();
+        let ch: Vec<f64> = c.iter().filter(inside).map(|p| p.1).collect();
+        if tw.len() < 2 || ch.is_empty() {
+            continue;
+        }
+        let mean = tw.iter().sum::<f64>() / tw.len() as f64;
+        let sd = (tw.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (tw.len() - 1) as f64).sqrt();
+        let chaos_mean = ch.iter().sum::<f64>() / ch.len() as f64;
+        if (chaos_mean - mean).abs() > 2.0 * sd {
+            outside.push(json!({"bin": b, "chaos": chaos_mean, "twin_mean": mean, "twin_sd": sd}));
+        }
+        bins.push((x0, x1, mean, sd, chaos_mean));
+    }
+    checks.push(Check {
+        name: "curve within the twin's spread",
+        passed: bins.len() >= BINS / 2 && outside.is_empty(),
+        detail: json!({"bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
+            "bins": bins.iter().map(|b| json!({"env_steps": [b.0, b.1], "twin_mean": b.2, "twin_sd": b.3, "chaos_mean": b.4})).collect::<Vec<_>>()}),
+    });
+    Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summary: run_summary(twin) }
+}
+
+fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict) -> anyhow::Result<()> {
+    crate::pipeline::report::register_font().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (c, w) = (curve(&chaos.logs.updates()), curve(&twin.logs.updates()));
+    let x1 = c.iter().chain(&w).map(|p| p.0).fold(1.0, f64::max);
+    let ys = c.iter().chain(&w).map(|p| p.1);
+    let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    let (y0, y1) = if y0.is_finite() && y1 > y0 { (y0 - 0.05 * (y1 - y0), y1 + 0.05 * (y1 - y0)) } else { (-1.0, 1.0) };
+    // Where the disturbed run was, in trained env steps, when each kill was made.
+    let x_at = |t: f64| c.iter().take_while(|p| p.2 <= t).last().map(|p| p.0).unwrap_or(0.0);
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("{}: {e}", path.display());
+    let root = BitMapBackend::new(path, (1100, 640)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Chaos soak: mean episode reward per step against trained env steps", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(44)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0.0..x1, y0..y1)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("trained env steps")
+        .y_desc("team reward / step")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let band = RGBColor(31, 119, 180);
+    for &(bx0, bx1, mean, sd, _) in &verdict.bins {
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(bx0, mean - 2.0 * sd), (bx1, mean + 2.0 * sd)],
+                band.mix(0.12).filled(),
+            )))
+            .map_err(|e| err(&e))?;
+    }
+    let kinds: [(&str, RGBColor, fn(&Target) -> bool); 4] = [
+        ("actor killed", RGBColor(255, 127, 14), |t| matches!(t, Target::Actor(_))),
+        ("SUMO killed", RGBColor(148, 103, 189), |t| matches!(t, Target::Sumo(_))),
+        ("scheduler killed", RGBColor(44, 160, 44), |t| *t == Target::Scheduler),
+        ("learner killed", RGBColor(214, 39, 40), |t| *t == Target::Learner),
+    ];
+    for (label, color, is) in kinds {
+        let xs: Vec<f64> = kills.iter().filter(|k| is(&k.target)).map(|k| x_at(k.t)).collect();
+        if xs.is_empty() {
+            continue;
+        }
+        chart
+            .draw_series(xs.iter().map(|&x| PathElement::new(vec![(x, y0), (x, y1)], color.stroke_width(1))))
+            .map_err(|e| err(&e))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+    }
+    for (label, points, color) in
+        [("undisturbed twin (band: mean ± 2 sd per bin)", &w, band), ("disturbed", &c, RGBColor(0, 0, 0))]
+    {
+        chart
+            .draw_series(LineSeries::new(points.iter().map(|p| (p.0, p.1)), color.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label(label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[test]
+    fn the_plan_kills_each_service_once_and_an_actor_about_every_interval_in_turn() {
+        let args = SoakArgs::parse_from(["soak", "--minutes", "20", "--actors", "3"]);
+        let plan = plan(&args, 1200.0);
+        let actors: Vec<usize> =
+            plan.iter().filter_map(|(_, t)| if let Target::Actor(i) = t { Some(*i) } else { None }).collect();
+        assert!((14..=24).contains(&actors.len()), "{} actor kills in 20 min at one per ~60 s", actors.len());
+        assert_eq!(&actors[..4], &[0, 1, 2, 0], "actors in turn");
+        for once in [Target::Scheduler, Target::Learner, Target::Sumo(2)] {
+            assert_eq!(plan.iter().filter(|(_, t)| *t == once).count(), 1, "{once:?}");
+        }
+        assert!(plan.windows(2).all(|w| w[0].0 <= w[1].0), "in time order");
+        assert!(plan.iter().all(|(t, _)| *t > 0.0 && *t <= 1140.0), "the last minute is quiet");
+    }
+
+    #[test]
+    fn the_curve_accumulates_trained_env_steps_and_divides_the_reward_by_the_episode_length() {
+        let update = |episodes, reward| UpdateEvent {
+            episodes,
+            mean_episode_reward: reward,
+            mean_episode_steps: 100.0,
+            env_steps_per_s: 0.0,
+            batch_digest: String::new(),
+            batch: Vec::new(),
+            stats: Default::default(),
+        };
+        let c = curve(&[(1.0, update(2, -50.0)), (2.0, update(3, -20.0))]);
+        assert_eq!(c, vec![(200.0, -0.5, 1.0), (500.0, -0.2, 2.0)]);
+    }
+
+    #[test]
+    fn logs_are_followed_across_partial_lines_and_appends() {
+        let dir = std::env::temp_dir().join(format!("soak-logs-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("actor-0.jsonl");
+        std::fs::write(&path, "{\"event\":\"started\",\"run_id\":7,\"pid\":42}\n{\"event\":\"epi").unwrap();
+        let mut logs = Logs::new(dir.clone());
+        logs.poll(1.0).unwrap();
+        assert_eq!(logs.lines.len(), 1);
+        assert_eq!(logs.current_worker("actor-0"), Some((42, 7)));
+        use std::io::Write;
+        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        writeln!(f, "sode\",\"run_id\":7,\"episode_id\":0,\"steps\":9}}").unwrap();
+        writeln!(f, "{{\"event\":\"started\",\"run_id\":8,\"pid\":43}}").unwrap();
+        logs.poll(2.0).unwrap();
+        assert_eq!(logs.events("episode").count(), 1);
+        assert_eq!(logs.events("episode").next().map(|l| l.t), Some(2.0));
+        assert_eq!(logs.current_worker("actor-0"), Some((43, 8)));
+        assert_eq!(logs.run_owners().len(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
