@@ -76,6 +76,10 @@ pub struct LaunchArgs {
     /// The scheduler's address.
     #[arg(long, default_value = "127.0.0.1:50061")]
     scheduler_listen: String,
+    /// Further `actor` arguments before `train-worker`, whitespace-separated (e.g. "--backend
+    /// traci" or "--set signal.min_green_s=10").
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    actor_args: String,
     /// Further `scheduler serve` arguments, whitespace-separated (e.g. "--group 3" or
     /// "--estimator DIR" or "--iterations 50 --batch-tuples 128 --checkpoint-dir DIR").
     #[arg(long, default_value = "", allow_hyphen_values = true)]
@@ -197,10 +201,12 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
                 (args.horizon.to_string(), args.chunk_steps.to_string(), args.seed + i as u64);
             let (url, scheduler_url, policy) = (url.clone(), scheduler_url.clone(), args.frozen_policy.clone());
             let (window_s, warmup_s) = (args.window_s.to_string(), args.warmup_s.to_string());
+            let extra: Vec<String> = args.actor_args.split_whitespace().map(str::to_owned).collect();
             move |_again: bool| {
                 let mut cmd = Command::new(&program);
                 cmd.arg("--config")
                     .arg(&config)
+                    .args(&extra)
                     .args(["train-worker", "--actor-id", &name])
                     .args(["--horizon", &horizon, "--chunk-steps", &chunk_steps])
                     .args(["--seed", &seed.to_string()]);
@@ -225,6 +231,12 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
             break "stop requested";
         }
         for member in learner.iter_mut().chain(scheduler.iter_mut()).chain(actors.iter_mut()) {
+            if member.restart_at.is_some_and(|at| Instant::now() >= at) {
+                member.restart(&spawner)?;
+            }
+            if member.restart_at.is_some() {
+                continue;
+            }
             let Some(status) = member.child.try_wait()? else { continue };
             if !args.restart {
                 if member.name == "learner" || member.name == "scheduler" {
@@ -233,7 +245,7 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
                 }
                 continue;
             }
-            member.restart(status, &spawner)?;
+            member.exited(status);
         }
         match notes.recv_timeout(Duration::from_millis(100)) {
             Ok(Note::Version(v)) => version.store(v, Ordering::Relaxed),
@@ -257,6 +269,13 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
         terminate(&member.child);
         success &= reap(&mut member.child, Duration::from_secs(60)).is_some_and(|s| s.success());
     }
+    // The output threads end when their child's stdout closes: let them write its last lines.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    for member in learner.iter().chain(scheduler.iter()).chain(actors.iter()) {
+        while !member.output.is_finished() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
     eprintln!("[launcher] all stopped; checkpoints in {}", args.checkpoint_dir.display());
     Ok(if success { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
@@ -274,28 +293,54 @@ struct Member {
     name: String,
     command: Box<dyn Fn(bool) -> Command>,
     child: Child,
+    /// The thread that reads the current incarnation's stdout.
+    output: std::thread::JoinHandle<()>,
+    started: Instant,
     restarts: u32,
+    /// When a child that exited is started again (`--restart`).
+    restart_at: Option<Instant>,
+    /// The wait before the next restart: 1 s, doubled (up to 30 s) while incarnations live less
+    /// than 10 s, so that a child that cannot start does not spin.
+    backoff: Duration,
 }
 
 impl Member {
     fn start(name: &str, command: Box<dyn Fn(bool) -> Command>, spawner: &Spawner) -> anyhow::Result<Self> {
-        let child = spawn(name, command(false), spawner)?;
-        Ok(Self { name: name.to_owned(), command, child, restarts: 0 })
+        let (child, output) = spawn(name, command(false), spawner)?;
+        Ok(Self {
+            name: name.to_owned(),
+            command,
+            child,
+            output,
+            started: Instant::now(),
+            restarts: 0,
+            restart_at: None,
+            backoff: Duration::from_secs(1),
+        })
     }
 
-    /// Starts the child again after it exited with `status` (one second later, so that a child
-    /// that cannot start does not spin).
-    fn restart(&mut self, status: std::process::ExitStatus, spawner: &Spawner) -> anyhow::Result<()> {
+    /// Schedules the restart of a child that exited with `status`.
+    fn exited(&mut self, status: std::process::ExitStatus) {
+        if self.started.elapsed() >= Duration::from_secs(10) {
+            self.backoff = Duration::from_secs(1);
+        }
+        eprintln!("[launcher] {} exited on its own ({status}); restarting in {:?}", self.name, self.backoff);
+        self.restart_at = Some(Instant::now() + self.backoff);
+        self.backoff = (self.backoff * 2).min(Duration::from_secs(30));
+    }
+
+    fn restart(&mut self, spawner: &Spawner) -> anyhow::Result<()> {
         self.restarts += 1;
-        eprintln!("[launcher] {} exited on its own ({status}); restart {}", self.name, self.restarts);
-        std::thread::sleep(Duration::from_secs(1));
-        self.child = spawn(&self.name, (self.command)(true), spawner)?;
+        (self.child, self.output) = spawn(&self.name, (self.command)(true), spawner)?;
+        self.started = Instant::now();
+        self.restart_at = None;
+        eprintln!("[launcher] {} started again (restart {}, pid {})", self.name, self.restarts, self.child.id());
         Ok(())
     }
 }
 
 /// Spawns a child that dies with the launcher, forwarding its stdout lines with a prefix.
-fn spawn(name: &str, mut command: Command, spawner: &Spawner) -> anyhow::Result<Child> {
+fn spawn(name: &str, mut command: Command, spawner: &Spawner) -> anyhow::Result<(Child, std::thread::JoinHandle<()>)> {
     command.env("LEARNER_TOKEN", &spawner.token).stdin(Stdio::null()).stdout(Stdio::piped());
     die_with_parent(&mut command);
     let mut child = command.spawn().with_context(|| format!("starting {name}"))?;
@@ -315,7 +360,7 @@ fn spawn(name: &str, mut command: Command, spawner: &Spawner) -> anyhow::Result<
         }
         None => None,
     };
-    std::thread::spawn(move || {
+    let output = std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
             if let Some(file) = &mut log
                 && let Err(error) = writeln!(file, "{line}")
@@ -356,5 +401,5 @@ fn spawn(name: &str, mut command: Command, spawner: &Spawner) -> anyhow::Result<
             }
         }
     });
-    Ok(child)
+    Ok((child, output))
 }

@@ -49,7 +49,8 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let stop = plumbing::process::stop_on_signals().context("installing the SIGINT/SIGTERM handler")?;
-    let mut out = std::io::stdout().lock();
+    // Not locked for the whole run: the launcher's output threads print children's lines on it.
+    let mut out = std::io::stdout();
     match cli.command {
         None => return launcher::launch::run(cli.launch, &stop),
         Some(Command::Pipeline(args)) => {
