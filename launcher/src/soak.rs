@@ -79,8 +79,8 @@ pub struct SoakArgs {
     /// When the undisturbed twin runs.
     #[arg(long, value_enum, default_value_t = Twin::Parallel)]
     pub twin: Twin,
-    /// The actor configuration the runs start from (the soak switches it to the TraCI backend,
-    /// so that every actor has a SUMO process to kill).
+    /// The actor configuration (the soak runs it on the TraCI backend, so that every actor has a
+    /// SUMO process to kill).
     #[arg(long, default_value = "configs/actor.toml")]
     pub actor_config: PathBuf,
     /// The learner configuration.
@@ -206,13 +206,7 @@ struct Run {
 }
 
 impl Run {
-    fn start(
-        name: &'static str,
-        args: &SoakArgs,
-        bin_dir: &Path,
-        actor_config: &Path,
-        ports: (u16, u16),
-    ) -> anyhow::Result<Self> {
+    fn start(name: &'static str, args: &SoakArgs, bin_dir: &Path, ports: (u16, u16)) -> anyhow::Result<Self> {
         let dir = args.out.join(name);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let log = std::fs::File::create(dir.join("launcher.log")).context("creating launcher.log")?;
@@ -229,12 +223,14 @@ impl Run {
             .args(["--scheduler-listen", &format!("127.0.0.1:{}", ports.1), "--scheduler-mode", "training"])
             .arg("--scheduler-args")
             .arg(format!(
-                "--batch-tuples 8 --iterations 1000000 --seed {} --checkpoint-dir {}",
+                "--batch-tuples 8 --iterations 1000000 --seed {} --resume-latest --checkpoint-dir {}",
                 args.seed,
                 dir.join("scheduler").display()
             ))
             .arg("--actor-config")
-            .arg(actor_config)
+            .arg(&args.actor_config)
+            // Every actor on the TraCI backend, so that each has a SUMO process to kill.
+            .args(["--actor-args", "--backend traci"])
             .arg("--learner-config")
             .arg(&args.learner_config)
             .stdin(Stdio::null())
@@ -333,16 +329,6 @@ fn strike(run: &Run, target: Target, actors: usize, t: f64) -> Option<Kill> {
     }
 }
 
-/// Writes the actor configuration with the TraCI backend.
-fn traci_config(from: &Path, to: &Path) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(from).with_context(|| format!("reading {}", from.display()))?;
-    let mut value: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", from.display()))?;
-    let sumo = value.entry("sumo").or_insert_with(|| toml::Value::Table(toml::Table::new()));
-    let toml::Value::Table(sumo) = sumo else { bail!("{}: [sumo] is not a table", from.display()) };
-    sumo.insert("backend".into(), toml::Value::String("traci".into()));
-    std::fs::write(to, toml::to_string(&value)?).with_context(|| format!("writing {}", to.display()))
-}
-
 /// Runs the soak; `Ok(true)` when every check passed.
 pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
     let bin_dir = match &args.bin_dir {
@@ -353,15 +339,13 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         std::fs::remove_dir_all(&args.out).with_context(|| format!("removing {}", args.out.display()))?;
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let actor_config = args.out.join("actor.toml");
-    traci_config(&args.actor_config, &actor_config)?;
     let seconds = args.minutes * 60.0;
     let p = args.port_base;
 
     let started = Instant::now();
-    let mut chaos = Run::start("chaos", &args, &bin_dir, &actor_config, (p, p + 1))?;
+    let mut chaos = Run::start("chaos", &args, &bin_dir, (p, p + 1))?;
     let mut twin = match args.twin {
-        Twin::Parallel => Some(Run::start("twin", &args, &bin_dir, &actor_config, (p + 2, p + 3))?),
+        Twin::Parallel => Some(Run::start("twin", &args, &bin_dir, (p + 2, p + 3))?),
         Twin::After => None,
     };
     let mut pending = plan(&args, seconds).into_iter().peekable();
@@ -413,7 +397,7 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         }
         None => {
             let twin_start = Instant::now();
-            let mut twin = Run::start("twin", &args, &bin_dir, &actor_config, (p + 2, p + 3))?;
+            let mut twin = Run::start("twin", &args, &bin_dir, (p + 2, p + 3))?;
             while twin_start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
                 std::thread::sleep(Duration::from_millis(500));
                 twin.logs.poll(twin_start.elapsed().as_secs_f64())?;

@@ -71,6 +71,11 @@ pub struct ServeArgs {
     /// `scheduler.checkpoint_dir`: where training writes checkpoints and training.csv.
     #[arg(long)]
     pub checkpoint_dir: Option<PathBuf>,
+    /// Training mode: continue from the newest checkpoint in `--checkpoint-dir` when it holds
+    /// one (in place of `--estimator`), else start as configured: what a restarted process,
+    /// container or pod wants.
+    #[arg(long, requires = "checkpoint_dir")]
+    pub resume_latest: bool,
     /// `scheduler.action`: sample from π_ψ or take its mean.
     #[arg(long, value_enum)]
     pub action: Option<Action>,
@@ -148,6 +153,9 @@ impl ServeArgs {
         }
         if let Some(path) = &self.checkpoint_dir {
             s.checkpoint_dir = Some(path.clone());
+            if self.resume_latest && s.mode == ModeKind::Training && crate::checkpoint::resolve(path).is_ok() {
+                s.estimator = Some(path.clone());
+            }
         }
         if let Some(action) = self.action {
             s.action = action;
