@@ -5,11 +5,12 @@
 //! launcher leaves no orphan (and an actor's SUMO dies with its actor the same way).
 //!
 //! With `--restart` a child that exits on its own (a `kill -9`, a crash) is started again: an
-//! actor as a new run, the learner with `--resume-latest` from `--checkpoint-dir`, the scheduler
-//! with its own arguments (a training scheduler resumes from its checkpoint). Without it the
-//! learner or the scheduler exiting stops everything, and a dead actor stays dead. `--log-dir`
-//! keeps every child's stdout lines, all incarnations appended, in `DIR/NAME.jsonl`
-//! (`launcher/src/soak.rs` reads them).
+//! actor as a new run with the next unused seed, the learner with `--resume-latest` from
+//! `--checkpoint-dir`, the scheduler with its own arguments (`--scheduler-args
+//! "--resume-latest --checkpoint-dir DIR"` makes a training scheduler resume from its
+//! checkpoint). Without it the learner or the scheduler exiting stops everything, and a dead
+//! actor stays dead. `--log-dir` keeps every child's stdout lines, all incarnations appended, in
+//! `DIR/NAME.jsonl` (`launcher/src/soak.rs` reads them).
 //!
 //! With `--scheduler-mode` it also starts `scheduler serve` (before the actors, stopped after the
 //! learner, so a training scheduler writes its final checkpoint last) and passes `--scheduler`
@@ -137,7 +138,7 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
         let command = {
             let (program, listen, mode) = (bin_dir.join("scheduler"), args.scheduler_listen.clone(), mode.clone());
             let extra: Vec<String> = args.scheduler_args.split_whitespace().map(str::to_owned).collect();
-            move |_again: bool| {
+            move |_restarts: u32| {
                 let mut cmd = Command::new(&program);
                 cmd.args(["serve", "--listen", &listen, "--mode", &mode]).args(&extra);
                 cmd
@@ -158,7 +159,8 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
             let program = bin_dir.join("learner");
             let (listen, rollouts, dir) = (args.listen.clone(), args.rollouts.to_string(), args.checkpoint_dir.clone());
             let (resume, config, every) = (args.resume.clone(), args.learner_config.clone(), args.checkpoint_every);
-            move |again: bool| {
+            move |restarts: u32| {
+                let again = restarts > 0;
                 let mut cmd = Command::new(&program);
                 cmd.args(["serve-train", "--listen", &listen, "--rollouts", &rollouts])
                     .arg("--checkpoint-dir")
@@ -199,10 +201,14 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
             let (program, config, name) = (bin_dir.join("actor"), args.actor_config.clone(), name.clone());
             let (horizon, chunk_steps, seed) =
                 (args.horizon.to_string(), args.chunk_steps.to_string(), args.seed + i as u64);
+            let actor_count = args.actors as u64;
             let (url, scheduler_url, policy) = (url.clone(), scheduler_url.clone(), args.frozen_policy.clone());
             let (window_s, warmup_s) = (args.window_s.to_string(), args.warmup_s.to_string());
             let extra: Vec<String> = args.actor_args.split_whitespace().map(str::to_owned).collect();
-            move |_again: bool| {
+            move |restarts: u32| {
+                // A restarted actor takes the next unused seed (seed + i + N·restarts): with the
+                // same seed it would replay its predecessor's episodes from the first.
+                let seed = seed + actor_count * u64::from(restarts);
                 let mut cmd = Command::new(&program);
                 cmd.arg("--config")
                     .arg(&config)
@@ -287,11 +293,12 @@ struct Spawner {
     log_dir: Option<PathBuf>,
 }
 
-/// One supervised child: its name, how to build its command line (`true`: a restart), and its
+/// One supervised child: its name, how to build its command line (given how many restarts came
+/// before), and its
 /// current incarnation.
 struct Member {
     name: String,
-    command: Box<dyn Fn(bool) -> Command>,
+    command: Box<dyn Fn(u32) -> Command>,
     child: Child,
     /// The thread that reads the current incarnation's stdout.
     output: std::thread::JoinHandle<()>,
@@ -305,8 +312,8 @@ struct Member {
 }
 
 impl Member {
-    fn start(name: &str, command: Box<dyn Fn(bool) -> Command>, spawner: &Spawner) -> anyhow::Result<Self> {
-        let (child, output) = spawn(name, command(false), spawner)?;
+    fn start(name: &str, command: Box<dyn Fn(u32) -> Command>, spawner: &Spawner) -> anyhow::Result<Self> {
+        let (child, output) = spawn(name, command(0), spawner)?;
         Ok(Self {
             name: name.to_owned(),
             command,
@@ -331,7 +338,7 @@ impl Member {
 
     fn restart(&mut self, spawner: &Spawner) -> anyhow::Result<()> {
         self.restarts += 1;
-        (self.child, self.output) = spawn(&self.name, (self.command)(true), spawner)?;
+        (self.child, self.output) = spawn(&self.name, (self.command)(self.restarts), spawner)?;
         self.started = Instant::now();
         self.restart_at = None;
         eprintln!("[launcher] {} started again (restart {}, pid {})", self.name, self.restarts, self.child.id());

@@ -19,8 +19,10 @@
 //! - **rejoined**: after every kill aimed at an actor (its worker or its SUMO) a batch trains an
 //!   episode that actor finished after the kill; after the scheduler's kill it listens again and
 //!   finishes another estimator iteration;
-//! - **the curve**: in every bin of trained env steps both runs reach, the disturbed run's mean
-//!   episode reward per step lies within the twin's mean ± 2 standard deviations of its updates.
+//! - **the curve**: in every bin of trained env steps both runs reach (3 to 8 bins, about 4 of
+//!   the twin's updates each; at least half of them must hold 2 twin updates and 1 disturbed
+//!   one), the disturbed run's mean episode reward per step lies within the twin's mean ± 2
+//!   standard deviations of its updates in that bin.
 //!
 //! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
 
@@ -278,6 +280,19 @@ fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
         plan.push((t, Target::Actor(actor % args.actors.max(1))));
         actor += 1;
     }
+    // Each kill's recovery is seen on its own: no actor kill within 20 s of a service kill, and
+    // none of the actor whose SUMO was killed for 90 s after (it restarts SUMO itself, as the
+    // same run, and the check wants that run's next episode).
+    let sumo = (0.7 * seconds, args.actors.saturating_sub(1));
+    plan.retain(|&(t, target)| match target {
+        Target::Actor(i) => {
+            (t - 0.3 * seconds).abs() >= 20.0
+                && (t - 0.5 * seconds).abs() >= 20.0
+                && (t - sumo.0).abs() >= 20.0
+                && !(i == sumo.1 && t > sumo.0 && t < sumo.0 + 90.0)
+        }
+        _ => true,
+    });
     plan.sort_by(|a, b| a.0.total_cmp(&b.0));
     plan
 }
@@ -479,7 +494,7 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
     let count = |f: fn(&Target) -> bool| kills.iter().filter(|k| f(&k.target)).count();
     let (actor_kills, sumo_kills) = (count(|t| matches!(t, Target::Actor(_))), count(|t| matches!(t, Target::Sumo(_))));
     let (scheduler_kills, learner_kills) = (count(|t| *t == Target::Scheduler), count(|t| *t == Target::Learner));
-    let wanted_actor_kills = ((args.minutes * 60.0 - 60.0) / args.actor_kill_every_s * 0.8).floor() as usize;
+    let wanted_actor_kills = ((args.minutes * 60.0 - 60.0) / args.actor_kill_every_s * 0.7).floor() as usize;
     checks.push(Check {
         name: "kills made",
         passed: actor_kills >= wanted_actor_kills.max(1) && sumo_kills == 1 && scheduler_kills == 1 && learner_kills == 1,
@@ -594,9 +609,23 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
                     .events("started")
                     .find(|l| l.from == actor && l.t > kill.t)
                     .and_then(|l| l.value["run_id"].as_u64());
+                // An actor comes back as a new run; an actor whose SUMO died restarts SUMO itself
+                // and goes on as the same run.
+                let same_run_trained = updates.iter().filter(|(t, _)| *t > kill.t).any(|(_, u)| {
+                    u.batch
+                        .iter()
+                        .any(|e| Some(e.run_id) == kill.run_id && later_episodes.contains(&(e.run_id, e.episode_id)))
+                });
                 let ok = trained_at.is_some()
-                    && (matches!(kill.target, Target::Sumo(_)) || new_run.is_some_and(|r| Some(r) != kill.run_id));
-                (ok, json!({"new_run_id": new_run, "trained_again_after_s": trained_at.map(|t| round1(t - kill.t))}))
+                    && match kill.target {
+                        Target::Sumo(_) => same_run_trained,
+                        _ => new_run.is_some_and(|r| Some(r) != kill.run_id),
+                    };
+                (
+                    ok,
+                    json!({"new_run_id": new_run, "same_run_trained_again": same_run_trained,
+                        "trained_again_after_s": trained_at.map(|t| round1(t - kill.t))}),
+                )
             }
             Target::Scheduler => {
                 let back = chaos.logs.events("listening").find(|l| l.from == "scheduler" && l.t > kill.t).map(|l| l.t);
@@ -642,9 +671,11 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
     let reach = c.last().map(|p| p.0).unwrap_or(0.0).min(w.last().map(|p| p.0).unwrap_or(0.0));
     let mut bins = Vec::new();
     let mut outside = Vec::new();
-    const BINS: usize = 8;
-    for b in 0..BINS {
-        let (x0, x1) = (reach * b as f64 / BINS as f64, reach * (b + 1) as f64 / BINS as f64);
+    // About 4 of the twin's updates per bin (a spread needs several), 3 to 8 bins.
+    let twin_updates = w.iter().filter(|p| p.0 <= reach).count();
+    let bin_count = (twin_updates / 4).clamp(3, 8);
+    for b in 0..bin_count {
+        let (x0, x1) = (reach * b as f64 / bin_count as f64, reach * (b + 1) as f64 / bin_count as f64);
         let inside = |p: &&(f64, f64, f64)| p.0 > x0 && p.0 <= x1;
         let tw: Vec<f64> = w.iter().filter(inside).map(|p| p.1).collect();
         let ch: Vec<f64> = c.iter().filter(inside).map(|p| p.1).collect();
@@ -661,8 +692,8 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
     }
     checks.push(Check {
         name: "curve within the twin's spread",
-        passed: bins.len() >= BINS / 2 && outside.is_empty(),
-        detail: json!({"bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
+        passed: bins.len() * 2 >= bin_count && outside.is_empty(),
+        detail: json!({"bin_count": bin_count, "bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
             "bins": bins.iter().map(|b| json!({"env_steps": [b.0, b.1], "twin_mean": b.2, "twin_sd": b.3, "chaos_mean": b.4})).collect::<Vec<_>>()}),
     });
     Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summary: run_summary(twin) }
@@ -681,7 +712,10 @@ fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict)
     let root = BitMapBackend::new(path, (1100, 640)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Chaos soak: mean episode reward per step against trained env steps", ("sans-serif", 22))
+        .caption(
+            "Chaos soak: mean episode reward per step against trained env steps (kills as vertical lines)",
+            ("sans-serif", 20),
+        )
         .margin(12)
         .x_label_area_size(44)
         .y_label_area_size(70)
@@ -689,6 +723,7 @@ fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict)
         .map_err(|e| err(&e))?;
     chart
         .configure_mesh()
+        .light_line_style(WHITE)
         .x_desc("trained env steps")
         .y_desc("team reward / step")
         .label_style(("sans-serif", 14))
@@ -758,6 +793,19 @@ mod tests {
         }
         assert!(plan.windows(2).all(|w| w[0].0 <= w[1].0), "in time order");
         assert!(plan.iter().all(|(t, _)| *t > 0.0 && *t <= 1140.0), "the last minute is quiet");
+        for &(at, service) in &[(360.0, Target::Scheduler), (600.0, Target::Learner), (840.0, Target::Sumo(2))] {
+            assert!(plan.iter().any(|&(t, s)| t == at && s == service), "{service:?} at {at}");
+            let near: Vec<f64> = plan
+                .iter()
+                .filter(|(t, s)| matches!(s, Target::Actor(_)) && (t - at).abs() < 20.0)
+                .map(|p| p.0)
+                .collect();
+            assert!(near.is_empty(), "actor kills {near:?} within 20 s of the {service:?} kill");
+        }
+        assert!(
+            !plan.iter().any(|&(t, s)| s == Target::Actor(2) && t > 840.0 && t < 930.0),
+            "the actor whose SUMO was killed is left alone long enough to show it restarted SUMO"
+        );
     }
 
     #[test]
