@@ -699,6 +699,9 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
     Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summary: run_summary(twin) }
 }
 
+/// A kind of kill in the figure: its legend, its colour, and which targets it covers.
+type KillKind = (&'static str, RGBColor, fn(&Target) -> bool);
+
 fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict) -> anyhow::Result<()> {
     crate::pipeline::report::register_font().map_err(|e| anyhow::anyhow!("{e}"))?;
     let (c, w) = (curve(&chaos.logs.updates()), curve(&twin.logs.updates()));
@@ -738,7 +741,7 @@ fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict)
             )))
             .map_err(|e| err(&e))?;
     }
-    let kinds: [(&str, RGBColor, fn(&Target) -> bool); 4] = [
+    let kinds: [KillKind; 4] = [
         ("actor killed", RGBColor(255, 127, 14), |t| matches!(t, Target::Actor(_))),
         ("SUMO killed", RGBColor(148, 103, 189), |t| matches!(t, Target::Sumo(_))),
         ("scheduler killed", RGBColor(44, 160, 44), |t| *t == Target::Scheduler),
