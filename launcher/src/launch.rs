@@ -265,14 +265,19 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
     };
     eprintln!("[launcher] stopping ({reason}): actors first, then the learner and the scheduler (final checkpoints)");
     for actor in &mut actors {
-        terminate(&actor.child);
+        // A child waiting for its restart was reaped already: its pid may belong to another process.
+        if actor.restart_at.is_none() {
+            terminate(&actor.child);
+        }
     }
     for actor in &mut actors {
         reap(&mut actor.child, Duration::from_secs(20));
     }
     let mut success = true;
     for member in [learner.as_mut(), scheduler.as_mut()].into_iter().flatten() {
-        terminate(&member.child);
+        if member.restart_at.is_none() {
+            terminate(&member.child);
+        }
         success &= reap(&mut member.child, Duration::from_secs(60)).is_some_and(|s| s.success());
     }
     // The output threads end when their child's stdout closes: let them write its last lines.
