@@ -75,7 +75,10 @@ fn stop(child: &mut Child, name: &str) {
 }
 
 /// The learner's update lines without what depends on the wall clock.
-fn update_lines(learner: &mut Child) -> Vec<serde_json::Value> {
+/// The learner's update lines without their timings. Each batch entry's run id must be the
+/// actor's `run_id` (a random number per run), and is then replaced by the word `run`, so that two
+/// runs' lines compare equal when they trained the same episodes.
+fn update_lines(learner: &mut Child, run_id: u64) -> Vec<serde_json::Value> {
     learner
         .drain()
         .iter()
@@ -84,6 +87,11 @@ fn update_lines(learner: &mut Child) -> Vec<serde_json::Value> {
         .map(|mut v| {
             let map = v.as_object_mut().expect("an object");
             map.retain(|k, _| !k.contains("per_s") && !k.ends_with("_ms") && !k.ends_with("_s"));
+            for entry in map.get_mut("batch").and_then(|b| b.as_array_mut()).into_iter().flatten() {
+                let entry = entry.as_object_mut().expect("a batch entry is an object");
+                assert_eq!(entry.get("run_id").and_then(|r| r.as_u64()), Some(run_id), "{entry:?}");
+                entry.insert("run_id".into(), "run".into());
+            }
             v
         })
         .collect()
@@ -128,7 +136,7 @@ fn forced_grpc_and_forced_shared_memory_train_on_the_same_batches() {
         stop(&mut learner, "the learner");
         // The actor stops within 100 ms of its third episode, so a fourth may have completed and
         // trained too: compare the first UPDATES updates, which used the batches above.
-        let mut updates = update_lines(&mut learner);
+        let mut updates = update_lines(&mut learner, run_id);
         assert!(updates.len() >= UPDATES, "{updates:?}");
         updates.truncate(UPDATES);
         runs.push((batches, updates));
