@@ -1,16 +1,20 @@
 //! The chaos soak (`soak`, `make soak`): trains through the real launcher for a set time while
-//! `kill -9` hits its processes, beside an undisturbed twin of the same length and seeds, then
-//! checks what must survive and draws both learning curves with the kills marked.
+//! `kill -9` hits its processes, beside undisturbed twins of the same length and seeds, then
+//! checks what must survive and draws the learning curves with the kills marked.
 //!
 //! The disturbed run is `launcher --restart --log-dir …` with a training scheduler. Its kills:
 //! - an actor's train worker about every `--actor-kill-every-s` (±25 %, seeded), actors in turn;
 //! - the scheduler once, at 30 % of the time; the learner once, at 50 % (the launcher restarts it
 //!   with `--resume-latest`); one SUMO process under an actor (TraCI backend) at 70 %.
 //!
-//! The twin is the same launcher command without kills, on other ports, at the same time
-//! (`--twin parallel`, both runs share the cores) or after it (`--twin after`).
+//! A twin is the same launcher command without kills, on other ports, at the same time
+//! (`--twin parallel`, all runs share the cores) or after it (`--twin after`, one after the
+//! other). There are `--twins` of them (2 by default): asynchronous actors make two undisturbed
+//! runs with the same seeds drift apart (in session 12 two single twins of the same command
+//! were at −0.6 and −1.9 team reward per step after about 40 000 trained env steps), so the
+//! spread of one twin's own updates understates what an undisturbed run can do.
 //!
-//! Checks, from the children's logs (`DIR/{chaos,twin}/logs/NAME.jsonl`):
+//! Checks, from the children's logs (`DIR/{chaos,twin-1,…}/logs/NAME.jsonl`):
 //! - **complete episodes only**: every episode of every batch (the update lines' `batch`) was
 //!   finished by its actor (an `episode` line of that run and number) and has the full step count,
 //!   so no batch holds steps of an incarnation that died mid-episode;
@@ -19,10 +23,11 @@
 //! - **rejoined**: after every kill aimed at an actor (its worker or its SUMO) a batch trains an
 //!   episode that actor finished after the kill; after the scheduler's kill it listens again and
 //!   finishes another estimator iteration;
-//! - **the curve**: in every bin of trained env steps both runs reach (3 to 8 bins, about 4 of
-//!   the twin's updates each; at least half of them must hold 2 twin updates and 1 disturbed
-//!   one), the disturbed run's mean episode reward per step lies within the twin's mean ± 2
-//!   standard deviations of its updates in that bin.
+//! - **the curve**: in every bin of trained env steps all runs reach (3 to 8 bins, about 4 of
+//!   each twin's updates; at least half of them must hold 2 twin updates and 1 disturbed one),
+//!   the disturbed run's mean episode reward per step lies within the twins' mean ± 2 standard
+//!   deviations, over the updates of every twin in that bin (so the spread holds both the
+//!   scatter along one run and the drift between runs).
 //!
 //! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
 
@@ -39,20 +44,18 @@ use plumbing::events::{Event, UpdateEvent};
 use plumbing::process::{die_with_parent, reap, terminate};
 use serde_json::{Value, json};
 
-/// When the twin runs.
+/// When the twins run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Twin {
-    /// At the same time as the disturbed run (both share the machine).
+    /// At the same time as the disturbed run (all share the machine).
     Parallel,
-    /// After the disturbed run.
+    /// After the disturbed run, one after the other.
     After,
 }
 
 /// Options of `soak`.
 #[derive(Debug, clap::Parser)]
-#[command(
-    about = "Chaos soak: train through the launcher while kill -9 hits its processes, beside an undisturbed twin"
-)]
+#[command(about = "Chaos soak: train through the launcher while kill -9 hits its processes, beside undisturbed twins")]
 pub struct SoakArgs {
     /// Training time of each run, minutes.
     #[arg(long, default_value_t = 20.0)]
@@ -78,9 +81,13 @@ pub struct SoakArgs {
     /// The learner checkpoints every N updates.
     #[arg(long, default_value_t = 2)]
     pub checkpoint_every: u64,
-    /// When the undisturbed twin runs.
+    /// When the undisturbed twins run.
     #[arg(long, value_enum, default_value_t = Twin::Parallel)]
     pub twin: Twin,
+    /// Undisturbed twins (same command and seeds, no kills); their updates together give the
+    /// curve's spread.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=8))]
+    pub twins: u16,
     /// The actor configuration (the soak runs it on the TraCI backend, so that every actor has a
     /// SUMO process to kill).
     #[arg(long, default_value = "configs/actor.toml")]
@@ -88,7 +95,7 @@ pub struct SoakArgs {
     /// The learner configuration.
     #[arg(long, default_value = "configs/learner.toml")]
     pub learner_config: PathBuf,
-    /// First of four consecutive local ports (learner and scheduler of each run).
+    /// First of 2 × (1 + twins) consecutive local ports (learner and scheduler of each run).
     #[arg(long, default_value_t = 52051)]
     pub port_base: u16,
     /// Folder holding `launcher`, `learner`, `actor` and `scheduler` (default: this binary's).
@@ -201,14 +208,14 @@ impl Logs {
 
 /// One launcher run (disturbed or twin).
 struct Run {
-    name: &'static str,
+    name: String,
     dir: PathBuf,
     child: Child,
     logs: Logs,
 }
 
 impl Run {
-    fn start(name: &'static str, args: &SoakArgs, bin_dir: &Path, ports: (u16, u16)) -> anyhow::Result<Self> {
+    fn start(name: &str, args: &SoakArgs, bin_dir: &Path, ports: (u16, u16)) -> anyhow::Result<Self> {
         let dir = args.out.join(name);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let log = std::fs::File::create(dir.join("launcher.log")).context("creating launcher.log")?;
@@ -240,7 +247,7 @@ impl Run {
             .stderr(log);
         die_with_parent(&mut cmd);
         let child = cmd.spawn().context("starting the launcher")?;
-        Ok(Self { name, logs: Logs::new(dir.join("logs")), dir, child })
+        Ok(Self { name: name.to_string(), logs: Logs::new(dir.join("logs")), dir, child })
     }
 
     fn stop(&mut self, t: f64) -> anyhow::Result<()> {
@@ -357,19 +364,25 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
     let seconds = args.minutes * 60.0;
     let p = args.port_base;
 
+    // Run k (0 the disturbed one, 1.. the twins) listens on ports p + 2k and p + 2k + 1.
+    let twin_ports = |k: u16| (p + 2 * k, p + 2 * k + 1);
+    let twin_name = |k: u16| format!("twin-{k}");
+
     let started = Instant::now();
     let mut chaos = Run::start("chaos", &args, &bin_dir, (p, p + 1))?;
-    let mut twin = match args.twin {
-        Twin::Parallel => Some(Run::start("twin", &args, &bin_dir, (p + 2, p + 3))?),
-        Twin::After => None,
-    };
+    let mut twins = Vec::new();
+    if args.twin == Twin::Parallel {
+        for k in 1..=args.twins {
+            twins.push(Run::start(&twin_name(k), &args, &bin_dir, twin_ports(k))?);
+        }
+    }
     let mut pending = plan(&args, seconds).into_iter().peekable();
     let mut kills = Vec::new();
     while started.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(250));
         let t = started.elapsed().as_secs_f64();
         chaos.logs.poll(t)?;
-        if let Some(twin) = &mut twin {
+        for twin in &mut twins {
             twin.logs.poll(t)?;
         }
         if let Some(status) = chaos.child.try_wait()? {
@@ -405,24 +418,23 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
     }
     let t = started.elapsed().as_secs_f64();
     chaos.stop(t)?;
-    let twin = match twin {
-        Some(mut twin) => {
-            twin.stop(t)?;
-            twin
-        }
-        None => {
+    for twin in &mut twins {
+        twin.stop(t)?;
+    }
+    if args.twin == Twin::After {
+        for k in 1..=args.twins {
             let twin_start = Instant::now();
-            let mut twin = Run::start("twin", &args, &bin_dir, (p + 2, p + 3))?;
+            let mut twin = Run::start(&twin_name(k), &args, &bin_dir, twin_ports(k))?;
             while twin_start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
                 std::thread::sleep(Duration::from_millis(500));
                 twin.logs.poll(twin_start.elapsed().as_secs_f64())?;
             }
             twin.stop(twin_start.elapsed().as_secs_f64())?;
-            twin
+            twins.push(twin);
         }
-    };
-    let verdict = judge(&args, &chaos, &twin, &kills);
-    draw(&args.out.join("soak.png"), &chaos, &twin, &kills, &verdict)?;
+    }
+    let verdict = judge(&args, &chaos, &twins, &kills);
+    draw(&args.out.join("soak.png"), &chaos, &twins, &kills, &verdict)?;
     let all = verdict.checks.iter().all(|c| c.passed);
     let summary = json!({
         "soak": "summary",
@@ -431,13 +443,13 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         "kills": kills.iter().map(|k| json!({"t_s": round1(k.t), "target": k.target.label(), "pid": k.pid, "run_id": k.run_id})).collect::<Vec<_>>(),
         "checks": verdict.checks.iter().map(|c| json!({"check": c.name, "passed": c.passed, "detail": c.detail})).collect::<Vec<_>>(),
         "chaos": verdict.chaos_summary,
-        "twin": verdict.twin_summary,
+        "twins": verdict.twin_summaries,
         "figure": args.out.join("soak.png"),
     });
     for check in &verdict.checks {
         println!("{}", json!({"soak": "check", "check": check.name, "passed": check.passed, "detail": check.detail}));
     }
-    println!("{}", json!({"soak": "runs", "chaos": verdict.chaos_summary, "twin": verdict.twin_summary}));
+    println!("{}", json!({"soak": "runs", "chaos": verdict.chaos_summary, "twins": verdict.twin_summaries}));
     std::fs::write(args.out.join("soak.json"), serde_json::to_string_pretty(&summary)?)?;
     Ok(all)
 }
@@ -454,14 +466,21 @@ struct Check {
 
 struct Verdict {
     checks: Vec<Check>,
-    /// Per-bin (x0, x1, twin mean, twin sd, chaos mean).
-    bins: Vec<(f64, f64, f64, f64, f64)>,
+    /// Per-bin (x0, x1, twins' mean, twins' sd, chaos mean).
+    bins: Vec<Bin>,
     chaos_summary: Value,
-    twin_summary: Value,
+    twin_summaries: Vec<Value>,
 }
 
+/// A point of a learning curve: (trained env steps so far, mean episode reward per step, wall
+/// time of the update, s).
+type Point = (f64, f64, f64);
+
+/// A bin of the curve check: (first env step, last env step, twins' mean, twins' sd, chaos mean).
+type Bin = (f64, f64, f64, f64, f64);
+
 /// (trained env steps so far, mean episode reward per step) after each update.
-fn curve(updates: &[(f64, UpdateEvent)]) -> Vec<(f64, f64, f64)> {
+fn curve(updates: &[(f64, UpdateEvent)]) -> Vec<Point> {
     let mut steps = 0.0;
     updates
         .iter()
@@ -476,6 +495,7 @@ fn run_summary(run: &Run) -> Value {
     let updates = run.logs.updates();
     let last = curve(&updates).last().map(|p| p.0).unwrap_or(0.0);
     json!({
+        "run": run.name,
         "updates": updates.len(),
         "last_version": updates.last().map(|(_, u)| u.stats.policy_version),
         "trained_env_steps": last,
@@ -485,7 +505,7 @@ fn run_summary(run: &Run) -> Value {
     })
 }
 
-fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
+fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict {
     let mut checks = Vec::new();
     let updates = chaos.logs.updates();
     let owners = chaos.logs.run_owners();
@@ -666,18 +686,29 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
         detail: json!(rejoins),
     });
 
-    // The learning curve against the twin's spread.
-    let (c, w) = (curve(&updates), curve(&twin.logs.updates()));
-    let reach = c.last().map(|p| p.0).unwrap_or(0.0).min(w.last().map(|p| p.0).unwrap_or(0.0));
+    // The learning curve against the twins' spread.
+    let c = curve(&updates);
+    let w: Vec<_> = twins.iter().map(|twin| curve(&twin.logs.updates())).collect();
+    let (bins, check) = curve_check(&c, &w);
+    checks.push(check);
+    Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summaries: twins.iter().map(run_summary).collect() }
+}
+
+/// The curve check: the disturbed curve `c` against the twins' curves `w` (points as
+/// [`curve`] makes them), binned over the trained env steps every run reaches. Returns the bins
+/// compared (x0, x1, twins' mean, twins' sd, chaos mean) and the check.
+fn curve_check(c: &[Point], w: &[Vec<Point>]) -> (Vec<Bin>, Check) {
+    let last = |points: &[Point]| points.last().map(|p| p.0).unwrap_or(0.0);
+    let reach = w.iter().map(|points| last(points)).fold(last(c), f64::min);
     let mut bins = Vec::new();
     let mut outside = Vec::new();
-    // About 4 of the twin's updates per bin (a spread needs several), 3 to 8 bins.
-    let twin_updates = w.iter().filter(|p| p.0 <= reach).count();
+    // About 4 of each twin's updates per bin (a spread needs several), 3 to 8 bins.
+    let twin_updates = w.iter().flatten().filter(|p| p.0 <= reach).count() / w.len().max(1);
     let bin_count = (twin_updates / 4).clamp(3, 8);
     for b in 0..bin_count {
         let (x0, x1) = (reach * b as f64 / bin_count as f64, reach * (b + 1) as f64 / bin_count as f64);
-        let inside = |p: &&(f64, f64, f64)| p.0 > x0 && p.0 <= x1;
-        let tw: Vec<f64> = w.iter().filter(inside).map(|p| p.1).collect();
+        let inside = |p: &&Point| p.0 > x0 && p.0 <= x1;
+        let tw: Vec<f64> = w.iter().flatten().filter(inside).map(|p| p.1).collect();
         let ch: Vec<f64> = c.iter().filter(inside).map(|p| p.1).collect();
         if tw.len() < 2 || ch.is_empty() {
             continue;
@@ -686,27 +717,28 @@ fn judge(args: &SoakArgs, chaos: &Run, twin: &Run, kills: &[Kill]) -> Verdict {
         let sd = (tw.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (tw.len() - 1) as f64).sqrt();
         let chaos_mean = ch.iter().sum::<f64>() / ch.len() as f64;
         if (chaos_mean - mean).abs() > 2.0 * sd {
-            outside.push(json!({"bin": b, "chaos": chaos_mean, "twin_mean": mean, "twin_sd": sd}));
+            outside.push(json!({"bin": b, "chaos": chaos_mean, "twins_mean": mean, "twins_sd": sd}));
         }
         bins.push((x0, x1, mean, sd, chaos_mean));
     }
-    checks.push(Check {
-        name: "curve within the twin's spread",
+    let check = Check {
+        name: "curve within the twins' spread",
         passed: bins.len() * 2 >= bin_count && outside.is_empty(),
-        detail: json!({"bin_count": bin_count, "bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
-            "bins": bins.iter().map(|b| json!({"env_steps": [b.0, b.1], "twin_mean": b.2, "twin_sd": b.3, "chaos_mean": b.4})).collect::<Vec<_>>()}),
-    });
-    Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summary: run_summary(twin) }
+        detail: json!({"twins": w.len(), "bin_count": bin_count, "bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
+            "bins": bins.iter().map(|b| json!({"env_steps": [b.0, b.1], "twins_mean": b.2, "twins_sd": b.3, "chaos_mean": b.4})).collect::<Vec<_>>()}),
+    };
+    (bins, check)
 }
 
 /// A kind of kill in the figure: its legend, its colour, and which targets it covers.
 type KillKind = (&'static str, RGBColor, fn(&Target) -> bool);
 
-fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict) -> anyhow::Result<()> {
+fn draw(path: &Path, chaos: &Run, twins: &[Run], kills: &[Kill], verdict: &Verdict) -> anyhow::Result<()> {
     crate::pipeline::report::register_font().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (c, w) = (curve(&chaos.logs.updates()), curve(&twin.logs.updates()));
-    let x1 = c.iter().chain(&w).map(|p| p.0).fold(1.0, f64::max);
-    let ys = c.iter().chain(&w).map(|p| p.1);
+    let c = curve(&chaos.logs.updates());
+    let w: Vec<_> = twins.iter().map(|twin| curve(&twin.logs.updates())).collect();
+    let x1 = c.iter().chain(w.iter().flatten()).map(|p| p.0).fold(1.0, f64::max);
+    let ys = c.iter().chain(w.iter().flatten()).map(|p| p.1);
     let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
     let (y0, y1) = if y0.is_finite() && y1 > y0 { (y0 - 0.05 * (y1 - y0), y1 + 0.05 * (y1 - y0)) } else { (-1.0, 1.0) };
     // Where the disturbed run was, in trained env steps, when each kill was made.
@@ -758,9 +790,19 @@ fn draw(path: &Path, chaos: &Run, twin: &Run, kills: &[Kill], verdict: &Verdict)
             .label(label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2)));
     }
-    for (label, points, color) in
-        [("undisturbed twin (band: mean ± 2 sd per bin)", &w, band), ("disturbed", &c, RGBColor(0, 0, 0))]
-    {
+    // Twins in shades of the band's blue, the disturbed run in black.
+    let shades = [band, RGBColor(23, 190, 207), RGBColor(106, 61, 154), RGBColor(127, 127, 127)];
+    let mut lines: Vec<(String, &Vec<Point>, RGBColor)> = w
+        .iter()
+        .zip(twins)
+        .enumerate()
+        .map(|(k, (points, twin))| (format!("undisturbed {}", twin.name), points, shades[k % shades.len()]))
+        .collect();
+    if let Some(first) = lines.first_mut() {
+        first.0.push_str(" (band: twins' mean ± 2 sd per bin)");
+    }
+    lines.push(("disturbed".to_string(), &c, RGBColor(0, 0, 0)));
+    for (label, points, color) in lines {
         chart
             .draw_series(LineSeries::new(points.iter().map(|p| (p.0, p.1)), color.stroke_width(2)))
             .map_err(|e| err(&e))?
@@ -824,6 +866,31 @@ mod tests {
         };
         let c = curve(&[(1.0, update(2, -50.0)), (2.0, update(3, -20.0))]);
         assert_eq!(c, vec![(200.0, -0.5, 1.0), (500.0, -0.2, 2.0)]);
+    }
+
+    #[test]
+    fn the_curve_band_pools_every_twins_updates_so_drift_between_runs_counts() {
+        // Points every 2400 env steps; a curve is (env steps, reward per step, wall time).
+        let line = |level: f64, wobble: f64| -> Vec<Point> {
+            (1..=16).map(|i| (2400.0 * i as f64, level + if i % 2 == 0 { wobble } else { -wobble }, i as f64)).collect()
+        };
+        let (low_twin, high_twin) = (line(-1.9, 0.05), line(-0.6, 0.05));
+        let between = line(-1.2, 0.05);
+        // One twin alone: its own scatter (sd ≈ 0.05) says the run in between is far outside.
+        let (bins, one) = curve_check(&between, std::slice::from_ref(&low_twin));
+        assert_eq!(bins.len(), 4, "16 updates of one twin give 4 bins");
+        assert!(!one.passed, "{}", one.detail);
+        // Two twins that drifted apart: the band spans both, and the run in between is inside.
+        let (bins, two) = curve_check(&between, &[low_twin.clone(), high_twin.clone()]);
+        assert!(two.passed, "{}", two.detail);
+        assert_eq!(bins.len(), 4);
+        assert!(bins.iter().all(|b| (b.2 + 1.25).abs() < 1e-9 && b.3 > 0.6), "{bins:?}");
+        // A run far below both twins still fails.
+        let (_, below) = curve_check(&line(-4.0, 0.05), &[low_twin.clone(), high_twin.clone()]);
+        assert!(!below.passed, "{}", below.detail);
+        // A disturbed run that trained too little to cover half the bins fails too.
+        let (_, short) = curve_check(&between[..1], &[low_twin, high_twin]);
+        assert!(!short.passed, "{}", short.detail);
     }
 
     #[test]
