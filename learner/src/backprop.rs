@@ -12,9 +12,12 @@
 //! 3. backward through each MLP: `dW = aᵀ δ`, `db = Σ δ`, `δ_prev = (δ Wᵀ) ⊙ (1 − a²)`.
 //!
 //! The matrix products are `gemm`'s (the kernels burn's flex backend uses), single-threaded;
-//! the threads (a [`BlockPool`] that lives with the learner) split the rows. Rows are cut into fixed blocks of [`BLOCK_ROWS`]; every block's
-//! gradient is its own sum and the blocks are added in block order, so the result is the same
-//! to the bit for any thread count (a resume on a machine with other cores continues exactly).
+//! the threads (a [`BlockPool`] that lives with the learner) split the rows. Rows are cut into
+//! fixed blocks of [`BLOCK_ROWS`]; every block's gradient is its own sum and the blocks are added
+//! in block order, so the result is the same to the bit for any thread count (a resume on a
+//! machine with other cores continues exactly). A minibatch names its rows of the update's
+//! [`Features`]; each block copies its own rows' observations and builds their critic inputs
+//! on its thread (gathered serially, those copies were a tenth of a one-thread update).
 //!
 //! The loss is the one `ppo.rs` builds with burn, term for term (`b` rows, `m` = could act,
 //! `g` = could act and chosen by the policy, `w` = cloning weight, counts floored at 1):
@@ -162,13 +165,60 @@ impl Gradient {
     }
 }
 
-/// The rows of one minibatch, gathered (structure of arrays, `b` rows).
+/// The observations of every sample of one update, and what their critic inputs add to them;
+/// the minibatches name their rows of it.
+///
+/// A critic input is the agent's observation followed by its step's context (nothing, the mean
+/// of the step's observations, or all of them: `policy::model::critic_context`). The contexts
+/// are kept once per step rather than once per agent, so the critic inputs, two to ten times the
+/// observations' size, are never written out for the whole update: each block builds its own
+/// rows'.
+#[derive(Debug, Clone, Default)]
+pub struct Features {
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Context width (critic input width − `obs_dim`).
+    pub context_dim: usize,
+    /// `[samples, obs_dim]`.
+    pub observations: Vec<f32>,
+    /// `[steps, context_dim]`.
+    pub contexts: Vec<f32>,
+    /// Per sample, its step's row of `contexts`.
+    pub context_of: Vec<u32>,
+}
+
+impl Features {
+    /// The observations of `rows`, in that order (`[rows, obs_dim]`).
+    pub fn gather_observations(&self, rows: &[usize]) -> Vec<f32> {
+        let d = self.obs_dim;
+        let mut out = Vec::with_capacity(rows.len() * d);
+        for &i in rows {
+            out.extend_from_slice(&self.observations[i * d..(i + 1) * d]);
+        }
+        out
+    }
+
+    /// The critic inputs of `rows`, in that order (`[rows, obs_dim + context_dim]`).
+    pub fn gather_critic_inputs(&self, rows: &[usize]) -> Vec<f32> {
+        let (d, c) = (self.obs_dim, self.context_dim);
+        let mut out = Vec::with_capacity(rows.len() * (d + c));
+        for &i in rows {
+            let k = self.context_of[i] as usize;
+            out.extend_from_slice(&self.observations[i * d..(i + 1) * d]);
+            out.extend_from_slice(&self.contexts[k * c..(k + 1) * c]);
+        }
+        out
+    }
+}
+
+/// One minibatch (structure of arrays, `b` rows): which rows of the update's [`Features`] it
+/// holds, and their per-row scalars, gathered.
 #[derive(Debug, Clone, Default)]
 pub struct Minibatch {
-    /// `[b, obs_dim]`.
-    pub observations: Vec<f32>,
-    /// `[b, critic_input_dim]`.
-    pub critic_inputs: Vec<f32>,
+    /// The update's observations and critic inputs.
+    pub features: Arc<Features>,
+    /// The minibatch's rows of `features`, in minibatch order.
+    pub rows: Vec<usize>,
     /// The action taken.
     pub actions: Vec<u32>,
     /// The expert's action on rows that could act and carry a label (None elsewhere).
@@ -386,11 +436,10 @@ fn block(
     b: usize,
 ) -> BlockOut {
     let n = end - start;
-    let obs_dim = weights.actor.layers[0].d_in;
-    let critic_dim = weights.critic.layers[0].d_in;
     let actions = weights.actor.layers.last().map_or(0, |l| l.d_out);
-    let observations = &rows.observations[start * obs_dim..end * obs_dim];
-    let critic_inputs = &rows.critic_inputs[start * critic_dim..end * critic_dim];
+    // This block's rows, copied on its own thread.
+    let observations = &rows.features.gather_observations(&rows.rows[start..end]);
+    let critic_inputs = &rows.features.gather_critic_inputs(&rows.rows[start..end]);
 
     // 1. Forward.
     let actor_acts = forward(&weights.actor, observations, n);

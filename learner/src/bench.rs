@@ -160,14 +160,15 @@ fn time_updates(
     out: &mut impl Write,
 ) -> Result<(), LearnerError> {
     for update in 0..updates {
-        let start = Instant::now();
         // The synthetic batch is from version 0; later updates would see it as stale, so every
-        // update uses a copy tagged with the learner's current version.
+        // update uses a copy tagged with the learner's current version (made before the clock
+        // starts: the learner never copies its input).
         let mut fresh = batch.clone();
         let version = learner.counters().policy_version;
         for t in &mut fresh.trajectories {
             t.policy_versions.iter_mut().for_each(|v| *v = version);
         }
+        let start = Instant::now();
         let stats = learner.update(&fresh)?;
         let update_s = start.elapsed().as_secs_f64();
         let ppo = learner.ppo_config();

@@ -7,7 +7,7 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 
-use crate::backprop::{self, BlockPool, Coefficients, Minibatch, Net, Terms, Weights};
+use crate::backprop::{self, BlockPool, Coefficients, Features, Minibatch, Net, Terms, Weights};
 use crate::config::{GradientEngine, PpoConfig};
 use crate::error::LearnerError;
 use crate::gae::{GaeSeries, compute_gae};
@@ -16,7 +16,7 @@ use plumbing::events::UpdateStats;
 use policy::config::ModelConfig;
 use policy::grad::clip_global_grad_norm;
 use policy::inference::{Policy, PolicySnapshot};
-use policy::model::{ActorCritic, critic_inputs};
+use policy::model::{ActorCritic, critic_context, critic_inputs};
 use policy::rng::Rng;
 use policy::rollout::RolloutBatch;
 use std::sync::Arc;
@@ -51,8 +51,8 @@ pub struct PpoLearner {
 /// The flattened samples of one update (structure of arrays), in trajectory/step/agent order.
 #[derive(Default)]
 struct Flat {
-    observations: Vec<f32>,
-    critic_inputs: Vec<f32>,
+    /// Observations and critic inputs, shared with the minibatches.
+    features: Arc<Features>,
     actions: Vec<u32>,
     behaviour_log_probs: Vec<f32>,
     values: Vec<f32>,
@@ -267,6 +267,10 @@ impl PpoLearner {
         let gamma = self.ppo.gamma as f32;
         let lambda = self.ppo.gae_lambda as f32;
         let mut flat = Flat::default();
+        let mut features =
+            Features { obs_dim, context_dim: config.critic_input_dim() - obs_dim, ..Features::default() };
+        // Steps kept so far: the next step's row of `features.contexts`.
+        let mut contexts_kept = 0u32;
         let mut lags = Vec::new();
 
         for trajectory in &batch.trajectories {
@@ -339,19 +343,21 @@ impl PpoLearner {
                 }
             }
 
-            let trajectory_critic_inputs = critic_inputs(config.critic, &trajectory.observations, n, obs_dim);
-            let critic_dim = config.critic_input_dim();
             for t in 0..steps {
                 let sample_version = trajectory.policy_versions[t];
                 if sample_version < oldest_allowed {
                     stats.dropped_stale += n;
                     continue;
                 }
+                // The step's observations, and its critic context once for its n agents.
+                let group = &trajectory.observations[t * n * obs_dim..(t + 1) * n * obs_dim];
+                features.observations.extend_from_slice(group);
+                let context = contexts_kept;
+                contexts_kept += 1;
+                critic_context(config.critic, group, n, obs_dim, &mut features.contexts);
                 for agent in 0..n {
                     let k = t * n + agent;
-                    flat.observations.extend_from_slice(&trajectory.observations[k * obs_dim..(k + 1) * obs_dim]);
-                    flat.critic_inputs
-                        .extend_from_slice(&trajectory_critic_inputs[k * critic_dim..(k + 1) * critic_dim]);
+                    features.context_of.push(context);
                     flat.actions.push(trajectory.actions[k]);
                     flat.behaviour_log_probs.push(trajectory.behaviour_log_probs[k]);
                     flat.values.push(trajectory.values[k]);
@@ -364,6 +370,7 @@ impl PpoLearner {
                 }
             }
         }
+        flat.features = Arc::new(features);
         (flat, lags)
     }
 
@@ -379,10 +386,8 @@ impl PpoLearner {
         if rows.is_empty() {
             return Ok(None);
         }
-        let mut obs = Vec::with_capacity(rows.len() * obs_dim);
-        for &(i, _) in &rows {
-            obs.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
-        }
+        let indices: Vec<usize> = rows.iter().map(|&(i, _)| i).collect();
+        let obs = flat.features.gather_observations(&indices);
         let device = Device::flex();
         let obs = Tensor::<2>::from_data(TensorData::new(obs, [rows.len(), obs_dim]), &device);
         let logits = self.model.valid().logits(obs).into_data().try_into_vec::<f32>();
@@ -412,17 +417,9 @@ impl PpoLearner {
     /// Gathers the samples `idx` of `flat` into a minibatch, with cloning weight `bc_coef` on
     /// the samples the policy chose, and normalises its advantages if the config says so.
     fn gather(&self, flat: &Flat, idx: &[usize], bc_coef: f64) -> Minibatch {
-        let config = &self.model_config;
-        let (obs_dim, critic_dim) = (config.obs_dim, config.critic_input_dim());
-        let b = idx.len();
-        let mut mb = Minibatch {
-            observations: Vec::with_capacity(b * obs_dim),
-            critic_inputs: Vec::with_capacity(b * critic_dim),
-            ..Minibatch::default()
-        };
+        // The features stay where they are: each block of the backward pass copies its rows.
+        let mut mb = Minibatch { features: flat.features.clone(), rows: idx.to_vec(), ..Minibatch::default() };
         for &i in idx {
-            mb.observations.extend_from_slice(&flat.observations[i * obs_dim..(i + 1) * obs_dim]);
-            mb.critic_inputs.extend_from_slice(&flat.critic_inputs[i * critic_dim..(i + 1) * critic_dim]);
             mb.actions.push(flat.actions[i]);
             mb.mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
             // The surrogate's mask: could act and chosen by the policy (not a demonstration).
@@ -546,11 +543,12 @@ impl PpoLearner {
                 expert_one_hot[row * actions + a as usize] = 1.0;
             }
         }
-        let anchor_log_probs = self.anchor_log_probs(&mb.observations, b);
+        let observations = mb.features.gather_observations(&mb.rows);
+        let anchor_log_probs = self.anchor_log_probs(&observations, b);
         let tensor1 = |xs: &[f32]| Tensor::<1>::from_data(TensorData::new(xs.to_vec(), [b]), device);
         let matrix = |xs: Vec<f32>, cols: usize| Tensor::<2>::from_data(TensorData::new(xs, [b, cols]), device);
-        let obs = matrix(mb.observations.clone(), self.model_config.obs_dim); // [b, obs_dim]
-        let critic_in = matrix(mb.critic_inputs.clone(), self.model_config.critic_input_dim());
+        let obs = matrix(observations, self.model_config.obs_dim); // [b, obs_dim]
+        let critic_in = matrix(mb.features.gather_critic_inputs(&mb.rows), self.model_config.critic_input_dim());
         let one_hot = matrix(one_hot, actions); // [b, A]
         let expert_one_hot = matrix(expert_one_hot, actions); // [b, A]
         let mask_t = tensor1(&mb.mask);

@@ -109,38 +109,44 @@ impl ActorCritic {
 /// observation followed by the mean over the agents of its group; for [`CriticInput::Joint`] it
 /// is the agent's observation followed by all the group's observations in agent order.
 pub fn critic_inputs(mode: CriticInput, observations: &[f32], agents: usize, obs_dim: usize) -> Vec<f32> {
-    match mode {
-        CriticInput::Local => observations.to_vec(),
-        CriticInput::Joint => {
-            let group_len = agents * obs_dim;
-            let mut out = Vec::with_capacity(observations.len() * (1 + agents));
-            for group in observations.chunks_exact(group_len) {
-                for agent in group.chunks_exact(obs_dim) {
-                    out.extend_from_slice(agent);
-                    out.extend_from_slice(group);
-                }
-            }
-            out
+    let group_len = agents * obs_dim;
+    let per_row = match mode {
+        CriticInput::Local => 1,
+        CriticInput::Centralized => 2,
+        CriticInput::Joint => 1 + agents,
+    };
+    let mut out = Vec::with_capacity(observations.len() * per_row);
+    let mut context = Vec::new();
+    for group in observations.chunks_exact(group_len.max(1)) {
+        context.clear();
+        critic_context(mode, group, agents, obs_dim, &mut context);
+        for agent in group.chunks_exact(obs_dim) {
+            out.extend_from_slice(agent);
+            out.extend_from_slice(&context);
         }
+    }
+    out
+}
+
+/// What every agent's critic input in one group adds after the agent's own observation, appended
+/// to `out`: nothing ([`CriticInput::Local`]), the mean of the group's observations
+/// ([`CriticInput::Centralized`]) or all of them in agent order ([`CriticInput::Joint`]).
+/// `group` is `[agents, obs_dim]`. [`critic_inputs`] is each agent's observation followed by it.
+pub fn critic_context(mode: CriticInput, group: &[f32], agents: usize, obs_dim: usize, out: &mut Vec<f32>) {
+    match mode {
+        CriticInput::Local => {}
+        CriticInput::Joint => out.extend_from_slice(group),
         CriticInput::Centralized => {
-            let group_len = agents * obs_dim;
-            let mut out = Vec::with_capacity(observations.len() * 2);
-            let mut mean = vec![0.0f32; obs_dim];
-            for group in observations.chunks_exact(group_len) {
-                mean.iter_mut().for_each(|m| *m = 0.0);
-                for agent in group.chunks_exact(obs_dim) {
-                    for (m, &o) in mean.iter_mut().zip(agent) {
-                        *m += o;
-                    }
-                }
-                let inv = 1.0 / agents as f32;
-                mean.iter_mut().for_each(|m| *m *= inv);
-                for agent in group.chunks_exact(obs_dim) {
-                    out.extend_from_slice(agent);
-                    out.extend_from_slice(&mean);
+            let start = out.len();
+            out.resize(start + obs_dim, 0.0);
+            let mean = &mut out[start..];
+            for agent in group.chunks_exact(obs_dim) {
+                for (m, &o) in mean.iter_mut().zip(agent) {
+                    *m += o;
                 }
             }
-            out
+            let inv = 1.0 / agents as f32;
+            mean.iter_mut().for_each(|m| *m *= inv);
         }
     }
 }
