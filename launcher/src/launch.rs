@@ -299,8 +299,7 @@ struct Spawner {
 }
 
 /// One supervised child: its name, how to build its command line (given how many restarts came
-/// before), and its
-/// current incarnation.
+/// before), and its current incarnation.
 struct Member {
     name: String,
     command: Box<dyn Fn(u32) -> Command>,

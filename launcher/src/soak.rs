@@ -274,8 +274,14 @@ impl Rng {
 /// The kills of a run of `seconds`, in time order.
 fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
     let mut rng = Rng(args.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
-    let mut plan = vec![(0.3 * seconds, Target::Scheduler), (0.5 * seconds, Target::Learner)];
-    plan.push((0.7 * seconds, Target::Sumo(args.actors.saturating_sub(1))));
+    let sumo_actor = args.actors.saturating_sub(1);
+    let services = [
+        (0.3 * seconds, Target::Scheduler),
+        (0.5 * seconds, Target::Learner),
+        (0.7 * seconds, Target::Sumo(sumo_actor)),
+    ];
+    let sumo_at = services[2].0;
+    let mut plan = services.to_vec();
     let mut t = 0.0;
     let mut actor = 0;
     loop {
@@ -284,22 +290,17 @@ fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
         if t > seconds - 60.0 {
             break;
         }
-        plan.push((t, Target::Actor(actor % args.actors.max(1))));
+        // Each kill's recovery is seen on its own: no actor kill within 20 s of a service kill,
+        // and none of the actor whose SUMO was killed for 90 s after (it restarts SUMO itself, as
+        // the same run, and the check wants that run's next episode).
+        let victim = actor % args.actors.max(1);
         actor += 1;
-    }
-    // Each kill's recovery is seen on its own: no actor kill within 20 s of a service kill, and
-    // none of the actor whose SUMO was killed for 90 s after (it restarts SUMO itself, as the
-    // same run, and the check wants that run's next episode).
-    let sumo = (0.7 * seconds, args.actors.saturating_sub(1));
-    plan.retain(|&(t, target)| match target {
-        Target::Actor(i) => {
-            (t - 0.3 * seconds).abs() >= 20.0
-                && (t - 0.5 * seconds).abs() >= 20.0
-                && (t - sumo.0).abs() >= 20.0
-                && !(i == sumo.1 && t > sumo.0 && t < sumo.0 + 90.0)
+        let near_service = services.iter().any(|&(at, _)| (t - at).abs() < 20.0);
+        if near_service || (victim == sumo_actor && t > sumo_at && t < sumo_at + 90.0) {
+            continue;
         }
-        _ => true,
-    });
+        plan.push((t, Target::Actor(victim)));
+    }
     plan.sort_by(|a, b| a.0.total_cmp(&b.0));
     plan
 }
