@@ -211,44 +211,103 @@ impl Features {
     }
 }
 
-/// One minibatch (structure of arrays, `b` rows): which rows of the update's [`Features`] it
-/// holds, and their per-row scalars, gathered.
+/// The per-sample scalars of one update (structure of arrays, in the order of [`Features`]),
+/// shared by its minibatches: each block of the backward pass reads its own rows' (gathered
+/// serially for every minibatch, they were a twentieth of a two-thread update).
 #[derive(Debug, Clone, Default)]
-pub struct Minibatch {
-    /// The update's observations and critic inputs.
-    pub features: Arc<Features>,
-    /// The minibatch's rows of `features`, in minibatch order.
-    pub rows: Vec<usize>,
+pub struct Samples {
     /// The action taken.
     pub actions: Vec<u32>,
-    /// The expert's action on rows that could act and carry a label (None elsewhere).
+    /// The expert's action on samples that could act and carry a label (None elsewhere).
     pub expert_actions: Vec<Option<u32>>,
     /// log π_behaviour(a).
     pub behaviour_log_probs: Vec<f32>,
     /// V_behaviour.
     pub behaviour_values: Vec<f32>,
-    /// Â (normalised, if the config says so).
+    /// Â, before any per-minibatch normalisation.
     pub advantages: Vec<f32>,
     /// Returns R.
     pub returns: Vec<f32>,
     /// 1 where the agent could act.
     pub mask: Vec<f32>,
-    /// 1 where the agent could act and the policy chose (the surrogate's rows).
+    /// 1 where the agent could act and the policy chose (the surrogate's samples).
     pub pg_mask: Vec<f32>,
-    /// Weight of the cloning term per row.
+    /// Weight of the cloning term per sample.
     pub bc_weight: Vec<f32>,
+}
+
+impl Samples {
+    /// Samples.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// No samples.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+}
+
+/// One minibatch (`b` rows): which rows of the update's [`Features`] and [`Samples`] it holds,
+/// and the statistics its advantages are normalised with.
+#[derive(Debug, Clone, Default)]
+pub struct Minibatch {
+    /// The update's observations and critic inputs.
+    pub features: Arc<Features>,
+    /// The update's per-sample scalars.
+    pub samples: Arc<Samples>,
+    /// The minibatch's rows of `features` and `samples`, in minibatch order.
+    pub rows: Vec<usize>,
+    /// `(mean, standard deviation + 1e-8)` of the advantages over the minibatch's surrogate
+    /// rows, when they are normalised (see [`advantage_normalisation`]).
+    pub advantage_norm: Option<(f64, f64)>,
 }
 
 impl Minibatch {
     /// Rows.
     pub fn len(&self) -> usize {
-        self.actions.len()
+        self.rows.len()
     }
 
     /// No rows.
     pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
+        self.rows.is_empty()
     }
+
+    /// Â of the minibatch's row `r`, normalised if the minibatch says so.
+    pub fn advantage(&self, r: usize) -> f32 {
+        let a = self.samples.advantages[self.rows[r]];
+        match self.advantage_norm {
+            Some((mean, std)) => ((f64::from(a) - mean) / std) as f32,
+            None => a,
+        }
+    }
+
+    /// A per-sample column, gathered in minibatch order.
+    pub fn column<T: Copy>(&self, column: impl Fn(&Samples) -> &[T]) -> Vec<T> {
+        let values = column(&self.samples);
+        self.rows.iter().map(|&k| values[k]).collect()
+    }
+
+    /// The normalised advantages, gathered in minibatch order.
+    pub fn advantages(&self) -> Vec<f32> {
+        (0..self.len()).map(|r| self.advantage(r)).collect()
+    }
+}
+
+/// The mean and the unbiased (as `torch.std`) standard deviation + 1e-8 of `advantages` over
+/// the `rows` whose `pg_mask` is set, in f64; None with fewer than two such rows (then the
+/// advantages are left as they are). Every row is normalised with them (masked rows' policy
+/// loss is masked anyway).
+pub fn advantage_normalisation(advantages: &[f32], pg_mask: &[f32], rows: &[usize]) -> Option<(f64, f64)> {
+    let count: f64 = rows.iter().map(|&k| f64::from(pg_mask[k])).sum();
+    if count < 2.0 {
+        return None;
+    }
+    let mean = rows.iter().map(|&k| f64::from(advantages[k]) * f64::from(pg_mask[k])).sum::<f64>() / count;
+    let var = rows.iter().map(|&k| f64::from(pg_mask[k]) * (f64::from(advantages[k]) - mean).powi(2)).sum::<f64>()
+        / (count - 1.0);
+    Some((mean, var.sqrt() + 1e-8))
 }
 
 /// Threads that evaluate blocks of rows. They live as long as the learner, so a minibatch
@@ -271,7 +330,7 @@ impl BlockPool {
                 .name(format!("backprop-{k}"))
                 .spawn(move || {
                     // Ends when the pool drops its sender.
-                    while let Ok(job) = rx.recv() {
+                    while let Ok(job) = receive(&rx) {
                         job();
                     }
                 })
@@ -285,6 +344,31 @@ impl BlockPool {
     /// Threads in all, the caller's included.
     pub fn threads(&self) -> usize {
         self.workers.len() + 1
+    }
+}
+
+/// How long a thread of the pool spins for its next job or result before it sleeps: longer than
+/// the serial work between two minibatches (Adam's step, the next minibatch's statistics; under
+/// a millisecond), shorter than the pause between two updates. A thread that sleeps between
+/// minibatches must be woken by the kernel, and on a virtual machine by the hypervisor (its idle
+/// vCPU halted), which costs more than it saves.
+const SPIN: std::time::Duration = std::time::Duration::from_millis(2);
+
+/// `rx.recv()`, spinning for up to [`SPIN`] before it blocks.
+fn receive<T>(rx: &std::sync::mpsc::Receiver<T>) -> Result<T, std::sync::mpsc::RecvError> {
+    use std::sync::mpsc::TryRecvError;
+    let start = std::time::Instant::now();
+    loop {
+        match rx.try_recv() {
+            Ok(value) => return Ok(value),
+            Err(TryRecvError::Disconnected) => return Err(std::sync::mpsc::RecvError),
+            Err(TryRecvError::Empty) if start.elapsed() >= SPIN => return rx.recv(),
+            Err(TryRecvError::Empty) => {
+                for _ in 0..64 {
+                    std::hint::spin_loop();
+                }
+            }
+        }
     }
 }
 
@@ -302,6 +386,8 @@ impl Drop for BlockPool {
 pub struct Coefficients {
     /// Surrogate clipping ε.
     pub clip: f32,
+    /// ε as configured (f64), for the clip-fraction diagnostic ([`ratio_diagnostics`]).
+    pub diagnostic_clip: f64,
     /// Value clipping ε, if the value loss is clipped.
     pub value_clip: Option<f32>,
     /// Entropy weight.
@@ -360,6 +446,16 @@ pub struct Evaluated {
     pub log_probs: Vec<f32>,
     /// log π(a_expert) per row (0 without a label).
     pub expert_log_probs: Vec<f32>,
+    /// Per row, [`ratio_diagnostics`] on the surrogate's rows, `(0, false)` elsewhere.
+    pub ratio_diagnostics: Vec<(f64, bool)>,
+}
+
+/// The approximate KL `(ρ − 1) − log ρ` of one surrogate row and whether its ratio lies outside
+/// `1 ± clip`, in f64 (CleanRL's `approx_kl` and `clipfrac`).
+pub fn ratio_diagnostics(new_log_prob: f32, behaviour_log_prob: f32, clip: f64) -> (f64, bool) {
+    let log_ratio = f64::from(new_log_prob) - f64::from(behaviour_log_prob);
+    let ratio = log_ratio.exp();
+    ((ratio - 1.0) - log_ratio, (ratio - 1.0).abs() > clip)
 }
 
 /// The loss and its gradient on `rows`, on the pool's threads, with `anchor` as π_anchor's
@@ -374,48 +470,60 @@ pub fn evaluate(
     let b = rows.len();
     let blocks = b.div_ceil(BLOCK_ROWS);
     let threads = pool.threads().clamp(1, blocks.max(1));
-    let per_thread = blocks.div_ceil(threads);
+    // The threads take the next block from a shared counter until none is left, so a thread on
+    // a slower (or preempted) core takes fewer blocks; the blocks are summed in block order.
+    let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
     fn run(
         weights: &Weights,
         anchor: Option<&Net>,
         rows: &Minibatch,
         c: &Coefficients,
-        first: usize,
-        last: usize,
-    ) -> Vec<BlockOut> {
+        next: &std::sync::atomic::AtomicUsize,
+    ) -> Vec<(usize, BlockOut)> {
         let b = rows.len();
-        (first..last)
-            .map(|k| block(weights, anchor, rows, c, k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(b), b))
-            .collect()
+        let blocks = b.div_ceil(BLOCK_ROWS);
+        let mut outs = Vec::new();
+        loop {
+            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if k >= blocks {
+                return outs;
+            }
+            outs.push((k, block(weights, anchor, rows, c, k * BLOCK_ROWS, ((k + 1) * BLOCK_ROWS).min(b), b)));
+        }
     }
-    // Workers take the later ranges; the caller takes the first.
     let mut pending = Vec::new();
-    for (t, worker) in pool.workers.iter().enumerate().take(threads - 1) {
-        let (first, last) = (((t + 1) * per_thread).min(blocks), ((t + 2) * per_thread).min(blocks));
+    for worker in pool.workers.iter().take(threads - 1) {
         let (tx, rx) = std::sync::mpsc::channel();
-        let (weights, anchor, rows, c) = (weights.clone(), anchor.cloned(), rows.clone(), *coefficients);
+        let (weights, anchor, rows, c, next) =
+            (weights.clone(), anchor.cloned(), rows.clone(), *coefficients, next.clone());
         let job: Job = Box::new(move || {
-            let _ = tx.send(run(&weights, anchor.as_deref(), &rows, &c, first, last));
+            let _ = tx.send(run(&weights, anchor.as_deref(), &rows, &c, &next));
         });
         worker.send(job).map_err(|_| LearnerError::Threads("a worker has stopped".into()))?;
         pending.push(rx);
     }
-    let mut outs = run(weights, anchor.map(|a| &**a), rows, coefficients, 0, per_thread.min(blocks));
+    let mut outs = run(weights, anchor.map(|a| &**a), rows, coefficients, &next);
     for rx in pending {
         // A worker that panicked drops its sender without sending.
-        outs.extend(rx.recv().map_err(|_| LearnerError::Threads("a worker panicked".into()))?);
+        outs.extend(receive(&rx).map_err(|_| LearnerError::Threads("a worker panicked".into()))?);
+    }
+    outs.sort_unstable_by_key(|&(k, _)| k);
+    if outs.len() != blocks {
+        return Err(LearnerError::Threads(format!("{} of {blocks} blocks were evaluated", outs.len())));
     }
     let mut gradient = Gradient::zeros(weights);
     let mut terms = Terms::default();
     let mut log_probs = Vec::with_capacity(b);
     let mut expert_log_probs = Vec::with_capacity(b);
-    for out in &outs {
+    let mut ratio_diagnostics = Vec::with_capacity(b);
+    for (_, out) in &outs {
         gradient.add(&out.gradient);
         terms.add(&out.terms);
         log_probs.extend_from_slice(&out.log_probs);
         expert_log_probs.extend_from_slice(&out.expert_log_probs);
+        ratio_diagnostics.extend_from_slice(&out.ratio_diagnostics);
     }
-    Ok(Evaluated { gradient, terms, log_probs, expert_log_probs })
+    Ok(Evaluated { gradient, terms, log_probs, expert_log_probs, ratio_diagnostics })
 }
 
 struct BlockOut {
@@ -423,6 +531,7 @@ struct BlockOut {
     terms: Terms,
     log_probs: Vec<f32>,
     expert_log_probs: Vec<f32>,
+    ratio_diagnostics: Vec<(f64, bool)>,
 }
 
 /// Rows `start..end` of a minibatch of `b` rows.
@@ -457,23 +566,31 @@ fn block(
     let mut terms = Terms::default();
     let mut log_probs = Vec::with_capacity(n);
     let mut expert_log_probs = Vec::with_capacity(n);
+    let mut diagnostics = Vec::with_capacity(n);
     let mut lp = vec![0.0f32; actions];
     let mut p = vec![0.0f32; actions];
     let mut q_lp = vec![0.0f32; actions];
+    let s = &*rows.samples;
     for r in 0..n {
         let i = start + r;
+        let k = rows.rows[i];
         log_softmax(&logits[r * actions..(r + 1) * actions], &mut lp);
         p.iter_mut().zip(&lp).for_each(|(p, &l)| *p = l.exp());
-        let a = rows.actions[i] as usize;
+        let a = s.actions[k] as usize;
         let new_lp = lp[a];
         log_probs.push(new_lp);
         let dz = &mut d_logits[r * actions..(r + 1) * actions];
 
         // Surrogate.
-        let g = rows.pg_mask[i];
+        let g = s.pg_mask[k];
+        diagnostics.push(if g > 0.0 {
+            ratio_diagnostics(new_lp, s.behaviour_log_probs[k], c.diagnostic_clip)
+        } else {
+            (0.0, false)
+        });
         if g > 0.0 {
-            let advantage = rows.advantages[i];
-            let ratio = (new_lp - rows.behaviour_log_probs[i]).exp();
+            let advantage = rows.advantage(i);
+            let ratio = (new_lp - s.behaviour_log_probs[k]).exp();
             let unclipped = -advantage * ratio;
             let clipped = -advantage * ratio.clamp(1.0 - c.clip, 1.0 + c.clip);
             terms.policy += f64::from(g * unclipped.max(clipped) / pg_count);
@@ -485,7 +602,7 @@ fn block(
         }
 
         // Entropy and anchor over the rows that could act.
-        let m = rows.mask[i];
+        let m = s.mask[k];
         let entropy = -p.iter().zip(&lp).map(|(&p, &l)| p * l).sum::<f32>();
         terms.entropy += f64::from(m * entropy / mask_count);
         if m > 0.0 {
@@ -507,8 +624,8 @@ fn block(
         }
 
         // Cloning.
-        let w = rows.bc_weight[i];
-        match rows.expert_actions[i] {
+        let w = s.bc_weight[k];
+        match s.expert_actions[k] {
             Some(e) => {
                 let e = e as usize;
                 expert_log_probs.push(lp[e]);
@@ -524,12 +641,12 @@ fn block(
 
         // Value, over every row.
         let v = values[r];
-        let ret = rows.returns[i];
+        let ret = s.returns[k];
         let unclipped = (v - ret) * (v - ret);
         let (per_row, slope) = match c.value_clip {
             None => (unclipped, v - ret),
             Some(eps) => {
-                let vb = rows.behaviour_values[i];
+                let vb = s.behaviour_values[k];
                 let vc = vb + (v - vb).clamp(-eps, eps);
                 let clipped = (vc - ret) * (vc - ret);
                 if unclipped >= clipped { (unclipped, v - ret) } else { (clipped, 0.0) }
@@ -544,7 +661,7 @@ fn block(
         actor: backward(&weights.actor, observations, &actor_acts, d_logits, n),
         critic: backward(&weights.critic, critic_inputs, &critic_acts, d_values, n),
     };
-    BlockOut { gradient, terms, log_probs, expert_log_probs }
+    BlockOut { gradient, terms, log_probs, expert_log_probs, ratio_diagnostics: diagnostics }
 }
 
 /// tanh in f32 within a few ulp of libm's, branch-free so that the loop over a layer vectorises

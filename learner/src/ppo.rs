@@ -7,7 +7,9 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 
-use crate::backprop::{self, BlockPool, Coefficients, Features, Minibatch, Net, Terms, Weights};
+use crate::backprop::{
+    self, BlockPool, Coefficients, Features, Minibatch, Net, Samples, Terms, Weights, advantage_normalisation,
+};
 use crate::config::{GradientEngine, PpoConfig};
 use crate::error::LearnerError;
 use crate::gae::{GaeSeries, compute_gae};
@@ -53,13 +55,10 @@ pub struct PpoLearner {
 struct Flat {
     /// Observations and critic inputs, shared with the minibatches.
     features: Arc<Features>,
-    actions: Vec<u32>,
-    behaviour_log_probs: Vec<f32>,
-    values: Vec<f32>,
-    advantages: Vec<f32>,
-    returns: Vec<f32>,
+    /// Per-sample scalars, shared with the minibatches.
+    samples: Arc<Samples>,
     can_act: Vec<bool>,
-    /// The expert's action, when the sample carries one.
+    /// The expert's action, when the sample carries one (whether or not it could act).
     expert_actions: Vec<Option<u32>>,
     /// The sample is a demonstration (the expert acted).
     demonstration: Vec<bool>,
@@ -67,7 +66,7 @@ struct Flat {
 
 impl Flat {
     fn len(&self) -> usize {
-        self.actions.len()
+        self.samples.len()
     }
 }
 
@@ -192,17 +191,17 @@ impl PpoLearner {
         };
 
         // 1–3. Bootstrap, GAE per agent, drop stale samples, flatten.
-        let (flat, lags) = self.flatten(batch, &mut stats);
+        stats.bc_coef = self.ppo.bc_coef_at(self.counters.updates);
+        let (flat, lags) = self.flatten(batch, stats.bc_coef, &mut stats);
         if flat.len() == 0 {
             return Ok(stats);
         }
         stats.samples = flat.len();
         stats.samples_can_act = flat.can_act.iter().filter(|&&c| c).count();
         stats.samples_demonstration = flat.can_act.iter().zip(&flat.demonstration).filter(|&(&c, &d)| c && d).count();
-        stats.bc_coef = self.ppo.bc_coef_at(self.counters.updates);
         stats.policy_lag_max = lags.iter().copied().max().unwrap_or(0);
         stats.policy_lag_mean = lags.iter().map(|&l| l as f64).sum::<f64>() / lags.len() as f64;
-        stats.explained_variance = explained_variance(&flat.values, &flat.returns);
+        stats.explained_variance = explained_variance(&flat.samples.behaviour_values, &flat.samples.returns);
         stats.expert_agreement = self.expert_agreement(&flat)?;
 
         // An anchored run without a loaded anchor anchors to the weights it starts from.
@@ -226,7 +225,7 @@ impl PpoLearner {
             self.rng.shuffle(&mut indices);
             let mut last_kl = 0.0;
             for chunk in indices.chunks(minibatch_size) {
-                last_kl = self.minibatch_step(&flat, chunk, lr, stats.bc_coef, anchor.as_ref(), &mut sums)?;
+                last_kl = self.minibatch_step(&flat, chunk, lr, anchor.as_ref(), &mut sums)?;
             }
             // 5. Optional KL early stop (CleanRL checks the last minibatch of each epoch).
             if let Some(target) = self.ppo.target_kl
@@ -254,11 +253,12 @@ impl PpoLearner {
     }
 
     /// Bootstraps, computes GAE for every agent of every trajectory, drops stale samples and
-    /// flattens what is left. Returns the samples and their policy lags.
+    /// flattens what is left, with cloning weight `bc_coef` on the labelled samples the policy
+    /// chose. Returns the samples and their policy lags.
     ///
     /// GAE runs over the whole trajectory before stale steps are dropped, so fresher steps still
     /// see the rewards that follow them; stale steps only leave the loss.
-    fn flatten(&self, batch: &RolloutBatch, stats: &mut UpdateStats) -> (Flat, Vec<u64>) {
+    fn flatten(&self, batch: &RolloutBatch, bc_coef: f64, stats: &mut UpdateStats) -> (Flat, Vec<u64>) {
         let version = self.counters.policy_version;
         let oldest_allowed = version.saturating_sub(self.ppo.max_policy_lag);
         let config = &self.model_config;
@@ -266,12 +266,38 @@ impl PpoLearner {
         let critic = self.model.valid();
         let gamma = self.ppo.gamma as f32;
         let lambda = self.ppo.gae_lambda as f32;
-        let mut flat = Flat::default();
-        let mut features =
-            Features { obs_dim, context_dim: config.critic_input_dim() - obs_dim, ..Features::default() };
+        // Room for every sample up front: grown by doubling, the observations (25 MB for the
+        // paper's 81 000 samples) were copied again at every reallocation.
+        let (rows, steps) =
+            batch.trajectories.iter().fold((0, 0), |(r, s), t| (r + t.len() * t.num_agents, s + t.len()));
+        let context_dim = config.critic_input_dim() - obs_dim;
+        let mut flat = Flat {
+            can_act: Vec::with_capacity(rows),
+            expert_actions: Vec::with_capacity(rows),
+            demonstration: Vec::with_capacity(rows),
+            ..Flat::default()
+        };
+        let mut samples = Samples {
+            actions: Vec::with_capacity(rows),
+            expert_actions: Vec::with_capacity(rows),
+            behaviour_log_probs: Vec::with_capacity(rows),
+            behaviour_values: Vec::with_capacity(rows),
+            advantages: Vec::with_capacity(rows),
+            returns: Vec::with_capacity(rows),
+            mask: Vec::with_capacity(rows),
+            pg_mask: Vec::with_capacity(rows),
+            bc_weight: Vec::with_capacity(rows),
+        };
+        let mut features = Features {
+            obs_dim,
+            context_dim,
+            observations: Vec::with_capacity(rows * obs_dim),
+            contexts: Vec::with_capacity(steps * context_dim),
+            context_of: Vec::with_capacity(rows),
+        };
         // Steps kept so far: the next step's row of `features.contexts`.
         let mut contexts_kept = 0u32;
-        let mut lags = Vec::new();
+        let mut lags = Vec::with_capacity(rows);
 
         for trajectory in &batch.trajectories {
             let steps = trajectory.len();
@@ -357,20 +383,35 @@ impl PpoLearner {
                 critic_context(config.critic, group, n, obs_dim, &mut features.contexts);
                 for agent in 0..n {
                     let k = t * n + agent;
+                    let (can_act, demonstration) = (trajectory.can_act[k], trajectory.demonstration);
+                    let expert = trajectory.expert_actions.get(k).copied();
                     features.context_of.push(context);
-                    flat.actions.push(trajectory.actions[k]);
-                    flat.behaviour_log_probs.push(trajectory.behaviour_log_probs[k]);
-                    flat.values.push(trajectory.values[k]);
-                    flat.advantages.push(advantages[k]);
-                    flat.returns.push(returns[k]);
-                    flat.can_act.push(trajectory.can_act[k]);
-                    flat.expert_actions.push(trajectory.expert_actions.get(k).copied());
-                    flat.demonstration.push(trajectory.demonstration);
+                    samples.actions.push(trajectory.actions[k]);
+                    samples.behaviour_log_probs.push(trajectory.behaviour_log_probs[k]);
+                    samples.behaviour_values.push(trajectory.values[k]);
+                    samples.advantages.push(advantages[k]);
+                    samples.returns.push(returns[k]);
+                    samples.mask.push(if can_act { 1.0 } else { 0.0 });
+                    // The surrogate's mask: could act and chosen by the policy (not a demonstration).
+                    samples.pg_mask.push(if can_act && !demonstration { 1.0 } else { 0.0 });
+                    // The cloning term covers the samples that could act and carry an expert's
+                    // action: weight 1 on demonstrations, `bc_coef` on the policy's own.
+                    let labelled = expert.filter(|_| can_act);
+                    samples.expert_actions.push(labelled);
+                    samples.bc_weight.push(match labelled {
+                        Some(_) if demonstration => 1.0,
+                        Some(_) => bc_coef as f32,
+                        None => 0.0,
+                    });
+                    flat.can_act.push(can_act);
+                    flat.expert_actions.push(expert);
+                    flat.demonstration.push(demonstration);
                     lags.push(version.saturating_sub(sample_version));
                 }
             }
         }
         flat.features = Arc::new(features);
+        flat.samples = Arc::new(samples);
         (flat, lags)
     }
 
@@ -414,36 +455,14 @@ impl PpoLearner {
         Some(Tensor::<2>::from_data(log_probs, &self.device))
     }
 
-    /// Gathers the samples `idx` of `flat` into a minibatch, with cloning weight `bc_coef` on
-    /// the samples the policy chose, and normalises its advantages if the config says so.
-    fn gather(&self, flat: &Flat, idx: &[usize], bc_coef: f64) -> Minibatch {
-        // The features stay where they are: each block of the backward pass copies its rows.
-        let mut mb = Minibatch { features: flat.features.clone(), rows: idx.to_vec(), ..Minibatch::default() };
-        for &i in idx {
-            mb.actions.push(flat.actions[i]);
-            mb.mask.push(if flat.can_act[i] { 1.0f32 } else { 0.0 });
-            // The surrogate's mask: could act and chosen by the policy (not a demonstration).
-            mb.pg_mask.push(if flat.can_act[i] && !flat.demonstration[i] { 1.0f32 } else { 0.0 });
-            // The cloning term covers the samples that could act and carry an expert's action.
-            match flat.expert_actions[i] {
-                Some(a) if flat.can_act[i] => {
-                    mb.expert_actions.push(Some(a));
-                    mb.bc_weight.push(if flat.demonstration[i] { 1.0f32 } else { bc_coef as f32 });
-                }
-                _ => {
-                    mb.expert_actions.push(None);
-                    mb.bc_weight.push(0.0);
-                }
-            }
-            mb.behaviour_log_probs.push(flat.behaviour_log_probs[i]);
-            mb.behaviour_values.push(flat.values[i]);
-            mb.advantages.push(flat.advantages[i]);
-            mb.returns.push(flat.returns[i]);
-        }
-        if self.ppo.norm_adv {
-            normalize_masked(&mut mb.advantages, &mb.pg_mask);
-        }
-        mb
+    /// The minibatch of the samples `idx` of `flat`, with the statistics that normalise its
+    /// advantages if the config says so. Nothing is copied but the row numbers: each block of the
+    /// backward pass reads its own rows.
+    fn gather(&self, flat: &Flat, idx: &[usize]) -> Minibatch {
+        let samples = &flat.samples;
+        let advantage_norm =
+            if self.ppo.norm_adv { advantage_normalisation(&samples.advantages, &samples.pg_mask, idx) } else { None };
+        Minibatch { features: flat.features.clone(), samples: samples.clone(), rows: idx.to_vec(), advantage_norm }
     }
 
     /// The loss's coefficients and `mb`'s counts.
@@ -451,28 +470,27 @@ impl PpoLearner {
         let clip = self.ppo.clip_coef as f32;
         Coefficients {
             clip,
+            diagnostic_clip: self.ppo.clip_coef,
             value_clip: self.ppo.clip_vloss.then_some(clip),
             ent_coef: self.ppo.ent_coef as f32,
             vf_coef: self.ppo.vf_coef as f32,
             anchor_coef: self.ppo.anchor_coef as f32,
-            pg_count: mb.pg_mask.iter().sum(),
-            mask_count: mb.mask.iter().sum(),
-            bc_count: mb.expert_actions.iter().filter(|a| a.is_some()).count() as f32,
+            pg_count: mb.rows.iter().map(|&k| mb.samples.pg_mask[k]).sum(),
+            mask_count: mb.rows.iter().map(|&k| mb.samples.mask[k]).sum(),
+            bc_count: mb.rows.iter().filter(|&&k| mb.samples.expert_actions[k].is_some()).count() as f32,
         }
     }
 
-    /// One gradient step on the samples `idx` of `flat`, with cloning weight `bc_coef` on the
-    /// samples the policy chose. Returns the minibatch's approximate KL.
+    /// One gradient step on the samples `idx` of `flat`. Returns the minibatch's approximate KL.
     fn minibatch_step(
         &mut self,
         flat: &Flat,
         idx: &[usize],
         lr: f64,
-        bc_coef: f64,
         anchor: Option<&Arc<Net>>,
         sums: &mut Sums,
     ) -> Result<f64, LearnerError> {
-        let mb = Arc::new(self.gather(flat, idx, bc_coef));
+        let mb = Arc::new(self.gather(flat, idx));
         let coefficients = self.coefficients(&mb);
         let step = match self.ppo.gradients {
             GradientEngine::Manual => {
@@ -481,7 +499,14 @@ impl PpoLearner {
                 let loss = out.terms.loss(&coefficients, self.anchor.is_some());
                 // The gradients live on the inner (non-autodiff) device, as burn's own do.
                 let grads = out.gradient.into_params(&self.model, &Device::flex())?;
-                Step { grads, terms: out.terms, loss, log_probs: out.log_probs, expert_log_probs: out.expert_log_probs }
+                Step {
+                    grads,
+                    terms: out.terms,
+                    loss,
+                    log_probs: out.log_probs,
+                    expert_log_probs: out.expert_log_probs,
+                    ratio_diagnostics: out.ratio_diagnostics,
+                }
             }
             GradientEngine::Autodiff => self.autodiff_gradients(&mb, &coefficients)?,
         };
@@ -496,22 +521,25 @@ impl PpoLearner {
         }
         self.model = self.optim.step(lr, self.model.clone(), grads);
 
-        // Diagnostics from the pre-step forward pass.
+        // Diagnostics from the pre-step forward pass, summed in row order.
         let (mut kl, mut clipped) = (0.0f64, 0.0f64);
-        for ((&new, &old), &m) in step.log_probs.iter().zip(&mb.behaviour_log_probs).zip(&mb.pg_mask) {
-            if m > 0.0 {
-                let log_ratio = f64::from(new) - f64::from(old);
-                let ratio = log_ratio.exp();
-                kl += (ratio - 1.0) - log_ratio;
-                if (ratio - 1.0).abs() > self.ppo.clip_coef {
+        let samples = &*mb.samples;
+        for (&(row_kl, outside), &k) in step.ratio_diagnostics.iter().zip(&mb.rows) {
+            if samples.pg_mask[k] > 0.0 {
+                kl += row_kl;
+                if outside {
                     clipped += 1.0;
                 }
             }
         }
         let count = f64::from(coefficients.pg_count.max(1.0));
         let approx_kl = kl / count;
-        let labelled: Vec<f32> =
-            mb.expert_actions.iter().zip(&step.expert_log_probs).filter_map(|(a, &lp)| a.map(|_| lp)).collect();
+        let labelled: Vec<f32> = mb
+            .rows
+            .iter()
+            .zip(&step.expert_log_probs)
+            .filter_map(|(&k, &lp)| samples.expert_actions[k].map(|_| lp))
+            .collect();
         if !labelled.is_empty() {
             let ce: f64 = labelled.iter().map(|&lp| -f64::from(lp)).sum();
             sums.bc_loss += ce / labelled.len() as f64;
@@ -533,13 +561,14 @@ impl PpoLearner {
     /// "autodiff"`, the reference the manual backward pass is tested against).
     fn autodiff_gradients(&self, mb: &Minibatch, c: &Coefficients) -> Result<Step, LearnerError> {
         let actions = self.model_config.action_count;
-        let b = mb.actions.len();
+        let b = mb.len();
         let device = &self.device;
+        let expert_actions = mb.column(|s| &s.expert_actions);
         let mut one_hot = vec![0.0f32; b * actions];
         let mut expert_one_hot = vec![0.0f32; b * actions];
-        for row in 0..b {
-            one_hot[row * actions + mb.actions[row] as usize] = 1.0;
-            if let Some(a) = mb.expert_actions[row] {
+        for (row, action) in mb.column(|s| &s.actions).into_iter().enumerate() {
+            one_hot[row * actions + action as usize] = 1.0;
+            if let Some(a) = expert_actions[row] {
                 expert_one_hot[row * actions + a as usize] = 1.0;
             }
         }
@@ -551,7 +580,7 @@ impl PpoLearner {
         let critic_in = matrix(mb.features.gather_critic_inputs(&mb.rows), self.model_config.critic_input_dim());
         let one_hot = matrix(one_hot, actions); // [b, A]
         let expert_one_hot = matrix(expert_one_hot, actions); // [b, A]
-        let mask_t = tensor1(&mb.mask);
+        let mask_t = tensor1(&mb.column(|s| &s.mask));
 
         // Forward.
         let log_probs = log_softmax(self.model.logits(obs), 1); // [b, A]
@@ -569,15 +598,20 @@ impl PpoLearner {
         // demonstrations and `bc_coef` on the policy's own samples (DAgger-style relabelling).
         let pg_loss = clipped_policy_loss(
             new_log_probs.clone(),
-            tensor1(&mb.behaviour_log_probs),
-            tensor1(&mb.advantages),
-            tensor1(&mb.pg_mask),
+            tensor1(&mb.column(|s| &s.behaviour_log_probs)),
+            tensor1(&mb.advantages()),
+            tensor1(&mb.column(|s| &s.pg_mask)),
             c.pg_count,
             c.clip,
         );
-        let v_loss = value_loss(new_values, tensor1(&mb.behaviour_values), tensor1(&mb.returns), c.value_clip);
+        let v_loss = value_loss(
+            new_values,
+            tensor1(&mb.column(|s| &s.behaviour_values)),
+            tensor1(&mb.column(|s| &s.returns)),
+            c.value_clip,
+        );
         let entropy = masked_mean(categorical_entropy(log_probs.clone()), mask_t.clone(), c.mask_count);
-        let bc_loss = masked_mean(expert_log_probs.clone().neg(), tensor1(&mb.bc_weight), c.bc_count);
+        let bc_loss = masked_mean(expert_log_probs.clone().neg(), tensor1(&mb.column(|s| &s.bc_weight)), c.bc_count);
         let mut loss = pg_loss.clone() - entropy.clone().mul_scalar(self.ppo.ent_coef)
             + v_loss.clone().mul_scalar(self.ppo.vf_coef)
             + bc_loss.clone();
@@ -595,6 +629,7 @@ impl PpoLearner {
         let read =
             |t: Tensor<1>| t.into_data().try_into_vec::<f32>().map_err(|e| LearnerError::Tensor(format!("{e:?}")));
         let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
+        let row_log_probs = read(new_log_probs)?;
         Ok(Step {
             grads,
             terms: Terms {
@@ -605,7 +640,15 @@ impl PpoLearner {
                 anchor_kl: anchor_kl.map_or(0.0, scalar),
             },
             loss: loss_value,
-            log_probs: read(new_log_probs)?,
+            ratio_diagnostics: row_log_probs
+                .iter()
+                .zip(&mb.rows)
+                .map(|(&new, &k)| match mb.samples.pg_mask[k] > 0.0 {
+                    true => backprop::ratio_diagnostics(new, mb.samples.behaviour_log_probs[k], c.diagnostic_clip),
+                    false => (0.0, false),
+                })
+                .collect(),
+            log_probs: row_log_probs,
             expert_log_probs: read(expert_log_probs)?,
         })
     }
@@ -616,8 +659,13 @@ struct Step {
     grads: GradientsParams,
     terms: Terms,
     loss: f64,
+    /// log π(a) per row (the diagnostics read `ratio_diagnostics`; the tests compare the two
+    /// engines on these).
+    #[cfg_attr(not(test), allow(dead_code))]
     log_probs: Vec<f32>,
     expert_log_probs: Vec<f32>,
+    /// Per row, `backprop::ratio_diagnostics` on the surrogate's rows.
+    ratio_diagnostics: Vec<(f64, bool)>,
 }
 
 /// Adam as configured.
@@ -644,23 +692,6 @@ fn values_of(
     // A float tensor's data is f32 on this backend, so the conversion cannot fail; a failure would
     // be a burn bug, not a user error, and every caller would have to abort anyway.
     values.try_into_vec::<f32>().expect("critic values are f32")
-}
-
-/// Subtracts the mean and divides by the (unbiased, as `torch.std`) standard deviation + 1e-8,
-/// both taken over the masked samples only. Masked-out entries are normalised with the same
-/// statistics (their policy loss is masked anyway).
-fn normalize_masked(values: &mut [f32], mask: &[f32]) {
-    let count: f64 = mask.iter().map(|&m| f64::from(m)).sum();
-    if count < 2.0 {
-        return;
-    }
-    let mean = values.iter().zip(mask).map(|(&v, &m)| f64::from(v) * f64::from(m)).sum::<f64>() / count;
-    let var = values.iter().zip(mask).map(|(&v, &m)| f64::from(m) * (f64::from(v) - mean).powi(2)).sum::<f64>()
-        / (count - 1.0);
-    let std = var.sqrt() + 1e-8;
-    for v in values.iter_mut() {
-        *v = ((f64::from(*v) - mean) / std) as f32;
-    }
 }
 
 /// `1 − Var(returns − values) / Var(returns)`; NaN when the returns have no variance (as CleanRL).
@@ -736,7 +767,7 @@ mod tests {
         for t in &mut batch.trajectories {
             t.policy_versions.iter_mut().for_each(|v| *v = 1);
         }
-        let (flat, _) = learner.flatten(&batch, &mut UpdateStats::default());
+        let (flat, _) = learner.flatten(&batch, case.bc_coef, &mut UpdateStats::default());
         (learner, flat)
     }
 
@@ -770,7 +801,7 @@ mod tests {
             // 600 rows: two full blocks and a partial one, in shuffled order.
             let mut idx: Vec<usize> = (0..flat.len()).collect();
             Rng::seed_from_u64(9).shuffle(&mut idx);
-            let mb = learner.gather(&flat, &idx[..600], case.bc_coef);
+            let mb = learner.gather(&flat, &idx[..600]);
             let c = learner.coefficients(&mb);
             let reference = learner.autodiff_gradients(&mb, &c).expect("autodiff");
             let expected = gradient_values(&reference.grads, &learner.model);
