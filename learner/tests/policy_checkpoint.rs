@@ -62,3 +62,34 @@ fn a_checkpoint_without_weights_or_with_a_bad_model_table_is_an_error_naming_the
     let error = load_policy(&saved).expect_err("missing weights are an error").to_string();
     assert!(error.contains("model.bpk"), "{error}");
 }
+
+#[test]
+fn a_blended_policy_checkpoint_loads_for_acting_and_is_refused_for_training() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let model = ModelConfig::default();
+    let config = ServeTrainConfig { model: model.clone(), ppo: PpoConfig::default(), ..ServeTrainConfig::default() };
+    let config_toml = toml::to_string(&config).expect("the config serialises");
+    let base = PpoLearner::new(model.clone(), config.ppo.clone(), 1).expect("a learner").policy();
+    let tuned = PpoLearner::new(model.clone(), config.ppo.clone(), 2).expect("a learner").policy();
+    let blended = policy::model::blend(base.model(), tuned.model(), 0.25).expect("same shapes");
+    let blended = policy::inference::Policy::new(blended, model.clone(), 7);
+    let notes = serde_json::json!({ "blend": 0.25 });
+    let root = dir.path().join("blend");
+    let saved = policy::checkpoint::save_policy(&root, "blend", &blended, &config_toml, &notes).expect("written");
+    assert!(saved.join("provenance.json").is_file());
+
+    let loaded = load_policy(&root).expect("the blend loads from its root (LATEST)");
+    assert_eq!(loaded.version(), 7);
+    assert_eq!(loaded.config(), &model);
+    let (a, b, got) = (
+        policy::model::parameter_values(base.model()),
+        policy::model::parameter_values(tuned.model()),
+        policy::model::parameter_values(loaded.model()),
+    );
+    for ((x, y), z) in a.iter().flatten().zip(b.iter().flatten()).zip(got.iter().flatten()) {
+        assert_eq!(*z, x + 0.25 * (y - x));
+    }
+    // It holds no optimizer state: a training resume from it is an error that names a file.
+    let refused = checkpoint::load_learner(&saved, model, PpoConfig::default()).err().expect("refused").to_string();
+    assert!(refused.contains("learner.json") || refused.contains("optimizer.bpk"), "{refused}");
+}

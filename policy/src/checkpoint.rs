@@ -97,6 +97,43 @@ pub fn publish(root: &Path, tmp: &Path, name: &str, prefix: &str) -> Result<Path
     Ok(dir)
 }
 
+/// Writes `policy` as a policy-only checkpoint `root/name` (published with `LATEST`, as the
+/// learner's): `config.toml` as given (its `[model]` table must be `policy`'s config),
+/// `model.bpk`, a `learner.json` holding only the policy version, and `notes` as
+/// `provenance.json`. [`load_policy`], `actor evaluate` and `learner serve` read it; a training
+/// resume does not (it has no optimizer state).
+pub fn save_policy(
+    root: &Path,
+    name: &str,
+    policy: &Policy,
+    config_toml: &str,
+    notes: &serde_json::Value,
+) -> Result<PathBuf, PolicyError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Io { path, source }
+    };
+    fs::create_dir_all(root).map_err(io(root))?;
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let model_path = tmp.join(MODEL_FILE);
+    let bytes = policy
+        .model()
+        .clone()
+        .into_record()
+        .into_bytes()
+        .map_err(|source| CheckpointError::Record { path: model_path.clone(), source })?;
+    write_synced(&model_path, &bytes)?;
+    write_synced(&tmp.join(CONFIG_FILE), config_toml.as_bytes())?;
+    let state = serde_json::json!({ "counters": { "policy_version": policy.version() } });
+    write_synced(&tmp.join(LEARNER_FILE), state.to_string().as_bytes())?;
+    write_synced(&tmp.join("provenance.json"), format!("{notes:#}\n").as_bytes())?;
+    Ok(publish(root, &tmp, name, name)?)
+}
+
 /// Deletes all but the `KEEP` newest `prefix*` directories.
 fn prune(root: &Path, prefix: &str) -> Result<(), CheckpointError> {
     let entries = fs::read_dir(root).map_err(|source| CheckpointError::Io { path: root.to_path_buf(), source })?;

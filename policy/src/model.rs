@@ -10,11 +10,12 @@
 //!   number of agents, so one model serves any grid size), or `[o_i ‖ o_1 ‖ … ‖ o_N]` for a fixed
 //!   N (joint).
 
-use burn::module::{ModuleVisitor, Param};
+use burn::module::{ModuleMapper, ModuleVisitor, Param};
 use burn::nn::Linear;
 use burn::prelude::*;
 
 use crate::config::{CriticInput, ModelConfig};
+use crate::error::PolicyError;
 use crate::rng::Rng;
 
 /// A multi-layer perceptron with tanh between layers and a linear output.
@@ -166,6 +167,64 @@ pub fn parameter_values<M: Module>(module: &M) -> Vec<Vec<f32>> {
     collect.0
 }
 
+/// `module` with every float parameter's values replaced by `values` (in the visiting order of
+/// [`parameter_values`]), ids and shapes kept. Errors if the count or a length differs.
+pub fn with_parameter_values<M: Module>(module: M, values: Vec<Vec<f32>>) -> Result<M, PolicyError> {
+    struct Replace {
+        values: std::vec::IntoIter<Vec<f32>>,
+        seen: usize,
+        error: Option<String>,
+    }
+    impl ModuleMapper for Replace {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let index = self.seen;
+            self.seen += 1;
+            let Some(values) = self.values.next() else {
+                self.error.get_or_insert(format!("no values for parameter {index}"));
+                return param;
+            };
+            param.map(|tensor| {
+                let shape = tensor.shape();
+                if shape.num_elements() != values.len() {
+                    self.error.get_or_insert(format!(
+                        "parameter {index} has {} values, {} given",
+                        shape.num_elements(),
+                        values.len()
+                    ));
+                    return tensor;
+                }
+                Tensor::from_data(TensorData::new(values, shape), &tensor.device())
+            })
+        }
+    }
+    let expected = values.len();
+    let mut replace = Replace { values: values.into_iter(), seen: 0, error: None };
+    let module = module.map(&mut replace);
+    if replace.seen != expected {
+        replace.error.get_or_insert(format!("the module has {} parameters, {expected} given", replace.seen));
+    }
+    match replace.error {
+        Some(message) => Err(PolicyError::Tensor(message)),
+        None => Ok(module),
+    }
+}
+
+/// The weight-space blend `base + weight · (tuned − base)` of two networks of the same shape,
+/// parameter by parameter (`weight` 1: `tuned`; 0: `base`). Fine-tuned weights blended back
+/// toward the weights they started from keep much of the fine-tuning's gain on the traffic it
+/// trained on and lose less on traffic it never saw (the WiSE-FT recipe of Wortsman et al.,
+/// "Robust fine-tuning of zero-shot models", CVPR 2022); `launcher pipeline` uses it as
+/// `dr_marl.blend`.
+pub fn blend(base: &ActorCritic, tuned: &ActorCritic, weight: f32) -> Result<ActorCritic, PolicyError> {
+    let (a, b) = (parameter_values(base), parameter_values(tuned));
+    if a.len() != b.len() || a.iter().zip(&b).any(|(x, y)| x.len() != y.len()) {
+        return Err(PolicyError::Tensor("the two networks to blend do not have the same shapes".into()));
+    }
+    let blended =
+        a.iter().zip(&b).map(|(x, y)| x.iter().zip(y).map(|(&x, &y)| x + weight * (y - x)).collect()).collect();
+    with_parameter_values(tuned.clone(), blended)
+}
+
 /// FNV-1a over the bits of every parameter, to tell runs apart or prove them identical.
 pub fn parameter_fingerprint<M: Module>(module: &M) -> u64 {
     let mut hash = 0xcbf2_9ce4_8422_2325u64;
@@ -255,6 +314,32 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_blend_is_the_weighted_mean_of_two_networks_parameter_by_parameter() {
+        let config = ModelConfig::default();
+        let device = Device::flex();
+        let a = config.init(&device, &mut Rng::seed_from_u64(1));
+        let b = config.init(&device, &mut Rng::seed_from_u64(2));
+        let (va, vb) = (parameter_values(&a), parameter_values(&b));
+        let half = parameter_values(&blend(&a, &b, 0.5).expect("same shapes"));
+        for ((x, y), z) in va.iter().flatten().zip(vb.iter().flatten()).zip(half.iter().flatten()) {
+            assert_eq!(*z, x + 0.5 * (y - x));
+        }
+        // Weight 1 is the tuned network up to rounding, weight 0 the base exactly.
+        let one = parameter_values(&blend(&a, &b, 1.0).expect("same shapes"));
+        let off = one.iter().flatten().zip(vb.iter().flatten()).fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        assert!(off <= 1e-7, "weight 1 is off the tuned network by {off}");
+        assert!(parameter_values(&blend(&a, &b, 0.0).expect("same shapes")) == va, "weight 0 is not the base");
+        // A network of another shape is refused, and so is a wrong number of values.
+        let wide =
+            ModelConfig { actor_hidden: vec![32], ..ModelConfig::default() }.init(&device, &mut Rng::seed_from_u64(3));
+        assert!(blend(&a, &wide, 0.5).is_err());
+        assert!(with_parameter_values(a.clone(), va[..va.len() - 1].to_vec()).is_err());
+        let mut short = va.clone();
+        short[0].pop();
+        assert!(with_parameter_values(a, short).is_err());
     }
 
     #[test]

@@ -79,11 +79,15 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert!(update.stats.samples_demonstration > 0, "{first}");
     assert!(update.stats.expert_agreement.is_some(), "{first}");
 
-    // results.csv: one row per controller, group and rollout (7 controllers × 9 groups × 1).
+    // results.csv: one row per controller, group and rollout (8 controllers × 9 groups × 1; with
+    // `dr_marl.blend` the fine-tuned weights run as `dr-marl-tuned`, the blends as `dr-marl` and
+    // `dr-marl-cotrain`).
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
-    assert_eq!(rows.len(), 7 * 9, "{csv}");
-    for controller in ["fixed-time", "webster", "max-pressure", "mp-clone", "marl", "dr-marl", "dr-marl-cotrain"] {
+    assert_eq!(rows.len(), 8 * 9, "{csv}");
+    let controllers =
+        ["fixed-time", "webster", "max-pressure", "mp-clone", "marl", "dr-marl-tuned", "dr-marl", "dr-marl-cotrain"];
+    for controller in controllers {
         assert_eq!(rows.iter().filter(|r| r.starts_with(&format!("{controller},"))).count(), 9, "{controller}");
     }
     // The records are real rollouts: traffic moved and was measured.
@@ -92,6 +96,17 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert_eq!((record.group, record.seconds, record.queue_series.len()), (7, 120, 12));
     assert!(record.inserted > 50 && record.mean_speed > 0.5, "{record:?}");
     assert!(record.policy_version.unwrap() >= 3);
+    // The blends name what they were made of, and act with the fine-tuned policy's version.
+    for stage in ["dr-marl", "dr-marl-cotrain"] {
+        let text = std::fs::read_to_string(out.join(stage).join("blend/blend/provenance.json")).unwrap();
+        let provenance: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(provenance["blend"], 0.5, "{text}");
+        assert!(provenance["baseline"].as_str().unwrap().contains("baseline/checkpoints"), "{text}");
+        assert!(provenance["tuned"].as_str().unwrap().contains(&format!("{stage}/checkpoints")), "{text}");
+        let blended = std::fs::read_to_string(out.join(format!("evaluation/{stage}-group-7.jsonl"))).unwrap();
+        let blended: RolloutRecord = serde_json::from_str(blended.lines().next().unwrap()).unwrap();
+        assert_eq!(blended.policy_version, provenance["tuned_version"].as_u64(), "{text}");
+    }
 
     // report.md: the paper's tables, the worst-case sentence, the full tables, the figures.
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
@@ -107,6 +122,9 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         "CVaR",
         "## Paired differences over the same seeds",
         "### dr-marl − marl",
+        "### dr-marl − dr-marl-tuned",
+        "### dr-marl-tuned − marl",
+        "DR-MARL as evaluated (`dr_marl.blend`)",
         "- J_worst queue: no bootstrap",
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
@@ -126,11 +144,11 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert_png(&out.join(file));
         figures += 1;
     }
-    // Queue and speed per controller (14), worst groups (2), estimator weights and objective,
+    // Queue and speed per controller (16), worst groups (2), estimator weights and objective,
     // training, travel time on the worst group and the even demand (one figure when they are the
     // same group), the per-intersection heat map, and the 3 sumo-gui snapshots.
     let worst_is_even = report.contains("### Group 0 (the worst group)");
-    assert_eq!(figures, 7 * 2 + 2 + 2 + 1 + if worst_is_even { 1 } else { 2 } + 1 + 3, "{report}");
+    assert_eq!(figures, 8 * 2 + 2 + 2 + 1 + if worst_is_even { 1 } else { 2 } + 1 + 3, "{report}");
     for needle in [
         "## CB-WCE training",
         "## Trips",

@@ -249,12 +249,27 @@ pub struct DrMarlStage {
     /// 0: the paper (no anchor).
     #[serde(default)]
     pub anchor_coef: f64,
+    /// The policy the evaluation runs as `dr-marl`: the weight-space blend
+    /// `θ_baseline + blend · (θ_fine-tuned − θ_baseline)` (`policy::model::blend`, the WiSE-FT
+    /// recipe), the third guard of the traffic fine-tuning never saw. 1: the fine-tuned weights
+    /// as they are (the paper). Below 1 the fine-tuned weights are also evaluated, as
+    /// `dr-marl-tuned`. Chosen before the evaluation and never from group 8.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub blend: f64,
     /// Actors of this stage (default: `run.actors`). With R rollouts per update and A actors
     /// the learner updates about A / R times while one actor runs an episode, so the paper's 2
     /// rollouts of 9600 s stay within `learner.ppo.max_policy_lag` only with few actors (see
     /// [`PipelineConfig::validate`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actors: Option<usize>,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 impl DrMarlStage {
@@ -414,6 +429,9 @@ impl PipelineConfig {
         }
         if !(0.0..1.0).contains(&self.dr_marl.even_share) {
             return Err("`dr_marl.even_share` must be in [0, 1)".to_owned());
+        }
+        if !(self.dr_marl.blend > 0.0 && self.dr_marl.blend <= 1.0) {
+            return Err(format!("`dr_marl.blend` is {}; it must be in (0, 1]", self.dr_marl.blend));
         }
         if let Some(snap) = &self.evaluation.snapshots {
             if !(1..=self.evaluation.seconds).contains(&snap.at_s) {

@@ -109,6 +109,8 @@ pub enum PipelineError {
     Report(String),
     #[error("the sumo-gui snapshot of {label}: {message}")]
     Snapshot { label: String, message: String },
+    #[error("{path}: {message}")]
+    Policy { path: PathBuf, message: String },
     #[error("stopped on request; run the same command again to resume")]
     Stopped,
 }
@@ -578,7 +580,7 @@ impl Pipeline {
     /// Every (controller, group) job; each job's records land in
     /// `DIR/evaluation/<controller>-group-<k>.jsonl` once the job completed.
     fn evaluation(&self, clone: bool, co_train: bool, stop: &AtomicBool) -> Result<(), PipelineError> {
-        let controllers = self.evaluated(clone, co_train);
+        let controllers = self.evaluated(clone, co_train)?;
         self.evaluate(&controllers, stop)?;
         if self.config.evaluation.snapshots.is_some() {
             self.snapshots(&controllers, stop)?;
@@ -587,18 +589,77 @@ impl Pipeline {
     }
 
     /// Every evaluated controller: (label, policy checkpoint, or none for a classical one).
-    fn evaluated(&self, clone: bool, co_train: bool) -> Vec<(String, Option<PathBuf>)> {
+    /// With `dr_marl.blend` below 1, `dr-marl` (and `dr-marl-cotrain`) are the blended policies
+    /// and the fine-tuned weights as they are run as `dr-marl-tuned`.
+    fn evaluated(&self, clone: bool, co_train: bool) -> Result<Vec<(String, Option<PathBuf>)>, PipelineError> {
         let e = &self.config.evaluation;
         let mut controllers: Vec<(String, Option<PathBuf>)> = e.classical.iter().map(|c| (c.clone(), None)).collect();
         if clone {
             controllers.push(("mp-clone".into(), Some(self.dir("clone").join("checkpoints"))));
         }
         controllers.push(("marl".into(), Some(self.dir("baseline").join("checkpoints"))));
-        controllers.push(("dr-marl".into(), Some(self.dir("dr-marl").join("checkpoints"))));
+        let mut tuned = vec!["dr-marl"];
         if co_train {
-            controllers.push(("dr-marl-cotrain".into(), Some(self.dir("dr-marl-cotrain").join("checkpoints"))));
+            tuned.push("dr-marl-cotrain");
         }
-        controllers
+        for stage in tuned {
+            let checkpoints = self.dir(stage).join("checkpoints");
+            if self.config.dr_marl.blend < 1.0 {
+                controllers.push((stage.into(), Some(self.blended(stage)?)));
+                if stage == "dr-marl" {
+                    controllers.push(("dr-marl-tuned".into(), Some(checkpoints)));
+                }
+            } else {
+                controllers.push((stage.into(), Some(checkpoints)));
+            }
+        }
+        Ok(controllers)
+    }
+
+    /// The blend `θ_baseline + dr_marl.blend · (θ_stage − θ_baseline)` of the fine-tuned
+    /// `stage`'s last checkpoint and the baseline's, written once as a policy checkpoint into
+    /// `DIR/<stage>/blend/` (with a `provenance.json`); its folder.
+    fn blended(&self, stage: &str) -> Result<PathBuf, PipelineError> {
+        use policy::checkpoint::{CONFIG_FILE, LATEST, load_policy, read_string, resolve, save_policy};
+        let root = self.dir(stage).join("blend");
+        if root.join(LATEST).is_file() {
+            return Ok(root);
+        }
+        let weight = self.config.dr_marl.blend;
+        let failed = |path: &Path| {
+            let path = path.to_path_buf();
+            move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
+        };
+        let base_root = self.dir("baseline").join("checkpoints");
+        let tuned_root = self.dir(stage).join("checkpoints");
+        let base_dir = resolve(&base_root).map_err(|e| failed(&base_root)(e.into()))?;
+        let tuned_dir = resolve(&tuned_root).map_err(|e| failed(&tuned_root)(e.into()))?;
+        let base = load_policy(&base_dir).map_err(failed(&base_dir))?;
+        let tuned = load_policy(&tuned_dir).map_err(failed(&tuned_dir))?;
+        if base.config() != tuned.config() {
+            let message = format!("its model config differs from the baseline's ({})", base_dir.display());
+            return Err(PipelineError::Policy { path: tuned_dir, message });
+        }
+        let model = policy::model::blend(base.model(), tuned.model(), weight as f32).map_err(failed(&tuned_dir))?;
+        let blended = policy::inference::Policy::new(model, tuned.config().clone(), tuned.version());
+        let config_toml = read_string(&tuned_dir.join(CONFIG_FILE)).map_err(|e| failed(&tuned_dir)(e.into()))?;
+        let notes = serde_json::json!({
+            "blend": weight,
+            "formula": "baseline + blend * (tuned - baseline), parameter by parameter",
+            "baseline": base_dir,
+            "baseline_version": base.version(),
+            "tuned": tuned_dir,
+            "tuned_version": tuned.version(),
+        });
+        save_policy(&root, "blend", &blended, &config_toml, &notes).map_err(failed(&root))?;
+        eprintln!(
+            "[evaluation] {stage}: blended {weight} of {} (version {}) into {} (version {})",
+            tuned_dir.display(),
+            tuned.version(),
+            base_dir.display(),
+            base.version()
+        );
+        Ok(root)
     }
 
     /// sumo-gui screenshots (`actor watch --screenshot`) of the worst group under each of

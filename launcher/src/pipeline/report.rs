@@ -163,9 +163,10 @@ fn controller_order(records: &Records) -> Vec<String> {
         "max-pressure" => 2,
         "mp-clone" => 3,
         "marl" => 4,
-        "dr-marl" => 5,
-        "dr-marl-cotrain" => 6,
-        _ => 7,
+        "dr-marl-tuned" => 5,
+        "dr-marl" => 6,
+        "dr-marl-cotrain" => 7,
+        _ => 8,
     };
     let mut names: Vec<String> = records.keys().cloned().collect();
     names.sort_by_key(|n| (rank(n), n.clone()));
@@ -294,6 +295,15 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
         100.0 * config.dr_marl.even_share,
         config.dr_marl.anchor_coef
     );
+    if config.dr_marl.blend < 1.0 {
+        let _ = writeln!(
+            md,
+            "DR-MARL as evaluated (`dr_marl.blend`): the weights θ_MARL + {b} · (θ_fine-tuned − θ_MARL), \
+             blended back toward the baseline they were fine-tuned from (WiSE-FT); the fine-tuned weights as they \
+             are run as `dr-marl-tuned`. The weight was set before the evaluation, never from group 8.\n",
+            b = config.dr_marl.blend
+        );
+    }
 }
 
 fn stats(records: &Records, controller: &str, group: u32, metric: Metric) -> Option<MeanCi> {
@@ -387,8 +397,14 @@ pub fn worst_case_sentence(records: &Records, groups: &[u32], alpha: f64) -> Str
 }
 
 /// The pairs compared seed by seed: (a, b) for the difference b − a.
-const PAIRS: [(&str, &str); 4] =
-    [("marl", "dr-marl"), ("max-pressure", "dr-marl"), ("max-pressure", "marl"), ("marl", "dr-marl-cotrain")];
+const PAIRS: [(&str, &str); 6] = [
+    ("marl", "dr-marl"),
+    ("max-pressure", "dr-marl"),
+    ("max-pressure", "marl"),
+    ("marl", "dr-marl-tuned"),
+    ("dr-marl-tuned", "dr-marl"),
+    ("marl", "dr-marl-cotrain"),
+];
 
 /// The relative worst-case difference the evaluation should resolve (issue 15: 15 %).
 const RESOLVE: f64 = 0.15;
