@@ -17,14 +17,13 @@
 //! A checkpoint is written into `ROOT/.update-…​.tmp/` and published atomically by
 //! [`policy::checkpoint::publish`], which keeps the two newest.
 
-use std::fs;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
 use burn::optim::OptimizerRecord;
 use burn::store::ModuleRecord;
 use policy::checkpoint::{
-    CONFIG_FILE, LEARNER_FILE, MODEL_FILE, publish, read_bytes, read_string, resolve, write_synced,
+    CONFIG_FILE, LEARNER_FILE, MODEL_FILE, fresh_tmp, publish, read_bytes, read_string, resolve, write_synced,
 };
 use policy::config::ModelConfig;
 use policy::rng::Rng;
@@ -62,17 +61,8 @@ pub struct CheckpointFiles {
 /// Writes a checkpoint of `learner` with the driver's `config_toml` and `driver_json` under
 /// `root`, atomically. Returns the checkpoint's directory.
 pub fn save(root: &Path, learner: &PpoLearner, config_toml: &str, driver_json: &str) -> Result<PathBuf, LearnerError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| CheckpointError::Io { path, source }
-    };
-    fs::create_dir_all(root).map_err(io(root))?;
     let name = format!("update-{:08}", learner.counters().updates);
-    let tmp = root.join(format!(".{name}.tmp"));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let tmp = fresh_tmp(root, &name)?;
 
     let record_err = |path: &Path| {
         let path = path.to_path_buf();

@@ -97,6 +97,22 @@ pub fn publish(root: &Path, tmp: &Path, name: &str, prefix: &str) -> Result<Path
     Ok(dir)
 }
 
+/// An empty `root/.NAME.tmp/` to write the checkpoint `name` into before [`publish`]: the root
+/// is created, and a temporary folder a crash left behind is removed.
+pub fn fresh_tmp(root: &Path, name: &str) -> Result<PathBuf, CheckpointError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CheckpointError::Io { path, source }
+    };
+    fs::create_dir_all(root).map_err(io(root))?;
+    let tmp = root.join(format!(".{name}.tmp"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    Ok(tmp)
+}
+
 /// Writes `policy` as a policy-only checkpoint `root/name` (published with `LATEST`, as the
 /// learner's): `config.toml` as given (its `[model]` table must be `policy`'s config),
 /// `model.bpk`, a `learner.json` holding only the policy version, and `notes` as
@@ -109,16 +125,7 @@ pub fn save_policy(
     config_toml: &str,
     notes: &serde_json::Value,
 ) -> Result<PathBuf, PolicyError> {
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| CheckpointError::Io { path, source }
-    };
-    fs::create_dir_all(root).map_err(io(root))?;
-    let tmp = root.join(format!(".{name}.tmp"));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let tmp = fresh_tmp(root, name)?;
     let model_path = tmp.join(MODEL_FILE);
     let bytes = policy
         .model()
