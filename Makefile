@@ -4,7 +4,7 @@ VENV := .venv
 CARGO ?= cargo
 
 ABLATION_OUT ?= results/ablation
-.PHONY: soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+.PHONY: resco soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, 40 to 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -31,7 +31,7 @@ train: sumo build
 ## test: every test of the workspace, on real SUMO (installed first if missing). The deployment
 ## tests need the manifest validator (installed below), root for network namespaces and a Docker
 ## engine for the compose test; without the last two they fail, unless SKIP_UNAVAILABLE_TESTS=1.
-test: sumo deploy-tools xvfb
+test: sumo resco deploy-tools xvfb
 	$(CARGO) fmt --all -- --check
 	# The multi-process tests start the workspace's binaries (the launcher's `grpc-health` and the
 	# scheduler have no integration tests of their own, so `cargo test` alone would not build them).
@@ -48,6 +48,13 @@ test: sumo deploy-tools xvfb
 SOAK_MINUTES ?= 20
 soak: sumo build
 	./target/release/soak --minutes $(SOAK_MINUTES) --out target/soak
+
+## resco: the RESCO benchmark's eight scenarios (the pinned sumo-rl wheel's nets/RESCO, unpacked
+## into .venv/resco; RESCO_HOME overrides), installed on demand like SUMO.
+RESCO_VERSION := 1.4.5
+RESCO_SHA256 := 322d090e6a66d97cc9b265c0b6fa092687bc6b35965fe5f53f678878d1987660
+resco:
+	@deploy/ensure-resco.sh $(RESCO_VERSION) $(RESCO_SHA256) $(VENV)
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
 sumo:

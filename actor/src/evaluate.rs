@@ -136,31 +136,18 @@ pub fn rollout_with_trips(
 /// The trips of SUMO's tripinfo output `path` (`<tripinfo>` elements; unfinished vehicles have
 /// `arrival="-1"`).
 pub fn read_tripinfo(path: &Path) -> Result<Vec<TripRow>, EvaluateError> {
-    let bad = |message: String| EvaluateError::Tripinfo { path: path.to_owned(), message };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let mut reader = quick_xml::Reader::from_str(&text);
-    let mut rows = Vec::new();
-    loop {
-        let at = reader.buffer_position();
-        match reader.read_event().map_err(|e| bad(format!("byte {at}: {e}")))? {
-            quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e)
-                if e.name().as_ref().as_bytes() == b"tripinfo" =>
-            {
-                let attrs = crate::network::Attrs::read(&e).map_err(|m| bad(format!("byte {at}: {m}")))?;
-                let get = |name: &str| attrs.number(name).map_err(|m| bad(format!("byte {at}: {m}")));
-                rows.push(TripRow {
-                    depart_s: get("depart")?,
-                    travel_time_s: get("duration")?,
-                    waiting_time_s: get("waitingTime")?,
-                    time_loss_s: get("timeLoss")?,
-                    arrived: get("arrival")? >= 0.0,
-                });
-            }
-            quick_xml::events::Event::Eof => break,
-            _ => {}
-        }
-    }
-    Ok(rows)
+    let trips =
+        crate::delay::read_tripinfo(path).map_err(|e| EvaluateError::Tripinfo { path: e.path, message: e.message })?;
+    Ok(trips
+        .into_iter()
+        .map(|t| TripRow {
+            depart_s: t.depart_s,
+            travel_time_s: t.duration_s,
+            waiting_time_s: t.waiting_time_s,
+            time_loss_s: t.time_loss_s,
+            arrived: t.arrived,
+        })
+        .collect())
 }
 
 fn write_trips(path: &Path, rows: &[TripRow]) -> Result<(), EvaluateError> {

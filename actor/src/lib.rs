@@ -8,6 +8,10 @@
 //! - [`grid`]: grid geometry (Athens coordinates or a regular spacing) and the outer-edge order.
 //! - [`netgen`]: writes the plain node/edge/connection XML and runs `netconvert`, with a cache.
 //! - [`network`]: the generated net read back: lanes, edges, intersections, links and conflicts.
+//! - [`netfile`]: any SUMO net read back: lanes, edges, each light's program, links and conflicts.
+//! - [`network_scenario`]: a scenario from files (net, route files, window, controlled lights), checked.
+//! - [`network_cli`]: `actor network check|programs` on any such scenario.
+//! - [`resco`]: the RESCO benchmark's eight scenarios: where their files are and RESCO's protocol.
 //! - [`traci`]: a pure-Rust TraCI client (framing, typed commands, the SUMO child process).
 //! - [`sim`]: the one trait through which the environment talks to SUMO, and its TraCI backend.
 //! - [`libsumo`]: the in-process backend over SUMO's C++ library, when the build found it.
@@ -16,6 +20,7 @@
 //! - [`traffic`]: per-step vehicle table and lane statistics computed from the backend's samples.
 //! - [`observation`]: the 79 features per intersection and the speed-minus-queue reward.
 //! - [`metrics`]: network metrics every second and their horizon summary.
+//! - [`delay`]: SUMO's tripinfo read back and RESCO's delay metric (trips, unfinished, never inserted).
 //! - [`env`]: the environment that ties the above together, one step per simulated second.
 //! - [`controller`]: fixed-time, Webster and max-pressure baselines over the same phases.
 //! - [`supervise`]: restarts an actor process that died (e.g. a fatal abort inside libsumo).
@@ -26,6 +31,7 @@
 
 pub mod config;
 pub mod controller;
+pub mod delay;
 pub mod demand;
 pub mod env;
 pub mod evaluate;
@@ -33,9 +39,13 @@ pub mod grid;
 pub mod install;
 pub mod libsumo;
 pub mod metrics;
+pub mod netfile;
 pub mod netgen;
 pub mod network;
+pub mod network_cli;
+pub mod network_scenario;
 pub mod observation;
+pub mod resco;
 pub mod rng;
 pub mod run;
 pub mod scenarios;

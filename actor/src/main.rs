@@ -64,6 +64,12 @@ enum Command {
         #[command(flatten)]
         tls: plumbing::tls::ClientTlsArgs,
     },
+    /// Any SUMO network: a RESCO scenario by name or a net with its route files, checked, and
+    /// run under the net's own signal programs with RESCO's delay metric.
+    Network {
+        #[command(subcommand)]
+        command: actor::network_cli::NetworkCommand,
+    },
     /// Builds the demand groups under configs/scenarios (no SUMO needed).
     Scenarios {
         #[command(subcommand)]
@@ -273,6 +279,11 @@ fn main() -> anyhow::Result<()> {
     let command = match command {
         // Handled above.
         Command::Supervise { .. } | Command::Replay { .. } => return Ok(()),
+        Command::Network { command } => {
+            // The grid's configuration does not apply: the scenario's files say everything.
+            actor::network_cli::run(command, &mut |line| println!("{line}"))?;
+            return Ok(());
+        }
         Command::Scenarios { command } => {
             // The scenario tools need no network and never start SUMO.
             let report = actor::scenarios::cli::run(command, &config)?;

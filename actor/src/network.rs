@@ -352,11 +352,11 @@ impl Attrs {
         Ok(Self(out))
     }
 
-    fn get(&self, key: &str) -> Option<&str> {
+    pub(crate) fn get(&self, key: &str) -> Option<&str> {
         self.0.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
     }
 
-    fn need(&self, key: &str) -> Result<&str, String> {
+    pub(crate) fn need(&self, key: &str) -> Result<&str, String> {
         self.get(key).ok_or_else(|| format!("missing attribute `{key}`"))
     }
 

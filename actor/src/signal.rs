@@ -1,6 +1,10 @@
 //! Signal control: the paper's 8 phases, the 5 s clearance with green carryover, and the state
 //! strings SUMO shows, built from the generated network's link indices.
 //!
+//! On any other network a light's phases are its own program's green phases
+//! ([`PhaseTable::from_program`]); [`Signal`] runs either, keyed by [`Phase`] on the grid and by
+//! the index of the green phase (`usize`) elsewhere, with the same clearance and minimum green.
+//!
 //! **Timing.** Decisions are taken once per simulated second, after each step. When a decision
 //! picks a phase other than the current one, the next `yellow_s` seconds show yellow on every
 //! link that is green now but not in the new phase, the following `all_red_s` seconds show red on
@@ -84,36 +88,76 @@ impl Phase {
     }
 }
 
-/// For one intersection, which links each phase turns green.
+/// What a signal's phases are keyed by: the grid's named [`Phase`]s, or the index of a green
+/// phase in a [`PhaseTable::from_program`] table.
+pub trait PhaseKey: Copy + Eq + std::fmt::Debug {
+    /// The phase's row in its [`PhaseTable`].
+    fn index(self) -> usize;
+}
+
+impl PhaseKey for Phase {
+    fn index(self) -> usize {
+        Phase::index(self)
+    }
+}
+
+impl PhaseKey for usize {
+    fn index(self) -> usize {
+        self
+    }
+}
+
+/// For one intersection, which links each phase turns green and what each link shows then.
 #[derive(Debug, Clone)]
 pub struct PhaseTable {
     /// `green[p][k]`: link k is green in phase p.
     pub green: Vec<Vec<bool>>,
+    /// `shown[p]`: the state string of phase p with no clearance. On the grid `G` and `r`; from
+    /// a program, the program's own characters (`g` for a green that yields, `s`, `O`, …).
+    pub shown: Vec<Vec<u8>>,
 }
 
 impl PhaseTable {
     pub fn new(intersection: &Intersection) -> Self {
-        let green = Phase::ALL
+        let green: Vec<Vec<bool>> = Phase::ALL
             .iter()
             .map(|p| intersection.links.iter().map(|l| p.serves(l.approach, l.turn)).collect())
             .collect();
-        Self { green }
+        let shown = green.iter().map(|row| row.iter().map(|&g| if g { b'G' } else { b'r' }).collect()).collect();
+        Self { green, shown }
     }
 
-    /// The state string of phase `p` with no clearance: `G` green, `r` red.
-    pub fn green_state(&self, p: Phase) -> String {
-        self.green[p.index()].iter().map(|&g| if g { 'G' } else { 'r' }).collect()
+    /// A table whose phases are the given green states of a light's program (see
+    /// [`crate::netfile::TrafficLight::green_phases`]), in that order.
+    pub fn from_program<'a>(states: impl IntoIterator<Item = &'a str>) -> Self {
+        let shown: Vec<Vec<u8>> = states.into_iter().map(|s| s.as_bytes().to_vec()).collect();
+        let green = shown.iter().map(|row| row.iter().map(|&c| c == b'G' || c == b'g').collect()).collect();
+        Self { green, shown }
+    }
+
+    pub fn phase_count(&self) -> usize {
+        self.green.len()
+    }
+
+    /// The state string of phase `p` with no clearance.
+    pub fn green_state<P: PhaseKey>(&self, p: P) -> String {
+        String::from_utf8_lossy(&self.shown[p.index()]).into_owned()
     }
 
     /// The state string during the clearance from `from` to `to`: links green in both stay
-    /// green (carryover), links losing their green show `y` during the yellow part and `r` after.
-    pub fn clearance_state(&self, from: Phase, to: Phase, yellow: bool) -> String {
+    /// green as `from` shows them (carryover), links losing their green show `y` during the
+    /// yellow part and `r` after, and every other link is red, except a non-green signal that
+    /// both phases show alike (a program's `s` or `O`), which keeps it.
+    pub fn clearance_state<P: PhaseKey>(&self, from: P, to: P, yellow: bool) -> String {
         let (old, new) = (&self.green[from.index()], &self.green[to.index()]);
+        let (was_shown, will_show) = (&self.shown[from.index()], &self.shown[to.index()]);
         old.iter()
             .zip(new)
-            .map(|(&was, &will)| match (was, will) {
-                (true, true) => 'G',
+            .enumerate()
+            .map(|(k, (&was, &will))| match (was, will) {
+                (true, true) => was_shown[k] as char,
                 (true, false) if yellow => 'y',
+                (false, false) if was_shown[k] == will_show[k] && was_shown[k] != b'r' => was_shown[k] as char,
                 _ => 'r',
             })
             .collect()
@@ -122,35 +166,35 @@ impl PhaseTable {
 
 /// Where one intersection's signal is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Interval {
+pub enum Interval<P = Phase> {
     /// Showing `phase`, for `elapsed` seconds so far.
-    Green { phase: Phase, elapsed: u32 },
+    Green { phase: P, elapsed: u32 },
     /// Switching from `from` to `to`; `elapsed` seconds of the clearance shown so far.
-    Clearance { from: Phase, to: Phase, elapsed: u32 },
+    Clearance { from: P, to: P, elapsed: u32 },
 }
 
 /// The signal of one intersection, advanced once per simulated second.
 #[derive(Debug, Clone)]
-pub struct Signal {
+pub struct Signal<P: PhaseKey = Phase> {
     table: PhaseTable,
     timing: SignalConfig,
-    interval: Interval,
+    interval: Interval<P>,
     /// Seconds since the last phase change began (the start of its clearance).
     since_change: u32,
 }
 
-impl Signal {
+impl<P: PhaseKey> Signal<P> {
     /// A signal showing `phase` from t = 0; like every green, it lasts at least `min_green_s`.
-    pub fn new(table: PhaseTable, timing: SignalConfig, phase: Phase) -> Self {
+    pub fn new(table: PhaseTable, timing: SignalConfig, phase: P) -> Self {
         Self { table, timing, interval: Interval::Green { phase, elapsed: 0 }, since_change: 0 }
     }
 
-    pub fn interval(&self) -> Interval {
+    pub fn interval(&self) -> Interval<P> {
         self.interval
     }
 
     /// The phase shown now, or the one being switched to during a clearance.
-    pub fn phase(&self) -> Phase {
+    pub fn phase(&self) -> P {
         match self.interval {
             Interval::Green { phase, .. } => phase,
             Interval::Clearance { to, .. } => to,
@@ -179,7 +223,7 @@ impl Signal {
     }
 
     /// Applies a decision; returns whether it was applied (see [`Signal::can_act`]).
-    pub fn decide(&mut self, phase: Phase) -> bool {
+    pub fn decide(&mut self, phase: P) -> bool {
         if !self.can_act() {
             return false;
         }
@@ -225,7 +269,10 @@ mod tests {
             .iter()
             .flat_map(|&a| crate::netgen::LANE_CONNECTIONS.iter().map(move |&(_, t, _)| (a, t)))
             .collect();
-        PhaseTable { green: Phase::ALL.iter().map(|p| links.iter().map(|&(a, t)| p.serves(a, t)).collect()).collect() }
+        let green: Vec<Vec<bool>> =
+            Phase::ALL.iter().map(|p| links.iter().map(|&(a, t)| p.serves(a, t)).collect()).collect();
+        let shown = green.iter().map(|row| row.iter().map(|&g| if g { b'G' } else { b'r' }).collect()).collect();
+        PhaseTable { green, shown }
     }
 
     #[test]

@@ -1,0 +1,336 @@
+//! Networks other than the grid, on real SUMO: the RESCO benchmark's eight scenarios (installed
+//! by `make resco`) and two hand-built junctions, a T (three phases) and five arms, made here
+//! with real netconvert.
+//!
+//! What is checked: every scenario loads with its routes and lights; SUMO's own programs never
+//! green two links that conflict by the junctions' request tables (which is what says our map
+//! from a light's links to its junctions' requests is right); the generic reader gives the grid
+//! the same conflicts as the grid's own reader; and random decisions, every second for 900 s,
+//! with the phases read from each light's program, never show conflicting greens, keep
+//! carryover links green, show every yellow for exactly `yellow_s` before red, and turn a link
+//! green only after its conflicting links were red for `all_red_s`: on the states SUMO shows.
+
+use actor::config::SignalConfig;
+use actor::install::SumoInstall;
+use actor::netfile::NetFile;
+use actor::network_scenario::{NetworkScenario, ScenarioFiles};
+use actor::resco;
+use actor::rng::SplitMix64;
+use actor::signal::{Interval, Signal};
+use actor::sim::{Simulation, TraciSimulation, VehicleSink};
+use std::path::Path;
+
+fn green(c: u8) -> bool {
+    c == b'G' || c == b'g'
+}
+
+struct Ignore;
+
+impl VehicleSink for Ignore {
+    fn vehicle(&mut self, _: &str, _: &str, _: f64, _: f64) {}
+    fn arrived(&mut self, _: &str) {}
+}
+
+fn resco_scenario(name: &str) -> NetworkScenario {
+    let files = resco::scenario_files(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+    NetworkScenario::load(files).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// A junction `C` with one two-lane road in and out per arm at the given angles (degrees),
+/// built by netconvert with `tls_layout`, and a flow from every arm to every other.
+fn hand_built(dir: &Path, name: &str, arms: &[f64], tls_layout: &str) -> NetworkScenario {
+    let mut nodes = String::from("<nodes>\n  <node id=\"C\" x=\"0\" y=\"0\" type=\"traffic_light\"/>\n");
+    let mut edges = String::from("<edges>\n");
+    let mut flows = String::from("<routes>\n");
+    for (k, angle) in arms.iter().enumerate() {
+        let (x, y) = (300.0 * angle.to_radians().cos(), 300.0 * angle.to_radians().sin());
+        nodes += &format!("  <node id=\"A{k}\" x=\"{x:.1}\" y=\"{y:.1}\" type=\"priority\"/>\n");
+        edges += &format!("  <edge id=\"in{k}\" from=\"A{k}\" to=\"C\" numLanes=\"2\" speed=\"13.89\"/>\n");
+        edges += &format!("  <edge id=\"out{k}\" from=\"C\" to=\"A{k}\" numLanes=\"2\" speed=\"13.89\"/>\n");
+        for to in (0..arms.len()).filter(|&to| to != k) {
+            flows += &format!(
+                "  <flow id=\"f{k}_{to}\" from=\"in{k}\" to=\"out{to}\" begin=\"0\" end=\"900\" vehsPerHour=\"120\"/>\n"
+            );
+        }
+    }
+    nodes += "</nodes>\n";
+    edges += "</edges>\n";
+    flows += "</routes>\n";
+    let path = |ext: &str| dir.join(format!("{name}.{ext}"));
+    std::fs::write(path("nod.xml"), nodes).unwrap();
+    std::fs::write(path("edg.xml"), edges).unwrap();
+    std::fs::write(path("rou.xml"), flows).unwrap();
+    let install = SumoInstall::locate(None).expect("SUMO is installed (make sumo)");
+    let out = std::process::Command::new(install.netconvert())
+        .env("SUMO_HOME", &install.home)
+        .args(["--node-files", &path("nod.xml").display().to_string()])
+        .args(["--edge-files", &path("edg.xml").display().to_string()])
+        .args(["--output-file", &path("net.xml").display().to_string()])
+        .args(["--no-turnarounds", "true", "--tls.layout", tls_layout])
+        .output()
+        .expect("netconvert runs");
+    assert!(out.status.success(), "netconvert: {}", String::from_utf8_lossy(&out.stderr));
+    NetworkScenario::load(ScenarioFiles {
+        net: path("net.xml"),
+        routes: vec![path("rou.xml")],
+        begin_s: 0,
+        end_s: 900,
+        lights: Vec::new(),
+    })
+    .unwrap()
+}
+
+#[test]
+fn every_resco_scenario_loads_and_its_own_programs_never_green_conflicting_links() {
+    let expected_lights = [16, 16, 1, 3, 8, 1, 7, 21];
+    for (name, want) in resco::NAMES.iter().zip(expected_lights) {
+        let s = resco_scenario(name);
+        assert_eq!(s.controlled.len(), want, "{name}: RESCO controls {want} lights");
+        assert!(s.routes.vehicles + s.routes.flows > 0, "{name}: its route files have vehicles");
+        assert!(s.routes.in_window > 0 || s.routes.flows > 0, "{name}: some vehicle departs inside the window");
+        let (mut phases, mut foe_pairs, mut yielding_pairs_green) = (0, 0, 0);
+        for light in &s.net.lights {
+            let n = light.links.len();
+            assert!(light.links.iter().any(|l| !l.is_empty()), "{name} {}: some link is controlled", light.id);
+            foe_pairs += (0..n).flat_map(|a| (0..n).map(move |b| (a, b))).filter(|&(a, b)| light.foes[a][b]).count();
+            for p in light.green_phases() {
+                let state = &light.phases[p].state;
+                assert_eq!(light.conflict_in(state), None, "{name} {}: SUMO's own phase {p} ({state})", light.id);
+                let s = state.as_bytes();
+                yielding_pairs_green += (0..n)
+                    .flat_map(|a| (0..n).map(move |b| (a, b)))
+                    .filter(|&(a, b)| green(s[a]) && green(s[b]) && light.foes[a][b])
+                    .count();
+                phases += 1;
+            }
+        }
+        assert!(phases >= 2 * s.net.lights.len(), "{name}: {phases} green phases");
+        assert!(foe_pairs > 0, "{name}: the request tables give foes");
+        // Foes green together only where one yields (permissive turns): the programs have them,
+        // so a conflict test that treated every foe as a conflict would refuse SUMO's programs.
+        if *name == "cologne1" {
+            assert!(yielding_pairs_green > 0, "cologne1's permissive lefts are green beside their foes");
+        }
+    }
+}
+
+#[test]
+fn the_generic_reader_gives_the_grid_the_conflicts_the_grid_reader_does() {
+    let world = integration_tests::world();
+    let net = NetFile::load(&world.network.net_file).unwrap();
+    assert_eq!(net.lights.len(), world.network.intersections.len());
+    for j in &world.network.intersections {
+        let light = net.light(&j.id).unwrap_or_else(|| panic!("light {}", j.id));
+        assert_eq!(light.links.len(), j.links.len());
+        for (k, link) in j.links.iter().enumerate() {
+            let c = &light.links[k];
+            assert_eq!(c.len(), 1);
+            let from = &net.lanes[c[0].from_lane.unwrap()];
+            assert_eq!(net.edges[from.edge].id, world.network.edges[j.incoming[link.approach as usize]].id);
+            assert_eq!(from.index, link.from_lane);
+        }
+        for a in 0..j.links.len() {
+            for b in 0..j.links.len() {
+                assert_eq!(light.foes[a][b], j.foes[a][b] || j.foes[b][a], "{} links {a}, {b}", j.id);
+            }
+        }
+    }
+}
+
+/// Random decisions for every controlled light, every second for `seconds`, checked on the
+/// states SUMO shows. Returns (phase switches, carryover checks).
+fn random_decisions_stay_safe(
+    name: &str,
+    scenario: &NetworkScenario,
+    timing: SignalConfig,
+    seconds: u32,
+) -> (u64, u64) {
+    let config = integration_tests::config();
+    let install = SumoInstall::locate(None).unwrap();
+    let mut sumo = TraciSimulation::start_binary(
+        &install,
+        &install.sumo(),
+        &scenario.files.net,
+        7,
+        &config.sumo,
+        &scenario.sumo_args(),
+    )
+    .unwrap_or_else(|e| panic!("{name}: SUMO starts: {e}"));
+    let lights: Vec<_> = scenario.lights().collect();
+    let tables: Vec<_> = (0..lights.len()).map(|j| scenario.phase_table(j)).collect();
+    let mut signals: Vec<Signal<usize>> = tables.iter().map(|t| Signal::new(t.clone(), timing.clone(), 0)).collect();
+    let mut rng = SplitMix64::new(5);
+    let mut history: Vec<Vec<Vec<u8>>> = lights.iter().map(|l| vec![Vec::new(); l.links.len()]).collect();
+    let (mut switches, mut carryover) = (0u64, 0u64);
+    for _ in 0..seconds {
+        let mut before = Vec::new();
+        for (j, signal) in signals.iter_mut().enumerate() {
+            before.push(signal.interval());
+            if rng.below(3) == 0 {
+                signal.decide(rng.below(tables[j].phase_count() as u64) as usize);
+            }
+            sumo.set_signal_state(&lights[j].id, &signal.state()).unwrap();
+        }
+        sumo.step(&mut Ignore).unwrap_or_else(|e| panic!("{name}: step: {e}"));
+        for (j, light) in lights.iter().enumerate() {
+            let shown = sumo.signal_state(&light.id).unwrap().into_bytes();
+            assert_eq!(shown, signals[j].state().into_bytes(), "{name} {}: SUMO shows what was set", light.id);
+            if let Some((a, b)) = light.conflict_in(std::str::from_utf8(&shown).unwrap()) {
+                panic!(
+                    "{name} {}: links {a} and {b} conflict and are both green in {}",
+                    light.id,
+                    String::from_utf8_lossy(&shown)
+                );
+            }
+            if let Interval::Clearance { from, to, .. } = before[j] {
+                for (k, &c) in shown.iter().enumerate() {
+                    if tables[j].green[from][k] && tables[j].green[to][k] {
+                        assert!(green(c), "{name} {}: carryover link {k} must stay green", light.id);
+                        carryover += 1;
+                    }
+                }
+            }
+            if matches!(before[j], Interval::Green { .. }) && signals[j].in_clearance() {
+                switches += 1;
+            }
+            for (k, &c) in shown.iter().enumerate() {
+                history[j][k].push(c);
+            }
+            signals[j].advance();
+        }
+    }
+    Box::new(sumo).close().unwrap();
+    for (j, links) in history.iter().enumerate() {
+        let light = lights[j];
+        for (k, h) in links.iter().enumerate() {
+            let mut t = 0;
+            while t < h.len() {
+                if h[t] != b'y' {
+                    t += 1;
+                    continue;
+                }
+                let start = t;
+                while t < h.len() && h[t] == b'y' {
+                    t += 1;
+                }
+                assert!(
+                    start > 0 && green(h[start - 1]),
+                    "{name} {} link {k}: yellow at {start} not after green",
+                    light.id
+                );
+                if t < h.len() {
+                    assert_eq!(
+                        t - start,
+                        timing.yellow_s as usize,
+                        "{name} {} link {k}: yellow from {start}",
+                        light.id
+                    );
+                    // `s` (stop, then go when clear: a right turn on red) is a red that yields.
+                    assert!(
+                        matches!(h[t], b'r' | b's'),
+                        "{name} {} link {k}: yellow at {start} must end in red, not {}",
+                        light.id,
+                        h[t] as char
+                    );
+                }
+            }
+            for t in 1..h.len() {
+                if green(h[t]) && !green(h[t - 1]) {
+                    for (f, foe) in links.iter().enumerate() {
+                        if light.conflicts[k][f] {
+                            let window = &foe[t.saturating_sub(timing.all_red_s as usize)..=t];
+                            assert!(
+                                window[..window.len() - 1].iter().all(|&c| matches!(c, b'r' | b's'))
+                                    && !matches!(window[window.len() - 1], b'G' | b'g' | b'y'),
+                                "{name} {} link {k} turned green at {t} while conflicting link {f} was not red for {} s",
+                                light.id,
+                                timing.all_red_s
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (switches, carryover)
+}
+
+fn grid_timing() -> SignalConfig {
+    SignalConfig { yellow_s: 3, all_red_s: 2, min_green_s: 5, ..SignalConfig::default() }
+}
+
+/// RESCO's timing: 3 s yellow (2 s on arterial4x4), no all-red; its decision step is the
+/// minimum green here.
+fn resco_timing(name: &str) -> SignalConfig {
+    let p = resco::protocol(name).unwrap();
+    SignalConfig { yellow_s: p.yellow, all_red_s: 0, min_green_s: p.step - p.yellow, ..SignalConfig::default() }
+}
+
+fn check_resco(name: &str) {
+    let s = resco_scenario(name);
+    let (switches, carryover) = random_decisions_stay_safe(name, &s, grid_timing(), 900);
+    assert!(switches > 20 * s.controlled.len() as u64, "{name}: random decisions switch often, got {switches}");
+    let (switches, _) = random_decisions_stay_safe(name, &s, resco_timing(name), 600);
+    assert!(switches > 10 * s.controlled.len() as u64, "{name} with RESCO's timing: {switches} switches");
+    // Carryover exists where two green phases share a link (most real programs do).
+    if matches!(name, "cologne1" | "cologne8" | "ingolstadt21") {
+        assert!(carryover > 0, "{name}: carryover exercised");
+    }
+}
+
+#[test]
+fn safety_grid4x4() {
+    check_resco("grid4x4");
+}
+
+#[test]
+fn safety_arterial4x4() {
+    check_resco("arterial4x4");
+}
+
+#[test]
+fn safety_cologne1() {
+    check_resco("cologne1");
+}
+
+#[test]
+fn safety_cologne3() {
+    check_resco("cologne3");
+}
+
+#[test]
+fn safety_cologne8() {
+    check_resco("cologne8");
+}
+
+#[test]
+fn safety_ingolstadt1() {
+    check_resco("ingolstadt1");
+}
+
+#[test]
+fn safety_ingolstadt7() {
+    check_resco("ingolstadt7");
+}
+
+#[test]
+fn safety_ingolstadt21() {
+    check_resco("ingolstadt21");
+}
+
+#[test]
+fn safety_hand_built_t_junction_and_five_arms() {
+    let dir = tempfile::tempdir().unwrap();
+    let tee = hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
+    assert_eq!(tee.green_phases[0].len(), 3, "the T has one phase per arm");
+    let five = hand_built(dir.path(), "five", &[90.0, 162.0, 234.0, 306.0, 18.0], "opposites");
+    assert!(five.green_phases[0].len() >= 4, "five arms: {:?}", five.green_phases);
+    assert_eq!(five.net.lights[0].links.iter().filter(|l| !l.is_empty()).count(), five.net.lights[0].links.len());
+    for (name, s) in [("tee", &tee), ("five", &five)] {
+        let (switches, carryover) = random_decisions_stay_safe(name, s, grid_timing(), 900);
+        assert!(switches > 20, "{name}: {switches} switches");
+        if name == "five" {
+            assert!(carryover > 0, "{name}: the five-arm program shares links between phases");
+        }
+    }
+}
