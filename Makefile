@@ -4,7 +4,7 @@ VENV := .venv
 CARGO ?= cargo
 
 ABLATION_OUT ?= results/ablation
-.PHONY: resco soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+.PHONY: resco benchmark soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, 40 to 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -55,6 +55,13 @@ RESCO_VERSION := 1.4.5
 RESCO_SHA256 := 322d090e6a66d97cc9b265c0b6fa092687bc6b35965fe5f53f678878d1987660
 resco:
 	@deploy/ensure-resco.sh $(RESCO_VERSION) $(RESCO_SHA256) $(VENV)
+
+## benchmark: the RESCO suite's classical controllers (fixed-time, max-pressure, greedy) over 10
+## SUMO seeds each, by RESCO's delay, beside RESCO's published table: $(BENCH_OUT)/report.md and
+## results.csv. Ctrl-C stops; the same command resumes. SCENARIOS=a,b runs a subset.
+BENCH_OUT ?= results/resco
+benchmark: sumo resco build
+	./target/release/launcher benchmark --suite resco --jobs 2 --out $(BENCH_OUT) $(if $(SCENARIOS),--scenarios "$(SCENARIOS)")
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
 sumo:

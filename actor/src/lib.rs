@@ -10,7 +10,8 @@
 //! - [`network`]: the generated net read back: lanes, edges, intersections, links and conflicts.
 //! - [`netfile`]: any SUMO net read back: lanes, edges, each light's program, links and conflicts.
 //! - [`network_scenario`]: a scenario from files (net, route files, window, controlled lights), checked.
-//! - [`network_cli`]: `actor network check|programs` on any such scenario.
+//! - [`netenv`]: the environment of such a scenario, and fixed-time, max-pressure and greedy on it.
+//! - [`network_cli`]: `actor network check|evaluate` on any such scenario.
 //! - [`resco`]: the RESCO benchmark's eight scenarios: where their files are and RESCO's protocol.
 //! - [`traci`]: a pure-Rust TraCI client (framing, typed commands, the SUMO child process).
 //! - [`sim`]: the one trait through which the environment talks to SUMO, and its TraCI backend.
@@ -39,6 +40,7 @@ pub mod grid;
 pub mod install;
 pub mod libsumo;
 pub mod metrics;
+pub mod netenv;
 pub mod netfile;
 pub mod netgen;
 pub mod network;

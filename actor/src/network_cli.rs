@@ -1,19 +1,19 @@
-//! `actor network …`: a scenario given as files or as a RESCO name, checked, and run under the
-//! net's own signal programs (RESCO's FIXED) with RESCO's delay metric.
+//! `actor network …`: a scenario given as files or as a RESCO name, checked, and run under a
+//! classical controller ([`crate::netenv::Controller`]) with RESCO's delay metric.
 //!
 //! ```text
 //! actor network check --resco cologne8
 //! actor network check --net city.net.xml --routes a.rou.xml,b.rou.xml --begin 0 --end 3600 --lights J1,J2
-//! actor network programs --resco ingolstadt7 --seeds 1,2,3
+//! actor network evaluate --resco ingolstadt7 --controller max-pressure --seeds 1,2,3
 //! ```
 
-use crate::delay::{DelaySummary, read_tripinfo, resco_delay};
+use crate::config::{SignalConfig, SumoConfig};
 use crate::install::SumoInstall;
+use crate::netenv::{self, Controller, NetWorld};
 use crate::network_scenario::{NetworkScenario, ScenarioFiles};
 use crate::resco;
 use serde::Serialize;
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::PathBuf;
 
 /// Which scenario: a RESCO one by name, or files.
 #[derive(Debug, Clone, clap::Args)]
@@ -52,10 +52,8 @@ pub enum NetworkCliError {
     NoWindow,
     #[error(transparent)]
     Sumo(#[from] crate::install::NotFound),
-    #[error("SUMO on {scenario}, seed {seed}: {message}")]
-    Run { scenario: String, seed: u64, message: String },
     #[error(transparent)]
-    Tripinfo(#[from] crate::delay::TripinfoError),
+    Env(#[from] crate::netenv::NetEnvError),
 }
 
 impl ScenarioArgs {
@@ -97,6 +95,53 @@ impl ScenarioArgs {
     }
 }
 
+/// The timing every controller of a scenario switches under. A RESCO scenario defaults to
+/// RESCO's (its decision step and yellow, no all-red, minimum green = step − yellow); files to
+/// the same 10 s step with 3 s yellow.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TimingArgs {
+    /// Seconds between two decisions.
+    #[arg(long)]
+    pub decision_step: Option<u32>,
+    /// Yellow after a phase change, s.
+    #[arg(long)]
+    pub yellow: Option<u32>,
+    /// All-red after the yellow, s.
+    #[arg(long)]
+    pub all_red: Option<u32>,
+    /// Green shown after a change before the next decision counts, s.
+    #[arg(long)]
+    pub min_green: Option<u32>,
+    /// SUMO's `--time-to-teleport` (RESCO: -1, never, so a gridlock stays a gridlock).
+    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
+    pub time_to_teleport: i64,
+}
+
+impl TimingArgs {
+    /// The timing and decision step for `scenario`.
+    pub fn resolve(&self, scenario: &ScenarioArgs) -> Result<(SignalConfig, u32), NetworkCliError> {
+        let protocol = match &scenario.resco {
+            Some(name) => resco::protocol(name)?,
+            None => resco::Protocol { begin: 0, end: 0, step: 10, yellow: 3, lights: Vec::new() },
+        };
+        let (mut timing, mut step) = NetWorld::resco_timing(&protocol);
+        if let Some(s) = self.decision_step {
+            step = s;
+            timing.min_green_s = s.saturating_sub(timing.yellow_s + timing.all_red_s);
+        }
+        if let Some(y) = self.yellow {
+            timing.yellow_s = y;
+        }
+        if let Some(a) = self.all_red {
+            timing.all_red_s = a;
+        }
+        if let Some(g) = self.min_green {
+            timing.min_green_s = g;
+        }
+        Ok((timing, step))
+    }
+}
+
 #[derive(Debug, Clone, clap::Subcommand)]
 pub enum NetworkCommand {
     /// Loads and checks a scenario (net, lights, programs, routes); prints one JSON line with
@@ -105,17 +150,19 @@ pub enum NetworkCommand {
         #[command(flatten)]
         scenario: ScenarioArgs,
     },
-    /// Runs the scenario's window under the net's own signal programs (RESCO's FIXED) with plain
-    /// SUMO, once per seed, and prints RESCO's delay per seed as JSON lines.
-    Programs {
+    /// Runs a classical controller over the scenario's window, once per seed, and prints one
+    /// JSON line per rollout: RESCO's delay, trips, vehicles never inserted, queue, teleports.
+    Evaluate {
         #[command(flatten)]
         scenario: ScenarioArgs,
+        #[command(flatten)]
+        timing: TimingArgs,
+        /// `fixed-time` (the net's own programs), `max-pressure` or `greedy`.
+        #[arg(long, value_enum)]
+        controller: Controller,
         /// SUMO seeds, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5,6,7,8,9,10")]
         seeds: Vec<u64>,
-        /// SUMO's `--time-to-teleport` (RESCO: -1, never, so a gridlock stays a gridlock).
-        #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
-        time_to_teleport: i64,
     },
 }
 
@@ -143,18 +190,6 @@ pub struct LightReport {
     pub states: Vec<String>,
 }
 
-/// One seed of `actor network programs`.
-#[derive(Debug, Clone, Serialize)]
-pub struct ProgramsRecord {
-    pub scenario: String,
-    pub controller: &'static str,
-    pub seed: u64,
-    #[serde(flatten)]
-    pub delay: DelaySummary,
-    pub teleports: u64,
-    pub wall_s: f64,
-}
-
 /// Runs one subcommand; each JSON line goes to `emit`.
 pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), NetworkCliError> {
     match command {
@@ -162,11 +197,14 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
             let s = NetworkScenario::load(scenario.files()?)?;
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
         }
-        NetworkCommand::Programs { scenario, seeds, time_to_teleport } => {
-            let s = NetworkScenario::load(scenario.files()?)?;
+        NetworkCommand::Evaluate { scenario, timing, controller, seeds } => {
+            let (signal, step) = timing.resolve(&scenario)?;
+            let loaded = NetworkScenario::load(scenario.files()?)?;
             let install = SumoInstall::locate(None)?;
+            let sumo = SumoConfig::default();
+            let world = NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?;
             for seed in seeds {
-                let record = run_programs(&install, &scenario.name(), &s, seed, time_to_teleport)?;
+                let record = netenv::rollout(&world, controller, seed)?;
                 emit(serde_json::to_string(&record).expect("plain data"));
             }
         }
@@ -194,63 +232,5 @@ pub fn check_report(name: &str, s: &NetworkScenario) -> CheckReport {
         vehicles: s.routes.vehicles,
         flows: s.routes.flows,
         vehicles_in_window: s.routes.in_window,
-    }
-}
-
-/// The window under the net's own programs, plain SUMO (no TraCI), with RESCO's metric.
-pub fn run_programs(
-    install: &SumoInstall,
-    name: &str,
-    s: &NetworkScenario,
-    seed: u64,
-    time_to_teleport: i64,
-) -> Result<ProgramsRecord, NetworkCliError> {
-    let started = Instant::now();
-    let fail = |message: String| NetworkCliError::Run { scenario: name.to_owned(), seed, message };
-    let dir = tempfile::tempdir().map_err(|e| fail(e.to_string()))?;
-    let tripinfo = dir.path().join("tripinfo.xml");
-    let statistics = dir.path().join("statistics.xml");
-    let out = std::process::Command::new(install.sumo())
-        .env("SUMO_HOME", &install.home)
-        .args(["--net-file", &s.files.net.display().to_string()])
-        .args(s.sumo_args())
-        .args(["--seed", &seed.to_string(), "--time-to-teleport", &time_to_teleport.to_string()])
-        .args(["--tripinfo-output", &tripinfo.display().to_string(), "--tripinfo-output.write-unfinished", "true"])
-        .args(["--statistic-output", &statistics.display().to_string()])
-        .args(["--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true"])
-        .output()
-        .map_err(|e| fail(format!("cannot start {}: {e}", install.sumo().display())))?;
-    if !out.status.success() {
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        let tail: Vec<&str> = stderr.lines().rev().take(5).collect();
-        return Err(fail(format!("{} exited with {}: {}", install.sumo().display(), out.status, tail.join(" | "))));
-    }
-    let trips = read_tripinfo(&tripinfo)?;
-    let delay = resco_delay(&trips, &s.routes.scheduled, f64::from(s.files.end_s));
-    Ok(ProgramsRecord {
-        scenario: name.to_owned(),
-        controller: "fixed-time",
-        seed,
-        delay,
-        teleports: teleports(&statistics).map_err(fail)?,
-        wall_s: started.elapsed().as_secs_f64(),
-    })
-}
-
-/// `<teleports total="N">` of SUMO's `--statistic-output`.
-fn teleports(path: &Path) -> Result<u64, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let mut reader = quick_xml::Reader::from_str(&text);
-    loop {
-        match reader.read_event().map_err(|e| format!("{}: {e}", path.display()))? {
-            quick_xml::events::Event::Start(e) | quick_xml::events::Event::Empty(e)
-                if e.name().as_ref().as_bytes() == b"teleports" =>
-            {
-                let attrs = crate::network::Attrs::read(&e).map_err(|m| format!("{}: {m}", path.display()))?;
-                return attrs.number("total").map(|t| t as u64).map_err(|m| format!("{}: {m}", path.display()));
-            }
-            quick_xml::events::Event::Eof => return Err(format!("{}: no <teleports> element", path.display())),
-            _ => {}
-        }
     }
 }

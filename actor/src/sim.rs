@@ -66,6 +66,9 @@ pub trait VehicleSink {
     fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64);
     /// A vehicle that reached its destination during the step.
     fn arrived(&mut self, id: &str);
+    /// A vehicle that entered the network during the step (reported only after
+    /// `Client::subscribe_departures`).
+    fn departed(&mut self, _id: &str) {}
 }
 
 /// A failure of the simulation backend; the environment recovers by restarting SUMO.
@@ -121,6 +124,17 @@ impl TraciSimulation {
     ) -> Result<Self, SimError> {
         let mut args = sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args);
         args.extend(extra.iter().cloned());
+        Self::launch(install, binary, args, config)
+    }
+
+    /// Starts `binary` of `install` with exactly `args` (the network and every option; TraCI's
+    /// port is added) and `config`'s timeouts.
+    pub fn launch(
+        install: &SumoInstall,
+        binary: &Path,
+        args: Vec<String>,
+        config: &SumoConfig,
+    ) -> Result<Self, SimError> {
         let options = LaunchOptions {
             binary: binary.to_path_buf(),
             home: install.home.clone(),

@@ -7,8 +7,11 @@
 //!   ablation ([`pipeline::ablate`]).
 //! - [`soak`]: the chaos soak (`kill -9` of actors, SUMO, the scheduler and the learner while
 //!   training, against an undisturbed twin).
+//! - [`benchmark`]: `launcher benchmark --suite resco`: the classical controllers on RESCO's
+//!   scenarios by RESCO's delay, beside RESCO's published figures (resumable per rollout).
 //! - [`evaluation`]: the statistics the report draws from the actors' rollout records.
 
+pub mod benchmark;
 pub mod evaluation;
 pub mod launch;
 pub mod pipeline;

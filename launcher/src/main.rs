@@ -25,6 +25,10 @@ enum Command {
     /// The paper's three stages (baseline, CB-WCE, DR-MARL), the evaluation and the report,
     /// resumable stage by stage from the output folder.
     Pipeline(launcher::pipeline::PipelineArgs),
+    /// A benchmark suite (RESCO's eight scenarios): the classical controllers over ≥ 10 SUMO
+    /// seeds each by RESCO's delay, into DIR/results.csv and DIR/report.md beside RESCO's
+    /// published figures; resumable.
+    Benchmark(launcher::benchmark::BenchmarkArgs),
     /// Rebuild the report of a pipeline run from its output folder.
     Report(launcher::pipeline::ReportArgs),
     /// The traffic ablation: one row per change against a base pipeline configuration, each
@@ -65,6 +69,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Some(Command::Ablate(args)) => {
             let table = launcher::pipeline::ablate::run(args, &stop)?;
             writeln!(out, "{}", Event::Ablation(PathEvent { path: table }).to_line())?;
+        }
+        Some(Command::Benchmark(args)) => {
+            let report = launcher::benchmark::run(args, &stop)?;
+            writeln!(out, "{}", Event::Report(PathEvent { path: report }).to_line())?;
         }
         Some(Command::Report(args)) => {
             let report = launcher::pipeline::rebuild_report(args)?;

@@ -14,6 +14,35 @@
 
 use serde::{Deserialize, Serialize};
 
+/// One evaluation rollout of a scenario from files (`actor network evaluate`), measured by
+/// RESCO's delay: `launcher benchmark` reads these lines.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetRolloutRecord {
+    pub scenario: String,
+    pub controller: String,
+    pub seed: u64,
+    /// RESCO's mean delay per vehicle, s: (Σ timeLoss + departDelay of the trips SUMO wrote +
+    /// Σ end − scheduled depart of the vehicles never inserted) ÷ `vehicles`.
+    pub delay_s: f64,
+    /// Vehicles counted: the route files' vehicles departing in the window.
+    pub vehicles: usize,
+    /// Trips that arrived within the window (throughput).
+    pub trips: usize,
+    /// Inserted, still on their way at the end.
+    pub unfinished: usize,
+    /// Scheduled inside the window, never inserted.
+    pub never_inserted: usize,
+    /// Means over the inserted vehicles, s.
+    pub trip_time_s: f64,
+    pub waiting_time_s: f64,
+    /// Mean over the window's seconds of the halting vehicles on the controlled incoming lanes.
+    pub queue: f64,
+    /// Mean over the window's seconds of the vehicles due to depart but not yet inserted.
+    pub waiting_to_enter: f64,
+    pub teleports: u64,
+    pub wall_s: f64,
+}
+
 /// One evaluation rollout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RolloutRecord {

@@ -334,3 +334,61 @@ fn safety_hand_built_t_junction_and_five_arms() {
         }
     }
 }
+
+fn resco_world(name: &str) -> std::sync::Arc<actor::netenv::NetWorld> {
+    let (timing, step) = actor::netenv::NetWorld::resco_timing(&resco::protocol(name).unwrap());
+    let install = SumoInstall::locate(None).unwrap();
+    actor::netenv::NetWorld::new(
+        name,
+        resco_scenario(name),
+        install,
+        integration_tests::config().sumo,
+        timing,
+        step,
+        -1,
+    )
+    .unwrap()
+}
+
+#[test]
+fn classical_controllers_run_a_resco_city_and_are_measured_by_rescos_delay() {
+    use actor::netenv::{Controller, rollout};
+    let world = resco_world("cologne1");
+    let scheduled = world.scenario.routes.scheduled.len();
+    let mut delays = Vec::new();
+    for controller in [Controller::FixedTime, Controller::MaxPressure, Controller::Greedy] {
+        let r = rollout(&world, controller, 3).unwrap();
+        assert_eq!(r.controller, controller.name());
+        // Every scheduled vehicle is counted: a trip SUMO wrote, or one never inserted.
+        assert_eq!(r.vehicles, scheduled, "{r:?}");
+        assert_eq!(r.trips + r.unfinished + r.never_inserted, scheduled);
+        assert!(r.trips > scheduled * 9 / 10, "{r:?}");
+        assert!(r.delay_s > 1.0 && r.delay_s < 200.0, "{r:?}");
+        assert!(r.queue > 0.0 && r.waiting_to_enter >= 0.0);
+        assert_eq!(r.teleports, 0, "no teleports with --time-to-teleport -1");
+        delays.push(r.delay_s);
+    }
+    // Both adaptive rules beat the net's own fixed program on this one-light city, as in RESCO's
+    // table (FIXED 56.5 s, MAXPRESSURE best 27.6 s, MAXWAVE 27.6 s).
+    assert!(delays[1] < delays[0] && delays[2] < delays[0], "fixed, max-pressure, greedy: {delays:?}");
+    // Same seed, same rollout.
+    let again = rollout(&world, Controller::MaxPressure, 3).unwrap();
+    let first = rollout(&world, Controller::MaxPressure, 3).unwrap();
+    assert_eq!((again.delay_s, again.queue), (first.delay_s, first.queue));
+}
+
+#[test]
+fn max_pressure_runs_a_hand_built_junction_and_a_bad_timing_is_refused() {
+    use actor::netenv::{Controller, NetWorld, rollout};
+    let dir = tempfile::tempdir().unwrap();
+    let tee = hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
+    let install = SumoInstall::locate(None).unwrap();
+    let sumo = integration_tests::config().sumo;
+    let world = NetWorld::new("tee", tee.clone(), install.clone(), sumo.clone(), grid_timing(), 10, -1).unwrap();
+    assert_eq!(world.lights[0].movements.len(), 9, "the T's nine lane-to-lane connections (netconvert's)");
+    assert!(world.lights[0].serves.iter().all(|s| s.iter().any(|&x| x)), "every phase serves a movement");
+    let r = rollout(&world, Controller::MaxPressure, 1).unwrap();
+    assert!(r.trips > 100, "{r:?}");
+    let e = NetWorld::new("tee", tee, install, sumo, grid_timing(), 0, -1).unwrap_err().to_string();
+    assert!(e.contains("decision step"), "{e}");
+}

@@ -41,6 +41,7 @@ pub mod var {
     pub const VEHICLE_LANE_POSITION: u8 = 0x56;
     pub const SIM_TIME: u8 = 0x66;
     pub const SIM_DEPARTED_NUMBER: u8 = 0x73;
+    pub const SIM_DEPARTED_IDS: u8 = 0x74;
     pub const SIM_STARTING_TELEPORT_NUMBER: u8 = 0x75;
     pub const SIM_ARRIVED_IDS: u8 = 0x7a;
     pub const SIM_MIN_EXPECTED_NUMBER: u8 = 0x7d;
@@ -134,6 +135,12 @@ impl Client {
         }
         self.scratch.typed_i32(0).typed_i32(0);
         self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
+        self.queue_subscribe_vehicle(id);
+    }
+
+    /// Queues a subscription to vehicle `id`'s lane, lane position and speed (a vehicle SUMO
+    /// inserted from a route file, say), reported with every step from the next one on.
+    pub fn queue_subscribe_vehicle(&mut self, id: &str) {
         self.scratch.f64(INVALID_DOUBLE).f64(INVALID_DOUBLE).string(id).u8(3);
         self.scratch.u8(var::VEHICLE_LANE_ID).u8(var::VEHICLE_LANE_POSITION).u8(var::VEHICLE_SPEED);
         self.queue(cmd::SUBSCRIBE_VEHICLE, Expect::Subscription(cmd::RESPONSE_SUBSCRIBE_VEHICLE));
@@ -142,7 +149,18 @@ impl Client {
     /// Subscribes to the simulation counters reported in [`SimulationCounts`] (sent at once;
     /// `pending` is counted by the backend, not read from SUMO).
     pub fn subscribe_simulation(&mut self) -> Result<(), TraciError> {
-        let variables = [
+        self.subscribe_simulation_variables(false)
+    }
+
+    /// [`Client::subscribe_simulation`] with the ids of the vehicles that departed in each step
+    /// as well ([`VehicleSink::departed`]): what a scenario whose route files insert vehicles
+    /// needs to subscribe to them. Replaces the simulation subscription.
+    pub fn subscribe_departures(&mut self) -> Result<(), TraciError> {
+        self.subscribe_simulation_variables(true)
+    }
+
+    fn subscribe_simulation_variables(&mut self, departed_ids: bool) -> Result<(), TraciError> {
+        let mut variables = vec![
             var::SIM_TIME,
             var::SIM_DEPARTED_NUMBER,
             var::SIM_ARRIVED_IDS,
@@ -150,6 +168,9 @@ impl Client {
             var::SIM_MIN_EXPECTED_NUMBER,
             var::SIM_COLLIDING_VEHICLES_NUMBER,
         ];
+        if departed_ids {
+            variables.push(var::SIM_DEPARTED_IDS);
+        }
         self.scratch.f64(0.0).f64(2_147_483_647.0).string("").u8(variables.len() as u8);
         for v in variables {
             self.scratch.u8(v);
@@ -378,7 +399,7 @@ fn read_subscription_block(
                 match variable {
                     var::SIM_TIME => counts.time = block.typed_f64()?,
                     var::SIM_DEPARTED_NUMBER => counts.departed = nonneg(block.typed_i32()?),
-                    var::SIM_ARRIVED_IDS => {
+                    var::SIM_ARRIVED_IDS | var::SIM_DEPARTED_IDS => {
                         let at = block.position();
                         let found = block.u8()?;
                         if found != ty::STRINGLIST {
@@ -386,9 +407,16 @@ fn read_subscription_block(
                         }
                         let n = block.count(4)?;
                         for _ in 0..n {
-                            sink.arrived(block.string()?);
+                            let id = block.string()?;
+                            if variable == var::SIM_ARRIVED_IDS {
+                                sink.arrived(id);
+                            } else {
+                                sink.departed(id);
+                            }
                         }
-                        counts.arrived = n as u32;
+                        if variable == var::SIM_ARRIVED_IDS {
+                            counts.arrived = n as u32;
+                        }
                     }
                     var::SIM_STARTING_TELEPORT_NUMBER => counts.teleports = nonneg(block.typed_i32()?),
                     var::SIM_MIN_EXPECTED_NUMBER => counts.min_expected = nonneg(block.typed_i32()?),

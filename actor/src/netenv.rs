@@ -1,0 +1,449 @@
+//! The environment of a scenario from files ([`crate::network_scenario`]): SUMO inserts the
+//! route files' vehicles itself, the actor subscribes to each one as it departs (lane, position,
+//! speed: what the grid's environment reads too), and the controlled lights run
+//! [`Signal<usize>`]s over their programs' green phases. One [`NetEnv::step`] is one simulated
+//! second; a controller decides every `decision_step_s`.
+//!
+//! **Movements.** A light's movement is one incoming lane → outgoing lane that one of its links
+//! carries; phase p serves movement m when some link of m is green in p. Every measure is per
+//! lane, from the vehicles on it and their distance to its end: the queue (halting, speed below
+//! 0.1 m/s), the approaching vehicles (moving), both within a distance of the stop line.
+//!
+//! **Classical controllers** ([`Controller`]), under the same timing as any learned policy:
+//! - `fixed-time`: the net's own programs, untouched (RESCO's FIXED);
+//! - `max-pressure`: the phase whose served movements have the largest Σ (queue on the incoming
+//!   lane − queue on the outgoing lane), queues within 200 m (RESCO's MAXPRESSURE);
+//! - `greedy`: the phase whose served movements have the most vehicles queued or approaching on
+//!   their incoming lanes within 50 m (RESCO's MAXWAVE).
+//!
+//! A vehicle is seen from the step after the one it departed in (its subscription goes with the
+//! next step), so a vehicle in its first second on its first lane is not counted.
+
+use crate::config::{SignalConfig, SumoConfig};
+use crate::delay::{read_tripinfo, resco_delay};
+use crate::install::SumoInstall;
+use crate::netfile::LaneId;
+use crate::network_scenario::NetworkScenario;
+use crate::signal::{PhaseTable, Signal};
+use crate::sim::{SimError, Simulation, TraciSimulation, VehicleSink};
+use plumbing::events::NetRolloutRecord;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Halting: slower than this, m/s (SUMO's own threshold for a halting vehicle).
+pub const HALTING_SPEED: f64 = 0.1;
+/// RESCO's detection ranges: 200 m for max-pressure's queues, 50 m for greedy's wave.
+pub const PRESSURE_RANGE_M: f64 = 200.0;
+pub const WAVE_RANGE_M: f64 = 50.0;
+
+#[derive(Debug, thiserror::Error)]
+pub enum NetEnvError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Tripinfo(#[from] crate::delay::TripinfoError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// One incoming lane → outgoing lane of a light.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Movement {
+    pub from_lane: LaneId,
+    pub to_lane: LaneId,
+}
+
+/// What one controlled light is to its controllers.
+#[derive(Debug, Clone)]
+pub struct LightLayout {
+    pub id: String,
+    pub movements: Vec<Movement>,
+    /// `serves[p][m]`: phase p gives movement m green.
+    pub serves: Vec<Vec<bool>>,
+    pub table: PhaseTable,
+    /// The net's index of each phase in the light's program.
+    pub net_phases: Vec<usize>,
+}
+
+impl LightLayout {
+    fn new(scenario: &NetworkScenario, j: usize) -> Self {
+        let light = &scenario.net.lights[scenario.controlled[j]];
+        let table = scenario.phase_table(j);
+        let mut movements: Vec<Movement> = Vec::new();
+        let mut links_of: Vec<Vec<usize>> = Vec::new();
+        for (k, connections) in light.links.iter().enumerate() {
+            for c in connections {
+                let (Some(from_lane), Some(to_lane)) = (c.from_lane, c.to_lane) else { continue };
+                let m = Movement { from_lane, to_lane };
+                match movements.iter().position(|x| *x == m) {
+                    Some(i) => links_of[i].push(k),
+                    None => {
+                        movements.push(m);
+                        links_of.push(vec![k]);
+                    }
+                }
+            }
+        }
+        let serves = table.green.iter().map(|g| links_of.iter().map(|ks| ks.iter().any(|&k| g[k])).collect()).collect();
+        Self { id: light.id.clone(), movements, serves, table, net_phases: scenario.green_phases[j].clone() }
+    }
+}
+
+/// A scenario ready to run: the files, SUMO, the timing and each controlled light's layout.
+#[derive(Debug, Clone)]
+pub struct NetWorld {
+    pub name: String,
+    pub scenario: NetworkScenario,
+    pub install: SumoInstall,
+    /// Timeouts and extra options for SUMO (`time_to_teleport_s` is not used: see
+    /// `time_to_teleport`).
+    pub sumo: SumoConfig,
+    pub timing: SignalConfig,
+    /// Seconds between two decisions.
+    pub decision_step_s: u32,
+    /// SUMO's `--time-to-teleport` (RESCO: −1, never).
+    pub time_to_teleport: i64,
+    pub lights: Vec<LightLayout>,
+}
+
+impl NetWorld {
+    pub fn new(
+        name: &str,
+        scenario: NetworkScenario,
+        install: SumoInstall,
+        sumo: SumoConfig,
+        timing: SignalConfig,
+        decision_step_s: u32,
+        time_to_teleport: i64,
+    ) -> Result<Arc<Self>, NetEnvError> {
+        if decision_step_s == 0 {
+            return Err(NetEnvError::Invalid("the decision step must be at least 1 s".into()));
+        }
+        if timing.yellow_s + timing.all_red_s == 0 {
+            return Err(NetEnvError::Invalid("signal.yellow_s + signal.all_red_s must be at least 1 s".into()));
+        }
+        let lights = (0..scenario.controlled.len()).map(|j| LightLayout::new(&scenario, j)).collect();
+        Ok(Arc::new(Self {
+            name: name.to_owned(),
+            scenario,
+            install,
+            sumo,
+            timing,
+            decision_step_s,
+            time_to_teleport,
+            lights,
+        }))
+    }
+
+    /// RESCO's timing for a scenario: its yellow, no all-red, its decision step, and a minimum
+    /// green of the step less the yellow, so a light decides every step as in RESCO.
+    pub fn resco_timing(protocol: &crate::resco::Protocol) -> (SignalConfig, u32) {
+        let timing = SignalConfig {
+            yellow_s: protocol.yellow,
+            all_red_s: 0,
+            min_green_s: protocol.step.saturating_sub(protocol.yellow),
+            ..SignalConfig::default()
+        };
+        (timing, protocol.step)
+    }
+}
+
+/// The vehicles on every lane after a step: (distance to the lane's end, speed).
+#[derive(Debug, Clone, Default)]
+pub struct Lanes {
+    on: Vec<Vec<(f64, f64)>>,
+}
+
+impl Lanes {
+    pub fn vehicles(&self, lane: LaneId) -> &[(f64, f64)] {
+        &self.on[lane]
+    }
+
+    /// Halting vehicles within `range` metres of the lane's end.
+    pub fn queue(&self, lane: LaneId, range: f64) -> usize {
+        self.on[lane].iter().filter(|&&(d, v)| d <= range && v < HALTING_SPEED).count()
+    }
+
+    /// Moving vehicles within `range` metres of the lane's end.
+    pub fn approaching(&self, lane: LaneId, range: f64) -> usize {
+        self.on[lane].iter().filter(|&&(d, v)| d <= range && v >= HALTING_SPEED).count()
+    }
+}
+
+/// What the step's samples go into.
+struct Collector<'a> {
+    scenario: &'a NetworkScenario,
+    lanes: &'a mut Lanes,
+    departed: &'a mut Vec<String>,
+}
+
+impl VehicleSink for Collector<'_> {
+    fn vehicle(&mut self, _id: &str, lane: &str, position: f64, speed: f64) {
+        if let Some(k) = self.scenario.net.lane(lane) {
+            let length = self.scenario.net.lanes[k].length;
+            self.lanes.on[k].push(((length - position).max(0.0), speed));
+        }
+    }
+
+    fn arrived(&mut self, _id: &str) {}
+
+    fn departed(&mut self, id: &str) {
+        self.departed.push(id.to_owned());
+    }
+}
+
+/// Totals over an episode, beside the tripinfo.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Totals {
+    pub steps: u64,
+    pub teleports: u64,
+    pub arrived: u64,
+    /// Σ over steps of the halting vehicles on the controlled lights' incoming lanes.
+    pub queue_sum: f64,
+    /// Σ over steps of the vehicles waiting to enter: scheduled by the route files at or before
+    /// the step's time (vehicles and trips; flows are not counted) and not yet departed.
+    pub waiting_to_enter_sum: f64,
+}
+
+/// One episode of a [`NetWorld`].
+pub struct NetEnv {
+    world: Arc<NetWorld>,
+    sim: TraciSimulation,
+    /// Empty when the net's programs run (`fixed-time`).
+    signals: Vec<Signal<usize>>,
+    lanes: Lanes,
+    departed: Vec<String>,
+    /// The route files' departures in the window, sorted, and how many are due so far.
+    schedule: Vec<f64>,
+    due: usize,
+    /// Vehicles departed so far.
+    departed_total: u64,
+    time: f64,
+    totals: Totals,
+    incoming: Vec<LaneId>,
+}
+
+impl NetEnv {
+    /// Starts SUMO on the scenario's window with `seed`. With `control`, the controlled lights
+    /// start in their first green phase and follow [`NetEnv::step`]'s decisions; without, they
+    /// run the net's programs. `tripinfo`: where SUMO writes its tripinfo (unfinished included).
+    pub fn start(world: Arc<NetWorld>, seed: u64, control: bool, tripinfo: Option<&Path>) -> Result<Self, NetEnvError> {
+        let files = &world.scenario.files;
+        let mut args: Vec<String> = vec!["--net-file".into(), files.net.display().to_string()];
+        args.extend(world.scenario.sumo_args());
+        args.extend(
+            [
+                "--seed",
+                &seed.to_string(),
+                "--step-length",
+                "1",
+                "--time-to-teleport",
+                &world.time_to_teleport.to_string(),
+                "--no-step-log",
+                "true",
+                "--no-warnings",
+                "true",
+                "--duration-log.disable",
+                "true",
+            ]
+            .map(String::from),
+        );
+        if let Some(path) = tripinfo {
+            args.extend(
+                ["--tripinfo-output", &path.display().to_string(), "--tripinfo-output.write-unfinished", "true"]
+                    .map(String::from),
+            );
+        }
+        args.extend(world.sumo.extra_args.iter().cloned());
+        let mut sim = TraciSimulation::launch(&world.install, &world.install.sumo(), args, &world.sumo)?;
+        sim.client().subscribe_departures().map_err(|e| SimError::Traci(sim.explain(e)))?;
+        let signals = if control {
+            world.lights.iter().map(|l| Signal::new(l.table.clone(), world.timing.clone(), 0)).collect()
+        } else {
+            Vec::new()
+        };
+        let mut incoming: Vec<LaneId> =
+            world.lights.iter().flat_map(|l| l.movements.iter().map(|m| m.from_lane)).collect();
+        incoming.sort_unstable();
+        incoming.dedup();
+        let lanes = Lanes { on: vec![Vec::new(); world.scenario.net.lanes.len()] };
+        let time = f64::from(files.begin_s);
+        let mut schedule: Vec<f64> = world.scenario.routes.scheduled.iter().map(|(_, d)| *d).collect();
+        schedule.sort_by(f64::total_cmp);
+        Ok(Self {
+            world,
+            sim,
+            signals,
+            lanes,
+            departed: Vec::new(),
+            schedule,
+            due: 0,
+            departed_total: 0,
+            time,
+            totals: Totals::default(),
+            incoming,
+        })
+    }
+
+    pub fn world(&self) -> &Arc<NetWorld> {
+        &self.world
+    }
+
+    pub fn lanes(&self) -> &Lanes {
+        &self.lanes
+    }
+
+    pub fn signals(&self) -> &[Signal<usize>] {
+        &self.signals
+    }
+
+    /// Simulated time after the last step, s.
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    pub fn totals(&self) -> Totals {
+        self.totals
+    }
+
+    /// Whether the window is over.
+    pub fn done(&self) -> bool {
+        self.time >= f64::from(self.world.scenario.files.end_s)
+    }
+
+    /// One simulated second: applies `decisions` (a green phase per controlled light, or none)
+    /// where a light can act, sets the lights' states and steps SUMO.
+    pub fn step(&mut self, decisions: &[Option<usize>]) -> Result<(), NetEnvError> {
+        for (j, signal) in self.signals.iter_mut().enumerate() {
+            if let Some(p) = decisions.get(j).copied().flatten()
+                && p < self.world.lights[j].table.phase_count()
+            {
+                signal.decide(p);
+            }
+            self.sim.set_signal_state(&self.world.lights[j].id, &signal.state())?;
+        }
+        for id in self.departed.drain(..) {
+            self.sim.client().queue_subscribe_vehicle(&id);
+        }
+        for lane in &mut self.lanes.on {
+            lane.clear();
+        }
+        let mut collector =
+            Collector { scenario: &self.world.scenario, lanes: &mut self.lanes, departed: &mut self.departed };
+        let counts = self.sim.step(&mut collector)?;
+        for signal in &mut self.signals {
+            signal.advance();
+        }
+        self.time = counts.time;
+        self.departed_total += u64::from(counts.departed);
+        while self.due < self.schedule.len() && self.schedule[self.due] <= self.time {
+            self.due += 1;
+        }
+        self.totals.steps += 1;
+        self.totals.teleports += u64::from(counts.teleports);
+        self.totals.arrived += u64::from(counts.arrived);
+        self.totals.queue_sum +=
+            self.incoming.iter().map(|&l| self.lanes.queue(l, f64::INFINITY)).sum::<usize>() as f64;
+        self.totals.waiting_to_enter_sum += (self.due as u64).saturating_sub(self.departed_total) as f64;
+        Ok(())
+    }
+
+    pub fn close(self) -> Result<Totals, NetEnvError> {
+        Box::new(self.sim).close()?;
+        Ok(self.totals)
+    }
+}
+
+/// A classical controller on any network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Controller {
+    /// The net's own signal programs (RESCO's FIXED).
+    FixedTime,
+    /// The phase with the largest Σ (incoming − outgoing queue) over its movements.
+    MaxPressure,
+    /// The phase with the most vehicles queued or approaching within 50 m.
+    Greedy,
+}
+
+impl Controller {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::FixedTime => "fixed-time",
+            Self::MaxPressure => "max-pressure",
+            Self::Greedy => "greedy",
+        }
+    }
+
+    /// Each controlled light's phase now, or `None` for the programs.
+    pub fn decide(self, env: &NetEnv, decisions: &mut [Option<usize>]) {
+        let world = env.world();
+        for (j, layout) in world.lights.iter().enumerate() {
+            decisions[j] = match self {
+                Self::FixedTime => None,
+                Self::MaxPressure => best_phase(layout, |m| {
+                    env.lanes.queue(m.from_lane, PRESSURE_RANGE_M) as f64
+                        - env.lanes.queue(m.to_lane, PRESSURE_RANGE_M) as f64
+                }),
+                Self::Greedy => best_phase(layout, |m| {
+                    (env.lanes.queue(m.from_lane, WAVE_RANGE_M) + env.lanes.approaching(m.from_lane, WAVE_RANGE_M))
+                        as f64
+                }),
+            };
+        }
+    }
+}
+
+/// The phase with the largest Σ of `score` over its served movements (the first on a tie).
+fn best_phase(layout: &LightLayout, score: impl Fn(&Movement) -> f64) -> Option<usize> {
+    let scores: Vec<f64> = layout.movements.iter().map(&score).collect();
+    let mut best: Option<(usize, f64)> = None;
+    for (p, serves) in layout.serves.iter().enumerate() {
+        let total: f64 = serves.iter().zip(&scores).filter(|(s, _)| **s).map(|(_, x)| x).sum();
+        if best.is_none_or(|(_, b)| total > b) {
+            best = Some((p, total));
+        }
+    }
+    best.map(|(p, _)| p)
+}
+
+/// Runs `controller` over the whole window with `seed` and measures it by RESCO's delay.
+pub fn rollout(world: &Arc<NetWorld>, controller: Controller, seed: u64) -> Result<NetRolloutRecord, NetEnvError> {
+    let started = Instant::now();
+    let dir = tempfile::tempdir().map_err(|e| NetEnvError::Invalid(format!("a temporary folder: {e}")))?;
+    let tripinfo: PathBuf = dir.path().join("tripinfo.xml");
+    let control = controller != Controller::FixedTime;
+    let mut env = NetEnv::start(world.clone(), seed, control, Some(&tripinfo))?;
+    let mut decisions = vec![None; world.lights.len()];
+    let begin = f64::from(world.scenario.files.begin_s);
+    while !env.done() {
+        let elapsed = (env.time() - begin).round() as u64;
+        decisions.iter_mut().for_each(|d| *d = None);
+        if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
+            controller.decide(&env, &mut decisions);
+        }
+        env.step(&decisions)?;
+    }
+    let totals = env.close()?;
+    let trips = read_tripinfo(&tripinfo)?;
+    let delay = resco_delay(&trips, &world.scenario.routes.scheduled, f64::from(world.scenario.files.end_s));
+    let steps = totals.steps.max(1) as f64;
+    Ok(NetRolloutRecord {
+        scenario: world.name.clone(),
+        controller: controller.name().to_owned(),
+        seed,
+        delay_s: delay.delay_s,
+        vehicles: delay.vehicles,
+        trips: delay.trips,
+        unfinished: delay.unfinished,
+        never_inserted: delay.never_inserted,
+        trip_time_s: delay.trip_time_s,
+        waiting_time_s: delay.waiting_time_s,
+        queue: totals.queue_sum / steps,
+        waiting_to_enter: totals.waiting_to_enter_sum / steps,
+        teleports: totals.teleports,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,423 @@
+//! `launcher benchmark --suite resco`: the classical controllers on RESCO's scenarios, measured
+//! by RESCO's delay over ≥ 10 SUMO seeds each, beside RESCO's published figures.
+//!
+//! Each rollout is one `actor network evaluate --seeds S` process; its JSON line
+//! ([`NetRolloutRecord`]) is appended to `DIR/runs/<scenario>.<controller>.jsonl` as soon as it
+//! ends, so Ctrl-C loses at most the rollouts running then and the same command resumes. Then
+//! `DIR/results.csv` (every rollout) and `DIR/report.md` (per scenario: ours with 95 % intervals
+//! and the worst seed, RESCO's published best episode and last-10 mean, the calibration of our
+//! fixed-time and max-pressure against RESCO's FIXED and MAXPRESSURE) are written from the runs.
+//!
+//! The learned controllers on these networks are not part of this command yet.
+
+use crate::evaluation::mean_ci;
+use plumbing::events::NetRolloutRecord;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// RESCO's published per-scenario figures (see its header for the source).
+const PUBLISHED: &str = include_str!("../../configs/resco/published-delays.csv");
+
+/// The suite's scenarios, in RESCO's order.
+pub const RESCO: [&str; 8] =
+    ["grid4x4", "arterial4x4", "cologne1", "cologne3", "cologne8", "ingolstadt1", "ingolstadt7", "ingolstadt21"];
+
+/// The classical controllers, as `actor network evaluate --controller` names them.
+pub const CLASSICAL: [&str; 3] = ["fixed-time", "max-pressure", "greedy"];
+
+/// Where two of ours and RESCO's are called different, relative.
+const CALIBRATION_TOLERANCE: f64 = 0.15;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchmarkArgs {
+    /// The suite: `resco` (its eight scenarios).
+    #[arg(long, default_value = "resco")]
+    pub suite: String,
+    /// A subset of the suite's scenarios, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub scenarios: Vec<String>,
+    /// Controllers, comma-separated (fixed-time, max-pressure, greedy).
+    #[arg(long, value_delimiter = ',', default_value = "fixed-time,max-pressure,greedy")]
+    pub controllers: Vec<String>,
+    /// SUMO seeds per scenario and controller: 1..=N.
+    #[arg(long, default_value_t = 10)]
+    pub seeds: u64,
+    /// Output folder (resumable).
+    #[arg(long, default_value = "results/resco")]
+    pub out: PathBuf,
+    /// Rollouts run at once.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Where the `actor` binary is (default: beside this one).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BenchmarkError {
+    #[error("unknown suite `{0}` (known: resco)")]
+    Suite(String),
+    #[error("`{0}` is not a scenario of the RESCO suite (known: {known})", known = RESCO.join(", "))]
+    Scenario(String),
+    #[error("unknown controller `{0}` (known: {known})", known = CLASSICAL.join(", "))]
+    Controller(String),
+    #[error("--seeds and --jobs must be at least 1")]
+    Counts,
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}, line {line}: {message}")]
+    Record { path: PathBuf, line: usize, message: String },
+    #[error("actor network evaluate on {scenario}, {controller}, seed {seed} failed: {message}")]
+    Rollout { scenario: String, controller: String, seed: u64, message: String },
+    #[error("stopped by a signal; run the same command again to resume")]
+    Stopped,
+    #[error("{0}")]
+    Published(String),
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BenchmarkError + '_ {
+    move |source| BenchmarkError::Io { path: path.to_owned(), source }
+}
+
+/// Runs what is missing, then writes the CSV and the report; returns the report's path.
+pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, BenchmarkError> {
+    if args.suite != "resco" {
+        return Err(BenchmarkError::Suite(args.suite));
+    }
+    if args.seeds == 0 || args.jobs == 0 {
+        return Err(BenchmarkError::Counts);
+    }
+    let scenarios: Vec<String> =
+        if args.scenarios.is_empty() { RESCO.iter().map(|s| s.to_string()).collect() } else { args.scenarios.clone() };
+    if let Some(bad) = scenarios.iter().find(|s| !RESCO.contains(&s.as_str())) {
+        return Err(BenchmarkError::Scenario(bad.clone()));
+    }
+    if let Some(bad) = args.controllers.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
+        return Err(BenchmarkError::Controller(bad.clone()));
+    }
+    let bin_dir = match &args.bin_dir {
+        Some(dir) => dir.clone(),
+        None => std::env::current_exe()
+            .ok()
+            .and_then(|p| p.parent().map(Path::to_path_buf))
+            .unwrap_or_else(|| PathBuf::from(".")),
+    };
+    let runs = args.out.join("runs");
+    std::fs::create_dir_all(&runs).map_err(io(&runs))?;
+    // Every (scenario, controller, seed) not yet recorded.
+    let mut todo = Vec::new();
+    for scenario in &scenarios {
+        for controller in &args.controllers {
+            let file = runs.join(format!("{scenario}.{controller}.jsonl"));
+            let done: Vec<u64> = read_records(&file)?.iter().map(|r| r.seed).collect();
+            for seed in (1..=args.seeds).filter(|s| !done.contains(s)) {
+                todo.push((scenario.clone(), controller.clone(), seed, file.clone()));
+            }
+        }
+    }
+    eprintln!("[benchmark] {} rollouts to run into {}", todo.len(), runs.display());
+    let queue = std::sync::Mutex::new(todo.into_iter());
+    let failure: std::sync::Mutex<Option<BenchmarkError>> = std::sync::Mutex::new(None);
+    let append = std::sync::Mutex::new(());
+    std::thread::scope(|scope| {
+        for _ in 0..args.jobs {
+            scope.spawn(|| {
+                loop {
+                    if stop.load(Ordering::SeqCst) || failure.lock().expect("not poisoned").is_some() {
+                        return;
+                    }
+                    let Some((scenario, controller, seed, file)) = queue.lock().expect("not poisoned").next() else {
+                        return;
+                    };
+                    match rollout(&bin_dir, &scenario, &controller, seed) {
+                        Ok(line) => {
+                            let _guard = append.lock().expect("not poisoned");
+                            let written = std::fs::OpenOptions::new()
+                                .create(true)
+                                .append(true)
+                                .open(&file)
+                                .and_then(|mut f| writeln!(f, "{line}"));
+                            if let Err(e) = written {
+                                *failure.lock().expect("not poisoned") = Some(io(&file)(e));
+                            }
+                            eprintln!("[benchmark] {scenario} {controller} seed {seed} done");
+                        }
+                        Err(_) if stop.load(Ordering::SeqCst) => return,
+                        Err(e) => {
+                            *failure.lock().expect("not poisoned") = Some(e);
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().expect("not poisoned") {
+        return Err(e);
+    }
+    if stop.load(Ordering::SeqCst) {
+        return Err(BenchmarkError::Stopped);
+    }
+    let mut records = Vec::new();
+    for scenario in &scenarios {
+        for controller in &args.controllers {
+            let mut r = read_records(&runs.join(format!("{scenario}.{controller}.jsonl")))?;
+            r.retain(|r| r.seed <= args.seeds);
+            r.sort_by_key(|r| r.seed);
+            records.extend(r);
+        }
+    }
+    write_csv(&args.out.join("results.csv"), &records)?;
+    let report = args.out.join("report.md");
+    let text = report_markdown(&scenarios, &args.controllers, &records, &published()?);
+    std::fs::write(&report, text).map_err(io(&report))?;
+    Ok(report)
+}
+
+/// One rollout through the actor binary; its JSON line.
+fn rollout(bin_dir: &Path, scenario: &str, controller: &str, seed: u64) -> Result<String, BenchmarkError> {
+    let fail = |message: String| BenchmarkError::Rollout {
+        scenario: scenario.to_owned(),
+        controller: controller.to_owned(),
+        seed,
+        message,
+    };
+    let actor = bin_dir.join("actor");
+    let out = Command::new(&actor)
+        .args(["network", "evaluate", "--resco", scenario, "--controller", controller, "--seeds", &seed.to_string()])
+        .output()
+        .map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().find(|l| l.starts_with('{')).map(str::to_owned);
+    match (out.status.success(), line) {
+        (true, Some(line)) => {
+            serde_json::from_str::<NetRolloutRecord>(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
+            Ok(line)
+        }
+        _ => {
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            Err(fail(format!("{}: {}", out.status, stderr.lines().last().unwrap_or("(no output)"))))
+        }
+    }
+}
+
+/// The records of one runs file (none when it does not exist yet).
+pub fn read_records(path: &Path) -> Result<Vec<NetRolloutRecord>, BenchmarkError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(path)(e)),
+    };
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| {
+            serde_json::from_str(l).map_err(|e| BenchmarkError::Record {
+                path: path.to_owned(),
+                line: k + 1,
+                message: e.to_string(),
+            })
+        })
+        .collect()
+}
+
+fn write_csv(path: &Path, records: &[NetRolloutRecord]) -> Result<(), BenchmarkError> {
+    let mut w =
+        csv::Writer::from_path(path).map_err(|e| BenchmarkError::Io { path: path.to_owned(), source: e.into() })?;
+    for r in records {
+        w.serialize(r).map_err(|e| BenchmarkError::Io { path: path.to_owned(), source: e.into() })?;
+    }
+    w.flush().map_err(io(path))
+}
+
+/// One published row: (best episode, last-10 mean, episodes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Published {
+    pub best: f64,
+    pub last10: f64,
+    pub episodes: u32,
+}
+
+/// scenario → agent → figures.
+pub fn published() -> Result<BTreeMap<String, BTreeMap<String, Published>>, BenchmarkError> {
+    let mut out: BTreeMap<String, BTreeMap<String, Published>> = BTreeMap::new();
+    for (k, line) in PUBLISHED.lines().enumerate().filter(|(_, l)| !l.starts_with('#')).skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = || BenchmarkError::Published(format!("configs/resco/published-delays.csv line {}: {line}", k + 1));
+        if f.len() != 6 {
+            return Err(bad());
+        }
+        let number = |s: &str| s.parse::<f64>().map_err(|_| bad());
+        out.entry(f[0].to_owned()).or_default().insert(
+            f[1].to_owned(),
+            Published { best: number(f[3])?, last10: number(f[4])?, episodes: f[2].parse().map_err(|_| bad())? },
+        );
+    }
+    Ok(out)
+}
+
+/// The report: per scenario our controllers and RESCO's, then the calibration.
+pub fn report_markdown(
+    scenarios: &[String],
+    controllers: &[String],
+    records: &[NetRolloutRecord],
+    published: &BTreeMap<String, BTreeMap<String, Published>>,
+) -> String {
+    let mut md = String::new();
+    md += "# RESCO benchmark: classical controllers\n\n";
+    md += "RESCO's delay (s per vehicle: timeLoss + departDelay of every trip, unfinished ones \
+           included, plus end − scheduled depart of every vehicle never inserted), over the whole \
+           window of each scenario, `--time-to-teleport -1`, SUMO's seed 1..N. Ours: mean ± 95 % \
+           interval (Student's t) over the seeds, and the worst seed. RESCO's: best episode and the \
+           mean of the last 10 (Ault & Sharon 2021, SUMO 1.9; `configs/resco/published-delays.csv`). \
+           Published MAXWAVE is RESCO's greedy, FIXED its fixed time.\n\n";
+    let ours = |scenario: &str, controller: &str| -> Vec<&NetRolloutRecord> {
+        records.iter().filter(|r| r.scenario == scenario && r.controller == controller).collect()
+    };
+    let mut calibration = Vec::new();
+    for scenario in scenarios {
+        md += &format!("## {scenario}\n\n");
+        md += "| controller | delay (s) | worst seed | trips | never inserted | queue | teleports | seeds |\n";
+        md += "|---|---:|---:|---:|---:|---:|---:|---:|\n";
+        let mut best: Option<(f64, &str)> = None;
+        for controller in controllers {
+            let rs = ours(scenario, controller);
+            if rs.is_empty() {
+                continue;
+            }
+            let delay = mean_ci(&rs.iter().map(|r| r.delay_s).collect::<Vec<_>>());
+            let worst = rs.iter().map(|r| r.delay_s).fold(f64::MIN, f64::max);
+            let mean = |f: fn(&NetRolloutRecord) -> f64| rs.iter().map(|r| f(r)).sum::<f64>() / rs.len() as f64;
+            md += &format!(
+                "| {controller} | {:.2} ± {:.2} | {worst:.2} | {:.0} | {:.1} | {:.1} | {:.1} | {} |\n",
+                delay.mean,
+                delay.half_width,
+                mean(|r| r.trips as f64),
+                mean(|r| r.never_inserted as f64),
+                mean(|r| r.queue),
+                mean(|r| r.teleports as f64),
+                rs.len()
+            );
+            if best.is_none_or(|(b, _)| delay.mean < b) {
+                best = Some((delay.mean, controller));
+            }
+            let theirs = match controller.as_str() {
+                "fixed-time" => "FIXED",
+                "max-pressure" => "MAXPRESSURE",
+                "greedy" => "MAXWAVE",
+                _ => continue,
+            };
+            if let Some(p) = published.get(scenario).and_then(|a| a.get(theirs)) {
+                calibration.push((scenario.clone(), controller.clone(), theirs, delay.mean, *p));
+            }
+        }
+        if let Some(agents) = published.get(scenario) {
+            md += "\n| RESCO agent | best episode (s) | last-10 mean (s) | episodes |\n|---|---:|---:|---:|\n";
+            for (agent, p) in agents {
+                md += &format!("| {agent} | {:.2} | {:.2} | {} |\n", p.best, p.last10, p.episodes);
+            }
+            let lowest = agents.iter().min_by(|a, b| a.1.last10.total_cmp(&b.1.last10));
+            if let (Some((ours_best, who)), Some((agent, p))) = (best, lowest) {
+                let verdict = if ours_best <= p.last10 { "at or below" } else { "above" };
+                md += &format!(
+                    "\nOur best classical controller here is {who} ({ours_best:.2} s), {verdict} the lowest published \
+                     last-10 mean ({agent}, {:.2} s).\n",
+                    p.last10
+                );
+            }
+        }
+        md += "\n";
+    }
+    if !calibration.is_empty() {
+        md += "## Calibration against RESCO's own runs of the same rules\n\n";
+        md += "| scenario | ours | RESCO | ours (s) | RESCO last-10 (s) | RESCO best (s) | difference |\n|---|---|---|---:|---:|---:|---:|\n";
+        for (scenario, controller, theirs, mean, p) in &calibration {
+            let rel = (mean - p.last10) / p.last10;
+            let flag = if rel.abs() > CALIBRATION_TOLERANCE { " **(> 15 %)**" } else { "" };
+            md += &format!(
+                "| {scenario} | {controller} | {theirs} | {mean:.2} | {:.2} | {:.2} | {:+.1} %{flag} |\n",
+                p.last10,
+                p.best,
+                100.0 * rel
+            );
+        }
+        md += "\n";
+    }
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(scenario: &str, controller: &str, seed: u64, delay_s: f64) -> NetRolloutRecord {
+        NetRolloutRecord {
+            scenario: scenario.into(),
+            controller: controller.into(),
+            seed,
+            delay_s,
+            vehicles: 100,
+            trips: 90,
+            unfinished: 8,
+            never_inserted: 2,
+            trip_time_s: 60.0,
+            waiting_time_s: 20.0,
+            queue: 5.0,
+            waiting_to_enter: 1.0,
+            teleports: 0,
+            wall_s: 1.0,
+        }
+    }
+
+    #[test]
+    fn the_published_table_has_every_scenario() {
+        let p = published().unwrap();
+        for s in RESCO {
+            assert!(p.contains_key(s), "{s}");
+        }
+        assert_eq!(p["ingolstadt7"]["IPPO"], Published { best: 31.68, last10: 32.45, episodes: 1400 });
+    }
+
+    #[test]
+    fn the_report_sets_ours_beside_rescos_and_flags_calibration_gaps() {
+        let records = vec![
+            record("cologne1", "fixed-time", 1, 42.0),
+            record("cologne1", "fixed-time", 2, 44.0),
+            record("cologne1", "greedy", 1, 17.0),
+            record("cologne1", "greedy", 2, 19.0),
+        ];
+        let md = report_markdown(
+            &["cologne1".into()],
+            &["fixed-time".into(), "greedy".into()],
+            &records,
+            &published().unwrap(),
+        );
+        assert!(md.contains("| fixed-time | 43.00 ± 12.71 | 44.00 | 90 | 2.0 | 5.0 | 0.0 | 2 |"), "{md}");
+        assert!(md.contains("| MAXWAVE | 25.83 | 27.59 | 30 |"), "{md}");
+        assert!(
+            md.contains("greedy (18.00 s), at or below the lowest published last-10 mean (MAXWAVE, 27.59 s)"),
+            "{md}"
+        );
+        // 43.00 against FIXED's 56.53: −23.9 %, flagged.
+        assert!(
+            md.contains("| cologne1 | fixed-time | FIXED | 43.00 | 56.53 | 54.56 | -23.9 % **(> 15 %)** |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn runs_files_resume_by_seed_and_name_a_bad_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.jsonl");
+        assert!(read_records(&path).unwrap().is_empty());
+        let line = serde_json::to_string(&record("cologne1", "greedy", 3, 17.0)).unwrap();
+        std::fs::write(&path, format!("{line}\nnot json\n")).unwrap();
+        let e = read_records(&path).unwrap_err().to_string();
+        assert!(e.contains("x.jsonl, line 2"), "{e}");
+        std::fs::write(&path, format!("{line}\n")).unwrap();
+        assert_eq!(read_records(&path).unwrap()[0].seed, 3);
+    }
+}
