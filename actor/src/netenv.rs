@@ -7,14 +7,16 @@
 //! **Movements.** A light's movement is one incoming lane → outgoing lane that one of its links
 //! carries; phase p serves movement m when some link of m is green in p. Every measure is per
 //! lane, from the vehicles on it and their distance to its end: the queue (halting, speed below
-//! 0.1 m/s), the approaching vehicles (moving), both within a distance of the stop line.
+//! 0.1 m/s), the approaching vehicles (moving), both within a distance of the stop line. An
+//! incoming lane shorter than that distance is extended upstream through junctions no light
+//! controls ([`approach`]), so a queue that spilled back past it still counts.
 //!
 //! **Classical controllers** ([`Controller`]), under the same timing as any learned policy:
 //! - `fixed-time`: the net's own programs, untouched (RESCO's FIXED);
 //! - `max-pressure`: the phase whose served movements have the largest Σ (queue on the incoming
-//!   lane − queue on the outgoing lane), queues within 200 m (RESCO's MAXPRESSURE);
+//!   approach − queue on the outgoing lane), queues within 200 m (RESCO's MAXPRESSURE);
 //! - `greedy`: the phase whose served movements have the most vehicles queued or approaching on
-//!   their incoming lanes within 50 m (RESCO's MAXWAVE).
+//!   their incoming approaches within 50 m (RESCO's MAXWAVE).
 //!
 //! A vehicle is seen from the step after the one it departed in (its subscription goes with the
 //! next step), so a vehicle in its first second on its first lane is not counted.
@@ -65,6 +67,9 @@ pub struct LightLayout {
     pub table: PhaseTable,
     /// The net's index of each phase in the light's program.
     pub net_phases: Vec<usize>,
+    /// Per movement, its incoming lane's approach within max-pressure's and greedy's ranges.
+    pub pressure_approach: Vec<Vec<(LaneId, f64)>>,
+    pub wave_approach: Vec<Vec<(LaneId, f64)>>,
 }
 
 impl LightLayout {
@@ -87,8 +92,43 @@ impl LightLayout {
             }
         }
         let serves = table.green.iter().map(|g| links_of.iter().map(|ks| ks.iter().any(|&k| g[k])).collect()).collect();
-        Self { id: light.id.clone(), movements, serves, table, net_phases: scenario.green_phases[j].clone() }
+        Self {
+            id: light.id.clone(),
+            movements,
+            serves,
+            table,
+            net_phases: scenario.green_phases[j].clone(),
+            pressure_approach: Vec::new(),
+            wave_approach: Vec::new(),
+        }
     }
+
+    fn set_ranges(&mut self, net: &crate::netfile::NetFile, ranges: Ranges) {
+        self.pressure_approach = self.movements.iter().map(|m| approach(net, m.from_lane, ranges.pressure_m)).collect();
+        self.wave_approach = self.movements.iter().map(|m| approach(net, m.from_lane, ranges.wave_m)).collect();
+    }
+}
+
+/// The lanes within `range` metres upstream of lane `lane`'s end, with each one's offset (the
+/// distance from its end to `lane`'s end): `lane` itself at 0, then its feeders through
+/// junctions no light controls, and theirs, until the range is covered. A queue that spills back
+/// past a short incoming lane stays visible to the light that has to clear it.
+pub fn approach(net: &crate::netfile::NetFile, lane: LaneId, range: f64) -> Vec<(LaneId, f64)> {
+    let mut out = vec![(lane, 0.0)];
+    let mut k = 0;
+    while k < out.len() {
+        let (l, offset) = out[k];
+        let reach = offset + net.lanes[l].length;
+        if reach < range {
+            for &f in &net.feeders[l] {
+                if !out.iter().any(|&(x, _)| x == f) {
+                    out.push((f, reach));
+                }
+            }
+        }
+        k += 1;
+    }
+    out
 }
 
 /// A scenario ready to run: the files, SUMO, the timing and each controlled light's layout.
@@ -105,7 +145,24 @@ pub struct NetWorld {
     pub decision_step_s: u32,
     /// SUMO's `--time-to-teleport` (RESCO: −1, never).
     pub time_to_teleport: i64,
+    /// How far from the stop line the classical controllers see, m.
+    pub ranges: Ranges,
     pub lights: Vec<LightLayout>,
+}
+
+/// The classical controllers' detection ranges, metres from the stop line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ranges {
+    /// Max-pressure's queues (RESCO: 200 m).
+    pub pressure_m: f64,
+    /// Greedy's queued and approaching vehicles (RESCO: 50 m).
+    pub wave_m: f64,
+}
+
+impl Default for Ranges {
+    fn default() -> Self {
+        Self { pressure_m: PRESSURE_RANGE_M, wave_m: WAVE_RANGE_M }
+    }
 }
 
 impl NetWorld {
@@ -124,7 +181,14 @@ impl NetWorld {
         if timing.yellow_s + timing.all_red_s == 0 {
             return Err(NetEnvError::Invalid("signal.yellow_s + signal.all_red_s must be at least 1 s".into()));
         }
-        let lights = (0..scenario.controlled.len()).map(|j| LightLayout::new(&scenario, j)).collect();
+        let ranges = Ranges::default();
+        let lights = (0..scenario.controlled.len())
+            .map(|j| {
+                let mut layout = LightLayout::new(&scenario, j);
+                layout.set_ranges(&scenario.net, ranges);
+                layout
+            })
+            .collect();
         Ok(Arc::new(Self {
             name: name.to_owned(),
             scenario,
@@ -133,8 +197,19 @@ impl NetWorld {
             timing,
             decision_step_s,
             time_to_teleport,
+            ranges,
             lights,
         }))
+    }
+
+    /// This world with other detection ranges (the approaches are recomputed).
+    pub fn with_ranges(&self, ranges: Ranges) -> Arc<Self> {
+        let mut world = self.clone();
+        world.ranges = ranges;
+        for layout in &mut world.lights {
+            layout.set_ranges(&world.scenario.net, ranges);
+        }
+        Arc::new(world)
     }
 
     /// RESCO's timing for a scenario: its yellow, no all-red, its decision step, and a minimum
@@ -169,6 +244,24 @@ impl Lanes {
     /// Moving vehicles within `range` metres of the lane's end.
     pub fn approaching(&self, lane: LaneId, range: f64) -> usize {
         self.on[lane].iter().filter(|&&(d, v)| d <= range && v >= HALTING_SPEED).count()
+    }
+
+    /// (halting, moving) vehicles within `range` metres of the end of `approach`'s first lane,
+    /// along the approach ([`approach`]).
+    pub fn along(&self, approach: &[(LaneId, f64)], range: f64) -> (usize, usize) {
+        let (mut halting, mut moving) = (0, 0);
+        for &(lane, offset) in approach {
+            for &(d, v) in &self.on[lane] {
+                if d + offset <= range {
+                    if v < HALTING_SPEED {
+                        halting += 1;
+                    } else {
+                        moving += 1;
+                    }
+                }
+            }
+        }
+        (halting, moving)
     }
 }
 
@@ -383,22 +476,28 @@ impl Controller {
         for (j, layout) in world.lights.iter().enumerate() {
             decisions[j] = match self {
                 Self::FixedTime => None,
-                Self::MaxPressure => best_phase(layout, |m| {
-                    env.lanes.queue(m.from_lane, PRESSURE_RANGE_M) as f64
-                        - env.lanes.queue(m.to_lane, PRESSURE_RANGE_M) as f64
-                }),
-                Self::Greedy => best_phase(layout, |m| {
-                    (env.lanes.queue(m.from_lane, WAVE_RANGE_M) + env.lanes.approaching(m.from_lane, WAVE_RANGE_M))
-                        as f64
-                }),
+                Self::MaxPressure => {
+                    let range = world.ranges.pressure_m;
+                    best_phase(layout, |k, m| {
+                        let (halting, _) = env.lanes.along(&layout.pressure_approach[k], range);
+                        halting as f64 - env.lanes.queue(m.to_lane, range) as f64
+                    })
+                }
+                Self::Greedy => {
+                    let range = world.ranges.wave_m;
+                    best_phase(layout, |k, _| {
+                        let (halting, moving) = env.lanes.along(&layout.wave_approach[k], range);
+                        (halting + moving) as f64
+                    })
+                }
             };
         }
     }
 }
 
 /// The phase with the largest Σ of `score` over its served movements (the first on a tie).
-fn best_phase(layout: &LightLayout, score: impl Fn(&Movement) -> f64) -> Option<usize> {
-    let scores: Vec<f64> = layout.movements.iter().map(&score).collect();
+fn best_phase(layout: &LightLayout, score: impl Fn(usize, &Movement) -> f64) -> Option<usize> {
+    let scores: Vec<f64> = layout.movements.iter().enumerate().map(|(k, m)| score(k, m)).collect();
     let mut best: Option<(usize, f64)> = None;
     for (p, serves) in layout.serves.iter().enumerate() {
         let total: f64 = serves.iter().zip(&scores).filter(|(s, _)| **s).map(|(_, x)| x).sum();
@@ -410,10 +509,16 @@ fn best_phase(layout: &LightLayout, score: impl Fn(&Movement) -> f64) -> Option<
 }
 
 /// Runs `controller` over the whole window with `seed` and measures it by RESCO's delay.
-pub fn rollout(world: &Arc<NetWorld>, controller: Controller, seed: u64) -> Result<NetRolloutRecord, NetEnvError> {
+/// With `keep_tripinfo`, SUMO's tripinfo of the rollout is written there and kept.
+pub fn rollout(
+    world: &Arc<NetWorld>,
+    controller: Controller,
+    seed: u64,
+    keep_tripinfo: Option<&Path>,
+) -> Result<NetRolloutRecord, NetEnvError> {
     let started = Instant::now();
     let dir = tempfile::tempdir().map_err(|e| NetEnvError::Invalid(format!("a temporary folder: {e}")))?;
-    let tripinfo: PathBuf = dir.path().join("tripinfo.xml");
+    let tripinfo: PathBuf = keep_tripinfo.map_or_else(|| dir.path().join("tripinfo.xml"), Path::to_path_buf);
     let control = controller != Controller::FixedTime;
     let mut env = NetEnv::start(world.clone(), seed, control, Some(&tripinfo))?;
     let mut decisions = vec![None; world.lights.len()];

@@ -141,6 +141,9 @@ pub struct NetFile {
     pub edges: Vec<NetEdge>,
     /// In the net's order of `tlLogic` elements.
     pub lights: Vec<TrafficLight>,
+    /// `feeders[l]`: the lanes that flow into lane l through a junction no light controls (the
+    /// approach to a light continues upstream along them).
+    pub feeders: Vec<Vec<LaneId>>,
     lane_by_id: FxHashMap<String, LaneId>,
     edge_by_id: FxHashMap<String, EdgeId>,
 }
@@ -330,7 +333,15 @@ impl NetFile {
                 conflicts,
             });
         }
-        Ok(Self { path: path.to_owned(), lanes, edges, lights, lane_by_id, edge_by_id })
+        let mut feeders = vec![Vec::new(); lanes.len()];
+        for (from, to) in &raw.unsignalized {
+            if let (Some(&f), Some(&t)) = (lane_by_id.get(from), lane_by_id.get(to))
+                && !feeders[t].contains(&f)
+            {
+                feeders[t].push(f);
+            }
+        }
+        Ok(Self { path: path.to_owned(), lanes, edges, lights, feeders, lane_by_id, edge_by_id })
     }
 }
 
@@ -405,6 +416,8 @@ struct RawNet {
     connections: Vec<RawConnection>,
     /// An internal lane → the internal lane it continues on (past an internal junction).
     internal_next: FxHashMap<String, String>,
+    /// Lane → lane connections between normal edges that no traffic light controls.
+    unsignalized: Vec<(String, String)>,
     logics: Vec<RawLogic>,
 }
 
@@ -513,6 +526,13 @@ fn read_raw(path: &Path, text: &str) -> Result<RawNet, NetFileError> {
                             (Some(_), Some(_)) => Some(attrs.number("linkIndex").map_err(xml_err)? as usize),
                             _ => None,
                         };
+                        if tl.is_none() && !from.starts_with(':') {
+                            let to = attrs.need("to").map_err(xml_err)?;
+                            if !to.starts_with(':') {
+                                let to_lane = attrs.number("toLane").map_err(xml_err)? as usize;
+                                raw.unsignalized.push((format!("{from}_{from_lane}"), format!("{to}_{to_lane}")));
+                            }
+                        }
                         if tl.is_some() {
                             raw.connections.push(RawConnection {
                                 from,

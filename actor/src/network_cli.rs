@@ -115,6 +115,12 @@ pub struct TimingArgs {
     /// SUMO's `--time-to-teleport` (RESCO: -1, never, so a gridlock stays a gridlock).
     #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
     pub time_to_teleport: i64,
+    /// How far from the stop line max-pressure counts queues, m (RESCO: 200; `inf`: the lane).
+    #[arg(long, default_value_t = crate::netenv::PRESSURE_RANGE_M)]
+    pub pressure_range_m: f64,
+    /// How far from the stop line greedy counts vehicles, m (RESCO: 50; `inf`: the lane).
+    #[arg(long, default_value_t = crate::netenv::WAVE_RANGE_M)]
+    pub wave_range_m: f64,
 }
 
 impl TimingArgs {
@@ -163,6 +169,9 @@ pub enum NetworkCommand {
         /// SUMO seeds, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5,6,7,8,9,10")]
         seeds: Vec<u64>,
+        /// Keep each rollout's tripinfo as DIR/<scenario>.<controller>.<seed>.tripinfo.xml.
+        #[arg(long)]
+        trips_dir: Option<PathBuf>,
     },
 }
 
@@ -197,14 +206,24 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
             let s = NetworkScenario::load(scenario.files()?)?;
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
         }
-        NetworkCommand::Evaluate { scenario, timing, controller, seeds } => {
+        NetworkCommand::Evaluate { scenario, timing, controller, seeds, trips_dir } => {
             let (signal, step) = timing.resolve(&scenario)?;
             let loaded = NetworkScenario::load(scenario.files()?)?;
             let install = SumoInstall::locate(None)?;
             let sumo = SumoConfig::default();
-            let world = NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?;
+            let world = NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?
+                .with_ranges(netenv::Ranges { pressure_m: timing.pressure_range_m, wave_m: timing.wave_range_m });
             for seed in seeds {
-                let record = netenv::rollout(&world, controller, seed)?;
+                let keep = match &trips_dir {
+                    Some(dir) => {
+                        std::fs::create_dir_all(dir).map_err(|e| {
+                            NetworkCliError::Env(crate::netenv::NetEnvError::Invalid(format!("{}: {e}", dir.display())))
+                        })?;
+                        Some(dir.join(format!("{}.{}.{seed}.tripinfo.xml", scenario.name(), controller.name())))
+                    }
+                    None => None,
+                };
+                let record = netenv::rollout(&world, controller, seed, keep.as_deref())?;
                 emit(serde_json::to_string(&record).expect("plain data"));
             }
         }

@@ -357,7 +357,7 @@ fn classical_controllers_run_a_resco_city_and_are_measured_by_rescos_delay() {
     let scheduled = world.scenario.routes.scheduled.len();
     let mut delays = Vec::new();
     for controller in [Controller::FixedTime, Controller::MaxPressure, Controller::Greedy] {
-        let r = rollout(&world, controller, 3).unwrap();
+        let r = rollout(&world, controller, 3, None).unwrap();
         assert_eq!(r.controller, controller.name());
         // Every scheduled vehicle is counted: a trip SUMO wrote, or one never inserted.
         assert_eq!(r.vehicles, scheduled, "{r:?}");
@@ -372,8 +372,8 @@ fn classical_controllers_run_a_resco_city_and_are_measured_by_rescos_delay() {
     // table (FIXED 56.5 s, MAXPRESSURE best 27.6 s, MAXWAVE 27.6 s).
     assert!(delays[1] < delays[0] && delays[2] < delays[0], "fixed, max-pressure, greedy: {delays:?}");
     // Same seed, same rollout.
-    let again = rollout(&world, Controller::MaxPressure, 3).unwrap();
-    let first = rollout(&world, Controller::MaxPressure, 3).unwrap();
+    let again = rollout(&world, Controller::MaxPressure, 3, None).unwrap();
+    let first = rollout(&world, Controller::MaxPressure, 3, None).unwrap();
     assert_eq!((again.delay_s, again.queue), (first.delay_s, first.queue));
 }
 
@@ -387,8 +387,32 @@ fn max_pressure_runs_a_hand_built_junction_and_a_bad_timing_is_refused() {
     let world = NetWorld::new("tee", tee.clone(), install.clone(), sumo.clone(), grid_timing(), 10, -1).unwrap();
     assert_eq!(world.lights[0].movements.len(), 9, "the T's nine lane-to-lane connections (netconvert's)");
     assert!(world.lights[0].serves.iter().all(|s| s.iter().any(|&x| x)), "every phase serves a movement");
-    let r = rollout(&world, Controller::MaxPressure, 1).unwrap();
+    let r = rollout(&world, Controller::MaxPressure, 1, None).unwrap();
     assert!(r.trips > 100, "{r:?}");
     let e = NetWorld::new("tee", tee, install, sumo, grid_timing(), 0, -1).unwrap_err().to_string();
     assert!(e.contains("decision step"), "{e}");
+}
+
+#[test]
+fn an_approach_continues_upstream_past_a_short_incoming_lane_so_max_pressure_does_not_starve_it() {
+    use actor::netenv::{Controller, approach, rollout};
+    // ingolstadt7: gneJ143's approach from the north-west is a 0.92 m edge behind a priority
+    // junction; the queue stands on the edge before it.
+    let s = resco_scenario("ingolstadt7");
+    let short = s.net.lane("10425609#1_1").unwrap();
+    assert!(s.net.lanes[short].length < 1.0);
+    let a = approach(&s.net, short, 200.0);
+    let upstream = s.net.lane("10425609#0_1").unwrap();
+    assert!(
+        a.iter().any(|&(l, offset)| l == upstream && (offset - s.net.lanes[short].length).abs() < 1e-9),
+        "{a:?}"
+    );
+    assert_eq!(approach(&s.net, short, 0.5), vec![(short, 0.0)], "within its own length, the lane alone");
+    // Seen only on the 0.92 m lane, that queue never won a phase: 270 of 3031 vehicles were never
+    // inserted at its entry. Along the approach, under 1 % are.
+    let world = resco_world("ingolstadt7");
+    for controller in [Controller::MaxPressure, Controller::Greedy] {
+        let r = rollout(&world, controller, 1, None).unwrap();
+        assert!(r.never_inserted * 100 < r.vehicles, "{controller:?}: {r:?}");
+    }
 }
