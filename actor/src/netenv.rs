@@ -324,25 +324,8 @@ impl NetEnv {
     /// run the net's programs. `tripinfo`: where SUMO writes its tripinfo (unfinished included).
     pub fn start(world: Arc<NetWorld>, seed: u64, control: bool, tripinfo: Option<&Path>) -> Result<Self, NetEnvError> {
         let files = &world.scenario.files;
-        let mut args: Vec<String> = vec!["--net-file".into(), files.net.display().to_string()];
+        let mut args = crate::traci::process::sumo_args(&files.net, seed, world.time_to_teleport, &[]);
         args.extend(world.scenario.sumo_args());
-        args.extend(
-            [
-                "--seed",
-                &seed.to_string(),
-                "--step-length",
-                "1",
-                "--time-to-teleport",
-                &world.time_to_teleport.to_string(),
-                "--no-step-log",
-                "true",
-                "--no-warnings",
-                "true",
-                "--duration-log.disable",
-                "true",
-            ]
-            .map(String::from),
-        );
         if let Some(path) = tripinfo {
             args.extend(
                 ["--tripinfo-output", &path.display().to_string(), "--tripinfo-output.write-unfinished", "true"]

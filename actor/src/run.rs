@@ -110,7 +110,7 @@ pub fn bench(
         .args(crate::traci::process::sumo_args(
             &world.network.net_file,
             seed,
-            world.config.sumo.time_to_teleport_s,
+            i64::from(world.config.sumo.time_to_teleport_s),
             &[],
         ))
         .arg("--route-files")

@@ -122,7 +122,7 @@ impl TraciSimulation {
         config: &SumoConfig,
         extra: &[String],
     ) -> Result<Self, SimError> {
-        let mut args = sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args);
+        let mut args = sumo_args(net, seed, i64::from(config.time_to_teleport_s), &config.extra_args);
         args.extend(extra.iter().cloned());
         Self::launch(install, binary, args, config)
     }

@@ -403,10 +403,7 @@ fn an_approach_continues_upstream_past_a_short_incoming_lane_so_max_pressure_doe
     assert!(s.net.lanes[short].length < 1.0);
     let a = approach(&s.net, short, 200.0);
     let upstream = s.net.lane("10425609#0_1").unwrap();
-    assert!(
-        a.iter().any(|&(l, offset)| l == upstream && (offset - s.net.lanes[short].length).abs() < 1e-9),
-        "{a:?}"
-    );
+    assert!(a.iter().any(|&(l, offset)| l == upstream && (offset - s.net.lanes[short].length).abs() < 1e-9), "{a:?}");
     assert_eq!(approach(&s.net, short, 0.5), vec![(short, 0.0)], "within its own length, the lane alone");
     // Seen only on the 0.92 m lane, that queue never won a phase: 270 of 3031 vehicles were never
     // inserted at its entry. Along the approach, under 1 % are.

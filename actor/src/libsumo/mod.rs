@@ -49,7 +49,12 @@ impl LibsumoSimulation {
             return Err(SimError::Libsumo("libsumo runs one simulation per process and one is running".into()));
         }
         let mut args = vec![install.sumo().display().to_string()];
-        args.extend(crate::traci::process::sumo_args(net, seed, config.time_to_teleport_s, &config.extra_args));
+        args.extend(crate::traci::process::sumo_args(
+            net,
+            seed,
+            i64::from(config.time_to_teleport_s),
+            &config.extra_args,
+        ));
         let started = ffi::bridge::start(&args).map_err(err).and_then(|()| ffi::bridge::version().map_err(err));
         match started {
             Ok(version) => {

@@ -149,8 +149,9 @@ fn free_port() -> std::io::Result<u16> {
     Ok(TcpListener::bind((Ipv4Addr::LOCALHOST, 0))?.local_addr()?.port())
 }
 
-/// Builds SUMO's command line for the grid.
-pub fn sumo_args(net: &Path, seed: u64, time_to_teleport_s: u32, extra: &[String]) -> Vec<String> {
+/// Builds SUMO's command line: the network, the seed, one-second steps, `--time-to-teleport`
+/// (−1: never) and quiet logs, then `extra`.
+pub fn sumo_args(net: &Path, seed: u64, time_to_teleport_s: i64, extra: &[String]) -> Vec<String> {
     let mut args: Vec<String> = [
         "--net-file",
         &net.display().to_string(),
