@@ -80,10 +80,13 @@ lint:
 fuzz:
 	PROPTEST_CASES=100000 $(CARGO) test --release -p actor --test traci_decoder
 
-## bench: SUMO alone against the actor, in process and over TraCI (JSON lines).
-bench: sumo build
+## bench: SUMO alone against the actor, in process and over TraCI (JSON lines); the same on
+## RESCO's cologne8 and ingolstadt21 (the any-network environment, TraCI).
+bench: sumo resco build
 	./target/release/actor bench --backend libsumo --seconds 3600
 	./target/release/actor bench --backend traci --seconds 3600
+	./target/release/actor network bench --resco cologne8
+	./target/release/actor network bench --resco ingolstadt21
 	./target/release/learner bench
 
 ## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.

@@ -535,3 +535,73 @@ pub fn rollout(
         wall_s: started.elapsed().as_secs_f64(),
     })
 }
+
+/// `actor network bench`'s line: SUMO alone against the actor on the same window.
+#[derive(Debug, Clone, Serialize)]
+pub struct NetBenchReport {
+    pub scenario: String,
+    /// Simulated seconds of each run (the window).
+    pub seconds: u64,
+    /// Plain `sumo` on the route files with the net's own programs, no TraCI.
+    pub sumo_alone_steps_per_s: f64,
+    /// The actor's environment on the same programs (`fixed-time`: every vehicle subscribed,
+    /// the lanes rebuilt every second, one TraCI round trip per second).
+    pub actor_steps_per_s: f64,
+    pub ratio_vs_sumo: f64,
+    /// The same ratio in CPU time (SUMO's child processes included).
+    pub cpu_ratio_vs_sumo: f64,
+    /// The actor under max-pressure (states set every second, decisions every step); its
+    /// traffic differs from the programs', so it is beside the ratio, not in it.
+    pub actor_max_pressure_steps_per_s: f64,
+}
+
+/// Times SUMO alone and the actor on `world`'s window with `seed`.
+pub fn bench(world: &Arc<NetWorld>, seed: u64) -> Result<NetBenchReport, NetEnvError> {
+    let files = &world.scenario.files;
+    let seconds = u64::from(files.end_s - files.begin_s);
+    let cpu_before = crate::run::cpu_seconds();
+    let started = Instant::now();
+    let mut args = crate::traci::process::sumo_args(&files.net, seed, world.time_to_teleport, &[]);
+    args.extend(world.scenario.sumo_args());
+    let status = std::process::Command::new(world.install.sumo())
+        .env("SUMO_HOME", &world.install.home)
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .map_err(|e| NetEnvError::Invalid(format!("cannot start {}: {e}", world.install.sumo().display())))?;
+    if !status.success() {
+        return Err(NetEnvError::Invalid(format!("SUMO alone on {} failed: {status}", world.name)));
+    }
+    let sumo_wall = started.elapsed().as_secs_f64();
+    let sumo_cpu = crate::run::cpu_seconds() - cpu_before;
+
+    let run = |controller: Controller| -> Result<(f64, f64), NetEnvError> {
+        let cpu_before = crate::run::cpu_seconds();
+        let started = Instant::now();
+        let control = controller != Controller::FixedTime;
+        let mut env = NetEnv::start(world.clone(), seed, control, None)?;
+        let mut decisions = vec![None; world.lights.len()];
+        let begin = f64::from(files.begin_s);
+        while !env.done() {
+            let elapsed = (env.time() - begin).round() as u64;
+            decisions.iter_mut().for_each(|d| *d = None);
+            if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
+                controller.decide(&env, &mut decisions);
+            }
+            env.step(&decisions)?;
+        }
+        env.close()?;
+        Ok((started.elapsed().as_secs_f64(), crate::run::cpu_seconds() - cpu_before))
+    };
+    let (actor_wall, actor_cpu) = run(Controller::FixedTime)?;
+    let (pressure_wall, _) = run(Controller::MaxPressure)?;
+    Ok(NetBenchReport {
+        scenario: world.name.clone(),
+        seconds,
+        sumo_alone_steps_per_s: seconds as f64 / sumo_wall,
+        actor_steps_per_s: seconds as f64 / actor_wall,
+        ratio_vs_sumo: sumo_wall / actor_wall,
+        cpu_ratio_vs_sumo: sumo_cpu / actor_cpu,
+        actor_max_pressure_steps_per_s: seconds as f64 / pressure_wall,
+    })
+}

@@ -173,6 +173,16 @@ pub enum NetworkCommand {
         #[arg(long)]
         trips_dir: Option<PathBuf>,
     },
+    /// SUMO alone (the net's programs, no TraCI) against the actor on the same window: one
+    /// JSON line with both speeds and their ratio in wall and CPU time.
+    Bench {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[command(flatten)]
+        timing: TimingArgs,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
 }
 
 /// `actor network check`'s line.
@@ -205,6 +215,21 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
         NetworkCommand::Check { scenario } => {
             let s = NetworkScenario::load(scenario.files()?)?;
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
+        }
+        NetworkCommand::Bench { scenario, timing, seed } => {
+            let (signal, step) = timing.resolve(&scenario)?;
+            let loaded = NetworkScenario::load(scenario.files()?)?;
+            let install = SumoInstall::locate(None)?;
+            let world = NetWorld::new(
+                &scenario.name(),
+                loaded,
+                install,
+                SumoConfig::default(),
+                signal,
+                step,
+                timing.time_to_teleport,
+            )?;
+            emit(serde_json::to_string(&netenv::bench(&world, seed)?).expect("plain data"));
         }
         NetworkCommand::Evaluate { scenario, timing, controller, seeds, trips_dir } => {
             let (signal, step) = timing.resolve(&scenario)?;

@@ -226,7 +226,7 @@ pub fn tls_programs(world: &World, plan: &[PlanEntry]) -> String {
 }
 
 /// CPU seconds (user + system) used so far by this process and its waited-for children.
-fn cpu_seconds() -> f64 {
+pub(crate) fn cpu_seconds() -> f64 {
     let usage = |who| {
         // SAFETY: getrusage writes one plain struct that we own; both `who` values are valid.
         let mut u: libc::rusage = unsafe { std::mem::zeroed() };
