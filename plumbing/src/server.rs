@@ -36,3 +36,24 @@ pub async fn serve_until_stopped(
         }
     }
 }
+
+/// gRPC reflection of `traffic.v1` and of the health service, in both versions of the
+/// reflection protocol: `grpc.reflection.v1` and `grpc.reflection.v1alpha`, which older clients
+/// still ask (Python's grpcio-reflection 1.86, grpcurl before 1.9). Serve both.
+#[allow(clippy::type_complexity, reason = "the two servers' types are tonic-reflection's own")]
+pub fn reflection() -> Result<
+    (
+        tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection>,
+        tonic_reflection::server::v1alpha::ServerReflectionServer<
+            impl tonic_reflection::server::v1alpha::ServerReflection,
+        >,
+    ),
+    tonic_reflection::server::Error,
+> {
+    let builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    Ok((builder().build_v1()?, builder().build_v1alpha()?))
+}

@@ -359,3 +359,53 @@ fn a_killed_scheduler_does_not_stop_the_actors_and_training_resumes_from_its_che
         after.iterations
     );
 }
+
+/// A client that did not build the project learns the services from reflection: the scheduler
+/// answers both versions of the protocol (Python's grpcio-reflection 1.86 asks v1alpha only).
+#[test]
+fn reflection_lists_the_services_in_both_protocol_versions() {
+    use tonic_reflection::pb::{v1 as r1, v1alpha as ra};
+    let (mut scheduler, url) = start_scheduler(&["--mode", "fixed", "--group", "0"]);
+    let rt = runtime();
+    let (v1_names, v1alpha_names) = rt.block_on(async {
+        let channel =
+            tonic::transport::Endpoint::from_shared(url.clone()).expect("url").connect().await.expect("connect");
+        let request = r1::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(r1::server_reflection_request::MessageRequest::ListServices(String::new())),
+        };
+        let mut client = r1::server_reflection_client::ServerReflectionClient::new(channel.clone());
+        let mut replies =
+            client.server_reflection_info(tokio_stream::iter([request])).await.expect("v1 reflection").into_inner();
+        let v1 = match replies.message().await.expect("a v1 reply").and_then(|r| r.message_response) {
+            Some(r1::server_reflection_response::MessageResponse::ListServicesResponse(list)) => {
+                list.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+            }
+            other => panic!("v1: {other:?}"),
+        };
+        let request = ra::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(ra::server_reflection_request::MessageRequest::ListServices(String::new())),
+        };
+        let mut client = ra::server_reflection_client::ServerReflectionClient::new(channel);
+        let mut replies = client
+            .server_reflection_info(tokio_stream::iter([request]))
+            .await
+            .expect("v1alpha reflection")
+            .into_inner();
+        let alpha = match replies.message().await.expect("a v1alpha reply").and_then(|r| r.message_response) {
+            Some(ra::server_reflection_response::MessageResponse::ListServicesResponse(list)) => {
+                list.service.into_iter().map(|s| s.name).collect::<Vec<_>>()
+            }
+            other => panic!("v1alpha: {other:?}"),
+        };
+        (v1, alpha)
+    });
+    for names in [&v1_names, &v1alpha_names] {
+        for service in ["traffic.v1.Scheduler", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == service), "{service} in {names:?}");
+        }
+    }
+    scheduler.signal(libc::SIGTERM);
+    assert!(scheduler.wait_exit(Duration::from_secs(30)).expect("the scheduler stops").success());
+}

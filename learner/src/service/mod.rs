@@ -255,10 +255,7 @@ pub async fn serve(
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<TrainerServer<TrainerService>>().await;
     health_reporter.set_serving::<LivePolicyServer<LivePolicyService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let (reflection, reflection_v1alpha) = plumbing::server::reflection()?;
 
     tracing::info!(%addr, "learner service listening");
     let stop_on_shutdown = async move {
@@ -271,6 +268,7 @@ pub async fn serve(
     let router = builder
         .add_service(health_service)
         .add_service(reflection)
+        .add_service(reflection_v1alpha)
         .add_service(trainer_server)
         .add_service(policy_server);
     let served = plumbing::server::serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;

@@ -147,10 +147,7 @@ pub async fn serve(
         .max_encoding_message_size(proto::MAX_MESSAGE_BYTES);
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<SchedulerServer<SchedulerService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let (reflection, reflection_v1alpha) = plumbing::server::reflection()?;
 
     let sweeper = tokio::spawn({
         let core = core.clone();
@@ -175,7 +172,8 @@ pub async fn serve(
         // Receivers may all be gone already; then nothing is left to stop.
         let _ = stop_tx.send(true);
     };
-    let router = builder.add_service(health_service).add_service(reflection).add_service(server);
+    let router =
+        builder.add_service(health_service).add_service(reflection).add_service(reflection_v1alpha).add_service(server);
     let served = serve_until_stopped(router, listener, stop_on_shutdown, stop_rx.clone()).await;
     let _ = sweeper.await;
     if let Some(task) = metrics_task {
