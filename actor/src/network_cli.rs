@@ -172,6 +172,10 @@ pub enum NetworkCommand {
         /// Keep each rollout's tripinfo as DIR/<scenario>.<controller>.<seed>.tripinfo.xml.
         #[arg(long)]
         trips_dir: Option<PathBuf>,
+        /// More SUMO options, space-separated (e.g. `--fcd-output fcd.xml`); none that the
+        /// command sets itself (network, routes, window, seed, teleport, tripinfo).
+        #[arg(long, allow_hyphen_values = true)]
+        sumo_args: Option<String>,
     },
     /// SUMO alone (the net's programs, no TraCI) against the actor on the same window: one
     /// JSON line with both speeds and their ratio in wall and CPU time.
@@ -231,11 +235,14 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
             )?;
             emit(serde_json::to_string(&netenv::bench(&world, seed)?).expect("plain data"));
         }
-        NetworkCommand::Evaluate { scenario, timing, controller, seeds, trips_dir } => {
+        NetworkCommand::Evaluate { scenario, timing, controller, seeds, trips_dir, sumo_args } => {
             let (signal, step) = timing.resolve(&scenario)?;
             let loaded = NetworkScenario::load(scenario.files()?)?;
             let install = SumoInstall::locate(None)?;
-            let sumo = SumoConfig::default();
+            let sumo = SumoConfig {
+                extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
+                ..SumoConfig::default()
+            };
             let world = NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?
                 .with_ranges(netenv::Ranges { pressure_m: timing.pressure_range_m, wave_m: timing.wave_range_m });
             for seed in seeds {
