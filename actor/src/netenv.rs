@@ -491,6 +491,30 @@ fn best_phase(layout: &LightLayout, score: impl Fn(usize, &Movement) -> f64) -> 
     best.map(|(p, _)| p)
 }
 
+/// Runs `controller` over `world`'s whole window with `seed`, deciding every
+/// `decision_step_s` (never, for `fixed-time`: the programs run), SUMO writing its tripinfo to
+/// `tripinfo` when given; the episode's totals.
+fn run_window(
+    world: &Arc<NetWorld>,
+    controller: Controller,
+    seed: u64,
+    tripinfo: Option<&Path>,
+) -> Result<Totals, NetEnvError> {
+    let control = controller != Controller::FixedTime;
+    let mut env = NetEnv::start(world.clone(), seed, control, tripinfo)?;
+    let mut decisions = vec![None; world.lights.len()];
+    let begin = f64::from(world.scenario.files.begin_s);
+    while !env.done() {
+        let elapsed = (env.time() - begin).round() as u64;
+        decisions.iter_mut().for_each(|d| *d = None);
+        if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
+            controller.decide(&env, &mut decisions);
+        }
+        env.step(&decisions)?;
+    }
+    env.close()
+}
+
 /// Runs `controller` over the whole window with `seed` and measures it by RESCO's delay.
 /// With `keep_tripinfo`, SUMO's tripinfo of the rollout is written there and kept.
 pub fn rollout(
@@ -502,19 +526,7 @@ pub fn rollout(
     let started = Instant::now();
     let dir = tempfile::tempdir().map_err(|e| NetEnvError::Invalid(format!("a temporary folder: {e}")))?;
     let tripinfo: PathBuf = keep_tripinfo.map_or_else(|| dir.path().join("tripinfo.xml"), Path::to_path_buf);
-    let control = controller != Controller::FixedTime;
-    let mut env = NetEnv::start(world.clone(), seed, control, Some(&tripinfo))?;
-    let mut decisions = vec![None; world.lights.len()];
-    let begin = f64::from(world.scenario.files.begin_s);
-    while !env.done() {
-        let elapsed = (env.time() - begin).round() as u64;
-        decisions.iter_mut().for_each(|d| *d = None);
-        if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
-            controller.decide(&env, &mut decisions);
-        }
-        env.step(&decisions)?;
-    }
-    let totals = env.close()?;
+    let totals = run_window(world, controller, seed, Some(&tripinfo))?;
     let trips = read_tripinfo(&tripinfo)?;
     let delay = resco_delay(&trips, &world.scenario.routes.scheduled, f64::from(world.scenario.files.end_s));
     let steps = totals.steps.max(1) as f64;
@@ -578,19 +590,7 @@ pub fn bench(world: &Arc<NetWorld>, seed: u64) -> Result<NetBenchReport, NetEnvE
     let run = |controller: Controller| -> Result<(f64, f64), NetEnvError> {
         let cpu_before = crate::run::cpu_seconds();
         let started = Instant::now();
-        let control = controller != Controller::FixedTime;
-        let mut env = NetEnv::start(world.clone(), seed, control, None)?;
-        let mut decisions = vec![None; world.lights.len()];
-        let begin = f64::from(files.begin_s);
-        while !env.done() {
-            let elapsed = (env.time() - begin).round() as u64;
-            decisions.iter_mut().for_each(|d| *d = None);
-            if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
-                controller.decide(&env, &mut decisions);
-            }
-            env.step(&decisions)?;
-        }
-        env.close()?;
+        run_window(world, controller, seed, None)?;
         Ok((started.elapsed().as_secs_f64(), crate::run::cpu_seconds() - cpu_before))
     };
     let (actor_wall, actor_cpu) = run(Controller::FixedTime)?;
