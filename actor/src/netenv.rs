@@ -65,8 +65,6 @@ pub struct LightLayout {
     /// `serves[p][m]`: phase p gives movement m green.
     pub serves: Vec<Vec<bool>>,
     pub table: PhaseTable,
-    /// The net's index of each phase in the light's program.
-    pub net_phases: Vec<usize>,
     /// Per movement, its incoming lane's approach within max-pressure's and greedy's ranges.
     pub pressure_approach: Vec<Vec<(LaneId, f64)>>,
     pub wave_approach: Vec<Vec<(LaneId, f64)>>,
@@ -97,7 +95,6 @@ impl LightLayout {
             movements,
             serves,
             table,
-            net_phases: scenario.green_phases[j].clone(),
             pressure_approach: Vec::new(),
             wave_approach: Vec::new(),
         }
@@ -232,18 +229,9 @@ pub struct Lanes {
 }
 
 impl Lanes {
-    pub fn vehicles(&self, lane: LaneId) -> &[(f64, f64)] {
-        &self.on[lane]
-    }
-
     /// Halting vehicles within `range` metres of the lane's end.
     pub fn queue(&self, lane: LaneId, range: f64) -> usize {
         self.on[lane].iter().filter(|&&(d, v)| d <= range && v < HALTING_SPEED).count()
-    }
-
-    /// Moving vehicles within `range` metres of the lane's end.
-    pub fn approaching(&self, lane: LaneId, range: f64) -> usize {
-        self.on[lane].iter().filter(|&&(d, v)| d <= range && v >= HALTING_SPEED).count()
     }
 
     /// (halting, moving) vehicles within `range` metres of the end of `approach`'s first lane,
@@ -367,21 +355,9 @@ impl NetEnv {
         &self.world
     }
 
-    pub fn lanes(&self) -> &Lanes {
-        &self.lanes
-    }
-
-    pub fn signals(&self) -> &[Signal<usize>] {
-        &self.signals
-    }
-
     /// Simulated time after the last step, s.
     pub fn time(&self) -> f64 {
         self.time
-    }
-
-    pub fn totals(&self) -> Totals {
-        self.totals
     }
 
     /// Whether the window is over.

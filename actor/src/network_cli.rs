@@ -282,6 +282,6 @@ pub fn check_report(name: &str, s: &NetworkScenario) -> CheckReport {
             .collect(),
         vehicles: s.routes.vehicles,
         flows: s.routes.flows,
-        vehicles_in_window: s.routes.in_window,
+        vehicles_in_window: s.routes.scheduled.len(),
     }
 }

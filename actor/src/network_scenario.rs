@@ -45,10 +45,8 @@ pub struct RouteSummary {
     pub vehicles: usize,
     /// `flow` elements (each inserts many vehicles).
     pub flows: usize,
-    /// Vehicles and trips that depart inside the window.
-    pub in_window: usize,
-    /// Their ids and scheduled departures (s), in file order: RESCO's delay counts every one,
-    /// inserted or not.
+    /// The vehicles and trips that depart inside the window: ids and scheduled departures (s),
+    /// in file order. RESCO's delay counts every one, inserted or not.
     pub scheduled: Vec<(String, f64)>,
 }
 
@@ -220,7 +218,6 @@ fn check_routes(path: &Path, net: &NetFile, begin: u32, end: u32, out: &mut Rout
                         && depart >= f64::from(begin)
                         && depart < f64::from(end)
                     {
-                        out.in_window += 1;
                         out.scheduled.push((id.clone(), depart));
                     }
                 }
@@ -286,7 +283,7 @@ mod tests {
         let s = NetworkScenario::load(files.scenario(&[], 0, 3600)).unwrap();
         assert_eq!(s.controlled, vec![0]);
         assert_eq!(s.green_phases, vec![vec![0, 2]]);
-        assert_eq!((s.routes.vehicles, s.routes.flows, s.routes.in_window), (3, 1, 2));
+        assert_eq!((s.routes.vehicles, s.routes.flows, s.routes.scheduled.len()), (3, 1, 2));
         assert_eq!(s.routes.scheduled, vec![("v0".to_string(), 10.0), ("t0".to_string(), 20.0)]);
         let table = s.phase_table(0);
         assert_eq!(table.phase_count(), 2);

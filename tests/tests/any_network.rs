@@ -87,7 +87,7 @@ fn every_resco_scenario_loads_and_its_own_programs_never_green_conflicting_links
         let s = resco_scenario(name);
         assert_eq!(s.controlled.len(), want, "{name}: RESCO controls {want} lights");
         assert!(s.routes.vehicles + s.routes.flows > 0, "{name}: its route files have vehicles");
-        assert!(s.routes.in_window > 0 || s.routes.flows > 0, "{name}: some vehicle departs inside the window");
+        assert!(!s.routes.scheduled.is_empty() || s.routes.flows > 0, "{name}: some vehicle departs inside the window");
         let (mut phases, mut foe_pairs, mut yielding_pairs_green) = (0, 0, 0);
         for light in &s.net.lights {
             let n = light.links.len();
@@ -262,8 +262,7 @@ fn grid_timing() -> SignalConfig {
 /// RESCO's timing: 3 s yellow (2 s on arterial4x4), no all-red; its decision step is the
 /// minimum green here.
 fn resco_timing(name: &str) -> SignalConfig {
-    let p = resco::protocol(name).unwrap();
-    SignalConfig { yellow_s: p.yellow, all_red_s: 0, min_green_s: p.step - p.yellow, ..SignalConfig::default() }
+    actor::netenv::NetWorld::resco_timing(&resco::protocol(name).unwrap()).0
 }
 
 fn check_resco(name: &str) {
