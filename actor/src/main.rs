@@ -160,81 +160,14 @@ enum WorldCommand {
         #[arg(long, default_value = "target/bench")]
         work_dir: PathBuf,
     },
+    /// Prints the grid as the learner's `Describe` reports it (JSON): its intersections, their
+    /// movements and phases, and the observation's feature names. Give the file to `learner
+    /// serve-train --describe`.
+    Describe,
     /// Runs episodes with the learner's current policy and streams them to the learner (gRPC).
     TrainWorker {
-        /// The learner's URL.
-        #[arg(long, default_value = "http://127.0.0.1:50051")]
-        learner: String,
-        /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
-        #[arg(long)]
-        token_file: Option<PathBuf>,
-        /// Name of this actor in the learner's logs (default: <host name>-<pid>, or actor-<pid>).
-        #[arg(long)]
-        actor_id: Option<String>,
-        /// Episode length, simulated seconds.
-        #[arg(long, default_value_t = 900)]
-        horizon: usize,
-        /// Steps per trajectory chunk (the 600 s window).
-        #[arg(long, default_value_t = 600)]
-        chunk_steps: usize,
-        /// A seed, or `host` to derive it from the host name (replicas of one container spec
-        /// then run different episodes).
-        #[arg(long, default_value = "1")]
-        seed: actor::worker::host::SeedChoice,
-        /// Stop after this many complete episodes (default: run until SIGINT/SIGTERM).
-        #[arg(long)]
-        episodes: Option<u64>,
-        /// The scheduler's URL: each episode warms up under a random mixture, then asks it for
-        /// every window's demand. Without it: the even baseline demand, no warm-up.
-        #[arg(long)]
-        scheduler: Option<String>,
-        /// Wall seconds a window boundary waits for the scheduler; past it the window runs on the
-        /// demand it has, the report stays in flight (retried), and the actor reports again once
-        /// the scheduler is back.
-        #[arg(long, default_value_t = 5.0)]
-        scheduler_patience_s: f64,
-        /// Window length, simulated seconds (one scheduler report per window).
-        #[arg(long, default_value_t = 600)]
-        window_s: usize,
-        /// Warm-up before each episode (with --scheduler), simulated seconds; not in the trajectory.
-        #[arg(long, default_value_t = 300)]
-        warmup_s: usize,
-        /// The demand SUMO starts with and the warm-up runs under (with --scheduler).
-        #[arg(long, value_enum, default_value_t = actor::worker::WarmupDemand::RandomMixture)]
-        warmup_demand: actor::worker::WarmupDemand,
-        /// Run max-pressure beside the policy and send its action at every step, for behaviour
-        /// cloning (`ppo.bc_coef`).
-        #[arg(long)]
-        expert: bool,
-        /// With --expert: episodes that start while the policy version is below N are
-        /// demonstrations, driven by max-pressure.
-        #[arg(long, default_value_t = 0, requires = "expert")]
-        demonstrate_until_version: u64,
-        /// The folder of the demand groups `group-0.csv` … `group-8.csv`.
-        #[arg(long, default_value = "configs/scenarios")]
-        scenarios: PathBuf,
-        /// Run this learner checkpoint's policy (root or directory) instead of the learner's: no
-        /// learner connection, nothing streamed.
-        #[arg(long)]
-        frozen_policy: Option<PathBuf>,
-        /// How chunks travel: `auto` (shared memory when the learner is on this host and offers
-        /// it), `grpc`, or `shm`. Policies always come over gRPC.
-        #[arg(long, value_enum, default_value_t = plumbing::shm::TransportChoice::Auto)]
-        transport: plumbing::shm::TransportChoice,
-        /// Reproducible lockstep with a fresh learner that updates every N episodes: episode e
-        /// runs wholly with policy version e / N (waits for it). For one actor.
-        #[arg(long)]
-        lockstep: Option<u64>,
-        /// TLS towards the learner and the scheduler (with `https://` URLs).
         #[command(flatten)]
-        tls: plumbing::tls::ClientTlsArgs,
-        /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9101`).
-        #[arg(long)]
-        metrics: Option<String>,
-        /// Also write every chunk sent, as it goes over the wire, to this file (for `actor
-        /// replay`; gRPC transport only).
-        #[arg(long)]
-        record: Option<PathBuf>,
+        worker: actor::worker::WorkerArgs,
     },
 }
 
@@ -375,65 +308,12 @@ fn main() -> anyhow::Result<()> {
             let report = run::bench(world, backend, seconds, seed, &work_dir)?;
             println!("{}", serde_json::to_string(&report)?);
         }
-        WorldCommand::TrainWorker {
-            learner,
-            token_file,
-            actor_id,
-            horizon,
-            chunk_steps,
-            seed,
-            episodes,
-            scheduler,
-            scheduler_patience_s,
-            window_s,
-            warmup_s,
-            warmup_demand,
-            expert,
-            demonstrate_until_version,
-            scenarios,
-            frozen_policy,
-            transport,
-            lockstep,
-            tls,
-            metrics,
-            record,
-        } => {
-            anyhow::ensure!(horizon > 0 && chunk_steps > 0, "--horizon and --chunk-steps must be positive");
-            anyhow::ensure!(window_s > 0, "--window-s must be positive");
-            anyhow::ensure!(
-                scheduler_patience_s.is_finite() && scheduler_patience_s > 0.0,
-                "--scheduler-patience-s must be a positive number of seconds"
-            );
-            let token = plumbing::auth::Token::load(token_file.as_deref())?;
-            let actor_id = actor_id.unwrap_or_else(|| match actor::worker::host::host_name() {
-                Ok(host) => format!("{host}-{}", std::process::id()),
-                Err(_) => format!("actor-{}", std::process::id()),
-            });
-            let seed = seed.resolve()?;
-            anyhow::ensure!(lockstep != Some(0), "--lockstep must be positive");
-            let config = actor::worker::WorkerConfig {
-                learner,
-                token,
-                actor_id,
-                horizon,
-                chunk_steps,
-                seed,
-                scheduler,
-                scheduler_patience_s,
-                window_s,
-                warmup_s,
-                warmup_demand,
-                expert,
-                demonstrate_until_version,
-                scenarios_dir: scenarios,
-                frozen_policy,
-                transport,
-                lockstep,
-                tls,
-                metrics,
-                record,
-            };
-            let report = actor::worker::run(world, config, episodes)?;
+        WorldCommand::Describe => {
+            println!("{}", serde_json::to_string(&actor::describe::grid(&world))?);
+        }
+        WorldCommand::TrainWorker { worker } => {
+            let (config, episodes) = worker.into_config()?;
+            let report = actor::worker::run(actor::worker::Scenario::Grid(world), config, episodes)?;
             println!("{}", plumbing::events::Event::Stopped(report).to_line());
         }
     }

@@ -29,6 +29,7 @@ use crate::network_scenario::NetworkScenario;
 use crate::signal::{PhaseTable, Signal};
 use crate::sim::{SimError, Simulation, TraciSimulation, VehicleSink};
 use plumbing::events::NetRolloutRecord;
+use policy::layout::{Layout, MOVEMENT_FEATURES, PHASE_FEATURES};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -237,20 +238,76 @@ impl Lanes {
     /// (halting, moving) vehicles within `range` metres of the end of `approach`'s first lane,
     /// along the approach ([`approach`]).
     pub fn along(&self, approach: &[(LaneId, f64)], range: f64) -> (usize, usize) {
-        let (mut halting, mut moving) = (0, 0);
+        let seen = self.seen_along(approach, range);
+        (seen.halting, seen.moving)
+    }
+
+    /// What [`Lanes::along`] counts, and the sum of those vehicles' speeds.
+    pub fn seen_along(&self, approach: &[(LaneId, f64)], range: f64) -> Seen {
+        let mut seen = Seen::default();
         for &(lane, offset) in approach {
             for &(d, v) in &self.on[lane] {
                 if d + offset <= range {
                     if v < HALTING_SPEED {
-                        halting += 1;
+                        seen.halting += 1;
                     } else {
-                        moving += 1;
+                        seen.moving += 1;
                     }
+                    seen.speed_sum += v;
                 }
             }
         }
-        (halting, moving)
+        seen
     }
+
+    /// Vehicles on `lane`, anywhere on it.
+    pub fn count(&self, lane: LaneId) -> usize {
+        self.on[lane].len()
+    }
+}
+
+/// Vehicles seen along an approach.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Seen {
+    pub halting: usize,
+    pub moving: usize,
+    pub speed_sum: f64,
+}
+
+impl Seen {
+    pub fn vehicles(&self) -> usize {
+        self.halting + self.moving
+    }
+}
+
+/// A jammed vehicle's share of a lane, m (SUMO's default length 5 m and gap 2.5 m).
+pub const JAM_SPACING_M: f64 = 7.5;
+/// Vehicles a queue or approach feature counts as 1.
+pub const COUNT_SCALE: f32 = 10.0;
+/// Seconds of green the time-in-phase feature counts as 1 (clipped at 2).
+pub const PHASE_TIME_SCALE_S: f32 = 60.0;
+
+/// The padded layout that fits every controlled light of `world`: its most movements and phases.
+pub fn smallest_layout(world: &NetWorld) -> Layout {
+    Layout {
+        movements: world.lights.iter().map(|l| l.movements.len()).max().unwrap_or(0),
+        phases: world.lights.iter().map(|l| l.table.phase_count()).max().unwrap_or(0),
+    }
+}
+
+/// Checks that every controlled light fits `layout`; the error names the first that does not.
+pub fn check_layout(world: &NetWorld, layout: Layout) -> Result<(), NetEnvError> {
+    for light in &world.lights {
+        let (m, p) = (light.movements.len(), light.table.phase_count());
+        if m > layout.movements || p > layout.phases {
+            return Err(NetEnvError::Invalid(format!(
+                "light {} of {} has {m} movements and {p} green phases; the policy's layout holds at most {} and {} \
+                 (model.movements and model.action_count)",
+                light.id, world.name, layout.movements, layout.phases
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// What the step's samples go into.
@@ -398,8 +455,103 @@ impl NetEnv {
         self.totals.arrived += u64::from(counts.arrived);
         self.totals.queue_sum +=
             self.incoming.iter().map(|&l| self.lanes.queue(l, f64::INFINITY)).sum::<usize>() as f64;
-        self.totals.waiting_to_enter_sum += (self.due as u64).saturating_sub(self.departed_total) as f64;
+        self.totals.waiting_to_enter_sum += self.waiting_to_enter() as f64;
         Ok(())
+    }
+
+    /// The controlled lights' signals (empty when the net's programs run).
+    pub fn signals(&self) -> &[Signal<usize>] {
+        &self.signals
+    }
+
+    /// Per controlled light, whether a decision now would be applied.
+    pub fn can_act(&self) -> Vec<bool> {
+        self.signals.iter().map(Signal::can_act).collect()
+    }
+
+    /// Every controlled light's observation in `layout` ([`policy::layout`]), appended to `out`
+    /// light after light: per movement its queue, approaching vehicles and their speed along the
+    /// incoming approach within max-pressure's range, the outgoing lane's queue and occupancy;
+    /// per phase whether it shows (or is being switched to), for how long, the clearance, and the
+    /// movements it serves. The layout must fit ([`check_layout`]).
+    pub fn observe(&self, layout: Layout, out: &mut Vec<f32>) {
+        let range = self.world.ranges.pressure_m;
+        let net = &self.world.scenario.net;
+        for (j, light) in self.world.lights.iter().enumerate() {
+            let start = out.len();
+            out.resize(start + layout.obs_dim(), 0.0);
+            let o = &mut out[start..];
+            for (k, m) in light.movements.iter().enumerate().take(layout.movements) {
+                let seen = self.lanes.seen_along(&light.pressure_approach[k], range);
+                let limit = net.lanes[m.from_lane].speed.max(0.1);
+                let speed = match seen.vehicles() {
+                    0 => 1.0,
+                    n => (seen.speed_sum / n as f64 / limit).min(1.0),
+                };
+                let out_lane = &net.lanes[m.to_lane];
+                let storage = (out_lane.length / JAM_SPACING_M).max(1.0);
+                let at = layout.movement(k);
+                o[at..at + MOVEMENT_FEATURES].copy_from_slice(&[
+                    1.0,
+                    seen.halting as f32 / COUNT_SCALE,
+                    seen.moving as f32 / COUNT_SCALE,
+                    speed as f32,
+                    self.lanes.queue(m.to_lane, range) as f32 / COUNT_SCALE,
+                    (self.lanes.count(m.to_lane) as f64 / storage).min(1.0) as f32,
+                ]);
+            }
+            let signal = self.signals.get(j);
+            for (p, serves) in light.serves.iter().enumerate().take(layout.phases) {
+                let at = layout.phase(p);
+                let current = signal.is_some_and(|s| s.phase() == p);
+                let time = match signal {
+                    Some(s) if current => (s.green_elapsed() as f32 / PHASE_TIME_SCALE_S).min(2.0),
+                    _ => 0.0,
+                };
+                let clearance = signal.is_some_and(Signal::in_clearance);
+                o[at..at + PHASE_FEATURES].copy_from_slice(&[
+                    1.0,
+                    f32::from(u8::from(current)),
+                    time,
+                    f32::from(u8::from(clearance)),
+                ]);
+                for (m, &served) in serves.iter().enumerate().take(layout.movements) {
+                    o[at + PHASE_FEATURES + m] = f32::from(u8::from(served));
+                }
+            }
+        }
+    }
+
+    /// Each controlled light's reward for the state after the last step, the paper's
+    /// κ_s·s − κ_q·q̄: s the mean speed of the vehicles on its incoming approaches within
+    /// max-pressure's range over the speed limit (1 when none), q̄ the mean over its incoming
+    /// lanes of the halting vehicles there ÷ 10, clipped to 1.
+    pub fn rewards(&self, reward: &crate::config::RewardConfig, out: &mut [f32]) {
+        let range = self.world.ranges.pressure_m;
+        let net = &self.world.scenario.net;
+        for (j, light) in self.world.lights.iter().enumerate() {
+            let (mut speed, mut vehicles, mut queue, mut lanes) = (0.0, 0usize, 0.0, 0usize);
+            let mut seen_lanes: Vec<LaneId> = Vec::with_capacity(light.movements.len());
+            for (k, m) in light.movements.iter().enumerate() {
+                if seen_lanes.contains(&m.from_lane) {
+                    continue;
+                }
+                seen_lanes.push(m.from_lane);
+                let seen = self.lanes.seen_along(&light.pressure_approach[k], range);
+                speed += seen.speed_sum / net.lanes[m.from_lane].speed.max(0.1);
+                vehicles += seen.vehicles();
+                queue += (seen.halting as f64 / f64::from(COUNT_SCALE)).min(1.0);
+                lanes += 1;
+            }
+            let s = if vehicles == 0 { 1.0 } else { (speed / vehicles as f64).min(1.0) };
+            let q = queue / lanes.max(1) as f64;
+            out[j] = (reward.kappa_speed * s - reward.kappa_queue * q) as f32;
+        }
+    }
+
+    /// Vehicles the route files scheduled by now that have not departed yet.
+    pub fn waiting_to_enter(&self) -> u64 {
+        (self.due as u64).saturating_sub(self.departed_total)
     }
 
     pub fn close(self) -> Result<Totals, NetEnvError> {
@@ -467,24 +619,69 @@ fn best_phase(layout: &LightLayout, score: impl Fn(usize, &Movement) -> f64) -> 
     best.map(|(p, _)| p)
 }
 
-/// Runs `controller` over `world`'s whole window with `seed`, deciding every
-/// `decision_step_s` (never, for `fixed-time`: the programs run), SUMO writing its tripinfo to
-/// `tripinfo` when given; the episode's totals.
+/// Who decides the controlled lights' phases in a rollout.
+pub enum Driver<'a> {
+    /// A classical controller.
+    Classical(Controller),
+    /// A learned phase-competition policy, acting deterministically (its most probable phase).
+    Policy(&'a policy::inference::Policy),
+}
+
+impl Driver<'_> {
+    /// The name the rollout's record carries: the controller's, or `marl`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Classical(c) => c.name(),
+            Self::Policy(_) => "marl",
+        }
+    }
+}
+
+/// Runs `driver` over `world`'s whole window with `seed`, deciding every `decision_step_s`
+/// (never, for `fixed-time`: the programs run), SUMO writing its tripinfo to `tripinfo` when
+/// given; the episode's totals.
 fn run_window(
     world: &Arc<NetWorld>,
-    controller: Controller,
+    driver: &Driver,
     seed: u64,
     tripinfo: Option<&Path>,
 ) -> Result<Totals, NetEnvError> {
-    let control = controller != Controller::FixedTime;
+    let control = !matches!(driver, Driver::Classical(Controller::FixedTime));
+    let layout = match driver {
+        Driver::Policy(p) => {
+            let layout = p.config().layout().ok_or_else(|| {
+                NetEnvError::Invalid(
+                    "the policy is an MLP; a scenario from files needs a phase-competition policy".into(),
+                )
+            })?;
+            check_layout(world, layout)?;
+            Some(layout)
+        }
+        Driver::Classical(_) => None,
+    };
     let mut env = NetEnv::start(world.clone(), seed, control, tripinfo)?;
     let mut decisions = vec![None; world.lights.len()];
+    let mut observations = Vec::new();
+    let mut rng = policy::rng::Rng::seed_from_u64(seed);
     let begin = f64::from(world.scenario.files.begin_s);
     while !env.done() {
         let elapsed = (env.time() - begin).round() as u64;
         decisions.iter_mut().for_each(|d| *d = None);
         if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
-            controller.decide(&env, &mut decisions);
+            match (driver, layout) {
+                (Driver::Classical(c), _) => c.decide(&env, &mut decisions),
+                (Driver::Policy(p), Some(layout)) => {
+                    observations.clear();
+                    env.observe(layout, &mut observations);
+                    let d = p
+                        .act(&observations, world.lights.len(), policy::inference::ActionMode::Deterministic, &mut rng)
+                        .map_err(|e| NetEnvError::Invalid(format!("the policy cannot act: {e}")))?;
+                    for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
+                        *slot = Some(a as usize);
+                    }
+                }
+                (Driver::Policy(_), None) => unreachable!("a policy driver has a layout"),
+            }
         }
         env.step(&decisions)?;
     }
@@ -499,16 +696,26 @@ pub fn rollout(
     seed: u64,
     keep_tripinfo: Option<&Path>,
 ) -> Result<NetRolloutRecord, NetEnvError> {
+    rollout_with(world, &Driver::Classical(controller), seed, keep_tripinfo)
+}
+
+/// [`rollout`] with any [`Driver`], a learned policy included.
+pub fn rollout_with(
+    world: &Arc<NetWorld>,
+    driver: &Driver,
+    seed: u64,
+    keep_tripinfo: Option<&Path>,
+) -> Result<NetRolloutRecord, NetEnvError> {
     let started = Instant::now();
     let dir = tempfile::tempdir().map_err(|e| NetEnvError::Invalid(format!("a temporary folder: {e}")))?;
     let tripinfo: PathBuf = keep_tripinfo.map_or_else(|| dir.path().join("tripinfo.xml"), Path::to_path_buf);
-    let totals = run_window(world, controller, seed, Some(&tripinfo))?;
+    let totals = run_window(world, driver, seed, Some(&tripinfo))?;
     let trips = read_tripinfo(&tripinfo)?;
     let delay = resco_delay(&trips, &world.scenario.routes.scheduled, f64::from(world.scenario.files.end_s));
     let steps = totals.steps.max(1) as f64;
     Ok(NetRolloutRecord {
         scenario: world.name.clone(),
-        controller: controller.name().to_owned(),
+        controller: driver.name().to_owned(),
         seed,
         delay_s: delay.delay_s,
         vehicles: delay.vehicles,
@@ -566,7 +773,7 @@ pub fn bench(world: &Arc<NetWorld>, seed: u64) -> Result<NetBenchReport, NetEnvE
     let run = |controller: Controller| -> Result<(f64, f64), NetEnvError> {
         let cpu_before = crate::run::cpu_seconds();
         let started = Instant::now();
-        run_window(world, controller, seed, None)?;
+        run_window(world, &Driver::Classical(controller), seed, None)?;
         Ok((started.elapsed().as_secs_f64(), crate::run::cpu_seconds() - cpu_before))
     };
     let (actor_wall, actor_cpu) = run(Controller::FixedTime)?;

@@ -54,6 +54,22 @@ pub enum NetworkCliError {
     Sumo(#[from] crate::install::NotFound),
     #[error(transparent)]
     Env(#[from] crate::netenv::NetEnvError),
+    #[error(transparent)]
+    Worker(Box<crate::worker::WorkerError>),
+    #[error("{0}")]
+    Args(String),
+    #[error("--policy {path}: {source}")]
+    Policy {
+        path: PathBuf,
+        #[source]
+        source: Box<policy::PolicyError>,
+    },
+}
+
+impl From<crate::worker::WorkerError> for NetworkCliError {
+    fn from(error: crate::worker::WorkerError) -> Self {
+        Self::Worker(Box::new(error))
+    }
 }
 
 impl ScenarioArgs {
@@ -149,6 +165,7 @@ impl TimingArgs {
 }
 
 #[derive(Debug, Clone, clap::Subcommand)]
+#[allow(clippy::large_enum_variant, reason = "parsed once at start; boxing buys nothing")]
 pub enum NetworkCommand {
     /// Loads and checks a scenario (net, lights, programs, routes); prints one JSON line with
     /// its lights, their green phases and links, and its vehicles.
@@ -164,8 +181,12 @@ pub enum NetworkCommand {
         #[command(flatten)]
         timing: TimingArgs,
         /// `fixed-time` (the net's own programs), `max-pressure` or `greedy`.
-        #[arg(long, value_enum)]
-        controller: Controller,
+        #[arg(long, value_enum, required_unless_present = "policy", conflicts_with = "policy")]
+        controller: Option<Controller>,
+        /// A learned phase-competition policy instead: a learner checkpoint (root or directory);
+        /// it acts deterministically and its records are named `marl`.
+        #[arg(long)]
+        policy: Option<PathBuf>,
         /// SUMO seeds, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5,6,7,8,9,10")]
         seeds: Vec<u64>,
@@ -186,6 +207,35 @@ pub enum NetworkCommand {
         timing: TimingArgs,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+    },
+    /// Prints the scenario as the learner's `Describe` reports it (JSON): per controlled light
+    /// its movements in the observation's order and its green phases with the net's indices.
+    /// Give the file to `learner serve-train --describe`.
+    Describe {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[command(flatten)]
+        timing: TimingArgs,
+    },
+    /// Trains: runs episodes of the scenario's whole window with the learner's current
+    /// phase-competition policy and streams them to the learner, as `actor train-worker` does
+    /// on the grid (one trajectory step per decision).
+    TrainWorker {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[command(flatten)]
+        timing: TimingArgs,
+        #[command(flatten)]
+        worker: crate::worker::WorkerArgs,
+        /// Simulated seconds per trajectory chunk.
+        #[arg(long, default_value_t = 600)]
+        chunk_seconds: u32,
+        /// Each light trains on its own reward instead of the team's sum.
+        #[arg(long)]
+        local_rewards: bool,
+        /// κ_b, the weight of the vehicles waiting to enter (0: off).
+        #[arg(long, default_value_t = 0.0)]
+        kappa_backlog: f64,
     },
 }
 
@@ -221,46 +271,79 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
         }
         NetworkCommand::Bench { scenario, timing, seed } => {
-            let (signal, step) = timing.resolve(&scenario)?;
-            let loaded = NetworkScenario::load(scenario.files()?)?;
-            let install = SumoInstall::locate(None)?;
-            let world = NetWorld::new(
-                &scenario.name(),
-                loaded,
-                install,
-                SumoConfig::default(),
-                signal,
-                step,
-                timing.time_to_teleport,
-            )?;
+            let world = world(&scenario, &timing, SumoConfig::default())?;
             emit(serde_json::to_string(&netenv::bench(&world, seed)?).expect("plain data"));
         }
-        NetworkCommand::Evaluate { scenario, timing, controller, seeds, trips_dir, sumo_args } => {
-            let (signal, step) = timing.resolve(&scenario)?;
-            let loaded = NetworkScenario::load(scenario.files()?)?;
-            let install = SumoInstall::locate(None)?;
+        NetworkCommand::Describe { scenario, timing } => {
+            let world = world(&scenario, &timing, SumoConfig::default())?;
+            emit(serde_json::to_string(&crate::describe::network(&world)).expect("plain data"));
+        }
+        NetworkCommand::TrainWorker { scenario, timing, worker, chunk_seconds, local_rewards, kappa_backlog } => {
+            let world = world(&scenario, &timing, SumoConfig::default())?;
+            let (config, episodes) = worker.into_config().map_err(|e| NetworkCliError::Args(format!("{e:#}")))?;
+            if chunk_seconds == 0 {
+                return Err(NetworkCliError::Args("--chunk-seconds must be positive".into()));
+            }
+            let reward = crate::config::RewardConfig {
+                kappa_backlog,
+                sharing: if local_rewards {
+                    crate::config::RewardSharing::Local
+                } else {
+                    crate::config::RewardSharing::Team
+                },
+                ..crate::config::RewardConfig::default()
+            };
+            let scenario = crate::worker::Scenario::Net { world, reward, chunk_seconds };
+            let report = crate::worker::run(scenario, config, episodes)?;
+            emit(plumbing::events::Event::Stopped(report).to_line());
+        }
+        NetworkCommand::Evaluate { scenario, timing, controller, policy, seeds, trips_dir, sumo_args } => {
+            let loaded_policy = match &policy {
+                Some(path) => Some(
+                    policy::checkpoint::load_policy(path)
+                        .map_err(|source| NetworkCliError::Policy { path: path.clone(), source: Box::new(source) })?,
+                ),
+                None => None,
+            };
+            let driver = match (&loaded_policy, controller) {
+                (Some(p), _) => netenv::Driver::Policy(p),
+                (None, Some(c)) => netenv::Driver::Classical(c),
+                (None, None) => return Err(NetworkCliError::Args("give --controller or --policy".into())),
+            };
             let sumo = SumoConfig {
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
                 ..SumoConfig::default()
             };
-            let world = NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?
-                .with_ranges(netenv::Ranges { pressure_m: timing.pressure_range_m, wave_m: timing.wave_range_m });
+            let world = world(&scenario, &timing, sumo)?;
             for seed in seeds {
                 let keep = match &trips_dir {
                     Some(dir) => {
                         std::fs::create_dir_all(dir).map_err(|e| {
                             NetworkCliError::Env(crate::netenv::NetEnvError::Invalid(format!("{}: {e}", dir.display())))
                         })?;
-                        Some(dir.join(format!("{}.{}.{seed}.tripinfo.xml", scenario.name(), controller.name())))
+                        Some(dir.join(format!("{}.{}.{seed}.tripinfo.xml", scenario.name(), driver.name())))
                     }
                     None => None,
                 };
-                let record = netenv::rollout(&world, controller, seed, keep.as_deref())?;
+                let record = netenv::rollout_with(&world, &driver, seed, keep.as_deref())?;
                 emit(serde_json::to_string(&record).expect("plain data"));
             }
         }
     }
     Ok(())
+}
+
+/// The scenario's world under `timing`, with SUMO found as everywhere else.
+pub fn world(
+    scenario: &ScenarioArgs,
+    timing: &TimingArgs,
+    sumo: SumoConfig,
+) -> Result<std::sync::Arc<NetWorld>, NetworkCliError> {
+    let (signal, step) = timing.resolve(scenario)?;
+    let loaded = NetworkScenario::load(scenario.files()?)?;
+    let install = SumoInstall::locate(None)?;
+    Ok(NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?
+        .with_ranges(netenv::Ranges { pressure_m: timing.pressure_range_m, wave_m: timing.wave_range_m }))
 }
 
 pub fn check_report(name: &str, s: &NetworkScenario) -> CheckReport {

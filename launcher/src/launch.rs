@@ -85,6 +85,14 @@ pub struct LaunchArgs {
     /// "--estimator DIR" or "--iterations 50 --batch-tuples 128 --checkpoint-dir DIR").
     #[arg(long, default_value = "", allow_hyphen_values = true)]
     scheduler_args: String,
+    /// Train on a scenario from files instead of the grid: `actor network train-worker`'s
+    /// scenario and timing options, whitespace-separated (e.g. "--resco cologne1", or "--net
+    /// city.net.xml --routes city.rou.xml --begin 0 --end 3600"). The actors then take
+    /// `--actor-args` after them (e.g. "--expert"), and `--horizon`, `--chunk-steps`,
+    /// `--actor-config` do not apply (an episode is the scenario's window). The learner config
+    /// must hold a phase-competition model (see `configs/network/learner.toml`).
+    #[arg(long, allow_hyphen_values = true)]
+    network: Option<String>,
     /// Window length for the actors, simulated seconds.
     #[arg(long, default_value_t = 600)]
     window_s: usize,
@@ -105,6 +113,29 @@ pub struct LaunchArgs {
     /// actor-0, …), every incarnation in one file.
     #[arg(long)]
     log_dir: Option<PathBuf>,
+}
+
+/// Writes what the actors will run, as `actor describe` (the grid) or `actor network describe`
+/// prints it, beside the checkpoints (`<checkpoint_dir>.describe.json`), for the learner's
+/// `Describe`; returns the file.
+fn describe(bin_dir: &std::path::Path, args: &LaunchArgs) -> anyhow::Result<PathBuf> {
+    let mut cmd = Command::new(bin_dir.join("actor"));
+    match &args.network {
+        Some(network) => cmd.args(["network", "describe"]).args(network.split_whitespace()),
+        None => cmd.arg("--config").arg(&args.actor_config).args(args.actor_args.split_whitespace()).arg("describe"),
+    };
+    let out = cmd.stderr(Stdio::inherit()).output().context("running actor describe")?;
+    if !out.status.success() {
+        bail!("actor describe failed ({}): the actors could not start on this scenario either", out.status);
+    }
+    let mut path = args.checkpoint_dir.clone().into_os_string();
+    path.push(".describe.json");
+    let path = PathBuf::from(path);
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    std::fs::write(&path, &out.stdout).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 /// What the output threads tell the main loop.
@@ -155,6 +186,7 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
     let mut learner = None;
     let mut url = None;
     if args.frozen_policy.is_none() {
+        let description = describe(&bin_dir, &args)?;
         let command = {
             let program = bin_dir.join("learner");
             let (listen, rollouts, dir) = (args.listen.clone(), args.rollouts.to_string(), args.checkpoint_dir.clone());
@@ -181,6 +213,7 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
                 } else if !again {
                     eprintln!("[launcher] {} not found: the learner uses its defaults", config.display());
                 }
+                cmd.arg("--describe").arg(&description);
                 cmd
             }
         };
@@ -205,17 +238,23 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
             let (url, scheduler_url, policy) = (url.clone(), scheduler_url.clone(), args.frozen_policy.clone());
             let (window_s, warmup_s) = (args.window_s.to_string(), args.warmup_s.to_string());
             let extra: Vec<String> = args.actor_args.split_whitespace().map(str::to_owned).collect();
+            let network: Option<Vec<String>> =
+                args.network.as_ref().map(|n| n.split_whitespace().map(str::to_owned).collect());
             move |restarts: u32| {
                 // A restarted actor takes the next unused seed (seed + i + N·restarts): with the
                 // same seed it would replay its predecessor's episodes from the first.
                 let seed = seed + actor_count * u64::from(restarts);
                 let mut cmd = Command::new(&program);
-                cmd.arg("--config")
-                    .arg(&config)
-                    .args(&extra)
-                    .args(["train-worker", "--actor-id", &name])
-                    .args(["--horizon", &horizon, "--chunk-steps", &chunk_steps])
-                    .args(["--seed", &seed.to_string()]);
+                match &network {
+                    Some(network) => cmd.args(["network", "train-worker"]).args(network).args(&extra),
+                    None => cmd.arg("--config").arg(&config).args(&extra).args(["train-worker"]).args([
+                        "--horizon",
+                        &horizon,
+                        "--chunk-steps",
+                        &chunk_steps,
+                    ]),
+                };
+                cmd.args(["--actor-id", &name]).args(["--seed", &seed.to_string()]);
                 if let Some(url) = &url {
                     cmd.args(["--learner", url]);
                 }

@@ -134,6 +134,20 @@ impl Default for PpoConfig {
 }
 
 impl PpoConfig {
+    /// [`PpoConfig::validate`], and that the gradient engine can train `model`: the manual
+    /// backward pass is written for the MLP only, so a phase-competition model needs
+    /// `ppo.gradients = "autodiff"`.
+    pub fn validate_for(&self, model: &policy::config::ModelConfig) -> Result<(), ConfigError> {
+        self.validate()?;
+        if model.architecture != policy::config::Architecture::Mlp && self.gradients == GradientEngine::Manual {
+            return Err(invalid(
+                "ppo.gradients",
+                "\"manual\" covers the MLP only; set it to \"autodiff\" for model.architecture = \"phase-competition\"",
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks that every value is in range.
     pub fn validate(&self) -> Result<(), ConfigError> {
         positive("ppo.learning_rate", self.learning_rate)?;
@@ -264,5 +278,21 @@ mod tests {
         assert!(matches!(ppo.validate(), Err(ConfigError::Invalid { field: "ppo.gamma", .. })));
         let ppo = PpoConfig { reward_scale: 0.0, ..PpoConfig::default() };
         assert!(matches!(ppo.validate(), Err(ConfigError::Invalid { field: "ppo.reward_scale", .. })));
+        // The manual backward pass is the MLP's: a phase-competition model needs autodiff.
+        let competition = ModelConfig::phase_competition(10, 4);
+        let manual = PpoConfig::default();
+        assert!(matches!(manual.validate_for(&competition), Err(ConfigError::Invalid { field: "ppo.gradients", .. })));
+        let autodiff = PpoConfig { gradients: GradientEngine::Autodiff, ..PpoConfig::default() };
+        autodiff.validate_for(&competition).expect("autodiff trains any architecture");
+        manual.validate_for(&ModelConfig::default()).expect("manual trains the MLP");
+    }
+
+    #[test]
+    fn the_network_config_file_is_a_valid_phase_competition_learner() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/network/learner.toml");
+        let text = std::fs::read_to_string(path).expect("configs/network/learner.toml");
+        let config: crate::service::config::ServeTrainConfig = toml::from_str(&text).expect("parses");
+        config.validate().expect("valid");
+        assert_eq!(config.model.layout(), Some(policy::layout::Layout { movements: 40, phases: 8 }));
     }
 }

@@ -88,7 +88,7 @@ impl PpoLearner {
     /// A learner with a freshly initialised network, weights drawn from `seed`.
     pub fn new(model_config: ModelConfig, ppo: PpoConfig, seed: u64) -> Result<Self, LearnerError> {
         model_config.validate()?;
-        ppo.validate()?;
+        ppo.validate_for(&model_config)?;
         let device = Device::flex().autodiff();
         let mut rng = Rng::seed_from_u64(seed);
         let model = model_config.init(&device, &mut rng);
@@ -109,7 +109,7 @@ impl PpoLearner {
         counters: Counters,
     ) -> Result<Self, LearnerError> {
         model_config.validate()?;
-        ppo.validate()?;
+        ppo.validate_for(&model_config)?;
         let device = Device::flex().autodiff();
         // The initial weights are overwritten by the record, so their RNG stream is throw-away.
         let from_record =

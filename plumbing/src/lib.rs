@@ -9,6 +9,7 @@
 //! - [`alloc`]: the glibc heap setting of processes that move megabyte chunks.
 //! - [`convert`]: the trajectory chunk and its conversions to and from the wire and shm frames.
 //! - [`shm`]: the same-host iceoryx2 service and the actor's sender.
+//! - [`describe`]: what the learner's `Describe` RPC says about a scenario (actor → JSON → learner).
 //! - [`events`]: the JSON lines processes exchange (rollout records, …), typed for both sides.
 //! - [`process`]: child processes (parent-death signal, terminate, reap), the stop signals and
 //!   random tokens.
@@ -18,6 +19,7 @@
 pub mod alloc;
 pub mod auth;
 pub mod convert;
+pub mod describe;
 pub mod events;
 pub mod metrics;
 pub mod overrides;

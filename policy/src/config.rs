@@ -31,6 +31,22 @@ impl CriticInput {
     }
 }
 
+/// Which network the actor is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Architecture {
+    /// An MLP over a fixed observation (the grid's 79 features): parameters depend on
+    /// `obs_dim` and `action_count`.
+    #[default]
+    Mlp,
+    /// Phase competition over movement embeddings (after FRAP and MPLight), on the padded
+    /// per-movement layout of [`crate::layout`]: every movement is embedded by one shared layer,
+    /// a phase's score is one shared MLP of the sum of its served movements' embeddings and its
+    /// own features, and padded phases are masked. No parameter depends on a light's movement or
+    /// phase count, so one checkpoint acts on lights of any shape.
+    PhaseCompetition,
+}
+
 /// Sizes and initialisation of the shared actor–critic network.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -59,6 +75,24 @@ pub struct ModelConfig {
     /// every output bias is zero (a uniform initial policy, CleanRL's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initial_last_action_prob: Option<f64>,
+    /// The actor's network (`mlp`, the default, or `phase-competition`).
+    #[serde(default, skip_serializing_if = "is_mlp")]
+    pub architecture: Architecture,
+    /// With `phase-competition`: movements per light in the padded layout (`obs_dim` and
+    /// `action_count` then follow from it and `action_count`, the padded phase count).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub movements: usize,
+    /// With `phase-competition`: width of a movement's embedding.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub embedding: usize,
+}
+
+fn is_mlp(architecture: &Architecture) -> bool {
+    *architecture == Architecture::Mlp
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Default for ModelConfig {
@@ -74,11 +108,34 @@ impl Default for ModelConfig {
             actor_output_init_gain: 0.01,
             critic_output_init_gain: 1.0,
             initial_last_action_prob: None,
+            architecture: Architecture::Mlp,
+            movements: 0,
+            embedding: 0,
         }
     }
 }
 
 impl ModelConfig {
+    /// A phase-competition model for lights of up to `movements` movements and `phases` phases
+    /// (the other fields as the default's: hidden widths 64, 64; centralised critic).
+    pub fn phase_competition(movements: usize, phases: usize) -> Self {
+        let layout = crate::layout::Layout { movements, phases };
+        Self {
+            architecture: Architecture::PhaseCompetition,
+            obs_dim: layout.obs_dim(),
+            action_count: phases,
+            movements,
+            embedding: 32,
+            ..Self::default()
+        }
+    }
+
+    /// The padded layout a phase-competition model reads (none for an MLP).
+    pub fn layout(&self) -> Option<crate::layout::Layout> {
+        (self.architecture == Architecture::PhaseCompetition)
+            .then_some(crate::layout::Layout { movements: self.movements, phases: self.action_count })
+    }
+
     /// Width of the critic's input for this configuration.
     pub fn critic_input_dim(&self) -> usize {
         match self.critic {
@@ -124,6 +181,35 @@ impl ModelConfig {
             && !(p > 0.0 && p < 1.0)
         {
             return Err(invalid("model.initial_last_action_prob", "must be in (0, 1)"));
+        }
+        if let Some(layout) = self.layout() {
+            if self.movements == 0 {
+                return Err(invalid("model.movements", "must be positive for the phase-competition policy"));
+            }
+            if self.embedding == 0 {
+                return Err(invalid("model.embedding", "must be positive for the phase-competition policy"));
+            }
+            if self.obs_dim != layout.obs_dim() {
+                return Err(ConfigError::invalid(
+                    "model.obs_dim",
+                    format!(
+                        "is {}, but {} movements and {} phases lay out {} features",
+                        self.obs_dim,
+                        self.movements,
+                        self.action_count,
+                        layout.obs_dim()
+                    ),
+                ));
+            }
+            if self.critic == CriticInput::Joint {
+                return Err(invalid("model.critic", "the phase-competition policy has a local or centralized critic"));
+            }
+            if self.initial_last_action_prob.is_some() {
+                return Err(invalid(
+                    "model.initial_last_action_prob",
+                    "the phase-competition policy has no keep action to bias",
+                ));
+            }
         }
         Ok(())
     }

@@ -4,6 +4,7 @@
 //! Modules, in data-flow order:
 //! - [`config`]: the model's sizes, critic input and initialisation.
 //! - [`rng`]: a seedable RNG whose state is saved in checkpoints.
+//! - [`layout`]: the padded per-movement observation of a light of any shape.
 //! - [`model`]: the shared actor (local observation → phase logits) and the critic (local,
 //!   centralised or joint input).
 //! - [`inference`]: the network without autodiff for actors, loaded from versioned snapshot bytes.
@@ -17,6 +18,7 @@ pub mod config;
 pub mod error;
 pub mod grad;
 pub mod inference;
+pub mod layout;
 pub mod model;
 pub mod rng;
 pub mod rollout;

@@ -16,6 +16,7 @@ use burn::prelude::*;
 
 use crate::config::{CriticInput, ModelConfig};
 use crate::error::PolicyError;
+use crate::layout::{Layout, MOVEMENT_FEATURES, PHASE_FEATURES, VALID};
 use crate::rng::Rng;
 
 /// A multi-layer perceptron with tanh between layers and a linear output.
@@ -54,20 +55,61 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// Layers `from..` over `input` (any rank: each layer acts on the last dimension), tanh
+    /// between them and none after the last.
+    fn forward_from<const D: usize>(&self, from: usize, input: Tensor<D>) -> Tensor<D> {
+        let last = self.layers.len() - 1;
+        let mut x = input;
+        for (i, layer) in self.layers.iter().enumerate().skip(from) {
+            x = layer.forward(x);
+            if i != last {
+                x = x.tanh();
+            }
+        }
+        x
+    }
+
+    /// `tanh(layers[0](input))`: the movement embedding of a phase-competition network.
+    fn embed<const D: usize>(&self, input: Tensor<D>) -> Tensor<D> {
+        self.layers[0].forward(input).tanh()
+    }
+}
+
 /// The actor and critic networks (no shared layers, as in CleanRL).
+///
+/// With [`Architecture::PhaseCompetition`] the same two [`Mlp`]s hold, first, a movement
+/// embedding layer (`MOVEMENT_FEATURES → embedding`), then the actor's phase scorer
+/// (`embedding + PHASE_FEATURES → hidden → 1`) and the critic's value head (`2·embedding` per
+/// observation the critic input holds `→ hidden → 1`); see [`ActorCritic::logits`].
 #[derive(Module, Debug)]
 pub struct ActorCritic {
     /// π_θ: local observation → action logits.
     pub actor: Mlp,
     /// V: critic input (see [`CriticInput`]) → scalar value.
     pub critic: Mlp,
+    /// The padded layout a phase-competition network reads; none for an MLP (not saved: the
+    /// model config that comes with every snapshot and checkpoint says it).
+    #[module(skip)]
+    pub layout: Option<Layout>,
 }
+
+/// A padded phase's logit: far below any real one, so it is never sampled (its probability is
+/// exactly 0 in f32 and adds nothing to the entropy or a KL).
+const PADDED_LOGIT: f32 = -1e9;
+/// Scale of a phase's summed movement embeddings (up to some 40 movements of tanh values).
+const PHASE_SUM_SCALE: f32 = 0.25;
+/// Scale of the critic's summed movement embeddings.
+const CRITIC_SUM_SCALE: f32 = 0.125;
 
 impl ModelConfig {
     /// Builds a freshly initialised network on `device`, drawing the weights from `rng`.
     ///
     /// The config must have passed [`ModelConfig::validate`].
     pub fn init(&self, device: &Device, rng: &mut Rng) -> ActorCritic {
+        if let Some(layout) = self.layout() {
+            return self.init_phase_competition(layout, device, rng);
+        }
         let mut actor_sizes = vec![self.obs_dim];
         actor_sizes.extend(&self.actor_hidden);
         actor_sizes.push(self.action_count);
@@ -86,20 +128,94 @@ impl ModelConfig {
         ActorCritic {
             actor,
             critic: Mlp::init(&critic_sizes, self.hidden_init_gain, self.critic_output_init_gain, device, rng),
+            layout: None,
         }
+    }
+
+    /// The phase-competition network: each MLP is a movement embedding layer followed by its head.
+    fn init_phase_competition(&self, layout: Layout, device: &Device, rng: &mut Rng) -> ActorCritic {
+        let d = self.embedding;
+        let gain = self.hidden_init_gain;
+        let mut actor = Mlp::init(&[MOVEMENT_FEATURES, d], gain, gain, device, rng);
+        let mut head_sizes = vec![d + PHASE_FEATURES];
+        head_sizes.extend(&self.actor_hidden);
+        head_sizes.push(1);
+        actor.layers.extend(Mlp::init(&head_sizes, gain, self.actor_output_init_gain, device, rng).layers);
+        let mut critic = Mlp::init(&[MOVEMENT_FEATURES, d], gain, gain, device, rng);
+        let summaries = self.critic_input_dim() / self.obs_dim;
+        let mut value_sizes = vec![summaries * 2 * d];
+        value_sizes.extend(&self.critic_hidden);
+        value_sizes.push(1);
+        critic.layers.extend(Mlp::init(&value_sizes, gain, self.critic_output_init_gain, device, rng).layers);
+        ActorCritic { actor, critic, layout: Some(layout) }
     }
 }
 
 impl ActorCritic {
     /// Action logits. `observations: [batch, obs_dim] → [batch, action_count]`.
+    ///
+    /// Phase competition: every movement m is embedded, `e_m = tanh(W f_m + b) · valid_m`; phase
+    /// p's demand is `h_p = ¼ Σ_m serves[p, m] e_m`; its logit is the scorer's output on
+    /// `[h_p ‖ phase features_p]`, or [`PADDED_LOGIT`] for a padded phase.
     pub fn logits(&self, observations: Tensor<2>) -> Tensor<2> {
-        self.actor.forward(observations)
+        let Some(layout) = self.layout else { return self.actor.forward(observations) };
+        let [b, _] = observations.dims();
+        let (m, p) = (layout.movements, layout.phases);
+        let embedded = self.movement_embeddings(&self.actor, &layout, observations.clone()); // [b, M, d]
+        let phases = observations.narrow(1, layout.movement_len(), p * layout.phase_block()).reshape([
+            b,
+            p,
+            layout.phase_block(),
+        ]); // [b, P, F_p + M]
+        let features = phases.clone().narrow(2, 0, PHASE_FEATURES); // [b, P, F_p]
+        let serves = phases.narrow(2, PHASE_FEATURES, m); // [b, P, M]
+        let demand = serves.matmul(embedded).mul_scalar(PHASE_SUM_SCALE); // [b, P, d]
+        let scores = self.actor.forward_from(1, Tensor::cat(vec![demand, features.clone()], 2)); // [b, P, 1]
+        let valid = features.narrow(2, VALID, 1); // [b, P, 1]
+        let padded = valid.sub_scalar(1.0).mul_scalar(-PADDED_LOGIT); // 0 or −1e9
+        (scores + padded).reshape([b, p])
     }
 
     /// State values. `critic_inputs: [batch, critic_input_dim] → [batch]`.
+    ///
+    /// Phase competition: each observation the critic input holds (the agent's own, and the
+    /// agents' mean for the centralised critic) is summarised as the mean and the scaled sum of
+    /// its valid movements' embeddings (the critic's own embedding layer), and the value head reads
+    /// the summaries side by side.
     pub fn values(&self, critic_inputs: Tensor<2>) -> Tensor<1> {
-        let values = self.critic.forward(critic_inputs); // [batch, 1]
-        values.squeeze_dim(1) // [batch]
+        let Some(layout) = self.layout else {
+            let values = self.critic.forward(critic_inputs); // [batch, 1]
+            return values.squeeze_dim(1); // [batch]
+        };
+        let [b, width] = critic_inputs.dims();
+        let obs_dim = layout.obs_dim();
+        let summaries: Vec<Tensor<2>> = (0..width / obs_dim)
+            .map(|k| {
+                let observation = critic_inputs.clone().narrow(1, k * obs_dim, obs_dim);
+                let valid = observation
+                    .clone()
+                    .narrow(1, 0, layout.movement_len())
+                    .reshape([b, layout.movements, MOVEMENT_FEATURES])
+                    .narrow(2, VALID, 1); // [b, M, 1]
+                let count = valid.sum_dim(1).clamp_min(1.0); // [b, 1, 1]
+                let sum = self.movement_embeddings(&self.critic, &layout, observation).sum_dim(1); // [b, 1, d]
+                let [_, _, d] = sum.dims();
+                let mean = sum.clone() / count;
+                Tensor::cat(vec![mean, sum.mul_scalar(CRITIC_SUM_SCALE)], 2).reshape([b, 2 * d])
+            })
+            .collect();
+        let values = self.critic.forward_from(1, Tensor::cat(summaries, 1)); // [batch, 1]
+        values.squeeze_dim(1)
+    }
+
+    /// `tanh(W f_m + b) · valid_m` for every movement block of `observations` (`[b, obs_dim]` →
+    /// `[b, M, d]`), with the embedding layer of `net`.
+    fn movement_embeddings(&self, net: &Mlp, layout: &Layout, observations: Tensor<2>) -> Tensor<3> {
+        let [b, _] = observations.dims();
+        let movements =
+            observations.narrow(1, 0, layout.movement_len()).reshape([b, layout.movements, MOVEMENT_FEATURES]);
+        let valid = movements.clone().narrow(2, VALID, 1); // [b, M, 1]
+        net.embed(movements) * valid
     }
 }
 
@@ -353,6 +469,126 @@ mod tests {
         assert_eq!(&joint[..6], &[1.0, 2.0, 1.0, 2.0, 3.0, 4.0]);
         assert_eq!(&joint[6..12], &[3.0, 4.0, 1.0, 2.0, 3.0, 4.0]);
         assert_eq!(joint.len(), 4 * 6);
+    }
+
+    /// One light's observation in `layout`: `movements` random movement blocks, and `serves` (one
+    /// row per phase) with the phase features `[1, current, time, 0]`.
+    fn light(layout: Layout, features: &[[f32; MOVEMENT_FEATURES]], serves: &[Vec<bool>], current: usize) -> Vec<f32> {
+        let mut o = vec![0.0f32; layout.obs_dim()];
+        for (m, f) in features.iter().enumerate() {
+            o[layout.movement(m)..layout.movement(m) + MOVEMENT_FEATURES].copy_from_slice(f);
+        }
+        for (p, row) in serves.iter().enumerate() {
+            let at = layout.phase(p);
+            o[at] = 1.0;
+            o[at + 1] = f32::from(u8::from(p == current));
+            o[at + 2] = if p == current { 0.5 } else { 0.0 };
+            for (m, &s) in row.iter().enumerate() {
+                o[at + PHASE_FEATURES + m] = f32::from(u8::from(s));
+            }
+        }
+        o
+    }
+
+    fn random_movements(count: usize, rng: &mut Rng) -> Vec<[f32; MOVEMENT_FEATURES]> {
+        (0..count)
+            .map(|_| {
+                let mut f = [0.0f32; MOVEMENT_FEATURES];
+                f[0] = 1.0;
+                f.iter_mut().skip(1).for_each(|x| *x = rng.normal().abs() as f32);
+                f
+            })
+            .collect()
+    }
+
+    fn outputs(model: &ActorCritic, config: &ModelConfig, rows: Vec<f32>, agents: usize) -> (Vec<f32>, Vec<f32>) {
+        let device = Device::flex();
+        let n = rows.len() / config.obs_dim;
+        let critic_in = critic_inputs(config.critic, &rows, agents, config.obs_dim);
+        let obs = Tensor::<2>::from_data(TensorData::new(rows, [n, config.obs_dim]), &device);
+        let critic_in = Tensor::<2>::from_data(TensorData::new(critic_in, [n, config.critic_input_dim()]), &device);
+        let read = |t: TensorData| t.try_into_vec::<f32>().expect("f32");
+        let log_probs = burn::tensor::activation::log_softmax(model.logits(obs), 1);
+        (read(log_probs.into_data()), read(model.values(critic_in).into_data()))
+    }
+
+    #[test]
+    fn phase_competition_never_picks_a_padded_phase_and_ignores_padding() {
+        let device = Device::flex();
+        let mut rng = Rng::seed_from_u64(9);
+        let small = ModelConfig { critic: CriticInput::Local, ..ModelConfig::phase_competition(5, 4) };
+        small.validate().expect("valid");
+        let model = small.init(&device, &mut rng);
+        // A T-junction: 4 movements, 3 phases.
+        let features = random_movements(4, &mut rng);
+        let serves =
+            vec![vec![true, true, false, false], vec![false, false, true, false], vec![false, true, false, true]];
+        let obs = light(model.layout.expect("layout"), &features, &serves, 1);
+        let (log_probs, values) = outputs(&model, &small, obs, 1);
+        assert_eq!(log_probs.len(), 4);
+        assert_eq!(log_probs[3].exp(), 0.0, "the padded phase has probability {}", log_probs[3].exp());
+        let total: f32 = log_probs[..3].iter().map(|lp| lp.exp()).sum();
+        assert!((total - 1.0).abs() < 1e-5, "the three phases sum to {total}");
+
+        // The same weights laid out for bigger lights give the same policy and value: no
+        // parameter depends on the padded counts.
+        let big_layout = Layout { movements: 9, phases: 7 };
+        let big = ModelConfig { obs_dim: big_layout.obs_dim(), action_count: 7, movements: 9, ..small.clone() };
+        big.validate().expect("valid");
+        let relaid = ActorCritic { layout: Some(big_layout), ..model.clone() };
+        let (big_log_probs, big_values) = outputs(&relaid, &big, light(big_layout, &features, &serves, 1), 1);
+        for p in 0..3 {
+            assert!(
+                (big_log_probs[p] - log_probs[p]).abs() < 1e-5,
+                "phase {p}: {} vs {}",
+                big_log_probs[p],
+                log_probs[p]
+            );
+        }
+        assert!(big_log_probs[3..].iter().all(|lp| lp.exp() == 0.0));
+        assert!((big_values[0] - values[0]).abs() < 1e-5, "value {} vs {}", big_values[0], values[0]);
+
+        // Listing the movements in another order (with the serve flags) changes nothing.
+        let order = [2, 0, 3, 1];
+        let shuffled: Vec<_> = order.iter().map(|&m| features[m]).collect();
+        let shuffled_serves: Vec<Vec<bool>> =
+            serves.iter().map(|row| order.iter().map(|&m| row[m]).collect()).collect();
+        let (lp2, v2) =
+            outputs(&model, &small, light(model.layout.expect("layout"), &shuffled, &shuffled_serves, 1), 1);
+        for p in 0..3 {
+            assert!((lp2[p] - log_probs[p]).abs() < 1e-5, "phase {p} after reordering: {} vs {}", lp2[p], log_probs[p]);
+        }
+        assert!((v2[0] - values[0]).abs() < 1e-5);
+    }
+
+    #[test]
+    fn phase_competition_batches_lights_of_different_shapes_with_a_centralized_critic() {
+        let device = Device::flex();
+        let mut rng = Rng::seed_from_u64(4);
+        let config = ModelConfig::phase_competition(6, 5);
+        config.validate().expect("valid");
+        let model = config.init(&device, &mut rng);
+        let layout = model.layout.expect("layout");
+        let t = light(
+            layout,
+            &random_movements(4, &mut rng),
+            &[vec![true, false, true, false], vec![false, true, false, true], vec![true, true, false, false]],
+            0,
+        );
+        let five = light(
+            layout,
+            &random_movements(6, &mut rng),
+            &(0..5).map(|p| (0..6).map(|m| m % 5 == p).collect()).collect::<Vec<_>>(),
+            2,
+        );
+        let (log_probs, values) = outputs(&model, &config, [t, five].concat(), 2);
+        assert_eq!(values.len(), 2);
+        assert!(values.iter().all(|v| v.is_finite()));
+        assert!(log_probs[3..5].iter().all(|lp| lp.exp() == 0.0), "the T-junction's padded phases");
+        assert!(log_probs[5..].iter().all(|lp| lp.exp() > 0.0), "the five-arm junction's phases");
+        // Refused: a layout that does not match obs_dim, and the joint critic.
+        assert!(ModelConfig { obs_dim: 10, ..config.clone() }.validate().is_err());
+        assert!(ModelConfig { critic: CriticInput::Joint, ..config }.validate().is_err());
     }
 
     #[test]

@@ -202,3 +202,52 @@ pub fn sample(page: &str, name: &str) -> f64 {
         .parse()
         .expect("a number")
 }
+
+/// A junction `C` with one two-lane road in and out per arm at the given angles (degrees),
+/// built by netconvert with `tls_layout`, and a flow from every arm to every other.
+pub fn hand_built(
+    dir: &std::path::Path,
+    name: &str,
+    arms: &[f64],
+    tls_layout: &str,
+) -> actor::network_scenario::NetworkScenario {
+    let mut nodes = String::from("<nodes>\n  <node id=\"C\" x=\"0\" y=\"0\" type=\"traffic_light\"/>\n");
+    let mut edges = String::from("<edges>\n");
+    let mut flows = String::from("<routes>\n");
+    for (k, angle) in arms.iter().enumerate() {
+        let (x, y) = (300.0 * angle.to_radians().cos(), 300.0 * angle.to_radians().sin());
+        nodes += &format!("  <node id=\"A{k}\" x=\"{x:.1}\" y=\"{y:.1}\" type=\"priority\"/>\n");
+        edges += &format!("  <edge id=\"in{k}\" from=\"A{k}\" to=\"C\" numLanes=\"2\" speed=\"13.89\"/>\n");
+        edges += &format!("  <edge id=\"out{k}\" from=\"C\" to=\"A{k}\" numLanes=\"2\" speed=\"13.89\"/>\n");
+        for to in (0..arms.len()).filter(|&to| to != k) {
+            flows += &format!(
+                "  <flow id=\"f{k}_{to}\" from=\"in{k}\" to=\"out{to}\" begin=\"0\" end=\"900\" vehsPerHour=\"120\"/>\n"
+            );
+        }
+    }
+    nodes += "</nodes>\n";
+    edges += "</edges>\n";
+    flows += "</routes>\n";
+    let path = |ext: &str| dir.join(format!("{name}.{ext}"));
+    std::fs::write(path("nod.xml"), nodes).unwrap();
+    std::fs::write(path("edg.xml"), edges).unwrap();
+    std::fs::write(path("rou.xml"), flows).unwrap();
+    let install = actor::install::SumoInstall::locate(None).expect("SUMO is installed (make sumo)");
+    let out = std::process::Command::new(install.netconvert())
+        .env("SUMO_HOME", &install.home)
+        .args(["--node-files", &path("nod.xml").display().to_string()])
+        .args(["--edge-files", &path("edg.xml").display().to_string()])
+        .args(["--output-file", &path("net.xml").display().to_string()])
+        .args(["--no-turnarounds", "true", "--tls.layout", tls_layout])
+        .output()
+        .expect("netconvert runs");
+    assert!(out.status.success(), "netconvert: {}", String::from_utf8_lossy(&out.stderr));
+    actor::network_scenario::NetworkScenario::load(actor::network_scenario::ScenarioFiles {
+        net: path("net.xml"),
+        routes: vec![path("rou.xml")],
+        begin_s: 0,
+        end_s: 900,
+        lights: Vec::new(),
+    })
+    .unwrap()
+}

@@ -13,12 +13,11 @@
 use actor::config::SignalConfig;
 use actor::install::SumoInstall;
 use actor::netfile::NetFile;
-use actor::network_scenario::{NetworkScenario, ScenarioFiles};
+use actor::network_scenario::NetworkScenario;
 use actor::resco;
 use actor::rng::SplitMix64;
 use actor::signal::{Interval, Signal};
 use actor::sim::{Simulation, TraciSimulation, VehicleSink};
-use std::path::Path;
 
 fn green(c: u8) -> bool {
     c == b'G' || c == b'g'
@@ -34,50 +33,6 @@ impl VehicleSink for Ignore {
 fn resco_scenario(name: &str) -> NetworkScenario {
     let files = resco::scenario_files(name).unwrap_or_else(|e| panic!("{name}: {e}"));
     NetworkScenario::load(files).unwrap_or_else(|e| panic!("{name}: {e}"))
-}
-
-/// A junction `C` with one two-lane road in and out per arm at the given angles (degrees),
-/// built by netconvert with `tls_layout`, and a flow from every arm to every other.
-fn hand_built(dir: &Path, name: &str, arms: &[f64], tls_layout: &str) -> NetworkScenario {
-    let mut nodes = String::from("<nodes>\n  <node id=\"C\" x=\"0\" y=\"0\" type=\"traffic_light\"/>\n");
-    let mut edges = String::from("<edges>\n");
-    let mut flows = String::from("<routes>\n");
-    for (k, angle) in arms.iter().enumerate() {
-        let (x, y) = (300.0 * angle.to_radians().cos(), 300.0 * angle.to_radians().sin());
-        nodes += &format!("  <node id=\"A{k}\" x=\"{x:.1}\" y=\"{y:.1}\" type=\"priority\"/>\n");
-        edges += &format!("  <edge id=\"in{k}\" from=\"A{k}\" to=\"C\" numLanes=\"2\" speed=\"13.89\"/>\n");
-        edges += &format!("  <edge id=\"out{k}\" from=\"C\" to=\"A{k}\" numLanes=\"2\" speed=\"13.89\"/>\n");
-        for to in (0..arms.len()).filter(|&to| to != k) {
-            flows += &format!(
-                "  <flow id=\"f{k}_{to}\" from=\"in{k}\" to=\"out{to}\" begin=\"0\" end=\"900\" vehsPerHour=\"120\"/>\n"
-            );
-        }
-    }
-    nodes += "</nodes>\n";
-    edges += "</edges>\n";
-    flows += "</routes>\n";
-    let path = |ext: &str| dir.join(format!("{name}.{ext}"));
-    std::fs::write(path("nod.xml"), nodes).unwrap();
-    std::fs::write(path("edg.xml"), edges).unwrap();
-    std::fs::write(path("rou.xml"), flows).unwrap();
-    let install = SumoInstall::locate(None).expect("SUMO is installed (make sumo)");
-    let out = std::process::Command::new(install.netconvert())
-        .env("SUMO_HOME", &install.home)
-        .args(["--node-files", &path("nod.xml").display().to_string()])
-        .args(["--edge-files", &path("edg.xml").display().to_string()])
-        .args(["--output-file", &path("net.xml").display().to_string()])
-        .args(["--no-turnarounds", "true", "--tls.layout", tls_layout])
-        .output()
-        .expect("netconvert runs");
-    assert!(out.status.success(), "netconvert: {}", String::from_utf8_lossy(&out.stderr));
-    NetworkScenario::load(ScenarioFiles {
-        net: path("net.xml"),
-        routes: vec![path("rou.xml")],
-        begin_s: 0,
-        end_s: 900,
-        lights: Vec::new(),
-    })
-    .unwrap()
 }
 
 #[test]
@@ -320,9 +275,9 @@ fn safety_ingolstadt21() {
 #[test]
 fn safety_hand_built_t_junction_and_five_arms() {
     let dir = tempfile::tempdir().unwrap();
-    let tee = hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
+    let tee = integration_tests::hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
     assert_eq!(tee.green_phases[0].len(), 3, "the T has one phase per arm");
-    let five = hand_built(dir.path(), "five", &[90.0, 162.0, 234.0, 306.0, 18.0], "opposites");
+    let five = integration_tests::hand_built(dir.path(), "five", &[90.0, 162.0, 234.0, 306.0, 18.0], "opposites");
     assert!(five.green_phases[0].len() >= 4, "five arms: {:?}", five.green_phases);
     assert_eq!(five.net.lights[0].links.iter().filter(|l| !l.is_empty()).count(), five.net.lights[0].links.len());
     for (name, s) in [("tee", &tee), ("five", &five)] {
@@ -380,7 +335,7 @@ fn classical_controllers_run_a_resco_city_and_are_measured_by_rescos_delay() {
 fn max_pressure_runs_a_hand_built_junction_and_a_bad_timing_is_refused() {
     use actor::netenv::{Controller, NetWorld, rollout};
     let dir = tempfile::tempdir().unwrap();
-    let tee = hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
+    let tee = integration_tests::hand_built(dir.path(), "tee", &[180.0, 0.0, 270.0], "incoming");
     let install = SumoInstall::locate(None).unwrap();
     let sumo = integration_tests::config().sumo;
     let world = NetWorld::new("tee", tee.clone(), install.clone(), sumo.clone(), grid_timing(), 10, -1).unwrap();

@@ -265,6 +265,7 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
             transport: TransportChoice::Grpc,
             tls: Default::default(),
             metrics: None,
+            descriptions: Vec::new(),
         };
         let server = tokio::spawn(serve(listener, config, mode, endpoints, None, async {
             let _ = stopped.await;

@@ -78,6 +78,69 @@ pub enum DemandSource {
     },
 }
 
+/// The learner's policies as they are published: the newest snapshot, decoded when asked for.
+pub struct PolicyFeed {
+    /// The newest policy snapshot from the learner.
+    pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    /// The run's id (for the policy lines).
+    pub run_id: u64,
+    /// Set to stop.
+    pub stop: Arc<AtomicBool>,
+    /// Shared counters (the version in use).
+    pub counters: Arc<WorkerCounters>,
+}
+
+impl PolicyFeed {
+    /// Waits for the first policy; none when stopped first.
+    pub fn wait_for_policy(&mut self) -> Option<Policy> {
+        loop {
+            if self.stop.load(Ordering::Relaxed) {
+                return None;
+            }
+            if let Some(policy) = self.take_new_policy() {
+                return Some(policy);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Lockstep: `policy`, or a newer one, once its version is at least `version`; none when
+    /// stopped first.
+    pub fn wait_for_version(&mut self, mut policy: Policy, version: u64) -> Option<Policy> {
+        loop {
+            if let Some(newer) = self.take_new_policy() {
+                policy = newer;
+            }
+            if policy.version() >= version {
+                return Some(policy);
+            }
+            if self.stop.load(Ordering::Relaxed) {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// A newly published policy, decoded, if one arrived since the last call.
+    pub fn take_new_policy(&mut self) -> Option<Policy> {
+        if !self.policies.has_changed().unwrap_or(false) {
+            return None;
+        }
+        let snapshot = self.policies.borrow_and_update().clone()?;
+        match Policy::from_snapshot(&snapshot) {
+            Ok(policy) => {
+                self.counters.policy_version.store(policy.version(), Ordering::Relaxed);
+                emit(&Event::Policy(PolicyEvent { run_id: self.run_id, version: policy.version(), frozen: false }));
+                Some(policy)
+            }
+            Err(error) => {
+                tracing::error!(%error, version = snapshot.version, "policy snapshot refused");
+                None
+            }
+        }
+    }
+}
+
 /// What the environment thread needs.
 pub struct EnvThread {
     /// The shared world.
@@ -86,8 +149,8 @@ pub struct EnvThread {
     pub config: WorkerConfig,
     /// The run's id.
     pub run_id: u64,
-    /// The newest policy snapshot from the learner.
-    pub policies: watch::Receiver<Option<Arc<PolicySnapshot>>>,
+    /// The learner's policies.
+    pub feed: PolicyFeed,
     /// Asks the learner before every episode; none with a frozen policy.
     pub admission: Option<crate::worker::link::AdmissionClient>,
     /// Chunks to the link (bounded: the thread waits when the learner is behind); none with a
@@ -107,14 +170,14 @@ impl EnvThread {
     /// Runs episodes until stopped. SUMO failures restart SUMO with a new episode.
     pub fn run(mut self) {
         let frozen = self.frozen.take();
-        let Some(mut policy) = frozen.or_else(|| self.wait_for_policy()) else { return };
+        let Some(mut policy) = frozen.or_else(|| self.feed.wait_for_policy()) else { return };
         let mut rng = Rng::seed_from_u64(mix(self.config.seed, u64::MAX));
         for episode_id in 0u64.. {
             if self.stop.load(Ordering::Relaxed) {
                 return;
             }
             if let Some(every) = self.config.lockstep {
-                let Some(current) = self.wait_for_version(policy, episode_id / every) else { return };
+                let Some(current) = self.feed.wait_for_version(policy, episode_id / every) else { return };
                 policy = current;
             }
             // Nothing is simulated until the learner can train it in time.
@@ -241,7 +304,7 @@ impl EnvThread {
             if self.stop.load(Ordering::Relaxed) {
                 return Err(EpisodeError::Stopped);
             }
-            if let Some(newer) = self.take_new_policy() {
+            if let Some(newer) = self.feed.take_new_policy() {
                 *policy = newer;
             }
             let observations = env.output().observations.clone();
@@ -276,55 +339,6 @@ impl EnvThread {
             decision_id: 0,
             time_s: 0.0,
             episode_end: false,
-        }
-    }
-
-    /// Waits for the first policy; none when stopped first.
-    fn wait_for_policy(&mut self) -> Option<Policy> {
-        loop {
-            if self.stop.load(Ordering::Relaxed) {
-                return None;
-            }
-            if let Some(policy) = self.take_new_policy() {
-                return Some(policy);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    /// Lockstep: `policy`, or a newer one, once its version is at least `version`; none when
-    /// stopped first.
-    fn wait_for_version(&mut self, mut policy: Policy, version: u64) -> Option<Policy> {
-        loop {
-            if let Some(newer) = self.take_new_policy() {
-                policy = newer;
-            }
-            if policy.version() >= version {
-                return Some(policy);
-            }
-            if self.stop.load(Ordering::Relaxed) {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-
-    /// A newly published policy, decoded, if one arrived since the last call.
-    fn take_new_policy(&mut self) -> Option<Policy> {
-        if !self.policies.has_changed().unwrap_or(false) {
-            return None;
-        }
-        let snapshot = self.policies.borrow_and_update().clone()?;
-        match Policy::from_snapshot(&snapshot) {
-            Ok(policy) => {
-                self.counters.policy_version.store(policy.version(), Ordering::Relaxed);
-                emit(&Event::Policy(PolicyEvent { run_id: self.run_id, version: policy.version(), frozen: false }));
-                Some(policy)
-            }
-            Err(error) => {
-                tracing::error!(%error, version = snapshot.version, "policy snapshot refused");
-                None
-            }
         }
     }
 
@@ -383,7 +397,7 @@ impl EnvThread {
             }
             // New versions are swapped in between decisions (in lockstep, only between episodes).
             if self.config.lockstep.is_none()
-                && let Some(newer) = self.take_new_policy()
+                && let Some(newer) = self.feed.take_new_policy()
             {
                 *policy = newer;
             }

@@ -6,6 +6,8 @@
 //!   horizon with the final observation; SUMO restarted (partial episode abandoned) when it fails.
 //! - [`host`]: names and seeds of identical replicas, from the host name.
 //! - [`link`]: the async side: `PushTrajectories` and `WatchPolicy` with reconnection and backoff.
+//! - [`net_episode`]: the environment thread on a scenario from files (a RESCO scenario, a
+//!   user's net): one trajectory step per decision, the phase-competition policy's layout.
 //! - [`mixtures`]: window reports to the scheduler and its mixtures back (`--scheduler`), with
 //!   retries and backoff while it is unreachable (the environment waits).
 //! - [`recording`]: the file of chunks `--record` writes and `actor replay` reads.
@@ -29,6 +31,7 @@ pub mod episode;
 pub mod host;
 pub mod link;
 pub mod mixtures;
+pub mod net_episode;
 pub mod recording;
 pub mod replay;
 pub mod shm_link;
@@ -45,7 +48,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
 use crate::env::World;
-use crate::worker::episode::{DemandSource, EnvThread};
+use crate::worker::episode::{DemandSource, EnvThread, PolicyFeed};
 
 /// Settings of one worker.
 #[derive(Debug, Clone)]
@@ -96,6 +99,125 @@ pub struct WorkerConfig {
     pub metrics: Option<String>,
     /// A file every chunk sent over gRPC is appended to, as it went over the wire.
     pub record: Option<PathBuf>,
+}
+
+/// The command-line options of a worker (`actor train-worker`, `actor network train-worker`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerArgs {
+    /// The learner's URL.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub learner: String,
+    /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Name of this actor in the learner's logs (default: <host name>-<pid>, or actor-<pid>).
+    #[arg(long)]
+    pub actor_id: Option<String>,
+    /// Episode length, simulated seconds.
+    #[arg(long, default_value_t = 900)]
+    pub horizon: usize,
+    /// Steps per trajectory chunk (the 600 s window).
+    #[arg(long, default_value_t = 600)]
+    pub chunk_steps: usize,
+    /// A seed, or `host` to derive it from the host name (replicas of one container spec
+    /// then run different episodes).
+    #[arg(long, default_value = "1")]
+    pub seed: host::SeedChoice,
+    /// Stop after this many complete episodes (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// The scheduler's URL: each episode warms up under a random mixture, then asks it for
+    /// every window's demand. Without it: the even baseline demand, no warm-up.
+    #[arg(long)]
+    pub scheduler: Option<String>,
+    /// Wall seconds a window boundary waits for the scheduler; past it the window runs on the
+    /// demand it has, the report stays in flight (retried), and the actor reports again once
+    /// the scheduler is back.
+    #[arg(long, default_value_t = 5.0)]
+    pub scheduler_patience_s: f64,
+    /// Window length, simulated seconds (one scheduler report per window).
+    #[arg(long, default_value_t = 600)]
+    pub window_s: usize,
+    /// Warm-up before each episode (with --scheduler), simulated seconds; not in the trajectory.
+    #[arg(long, default_value_t = 300)]
+    pub warmup_s: usize,
+    /// The demand SUMO starts with and the warm-up runs under (with --scheduler).
+    #[arg(long, value_enum, default_value_t = WarmupDemand::RandomMixture)]
+    pub warmup_demand: WarmupDemand,
+    /// Run max-pressure beside the policy and send its action at every step, for behaviour
+    /// cloning (`ppo.bc_coef`).
+    #[arg(long)]
+    pub expert: bool,
+    /// With --expert: episodes that start while the policy version is below N are
+    /// demonstrations, driven by max-pressure.
+    #[arg(long, default_value_t = 0, requires = "expert")]
+    pub demonstrate_until_version: u64,
+    /// The folder of the demand groups `group-0.csv` … `group-8.csv`.
+    #[arg(long, default_value = "configs/scenarios")]
+    pub scenarios: PathBuf,
+    /// Run this learner checkpoint's policy (root or directory) instead of the learner's: no
+    /// learner connection, nothing streamed.
+    #[arg(long)]
+    pub frozen_policy: Option<PathBuf>,
+    /// How chunks travel: `auto` (shared memory when the learner is on this host and offers
+    /// it), `grpc`, or `shm`. Policies always come over gRPC.
+    #[arg(long, value_enum, default_value_t = plumbing::shm::TransportChoice::Auto)]
+    pub transport: plumbing::shm::TransportChoice,
+    /// Reproducible lockstep with a fresh learner that updates every N episodes: episode e
+    /// runs wholly with policy version e / N (waits for it). For one actor.
+    #[arg(long)]
+    pub lockstep: Option<u64>,
+    /// TLS towards the learner and the scheduler (with `https://` URLs).
+    #[command(flatten)]
+    pub tls: plumbing::tls::ClientTlsArgs,
+    /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9101`).
+    #[arg(long)]
+    pub metrics: Option<String>,
+    /// Also write every chunk sent, as it goes over the wire, to this file (for `actor
+    /// replay`; gRPC transport only).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
+impl WorkerArgs {
+    /// The worker's settings and the episode count to stop after, checked.
+    pub fn into_config(self) -> anyhow::Result<(WorkerConfig, Option<u64>)> {
+        anyhow::ensure!(self.horizon > 0 && self.chunk_steps > 0, "--horizon and --chunk-steps must be positive");
+        anyhow::ensure!(self.window_s > 0, "--window-s must be positive");
+        anyhow::ensure!(
+            self.scheduler_patience_s.is_finite() && self.scheduler_patience_s > 0.0,
+            "--scheduler-patience-s must be a positive number of seconds"
+        );
+        anyhow::ensure!(self.lockstep != Some(0), "--lockstep must be positive");
+        let token = plumbing::auth::Token::load(self.token_file.as_deref())?;
+        let actor_id = self.actor_id.unwrap_or_else(|| match host::host_name() {
+            Ok(host) => format!("{host}-{}", std::process::id()),
+            Err(_) => format!("actor-{}", std::process::id()),
+        });
+        let config = WorkerConfig {
+            learner: self.learner,
+            token,
+            actor_id,
+            horizon: self.horizon,
+            chunk_steps: self.chunk_steps,
+            seed: self.seed.resolve()?,
+            scheduler: self.scheduler,
+            scheduler_patience_s: self.scheduler_patience_s,
+            window_s: self.window_s,
+            warmup_s: self.warmup_s,
+            warmup_demand: self.warmup_demand,
+            expert: self.expert,
+            demonstrate_until_version: self.demonstrate_until_version,
+            scenarios_dir: self.scenarios,
+            frozen_policy: self.frozen_policy,
+            transport: self.transport,
+            lockstep: self.lockstep,
+            tls: self.tls,
+            metrics: self.metrics,
+            record: self.record,
+        };
+        Ok((config, self.episodes))
+    }
 }
 
 /// The demand of the warm-up (and of SUMO's first second) before the scheduler's first window.
@@ -262,6 +384,9 @@ pub enum WorkerError {
     /// The demand groups cannot be loaded.
     #[error("demand groups: {0}")]
     Scenarios(#[from] crate::scenarios::ScenarioError),
+    /// An option this scenario cannot run with.
+    #[error("{0}")]
+    Unsupported(String),
 }
 
 /// The policy of a learner checkpoint (a root with LATEST or a checkpoint directory).
@@ -286,12 +411,37 @@ pub fn emit<T: Serialize>(value: &T) {
     }
 }
 
+/// What a worker simulates.
+pub enum Scenario {
+    /// The paper's grid.
+    Grid(Arc<World>),
+    /// A scenario from files: its world, the reward's weights and the simulated seconds per chunk.
+    Net { world: Arc<crate::netenv::NetWorld>, reward: crate::config::RewardConfig, chunk_seconds: u32 },
+}
+
 /// Runs the worker until SIGINT/SIGTERM (or `stop_after_episodes` episodes, when set).
 pub fn run(
-    world: Arc<World>,
+    scenario: Scenario,
     config: WorkerConfig,
     stop_after_episodes: Option<u64>,
 ) -> Result<WorkerReport, WorkerError> {
+    if let Scenario::Net { .. } = &scenario {
+        if config.scheduler.is_some() {
+            return Err(WorkerError::Unsupported(
+                "--scheduler: demand mixtures over a scenario's route files are not available yet; \
+                 a scenario from files trains on its own routes"
+                    .into(),
+            ));
+        }
+        if config.transport == plumbing::shm::TransportChoice::Shm {
+            return Err(WorkerError::Unsupported(
+                "--transport shm: a scenario from files streams over gRPC only (use auto or grpc)".into(),
+            ));
+        }
+        if config.record.is_some() {
+            return Err(WorkerError::Unsupported("--record: not available for a scenario from files".into()));
+        }
+    }
     let started = Instant::now();
     let run_id = new_run_id();
     emit(&Event::Started(Started { run_id, actor_id: config.actor_id.clone(), pid: std::process::id() }));
@@ -317,8 +467,8 @@ pub fn run(
         }
         None => None,
     };
-    let (demand, mixture_requests) = match &config.scheduler {
-        Some(url) => {
+    let (demand, mixture_requests) = match (&config.scheduler, &scenario) {
+        (Some(url), Scenario::Grid(world)) => {
             let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
             let channel =
                 runtime.block_on(async { plumbing::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
@@ -326,12 +476,18 @@ pub fn run(
             let (client, requests) = mixtures::channel(patience, counters.clone());
             (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
         }
-        None => (DemandSource::Baseline, None),
+        _ => (DemandSource::Baseline, None),
     };
     let streams = frozen.is_none();
     // Chosen before anything starts: a forced transport that cannot work is an error at once.
-    let chosen = if streams { shm_link::choose(config.transport, &config.learner)? } else { shm_link::Chosen::Grpc };
-    let world_sizes = shm_link::Sizes { agents: world.intersections(), obs_dim: world.observation_dim() };
+    let chosen = match &scenario {
+        Scenario::Grid(_) if streams => shm_link::choose(config.transport, &config.learner)?,
+        _ => shm_link::Chosen::Grpc,
+    };
+    let world_sizes = match &scenario {
+        Scenario::Grid(world) => shm_link::Sizes { agents: world.intersections(), obs_dim: world.observation_dim() },
+        Scenario::Net { world, .. } => shm_link::Sizes { agents: world.lights.len(), obs_dim: 0 },
+    };
     let record = match (&config.record, &chosen) {
         (None, _) => None,
         (Some(path), shm_link::Chosen::Grpc) if streams => Some(
@@ -354,19 +510,41 @@ pub fn run(
         counters: counters.clone(),
         supported: true,
     });
-    let env_thread = EnvThread {
-        world,
-        config: config.clone(),
-        run_id,
-        admission,
-        policies: policy_rx,
-        chunks: streams.then_some(chunk_tx),
-        frozen,
-        demand,
-        stop: stop_flag.clone(),
-        counters: counters.clone(),
+    let feed = PolicyFeed { policies: policy_rx, run_id, stop: stop_flag.clone(), counters: counters.clone() };
+    let chunks = streams.then_some(chunk_tx);
+    let env = match scenario {
+        Scenario::Grid(world) => {
+            let env_thread = EnvThread {
+                world,
+                config: config.clone(),
+                run_id,
+                admission,
+                feed,
+                chunks,
+                frozen,
+                demand,
+                stop: stop_flag.clone(),
+                counters: counters.clone(),
+            };
+            std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?
+        }
+        Scenario::Net { world, reward, chunk_seconds } => {
+            let env_thread = net_episode::NetEnvThread {
+                world,
+                reward,
+                config: config.clone(),
+                chunk_seconds,
+                run_id,
+                feed,
+                admission,
+                chunks,
+                frozen,
+                stop: stop_flag.clone(),
+                counters: counters.clone(),
+            };
+            std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?
+        }
     };
-    let env = std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?;
 
     runtime.block_on(async {
         let mut tasks = Vec::new();

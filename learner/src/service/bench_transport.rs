@@ -159,7 +159,13 @@ pub fn run(args: &TransportBenchArgs, out: &mut impl Write) -> Result<(), RunErr
 
     let policy = PpoLearner::new(model.clone(), PpoConfig::default(), 1)?.policy();
     let (_publish, live) = watch::channel(Arc::new(LivePolicy::new(policy)?));
-    let shared = Shared { book: book.clone(), live, stop: stop_rx.clone(), model: model.clone() };
+    let shared = Shared {
+        book: book.clone(),
+        live,
+        stop: stop_rx.clone(),
+        model: model.clone(),
+        descriptions: Default::default(),
+    };
     let token = Token::new(TOKEN).map_err(std::io::Error::other)?;
     let listener = runtime.block_on(tokio::net::TcpListener::bind(SocketAddr::from(([127, 0, 0, 1], 0))))?;
     let addr = listener.local_addr()?;

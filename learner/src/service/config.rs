@@ -93,7 +93,7 @@ impl ServeTrainConfig {
             });
         }
         self.model.validate()?;
-        self.ppo.validate()
+        self.ppo.validate_for(&self.model)
     }
 
     /// The admission budget in episodes: `admission_episodes`, or the default (see the field);

@@ -28,6 +28,8 @@ pub struct Shared {
     pub stop: watch::Receiver<bool>,
     /// The model's sizes, for validation.
     pub model: ModelConfig,
+    /// The scenarios `Describe` reports (`--describe`).
+    pub descriptions: Arc<Vec<plumbing::describe::ScenarioDescription>>,
 }
 
 impl Shared {
@@ -207,6 +209,14 @@ impl v1::live_policy_server::LivePolicy for LivePolicyService {
             probabilities: out.probabilities,
             policy_version: out.policy_version,
         }))
+    }
+
+    async fn describe(
+        &self,
+        _request: Request<v1::DescribeRequest>,
+    ) -> Result<Response<v1::PolicyDescription>, Status> {
+        let version = self.shared.live.borrow().policy.version();
+        Ok(Response::new(plumbing::describe::to_wire(&self.shared.model, version, &self.shared.descriptions)))
     }
 
     async fn get_status(&self, _request: Request<v1::StatusRequest>) -> Result<Response<v1::LearnerStatus>, Status> {

@@ -95,6 +95,8 @@ pub struct Endpoints {
     pub tls: ServerTlsArgs,
     /// The Prometheus endpoint's listener, when there is one.
     pub metrics: Option<TcpListener>,
+    /// The scenarios the actors run, as `Describe` reports them.
+    pub descriptions: Vec<plumbing::describe::ScenarioDescription>,
 }
 
 /// What the server does besides answering `Act`.
@@ -127,7 +129,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     config.validate().map_err(LearnerError::from)?;
-    let Endpoints { token, transport, tls, metrics } = endpoints;
+    let Endpoints { token, transport, tls, metrics, descriptions } = endpoints;
     let mut builder = plumbing::tls::server_builder(&tls)?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let (version, updates, policy) = match &mode {
@@ -142,7 +144,13 @@ pub async fn serve(
         config.admission_budget(),
         std::time::Duration::from_secs_f64(config.service.admission_timeout_s),
     ));
-    let shared = Shared { book: book.clone(), live, stop: stop_rx.clone(), model: config.model.clone() };
+    let shared = Shared {
+        book: book.clone(),
+        live,
+        stop: stop_rx.clone(),
+        model: config.model.clone(),
+        descriptions: Arc::new(descriptions),
+    };
 
     let (episode_tx, control_tx, trainer) = match mode {
         Mode::Train { learner, checkpoint_dir, ingest_only } => {

@@ -77,6 +77,10 @@ pub struct NetArgs {
     /// Serve Prometheus metrics over plain HTTP on this address (e.g. `0.0.0.0:9100`).
     #[arg(long)]
     pub metrics: Option<String>,
+    /// A scenario description (`actor describe`, `actor network describe`) for `Describe`;
+    /// repeat for actors on several scenarios.
+    #[arg(long)]
+    pub describe: Vec<PathBuf>,
 }
 
 /// Options of `learner serve`.
@@ -111,6 +115,9 @@ pub enum RunError {
     /// The runtime or the socket could not be set up.
     #[error("{0}")]
     Io(#[from] std::io::Error),
+    /// A `--describe` file cannot be used.
+    #[error("--describe {0}")]
+    Describe(#[from] plumbing::describe::DescribeError),
 }
 
 /// `learner serve-train`.
@@ -235,7 +242,12 @@ fn run_server(
             println!("{}", Event::Metrics(Address::of(bound)).to_line());
         }
         println!("{}", Event::Listening(Address::of(addr)).to_line());
-        let endpoints = Endpoints { token, transport, tls: net.tls, metrics };
+        let descriptions = net
+            .describe
+            .iter()
+            .map(|path| plumbing::describe::ScenarioDescription::load(path))
+            .collect::<Result<Vec<_>, _>>()?;
+        let endpoints = Endpoints { token, transport, tls: net.tls, metrics, descriptions };
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         // The trainer's lines are printed here: the caller holds stdout's lock on this thread.
         let (events_tx, mut events) = tokio::sync::mpsc::unbounded_channel();
