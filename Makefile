@@ -56,12 +56,16 @@ RESCO_SHA256 := 322d090e6a66d97cc9b265c0b6fa092687bc6b35965fe5f53f678878d1987660
 resco:
 	@deploy/ensure-resco.sh $(RESCO_VERSION) $(RESCO_SHA256) $(VENV)
 
-## benchmark: the RESCO suite's classical controllers (fixed-time, max-pressure, greedy) over 10
-## SUMO seeds each, by RESCO's delay, beside RESCO's published table: $(BENCH_OUT)/report.md and
-## results.csv. Ctrl-C stops; the same command resumes. SCENARIOS=a,b runs a subset.
-BENCH_OUT ?= results/resco
+## benchmark: the RESCO suite: the classical controllers (fixed-time, max-pressure, greedy) and
+## the learned ones (marl: PPO from scratch; marl-warm: from a max-pressure warm start), trained
+## per scenario through the learner service to BUDGET (quick: 20 episodes, full: 100, RESCO's
+## IDQN budget), then 10 SUMO seeds each by RESCO's delay, beside RESCO's published table:
+## $(BENCH_OUT)/report.md, results.csv and curves/. Ctrl-C stops; the same command resumes.
+## SCENARIOS=a,b runs a subset.
+BUDGET ?= quick
+BENCH_OUT ?= results/resco-$(BUDGET)
 benchmark: sumo resco build
-	./target/release/launcher benchmark --suite resco --jobs 2 --out $(BENCH_OUT) $(if $(SCENARIOS),--scenarios "$(SCENARIOS)")
+	./target/release/launcher benchmark --suite resco --budget $(BUDGET) --jobs 2 --out $(BENCH_OUT) $(if $(SCENARIOS),--scenarios "$(SCENARIOS)")
 
 ## sumo: SUMO_HOME, a sumo on PATH, or the pinned eclipse-sumo in .venv (installed on demand).
 sumo:

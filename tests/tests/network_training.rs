@@ -123,6 +123,10 @@ fn one_phase_competition_policy_trains_on_a_resco_city_a_t_and_a_five_arm_juncti
         assert_eq!(v["scenario"], scenario, "{line}");
         assert_eq!(v["steps"], steps, "{line}");
         assert!(v["team_reward_sum"].as_f64().is_some_and(f64::is_finite), "{line}");
+        // The training episode's RESCO delay (the benchmark's learning curve), over every
+        // vehicle of the window's routes.
+        assert!(v["delay_s"].as_f64().is_some_and(|d| d.is_finite() && d >= 0.0), "{line}");
+        assert!(v["vehicles"].as_u64().is_some_and(|n| n > 0), "{line}");
     }
 
     // The live policy answers on the layout's length, never with a padded phase: a light with

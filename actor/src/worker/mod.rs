@@ -541,6 +541,7 @@ pub fn run(
                 frozen,
                 stop: stop_flag.clone(),
                 counters: counters.clone(),
+                trips_dir: tempfile::tempdir()?,
             };
             std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?
         }

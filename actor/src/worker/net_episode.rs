@@ -26,6 +26,7 @@ use policy::rollout::{FinalObservation, Trajectory};
 use tokio::sync::mpsc;
 
 use crate::config::{RewardConfig, RewardSharing};
+use crate::delay::{read_tripinfo, resco_delay};
 use crate::netenv::{Controller, NetEnv, NetEnvError, NetWorld, check_layout};
 use crate::worker::episode::{PolicyFeed, mix};
 use crate::worker::{WorkerConfig, WorkerCounters, emit};
@@ -73,6 +74,8 @@ pub struct NetEnvThread {
     pub stop: Arc<AtomicBool>,
     /// Shared counters.
     pub counters: Arc<WorkerCounters>,
+    /// Where each episode's tripinfo is written, read and removed.
+    pub trips_dir: tempfile::TempDir,
 }
 
 /// The layout `policy` reads, checked against every light of `world`.
@@ -110,7 +113,10 @@ impl NetEnvThread {
             }
             let sumo_seed = mix(self.config.seed, episode_id) % (i32::MAX as u64);
             let started = Instant::now();
-            let mut env = match NetEnv::start(self.world.clone(), sumo_seed, true, None) {
+            // SUMO's tripinfo of the episode gives its RESCO delay (the benchmark's learning
+            // curve is delay per training episode, as RESCO's published curves are).
+            let tripinfo = self.trips_dir.path().join(format!("episode-{episode_id}.tripinfo.xml"));
+            let mut env = match NetEnv::start(self.world.clone(), sumo_seed, true, Some(&tripinfo)) {
                 Ok(env) => env,
                 Err(error) => {
                     tracing::warn!(%error, episode_id, "SUMO did not start; retrying");
@@ -124,6 +130,11 @@ impl NetEnvThread {
                     self.counters.episodes.fetch_add(1, Ordering::Relaxed);
                     let wall = started.elapsed().as_secs_f64();
                     let totals = env.close().ok();
+                    let delay = read_tripinfo(&tripinfo).ok().map(|trips| {
+                        let scenario = &self.world.scenario;
+                        resco_delay(&trips, &scenario.routes.scheduled, f64::from(scenario.files.end_s))
+                    });
+                    let _ = std::fs::remove_file(&tripinfo);
                     emit(&serde_json::json!({
                         "event": "episode", "run_id": self.run_id, "episode_id": episode_id,
                         "scenario": self.world.name, "policy_version": policy.version(),
@@ -132,10 +143,14 @@ impl NetEnvThread {
                         "demonstration": summary.demonstration,
                         "teleports": totals.map(|t| t.teleports), "arrived": totals.map(|t| t.arrived),
                         "waiting_to_enter_end": summary.waiting_to_enter_end,
+                        "delay_s": delay.as_ref().map(|d| d.delay_s),
+                        "never_inserted": delay.as_ref().map(|d| d.never_inserted),
+                        "vehicles": delay.as_ref().map(|d| d.vehicles),
                     }));
                 }
                 Err(NetEpisodeError::Stopped) => {
                     let _ = env.close();
+                    let _ = std::fs::remove_file(&tripinfo);
                     return;
                 }
                 Err(NetEpisodeError::Unfit(message)) => {
@@ -148,6 +163,7 @@ impl NetEnvThread {
                     self.counters.sumo_restarts.fetch_add(1, Ordering::Relaxed);
                     self.counters.partial_episodes.fetch_add(1, Ordering::Relaxed);
                     drop(env);
+                    let _ = std::fs::remove_file(&tripinfo);
                 }
             }
         }

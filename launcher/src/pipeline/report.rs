@@ -703,13 +703,19 @@ pub(crate) const PALETTE: [RGBColor; 10] = [
 ];
 
 /// One line of a chart, with an optional (low, high) band.
-struct Line {
-    label: String,
-    points: Vec<(f64, f64)>,
-    band: Option<Vec<(f64, f64, f64)>>,
+pub(crate) struct Line {
+    pub(crate) label: String,
+    pub(crate) points: Vec<(f64, f64)>,
+    pub(crate) band: Option<Vec<(f64, f64, f64)>>,
 }
 
-fn chart(path: &Path, title: &str, x_label: &str, y_label: &str, lines: &[Line]) -> Result<(), PipelineError> {
+pub(crate) fn chart(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lines: &[Line],
+) -> Result<(), PipelineError> {
     let err = |e: &dyn std::fmt::Display| PipelineError::Report(format!("{}: {e}", path.display()));
     let xs = lines.iter().flat_map(|l| l.points.iter().map(|p| p.0));
     let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));

@@ -8,7 +8,14 @@
 //! and the worst seed, RESCO's published best episode and last-10 mean, the calibration of our
 //! fixed-time and max-pressure against RESCO's FIXED and MAXPRESSURE) are written from the runs.
 //!
-//! The learned controllers on these networks are not part of this command yet.
+//! The learned controllers (`marl`: PPO from scratch, `marl-warm`: from a max-pressure warm
+//! start) are trained first, one scenario at a time, through the real service ([`train`]), to
+//! the `--budget`; their evaluation rollouts (`actor network evaluate --policy`, deterministic)
+//! then join the classical ones. The report adds the training budget against RESCO's and the
+//! learning curves (`DIR/curves/<scenario>.png`: delay per training episode, RESCO's published
+//! last-10 levels drawn in).
+
+pub mod train;
 
 use crate::evaluation::mean_ci;
 use plumbing::events::NetRolloutRecord;
@@ -20,7 +27,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// RESCO's published per-scenario figures (see its header for the source).
-const PUBLISHED: &str = include_str!("../../configs/resco/published-delays.csv");
+const PUBLISHED: &str = include_str!("../../../configs/resco/published-delays.csv");
 
 /// The suite's scenarios, in RESCO's order.
 pub const RESCO: [&str; 8] =
@@ -40,9 +47,26 @@ pub struct BenchmarkArgs {
     /// A subset of the suite's scenarios, comma-separated.
     #[arg(long, value_delimiter = ',')]
     pub scenarios: Vec<String>,
-    /// Controllers, comma-separated (fixed-time, max-pressure, greedy).
-    #[arg(long, value_delimiter = ',', default_value = "fixed-time,max-pressure,greedy")]
+    /// Controllers, comma-separated: the classical fixed-time, max-pressure, greedy; the learned
+    /// marl (PPO from scratch) and marl-warm (from a max-pressure warm start).
+    #[arg(long, value_delimiter = ',', default_value = "fixed-time,max-pressure,greedy,marl,marl-warm")]
     pub controllers: Vec<String>,
+    /// The learned controllers' training per scenario: quick (20 episodes of the window) or
+    /// full (100, RESCO's IDQN budget).
+    #[arg(long, value_enum, default_value = "quick")]
+    pub budget: train::Budget,
+    /// Training episodes per learned controller and scenario, instead of the budget's.
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Actors (SUMO instances) per training run; one episode from each per update.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// The learner's base configuration for the learned controllers.
+    #[arg(long, default_value = "configs/network/learner.toml")]
+    pub learner_config: PathBuf,
+    /// The training runs' seed (the learner's and the first actor's).
+    #[arg(long, default_value_t = 1)]
+    pub train_seed: u64,
     /// SUMO seeds per scenario and controller: 1..=N.
     #[arg(long, default_value_t = 10)]
     pub seeds: u64,
@@ -63,10 +87,12 @@ pub enum BenchmarkError {
     Suite(String),
     #[error("`{0}` is not a scenario of the RESCO suite (known: {known})", known = RESCO.join(", "))]
     Scenario(String),
-    #[error("unknown controller `{0}` (known: {known})", known = CLASSICAL.join(", "))]
+    #[error("unknown controller `{0}` (known: {known}, {learned})", known = CLASSICAL.join(", "), learned = train::LEARNED.join(", "))]
     Controller(String),
-    #[error("--seeds and --jobs must be at least 1")]
+    #[error("--seeds, --jobs, --actors and --episodes must be at least 1")]
     Counts,
+    #[error("training {controller} on {scenario}: {message}")]
+    Training { scenario: String, controller: String, message: String },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}, line {line}: {message}")]
@@ -88,7 +114,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     if args.suite != "resco" {
         return Err(BenchmarkError::Suite(args.suite));
     }
-    if args.seeds == 0 || args.jobs == 0 {
+    if args.seeds == 0 || args.jobs == 0 || args.actors == 0 || args.episodes == Some(0) {
         return Err(BenchmarkError::Counts);
     }
     let scenarios: Vec<String> =
@@ -96,7 +122,8 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     if let Some(bad) = scenarios.iter().find(|s| !RESCO.contains(&s.as_str())) {
         return Err(BenchmarkError::Scenario(bad.clone()));
     }
-    if let Some(bad) = args.controllers.iter().find(|c| !CLASSICAL.contains(&c.as_str())) {
+    let known = |c: &str| CLASSICAL.contains(&c) || train::LEARNED.contains(&c);
+    if let Some(bad) = args.controllers.iter().find(|c| !known(c.as_str())) {
         return Err(BenchmarkError::Controller(bad.clone()));
     }
     let bin_dir = match &args.bin_dir {
@@ -108,6 +135,45 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     };
     let runs = args.out.join("runs");
     std::fs::create_dir_all(&runs).map_err(io(&runs))?;
+    let training = train::Training {
+        bin_dir: bin_dir.clone(),
+        out: args.out.clone(),
+        learner_config: args.learner_config.clone(),
+        budget: args.budget,
+        episodes: args.episodes.unwrap_or(args.budget.episodes()),
+        actors: args.actors,
+        seed: args.train_seed,
+    };
+    // The learned controllers train first, one run at a time (each takes the machine's cores).
+    for scenario in &scenarios {
+        for controller in args.controllers.iter().filter(|c| train::LEARNED.contains(&c.as_str())) {
+            match training.done(scenario, controller)? {
+                Some(done) if done.budget_episodes == training.episodes => continue,
+                Some(done) => {
+                    return Err(BenchmarkError::Training {
+                        scenario: scenario.clone(),
+                        controller: controller.clone(),
+                        message: format!(
+                            "{} was trained for {} episodes, not {}; use another --out",
+                            training.dir(scenario, controller).display(),
+                            done.budget_episodes,
+                            training.episodes
+                        ),
+                    });
+                }
+                None => {}
+            }
+            if stop.load(Ordering::SeqCst) {
+                return Err(BenchmarkError::Stopped);
+            }
+            eprintln!("[benchmark] training {controller} on {scenario} ({:?} budget)", args.budget);
+            let done = training.train(scenario, controller, stop)?;
+            eprintln!(
+                "[benchmark] {scenario} {controller}: version {} after {} episodes ({} simulated s) in {:.0} s",
+                done.version, done.episodes, done.simulated_s, done.wall_s
+            );
+        }
+    }
     // Every (scenario, controller, seed) not yet recorded.
     let mut todo = Vec::new();
     for scenario in &scenarios {
@@ -133,7 +199,10 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
                     let Some((scenario, controller, seed, file)) = queue.lock().expect("not poisoned").next() else {
                         return;
                     };
-                    match rollout(&bin_dir, &scenario, &controller, seed) {
+                    let policy = train::LEARNED
+                        .contains(&controller.as_str())
+                        .then(|| training.checkpoints(&scenario, &controller));
+                    match rollout(&bin_dir, &scenario, &controller, policy.as_deref(), seed) {
                         Ok(line) => {
                             let _guard = append.lock().expect("not poisoned");
                             let written = std::fs::OpenOptions::new()
@@ -172,13 +241,22 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     }
     write_csv(&args.out.join("results.csv"), &records)?;
     let report = args.out.join("report.md");
-    let text = report_markdown(&scenarios, &args.controllers, &records, &published()?);
+    let published = published()?;
+    let mut text = report_markdown(&scenarios, &args.controllers, &records, &published);
+    text += &train::training_markdown(&training, &scenarios, &args.controllers, &records, &published)?;
     std::fs::write(&report, text).map_err(io(&report))?;
     Ok(report)
 }
 
 /// One rollout through the actor binary; its JSON line.
-fn rollout(bin_dir: &Path, scenario: &str, controller: &str, seed: u64) -> Result<String, BenchmarkError> {
+/// `policy`: a learned controller's checkpoints (its records are renamed `controller`).
+fn rollout(
+    bin_dir: &Path,
+    scenario: &str,
+    controller: &str,
+    policy: Option<&Path>,
+    seed: u64,
+) -> Result<String, BenchmarkError> {
     let fail = |message: String| BenchmarkError::Rollout {
         scenario: scenario.to_owned(),
         controller: controller.to_owned(),
@@ -186,16 +264,21 @@ fn rollout(bin_dir: &Path, scenario: &str, controller: &str, seed: u64) -> Resul
         message,
     };
     let actor = bin_dir.join("actor");
-    let out = Command::new(&actor)
-        .args(["network", "evaluate", "--resco", scenario, "--controller", controller, "--seeds", &seed.to_string()])
-        .output()
-        .map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
+    let mut command = Command::new(&actor);
+    command.args(["network", "evaluate", "--resco", scenario, "--seeds", &seed.to_string()]);
+    match policy {
+        Some(dir) => command.arg("--policy").arg(dir),
+        None => command.args(["--controller", controller]),
+    };
+    let out = command.output().map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
     let stdout = String::from_utf8_lossy(&out.stdout);
     let line = stdout.lines().find(|l| l.starts_with('{')).map(str::to_owned);
     match (out.status.success(), line) {
         (true, Some(line)) => {
-            serde_json::from_str::<NetRolloutRecord>(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
-            Ok(line)
+            let mut record: NetRolloutRecord =
+                serde_json::from_str(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
+            record.controller = controller.to_owned();
+            serde_json::to_string(&record).map_err(|e| fail(e.to_string()))
         }
         _ => {
             let stderr = String::from_utf8_lossy(&out.stderr);
@@ -267,7 +350,7 @@ pub fn report_markdown(
     published: &BTreeMap<String, BTreeMap<String, Published>>,
 ) -> String {
     let mut md = String::new();
-    md += "# RESCO benchmark: classical controllers\n\n";
+    md += "# RESCO benchmark\n\n";
     md += "RESCO's delay (s per vehicle: timeLoss + departDelay of every trip, unfinished ones \
            included, plus end − scheduled depart of every vehicle never inserted), over the whole \
            window of each scenario, `--time-to-teleport -1`, SUMO's seed 1..N. Ours: mean ± 95 % \
@@ -323,10 +406,30 @@ pub fn report_markdown(
             if let (Some((ours_best, who)), Some((agent, p))) = (best, lowest) {
                 let verdict = if ours_best <= p.last10 { "at or below" } else { "above" };
                 md += &format!(
-                    "\nOur best classical controller here is {who} ({ours_best:.2} s), {verdict} the lowest published \
-                     last-10 mean ({agent}, {:.2} s).\n",
+                    "\nOur best controller here is {who} ({ours_best:.2} s), {verdict} the lowest published \
+                     last-10 mean ({agent}, {:.2} s).",
                     p.last10
                 );
+                let classical = |c: &str| CLASSICAL.contains(&c);
+                let mean_of = |c: &str| {
+                    let rs = ours(scenario, c);
+                    (!rs.is_empty()).then(|| rs.iter().map(|r| r.delay_s).sum::<f64>() / rs.len() as f64)
+                };
+                let best_classical = controllers
+                    .iter()
+                    .filter(|c| classical(c))
+                    .filter_map(|c| mean_of(c).map(|m| (m, c)))
+                    .min_by(|a, b| a.0.total_cmp(&b.0));
+                for learned in controllers.iter().filter(|c| !classical(c)) {
+                    if let (Some(m), Some((b, who))) = (mean_of(learned), best_classical) {
+                        let word = if m <= b { "below" } else { "above" };
+                        md += &format!(
+                            " {learned} ({m:.2} s) is {:.1} % {word} our best classical controller ({who}, {b:.2} s).",
+                            100.0 * (m - b).abs() / b
+                        );
+                    }
+                }
+                md += "\n";
             }
         }
         md += "\n";

@@ -1,0 +1,495 @@
+//! The learned rows of `launcher benchmark`: the phase-competition policy trained by PPO on one
+//! RESCO scenario through the real service (a learner and actors as children, stopped and
+//! resumed as a pipeline stage is), from scratch (`marl`) or from a max-pressure warm start
+//! (`marl-warm`: demonstration updates on max-pressure's phases first, then PPO with a decaying
+//! cloning term).
+//!
+//! A training run lives in `DIR/train/<scenario>.<controller>/`: the learner's config and
+//! checkpoints, the children's logs, `updates.jsonl` (the learner's update lines) and
+//! `episodes.jsonl` (every training episode's line, with its RESCO delay: the learning curve,
+//! delay per training episode, as RESCO's published curves are). `done.json` marks it finished;
+//! without it the same command resumes from the latest checkpoint.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+use learner::service::config::ServeTrainConfig;
+use plumbing::events;
+use serde::{Deserialize, Serialize};
+
+use super::BenchmarkError;
+use crate::pipeline::PipelineError;
+use crate::pipeline::cluster::Cluster;
+
+/// The learned controllers: PPO from scratch, and from the max-pressure warm start.
+pub const LEARNED: [&str; 2] = ["marl", "marl-warm"];
+
+/// RESCO's longest episode in decisions (arterial4x4: 3600 s at a 5 s step).
+const RESCO_MAX_DECISIONS: usize = 720;
+
+/// How much a learned controller trains per scenario.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Budget {
+    /// 20 episodes of the scenario's window.
+    Quick,
+    /// 100 episodes: IDQN's and MPLight's budget in RESCO (IPPO and FMA2C had 1400).
+    Full,
+}
+
+impl Budget {
+    /// Training episodes (whole windows) per scenario and learned controller.
+    pub fn episodes(self) -> u64 {
+        match self {
+            Self::Quick => 20,
+            Self::Full => 100,
+        }
+    }
+}
+
+/// What every training run of one benchmark shares.
+#[derive(Debug, Clone)]
+pub struct Training {
+    /// Where the `actor` and `learner` binaries are.
+    pub bin_dir: PathBuf,
+    /// The benchmark's folder.
+    pub out: PathBuf,
+    /// The learner's base configuration (a phase-competition model).
+    pub learner_config: PathBuf,
+    pub budget: Budget,
+    /// Training episodes per run: the budget's, or `--episodes`.
+    pub episodes: u64,
+    /// Actors, each with its own SUMO; one episode from each per update.
+    pub actors: usize,
+    /// The learner's seed and the first actor's.
+    pub seed: u64,
+}
+
+/// `done.json` of a finished training run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainingDone {
+    pub scenario: String,
+    pub controller: String,
+    pub budget: Budget,
+    /// The episodes it was to train for (the budget's, or `--episodes`).
+    pub budget_episodes: u64,
+    /// The policy version reached (PPO and demonstration updates).
+    pub version: u64,
+    /// Of them, demonstration updates (the warm start's cloning).
+    pub demonstration_updates: u64,
+    /// Training episodes the actors finished (every run of this folder).
+    pub episodes: u64,
+    /// Their simulated seconds.
+    pub simulated_s: u64,
+    /// Wall time of the run that finished it (a resumed run: the part after resuming).
+    pub wall_s: f64,
+}
+
+/// One training episode's line, as the actor printed it.
+#[derive(Debug, Clone, Deserialize)]
+pub struct TrainingEpisode {
+    pub policy_version: u64,
+    pub simulated_s: u64,
+    pub delay_s: Option<f64>,
+    pub demonstration: bool,
+}
+
+impl Training {
+    /// The folder of one run.
+    pub fn dir(&self, scenario: &str, controller: &str) -> PathBuf {
+        self.out.join("train").join(format!("{scenario}.{controller}"))
+    }
+
+    /// The checkpoints of a finished run (what the evaluation loads).
+    pub fn checkpoints(&self, scenario: &str, controller: &str) -> PathBuf {
+        self.dir(scenario, controller).join("checkpoints")
+    }
+
+    fn updates(&self) -> u64 {
+        self.episodes.div_ceil(self.actors as u64).max(1)
+    }
+
+    /// The warm start's demonstration updates: a tenth of the budget, at least one.
+    fn demonstration_updates(&self, controller: &str) -> u64 {
+        if controller == "marl-warm" { (self.updates() / 10).max(1) } else { 0 }
+    }
+
+    /// The finished run's record, if it finished.
+    pub fn done(&self, scenario: &str, controller: &str) -> Result<Option<TrainingDone>, BenchmarkError> {
+        let path = self.dir(scenario, controller).join("done.json");
+        match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| BenchmarkError::Record {
+                path,
+                line: 1,
+                message: e.to_string(),
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(BenchmarkError::Io { path, source: e }),
+        }
+    }
+
+    /// Writes the run's learner config from the base one: one episode per actor per update, the
+    /// learning rate annealed over the budget, and for the warm start the cloning term.
+    fn learner_config(&self, dir: &Path, controller: &str) -> Result<PathBuf, BenchmarkError> {
+        let path = &self.learner_config;
+        let text = std::fs::read_to_string(path).map_err(|e| BenchmarkError::Io { path: path.clone(), source: e })?;
+        let mut config: ServeTrainConfig = toml::from_str(&text).map_err(|e| BenchmarkError::Record {
+            path: path.clone(),
+            line: 0,
+            message: e.to_string(),
+        })?;
+        let updates = self.updates();
+        config.service.rollouts_per_update = self.actors;
+        config.service.max_episode_steps = config.service.max_episode_steps.max(RESCO_MAX_DECISIONS);
+        config.service.max_streams = config.service.max_streams.min(self.actors * 2);
+        config.service.queue_episodes = config.service.queue_episodes.min(self.actors.max(2));
+        config.service.seed = self.seed;
+        config.ppo.anneal_lr = true;
+        config.ppo.anneal_over_updates = updates;
+        let demonstrations = self.demonstration_updates(controller);
+        if demonstrations > 0 {
+            config.ppo.bc_coef = 0.5;
+            config.ppo.bc_decay_from_update = demonstrations;
+            config.ppo.bc_decay_to_update = demonstrations + updates / 2;
+            config.ppo.demonstration_learning_rate.get_or_insert(0.002);
+        }
+        config.validate().map_err(|e| BenchmarkError::Record {
+            path: path.clone(),
+            line: 0,
+            message: format!("{e} (after the benchmark's settings)"),
+        })?;
+        let text = toml::to_string(&config).map_err(|e| BenchmarkError::Published(e.to_string()))?;
+        let out = dir.join("learner.toml");
+        std::fs::write(&out, text).map_err(|e| BenchmarkError::Io { path: out.clone(), source: e })?;
+        Ok(out)
+    }
+
+    /// Trains `controller` on `scenario` to the budget (resuming a cut run), then writes
+    /// `done.json`.
+    pub fn train(&self, scenario: &str, controller: &str, stop: &AtomicBool) -> Result<TrainingDone, BenchmarkError> {
+        let dir = self.dir(scenario, controller);
+        let checkpoints = dir.join("checkpoints");
+        std::fs::create_dir_all(&checkpoints)
+            .map_err(|e| BenchmarkError::Io { path: checkpoints.clone(), source: e })?;
+        let pipeline = |e: PipelineError| match e {
+            PipelineError::Stopped => BenchmarkError::Stopped,
+            e => BenchmarkError::Training {
+                scenario: scenario.to_owned(),
+                controller: controller.to_owned(),
+                message: e.to_string(),
+            },
+        };
+        let config = self.learner_config(&dir, controller)?;
+        let describe = dir.join("describe.json");
+        let out = Command::new(self.bin_dir.join("actor"))
+            .args(["network", "describe", "--resco", scenario])
+            .output()
+            .map_err(|e| BenchmarkError::Io { path: self.bin_dir.join("actor"), source: e })?;
+        if !out.status.success() {
+            return Err(BenchmarkError::Training {
+                scenario: scenario.to_owned(),
+                controller: controller.to_owned(),
+                message: format!("actor network describe: {}", String::from_utf8_lossy(&out.stderr)),
+            });
+        }
+        std::fs::write(&describe, &out.stdout).map_err(|e| BenchmarkError::Io { path: describe.clone(), source: e })?;
+
+        let token = plumbing::process::random_token()
+            .map_err(|e| BenchmarkError::Io { path: "/dev/urandom".into(), source: e })?;
+        let mut cluster = Cluster::new(&dir.join("logs"), &token).map_err(pipeline)?;
+        let resumed = checkpoints.join("LATEST").is_file();
+        let mut learner = Command::new(self.bin_dir.join("learner"));
+        learner.args(["serve-train", "--listen", "127.0.0.1:0", "--checkpoint-dir"]).arg(&checkpoints);
+        learner.arg("--describe").arg(&describe);
+        if resumed {
+            learner.arg("--resume").arg(&checkpoints);
+        } else {
+            learner.arg("--config").arg(&config);
+        }
+        cluster.spawn("learner", learner).map_err(pipeline)?;
+        let url = cluster
+            .wait_for(Some(std::time::Duration::from_secs(120)), stop, |e| match &e.event {
+                events::Event::Listening(address) if e.from == "learner" => Some(format!("http://{}", address.addr)),
+                _ => None,
+            })
+            .map_err(pipeline)?;
+
+        // A resumed run's actors take seeds after every earlier run's: none replays an episode.
+        let episodes_path = dir.join("episodes.jsonl");
+        let earlier = read_episodes(&episodes_path)?;
+        let demonstrations = self.demonstration_updates(controller);
+        for i in 0..self.actors {
+            let name = format!("actor-{i}");
+            let seed = self.seed + i as u64 + 1000 * earlier.len() as u64;
+            let mut actor = Command::new(self.bin_dir.join("actor"));
+            actor.args(["network", "train-worker", "--resco", scenario, "--actor-id", &name]);
+            actor.args(["--seed", &seed.to_string(), "--learner", &url]);
+            if demonstrations > 0 {
+                actor.args(["--expert", "--demonstrate-until-version", &demonstrations.to_string()]);
+            }
+            cluster.spawn(&name, actor).map_err(pipeline)?;
+        }
+
+        let target = self.updates();
+        let open = |path: &Path| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .map_err(|e| BenchmarkError::Io { path: path.to_owned(), source: e })
+        };
+        let mut updates_log = open(&dir.join("updates.jsonl"))?;
+        let mut episodes_log = open(&episodes_path)?;
+        let started = Instant::now();
+        let mut recent: Vec<f64> = earlier.iter().filter_map(|e| e.delay_s).collect();
+        let reached = cluster.wait_for(None, stop, |e| {
+            if e.from.starts_with("actor-") && e.line.contains("\"event\":\"episode\"") {
+                let _ = writeln!(episodes_log, "{}", e.line);
+                if let Ok(episode) = serde_json::from_str::<TrainingEpisode>(&e.line)
+                    && let Some(d) = episode.delay_s
+                {
+                    recent.push(d);
+                }
+                return None;
+            }
+            let events::Event::Update(update) = &e.event else { return None };
+            if e.from != "learner" {
+                return None;
+            }
+            let _ = writeln!(updates_log, "{}", e.line);
+            let version = update.stats.policy_version;
+            let last: Vec<f64> = recent.iter().rev().take(10).copied().collect();
+            eprintln!(
+                "[benchmark] {scenario} {controller} {:>5.0} s | version {version}/{target} | {:.0} env steps/s | \
+                 delay of the last {} training episodes {:.2} s",
+                started.elapsed().as_secs_f64(),
+                update.env_steps_per_s,
+                last.len(),
+                last.iter().sum::<f64>() / last.len().max(1) as f64,
+            );
+            (version >= target).then_some(version)
+        });
+        let statuses = cluster.stop();
+        let version = reached.map_err(pipeline)?;
+        for (name, status) in &statuses {
+            if !status.is_some_and(|s| s.success()) {
+                eprintln!("[benchmark] {scenario} {controller}: {name} did not stop cleanly ({status:?})");
+            }
+        }
+        drop(episodes_log);
+        let episodes = read_episodes(&episodes_path)?;
+        let done = TrainingDone {
+            scenario: scenario.to_owned(),
+            controller: controller.to_owned(),
+            budget: self.budget,
+            budget_episodes: self.episodes,
+            version,
+            demonstration_updates: demonstrations,
+            episodes: episodes.len() as u64,
+            simulated_s: episodes.iter().map(|e| e.simulated_s).sum(),
+            wall_s: started.elapsed().as_secs_f64(),
+        };
+        let path = dir.join("done.json");
+        let text = serde_json::to_string_pretty(&done).map_err(|e| BenchmarkError::Published(e.to_string()))?;
+        std::fs::write(&path, text).map_err(|e| BenchmarkError::Io { path, source: e })?;
+        Ok(done)
+    }
+}
+
+/// The training episodes of one run folder (none before it started).
+pub fn read_episodes(path: &Path) -> Result<Vec<TrainingEpisode>, BenchmarkError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(BenchmarkError::Io { path: path.to_owned(), source: e }),
+    };
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(k, l)| {
+            serde_json::from_str(l).map_err(|e| BenchmarkError::Record {
+                path: path.to_owned(),
+                line: k + 1,
+                message: e.to_string(),
+            })
+        })
+        .collect()
+}
+
+/// RESCO's IDQN and MPLight budget, simulated seconds (100 episodes of 3600 s).
+const RESCO_SHORT_BUDGET_S: f64 = 100.0 * 3600.0;
+
+/// The mean of the last `n` of `values` (all of them when fewer).
+fn tail_mean(values: &[f64], n: usize) -> Option<f64> {
+    let tail = &values[values.len().saturating_sub(n)..];
+    (!tail.is_empty()).then(|| tail.iter().sum::<f64>() / tail.len() as f64)
+}
+
+/// The report's training section: per scenario each learned controller's budget against
+/// RESCO's, its learning curve (`DIR/curves/<scenario>.png`), and where it ended against its
+/// teacher and the published agents; then the suite's goals.
+pub fn training_markdown(
+    training: &Training,
+    scenarios: &[String],
+    controllers: &[String],
+    records: &[plumbing::events::NetRolloutRecord],
+    published: &std::collections::BTreeMap<String, std::collections::BTreeMap<String, super::Published>>,
+) -> Result<String, BenchmarkError> {
+    use crate::pipeline::report::{Line, chart, register_font};
+    let learned: Vec<&String> = controllers.iter().filter(|c| LEARNED.contains(&c.as_str())).collect();
+    if learned.is_empty() {
+        return Ok(String::new());
+    }
+    let figure = |e: PipelineError| BenchmarkError::Published(e.to_string());
+    register_font().map_err(figure)?;
+    let curves = training.out.join("curves");
+    std::fs::create_dir_all(&curves).map_err(|e| BenchmarkError::Io { path: curves.clone(), source: e })?;
+    let eval_mean = |scenario: &str, controller: &str| {
+        let rs: Vec<f64> = records
+            .iter()
+            .filter(|r| r.scenario == scenario && r.controller == controller)
+            .map(|r| r.delay_s)
+            .collect();
+        (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64)
+    };
+    let mut md = String::from("## Training\n\n");
+    md += &format!(
+        "Each learned controller trained on its scenario alone, through the learner service and {} actors \
+         (one episode of the whole window from each per update), {} episodes (the `{:?}` budget; RESCO's IDQN and \
+         MPLight had 100 episodes of 3600 s, IPPO and FMA2C 1400). `marl` starts from random weights; `marl-warm` \
+         first clones max-pressure (its demonstration updates) and then trains by PPO with a cloning term that \
+         decays to 0 at half the budget. A training episode's delay is RESCO's, of the stochastic policy that \
+         drove it (as RESCO's published curves are of their training episodes); the table's evaluation is the \
+         deterministic policy over the seeds above.\n\n",
+        training.actors, training.episodes, training.budget
+    );
+    md += "| scenario | controller | updates (demonstration) | episodes | simulated s | × RESCO's 100 episodes | wall s | first 10 training episodes (s) | last 10 (s) | evaluated (s) |\n";
+    md += "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n";
+    let mut goals = Goals::default();
+    let mut figures = String::new();
+    for scenario in scenarios {
+        let mut lines = Vec::new();
+        let mut top: f64 = 0.0;
+        for controller in &learned {
+            let Some(done) = training.done(scenario, controller)? else { continue };
+            let episodes = read_episodes(&training.dir(scenario, controller).join("episodes.jsonl"))?;
+            let delays: Vec<f64> = episodes.iter().filter_map(|e| e.delay_s).collect();
+            let first = delays.iter().take(10).copied().collect::<Vec<_>>();
+            let cell = |v: Option<f64>| v.map_or_else(|| "–".to_owned(), |v| format!("{v:.2}"));
+            md += &format!(
+                "| {scenario} | {controller} | {} ({}) | {} | {} | {:.2} | {:.0} | {} | {} | {} |\n",
+                done.version,
+                done.demonstration_updates,
+                done.episodes,
+                done.simulated_s,
+                done.simulated_s as f64 / RESCO_SHORT_BUDGET_S,
+                done.wall_s,
+                cell(tail_mean(&first, 10)),
+                cell(tail_mean(&delays, 10)),
+                cell(eval_mean(scenario, controller)),
+            );
+            let rolling: Vec<(f64, f64)> =
+                (0..delays.len()).map(|i| (i as f64 + 1.0, tail_mean(&delays[..=i], 10).unwrap_or(f64::NAN))).collect();
+            top = rolling.iter().map(|p| p.1).fold(top, f64::max);
+            lines.push(Line {
+                label: format!("{controller} (mean of the last 10 training episodes)"),
+                points: rolling,
+                band: None,
+            });
+        }
+        if lines.is_empty() {
+            continue;
+        }
+        let x1 = lines.iter().map(|l| l.points.len()).max().unwrap_or(1) as f64;
+        let level = |label: String, y: f64| Line { label, points: vec![(1.0, y), (x1, y)], band: None };
+        for classical in ["max-pressure", "greedy", "fixed-time"] {
+            if let Some(m) = eval_mean(scenario, classical) {
+                lines.push(level(format!("ours: {classical}"), m));
+            }
+        }
+        let mut left_off = Vec::new();
+        if let Some(agents) = published.get(scenario) {
+            for (agent, p) in agents {
+                if p.last10 <= 2.0 * top {
+                    lines.push(level(format!("RESCO {agent} last-10"), p.last10));
+                } else {
+                    left_off.push(format!("{agent} {:.1} s", p.last10));
+                }
+            }
+        }
+        let path = curves.join(format!("{scenario}.png"));
+        chart(&path, &format!("{scenario}: delay per training episode"), "training episode", "delay (s)", &lines)
+            .map_err(figure)?;
+        figures += &format!("![{scenario}](curves/{scenario}.png)\n\n");
+        if !left_off.is_empty() {
+            figures += &format!("Published last-10 levels above the plot: {}.\n\n", left_off.join(", "));
+        }
+        goals.count(scenario, &eval_mean, published);
+    }
+    md += "\n";
+    md += &figures;
+    md += &goals.markdown();
+    Ok(md)
+}
+
+/// The issue's goals, counted over the scenarios that have them.
+#[derive(Debug, Default)]
+struct Goals {
+    scenarios: usize,
+    below_published: Vec<String>,
+    below_max_pressure: Vec<String>,
+    scratch_reaches_max_pressure: Vec<String>,
+    warm_below_teacher: Vec<String>,
+}
+
+impl Goals {
+    fn count(
+        &mut self,
+        scenario: &str,
+        eval_mean: &dyn Fn(&str, &str) -> Option<f64>,
+        published: &std::collections::BTreeMap<String, std::collections::BTreeMap<String, super::Published>>,
+    ) {
+        let Some(mp) = eval_mean(scenario, "max-pressure") else { return };
+        let best = LEARNED.iter().filter_map(|c| eval_mean(scenario, c)).fold(f64::INFINITY, f64::min);
+        if !best.is_finite() {
+            return;
+        }
+        self.scenarios += 1;
+        let lowest = published.get(scenario).and_then(|a| a.values().map(|p| p.last10).min_by(f64::total_cmp));
+        if lowest.is_some_and(|l| best <= l) {
+            self.below_published.push(scenario.to_owned());
+        }
+        if best <= mp {
+            self.below_max_pressure.push(scenario.to_owned());
+        }
+        if eval_mean(scenario, "marl").is_some_and(|m| m <= mp) {
+            self.scratch_reaches_max_pressure.push(scenario.to_owned());
+        }
+        if eval_mean(scenario, "marl-warm").is_some_and(|m| m < mp) {
+            self.warm_below_teacher.push(scenario.to_owned());
+        }
+    }
+
+    fn markdown(&self) -> String {
+        let list = |v: &Vec<String>| if v.is_empty() { "none".to_owned() } else { v.join(", ") };
+        format!(
+            "### Goals, over the {} scenarios with a learned controller and max-pressure evaluated\n\n\
+             - Our better learned controller at or below the lowest published last-10 mean: {} of them ({}).\n\
+             - At or below our max-pressure: {} ({}).\n\
+             - PPO from scratch (`marl`) at or below our max-pressure: {} ({}).\n\
+             - The warm start (`marl-warm`) below its teacher, max-pressure: {} ({}).\n\n",
+            self.scenarios,
+            self.below_published.len(),
+            list(&self.below_published),
+            self.below_max_pressure.len(),
+            list(&self.below_max_pressure),
+            self.scratch_reaches_max_pressure.len(),
+            list(&self.scratch_reaches_max_pressure),
+            self.warm_below_teacher.len(),
+            list(&self.warm_below_teacher),
+        )
+    }
+}

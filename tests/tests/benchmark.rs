@@ -1,0 +1,85 @@
+//! `launcher benchmark` on a RESCO city with real SUMO and real processes: the learned
+//! controllers train through the learner service (from scratch and from the max-pressure warm
+//! start), are evaluated beside max-pressure, and the report holds their rows, the training
+//! table and the learning curve; the same command then resumes without training again.
+
+use std::process::Command;
+
+use integration_tests::{binary, root};
+
+fn benchmark(out: &std::path::Path, controllers: &str) -> std::process::Output {
+    Command::new(binary("launcher"))
+        .current_dir(root())
+        .args(["benchmark", "--scenarios", "cologne1", "--controllers", controllers])
+        .args(["--episodes", "2", "--seeds", "2", "--jobs", "2", "--out"])
+        .arg(out)
+        .output()
+        .expect("launcher benchmark starts")
+}
+
+#[test]
+fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_pressure() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let out = dir.path().join("resco");
+    let first = benchmark(&out, "max-pressure,marl,marl-warm");
+    let stderr = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "launcher benchmark failed:\n{stderr}");
+    assert!(
+        stderr.contains("training marl on cologne1") && stderr.contains("training marl-warm on cologne1"),
+        "{stderr}"
+    );
+
+    // Every controller has its two evaluation seeds, the learned ones named as trained.
+    let csv = std::fs::read_to_string(out.join("results.csv")).expect("results.csv");
+    for controller in ["max-pressure", "marl", "marl-warm"] {
+        let rows: Vec<&str> = csv.lines().filter(|l| l.starts_with(&format!("cologne1,{controller},"))).collect();
+        assert_eq!(rows.len(), 2, "{controller}:\n{csv}");
+        for row in rows {
+            let delay: f64 = row.split(',').nth(3).and_then(|d| d.parse().ok()).expect("a delay");
+            assert!(delay.is_finite() && delay > 0.0, "{row}");
+        }
+    }
+
+    // Each training run stopped at its budget: one episode from each of 2 actors per update, the
+    // warm start's first update a demonstration; each finished episode has its delay.
+    for (controller, demonstrations) in [("marl", 0), ("marl-warm", 1)] {
+        let run = out.join("train").join(format!("cologne1.{controller}"));
+        let done: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("done.json")).expect("done.json")).expect("JSON");
+        assert_eq!(done["version"], 1, "{done}");
+        assert_eq!(done["demonstration_updates"], demonstrations, "{done}");
+        assert!(done["episodes"].as_u64().is_some_and(|e| e >= 2), "{done}");
+        let episodes = std::fs::read_to_string(run.join("episodes.jsonl")).expect("episodes.jsonl");
+        for line in episodes.lines() {
+            let v: serde_json::Value = serde_json::from_str(line).expect("JSON");
+            assert_eq!(v["scenario"], "cologne1", "{line}");
+            assert!(v["delay_s"].as_f64().is_some_and(|d| d > 0.0), "{line}");
+        }
+        assert!(run.join("checkpoints").join("LATEST").is_file());
+    }
+
+    let report = std::fs::read_to_string(out.join("report.md")).expect("report.md");
+    assert!(report.contains("## Training"), "{report}");
+    assert!(
+        report.contains("| cologne1 | marl | 1 (0) |") && report.contains("| cologne1 | marl-warm | 1 (1) |"),
+        "{report}"
+    );
+    assert!(report.contains("![cologne1](curves/cologne1.png)"), "{report}");
+    assert!(report.contains("### Goals, over the 1 scenarios"), "{report}");
+    let png = std::fs::read(out.join("curves").join("cologne1.png")).expect("the learning curve");
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+
+    // The same command resumes: nothing trains again, and the report is the same.
+    let again = benchmark(&out, "max-pressure,marl,marl-warm");
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{stderr}");
+    assert!(!stderr.contains("training marl"), "{stderr}");
+    assert!(stderr.contains("0 rollouts to run"), "{stderr}");
+    assert_eq!(std::fs::read_to_string(out.join("report.md")).expect("report.md"), report);
+
+    // A controller the benchmark does not know is named.
+    let bad = benchmark(&out, "marl,marl-cold");
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("marl-cold"), "{stderr}");
+}
