@@ -48,7 +48,9 @@ pub struct BenchmarkArgs {
     #[arg(long, value_delimiter = ',')]
     pub scenarios: Vec<String>,
     /// Controllers, comma-separated: the classical fixed-time, max-pressure, greedy; the learned
-    /// marl (PPO from scratch) and marl-warm (from a max-pressure warm start).
+    /// marl (PPO from scratch) and marl-warm (from a max-pressure warm start), trained per
+    /// scenario; marl-all (one policy trained on the whole suite at once) and marl-transfer
+    /// (trained on the suite but `--transfer-to`, evaluated there), trained once.
     #[arg(long, value_delimiter = ',', default_value = "fixed-time,max-pressure,greedy,marl,marl-warm")]
     pub controllers: Vec<String>,
     /// The learned controllers' training per scenario: quick (20 episodes of the window) or
@@ -64,6 +66,9 @@ pub struct BenchmarkArgs {
     /// The learner's base configuration for the learned controllers.
     #[arg(long, default_value = "configs/network/learner.toml")]
     pub learner_config: PathBuf,
+    /// The scenario `marl-transfer` is evaluated on, trained on the suite's seven others.
+    #[arg(long, default_value = "cologne8")]
+    pub transfer_to: String,
     /// The training runs' seed (the learner's and the first actor's).
     #[arg(long, default_value_t = 1)]
     pub train_seed: u64,
@@ -119,7 +124,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     }
     let scenarios: Vec<String> =
         if args.scenarios.is_empty() { RESCO.iter().map(|s| s.to_string()).collect() } else { args.scenarios.clone() };
-    if let Some(bad) = scenarios.iter().find(|s| !RESCO.contains(&s.as_str())) {
+    if let Some(bad) = scenarios.iter().chain([&args.transfer_to]).find(|s| !RESCO.contains(&s.as_str())) {
         return Err(BenchmarkError::Scenario(bad.clone()));
     }
     let known = |c: &str| CLASSICAL.contains(&c) || train::LEARNED.contains(&c);
@@ -143,41 +148,56 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         episodes: args.episodes.unwrap_or(args.budget.episodes()),
         actors: args.actors,
         seed: args.train_seed,
+        transfer_to: args.transfer_to.clone(),
     };
-    // The learned controllers train first, one run at a time (each takes the machine's cores).
+    // The learned controllers train first, one run at a time (each takes the machine's cores):
+    // the per-scenario ones on each scenario, `marl-all` once on the whole suite, and
+    // `marl-transfer` once on the suite without `--transfer-to` (when that one is asked for).
+    let suite: Vec<String> = RESCO.iter().map(|s| s.to_string()).collect();
+    let mut wanted: Vec<(String, Vec<String>, String)> = Vec::new();
     for scenario in &scenarios {
         for controller in args.controllers.iter().filter(|c| train::LEARNED.contains(&c.as_str())) {
-            match training.done(scenario, controller)? {
-                Some(done) if done.budget_episodes == training.episodes => continue,
-                Some(done) => {
-                    return Err(BenchmarkError::Training {
-                        scenario: scenario.clone(),
-                        controller: controller.clone(),
-                        message: format!(
-                            "{} was trained for {} episodes, not {}; use another --out",
-                            training.dir(scenario, controller).display(),
-                            done.budget_episodes,
-                            training.episodes
-                        ),
-                    });
-                }
-                None => {}
+            if let Some((run, on)) = train::run_of(controller, scenario, &suite, &args.transfer_to)
+                && !wanted.iter().any(|(r, _, c)| *r == run && c == controller)
+            {
+                wanted.push((run, on, controller.clone()));
             }
-            if stop.load(Ordering::SeqCst) {
-                return Err(BenchmarkError::Stopped);
-            }
-            eprintln!("[benchmark] training {controller} on {scenario} ({:?} budget)", args.budget);
-            let done = training.train(scenario, controller, stop)?;
-            eprintln!(
-                "[benchmark] {scenario} {controller}: version {} after {} episodes ({} simulated s) in {:.0} s",
-                done.version, done.episodes, done.simulated_s, done.wall_s
-            );
         }
+    }
+    for (run, on, controller) in &wanted {
+        match training.done(run, controller)? {
+            Some(done) if done.budget_episodes == training.episodes => continue,
+            Some(done) => {
+                return Err(BenchmarkError::Training {
+                    scenario: run.clone(),
+                    controller: controller.clone(),
+                    message: format!(
+                        "{} was trained for {} episodes per scenario, not {}; use another --out",
+                        training.dir(run, controller).display(),
+                        done.budget_episodes,
+                        training.episodes
+                    ),
+                });
+            }
+            None => {}
+        }
+        if stop.load(Ordering::SeqCst) {
+            return Err(BenchmarkError::Stopped);
+        }
+        eprintln!("[benchmark] training {controller} on {} ({:?} budget)", on.join(", "), args.budget);
+        let done = training.train(run, on, controller, stop)?;
+        eprintln!(
+            "[benchmark] {run} {controller}: version {} after {} episodes ({} simulated s) in {:.0} s",
+            done.version, done.episodes, done.simulated_s, done.wall_s
+        );
     }
     // Every (scenario, controller, seed) not yet recorded.
     let mut todo = Vec::new();
     for scenario in &scenarios {
         for controller in &args.controllers {
+            if train::run_of(controller, scenario, &suite, &args.transfer_to).is_none() {
+                continue;
+            }
             let file = runs.join(format!("{scenario}.{controller}.jsonl"));
             let done: Vec<u64> = read_records(&file)?.iter().map(|r| r.seed).collect();
             for seed in (1..=args.seeds).filter(|s| !done.contains(s)) {
@@ -201,7 +221,9 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
                     };
                     let policy = train::LEARNED
                         .contains(&controller.as_str())
-                        .then(|| training.checkpoints(&scenario, &controller));
+                        .then(|| train::run_of(&controller, &scenario, &suite, &args.transfer_to))
+                        .flatten()
+                        .map(|(run, _)| training.checkpoints(&run, &controller));
                     match rollout(&bin_dir, &scenario, &controller, policy.as_deref(), seed) {
                         Ok(line) => {
                             let _guard = append.lock().expect("not poisoned");

@@ -24,8 +24,26 @@ use super::BenchmarkError;
 use crate::pipeline::PipelineError;
 use crate::pipeline::cluster::Cluster;
 
-/// The learned controllers: PPO from scratch, and from the max-pressure warm start.
-pub const LEARNED: [&str; 2] = ["marl", "marl-warm"];
+/// The learned controllers: PPO from scratch, from the max-pressure warm start, one policy
+/// trained on every scenario of the benchmark at once, and one trained on all but the
+/// `--transfer-to` scenario (evaluated there only).
+pub const LEARNED: [&str; 4] = ["marl", "marl-warm", "marl-all", "marl-transfer"];
+
+/// The learned controllers that train on one scenario each.
+pub const PER_SCENARIO: [&str; 2] = ["marl", "marl-warm"];
+
+/// The training run a learned controller's rows on `scenario` come from: its folder's name and
+/// the scenarios its actors run. None: `controller` is not evaluated on `scenario`.
+pub fn run_of(controller: &str, scenario: &str, all: &[String], transfer_to: &str) -> Option<(String, Vec<String>)> {
+    match controller {
+        "marl-all" => Some(("all".to_owned(), all.to_vec())),
+        "marl-transfer" if scenario == transfer_to => {
+            Some((format!("except-{transfer_to}"), all.iter().filter(|s| s.as_str() != transfer_to).cloned().collect()))
+        }
+        "marl-transfer" => None,
+        _ => Some((scenario.to_owned(), vec![scenario.to_owned()])),
+    }
+}
 
 /// RESCO's longest episode in decisions (arterial4x4: 3600 s at a 5 s step).
 const RESCO_MAX_DECISIONS: usize = 720;
@@ -66,6 +84,8 @@ pub struct Training {
     pub actors: usize,
     /// The learner's seed and the first actor's.
     pub seed: u64,
+    /// Where `marl-transfer` is evaluated (trained on the suite's others).
+    pub transfer_to: String,
 }
 
 /// `done.json` of a finished training run.
@@ -91,6 +111,7 @@ pub struct TrainingDone {
 /// One training episode's line, as the actor printed it.
 #[derive(Debug, Clone, Deserialize)]
 pub struct TrainingEpisode {
+    pub scenario: String,
     pub policy_version: u64,
     pub simulated_s: u64,
     pub delay_s: Option<f64>,
@@ -98,23 +119,29 @@ pub struct TrainingEpisode {
 }
 
 impl Training {
-    /// The folder of one run.
-    pub fn dir(&self, scenario: &str, controller: &str) -> PathBuf {
-        self.out.join("train").join(format!("{scenario}.{controller}"))
+    /// The folder of one run (`run`: its scenario, `all` or `except-<scenario>`).
+    pub fn dir(&self, run: &str, controller: &str) -> PathBuf {
+        self.out.join("train").join(format!("{run}.{controller}"))
     }
 
     /// The checkpoints of a finished run (what the evaluation loads).
-    pub fn checkpoints(&self, scenario: &str, controller: &str) -> PathBuf {
-        self.dir(scenario, controller).join("checkpoints")
+    pub fn checkpoints(&self, run: &str, controller: &str) -> PathBuf {
+        self.dir(run, controller).join("checkpoints")
     }
 
-    fn updates(&self) -> u64 {
-        self.episodes.div_ceil(self.actors as u64).max(1)
+    /// Actors of a run over `scenarios`: at least one per scenario.
+    fn actors_for(&self, scenarios: usize) -> usize {
+        self.actors.max(scenarios)
+    }
+
+    /// Updates of a run over `scenarios`: the budget's episodes per scenario.
+    fn updates(&self, scenarios: usize) -> u64 {
+        (self.episodes * scenarios as u64).div_ceil(self.actors_for(scenarios) as u64).max(1)
     }
 
     /// The warm start's demonstration updates: a tenth of the budget, at least one.
     fn demonstration_updates(&self, controller: &str) -> u64 {
-        if controller == "marl-warm" { (self.updates() / 10).max(1) } else { 0 }
+        if controller == "marl-warm" { (self.updates(1) / 10).max(1) } else { 0 }
     }
 
     /// The finished run's record, if it finished.
@@ -133,7 +160,7 @@ impl Training {
 
     /// Writes the run's learner config from the base one: one episode per actor per update, the
     /// learning rate annealed over the budget, and for the warm start the cloning term.
-    fn learner_config(&self, dir: &Path, controller: &str) -> Result<PathBuf, BenchmarkError> {
+    fn learner_config(&self, dir: &Path, controller: &str, scenarios: usize) -> Result<PathBuf, BenchmarkError> {
         let path = &self.learner_config;
         let text = std::fs::read_to_string(path).map_err(|e| BenchmarkError::Io { path: path.clone(), source: e })?;
         let mut config: ServeTrainConfig = toml::from_str(&text).map_err(|e| BenchmarkError::Record {
@@ -141,11 +168,12 @@ impl Training {
             line: 0,
             message: e.to_string(),
         })?;
-        let updates = self.updates();
-        config.service.rollouts_per_update = self.actors;
+        let updates = self.updates(scenarios);
+        let actors = self.actors_for(scenarios);
+        config.service.rollouts_per_update = actors;
         config.service.max_episode_steps = config.service.max_episode_steps.max(RESCO_MAX_DECISIONS);
-        config.service.max_streams = config.service.max_streams.min(self.actors * 2);
-        config.service.queue_episodes = config.service.queue_episodes.min(self.actors.max(2));
+        config.service.max_streams = config.service.max_streams.min(actors * 2);
+        config.service.queue_episodes = config.service.queue_episodes.min(actors.max(2));
         config.service.seed = self.seed;
         config.ppo.anneal_lr = true;
         config.ppo.anneal_over_updates = updates;
@@ -167,10 +195,19 @@ impl Training {
         Ok(out)
     }
 
-    /// Trains `controller` on `scenario` to the budget (resuming a cut run), then writes
-    /// `done.json`.
-    pub fn train(&self, scenario: &str, controller: &str, stop: &AtomicBool) -> Result<TrainingDone, BenchmarkError> {
-        let dir = self.dir(scenario, controller);
+    /// Trains `controller` in the folder of `run` on `scenarios` to the budget (resuming a cut
+    /// run), then writes `done.json`. Over several scenarios, actor i runs scenario i mod n, in
+    /// lockstep with the learner (`--lockstep 1`: each update takes one episode from every actor,
+    /// so the short windows of small networks do not crowd out the long ones).
+    pub fn train(
+        &self,
+        run: &str,
+        scenarios: &[String],
+        controller: &str,
+        stop: &AtomicBool,
+    ) -> Result<TrainingDone, BenchmarkError> {
+        let scenario = run;
+        let dir = self.dir(run, controller);
         let checkpoints = dir.join("checkpoints");
         std::fs::create_dir_all(&checkpoints)
             .map_err(|e| BenchmarkError::Io { path: checkpoints.clone(), source: e })?;
@@ -182,20 +219,29 @@ impl Training {
                 message: e.to_string(),
             },
         };
-        let config = self.learner_config(&dir, controller)?;
-        let describe = dir.join("describe.json");
-        let out = Command::new(self.bin_dir.join("actor"))
-            .args(["network", "describe", "--resco", scenario])
-            .output()
-            .map_err(|e| BenchmarkError::Io { path: self.bin_dir.join("actor"), source: e })?;
-        if !out.status.success() {
-            return Err(BenchmarkError::Training {
-                scenario: scenario.to_owned(),
-                controller: controller.to_owned(),
-                message: format!("actor network describe: {}", String::from_utf8_lossy(&out.stderr)),
+        let config = self.learner_config(&dir, controller, scenarios.len())?;
+        let mut descriptions = Vec::new();
+        for name in scenarios {
+            let describe = dir.join(if scenarios.len() == 1 {
+                "describe.json".to_owned()
+            } else {
+                format!("describe-{name}.json")
             });
+            let out = Command::new(self.bin_dir.join("actor"))
+                .args(["network", "describe", "--resco", name])
+                .output()
+                .map_err(|e| BenchmarkError::Io { path: self.bin_dir.join("actor"), source: e })?;
+            if !out.status.success() {
+                return Err(BenchmarkError::Training {
+                    scenario: name.clone(),
+                    controller: controller.to_owned(),
+                    message: format!("actor network describe: {}", String::from_utf8_lossy(&out.stderr)),
+                });
+            }
+            std::fs::write(&describe, &out.stdout)
+                .map_err(|e| BenchmarkError::Io { path: describe.clone(), source: e })?;
+            descriptions.push(describe);
         }
-        std::fs::write(&describe, &out.stdout).map_err(|e| BenchmarkError::Io { path: describe.clone(), source: e })?;
 
         let token = plumbing::process::random_token()
             .map_err(|e| BenchmarkError::Io { path: "/dev/urandom".into(), source: e })?;
@@ -203,7 +249,9 @@ impl Training {
         let resumed = checkpoints.join("LATEST").is_file();
         let mut learner = Command::new(self.bin_dir.join("learner"));
         learner.args(["serve-train", "--listen", "127.0.0.1:0", "--checkpoint-dir"]).arg(&checkpoints);
-        learner.arg("--describe").arg(&describe);
+        for describe in &descriptions {
+            learner.arg("--describe").arg(describe);
+        }
         if resumed {
             learner.arg("--resume").arg(&checkpoints);
         } else {
@@ -221,19 +269,23 @@ impl Training {
         let episodes_path = dir.join("episodes.jsonl");
         let earlier = read_episodes(&episodes_path)?;
         let demonstrations = self.demonstration_updates(controller);
-        for i in 0..self.actors {
+        for i in 0..self.actors_for(scenarios.len()) {
             let name = format!("actor-{i}");
             let seed = self.seed + i as u64 + 1000 * earlier.len() as u64;
             let mut actor = Command::new(self.bin_dir.join("actor"));
-            actor.args(["network", "train-worker", "--resco", scenario, "--actor-id", &name]);
+            let on = &scenarios[i % scenarios.len()];
+            actor.args(["network", "train-worker", "--resco", on, "--actor-id", &name]);
             actor.args(["--seed", &seed.to_string(), "--learner", &url]);
+            if scenarios.len() > 1 {
+                actor.args(["--lockstep", "1"]);
+            }
             if demonstrations > 0 {
                 actor.args(["--expert", "--demonstrate-until-version", &demonstrations.to_string()]);
             }
             cluster.spawn(&name, actor).map_err(pipeline)?;
         }
 
-        let target = self.updates();
+        let target = self.updates(scenarios.len());
         let open = |path: &Path| {
             std::fs::OpenOptions::new()
                 .create(true)
@@ -340,6 +392,7 @@ pub fn training_markdown(
 ) -> Result<String, BenchmarkError> {
     use crate::pipeline::report::{Line, chart, register_font};
     let learned: Vec<&String> = controllers.iter().filter(|c| LEARNED.contains(&c.as_str())).collect();
+    let suite: Vec<String> = super::RESCO.iter().map(|s| s.to_string()).collect();
     if learned.is_empty() {
         return Ok(String::new());
     }
@@ -357,11 +410,14 @@ pub fn training_markdown(
     };
     let mut md = String::from("## Training\n\n");
     md += &format!(
-        "Each learned controller trained on its scenario alone, through the learner service and {} actors \
+        "`marl` and `marl-warm` trained on their scenario alone, through the learner service and {} actors \
          (one episode of the whole window from each per update), {} episodes (the `{:?}` budget; RESCO's IDQN and \
          MPLight had 100 episodes of 3600 s, IPPO and FMA2C 1400). `marl` starts from random weights; `marl-warm` \
          first clones max-pressure (its demonstration updates) and then trains by PPO with a cloning term that \
-         decays to 0 at half the budget. A training episode's delay is RESCO's, of the stochastic policy that \
+         decays to 0 at half the budget. `marl-all` is one policy trained on all eight scenarios at once (one \
+         actor per scenario, each update one episode from every actor), `marl-transfer` the same on the seven \
+         others than the scenario it is evaluated on; their rows count this scenario's episodes of the run (the \
+         wall time and updates are the whole run's). A training episode's delay is RESCO's, of the stochastic policy that \
          drove it (as RESCO's published curves are of their training episodes); the table's evaluation is the \
          deterministic policy over the seeds above.\n\n",
         training.actors, training.episodes, training.budget
@@ -372,10 +428,17 @@ pub fn training_markdown(
     let mut figures = String::new();
     for scenario in scenarios {
         let mut lines = Vec::new();
+        // Where the curves end and our classical controllers are: published levels above twice
+        // that are named below the figure instead of drawn (they would flatten the curves).
         let mut top: f64 = 0.0;
         for controller in &learned {
-            let Some(done) = training.done(scenario, controller)? else { continue };
-            let episodes = read_episodes(&training.dir(scenario, controller).join("episodes.jsonl"))?;
+            let Some((run, _)) = run_of(controller, scenario, &suite, &training.transfer_to) else { continue };
+            let Some(done) = training.done(&run, controller)? else { continue };
+            // This scenario's training episodes (none for the transfer: it never trained here).
+            let episodes: Vec<TrainingEpisode> = read_episodes(&training.dir(&run, controller).join("episodes.jsonl"))?
+                .into_iter()
+                .filter(|e| e.scenario == *scenario)
+                .collect();
             let delays: Vec<f64> = episodes.iter().filter_map(|e| e.delay_s).collect();
             let first = delays.iter().take(10).copied().collect::<Vec<_>>();
             let cell = |v: Option<f64>| v.map_or_else(|| "–".to_owned(), |v| format!("{v:.2}"));
@@ -383,17 +446,20 @@ pub fn training_markdown(
                 "| {scenario} | {controller} | {} ({}) | {} | {} | {:.2} | {:.0} | {} | {} | {} |\n",
                 done.version,
                 done.demonstration_updates,
-                done.episodes,
-                done.simulated_s,
-                done.simulated_s as f64 / RESCO_SHORT_BUDGET_S,
+                episodes.len(),
+                episodes.iter().map(|e| e.simulated_s).sum::<u64>(),
+                episodes.iter().map(|e| e.simulated_s).sum::<u64>() as f64 / RESCO_SHORT_BUDGET_S,
                 done.wall_s,
                 cell(tail_mean(&first, 10)),
                 cell(tail_mean(&delays, 10)),
                 cell(eval_mean(scenario, controller)),
             );
+            if delays.is_empty() {
+                continue;
+            }
             let rolling: Vec<(f64, f64)> =
                 (0..delays.len()).map(|i| (i as f64 + 1.0, tail_mean(&delays[..=i], 10).unwrap_or(f64::NAN))).collect();
-            top = rolling.iter().map(|p| p.1).fold(top, f64::max);
+            top = rolling.last().map_or(top, |p| top.max(p.1));
             lines.push(Line {
                 label: format!("{controller} (mean of the last 10 training episodes)"),
                 points: rolling,
@@ -407,6 +473,7 @@ pub fn training_markdown(
         let level = |label: String, y: f64| Line { label, points: vec![(1.0, y), (x1, y)], band: None };
         for classical in ["max-pressure", "greedy", "fixed-time"] {
             if let Some(m) = eval_mean(scenario, classical) {
+                top = top.max(m);
                 lines.push(level(format!("ours: {classical}"), m));
             }
         }
@@ -491,5 +558,41 @@ impl Goals {
             self.warm_below_teacher.len(),
             list(&self.warm_below_teacher),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_learned_controller_has_its_run_and_the_transfer_only_its_held_out_scenario() {
+        let suite: Vec<String> = super::super::RESCO.iter().map(|s| s.to_string()).collect();
+        assert_eq!(run_of("marl", "cologne1", &suite, "cologne8"), Some(("cologne1".into(), vec!["cologne1".into()])));
+        assert_eq!(run_of("marl-warm", "grid4x4", &suite, "cologne8").unwrap().0, "grid4x4");
+        let (run, on) = run_of("marl-all", "cologne1", &suite, "cologne8").unwrap();
+        assert_eq!((run.as_str(), on.len()), ("all", 8));
+        assert_eq!(run_of("marl-transfer", "cologne1", &suite, "cologne8"), None);
+        let (run, on) = run_of("marl-transfer", "cologne8", &suite, "cologne8").unwrap();
+        assert_eq!(run, "except-cologne8");
+        assert_eq!(on.len(), 7);
+        assert!(!on.contains(&"cologne8".to_owned()));
+    }
+
+    #[test]
+    fn a_run_over_several_scenarios_has_an_actor_for_each_and_their_episodes_in_its_budget() {
+        let training = Training {
+            bin_dir: PathBuf::new(),
+            out: PathBuf::new(),
+            learner_config: PathBuf::new(),
+            budget: Budget::Full,
+            episodes: 100,
+            actors: 2,
+            seed: 1,
+            transfer_to: "cologne8".into(),
+        };
+        assert_eq!((training.actors_for(1), training.updates(1)), (2, 50));
+        assert_eq!((training.actors_for(8), training.updates(8)), (8, 100));
+        assert_eq!((training.demonstration_updates("marl-warm"), training.demonstration_updates("marl")), (5, 0));
     }
 }
