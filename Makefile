@@ -101,9 +101,11 @@ image: sumo
 xvfb:
 	@deploy/ensure-xvfb.sh
 
-## deploy-tools: the pinned Kubernetes manifest validator in .venv (tests/tests/manifests.rs).
+## deploy-tools: the pinned Kubernetes manifest validator (tests/tests/manifests.rs) and the
+## Python gRPC client tools (tests/tests/python_client.rs) in .venv.
 deploy-tools:
 	@deploy/ensure-validator.sh $(VENV)
+	@deploy/ensure-pyclient.sh $(VENV)
 
 ## bench-deploy: 3 actors in containers against 3 actors as processes, env steps/s (JSON lines).
 bench-deploy: image

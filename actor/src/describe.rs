@@ -63,6 +63,7 @@ pub fn grid(world: &World) -> ScenarioDescription {
                     net_phase_index: None,
                     state: table.green_state(p),
                     name: p.name().to_owned(),
+                    serves: Vec::new(),
                 })
                 .collect();
             if keep {
@@ -71,6 +72,7 @@ pub fn grid(world: &World) -> ScenarioDescription {
                     net_phase_index: None,
                     state: String::new(),
                     name: "keep".into(),
+                    serves: Vec::new(),
                 });
             }
             LightDescription {
@@ -109,6 +111,12 @@ pub fn network(world: &NetWorld) -> ScenarioDescription {
                     net_phase_index: Some(index as u32),
                     state: light.table.green_state(action),
                     name: format!("phase {index}"),
+                    serves: light.serves[action]
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, served)| **served)
+                        .map(|(m, _)| m as u32)
+                        .collect(),
                 })
                 .collect(),
         })

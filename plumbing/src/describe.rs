@@ -41,6 +41,10 @@ pub struct PhaseDescription {
     pub net_phase_index: Option<u32>,
     pub state: String,
     pub name: String,
+    /// The movements (indices into the light's `movements`) the phase gives green: what the
+    /// observation's `p<j>.serves.m<i>` flags hold. Empty for the grid (its layout is fixed).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub serves: Vec<u32>,
 }
 
 /// Why a description file cannot be used.
@@ -111,6 +115,7 @@ pub fn to_wire(model: &ModelConfig, version: u64, scenarios: &[ScenarioDescripti
                                 net_phase_index: p.net_phase_index.map_or(-1, |i| i as i32),
                                 state: p.state.clone(),
                                 name: p.name.clone(),
+                                serves: p.serves.clone(),
                             })
                             .collect(),
                     })
@@ -137,6 +142,7 @@ mod tests {
                     net_phase_index: Some(2),
                     state: "GGr".into(),
                     name: "phase 2".into(),
+                    serves: vec![0, 2],
                 }],
             }],
         };

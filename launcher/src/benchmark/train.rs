@@ -106,6 +106,10 @@ pub struct TrainingDone {
     pub simulated_s: u64,
     /// Wall time of the run that finished it (a resumed run: the part after resuming).
     pub wall_s: f64,
+    /// The checkpoint the evaluation loads (`checkpoints/LATEST`, written on stop: an update
+    /// in flight when the budget was reached may have added one version).
+    #[serde(default)]
+    pub checkpoint: Option<String>,
 }
 
 /// One training episode's line, as the actor printed it.
@@ -343,6 +347,7 @@ impl Training {
             episodes: episodes.len() as u64,
             simulated_s: episodes.iter().map(|e| e.simulated_s).sum(),
             wall_s: started.elapsed().as_secs_f64(),
+            checkpoint: std::fs::read_to_string(checkpoints.join("LATEST")).ok().map(|s| s.trim().to_owned()),
         };
         let path = dir.join("done.json");
         let text = serde_json::to_string_pretty(&done).map_err(|e| BenchmarkError::Published(e.to_string()))?;
