@@ -311,6 +311,12 @@ fn rollout(
 
 /// The records of one runs file (none when it does not exist yet).
 pub fn read_records(path: &Path) -> Result<Vec<NetRolloutRecord>, BenchmarkError> {
+    read_jsonl(path)
+}
+
+/// The JSON lines of `path`, one `T` each (none when the file does not exist yet); a bad line
+/// is named by its number.
+pub(crate) fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>, BenchmarkError> {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),

@@ -358,22 +358,7 @@ impl Training {
 
 /// The training episodes of one run folder (none before it started).
 pub fn read_episodes(path: &Path) -> Result<Vec<TrainingEpisode>, BenchmarkError> {
-    let text = match std::fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(BenchmarkError::Io { path: path.to_owned(), source: e }),
-    };
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(k, l)| {
-            serde_json::from_str(l).map_err(|e| BenchmarkError::Record {
-                path: path.to_owned(),
-                line: k + 1,
-                message: e.to_string(),
-            })
-        })
-        .collect()
+    super::read_jsonl(path)
 }
 
 /// RESCO's IDQN and MPLight budget, simulated seconds (100 episodes of 3600 s).
