@@ -85,12 +85,12 @@ fuzz:
 	PROPTEST_CASES=100000 $(CARGO) test --release -p actor --test traci_decoder
 
 ## bench: SUMO alone against the actor, in process and over TraCI (JSON lines); the same on
-## RESCO's cologne8 and ingolstadt21 (the any-network environment, TraCI).
+## RESCO's cologne8 and ingolstadt21 (the any-network environment), on both backends too.
 bench: sumo resco build
 	./target/release/actor bench --backend libsumo --seconds 3600
 	./target/release/actor bench --backend traci --seconds 3600
-	./target/release/actor network bench --resco cologne8
-	./target/release/actor network bench --resco ingolstadt21
+	for s in cologne8 ingolstadt21; do for b in libsumo traci; do \
+	  ./target/release/actor --backend $$b network bench --resco $$s || exit 1; done; done
 	./target/release/learner bench
 
 ## image: the runtime container image (learner, scheduler, actor, SUMO), built from nothing.

@@ -36,6 +36,14 @@ impl SumoInstall {
         self.home.join("bin").join("netconvert")
     }
 
+    /// The database of PROJ (the geo-projection library SUMO links), when the installation
+    /// ships it (the wheel does, under `data/proj`): without `PROJ_LIB` naming it, SUMO prints
+    /// "Cannot find proj.db" for every net with a projection, RESCO's cities among them.
+    pub fn proj_data(&self) -> Option<PathBuf> {
+        let dir = self.home.join("data").join("proj");
+        dir.join("proj.db").is_file().then_some(dir)
+    }
+
     /// Finds SUMO as described in the module documentation.
     pub fn locate(configured: Option<&Path>) -> Result<Self, NotFound> {
         let mut searched = Vec::new();

@@ -172,6 +172,16 @@ enum WorldCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    // PROJ_LIB for the PROJ the wheel links, PROJ_DATA for PROJ 9.1 and later.
+    if ["PROJ_LIB", "PROJ_DATA"].iter().all(|v| std::env::var_os(v).is_none())
+        && let Some(dir) = actor::install::SumoInstall::locate(None).ok().and_then(|i| i.proj_data())
+    {
+        for variable in ["PROJ_LIB", "PROJ_DATA"] {
+            // SAFETY: no other thread runs yet. SUMO in this process (libsumo) and its
+            // children read them from here.
+            unsafe { std::env::set_var(variable, &dir) };
+        }
+    }
     let tuned = plumbing::alloc::keep_large_buffers();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
@@ -214,7 +224,7 @@ fn main() -> anyhow::Result<()> {
         Command::Supervise { .. } | Command::Replay { .. } => return Ok(()),
         Command::Network { command } => {
             // The grid's configuration does not apply: the scenario's files say everything.
-            actor::network_cli::run(command, &mut |line| println!("{line}"))?;
+            actor::network_cli::run(command, cli.backend.unwrap_or_default(), &mut |line| println!("{line}"))?;
             return Ok(());
         }
         Command::Scenarios { command } => {

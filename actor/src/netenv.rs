@@ -18,12 +18,16 @@
 //! - `greedy`: the phase whose served movements have the most vehicles queued or approaching on
 //!   their incoming approaches within 50 m (RESCO's MAXWAVE).
 //!
-//! A vehicle is seen from the step after the one it departed in (its subscription goes with the
-//! next step), so a vehicle in its first second on its first lane is not counted.
+//! **Backends.** SUMO runs in the actor's process (libsumo) when the build has it and no other
+//! simulation of the process holds it, else as a child over TraCI (`sumo.backend` chooses). On
+//! both a vehicle is seen from the step after the one it departed in (over TraCI its subscription
+//! goes with the next step; libsumo leaves it out of that step to match), so a vehicle in its
+//! first second on its first lane is not counted, and the two backends see the same samples.
 
-use crate::config::{SignalConfig, SumoConfig};
+use crate::config::{Backend, SignalConfig, SumoConfig};
 use crate::delay::{read_tripinfo, resco_delay};
 use crate::install::SumoInstall;
+use crate::libsumo::LibsumoSimulation;
 use crate::netfile::LaneId;
 use crate::network_scenario::NetworkScenario;
 use crate::signal::{PhaseTable, Signal};
@@ -314,7 +318,6 @@ pub fn check_layout(world: &NetWorld, layout: Layout) -> Result<(), NetEnvError>
 struct Collector<'a> {
     scenario: &'a NetworkScenario,
     lanes: &'a mut Lanes,
-    departed: &'a mut Vec<String>,
 }
 
 impl VehicleSink for Collector<'_> {
@@ -326,15 +329,13 @@ impl VehicleSink for Collector<'_> {
     }
 
     fn arrived(&mut self, _id: &str) {}
-
-    fn departed(&mut self, id: &str) {
-        self.departed.push(id.to_owned());
-    }
 }
 
 /// Totals over an episode, beside the tripinfo.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct Totals {
+    /// The backend that ran SUMO, and SUMO's version.
+    pub backend: String,
     pub steps: u64,
     pub teleports: u64,
     pub arrived: u64,
@@ -345,14 +346,35 @@ pub struct Totals {
     pub waiting_to_enter_sum: f64,
 }
 
+/// Starts SUMO with exactly `args` on the backend `world.sumo.backend` names: `auto` takes
+/// libsumo when this build has it and no other simulation of the process holds it.
+fn launch(world: &NetWorld, args: Vec<String>) -> Result<Box<dyn Simulation>, SimError> {
+    let traci = |args| {
+        TraciSimulation::launch(&world.install, &world.install.sumo(), args, &world.sumo)
+            .map(|s| Box::new(s) as Box<dyn Simulation>)
+    };
+    let libsumo = |args| LibsumoSimulation::launch(&world.install, args).map(|s| Box::new(s) as Box<dyn Simulation>);
+    match world.sumo.backend {
+        Backend::Traci => traci(args),
+        Backend::Libsumo => libsumo(args),
+        Backend::Auto if crate::libsumo::available() && !LibsumoSimulation::in_use() => {
+            match libsumo(args.clone()) {
+                // Another thread took it between the check and the start.
+                Err(_) if LibsumoSimulation::in_use() => traci(args),
+                started => started,
+            }
+        }
+        Backend::Auto => traci(args),
+    }
+}
+
 /// One episode of a [`NetWorld`].
 pub struct NetEnv {
     world: Arc<NetWorld>,
-    sim: TraciSimulation,
+    sim: Box<dyn Simulation>,
     /// Empty when the net's programs run (`fixed-time`).
     signals: Vec<Signal<usize>>,
     lanes: Lanes,
-    departed: Vec<String>,
     /// The route files' departures in the window, sorted, and how many are due so far.
     schedule: Vec<f64>,
     due: usize,
@@ -378,8 +400,9 @@ impl NetEnv {
             );
         }
         args.extend(world.sumo.extra_args.iter().cloned());
-        let mut sim = TraciSimulation::launch(&world.install, &world.install.sumo(), args, &world.sumo)?;
-        sim.client().subscribe_departures().map_err(|e| SimError::Traci(sim.explain(e)))?;
+        let mut sim = launch(&world, args)?;
+        sim.follow_route_files()?;
+        let backend = sim.describe();
         let signals = if control {
             world.lights.iter().map(|l| Signal::new(l.table.clone(), world.timing.clone(), 0)).collect()
         } else {
@@ -398,12 +421,11 @@ impl NetEnv {
             sim,
             signals,
             lanes,
-            departed: Vec::new(),
             schedule,
             due: 0,
             departed_total: 0,
             time,
-            totals: Totals::default(),
+            totals: Totals { backend, ..Totals::default() },
             incoming,
         })
     }
@@ -433,14 +455,10 @@ impl NetEnv {
             }
             self.sim.set_signal_state(&self.world.lights[j].id, &signal.state())?;
         }
-        for id in self.departed.drain(..) {
-            self.sim.client().queue_subscribe_vehicle(&id);
-        }
         for lane in &mut self.lanes.on {
             lane.clear();
         }
-        let mut collector =
-            Collector { scenario: &self.world.scenario, lanes: &mut self.lanes, departed: &mut self.departed };
+        let mut collector = Collector { scenario: &self.world.scenario, lanes: &mut self.lanes };
         let counts = self.sim.step(&mut collector)?;
         for signal in &mut self.signals {
             signal.advance();
@@ -555,7 +573,7 @@ impl NetEnv {
     }
 
     pub fn close(self) -> Result<Totals, NetEnvError> {
-        Box::new(self.sim).close()?;
+        self.sim.close()?;
         Ok(self.totals)
     }
 }
@@ -735,12 +753,16 @@ pub fn rollout_with(
 #[derive(Debug, Clone, Serialize)]
 pub struct NetBenchReport {
     pub scenario: String,
+    /// The backend of the actor's runs (`libsumo (…)` or `traci (…)`, with SUMO's version).
+    pub backend: String,
     /// Simulated seconds of each run (the window).
     pub seconds: u64,
+    /// Runs of SUMO alone and of the actor each; the figures are their medians.
+    pub repeats: usize,
     /// Plain `sumo` on the route files with the net's own programs, no TraCI.
     pub sumo_alone_steps_per_s: f64,
-    /// The actor's environment on the same programs (`fixed-time`: every vehicle subscribed,
-    /// the lanes rebuilt every second, one TraCI round trip per second).
+    /// The actor's environment on the same programs (`fixed-time`: every vehicle read, the
+    /// lanes rebuilt every second; over TraCI one round trip per second).
     pub actor_steps_per_s: f64,
     pub ratio_vs_sumo: f64,
     /// The same ratio in CPU time (SUMO's child processes included).
@@ -750,37 +772,56 @@ pub struct NetBenchReport {
     pub actor_max_pressure_steps_per_s: f64,
 }
 
-/// Times SUMO alone and the actor on `world`'s window with `seed`.
-pub fn bench(world: &Arc<NetWorld>, seed: u64) -> Result<NetBenchReport, NetEnvError> {
+/// Times SUMO alone and the actor on `world`'s window with `seed`, `repeats` times each,
+/// alternating (so that a slow spell of the machine hits both); the medians.
+pub fn bench(world: &Arc<NetWorld>, seed: u64, repeats: usize) -> Result<NetBenchReport, NetEnvError> {
     let files = &world.scenario.files;
     let seconds = u64::from(files.end_s - files.begin_s);
-    let cpu_before = crate::run::cpu_seconds();
-    let started = Instant::now();
     let mut args = crate::traci::process::sumo_args(&files.net, seed, world.time_to_teleport, &[]);
     args.extend(world.scenario.sumo_args());
-    let status = std::process::Command::new(world.install.sumo())
-        .env("SUMO_HOME", &world.install.home)
-        .args(&args)
-        .stdout(std::process::Stdio::null())
-        .status()
-        .map_err(|e| NetEnvError::Invalid(format!("cannot start {}: {e}", world.install.sumo().display())))?;
-    if !status.success() {
-        return Err(NetEnvError::Invalid(format!("SUMO alone on {} failed: {status}", world.name)));
-    }
-    let sumo_wall = started.elapsed().as_secs_f64();
-    let sumo_cpu = crate::run::cpu_seconds() - cpu_before;
-
-    let run = |controller: Controller| -> Result<(f64, f64), NetEnvError> {
+    let sumo_alone = || -> Result<(f64, f64), NetEnvError> {
         let cpu_before = crate::run::cpu_seconds();
         let started = Instant::now();
-        run_window(world, &Driver::Classical(controller), seed, None)?;
+        let status = std::process::Command::new(world.install.sumo())
+            .env("SUMO_HOME", &world.install.home)
+            .args(&args)
+            .stdout(std::process::Stdio::null())
+            .status()
+            .map_err(|e| NetEnvError::Invalid(format!("cannot start {}: {e}", world.install.sumo().display())))?;
+        if !status.success() {
+            return Err(NetEnvError::Invalid(format!("SUMO alone on {} failed: {status}", world.name)));
+        }
         Ok((started.elapsed().as_secs_f64(), crate::run::cpu_seconds() - cpu_before))
     };
-    let (actor_wall, actor_cpu) = run(Controller::FixedTime)?;
-    let (pressure_wall, _) = run(Controller::MaxPressure)?;
+    let run = |controller: Controller| -> Result<(f64, f64, String), NetEnvError> {
+        let cpu_before = crate::run::cpu_seconds();
+        let started = Instant::now();
+        let totals = run_window(world, &Driver::Classical(controller), seed, None)?;
+        Ok((started.elapsed().as_secs_f64(), crate::run::cpu_seconds() - cpu_before, totals.backend))
+    };
+    let (mut sumo_wall, mut sumo_cpu, mut actor_wall, mut actor_cpu) = (vec![], vec![], vec![], vec![]);
+    let mut backend = String::new();
+    for _ in 0..repeats.max(1) {
+        let (wall, cpu) = sumo_alone()?;
+        sumo_wall.push(wall);
+        sumo_cpu.push(cpu);
+        let (wall, cpu, used) = run(Controller::FixedTime)?;
+        actor_wall.push(wall);
+        actor_cpu.push(cpu);
+        backend = used;
+    }
+    let (pressure_wall, _, _) = run(Controller::MaxPressure)?;
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (sumo_wall, sumo_cpu) = (median(sumo_wall), median(sumo_cpu));
+    let (actor_wall, actor_cpu) = (median(actor_wall), median(actor_cpu));
     Ok(NetBenchReport {
         scenario: world.name.clone(),
+        backend,
         seconds,
+        repeats: repeats.max(1),
         sumo_alone_steps_per_s: seconds as f64 / sumo_wall,
         actor_steps_per_s: seconds as f64 / actor_wall,
         ratio_vs_sumo: sumo_wall / actor_wall,

@@ -7,7 +7,7 @@
 //! actor network evaluate --resco ingolstadt7 --controller max-pressure --seeds 1,2,3
 //! ```
 
-use crate::config::{SignalConfig, SumoConfig};
+use crate::config::{Backend, SignalConfig, SumoConfig};
 use crate::install::SumoInstall;
 use crate::netenv::{self, Controller, NetWorld};
 use crate::network_scenario::{NetworkScenario, ScenarioFiles};
@@ -207,6 +207,9 @@ pub enum NetworkCommand {
         timing: TimingArgs,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Runs of each, alternating; the medians are reported.
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
     },
     /// Prints the scenario as the learner's `Describe` reports it (JSON): per controlled light
     /// its movements in the observation's order and its green phases with the net's indices.
@@ -264,22 +267,24 @@ pub struct LightReport {
 }
 
 /// Runs one subcommand; each JSON line goes to `emit`.
-pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), NetworkCliError> {
+/// Runs `command` with SUMO on `backend` (`auto`: libsumo when the build has it).
+pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(String)) -> Result<(), NetworkCliError> {
+    let sumo = SumoConfig { backend, ..SumoConfig::default() };
     match command {
         NetworkCommand::Check { scenario } => {
             let s = NetworkScenario::load(scenario.files()?)?;
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
         }
-        NetworkCommand::Bench { scenario, timing, seed } => {
-            let world = world(&scenario, &timing, SumoConfig::default())?;
-            emit(serde_json::to_string(&netenv::bench(&world, seed)?).expect("plain data"));
+        NetworkCommand::Bench { scenario, timing, seed, repeats } => {
+            let world = world(&scenario, &timing, sumo.clone())?;
+            emit(serde_json::to_string(&netenv::bench(&world, seed, repeats)?).expect("plain data"));
         }
         NetworkCommand::Describe { scenario, timing } => {
-            let world = world(&scenario, &timing, SumoConfig::default())?;
+            let world = world(&scenario, &timing, sumo.clone())?;
             emit(serde_json::to_string(&crate::describe::network(&world)).expect("plain data"));
         }
         NetworkCommand::TrainWorker { scenario, timing, worker, chunk_seconds, local_rewards, kappa_backlog } => {
-            let world = world(&scenario, &timing, SumoConfig::default())?;
+            let world = world(&scenario, &timing, sumo.clone())?;
             let (config, episodes) = worker.into_config().map_err(|e| NetworkCliError::Args(format!("{e:#}")))?;
             if chunk_seconds == 0 {
                 return Err(NetworkCliError::Args("--chunk-seconds must be positive".into()));
@@ -312,7 +317,7 @@ pub fn run(command: NetworkCommand, emit: &mut dyn FnMut(String)) -> Result<(), 
             };
             let sumo = SumoConfig {
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
-                ..SumoConfig::default()
+                ..sumo
             };
             let world = world(&scenario, &timing, sumo)?;
             for seed in seeds {

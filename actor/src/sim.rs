@@ -67,7 +67,7 @@ pub trait VehicleSink {
     /// A vehicle that reached its destination during the step.
     fn arrived(&mut self, id: &str);
     /// A vehicle that entered the network during the step (reported only after
-    /// `Client::subscribe_departures`).
+    /// [`Simulation::follow_route_files`]).
     fn departed(&mut self, _id: &str) {}
 }
 
@@ -87,6 +87,11 @@ pub trait Simulation {
     /// Queues a vehicle `id` that departs now on route `route`, entering on the best lane at
     /// its maximum speed; it is reported by every step from then until it arrives.
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError>;
+    /// From the next step on, also reports the vehicles SUMO inserts by itself (a scenario's
+    /// route files), each from the step after the one it departed in: TraCI can subscribe to a
+    /// vehicle only once its departure is known, and libsumo leaves it out of its first step so
+    /// that both backends report the same samples.
+    fn follow_route_files(&mut self) -> Result<(), SimError>;
     /// Queues a signal state for traffic light `tls`: one of `G g y r` per link index.
     fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError>;
     /// Applies what was queued, advances one second and reports every vehicle to `sink`.
@@ -105,6 +110,30 @@ pub trait Simulation {
 pub struct TraciSimulation {
     process: SumoProcess,
     backlog: Backlog,
+    /// With [`Simulation::follow_route_files`]: the vehicles that departed in the last step,
+    /// subscribed to with the next.
+    follow: Option<Vec<String>>,
+}
+
+/// Passes a step's samples on and keeps the ids of the vehicles that departed in it.
+struct Departures<'a> {
+    sink: &'a mut dyn VehicleSink,
+    departed: &'a mut Vec<String>,
+}
+
+impl VehicleSink for Departures<'_> {
+    fn vehicle(&mut self, id: &str, lane: &str, position: f64, speed: f64) {
+        self.sink.vehicle(id, lane, position, speed);
+    }
+
+    fn arrived(&mut self, id: &str) {
+        self.sink.arrived(id);
+    }
+
+    fn departed(&mut self, id: &str) {
+        self.departed.push(id.to_owned());
+        self.sink.departed(id);
+    }
 }
 
 impl TraciSimulation {
@@ -144,7 +173,7 @@ impl TraciSimulation {
         };
         let mut process = SumoProcess::launch(&options)?;
         process.client.subscribe_simulation().map_err(|e| process.explain(e))?;
-        Ok(Self { process, backlog: Backlog::default() })
+        Ok(Self { process, backlog: Backlog::default(), follow: None })
     }
 
     /// The TraCI client, for commands beyond the [`Simulation`] trait (sumo-gui's view, points
@@ -171,6 +200,13 @@ impl Simulation for TraciSimulation {
         Ok(())
     }
 
+    fn follow_route_files(&mut self) -> Result<(), SimError> {
+        let process = &mut self.process;
+        process.client.subscribe_departures().map_err(|e| process.explain(e))?;
+        self.follow.get_or_insert_with(Vec::new);
+        Ok(())
+    }
+
     fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError> {
         self.process.client.queue_signal_state(tls, state);
         Ok(())
@@ -178,7 +214,16 @@ impl Simulation for TraciSimulation {
 
     fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
         let process = &mut self.process;
-        let mut counts = process.client.step(sink).map_err(|e| process.explain(e))?;
+        let reply = match &mut self.follow {
+            Some(departed) => {
+                for id in departed.drain(..) {
+                    process.client.queue_subscribe_vehicle(&id);
+                }
+                process.client.step(&mut Departures { sink, departed })
+            }
+            None => process.client.step(sink),
+        };
+        let mut counts = reply.map_err(|e| process.explain(e))?;
         self.backlog.stepped(&mut counts);
         Ok(counts)
     }

@@ -274,6 +274,10 @@ impl Simulation for GuiSimulation {
         self.inner.add_vehicle(id, route)
     }
 
+    fn follow_route_files(&mut self) -> Result<(), SimError> {
+        self.inner.follow_route_files()
+    }
+
     fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError> {
         self.inner.set_signal_state(tls, state)
     }

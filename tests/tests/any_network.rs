@@ -367,3 +367,35 @@ fn an_approach_continues_upstream_past_a_short_incoming_lane_so_max_pressure_doe
         assert!(r.never_inserted * 100 < r.vehicles, "{controller:?}: {r:?}");
     }
 }
+
+/// The record as its JSON line reads back, without its wall time (the one field that differs).
+fn comparable(r: &plumbing::events::NetRolloutRecord) -> serde_json::Value {
+    let mut v = serde_json::to_value(r).unwrap();
+    v.as_object_mut().unwrap().remove("wall_s");
+    serde_json::from_str(&v.to_string()).unwrap()
+}
+
+#[test]
+fn libsumo_in_the_actors_process_gives_the_records_traci_gives() {
+    use actor::netenv::{Controller, rollout};
+    // In this process over TraCI (the tests' backend), in `actor network evaluate`'s own process
+    // over libsumo: the same samples, so the same decisions, the same traffic, the same record.
+    let world = resco_world("cologne3");
+    for controller in [Controller::MaxPressure, Controller::Greedy] {
+        let over_traci = rollout(&world, controller, 4, None).unwrap();
+        let out = std::process::Command::new(integration_tests::binary("actor"))
+            .current_dir(integration_tests::root())
+            .args(["--backend", "libsumo", "network", "evaluate", "--resco", "cologne3", "--seeds", "4"])
+            .args(["--controller", controller.name()])
+            .output()
+            .expect("actor network evaluate starts");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "actor network evaluate failed: {stderr}");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let lines: Vec<&str> = stdout.lines().collect();
+        assert_eq!(lines.len(), 1, "one JSON line and nothing else on stdout: {stdout}");
+        let over_libsumo: plumbing::events::NetRolloutRecord = serde_json::from_str(lines[0]).unwrap();
+        assert!(over_traci.trips > 1000, "{over_traci:?}");
+        assert_eq!(comparable(&over_libsumo), comparable(&over_traci), "{}: the backends differ", controller.name());
+    }
+}

@@ -30,10 +30,12 @@ pub mod bridge {
 
         fn new_collector() -> UniquePtr<Collector>;
         /// One step; then `names` holds `id\0lane\0` per vehicle, `values` its position and
-        /// speed, and `arrived` `id\0` per vehicle that arrived.
+        /// speed, `arrived` `id\0` per vehicle that arrived and `departed` `id\0` per vehicle
+        /// that departed.
         fn step(self: Pin<&mut Collector>) -> Result<StepCounts>;
         fn names(self: &Collector) -> &[u8];
         fn values(self: &Collector) -> &[f64];
         fn arrived(self: &Collector) -> &[u8];
+        fn departed(self: &Collector) -> &[u8];
     }
 }

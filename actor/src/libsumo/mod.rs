@@ -33,6 +33,9 @@ pub struct LibsumoSimulation {
     open: bool,
     #[cfg(libsumo)]
     backlog: crate::sim::Backlog,
+    /// [`Simulation::follow_route_files`]: leave a vehicle out of the step it departed in.
+    #[cfg(libsumo)]
+    follow: bool,
 }
 
 #[cfg(libsumo)]
@@ -42,24 +45,39 @@ fn err(e: cxx::Exception) -> SimError {
 
 impl LibsumoSimulation {
     /// Starts SUMO in this process with the same options the TraCI backend would give it.
-    #[cfg(libsumo)]
     pub fn start(install: &SumoInstall, net: &Path, seed: u64, config: &SumoConfig) -> Result<Self, SimError> {
+        let args =
+            crate::traci::process::sumo_args(net, seed, i64::from(config.time_to_teleport_s), &config.extra_args);
+        Self::launch(install, args)
+    }
+
+    /// Whether a simulation of this process is running now (libsumo holds one at a time).
+    pub fn in_use() -> bool {
+        #[cfg(libsumo)]
+        return IN_USE.load(std::sync::atomic::Ordering::Acquire);
+        #[cfg(not(libsumo))]
+        false
+    }
+
+    /// Starts SUMO in this process with exactly `args` (the network and every option, as
+    /// [`crate::sim::TraciSimulation::launch`] takes them, TraCI's port aside).
+    #[cfg(libsumo)]
+    pub fn launch(install: &SumoInstall, args: Vec<String>) -> Result<Self, SimError> {
         use std::sync::atomic::Ordering;
         if IN_USE.compare_exchange(false, true, Ordering::AcqRel, Ordering::Acquire).is_err() {
             return Err(SimError::Libsumo("libsumo runs one simulation per process and one is running".into()));
         }
-        let mut args = vec![install.sumo().display().to_string()];
-        args.extend(crate::traci::process::sumo_args(
-            net,
-            seed,
-            i64::from(config.time_to_teleport_s),
-            &config.extra_args,
-        ));
-        let started = ffi::bridge::start(&args).map_err(err).and_then(|()| ffi::bridge::version().map_err(err));
+        let mut full = vec![install.sumo().display().to_string()];
+        full.extend(args);
+        let started = ffi::bridge::start(&full).map_err(err).and_then(|()| ffi::bridge::version().map_err(err));
         match started {
-            Ok(version) => {
-                Ok(Self { version, collector: ffi::bridge::new_collector(), open: true, backlog: Default::default() })
-            }
+            Ok(version) => Ok(Self {
+                version,
+                collector: ffi::bridge::new_collector(),
+                open: true,
+                backlog: Default::default(),
+                follow: false,
+            }),
             Err(e) => {
                 IN_USE.store(false, Ordering::Release);
                 Err(e)
@@ -68,7 +86,7 @@ impl LibsumoSimulation {
     }
 
     #[cfg(not(libsumo))]
-    pub fn start(_install: &SumoInstall, _net: &Path, _seed: u64, _config: &SumoConfig) -> Result<Self, SimError> {
+    pub fn launch(_install: &SumoInstall, _args: Vec<String>) -> Result<Self, SimError> {
         Err(SimError::Libsumo(
             "this build has no libsumo backend: SUMO's include/libsumo and lib64/libsumocpp.so were not found when the \
              actor was compiled (install SUMO with `make`, then rebuild)"
@@ -118,6 +136,11 @@ impl Simulation for LibsumoSimulation {
         Ok(())
     }
 
+    fn follow_route_files(&mut self) -> Result<(), SimError> {
+        self.follow = true;
+        Ok(())
+    }
+
     fn set_signal_state(&mut self, tls: &str, state: &str) -> Result<(), SimError> {
         ffi::bridge::set_signal_state(tls, state).map_err(err)
     }
@@ -125,13 +148,24 @@ impl Simulation for LibsumoSimulation {
     fn step(&mut self, sink: &mut dyn VehicleSink) -> Result<SimulationCounts, SimError> {
         let c = self.collector.pin_mut().step().map_err(err)?;
         let collector = &*self.collector;
+        // A handful per step: a linear search is cheaper than hashing every vehicle's id.
+        let departed: Vec<&[u8]> = if self.follow {
+            collector.departed().split(|&b| b == 0).filter(|s| !s.is_empty()).collect()
+        } else {
+            Vec::new()
+        };
         let mut names = collector.names().split(|&b| b == 0);
+        let text = |b| std::str::from_utf8(b).unwrap_or("");
         for pair in collector.values().chunks_exact(2) {
             let (Some(id), Some(lane)) = (names.next(), names.next()) else {
                 return Err(SimError::Libsumo("the shim returned fewer names than values".into()));
             };
-            let text = |b| std::str::from_utf8(b).unwrap_or("");
-            sink.vehicle(text(id), text(lane), pair[0], pair[1]);
+            if !departed.contains(&id) {
+                sink.vehicle(text(id), text(lane), pair[0], pair[1]);
+            }
+        }
+        for &id in &departed {
+            sink.departed(text(id));
         }
         let mut arrived = 0;
         for id in parts(collector.arrived()) {
@@ -175,6 +209,9 @@ impl Simulation for LibsumoSimulation {
         unreachable_backend()
     }
     fn add_vehicle(&mut self, _: &str, _: &str) -> Result<(), SimError> {
+        unreachable_backend()
+    }
+    fn follow_route_files(&mut self) -> Result<(), SimError> {
         unreachable_backend()
     }
     fn set_signal_state(&mut self, _: &str, _: &str) -> Result<(), SimError> {

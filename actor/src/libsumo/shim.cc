@@ -48,6 +48,7 @@ StepCounts Collector::step() {
   names_.clear();
   values_.clear();
   arrived_.clear();
+  departed_.clear();
   for (const std::string &id : libsumo::Vehicle::getIDList()) {
     names_ += id;
     names_ += '\0';
@@ -59,6 +60,10 @@ StepCounts Collector::step() {
   for (const std::string &id : libsumo::Simulation::getArrivedIDList()) {
     arrived_ += id;
     arrived_ += '\0';
+  }
+  for (const std::string &id : libsumo::Simulation::getDepartedIDList()) {
+    departed_ += id;
+    departed_ += '\0';
   }
   StepCounts counts;
   counts.time = libsumo::Simulation::getTime();
@@ -77,5 +82,9 @@ rust::Slice<const double> Collector::values() const { return {values_.data(), va
 
 rust::Slice<const std::uint8_t> Collector::arrived() const {
   return {reinterpret_cast<const std::uint8_t *>(arrived_.data()), arrived_.size()};
+}
+
+rust::Slice<const std::uint8_t> Collector::departed() const {
+  return {reinterpret_cast<const std::uint8_t *>(departed_.data()), departed_.size()};
 }
 }  // namespace drmarl

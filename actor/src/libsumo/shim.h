@@ -31,11 +31,13 @@ class Collector {
   rust::Slice<const std::uint8_t> names() const;
   rust::Slice<const double> values() const;
   rust::Slice<const std::uint8_t> arrived() const;
+  rust::Slice<const std::uint8_t> departed() const;
 
  private:
   std::string names_;
   std::vector<double> values_;
   std::string arrived_;
+  std::string departed_;
 };
 
 std::unique_ptr<Collector> new_collector();
