@@ -346,6 +346,9 @@ pub struct Totals {
     pub waiting_to_enter_sum: f64,
 }
 
+/// Starts SUMO from its full command line (the network and every option).
+pub type Launch<'a> = &'a mut dyn FnMut(Vec<String>) -> Result<Box<dyn Simulation>, SimError>;
+
 /// Starts SUMO with exactly `args` on the backend `world.sumo.backend` names: `auto` takes
 /// libsumo when this build has it and no other simulation of the process holds it.
 fn launch(world: &NetWorld, args: Vec<String>) -> Result<Box<dyn Simulation>, SimError> {
@@ -390,6 +393,19 @@ impl NetEnv {
     /// start in their first green phase and follow [`NetEnv::step`]'s decisions; without, they
     /// run the net's programs. `tripinfo`: where SUMO writes its tripinfo (unfinished included).
     pub fn start(world: Arc<NetWorld>, seed: u64, control: bool, tripinfo: Option<&Path>) -> Result<Self, NetEnvError> {
+        let on = world.clone();
+        Self::start_with(world, seed, control, tripinfo, &mut |args| launch(&on, args))
+    }
+
+    /// [`NetEnv::start`] with SUMO started by `launch` from its full command line (sumo-gui
+    /// for `actor network watch`).
+    pub fn start_with(
+        world: Arc<NetWorld>,
+        seed: u64,
+        control: bool,
+        tripinfo: Option<&Path>,
+        launch: Launch,
+    ) -> Result<Self, NetEnvError> {
         let files = &world.scenario.files;
         let mut args = crate::traci::process::sumo_args(&files.net, seed, world.time_to_teleport, &[]);
         args.extend(world.scenario.sumo_args());
@@ -400,7 +416,7 @@ impl NetEnv {
             );
         }
         args.extend(world.sumo.extra_args.iter().cloned());
-        let mut sim = launch(&world, args)?;
+        let mut sim = launch(args)?;
         sim.follow_route_files()?;
         let backend = sim.describe();
         let signals = if control {
@@ -664,6 +680,18 @@ fn run_window(
     seed: u64,
     tripinfo: Option<&Path>,
 ) -> Result<Totals, NetEnvError> {
+    run_window_with(world, driver, seed, tripinfo, &mut |args| launch(world, args), &mut |_| {})
+}
+
+/// [`run_window`] with SUMO started by `launch` and `each_step` called after every step.
+fn run_window_with(
+    world: &Arc<NetWorld>,
+    driver: &Driver,
+    seed: u64,
+    tripinfo: Option<&Path>,
+    launch: Launch,
+    each_step: &mut dyn FnMut(&NetEnv),
+) -> Result<Totals, NetEnvError> {
     let control = !matches!(driver, Driver::Classical(Controller::FixedTime));
     let layout = match driver {
         Driver::Policy(p) => {
@@ -677,7 +705,7 @@ fn run_window(
         }
         Driver::Classical(_) => None,
     };
-    let mut env = NetEnv::start(world.clone(), seed, control, tripinfo)?;
+    let mut env = NetEnv::start_with(world.clone(), seed, control, tripinfo, launch)?;
     let mut decisions = vec![None; world.lights.len()];
     let mut observations = Vec::new();
     let mut rng = policy::rng::Rng::seed_from_u64(seed);
@@ -702,6 +730,7 @@ fn run_window(
             }
         }
         env.step(&decisions)?;
+        each_step(&env);
     }
     env.close()
 }
@@ -724,10 +753,23 @@ pub fn rollout_with(
     seed: u64,
     keep_tripinfo: Option<&Path>,
 ) -> Result<NetRolloutRecord, NetEnvError> {
+    rollout_on(world, driver, seed, keep_tripinfo, &mut |args| launch(world, args), &mut |_| {})
+}
+
+/// [`rollout_with`] with SUMO started by `launch` and `each_step` called after every step (what
+/// `actor network watch` shows: the same decisions, the same record).
+pub fn rollout_on(
+    world: &Arc<NetWorld>,
+    driver: &Driver,
+    seed: u64,
+    keep_tripinfo: Option<&Path>,
+    launch: Launch,
+    each_step: &mut dyn FnMut(&NetEnv),
+) -> Result<NetRolloutRecord, NetEnvError> {
     let started = Instant::now();
     let dir = tempfile::tempdir().map_err(|e| NetEnvError::Invalid(format!("a temporary folder: {e}")))?;
     let tripinfo: PathBuf = keep_tripinfo.map_or_else(|| dir.path().join("tripinfo.xml"), Path::to_path_buf);
-    let totals = run_window(world, driver, seed, Some(&tripinfo))?;
+    let totals = run_window_with(world, driver, seed, Some(&tripinfo), launch, each_step)?;
     let trips = read_tripinfo(&tripinfo)?;
     let delay = resco_delay(&trips, &world.scenario.routes.scheduled, f64::from(world.scenario.files.end_s));
     let steps = totals.steps.max(1) as f64;

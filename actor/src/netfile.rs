@@ -105,6 +105,8 @@ pub struct TrafficLight {
     pub foes: Vec<Vec<bool>>,
     /// `conflicts[a][b]`: a foe pair where neither yields to the other; never green together.
     pub conflicts: Vec<Vec<bool>>,
+    /// Where it stands: the mean of its junctions' `x`, `y` (net coordinates, m).
+    pub position: (f64, f64),
 }
 
 impl TrafficLight {
@@ -323,7 +325,16 @@ impl NetFile {
                     conflicts[a][b] |= conflicts[b][a];
                 }
             }
+            let mut junctions: Vec<&str> = links.iter().flatten().map(|c| c.junction.as_str()).collect();
+            junctions.sort_unstable();
+            junctions.dedup();
+            let n_junctions = junctions.len().max(1) as f64;
+            let position = junctions.iter().fold((0.0, 0.0), |(x, y), id| {
+                let j = junction_by_id[id];
+                (x + j.x / n_junctions, y + j.y / n_junctions)
+            });
             lights.push(TrafficLight {
+                position,
                 id: logic.id,
                 program_id: logic.program_id,
                 line: logic.line,
@@ -374,6 +385,8 @@ struct RawRequest {
 
 struct RawJunction {
     id: String,
+    x: f64,
+    y: f64,
     int_lanes: Vec<String>,
     requests: Vec<RawRequest>,
 }
@@ -492,6 +505,10 @@ fn read_raw(path: &Path, text: &str) -> Result<RawNet, NetFileError> {
                         if attrs.get("type") != Some("internal") {
                             raw.junctions.push(RawJunction {
                                 id: attrs.need("id").map_err(xml_err)?.to_owned(),
+                                // Only where sumo-gui labels a light: a junction without
+                                // coordinates (netconvert always writes them) sits at 0.
+                                x: attrs.get("x").and_then(|v| v.parse().ok()).unwrap_or(0.0),
+                                y: attrs.get("y").and_then(|v| v.parse().ok()).unwrap_or(0.0),
                                 int_lanes: attrs
                                     .get("intLanes")
                                     .unwrap_or("")

@@ -58,6 +58,8 @@ pub enum NetworkCliError {
     Worker(Box<crate::worker::WorkerError>),
     #[error("{0}")]
     Args(String),
+    #[error(transparent)]
+    Watch(Box<crate::watch::WatchError>),
     #[error("--policy {path}: {source}")]
     Policy {
         path: PathBuf,
@@ -198,6 +200,32 @@ pub enum NetworkCommand {
         #[arg(long, allow_hyphen_values = true)]
         sumo_args: Option<String>,
     },
+    /// One rollout of `evaluate` shown in sumo-gui, each controlled light labelled with its
+    /// phase; prints its record (the same as `evaluate`'s for the seed) unless the window is
+    /// closed first. Needs a display (`xvfb-run -a actor network watch …` gives a virtual one).
+    Watch {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        #[command(flatten)]
+        timing: TimingArgs,
+        /// `fixed-time`, `max-pressure` or `greedy`.
+        #[arg(long, value_enum, required_unless_present = "policy", conflicts_with = "policy")]
+        controller: Option<Controller>,
+        /// A learned phase-competition policy instead (a learner checkpoint).
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Milliseconds sumo-gui waits between steps.
+        #[arg(long, default_value_t = 100)]
+        delay: u32,
+        /// Save a screenshot of the view here (PNG by the extension).
+        #[arg(long)]
+        screenshot: Option<PathBuf>,
+        /// The second of the window the screenshot shows (default: the last).
+        #[arg(long, requires = "screenshot")]
+        screenshot_at: Option<u64>,
+    },
     /// SUMO alone (the net's programs, no TraCI) against the actor on the same window: one
     /// JSON line with both speeds and their ratio in wall and CPU time.
     Bench {
@@ -302,19 +330,29 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
             let report = crate::worker::run(scenario, config, episodes)?;
             emit(plumbing::events::Event::Stopped(report).to_line());
         }
+        NetworkCommand::Watch { scenario, timing, controller, policy, seed, delay, screenshot, screenshot_at } => {
+            use crate::watch::{NetWatched, WatchOptions};
+            let loaded_policy = load_policy(policy.as_deref())?;
+            let driver = driver(loaded_policy.as_ref(), controller)?;
+            let world = world(&scenario, &timing, sumo.clone())?;
+            let options = WatchOptions {
+                delay_ms: delay,
+                screenshot: screenshot.clone(),
+                screenshot_at_s: screenshot_at,
+                ..WatchOptions::default()
+            };
+            match crate::watch::watch_network(&world, &driver, seed, &options)
+                .map_err(|e| NetworkCliError::Watch(Box::new(e)))?
+            {
+                NetWatched::Finished(record) => emit(serde_json::to_string(&record).expect("plain data")),
+                NetWatched::Closed { at_s } => {
+                    eprintln!("sumo-gui was closed at t = {at_s} s: the rollout stopped there (no record)")
+                }
+            }
+        }
         NetworkCommand::Evaluate { scenario, timing, controller, policy, seeds, trips_dir, sumo_args } => {
-            let loaded_policy = match &policy {
-                Some(path) => Some(
-                    policy::checkpoint::load_policy(path)
-                        .map_err(|source| NetworkCliError::Policy { path: path.clone(), source: Box::new(source) })?,
-                ),
-                None => None,
-            };
-            let driver = match (&loaded_policy, controller) {
-                (Some(p), _) => netenv::Driver::Policy(p),
-                (None, Some(c)) => netenv::Driver::Classical(c),
-                (None, None) => return Err(NetworkCliError::Args("give --controller or --policy".into())),
-            };
+            let loaded_policy = load_policy(policy.as_deref())?;
+            let driver = driver(loaded_policy.as_ref(), controller)?;
             let sumo = SumoConfig {
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
                 ..sumo
@@ -336,6 +374,27 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
         }
     }
     Ok(())
+}
+
+/// The checkpoint at `path`, if given.
+fn load_policy(path: Option<&std::path::Path>) -> Result<Option<policy::inference::Policy>, NetworkCliError> {
+    path.map(|path| {
+        policy::checkpoint::load_policy(path)
+            .map_err(|source| NetworkCliError::Policy { path: path.to_owned(), source: Box::new(source) })
+    })
+    .transpose()
+}
+
+/// Who decides: the loaded policy, else the classical controller.
+fn driver(
+    policy: Option<&policy::inference::Policy>,
+    controller: Option<Controller>,
+) -> Result<netenv::Driver<'_>, NetworkCliError> {
+    match (policy, controller) {
+        (Some(p), _) => Ok(netenv::Driver::Policy(p)),
+        (None, Some(c)) => Ok(netenv::Driver::Classical(c)),
+        (None, None) => Err(NetworkCliError::Args("give --controller or --policy".into())),
+    }
 }
 
 /// The scenario's world under `timing`, with SUMO found as everywhere else.

@@ -8,6 +8,11 @@
 //! a POI's type), and one more above the grid names the controller, the policy version, the
 //! group and the seed. A screenshot of the view can be saved at a chosen simulated second.
 //!
+//! `actor network watch` does the same for a scenario from files ([`watch_network`]): the
+//! rollout of `actor network evaluate` (same seed, timing and decisions, so the same record),
+//! each controlled light labelled with its green phase (the net's phase index) or the switch
+//! under way.
+//!
 //! Closing sumo-gui's window ends the run: the next step finds the connection closed, the
 //! rollout stops with [`Watched::Closed`] and the child is reaped, so no SUMO is left behind.
 
@@ -17,11 +22,12 @@ use std::rc::Rc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use plumbing::events::RolloutRecord;
+use plumbing::events::{NetRolloutRecord, RolloutRecord};
 
 use crate::demand::OdMatrix;
 use crate::env::{EnvError, Environment, World};
 use crate::evaluate::{self, EvaluateError, Evaluated, Rollout, evaluation_world};
+use crate::netenv::{Driver, NetEnv, NetEnvError, NetWorld};
 use crate::signal::Interval;
 use crate::sim::{SimError, Simulation, SimulationCounts, TraciSimulation, VehicleSink};
 use crate::traci::TraciError;
@@ -68,6 +74,8 @@ pub enum WatchError {
     Screenshot { path: PathBuf, seconds: u64 },
     #[error(transparent)]
     Evaluate(#[from] EvaluateError),
+    #[error(transparent)]
+    Network(#[from] NetEnvError),
 }
 
 /// How a watched rollout ended.
@@ -159,6 +167,112 @@ pub fn watch(
             Ok(Watched::Closed { at_s: time })
         }
         Err(e) => Err(e.into()),
+    }
+}
+
+/// How a watched rollout of a scenario from files ended.
+#[derive(Debug)]
+pub enum NetWatched {
+    /// It ran to the window's end: the record, equal to `actor network evaluate`'s for the
+    /// same seed (but for the wall time).
+    Finished(Box<NetRolloutRecord>),
+    /// sumo-gui was closed at simulated time `at_s`; the run stopped there.
+    Closed { at_s: f64 },
+}
+
+/// Runs one rollout of `driver` on `world`'s window with `seed` in sumo-gui (see the module
+/// documentation); `options.screenshot_at_s` counts seconds into the window.
+pub fn watch_network(
+    world: &Arc<NetWorld>,
+    driver: &Driver,
+    seed: u64,
+    options: &WatchOptions,
+) -> Result<NetWatched, WatchError> {
+    if std::env::var_os("DISPLAY").is_none_or(|d| d.is_empty()) {
+        return Err(WatchError::NoDisplay);
+    }
+    let gui = world.install.sumo_gui();
+    if !gui.is_file() {
+        return Err(WatchError::NoGui(gui));
+    }
+    let files = &world.scenario.files;
+    let (begin, seconds) = (u64::from(files.begin_s), u64::from(files.end_s - files.begin_s));
+    let at_s = options.screenshot_at_s.unwrap_or(seconds);
+    if options.screenshot.is_some() && !(1..=seconds).contains(&at_s) {
+        return Err(WatchError::ScreenshotTime { at_s, seconds });
+    }
+    let view = ViewSettings::write(options)?;
+    let extra = gui_args(options, view.path());
+    let mut sumo = world.sumo.clone();
+    sumo.reply_timeout_s = 7.0 * 86_400.0;
+    let overlay = Rc::new(RefCell::new(Overlay::default()));
+    let screenshot = options.screenshot.as_ref().map(|p| absolute(p));
+    if let Some(path) = &screenshot {
+        let _ = std::fs::remove_file(path);
+        if at_s == 1 {
+            overlay.borrow_mut().screenshot = Some(path.display().to_string());
+        }
+    }
+    let ids: Vec<String> = world.lights.iter().map(|l| l.id.clone()).collect();
+    let title = format!("{} | {} | seed {seed}", driver.name(), world.name);
+    let mut launch = |mut args: Vec<String>| -> Result<Box<dyn Simulation>, SimError> {
+        args.extend(extra.iter().cloned());
+        let inner = TraciSimulation::launch(&world.install, &gui, args, &sumo)?;
+        let mut sim = GuiSimulation { inner, overlay: overlay.clone() };
+        let at: Vec<(String, (f64, f64))> = world
+            .scenario
+            .controlled
+            .iter()
+            .map(|&k| {
+                let light = &world.scenario.net.lights[k];
+                (light.id.clone(), light.position)
+            })
+            .collect();
+        sim.place_labels(&at, &title)?;
+        Ok(Box::new(sim))
+    };
+    let mut shown: Vec<String> = vec![String::new(); ids.len()];
+    let mut last_time = f64::from(files.begin_s);
+    let mut each_step = |env: &NetEnv| {
+        last_time = env.time();
+        let mut overlay = overlay.borrow_mut();
+        for (j, id) in ids.iter().enumerate() {
+            let text = match env.signals().get(j).map(|s| s.interval()) {
+                Some(interval) => format!("{id} {}", describe_net(interval, &world.scenario.green_phases[j])),
+                None => format!("{id} own program"),
+            };
+            if text != shown[j] {
+                overlay.labels.push((label_id(id), text.clone()));
+                shown[j] = text;
+            }
+        }
+        let now = (env.time().round() as u64).saturating_sub(begin);
+        if let Some(path) = &screenshot
+            && now + 1 == at_s
+        {
+            overlay.screenshot = Some(path.display().to_string());
+        }
+    };
+    match crate::netenv::rollout_on(world, driver, seed, None, &mut launch, &mut each_step) {
+        Ok(record) => {
+            if let Some(path) = &screenshot {
+                wait_for_file(path, Duration::from_secs(10))
+                    .map_err(|()| WatchError::Screenshot { path: path.clone(), seconds: 10 })?;
+            }
+            Ok(NetWatched::Finished(Box::new(record)))
+        }
+        Err(NetEnvError::Sim(SimError::Traci(e))) if gui_closed(&e) => Ok(NetWatched::Closed { at_s: last_time }),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// A light's label on a scenario from files: its green phase by the net's phase index, or the
+/// switch under way.
+fn describe_net(interval: Interval<usize>, net_index: &[usize]) -> String {
+    let name = |p: usize| net_index.get(p).map_or_else(|| format!("action {p}"), |i| format!("phase {i}"));
+    match interval {
+        Interval::Green { phase, .. } => name(phase),
+        Interval::Clearance { to, .. } => format!("clearance to {}", name(to)),
     }
 }
 
@@ -254,11 +368,18 @@ impl GuiSimulation {
             let p = self.inner.client().junction_position(&j.id).map_err(|e| self.inner.explain(e))?;
             positions.push(p);
         }
-        let (min_x, max_y) = positions.iter().fold((f64::MAX, f64::MIN), |(x, y), p| (x.min(p.0), y.max(p.1)));
+        let at: Vec<(String, (f64, f64))> =
+            world.network.intersections.iter().map(|j| j.id.clone()).zip(positions).collect();
+        self.place_labels(&at, title)
+    }
+
+    /// One POI beside each `(id, position)` (its text set by the steps) and `title` above them all.
+    fn place_labels(&mut self, at: &[(String, (f64, f64))], title: &str) -> Result<(), SimError> {
+        let (min_x, max_y) = at.iter().fold((f64::MAX, f64::MIN), |(x, y), (_, p)| (x.min(p.0), y.max(p.1)));
         let client = self.inner.client();
-        for (j, &(x, y)) in world.network.intersections.iter().zip(&positions) {
+        for (id, (x, y)) in at {
             // East of the junction, between the roads of the rotated grid.
-            client.queue_poi_add(&label_id(&j.id), (x + 24.0, y - 4.0), [0, 0, 0, 0], &j.id, 100);
+            client.queue_poi_add(&label_id(id), (x + 24.0, y - 4.0), [0, 0, 0, 0], id, 100);
         }
         client.queue_poi_add("watch-title", (min_x, max_y + 80.0), [0, 0, 0, 0], title, 100);
         client.flush().map_err(|e| self.inner.explain(e).into())

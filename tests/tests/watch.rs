@@ -1,7 +1,8 @@
 //! `actor watch` in a real sumo-gui under a virtual display (Xvfb): the watched rollout's record
 //! equals `actor evaluate`'s for the same seed, its screenshot is a real picture of the grid,
 //! closing the GUI ends the run cleanly with no SUMO left behind, and without a display it says
-//! so. Needs `xvfb-run` (Debian's `xvfb`, which `make test` installs where it can).
+//! so; `actor network watch` on a RESCO city likewise equals `actor network evaluate`. Needs
+//! `xvfb-run` (Debian's `xvfb`, which `make test` installs where it can).
 
 use integration_tests::{binary, root, unavailable};
 use plumbing::events::RolloutRecord;
@@ -175,4 +176,46 @@ fn without_a_display_watch_says_so() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "watch without a display must fail");
     assert!(stderr.contains("no display") && stderr.contains("xvfb-run -a"), "{stderr}");
+}
+
+#[test]
+fn network_watch_shows_a_resco_city_as_network_evaluate_measures_it() {
+    if !xvfb_available() {
+        return unavailable("watch", "xvfb-run is not installed (Debian's package `xvfb`)");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let shot = dir.path().join("cologne3.png");
+    let shot_arg = shot.display().to_string();
+    let started = Instant::now();
+    let out = under_xvfb(&["network", "watch", "--resco", "cologne3", "--controller", "max-pressure"])
+        .args(["--seed", "4", "--delay", "0", "--screenshot", &shot_arg, "--screenshot-at", "1203"])
+        .output()
+        .expect("xvfb-run starts");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "actor network watch failed: {stderr}");
+    eprintln!("actor network watch: cologne3's hour in sumo-gui in {:.1} s wall", started.elapsed().as_secs_f64());
+    let watched = String::from_utf8_lossy(&out.stdout);
+    let watched = watched.lines().last().expect("watch prints the record");
+
+    let out = Command::new(binary("actor"))
+        .current_dir(root())
+        .args(["network", "evaluate", "--resco", "cologne3", "--controller", "max-pressure", "--seeds", "4"])
+        .output()
+        .expect("actor network evaluate starts");
+    assert!(out.status.success(), "actor network evaluate failed: {}", String::from_utf8_lossy(&out.stderr));
+    let evaluated = String::from_utf8_lossy(&out.stdout);
+    let strip = |line: &str| {
+        let record: plumbing::events::NetRolloutRecord = serde_json::from_str(line).expect("a rollout record");
+        let mut v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&record).unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("wall_s");
+        v
+    };
+    let (watched, evaluated) = (strip(watched), strip(evaluated.lines().next().unwrap()));
+    assert!(watched["trips"].as_u64().unwrap() > 1000, "traffic moved: {watched}");
+    assert_eq!(watched, evaluated, "the watched rollout differs from the evaluated one");
+
+    let (width, height, top_share, colours) = picture(&shot);
+    eprintln!("screenshot {width}x{height}: {colours} colours, the commonest covers {:.1} %", 100.0 * top_share);
+    assert!(width >= 400 && height >= 300, "a screenshot of the view, not a thumbnail: {width}x{height}");
+    assert!(colours >= 8 && top_share < 0.98, "the screenshot is not one colour: {colours} colours, {top_share}");
 }
