@@ -14,21 +14,28 @@ use std::path::PathBuf;
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(libsumo)");
     println!("cargo:rerun-if-env-changed=SUMO_HOME");
-    println!("cargo:rerun-if-env-changed=PATH");
     for file in ["src/libsumo/ffi.rs", "src/libsumo/shim.h", "src/libsumo/shim.cc", "src/install.rs"] {
         println!("cargo:rerun-if-changed={file}");
     }
-    let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
-    println!("cargo:rerun-if-changed={}", manifest.join("../.venv").display());
     let home = match install::SumoInstall::locate(None) {
         Ok(install) => install.home,
         Err(e) => {
+            // Only while no SUMO is found do PATH and `.venv` matter: one installed later is
+            // picked up.
+            // Once found, the build reruns when that SUMO changes, not whenever PATH does
+            // (`make run` after `make test`, or a shell with `.venv/bin` on it).
+            println!("cargo:rerun-if-env-changed=PATH");
+            let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
+            println!("cargo:rerun-if-changed={}", manifest.join("../.venv").display());
             println!("cargo:warning=libsumo backend disabled: {e}");
             return;
         }
     };
     let include = home.join("include");
     let lib = home.join("lib64");
+    println!("cargo:rerun-if-changed={}", home.join("bin").join("sumo").display());
+    println!("cargo:rerun-if-changed={}", include.join("libsumo").join("libsumo.h").display());
+    println!("cargo:rerun-if-changed={}", lib.join("libsumocpp.so").display());
     if !include.join("libsumo").join("libsumo.h").is_file() || !lib.join("libsumocpp.so").is_file() {
         println!(
             "cargo:warning=libsumo backend disabled: {} has no include/libsumo/libsumo.h and lib64/libsumocpp.so \
