@@ -14,6 +14,7 @@
 //! - [`process`]: child processes (parent-death signal, terminate, reap), the stop signals and
 //!   random tokens.
 //! - [`overrides`]: `KEY=VALUE` overrides of TOML tables.
+//! - [`tensorboard`]: TensorBoard's event files (scalars as a run trains), written and read back.
 //! - [`window`]: the window report the actor sends and the scheduler reads, and its wire form.
 
 pub mod alloc;
@@ -26,5 +27,6 @@ pub mod overrides;
 pub mod process;
 pub mod server;
 pub mod shm;
+pub mod tensorboard;
 pub mod tls;
 pub mod window;

@@ -6,6 +6,7 @@
 //! - [`MAX_MESSAGE_BYTES`]: the message size limit every server and client sets on purpose.
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors for gRPC reflection.
 //! - [`shm`]: the flat frame a trajectory chunk travels in over iceoryx2 shared memory.
+//! - [`tensorboard`]: the `Event` and `Summary` records of TensorBoard's event files.
 //!
 //! This is the only crate that knows wire types: every other crate converts to and from its own
 //! domain types at its edge (the learner's `service::convert`), and no domain type is a prost type.
@@ -17,6 +18,13 @@ pub mod v1 {
 }
 
 pub mod shm;
+
+/// Generated code of `proto/tensorboard/event.proto`: the scalar summaries of TensorBoard's
+/// event files (a file format, not an RPC; `plumbing::tensorboard` frames and writes them).
+pub mod tensorboard {
+    #![allow(missing_docs, clippy::all)]
+    tonic::include_proto!("tensorboard");
+}
 
 /// The encoded file descriptor set of `traffic.v1`, for tonic-reflection.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("traffic_v1_descriptor");
