@@ -54,6 +54,13 @@ pub struct LaunchArgs {
     /// Continue from this checkpoint.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// The learner's TensorBoard run folder (`tensorboard --logdir` on its parent shows it
+    /// while it trains; `make tensorboard`).
+    #[arg(long, default_value = "target/run/tensorboard/train")]
+    tensorboard: PathBuf,
+    /// Write no TensorBoard scalars.
+    #[arg(long)]
+    no_tensorboard: bool,
     /// The learner's address.
     #[arg(long, default_value = "127.0.0.1:50051")]
     listen: String,
@@ -191,12 +198,16 @@ pub fn run(args: LaunchArgs, stop: &AtomicBool) -> anyhow::Result<ExitCode> {
             let program = bin_dir.join("learner");
             let (listen, rollouts, dir) = (args.listen.clone(), args.rollouts.to_string(), args.checkpoint_dir.clone());
             let (resume, config, every) = (args.resume.clone(), args.learner_config.clone(), args.checkpoint_every);
+            let tensorboard = (!args.no_tensorboard).then(|| args.tensorboard.clone());
             move |restarts: u32| {
                 let again = restarts > 0;
                 let mut cmd = Command::new(&program);
                 cmd.args(["serve-train", "--listen", &listen, "--rollouts", &rollouts])
                     .arg("--checkpoint-dir")
                     .arg(&dir);
+                if let Some(folder) = &tensorboard {
+                    cmd.arg("--tensorboard").arg(folder);
+                }
                 if let Some(every) = every {
                     cmd.args(["--checkpoint-every", &every.to_string()]);
                 }

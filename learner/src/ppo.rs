@@ -32,6 +32,11 @@ pub struct Counters {
     pub updates: u64,
     /// Samples trained on, over all updates.
     pub samples_trained: u64,
+    /// Environment steps of the batches trained on (one per decision of an episode, all its
+    /// agents together), over all updates: TensorBoard's x axis. Absent from checkpoints
+    /// written before it existed (read as 0).
+    #[serde(default)]
+    pub env_steps_trained: u64,
 }
 
 /// The PPO learner: the network with autodiff, its Adam state, an RNG for minibatch shuffles,
@@ -248,6 +253,7 @@ impl PpoLearner {
         self.counters.updates += 1;
         self.counters.policy_version += 1;
         self.counters.samples_trained += samples as u64;
+        self.counters.env_steps_trained += batch.trajectories.iter().map(|t| t.len() as u64).sum::<u64>();
         stats.policy_version = self.counters.policy_version;
         Ok(stats)
     }

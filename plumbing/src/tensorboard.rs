@@ -10,12 +10,14 @@
 //! [`EventWriter`] writes one record per [`EventWriter::scalars`] call and flushes it at once,
 //! so a TensorBoard that watches the folder shows a run while it trains. A run folder is one
 //! run to TensorBoard whatever the files in it: a writer opened on a folder that already holds
-//! events (a resumed run) starts a new file and drops every step at or below the last one
-//! written there, so no step appears twice. [`read_records`] reads a file back up to its last
+//! events (a resumed run) starts a new file and drops, tag by tag, every step at or below the
+//! last one written there, so no step appears twice (and two processes may share a folder, the
+//! learner's and the scheduler's tags apart). [`read_records`] reads a file back up to its last
 //! whole record (a crash may cut the last one) and checks every checksum.
 
 use prost::Message;
 use proto::tensorboard::{Event, Summary, event, summary};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -163,77 +165,86 @@ pub fn read_scalars(dir: &Path) -> Result<Vec<Scalar>, TensorboardError> {
 
 /// Writes the scalars of one run folder (see the module documentation).
 pub struct EventWriter {
-    path: PathBuf,
-    file: std::fs::File,
-    /// The last step an earlier writer left in the folder: steps up to it are dropped.
-    resumed_after: Option<i64>,
-    last_step: Option<i64>,
+    dir: PathBuf,
+    /// The file and its path, created with the first record (a writer that writes nothing
+    /// leaves no file).
+    file: Option<(PathBuf, std::fs::File)>,
+    /// Per tag, the last step earlier writers left in the folder: steps up to it are dropped.
+    resumed_after: HashMap<String, i64>,
 }
 
 impl EventWriter {
-    /// Opens a new events file in `dir` (created if needed), after reading what the folder
-    /// holds already.
+    /// Opens a writer on `dir` (created if needed), after reading what the folder holds
+    /// already; its file is made with the first record.
     pub fn open(dir: &Path) -> Result<Self, TensorboardError> {
         let io = |path: &Path| {
             let path = path.to_owned();
             move |source| TensorboardError::Io { path, source }
         };
         std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let resumed_after = read_scalars(dir)?.iter().map(|s| s.step).max();
-        let now = wall_time();
-        let host = hostname();
-        let mut n = 0;
-        let (path, file) = loop {
-            // Unique even for two writers opened in the same second by one process.
-            let name = format!("events.out.tfevents.{:010}.{host}.{}.{n}", now as u64, std::process::id());
-            let path = dir.join(name);
-            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
-                Ok(file) => break (path, file),
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
-                Err(source) => return Err(TensorboardError::Io { path, source }),
-            }
-        };
-        let mut writer = Self { path, file, resumed_after, last_step: resumed_after };
-        let first = Event { wall_time: now, step: 0, what: Some(event::What::FileVersion(FILE_VERSION.into())) };
-        writer.write(&first)?;
-        Ok(writer)
-    }
-
-    /// The file being written.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
-    /// The last step an earlier run left in the folder, if any.
-    pub fn resumed_after(&self) -> Option<i64> {
-        self.resumed_after
-    }
-
-    /// Writes `values` at `step` as one record and flushes it. Returns false, writing nothing,
-    /// for a step at or below the last one an earlier writer left in the folder. Non-finite
-    /// values are left out (TensorBoard draws no point for them anyway).
-    pub fn scalars(&mut self, step: i64, values: &[(&str, f64)]) -> Result<bool, TensorboardError> {
-        if self.resumed_after.is_some_and(|last| step <= last) {
-            return Ok(false);
+        let mut resumed_after: HashMap<String, i64> = HashMap::new();
+        for s in read_scalars(dir)? {
+            let last = resumed_after.entry(s.tag).or_insert(s.step);
+            *last = (*last).max(s.step);
         }
-        let value = values
+        Ok(Self { dir: dir.to_owned(), file: None, resumed_after })
+    }
+
+    /// The file being written: none until the first record.
+    pub fn path(&self) -> Option<&Path> {
+        self.file.as_ref().map(|(path, _)| path.as_path())
+    }
+
+    /// The last step earlier writers left in the folder, over all tags, if any.
+    pub fn resumed_after(&self) -> Option<i64> {
+        self.resumed_after.values().copied().max()
+    }
+
+    /// Writes `values` at `step` as one record (nothing is written without a value to write);
+    /// returns whether it wrote. A value is left out when its tag has a step at or above
+    /// `step` from an earlier writer in the folder, or when it is not finite (TensorBoard
+    /// draws no point for it anyway). The file's bytes go to the system at once.
+    pub fn scalars(&mut self, step: i64, values: &[(&str, f64)]) -> Result<bool, TensorboardError> {
+        let value: Vec<summary::Value> = values
             .iter()
-            .filter(|(_, v)| v.is_finite())
+            .filter(|(tag, v)| v.is_finite() && self.resumed_after.get(*tag).is_none_or(|&last| step > last))
             .map(|&(tag, v)| summary::Value {
                 tag: tag.into(),
                 value: Some(summary::value::Value::SimpleValue(v as f32)),
             })
             .collect();
+        if value.is_empty() {
+            return Ok(false);
+        }
         let event = Event { wall_time: wall_time(), step, what: Some(event::What::Summary(Summary { value })) };
         self.write(&event)?;
-        self.last_step = Some(self.last_step.map_or(step, |s| s.max(step)));
         Ok(true)
     }
 
     fn write(&mut self, event: &Event) -> Result<(), TensorboardError> {
-        let framed = frame(&event.encode_to_vec());
+        if self.file.is_none() {
+            let now = wall_time();
+            let host = hostname();
+            let mut n = 0;
+            let (path, mut file) = loop {
+                // Unique even for two writers opened in the same second by one process.
+                let name = format!("events.out.tfevents.{:010}.{host}.{}.{n}", now as u64, std::process::id());
+                let path = self.dir.join(name);
+                match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                    Ok(file) => break (path, file),
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
+                    Err(source) => return Err(TensorboardError::Io { path, source }),
+                }
+            };
+            let first = Event { wall_time: now, step: 0, what: Some(event::What::FileVersion(FILE_VERSION.into())) };
+            file.write_all(&frame(&first.encode_to_vec()))
+                .map_err(|source| TensorboardError::Io { path: path.clone(), source })?;
+            self.file = Some((path, file));
+        }
+        let (path, file) = self.file.as_mut().expect("made above");
         // One write per record: a crash leaves at most one record cut short.
-        self.file.write_all(&framed).map_err(|source| TensorboardError::Io { path: self.path.clone(), source })
+        file.write_all(&frame(&event.encode_to_vec()))
+            .map_err(|source| TensorboardError::Io { path: path.clone(), source })
     }
 }
 
@@ -283,10 +294,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut writer = EventWriter::open(dir.path()).unwrap();
         assert_eq!(writer.resumed_after(), None);
+        assert!(!writer.scalars(5, &[("train/kl", f64::INFINITY)]).unwrap(), "nothing to write");
+        assert!(writer.path().is_none() && event_files(dir.path()).unwrap().is_empty(), "no file for nothing");
         for step in [10, 20, 30] {
             assert!(writer.scalars(step, &[("train/reward", step as f64 / 10.0), ("train/kl", f64::NAN)]).unwrap());
         }
-        let path = writer.path().to_owned();
+        let path = writer.path().expect("written").to_owned();
         drop(writer);
         let scalars = read_scalars(dir.path()).unwrap();
         let rewards: Vec<(i64, f32)> = scalars.iter().map(|s| (s.step, s.value)).collect();
@@ -320,14 +333,18 @@ mod tests {
             first.scalars(step, &[("x", 1.0)]).unwrap();
         }
         drop(first);
-        // The resumed run restarts from its checkpoint at step 200 and redoes step 300.
+        // The resumed run restarts from its checkpoint at step 200 and redoes step 300; a tag
+        // the folder has not seen (another process's) starts wherever it starts.
         let mut second = EventWriter::open(dir.path()).unwrap();
         assert_eq!(second.resumed_after(), Some(300));
-        assert!(!second.scalars(300, &[("x", 2.0)]).unwrap(), "step 300 is in the folder already");
+        assert!(!second.scalars(300, &[("x", 2.0)]).unwrap(), "step 300 of x is in the folder already");
         assert!(second.scalars(400, &[("x", 2.0)]).unwrap());
+        assert!(second.scalars(1, &[("y", 5.0), ("x", 9.0)]).unwrap());
         drop(second);
         assert_eq!(event_files(dir.path()).unwrap().len(), 2);
-        let steps: Vec<(i64, f32)> = read_scalars(dir.path()).unwrap().iter().map(|s| (s.step, s.value)).collect();
-        assert_eq!(steps, vec![(100, 1.0), (200, 1.0), (300, 1.0), (400, 2.0)]);
+        let steps: Vec<(String, i64, f32)> =
+            read_scalars(dir.path()).unwrap().into_iter().map(|s| (s.tag, s.step, s.value)).collect();
+        let x = |step, value| ("x".to_owned(), step, value);
+        assert_eq!(steps, vec![x(100, 1.0), x(200, 1.0), x(300, 1.0), x(400, 2.0), ("y".to_owned(), 1, 5.0)]);
     }
 }

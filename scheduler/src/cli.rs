@@ -113,6 +113,9 @@ pub struct ServeArgs {
     /// `scheduler.metrics`: serve Prometheus metrics over HTTP on this address.
     #[arg(long)]
     pub metrics: Option<String>,
+    /// `scheduler.tensorboard`: write TensorBoard scalars into this run folder.
+    #[arg(long)]
+    pub tensorboard: Option<PathBuf>,
     /// File holding the bearer token; without it the token is read from `LEARNER_TOKEN`.
     #[arg(long)]
     pub token_file: Option<PathBuf>,
@@ -169,6 +172,9 @@ impl ServeArgs {
         }
         if let Some(t) = self.decision_timeout_s {
             s.decision_timeout_s = t;
+        }
+        if let Some(dir) = &self.tensorboard {
+            s.tensorboard = Some(dir.clone());
         }
         if let Some(addr) = &self.metrics {
             s.metrics = Some(addr.clone());

@@ -298,6 +298,10 @@ pub struct SchedulerConfig {
     /// Serve Prometheus metrics over HTTP on this address (e.g. "127.0.0.1:9161"; port 0 picks
     /// one, printed as a `metrics` JSON line).
     pub metrics: Option<String>,
+    /// Write TensorBoard scalars into this run folder: per estimator iteration its objective,
+    /// loss, entropy and mean mixture weights; per closed window the windows served and the
+    /// even ones.
+    pub tensorboard: Option<PathBuf>,
 }
 
 impl Default for SchedulerConfig {
@@ -315,6 +319,7 @@ impl Default for SchedulerConfig {
             decision_timeout_s: 600.0,
             even_share: 0.0,
             metrics: None,
+            tensorboard: None,
         }
     }
 }

@@ -259,7 +259,8 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
         let ppo_learner = learner::ppo::PpoLearner::new(config.model.clone(), config.ppo.clone(), 1).expect("learner");
         let token = Token::new(TOKEN).expect("token");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let mode = Mode::Train { learner: Box::new(ppo_learner), checkpoint_dir: None, ingest_only: false };
+        let mode =
+            Mode::Train { learner: Box::new(ppo_learner), checkpoint_dir: None, ingest_only: false, tensorboard: None };
         let endpoints = Endpoints {
             token: token.clone(),
             transport: TransportChoice::Grpc,

@@ -253,6 +253,9 @@ impl Training {
         let resumed = checkpoints.join("LATEST").is_file();
         let mut learner = Command::new(self.bin_dir.join("learner"));
         learner.args(["serve-train", "--listen", "127.0.0.1:0", "--checkpoint-dir"]).arg(&checkpoints);
+        // OUT/tensorboard/<scenario>.<controller>: `tensorboard --logdir OUT/tensorboard` lines
+        // the runs up.
+        learner.arg("--tensorboard").arg(self.out.join("tensorboard").join(format!("{run}.{controller}")));
         for describe in &descriptions {
             learner.arg("--describe").arg(describe);
         }

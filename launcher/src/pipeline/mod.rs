@@ -293,15 +293,23 @@ impl Pipeline {
         Ok(path)
     }
 
+    /// The stage's TensorBoard run folder, `OUT/tensorboard/<stage>`: the learner's and the
+    /// scheduler's scalars (their tags apart).
+    fn tensorboard(&self, stage: &str) -> PathBuf {
+        self.out.join("tensorboard").join(stage)
+    }
+
     /// Starts the learner (`serve-train` with `extra` arguments) and returns its URL.
     fn start_learner(
         &self,
         cluster: &mut Cluster,
         stop: &AtomicBool,
+        stage: &str,
         extra: &[&std::ffi::OsStr],
     ) -> Result<String, PipelineError> {
         let mut c = self.command("learner");
         c.args(["serve-train", "--listen", "127.0.0.1:0"]).args(extra);
+        c.arg("--tensorboard").arg(self.tensorboard(stage));
         cluster.spawn("learner", c)?;
         listening(cluster, "learner", stop)
     }
@@ -321,10 +329,12 @@ impl Pipeline {
         &self,
         cluster: &mut Cluster,
         stop: &AtomicBool,
+        stage: &str,
         args: &[&std::ffi::OsStr],
     ) -> Result<String, PipelineError> {
         let mut c = self.command("scheduler");
         c.args(["serve", "--listen", "127.0.0.1:0"]).args(args);
+        c.arg("--tensorboard").arg(self.tensorboard(stage));
         cluster.spawn("scheduler", c)?;
         listening(cluster, "scheduler", stop)
     }
@@ -433,9 +443,9 @@ impl Pipeline {
             args.extend(["--config".as_ref(), config.as_os_str()]);
         }
         let target = if clone { b.demonstration_updates } else { b.updates };
-        let learner = self.start_learner(&mut cluster, stop, &args)?;
+        let learner = self.start_learner(&mut cluster, stop, stage, &args)?;
         let scheduler =
-            self.start_scheduler(&mut cluster, stop, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
+            self.start_scheduler(&mut cluster, stop, stage, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
         // The paper's baseline: the even demand from t = 0 (or after a warm-up under it).
         let demonstrate = b.demonstration_updates.to_string();
         let mut actor_args: Vec<&std::ffi::OsStr> = vec![
@@ -484,7 +494,7 @@ impl Pipeline {
         if checkpoints.join("LATEST").is_file() {
             args.extend(["--estimator".as_ref(), checkpoints.as_os_str()]);
         }
-        let scheduler = self.start_scheduler(&mut cluster, stop, &args)?;
+        let scheduler = self.start_scheduler(&mut cluster, stop, stage, &args)?;
         self.start_actors(
             &mut cluster,
             self.config.run.actors,
@@ -527,7 +537,7 @@ impl Pipeline {
         } else {
             args.extend(["--config".as_ref(), config.as_os_str(), "--init".as_ref(), baseline.as_os_str()]);
         }
-        let learner = self.start_learner(&mut cluster, stop, &args)?;
+        let learner = self.start_learner(&mut cluster, stop, stage, &args)?;
         let estimator_out = self.dir(stage).join("estimator");
         let batch = (self.config.estimator.rollouts * self.config.estimator_windows()).to_string();
         let seed = (self.config.run.seed + 100).to_string();
@@ -564,7 +574,7 @@ impl Pipeline {
         };
         let even: [&std::ffi::OsStr; 2] = ["--even-share".as_ref(), even_share.as_ref()];
         scheduler_args.extend(even);
-        let scheduler = self.start_scheduler(&mut cluster, stop, &scheduler_args)?;
+        let scheduler = self.start_scheduler(&mut cluster, stop, stage, &scheduler_args)?;
         self.start_actors(
             &mut cluster,
             d.actors(&self.config.run),

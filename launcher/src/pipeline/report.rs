@@ -52,6 +52,7 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     let mut md = String::new();
     header(&mut md, config, stages);
     let order = controller_order(&records);
+    tensorboard_scalars(&out.join("tensorboard").join("evaluation"), &records, &order, config.evaluation.cvar_alpha)?;
     paper_tables(&mut md, &records, config.evaluation.cvar_alpha);
     paired_section(&mut md, &records, config.evaluation.cvar_alpha);
     for metric in Metric::ALL {
@@ -96,6 +97,39 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     let path = out.join("report.md");
     write_atomic(&path, md.as_bytes())?;
     Ok(path)
+}
+
+/// One TensorBoard run per controller, `dir/<controller>`, so that TensorBoard's run comparison
+/// lines them up: per group (step = the group) its mean queue and speed over rollouts, and at
+/// step 0 J_avg, J_worst and CVaR of both. A report written again adds nothing already there.
+fn tensorboard_scalars(dir: &Path, records: &Records, order: &[String], alpha: f64) -> Result<(), PipelineError> {
+    let groups = groups_of(records);
+    for name in order {
+        let mut writer = plumbing::tensorboard::EventWriter::open(&dir.join(name))
+            .map_err(|e| PipelineError::Report(format!("TensorBoard scalars of {name}: {e}")))?;
+        let mut write = |step: i64, values: &[(&str, f64)]| {
+            writer
+                .scalars(step, values)
+                .map_err(|e| PipelineError::Report(format!("TensorBoard scalars of {name}: {e}")))
+        };
+        let mut summary: Vec<(String, f64)> = Vec::new();
+        for metric in [Metric::Queue, Metric::Speed] {
+            let means = group_means(records, name, &groups, metric);
+            let tag = format!("eval/{}_group_mean", metric.key());
+            for &(g, mean) in &means {
+                write(i64::from(g), &[(tag.as_str(), mean)])?;
+            }
+            let values: Vec<f64> = means.iter().map(|m| m.1).collect();
+            if let Some(a) = aggregate(&values, metric, alpha) {
+                summary.push((format!("eval/j_avg_{}", metric.key()), a.j_avg));
+                summary.push((format!("eval/j_worst_{}", metric.key()), a.j_worst));
+                summary.push((format!("eval/cvar_{}", metric.key()), a.cvar));
+            }
+        }
+        let summary: Vec<(&str, f64)> = summary.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        write(0, &summary)?;
+    }
+    Ok(())
 }
 
 /// The file name of `label`'s sumo-gui snapshot of `group` at `at_s` (under

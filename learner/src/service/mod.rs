@@ -109,6 +109,8 @@ pub enum Mode {
         checkpoint_dir: Option<PathBuf>,
         /// Benchmark the ingest: every full batch is counted and dropped, never trained on.
         ingest_only: bool,
+        /// Where each update's scalars go, if anywhere.
+        tensorboard: Option<plumbing::tensorboard::EventWriter>,
     },
     /// Serve a fixed policy (a checkpoint) without training; trajectory pushes are refused.
     Serve {
@@ -153,7 +155,7 @@ pub async fn serve(
     };
 
     let (episode_tx, control_tx, trainer) = match mode {
-        Mode::Train { learner, checkpoint_dir, ingest_only } => {
+        Mode::Train { learner, checkpoint_dir, ingest_only, tensorboard } => {
             let (episode_tx, episode_rx) = mpsc::channel(config.service.queue_episodes);
             let (control_tx, control_rx) = mpsc::channel(4);
             let trainer = Trainer {
@@ -165,6 +167,7 @@ pub async fn serve(
                 events,
                 ingest_only,
                 admission: admission.clone(),
+                tensorboard,
             };
             let handle = tokio::runtime::Handle::current();
             let stop = stop_rx.clone();

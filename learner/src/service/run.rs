@@ -63,6 +63,10 @@ pub struct ServeTrainArgs {
     /// (`deploy/bench-ingest.sh`). The policy never changes.
     #[arg(long)]
     pub ingest_only: bool,
+    /// Write TensorBoard scalars of every update into this run folder (`tensorboard --logdir`
+    /// on it or its parent); a resumed run appends without repeating steps.
+    #[arg(long)]
+    pub tensorboard: Option<PathBuf>,
     /// The network options shared with `learner serve`.
     #[command(flatten)]
     pub net: NetArgs,
@@ -118,6 +122,9 @@ pub enum RunError {
     /// A `--describe` file cannot be used.
     #[error("--describe {0}")]
     Describe(#[from] plumbing::describe::DescribeError),
+    /// The `--tensorboard` folder cannot be written.
+    #[error("--tensorboard {0}")]
+    Tensorboard(#[from] plumbing::tensorboard::TensorboardError),
 }
 
 /// `learner serve-train`.
@@ -195,10 +202,15 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
     if args.ingest_only {
         tracing::warn!("--ingest-only: batches are dropped, nothing is trained");
     }
+    let tensorboard = args.tensorboard.as_deref().map(plumbing::tensorboard::EventWriter::open).transpose()?;
+    if let Some(writer) = &tensorboard {
+        tracing::info!(dir = %args.tensorboard.as_deref().unwrap_or(std::path::Path::new("")).display(), resumed_after = ?writer.resumed_after(), "TensorBoard scalars");
+    }
     let mode = Mode::Train {
         learner: Box::new(learner),
         checkpoint_dir: args.checkpoint_dir.clone(),
         ingest_only: args.ingest_only,
+        tensorboard,
     };
     run_server(args.listen, config, mode, token, args.transport, args.net, stop)
 }

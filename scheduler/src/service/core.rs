@@ -158,6 +158,9 @@ pub struct Core {
     even_share: f64,
     even_rng: Rng,
     status: Status,
+    /// TensorBoard scalars: per iteration (step = iteration) and per closed window (step =
+    /// windows closed so far).
+    pub tensorboard: Option<plumbing::tensorboard::EventWriter>,
     events: Option<Events>,
 }
 
@@ -177,6 +180,7 @@ impl Core {
             even_rng: Rng::seed_from_u64(s.seed ^ 0x00e7_e75a_a2e0),
             status: Status { mode: s.mode.name(), ..Status::default() },
             events,
+            tensorboard: None,
         };
         core.refresh_estimator_status();
         // A resumed estimator that already reached its budget stops learning at once.
@@ -221,11 +225,16 @@ impl Core {
                         Chooser::Estimator { estimator, .. } => estimator.config().reward,
                         _ => WindowReward::Waiting,
                     };
-                    let tuple = Tuple {
-                        context: decision.context,
-                        log_weights: decision.log_weights,
-                        reward_s: reward.of(report.total_waiting_time_s, report.entry_waiting_time_s),
-                    };
+                    let reward_s = reward.of(report.total_waiting_time_s, report.entry_waiting_time_s);
+                    self.scalars(
+                        self.status.tuples as i64,
+                        &[
+                            ("scheduler/windows_served", self.status.tuples as f64),
+                            ("scheduler/even_windows", self.status.even_windows as f64),
+                            ("scheduler/window_reward_s", reward_s),
+                        ],
+                    );
+                    let tuple = Tuple { context: decision.context, log_weights: decision.log_weights, reward_s };
                     // A window given the even demand chose no mixture: nothing to learn from.
                     if !tuple.log_weights.is_empty() {
                         self.learn(tuple).map_err(ReportOutcome::Failed)?;
@@ -340,6 +349,16 @@ impl Core {
             checkpoint::append_training_log(root, stats)?;
         }
         self.emit(&Event::Iteration(IterationEvent { stats: stats.clone(), done: self.status.done }));
+        let weights: Vec<String> =
+            (0..stats.mean_weights.len()).map(|k| format!("estimator/mean_weight_group_{k}")).collect();
+        let mut values = vec![
+            ("estimator/objective_s", stats.mean_reward_s),
+            ("estimator/loss", stats.loss),
+            ("estimator/entropy", stats.entropy),
+            ("estimator/grad_norm", stats.grad_norm),
+        ];
+        values.extend(weights.iter().map(String::as_str).zip(stats.mean_weights.iter().copied()));
+        self.scalars(stats.iteration as i64, &values);
         if self.checkpoints() {
             self.checkpoint().map_err(|e| match e {
                 CoreError::Estimator(e) => e,
@@ -347,6 +366,16 @@ impl Core {
             })?;
         }
         Ok(())
+    }
+
+    /// One TensorBoard record; a writer that fails is reported once and dropped.
+    fn scalars(&mut self, step: i64, values: &[(&str, f64)]) {
+        if let Some(writer) = &mut self.tensorboard
+            && let Err(error) = writer.scalars(step, values)
+        {
+            tracing::error!(%error, "TensorBoard scalars stop here");
+            self.tensorboard = None;
+        }
     }
 
     /// Sets `done` once training reached its iterations, and stops learning unless continuing.

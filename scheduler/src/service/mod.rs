@@ -62,6 +62,9 @@ pub enum ServiceError {
     /// TLS could not be set up.
     #[error(transparent)]
     Tls(#[from] TlsError),
+    /// The TensorBoard folder cannot be written.
+    #[error("scheduler.tensorboard: {0}")]
+    Tensorboard(#[from] plumbing::tensorboard::TensorboardError),
 }
 
 /// Builds the chooser of a validated `config`: the fixed demand, the random stream, or the
@@ -136,7 +139,11 @@ pub async fn serve(
         let bound = listener.local_addr()?;
         let _ = events.send(plumbing::events::Event::Metrics(plumbing::events::Address::of(bound)).to_line());
     }
-    let core = Arc::new(Mutex::new(Core::new(&config, chooser, events)));
+    let mut core = Core::new(&config, chooser, events);
+    if let Some(dir) = &config.scheduler.tensorboard {
+        core.tensorboard = Some(plumbing::tensorboard::EventWriter::open(dir)?);
+    }
+    let core = Arc::new(Mutex::new(core));
     let (stop_tx, stop_rx) = watch::channel(false);
     let metrics_task =
         metrics_listener.map(|listener| tokio::spawn(metrics::serve_metrics(listener, core.clone(), stop_rx.clone())));
