@@ -4,7 +4,7 @@ VENV := .venv
 CARGO ?= cargo
 
 ABLATION_OUT ?= results/ablation
-.PHONY: resco benchmark soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service
+.PHONY: resco benchmark soak ablate run smoke train test sumo xvfb build lint fuzz bench bench-transport bench-act image deploy-tools bench-deploy bench-ingest bench-service tensorboard
 
 ## run: the paper's pipeline on the quick budget (configs/quick.toml, 40 to 50 minutes on 2
 ## cores): baseline PPO, the CB-WCE, DR-MARL, the evaluation of every
@@ -106,6 +106,15 @@ xvfb:
 deploy-tools:
 	@deploy/ensure-validator.sh $(VENV)
 	@deploy/ensure-pyclient.sh $(VENV)
+	@deploy/ensure-tensorboard.sh $(VENV)
+
+## tensorboard: TensorBoard (pinned, in .venv) on a run's curves, while it trains or after:
+## `make tensorboard` shows `make run`'s stages (RUN_OUT/tensorboard), TB_DIR=… any folder
+## (target/run/tensorboard for `launcher`, OUT/tensorboard for `launcher benchmark`).
+TB_DIR ?= $(RUN_OUT)/tensorboard
+tensorboard:
+	@deploy/ensure-tensorboard.sh $(VENV)
+	$(VENV)/bin/tensorboard --logdir $(TB_DIR) --host 127.0.0.1 --port $(or $(TB_PORT),6006)
 
 ## bench-deploy: 3 actors in containers against 3 actors as processes, env steps/s (JSON lines).
 bench-deploy: image

@@ -1,7 +1,8 @@
 //! The smoke pipeline end to end with real processes and real SUMO: `launcher pipeline --config
 //! configs/smoke.toml` runs the baseline, the CB-WCE, DR-MARL and its co-trained variant, the
 //! evaluation of every controller on groups 0–8, and writes the report; the test reads every table
-//! and figure back, then runs the command again and checks that every stage is skipped.
+//! and figure back, reads the stages' TensorBoard curves with TensorBoard's own reader, then runs
+//! the command again and checks that every stage is skipped.
 
 use integration_tests::{binary, root};
 use plumbing::events::RolloutRecord;
@@ -172,10 +173,85 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert!(report.contains(f), "report.md does not show {f}");
     }
 
+    tensorboard_curves(&out);
+
     // A second run finds every stage and job done and only rebuilds the report.
     let again = pipeline(&out);
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success(), "{stderr}");
     assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 5, "{stderr}");
     assert!(stderr.contains("0 jobs to run"), "{stderr}");
+}
+
+/// TensorBoard's own reader (`tests/python/tensorboard_read.py`, TensorBoard pinned in `.venv` by
+/// `make deploy-tools`) on `OUT/tensorboard`: {run: {tag: [[step, value], …]}}.
+fn read_with_tensorboard(logdir: &std::path::Path) -> serde_json::Value {
+    let python = root().join(".venv/bin/python");
+    let out = Command::new(&python)
+        .arg(root().join("tests/python/tensorboard_read.py"))
+        .arg(logdir)
+        .output()
+        .expect("python runs");
+    assert!(
+        out.status.success(),
+        "TensorBoard's reader failed (is tensorboard in .venv? `make deploy-tools`): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the reader prints JSON")
+}
+
+/// Every training stage wrote its learner's scalars, one value per policy version at increasing
+/// environment steps, equal to its update lines; the CB-WCE its objective per iteration; the
+/// schedulers their windows; the evaluation J_avg and J_worst per controller.
+fn tensorboard_curves(out: &std::path::Path) {
+    let runs = read_with_tensorboard(&out.join("tensorboard"));
+    let series = |run: &str, tag: &str| -> Vec<(i64, f64)> {
+        runs[run][tag]
+            .as_array()
+            .unwrap_or_else(|| panic!("run {run} has no tag {tag}: {}", runs[run]))
+            .iter()
+            .map(|p| (p[0].as_i64().unwrap(), p[1].as_f64().unwrap()))
+            .collect()
+    };
+    for stage in ["clone", "baseline", "dr-marl", "dr-marl-cotrain"] {
+        let updates: Vec<plumbing::events::UpdateEvent> =
+            std::fs::read_to_string(out.join(stage).join("updates.jsonl"))
+                .unwrap()
+                .lines()
+                .filter_map(|l| match plumbing::events::Event::parse(l) {
+                    Some(plumbing::events::Event::Update(u)) => Some(u),
+                    _ => None,
+                })
+                .collect();
+        let reward = series(stage, "train/mean_episode_reward");
+        assert_eq!(reward.len(), updates.len(), "{stage}: one reward per policy version");
+        assert!(
+            reward.windows(2).all(|w| w[0].0 < w[1].0) && reward[0].0 > 0,
+            "{stage}: env steps increase: {reward:?}"
+        );
+        for ((_, value), update) in reward.iter().zip(&updates) {
+            assert!((value - update.mean_episode_reward).abs() <= 1e-3 * update.mean_episode_reward.abs().max(1.0));
+        }
+        let versions: Vec<f64> = series(stage, "train/policy_version").iter().map(|p| p.1).collect();
+        let expected: Vec<f64> = updates.iter().map(|u| u.stats.policy_version as f64).collect();
+        assert_eq!(versions, expected, "{stage}");
+        for tag in ["train/can_act_share", "train/env_steps_per_s", "train/update_s", "ppo/approx_kl", "ppo/entropy"] {
+            assert_eq!(series(stage, tag).len(), updates.len(), "{stage}: {tag}");
+        }
+        assert!(!series(stage, "scheduler/windows_served").is_empty(), "{stage}: its scheduler's windows");
+    }
+    assert!(!series("clone", "clone/expert_agreement").is_empty(), "the clone's agreement with max-pressure");
+    let objective = series("estimator", "estimator/objective_s");
+    let steps: Vec<i64> = objective.iter().map(|p| p.0).collect();
+    assert_eq!(steps, (1..=steps.len() as i64).collect::<Vec<_>>(), "one objective per CB-WCE iteration");
+    assert_eq!(series("estimator", "estimator/mean_weight_group_7").len(), steps.len());
+    for controller in ["max-pressure", "marl", "dr-marl"] {
+        let run = format!("evaluation/{controller}");
+        let groups: Vec<i64> = series(&run, "eval/queue_group_mean").iter().map(|p| p.0).collect();
+        assert_eq!(groups, (0..9).collect::<Vec<_>>(), "{run}");
+        let worst = series(&run, "eval/j_worst_queue");
+        let means: Vec<f64> = series(&run, "eval/queue_group_mean").iter().map(|p| p.1).collect();
+        assert_eq!(worst.len(), 1);
+        assert!((worst[0].1 - means.iter().copied().fold(f64::MIN, f64::max)).abs() < 1e-3, "{run}: {worst:?}");
+    }
 }
