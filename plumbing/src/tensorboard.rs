@@ -284,7 +284,10 @@ mod tests {
         assert_eq!(&framed[..8], &3u64.to_le_bytes());
         let length_crc = u32::from_le_bytes(framed[8..12].try_into().unwrap());
         let crc = crc32c(&3u64.to_le_bytes());
-        assert_eq!(length_crc, ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8));
+        // TFRecord's formula as its documentation writes it, not as `masked_crc` does.
+        #[allow(clippy::manual_rotate)]
+        let expected = ((crc >> 15) | (crc << 17)).wrapping_add(0xa282_ead8);
+        assert_eq!(length_crc, expected);
         assert_eq!(&framed[12..15], b"abc");
         assert_eq!(u32::from_le_bytes(framed[15..].try_into().unwrap()), masked_crc(b"abc"));
     }
