@@ -149,6 +149,38 @@ pub fn run(sizes: &BenchSizes, grid: &UpdateGrid, out: &mut impl Write) -> Resul
         };
         writeln!(out, "{}", serde_json::to_string(&line).map_err(std::io::Error::other)?)?;
     }
+    tensorboard_record(sizes.inference_calls.max(1), out)?;
+    Ok(())
+}
+
+/// Times the learner's TensorBoard record of one update (19 scalars, encoded, framed, written
+/// to a file), to set beside an update's time: what `--tensorboard` adds per update.
+fn tensorboard_record(calls: usize, out: &mut impl Write) -> Result<(), LearnerError> {
+    let dir = std::env::temp_dir().join(format!("learner-bench-tensorboard-{}", std::process::id()));
+    let mut writer = plumbing::tensorboard::EventWriter::open(&dir).map_err(std::io::Error::other)?;
+    let stats =
+        plumbing::events::UpdateStats { expert_agreement: Some(0.9), anchor_kl: Some(0.01), ..Default::default() };
+    let mut times = Vec::with_capacity(calls);
+    for k in 0..calls {
+        let start = Instant::now();
+        let values = crate::service::trainer::update_scalars(&stats, [1.0, 90.0, 1000.0, 1.0, k as f64]);
+        writer.scalars(k as i64 + 1, &values).map_err(std::io::Error::other)?;
+        times.push(start.elapsed().as_secs_f64() * 1e6);
+    }
+    drop(writer);
+    let bytes: u64 = std::fs::read_dir(&dir)?.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum();
+    let _ = std::fs::remove_dir_all(&dir);
+    times.sort_by(f64::total_cmp);
+    let line = serde_json::json!({
+        "bench": "tensorboard_record",
+        "scalars": 19,
+        "calls": times.len(),
+        "mean_us": times.iter().sum::<f64>() / times.len() as f64,
+        "p50_us": times[times.len() / 2],
+        "p99_us": times[times.len() * 99 / 100],
+        "bytes_per_record": bytes as f64 / times.len() as f64,
+    });
+    writeln!(out, "{line}")?;
     Ok(())
 }
 

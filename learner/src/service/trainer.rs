@@ -217,29 +217,8 @@ impl Trainer {
     /// that fails is reported once and dropped: training goes on.
     fn scalars(&mut self, stats: &events::UpdateStats, reward: f64, steps: f64, env_steps_per_s: f64, update_s: f64) {
         let Some(writer) = &mut self.tensorboard else { return };
-        let share = |part: usize, whole: usize| if whole == 0 { f64::NAN } else { part as f64 / whole as f64 };
         let waited_s = self.admission.waited_ns.load(std::sync::atomic::Ordering::Relaxed) as f64 / 1e9;
-        let values = [
-            ("train/mean_episode_reward", reward),
-            ("train/mean_episode_steps", steps),
-            ("train/env_steps_per_s", env_steps_per_s),
-            ("train/update_s", update_s),
-            ("train/policy_version", stats.policy_version as f64),
-            ("train/can_act_share", share(stats.samples_can_act, stats.samples)),
-            ("train/stale_samples", stats.dropped_stale as f64),
-            ("train/admission_wait_s_total", waited_s),
-            ("ppo/approx_kl", stats.approx_kl),
-            ("ppo/clip_fraction", stats.clip_fraction),
-            ("ppo/entropy", stats.entropy),
-            ("ppo/value_loss", stats.value_loss),
-            ("ppo/policy_loss", stats.policy_loss),
-            ("ppo/explained_variance", stats.explained_variance),
-            ("ppo/learning_rate", stats.learning_rate),
-            ("ppo/policy_lag_mean", stats.policy_lag_mean),
-            ("clone/expert_agreement", stats.expert_agreement.unwrap_or(f64::NAN)),
-            ("clone/bc_coef", stats.bc_coef),
-            ("anchor/kl", stats.anchor_kl.unwrap_or(f64::NAN)),
-        ];
+        let values = update_scalars(stats, [reward, steps, env_steps_per_s, update_s, waited_s]);
         let step = self.learner.counters().env_steps_trained as i64;
         if let Err(error) = writer.scalars(step, &values) {
             tracing::error!(%error, "TensorBoard scalars stop here");
@@ -262,4 +241,34 @@ impl Trainer {
         let dir = checkpoint::save(root, &self.learner, &config_toml, &driver)?;
         Ok(Some((dir, self.learner.counters().policy_version)))
     }
+}
+
+/// The TensorBoard scalars of one update: its diagnostics and `[mean episode team reward,
+/// mean episode steps, env steps/s, update time s, admission wait s so far]`.
+pub fn update_scalars(
+    stats: &events::UpdateStats,
+    [reward, steps, env_steps_per_s, update_s, waited_s]: [f64; 5],
+) -> [(&'static str, f64); 19] {
+    let share = |part: usize, whole: usize| if whole == 0 { f64::NAN } else { part as f64 / whole as f64 };
+    [
+        ("train/mean_episode_reward", reward),
+        ("train/mean_episode_steps", steps),
+        ("train/env_steps_per_s", env_steps_per_s),
+        ("train/update_s", update_s),
+        ("train/policy_version", stats.policy_version as f64),
+        ("train/can_act_share", share(stats.samples_can_act, stats.samples)),
+        ("train/stale_samples", stats.dropped_stale as f64),
+        ("train/admission_wait_s_total", waited_s),
+        ("ppo/approx_kl", stats.approx_kl),
+        ("ppo/clip_fraction", stats.clip_fraction),
+        ("ppo/entropy", stats.entropy),
+        ("ppo/value_loss", stats.value_loss),
+        ("ppo/policy_loss", stats.policy_loss),
+        ("ppo/explained_variance", stats.explained_variance),
+        ("ppo/learning_rate", stats.learning_rate),
+        ("ppo/policy_lag_mean", stats.policy_lag_mean),
+        ("clone/expert_agreement", stats.expert_agreement.unwrap_or(f64::NAN)),
+        ("clone/bc_coef", stats.bc_coef),
+        ("anchor/kl", stats.anchor_kl.unwrap_or(f64::NAN)),
+    ]
 }
