@@ -40,6 +40,30 @@ fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_
         }
     }
 
+    // TensorBoard: each controller's evaluation run holds its mean delay (the CSV's), and each
+    // training run its learner's curve, one reward per policy version.
+    for controller in ["max-pressure", "marl", "marl-warm"] {
+        let delays: Vec<f64> = csv
+            .lines()
+            .filter(|l| l.starts_with(&format!("cologne1,{controller},")))
+            .map(|l| l.split(',').nth(3).unwrap().parse().unwrap())
+            .collect();
+        let run = out.join("tensorboard").join("evaluation").join(controller);
+        let scalars = plumbing::tensorboard::read_scalars(&run).expect("the evaluation's event files");
+        let mean = scalars.iter().find(|s| s.tag == "eval/cologne1/delay_mean_s").expect("the mean delay");
+        let expected = delays.iter().sum::<f64>() / delays.len() as f64;
+        assert!(
+            (f64::from(mean.value) - expected).abs() < 1e-3 * expected,
+            "{controller}: {mean:?} against {expected}"
+        );
+    }
+    for controller in ["marl", "marl-warm"] {
+        let run = out.join("tensorboard").join(format!("cologne1.{controller}"));
+        let scalars = plumbing::tensorboard::read_scalars(&run).expect("the training's event files");
+        let rewards = scalars.iter().filter(|s| s.tag == "train/mean_episode_reward").count();
+        assert_eq!(rewards, 1, "{controller}: one update, one reward");
+    }
+
     // Each training run stopped at its budget: one episode from each of 2 actors per update, the
     // warm start's first update a demonstration; each finished episode has its delay.
     for (controller, demonstrations) in [("marl", 0), ("marl-warm", 1)] {

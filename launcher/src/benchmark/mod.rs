@@ -100,6 +100,8 @@ pub enum BenchmarkError {
     Training { scenario: String, controller: String, message: String },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("TensorBoard scalars: {0}")]
+    Tensorboard(#[from] plumbing::tensorboard::TensorboardError),
     #[error("{path}, line {line}: {message}")]
     Record { path: PathBuf, line: usize, message: String },
     #[error("actor network evaluate on {scenario}, {controller}, seed {seed} failed: {message}")]
@@ -262,12 +264,51 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         }
     }
     write_csv(&args.out.join("results.csv"), &records)?;
+    tensorboard_scalars(&args.out.join("tensorboard").join("evaluation"), &scenarios, &args.controllers, &records)?;
     let report = args.out.join("report.md");
     let published = published()?;
     let mut text = report_markdown(&scenarios, &args.controllers, &records, &published);
     text += &train::training_markdown(&training, &scenarios, &args.controllers, &records, &published)?;
     std::fs::write(&report, text).map_err(io(&report))?;
     Ok(report)
+}
+
+/// One TensorBoard run per controller, `dir/<controller>`, so that TensorBoard's run comparison
+/// lines them up: per scenario the mean delay over the seeds, the worst seed's and the mean of
+/// the vehicles never inserted (`eval/<scenario>/…`, at step 0). A report written again adds
+/// nothing already there.
+fn tensorboard_scalars(
+    dir: &Path,
+    scenarios: &[String],
+    controllers: &[String],
+    records: &[NetRolloutRecord],
+) -> Result<(), BenchmarkError> {
+    for controller in controllers {
+        let mut values: Vec<(String, f64)> = Vec::new();
+        for scenario in scenarios {
+            let rs: Vec<&NetRolloutRecord> =
+                records.iter().filter(|r| &r.scenario == scenario && &r.controller == controller).collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let n = rs.len() as f64;
+            values.push((format!("eval/{scenario}/delay_mean_s"), rs.iter().map(|r| r.delay_s).sum::<f64>() / n));
+            values.push((
+                format!("eval/{scenario}/delay_worst_seed_s"),
+                rs.iter().map(|r| r.delay_s).fold(f64::MIN, f64::max),
+            ));
+            values.push((
+                format!("eval/{scenario}/never_inserted_mean"),
+                rs.iter().map(|r| r.never_inserted as f64).sum::<f64>() / n,
+            ));
+        }
+        if values.is_empty() {
+            continue;
+        }
+        let values: Vec<(&str, f64)> = values.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        plumbing::tensorboard::EventWriter::open(&dir.join(controller))?.scalars(0, &values)?;
+    }
+    Ok(())
 }
 
 /// One rollout through the actor binary; its JSON line.
