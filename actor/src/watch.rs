@@ -96,17 +96,7 @@ pub fn watch(
     settings: Rollout,
     options: &WatchOptions,
 ) -> Result<Watched, WatchError> {
-    if std::env::var_os("DISPLAY").is_none_or(|d| d.is_empty()) {
-        return Err(WatchError::NoDisplay);
-    }
-    let gui = world.install.sumo_gui();
-    if !gui.is_file() {
-        return Err(WatchError::NoGui(gui));
-    }
-    let at_s = options.screenshot_at_s.unwrap_or(settings.seconds);
-    if options.screenshot.is_some() && !(1..=settings.seconds).contains(&at_s) {
-        return Err(WatchError::ScreenshotTime { at_s, seconds: settings.seconds });
-    }
+    let (gui, at_s) = gui_and_screenshot_time(&world.install, settings.seconds, options)?;
     let started = Instant::now();
     let world = gui_world(&evaluation_world(world));
     let view = ViewSettings::write(options)?;
@@ -188,19 +178,9 @@ pub fn watch_network(
     seed: u64,
     options: &WatchOptions,
 ) -> Result<NetWatched, WatchError> {
-    if std::env::var_os("DISPLAY").is_none_or(|d| d.is_empty()) {
-        return Err(WatchError::NoDisplay);
-    }
-    let gui = world.install.sumo_gui();
-    if !gui.is_file() {
-        return Err(WatchError::NoGui(gui));
-    }
     let files = &world.scenario.files;
     let (begin, seconds) = (u64::from(files.begin_s), u64::from(files.end_s - files.begin_s));
-    let at_s = options.screenshot_at_s.unwrap_or(seconds);
-    if options.screenshot.is_some() && !(1..=seconds).contains(&at_s) {
-        return Err(WatchError::ScreenshotTime { at_s, seconds });
-    }
+    let (gui, at_s) = gui_and_screenshot_time(&world.install, seconds, options)?;
     let view = ViewSettings::write(options)?;
     let extra = gui_args(options, view.path());
     let mut sumo = world.sumo.clone();
@@ -264,6 +244,27 @@ pub fn watch_network(
         Err(NetEnvError::Sim(SimError::Traci(e))) if gui_closed(&e) => Ok(NetWatched::Closed { at_s: last_time }),
         Err(e) => Err(e.into()),
     }
+}
+
+/// What both watches need first: a display, `install`'s sumo-gui, and the second of a rollout of
+/// `seconds` the screenshot shows (by default its last).
+fn gui_and_screenshot_time(
+    install: &crate::install::SumoInstall,
+    seconds: u64,
+    options: &WatchOptions,
+) -> Result<(PathBuf, u64), WatchError> {
+    if std::env::var_os("DISPLAY").is_none_or(|d| d.is_empty()) {
+        return Err(WatchError::NoDisplay);
+    }
+    let gui = install.sumo_gui();
+    if !gui.is_file() {
+        return Err(WatchError::NoGui(gui));
+    }
+    let at_s = options.screenshot_at_s.unwrap_or(seconds);
+    if options.screenshot.is_some() && !(1..=seconds).contains(&at_s) {
+        return Err(WatchError::ScreenshotTime { at_s, seconds });
+    }
+    Ok((gui, at_s))
 }
 
 /// A light's label on a scenario from files: its green phase by the net's phase index, or the
