@@ -110,16 +110,37 @@ pub struct TrafficLight {
 }
 
 impl TrafficLight {
-    /// The net's indices of the program's green phases (see [`ProgramPhase::is_green`]), a
-    /// state that repeats counted once.
+    /// The net's indices of the program's green phases (see [`ProgramPhase::is_green`]) that
+    /// give green to some vehicle movement, a state that repeats counted once. A phase whose
+    /// greens all fall on links no vehicle connection uses (a pedestrian stage, or an index the
+    /// net left unconnected) is not a phase a controller may choose: it holds every vehicle at
+    /// red, and max-pressure, whose other phases all score below zero under spillback, would
+    /// pick it and stop the junction (ingolstadt21's `cluster_1427494838_273472399` has one).
     pub fn green_phases(&self) -> Vec<usize> {
         let mut out: Vec<usize> = Vec::new();
         for (k, p) in self.phases.iter().enumerate() {
-            if p.is_green() && !out.iter().any(|&q| self.phases[q].state == p.state) {
+            if p.is_green() && self.serves_a_vehicle(&p.state) && !out.iter().any(|&q| self.phases[q].state == p.state)
+            {
                 out.push(k);
             }
         }
         out
+    }
+
+    /// Green phases of the program that give green to no vehicle movement (see
+    /// [`Self::green_phases`]), by the net's index.
+    pub fn vehicle_free_greens(&self) -> Vec<usize> {
+        (0..self.phases.len())
+            .filter(|&k| self.phases[k].is_green() && !self.serves_a_vehicle(&self.phases[k].state))
+            .collect()
+    }
+
+    /// Some link green (`G`, `g`) in `state` carries a vehicle connection.
+    fn serves_a_vehicle(&self, state: &str) -> bool {
+        state.bytes().enumerate().any(|(i, c)| {
+            (c == b'G' || c == b'g')
+                && self.links.get(i).is_some_and(|cs| cs.iter().any(|c| c.from_lane.is_some() && c.to_lane.is_some()))
+        })
     }
 
     /// The first pair of conflicting links both green in `state`, if any.
@@ -674,6 +695,28 @@ pub(crate) mod tests {
         assert_eq!(light.conflict_in("Gr"), None);
         assert_eq!(net.edges[net.edge("b").unwrap()].lanes.len(), 2);
         assert!(net.edge(":C_0").is_none(), "internal edges are not the net's edges");
+    }
+
+    #[test]
+    fn a_green_that_serves_no_vehicle_is_not_a_phase() {
+        // A third link index no connection uses, green alone in the program's last phase.
+        let text = merge_net("00")
+            .replace(r#"state="Gr""#, r#"state="Grr""#)
+            .replace(r#"state="yr""#, r#"state="yrr""#)
+            .replace(r#"state="rG""#, r#"state="rGr""#)
+            .replace(r#"state="ry""#, r#"state="ryr""#)
+            .replacen(
+                r#"<phase duration="30" state="Grr"/>
+    </tlLogic>"#,
+                r#"<phase duration="30" state="rrG"/>
+    </tlLogic>"#,
+                1,
+            );
+        let net = parse(&text).unwrap();
+        let light = &net.lights[0];
+        assert_eq!(light.phases[4].state, "rrG");
+        assert_eq!(light.green_phases(), vec![0, 2], "phase 4 greens only link 2, which no vehicle uses");
+        assert_eq!(light.vehicle_free_greens(), vec![4]);
     }
 
     #[test]

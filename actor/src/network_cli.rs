@@ -292,6 +292,9 @@ pub struct LightReport {
     /// The net's indices of its green phases, and their states.
     pub green_phases: Vec<usize>,
     pub states: Vec<String>,
+    /// Green phases of its program that serve no vehicle movement: not actions.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub vehicle_free_greens: Vec<usize>,
 }
 
 /// Runs one subcommand; each JSON line goes to `emit`.
@@ -425,6 +428,7 @@ pub fn check_report(name: &str, s: &NetworkScenario) -> CheckReport {
                 links: l.links.iter().filter(|c| !c.is_empty()).count(),
                 green_phases: greens.clone(),
                 states: greens.iter().map(|&p| l.phases[p].state.clone()).collect(),
+                vehicle_free_greens: l.vehicle_free_greens(),
             })
             .collect(),
         vehicles: s.routes.vehicles,

@@ -88,7 +88,7 @@ impl NetworkScenario {
                     line: light.line,
                     id: light.id.clone(),
                     message: format!(
-                        "program {} has no green phase (every phase is yellow or shows no green), so it cannot be controlled",
+                        "program {} has no green phase (every phase is yellow, shows no green or greens no vehicle connection), so it cannot be controlled",
                         light.program_id
                     ),
                 }
