@@ -861,6 +861,7 @@ mod tests {
             mean_episode_reward: reward,
             mean_episode_steps: 100.0,
             env_steps_per_s: 0.0,
+            update_s: 0.0,
             batch_digest: String::new(),
             batch: Vec::new(),
             stats: Default::default(),

@@ -245,6 +245,10 @@ pub struct UpdateEvent {
     pub mean_episode_steps: f64,
     /// Environment steps received per second since the learner started.
     pub env_steps_per_s: f64,
+    /// Wall time of the update itself (the epochs over the batch), s; 0 in lines written before
+    /// it was recorded.
+    #[serde(default)]
+    pub update_s: f64,
     /// The batch's digest, hexadecimal (equal for equal batches, whatever the transport).
     pub batch_digest: String,
     /// The episodes in the batch, by run and number, with their step counts: what a check
@@ -475,6 +479,7 @@ mod tests {
             mean_episode_reward: -3.5,
             mean_episode_steps: 900.0,
             env_steps_per_s: 410.0,
+            update_s: 1.25,
             batch_digest: "00ff".into(),
             batch: vec![BatchEpisode { run_id: 11, episode_id: 3, steps: 900 }],
             stats: UpdateStats { update: 7, policy_version: 7, expert_agreement: Some(0.8), ..UpdateStats::default() },

@@ -192,6 +192,7 @@ impl Trainer {
             mean_episode_reward,
             mean_episode_steps,
             env_steps_per_s,
+            update_s,
             batch_digest: format!("{digest:016x}"),
             batch: refs
                 .iter()
