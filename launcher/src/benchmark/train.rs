@@ -401,6 +401,14 @@ pub fn training_markdown(
             .collect();
         (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64)
     };
+    // The seeds of a controller on a scenario that left at least 1 % of the route file's
+    // vehicles never inserted (gridlocked), of its evaluated seeds.
+    let gridlocked = |scenario: &str, controller: &str| {
+        let rs: Vec<&events::NetRolloutRecord> =
+            records.iter().filter(|r| r.scenario == scenario && r.controller == controller).collect();
+        let over = rs.iter().filter(|r| r.never_inserted as f64 >= GRIDLOCK_SHARE * r.vehicles as f64).count();
+        (over, rs.len())
+    };
     let mut md = String::from("## Training\n\n");
     md += &format!(
         "`marl` and `marl-warm` trained on their scenario alone, through the learner service and {} actors \
@@ -487,7 +495,7 @@ pub fn training_markdown(
         if !left_off.is_empty() {
             figures += &format!("Published last-10 levels above the plot: {}.\n\n", left_off.join(", "));
         }
-        goals.count(scenario, &eval_mean, published);
+        goals.count(scenario, &eval_mean, &gridlocked, published);
     }
     md += "\n";
     md += &figures;
@@ -495,11 +503,16 @@ pub fn training_markdown(
     Ok(md)
 }
 
+/// A rollout gridlocked: at least this share of the route file's vehicles never inserted.
+const GRIDLOCK_SHARE: f64 = 0.01;
+
 /// The issue's goals, counted over the scenarios that have them.
 #[derive(Debug, Default)]
 struct Goals {
     scenarios: usize,
     below_published: Vec<String>,
+    /// Per scenario, the better learned controller and its gridlocked seeds of its seeds.
+    gridlocks: Vec<(String, String, usize, usize)>,
     below_max_pressure: Vec<String>,
     scratch_reaches_max_pressure: Vec<String>,
     warm_below_teacher: Vec<String>,
@@ -510,14 +523,18 @@ impl Goals {
         &mut self,
         scenario: &str,
         eval_mean: &dyn Fn(&str, &str) -> Option<f64>,
+        gridlocked: &dyn Fn(&str, &str) -> (usize, usize),
         published: &std::collections::BTreeMap<String, std::collections::BTreeMap<String, super::Published>>,
     ) {
         let Some(mp) = eval_mean(scenario, "max-pressure") else { return };
-        let best = LEARNED.iter().filter_map(|c| eval_mean(scenario, c)).fold(f64::INFINITY, f64::min);
-        if !best.is_finite() {
+        let Some((better, best)) =
+            LEARNED.iter().filter_map(|c| eval_mean(scenario, c).map(|m| (*c, m))).min_by(|a, b| a.1.total_cmp(&b.1))
+        else {
             return;
-        }
+        };
         self.scenarios += 1;
+        let (over, seeds) = gridlocked(scenario, better);
+        self.gridlocks.push((scenario.to_owned(), better.to_owned(), over, seeds));
         let lowest = published.get(scenario).and_then(|a| a.values().map(|p| p.last10).min_by(f64::total_cmp));
         if lowest.is_some_and(|l| best <= l) {
             self.below_published.push(scenario.to_owned());
@@ -535,7 +552,14 @@ impl Goals {
 
     fn markdown(&self) -> String {
         let list = |v: &Vec<String>| if v.is_empty() { "none".to_owned() } else { v.join(", ") };
-        format!(
+        let clear: Vec<String> = self.gridlocks.iter().filter(|g| g.2 == 0).map(|g| g.0.clone()).collect();
+        let locked: Vec<String> = self
+            .gridlocks
+            .iter()
+            .filter(|g| g.2 > 0)
+            .map(|(scenario, controller, over, seeds)| format!("{scenario}: {controller} on {over} of {seeds} seeds"))
+            .collect();
+        let mut text = format!(
             "### Goals, over the {} scenarios with a learned controller and max-pressure evaluated\n\n\
              - Our better learned controller at or below the lowest published last-10 mean: {} of them ({}).\n\
              - At or below our max-pressure: {} ({}).\n\
@@ -550,7 +574,17 @@ impl Goals {
             list(&self.scratch_reaches_max_pressure),
             self.warm_below_teacher.len(),
             list(&self.warm_below_teacher),
-        )
+        );
+        text.pop();
+        text += &format!(
+            "- No evaluation seed of the better learned controller gridlocked (never-inserted vehicles at {} % or \
+             more of the route file's): {} ({}); gridlocked: {}.\n\n",
+            GRIDLOCK_SHARE * 100.0,
+            clear.len(),
+            list(&clear),
+            list(&locked),
+        );
+        text
     }
 }
 
@@ -570,6 +604,33 @@ mod tests {
         assert_eq!(run, "except-cologne8");
         assert_eq!(on.len(), 7);
         assert!(!on.contains(&"cologne8".to_owned()));
+    }
+
+    #[test]
+    fn the_goals_name_the_better_learned_controller_and_its_gridlocked_seeds() {
+        let mean = |scenario: &str, controller: &str| match (scenario, controller) {
+            (_, "max-pressure") => Some(100.0),
+            ("a", "marl") => Some(80.0),
+            ("a", "marl-warm") => Some(90.0),
+            ("b", "marl") => Some(120.0),
+            ("b", "marl-warm") => Some(110.0),
+            _ => None,
+        };
+        // marl on a: no seed over 1 %; marl-warm on b: 2 of 10 (marl's 9 of 10 do not count).
+        let locked = |scenario: &str, controller: &str| match (scenario, controller) {
+            ("b", "marl-warm") => (2, 10),
+            ("b", "marl") => (9, 10),
+            _ => (0, 10),
+        };
+        let mut goals = Goals::default();
+        goals.count("a", &mean, &locked, &Default::default());
+        goals.count("b", &mean, &locked, &Default::default());
+        let text = goals.markdown();
+        assert!(text.contains("- At or below our max-pressure: 1 (a).\n- PPO"), "{text}");
+        assert!(
+            text.contains("gridlocked (never-inserted vehicles at 1 % or more of the route file's): 1 (a); gridlocked: b: marl-warm on 2 of 10 seeds.\n\n"),
+            "{text}"
+        );
     }
 
     #[test]
