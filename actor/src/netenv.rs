@@ -659,6 +659,9 @@ pub enum Driver<'a> {
     Classical(Controller),
     /// A learned phase-competition policy, acting deterministically (its most probable phase).
     Policy(&'a policy::inference::Policy),
+    /// The same, each phase drawn from the policy's distribution as in training (a generator
+    /// seeded with the rollout's SUMO seed).
+    SampledPolicy(&'a policy::inference::Policy),
 }
 
 impl Driver<'_> {
@@ -667,6 +670,7 @@ impl Driver<'_> {
         match self {
             Self::Classical(c) => c.name(),
             Self::Policy(_) => "marl",
+            Self::SampledPolicy(_) => "marl-sampled",
         }
     }
 }
@@ -694,7 +698,7 @@ fn run_window_with(
 ) -> Result<Totals, NetEnvError> {
     let control = !matches!(driver, Driver::Classical(Controller::FixedTime));
     let layout = match driver {
-        Driver::Policy(p) => {
+        Driver::Policy(p) | Driver::SampledPolicy(p) => {
             let layout = p.config().layout().ok_or_else(|| {
                 NetEnvError::Invalid(
                     "the policy is an MLP; a scenario from files needs a phase-competition policy".into(),
@@ -716,17 +720,23 @@ fn run_window_with(
         if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
             match (driver, layout) {
                 (Driver::Classical(c), _) => c.decide(&env, &mut decisions),
-                (Driver::Policy(p), Some(layout)) => {
+                (Driver::Policy(p) | Driver::SampledPolicy(p), Some(layout)) => {
+                    let mode = match driver {
+                        Driver::SampledPolicy(_) => policy::inference::ActionMode::Stochastic,
+                        _ => policy::inference::ActionMode::Deterministic,
+                    };
                     observations.clear();
                     env.observe(layout, &mut observations);
                     let d = p
-                        .act(&observations, world.lights.len(), policy::inference::ActionMode::Deterministic, &mut rng)
+                        .act(&observations, world.lights.len(), mode, &mut rng)
                         .map_err(|e| NetEnvError::Invalid(format!("the policy cannot act: {e}")))?;
                     for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
                         *slot = Some(a as usize);
                     }
                 }
-                (Driver::Policy(_), None) => unreachable!("a policy driver has a layout"),
+                (Driver::Policy(_) | Driver::SampledPolicy(_), None) => {
+                    unreachable!("a policy driver has a layout")
+                }
             }
         }
         env.step(&decisions)?;

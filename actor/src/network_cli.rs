@@ -189,6 +189,11 @@ pub enum NetworkCommand {
         /// it acts deterministically and its records are named `marl`.
         #[arg(long)]
         policy: Option<PathBuf>,
+        /// With --policy: draw each phase from the policy's distribution, as in training (the
+        /// draws seeded by the SUMO seed), instead of its most probable one; records are named
+        /// `marl-sampled`.
+        #[arg(long)]
+        sample: bool,
         /// SUMO seeds, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5,6,7,8,9,10")]
         seeds: Vec<u64>,
@@ -353,9 +358,17 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
                 }
             }
         }
-        NetworkCommand::Evaluate { scenario, timing, controller, policy, seeds, trips_dir, sumo_args } => {
+        NetworkCommand::Evaluate { scenario, timing, controller, policy, sample, seeds, trips_dir, sumo_args } => {
+            if sample && policy.is_none() {
+                return Err(NetworkCliError::Args(
+                    "--sample draws each phase from a learned policy's distribution: give --policy".into(),
+                ));
+            }
             let loaded_policy = load_policy(policy.as_deref())?;
-            let driver = driver(loaded_policy.as_ref(), controller)?;
+            let driver = match (driver(loaded_policy.as_ref(), controller)?, sample) {
+                (netenv::Driver::Policy(p), true) => netenv::Driver::SampledPolicy(p),
+                (d, _) => d,
+            };
             let sumo = SumoConfig {
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
                 ..sumo

@@ -70,13 +70,14 @@ fn files(dir: &Path, name: &str) -> Vec<String> {
     ["--net", &path("net.xml"), "--routes", &path("rou.xml"), "--begin", "0", "--end", "900"].map(String::from).to_vec()
 }
 
-/// `actor network evaluate --policy` on `scenario`; its one record.
-fn evaluate(policy: &Path, scenario: &[String]) -> serde_json::Value {
+/// `actor network evaluate --policy` on `scenario` (and `more` options); its one record.
+fn evaluate(policy: &Path, scenario: &[String], more: &[&str]) -> serde_json::Value {
     let out = Command::new(binary("actor"))
         .current_dir(root())
         .args(["network", "evaluate", "--policy"])
         .arg(policy)
         .args(scenario)
+        .args(more)
         .args(["--seeds", "1"])
         .output()
         .expect("actor network evaluate runs");
@@ -182,13 +183,27 @@ fn one_phase_competition_policy_trains_on_a_resco_city_a_t_and_a_five_arm_juncti
 
     // The one checkpoint runs a network it never trained on, and the T it did.
     let checkpoints = dir.join("checkpoints");
-    let unseen = evaluate(&checkpoints, &["--resco", "ingolstadt1", "--end", "58500"].map(String::from));
+    let unseen = evaluate(&checkpoints, &["--resco", "ingolstadt1", "--end", "58500"].map(String::from), &[]);
     assert_eq!(unseen["controller"], "marl", "{unseen}");
     assert_eq!(unseen["scenario"], "ingolstadt1", "{unseen}");
     assert!(unseen["trips"].as_u64().is_some_and(|t| t > 50), "{unseen}");
     assert!(unseen["delay_s"].as_f64().is_some_and(|d| d.is_finite() && d > 0.0), "{unseen}");
-    let t = evaluate(&checkpoints, &files(&dir, "tee"));
+    let t = evaluate(&checkpoints, &files(&dir, "tee"), &[]);
     assert!(t["trips"].as_u64().is_some_and(|t| t > 50), "{t}");
+    // Drawing each phase from the policy instead of taking its most probable one: a record of
+    // its own name; and `--sample` without a policy is refused by name.
+    let sampled = evaluate(&checkpoints, &files(&dir, "tee"), &["--sample"]);
+    assert_eq!(sampled["controller"], "marl-sampled", "{sampled}");
+    assert!(sampled["trips"].as_u64().is_some_and(|t| t > 50), "{sampled}");
+    let refused = Command::new(binary("actor"))
+        .current_dir(root())
+        .args(["network", "evaluate", "--controller", "max-pressure", "--sample"])
+        .args(files(&dir, "tee"))
+        .output()
+        .expect("actor runs");
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("--sample") && stderr.contains("--policy"), "{stderr}");
     eprintln!("one_phase_competition_policy_trains…: {:.1} s", started.elapsed().as_secs_f64());
 }
 
