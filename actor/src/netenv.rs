@@ -657,11 +657,10 @@ fn best_phase(layout: &LightLayout, score: impl Fn(usize, &Movement) -> f64) -> 
 pub enum Driver<'a> {
     /// A classical controller.
     Classical(Controller),
-    /// A learned phase-competition policy, acting deterministically (its most probable phase).
-    Policy(&'a policy::inference::Policy),
-    /// The same, each phase drawn from the policy's distribution as in training (a generator
-    /// seeded with the rollout's SUMO seed).
-    SampledPolicy(&'a policy::inference::Policy),
+    /// A learned phase-competition policy: its most probable phase (`Deterministic`), or each
+    /// phase drawn from its distribution as in training (`Stochastic`, a generator seeded with
+    /// the rollout's SUMO seed).
+    Policy(&'a policy::inference::Policy, policy::inference::ActionMode),
 }
 
 impl Driver<'_> {
@@ -669,8 +668,8 @@ impl Driver<'_> {
     pub fn name(&self) -> &'static str {
         match self {
             Self::Classical(c) => c.name(),
-            Self::Policy(_) => "marl",
-            Self::SampledPolicy(_) => "marl-sampled",
+            Self::Policy(_, policy::inference::ActionMode::Deterministic) => "marl",
+            Self::Policy(_, policy::inference::ActionMode::Stochastic) => "marl-sampled",
         }
     }
 }
@@ -698,7 +697,7 @@ fn run_window_with(
 ) -> Result<Totals, NetEnvError> {
     let control = !matches!(driver, Driver::Classical(Controller::FixedTime));
     let layout = match driver {
-        Driver::Policy(p) | Driver::SampledPolicy(p) => {
+        Driver::Policy(p, _) => {
             let layout = p.config().layout().ok_or_else(|| {
                 NetEnvError::Invalid(
                     "the policy is an MLP; a scenario from files needs a phase-competition policy".into(),
@@ -720,23 +719,17 @@ fn run_window_with(
         if control && elapsed.is_multiple_of(u64::from(world.decision_step_s)) {
             match (driver, layout) {
                 (Driver::Classical(c), _) => c.decide(&env, &mut decisions),
-                (Driver::Policy(p) | Driver::SampledPolicy(p), Some(layout)) => {
-                    let mode = match driver {
-                        Driver::SampledPolicy(_) => policy::inference::ActionMode::Stochastic,
-                        _ => policy::inference::ActionMode::Deterministic,
-                    };
+                (Driver::Policy(p, mode), Some(layout)) => {
                     observations.clear();
                     env.observe(layout, &mut observations);
                     let d = p
-                        .act(&observations, world.lights.len(), mode, &mut rng)
+                        .act(&observations, world.lights.len(), *mode, &mut rng)
                         .map_err(|e| NetEnvError::Invalid(format!("the policy cannot act: {e}")))?;
                     for (slot, &a) in decisions.iter_mut().zip(&d.actions) {
                         *slot = Some(a as usize);
                     }
                 }
-                (Driver::Policy(_) | Driver::SampledPolicy(_), None) => {
-                    unreachable!("a policy driver has a layout")
-                }
+                (Driver::Policy(..), None) => unreachable!("a policy driver has a layout"),
             }
         }
         env.step(&decisions)?;

@@ -341,7 +341,7 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
         NetworkCommand::Watch { scenario, timing, controller, policy, seed, delay, screenshot, screenshot_at } => {
             use crate::watch::{NetWatched, WatchOptions};
             let loaded_policy = load_policy(policy.as_deref())?;
-            let driver = driver(loaded_policy.as_ref(), controller)?;
+            let driver = driver(loaded_policy.as_ref(), controller, false)?;
             let world = world(&scenario, &timing, sumo.clone())?;
             let options = WatchOptions {
                 delay_ms: delay,
@@ -365,10 +365,7 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
                 ));
             }
             let loaded_policy = load_policy(policy.as_deref())?;
-            let driver = match (driver(loaded_policy.as_ref(), controller)?, sample) {
-                (netenv::Driver::Policy(p), true) => netenv::Driver::SampledPolicy(p),
-                (d, _) => d,
-            };
+            let driver = driver(loaded_policy.as_ref(), controller, sample)?;
             let sumo = SumoConfig {
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
                 ..sumo
@@ -401,13 +398,18 @@ fn load_policy(path: Option<&std::path::Path>) -> Result<Option<policy::inferenc
     .transpose()
 }
 
-/// Who decides: the loaded policy, else the classical controller.
+/// Who decides: the loaded policy (its phases drawn from it when `sample`, else its most
+/// probable ones), else the classical controller.
 fn driver(
     policy: Option<&policy::inference::Policy>,
     controller: Option<Controller>,
+    sample: bool,
 ) -> Result<netenv::Driver<'_>, NetworkCliError> {
+    use policy::inference::ActionMode;
     match (policy, controller) {
-        (Some(p), _) => Ok(netenv::Driver::Policy(p)),
+        (Some(p), _) => {
+            Ok(netenv::Driver::Policy(p, if sample { ActionMode::Stochastic } else { ActionMode::Deterministic }))
+        }
         (None, Some(c)) => Ok(netenv::Driver::Classical(c)),
         (None, None) => Err(NetworkCliError::Args("give --controller or --policy".into())),
     }

@@ -564,7 +564,7 @@ impl Goals {
              - Our better learned controller at or below the lowest published last-10 mean: {} of them ({}).\n\
              - At or below our max-pressure: {} ({}).\n\
              - PPO from scratch (`marl`) at or below our max-pressure: {} ({}).\n\
-             - The warm start (`marl-warm`) below its teacher, max-pressure: {} ({}).\n\n",
+             - The warm start (`marl-warm`) below its teacher, max-pressure: {} ({}).\n",
             self.scenarios,
             self.below_published.len(),
             list(&self.below_published),
@@ -575,7 +575,6 @@ impl Goals {
             self.warm_below_teacher.len(),
             list(&self.warm_below_teacher),
         );
-        text.pop();
         text += &format!(
             "- No evaluation seed of the better learned controller gridlocked (never-inserted vehicles at {} % or \
              more of the route file's): {} ({}); gridlocked: {}.\n\n",
