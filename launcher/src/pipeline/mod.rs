@@ -23,6 +23,7 @@ pub mod ablate;
 pub mod cluster;
 pub mod config;
 pub mod report;
+pub mod seeds;
 pub mod trips;
 
 use std::path::{Path, PathBuf};
@@ -55,6 +56,10 @@ pub struct PipelineArgs {
     /// `estimator`, `dr-marl`); a later run into the same folder goes on from there.
     #[arg(long, value_enum)]
     pub until: Option<Until>,
+    /// Training seeds: the whole pipeline once per seed (`run.seed` set to each), into
+    /// `OUT/seed-<s>/`, then `OUT/seeds.md` and `OUT/seeds.csv` over all of them.
+    #[arg(long, value_delimiter = ',', num_args = 1..)]
+    pub seeds: Vec<u64>,
 }
 
 /// The training stage `launcher pipeline --until` stops after.
@@ -78,8 +83,19 @@ pub struct ReportArgs {
     pub out: PathBuf,
 }
 
-/// Rebuilds the report of a pipeline run from its files; returns the report's path.
+/// Rebuilds the report of a pipeline run from its files; returns the report's path. A folder
+/// of `launcher pipeline --seeds` (no `pipeline.toml`, `seed-<s>/` folders): every seed's
+/// report, then the report over seeds.
 pub fn rebuild_report(args: ReportArgs) -> Result<PathBuf, PipelineError> {
+    if !args.out.join("pipeline.toml").is_file() {
+        let seeds = seeds::seeds_in(&args.out)?;
+        if !seeds.is_empty() {
+            for &seed in &seeds {
+                rebuild_report(ReportArgs { out: seeds::seed_dir(&args.out, seed) })?;
+            }
+            return seeds::write(&args.out, &seeds);
+        }
+    }
     let config = PipelineConfig::load(&args.out.join("pipeline.toml"))?;
     let stages: Vec<StageDone> = ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain"]
         .iter()
@@ -133,21 +149,64 @@ pub struct StageDone {
     pub simulated_s: u64,
 }
 
-/// Runs the pipeline; returns the path of the report.
+/// Runs the pipeline (with `--seeds`, once per training seed, then the report over seeds).
 ///
-/// Returns the report's path, or with `--until` the folder of the last stage run.
+/// Returns the report's path, or with `--until` the folder of the last stage run (with
+/// `--seeds`, the output folder).
 pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError> {
     let config = PipelineConfig::load(&args.config)?;
-    let out = args.out.clone();
-    std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
-    let p = Pipeline { config, out, bin_dir: bin_dir(args.bin_dir.as_deref())?, token: random_token()? };
-    p.check_resolved()?;
-    let cloning = p.config.baseline.init == BaselineInit::MaxPressure;
-    if args.until == Some(Until::Clone) && !cloning {
+    if config.baseline.init != BaselineInit::MaxPressure && args.until == Some(Until::Clone) {
         let message = "`--until clone` needs `baseline.init = \"max-pressure\"`".to_owned();
         return Err(PipelineError::Config { path: args.config.clone(), message });
     }
-    let until = |stage: Until, name: &str| (args.until == Some(stage)).then(|| p.dir(name));
+    let bin_dir = bin_dir(args.bin_dir.as_deref())?;
+    if args.seeds.is_empty() {
+        return run_one(config, args.out, bin_dir, args.until, stop);
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    if let Some(seed) = args.seeds.iter().find(|s| !seen.insert(**s)) {
+        let message = format!("--seeds lists {seed} twice");
+        return Err(PipelineError::Config { path: args.config.clone(), message });
+    }
+    std::fs::create_dir_all(&args.out).map_err(|e| PipelineError::io(&args.out, e))?;
+    for &seed in &args.seeds {
+        let mut seeded = config.clone();
+        seeded.run.seed = seed;
+        let dir = seeds::seed_dir(&args.out, seed);
+        if dir.join("report.md").is_file() {
+            // A finished seed (its report written after every stage and job): not run again, so
+            // that a committed seed folder needs none of its logs or trip files.
+            eprintln!("[pipeline] training seed {seed}: done before ({}), skipped", dir.join("report.md").display());
+            continue;
+        }
+        let resumed = dir.join("pipeline.toml").is_file();
+        eprintln!("[pipeline] training seed {seed}: {}", dir.display());
+        let started = Instant::now();
+        run_one(seeded, dir, bin_dir.clone(), args.until, stop)?;
+        if args.until.is_none() {
+            let run = seeds::SeedRun { seed, wall_s: started.elapsed().as_secs_f64(), resumed };
+            seeds::record_run(&args.out, &run)?;
+        }
+    }
+    if args.until.is_some() {
+        return Ok(args.out);
+    }
+    seeds::write(&args.out, &args.seeds)
+}
+
+/// One pipeline run into `out` (with `until`, up to that stage); see [`run`].
+fn run_one(
+    config: PipelineConfig,
+    out: PathBuf,
+    bin_dir: PathBuf,
+    until: Option<Until>,
+    stop: &AtomicBool,
+) -> Result<PathBuf, PipelineError> {
+    std::fs::create_dir_all(&out).map_err(|e| PipelineError::io(&out, e))?;
+    let p = Pipeline { config, out, bin_dir, token: random_token()? };
+    p.check_resolved()?;
+    let cloning = p.config.baseline.init == BaselineInit::MaxPressure;
+    let until = |stage: Until, name: &str| (until == Some(stage)).then(|| p.dir(name));
     let clone = if cloning { Some(p.stage("clone", stop, |p, stop| p.baseline(true, stop))?) } else { None };
     if let Some(dir) = until(Until::Clone, "clone") {
         return Ok(dir);

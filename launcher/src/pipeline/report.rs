@@ -190,7 +190,7 @@ pub(crate) fn load_records(dir: &Path) -> Result<Records, PipelineError> {
 }
 
 /// Classical controllers first (in the configured order they appear in), then the learned ones.
-fn controller_order(records: &Records) -> Vec<String> {
+pub(crate) fn controller_order(records: &Records) -> Vec<String> {
     let rank = |name: &str| match name {
         "fixed-time" => 0,
         "webster" => 1,
