@@ -132,6 +132,8 @@ pub enum Event {
     Checkpoint(CheckpointEvent),
     /// The scheduler finished an estimator iteration.
     Iteration(IterationEvent),
+    /// The scheduler received the report that closes a window it chose the demand of.
+    Window(WindowEvent),
     /// The scheduler dropped open decisions (a restart, a later episode, or silence).
     Dropped(DroppedEvent),
     /// An actor's train worker started.
@@ -279,6 +281,23 @@ pub struct IterationEvent {
     pub stats: IterationStats,
     /// A training scheduler reached its iterations.
     pub done: bool,
+}
+
+/// The scheduler's line when a window it handed out a demand for is reported: which demand the
+/// window got and what it cost, so that the windows a stage trained on can be read back.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WindowEvent {
+    pub actor_id: String,
+    pub run_id: u64,
+    pub episode_id: u64,
+    pub window_index: u32,
+    /// The mixture's weights over the demand groups; empty when the window got the even
+    /// baseline demand.
+    pub weights: Vec<f32>,
+    /// The window's reward as the estimator counts it (its waiting time, seconds).
+    pub reward_s: f64,
+    /// Of that, the waiting of vehicles not yet inserted (seconds).
+    pub entry_waiting_s: f64,
 }
 
 /// Diagnostics of one update. Losses and KL are means over the minibatches that ran.

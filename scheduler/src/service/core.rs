@@ -10,7 +10,7 @@
 //! later episode (the actor abandoned the episode after a SUMO failure), or when their run has
 //! sent nothing for `decision_timeout_s` wall seconds (the actor died).
 
-use plumbing::events::{CheckpointEvent, DroppedEvent, Event, IterationEvent};
+use plumbing::events::{CheckpointEvent, DroppedEvent, Event, IterationEvent, WindowEvent};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -234,6 +234,15 @@ impl Core {
                             ("scheduler/window_reward_s", reward_s),
                         ],
                     );
+                    self.emit(&Event::Window(WindowEvent {
+                        actor_id: report.actor_id.clone(),
+                        run_id: decision.run_id,
+                        episode_id: decision.episode_id,
+                        window_index: decision.window_index,
+                        weights: decision.log_weights.iter().map(|l| l.exp()).collect(),
+                        reward_s,
+                        entry_waiting_s: report.entry_waiting_time_s,
+                    }));
                     let tuple = Tuple { context: decision.context, log_weights: decision.log_weights, reward_s };
                     // A window given the even demand chose no mixture: nothing to learn from.
                     if !tuple.log_weights.is_empty() {
@@ -560,6 +569,44 @@ mod tests {
         let Chooser::Estimator { estimator, .. } = &c.chooser else { panic!("an estimator") };
         assert!(estimator.buffer.iter().all(|t| t.reward_s == 150.0), "the delay reward");
         assert_eq!(estimator.buffer.len() as u64, mixtures);
+    }
+
+    #[test]
+    fn every_closed_window_is_logged_with_the_demand_it_got_and_its_reward() {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let config: FileConfig = toml::from_str(&format!(
+            "[scheduler]\nmode = \"training\"\neven_share = 0.5\ncheckpoint_dir = {:?}\n\
+             [estimator]\nbatch_tuples = 1000\nreward = \"delay\"\n",
+            dir.path().display().to_string()
+        ))
+        .expect("config");
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let mut c = Core::new(&config, build_chooser(&config).expect("chooser"), Some(tx));
+        let now = Instant::now();
+        let mut handed = Vec::new();
+        let mut open = c.report(report("a", 7, 3, 0, 0, 0.0), now).expect("window 0");
+        for w in 1..=20u32 {
+            handed.push(open.weights.clone());
+            let next = Report { entry_waiting_time_s: 50.0, ..report("a", 7, 3, w, open.decision_id, 100.0) };
+            open = c.report(next, now).expect("a window");
+        }
+        let mut windows = Vec::new();
+        while let Ok(line) = rx.try_recv() {
+            if let Some(Event::Window(w)) = plumbing::events::Event::parse(&line) {
+                windows.push(w);
+            }
+        }
+        assert_eq!(windows.len(), 20, "one line per closed window");
+        for (i, (w, weights)) in windows.iter().zip(&handed).enumerate() {
+            assert_eq!((w.actor_id.as_str(), w.run_id, w.episode_id, w.window_index), ("a", 7, 3, i as u32));
+            assert_eq!((w.reward_s, w.entry_waiting_s), (150.0, 50.0));
+            assert_eq!(w.weights.len(), weights.len(), "window {i}: empty for the even demand only");
+            for (a, b) in w.weights.iter().zip(weights) {
+                assert!((a - b).abs() < 1e-5, "window {i}: logged {a}, handed out {b}");
+            }
+        }
+        let even = windows.iter().filter(|w| w.weights.is_empty()).count();
+        assert!(even > 0 && even < 20, "{even} of 20 windows even");
     }
 
     #[test]
