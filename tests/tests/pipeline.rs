@@ -109,6 +109,33 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert_eq!(blended.policy_version, provenance["tuned_version"].as_u64(), "{text}");
     }
 
+    // The selection (smoke.toml: `[dr_marl] selection`): every checkpoint the fine-tuning wrote
+    // and the blend ran on the held-in groups 0–7 only, with the validation seeds; the chosen one
+    // is the evaluated `dr-marl`.
+    let chosen: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("selection/chosen.json")).unwrap()).unwrap();
+    let validation = out.join("selection/validation");
+    let mut candidates = std::collections::BTreeSet::new();
+    for entry in std::fs::read_dir(&validation).unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(stem) = name.strip_suffix(".jsonl") else { continue };
+        let (candidate, group) = stem.rsplit_once("-group-").unwrap();
+        assert!(group.parse::<u32>().unwrap() < 8, "{name}: the held-out group is never validated on");
+        let record: RolloutRecord =
+            serde_json::from_str(std::fs::read_to_string(entry.path()).unwrap().lines().next().unwrap()).unwrap();
+        assert_eq!(record.seed, 2000, "{name}: validation seeds are not evaluation seeds");
+        candidates.insert(candidate.to_owned());
+    }
+    assert!(candidates.contains("blend-0.5") && candidates.iter().any(|c| c.starts_with("update-")), "{candidates:?}");
+    let label = chosen["label"].as_str().unwrap();
+    assert!(candidates.contains(label), "{chosen}");
+    for group in 0..8 {
+        assert!(validation.join(format!("{label}-group-{group}.jsonl")).is_file(), "{label} on group {group}");
+    }
+    let evaluated = std::fs::read_to_string(out.join("evaluation/dr-marl-group-0.jsonl")).unwrap();
+    let evaluated: RolloutRecord = serde_json::from_str(evaluated.lines().next().unwrap()).unwrap();
+    assert_eq!(evaluated.policy_version, chosen["policy_version"].as_u64(), "{chosen}");
+
     // report.md: the paper's tables, the worst-case sentence, the full tables, the figures.
     let report = std::fs::read_to_string(out.join("report.md")).unwrap();
     for needle in [
@@ -125,7 +152,8 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         "### dr-marl − marl",
         "### dr-marl − dr-marl-tuned",
         "### dr-marl-tuned − marl",
-        "DR-MARL as evaluated (`dr_marl.blend`)",
+        "DR-MARL as evaluated (`dr_marl.selection`)",
+        "## Selection of the evaluated DR-MARL",
         "- J_worst queue: no bootstrap",
     ] {
         assert!(report.contains(needle), "report.md lacks `{needle}`:\n{report}");
@@ -179,7 +207,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     let again = pipeline(&out);
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success(), "{stderr}");
-    assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 5, "{stderr}");
+    assert_eq!(stderr.lines().filter(|l| l.ends_with("skipped")).count(), 6, "{stderr}");
     assert!(stderr.contains("0 jobs to run"), "{stderr}");
 }
 

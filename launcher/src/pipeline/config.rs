@@ -262,6 +262,33 @@ pub struct DrMarlStage {
     /// [`PipelineConfig::validate`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub actors: Option<usize>,
+    /// `[dr_marl.selection]`: the evaluated `dr-marl` is chosen among the stage's candidates
+    /// (every checkpoint it wrote, and the blend) by their J_worst queue on held-in groups and
+    /// validation seeds apart from the evaluation's. None: `dr-marl` is the blend (or the
+    /// fine-tuned weights with `blend = 1`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<Selection>,
+}
+
+/// `[dr_marl.selection]`: how the evaluated DR-MARL policy is chosen among the fine-tuning's
+/// checkpoints and the blend, on validation rollouts that no evaluation rollout shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Selection {
+    /// Held-in groups the candidates are judged on (never the held-out group 8).
+    #[serde(default = "held_in_groups")]
+    pub groups: Vec<u32>,
+    /// Validation rollouts per candidate and group.
+    pub rollouts: u32,
+    /// Validation rollout r uses seed `seed + r` (disjoint from the evaluation's seeds).
+    pub seed: u64,
+}
+
+/// The group no training or selection step sees (Sioux Falls' demand on the grid).
+pub const HELD_OUT_GROUP: u32 = 8;
+
+fn held_in_groups() -> Vec<u32> {
+    (0..HELD_OUT_GROUP).collect()
 }
 
 fn one() -> f64 {
@@ -433,6 +460,28 @@ impl PipelineConfig {
         if !(self.dr_marl.blend > 0.0 && self.dr_marl.blend <= 1.0) {
             return Err(format!("`dr_marl.blend` is {}; it must be in (0, 1]", self.dr_marl.blend));
         }
+        if let Some(sel) = &self.dr_marl.selection {
+            if sel.groups.is_empty() || sel.rollouts == 0 {
+                return Err("`dr_marl.selection` needs groups and a positive `rollouts`".to_owned());
+            }
+            if let Some(g) = sel.groups.iter().find(|&&g| g >= HELD_OUT_GROUP) {
+                return Err(format!(
+                    "`dr_marl.selection.groups` holds {g}; selection uses the held-in groups 0–{} only",
+                    HELD_OUT_GROUP - 1
+                ));
+            }
+            let e = &self.evaluation;
+            // The most rollouts any evaluation job runs: its seeds lie in seed..seed + most.
+            let most = e.rollouts_of.values().chain(e.rollouts_of_group.values()).fold(e.rollouts, |a, &b| a.max(b));
+            let (a, b) = (sel.seed, sel.seed + u64::from(sel.rollouts));
+            let (c, d) = (e.seed, e.seed + u64::from(most));
+            if a < d && c < b {
+                return Err(format!(
+                    "`dr_marl.selection.seed` {a}..{b} overlaps the evaluation's seeds {c}..{d}: validation \
+                     rollouts must be apart from the evaluated ones"
+                ));
+            }
+        }
         if let Some(snap) = &self.evaluation.snapshots {
             if !(1..=self.evaluation.seconds).contains(&snap.at_s) {
                 return Err(format!(
@@ -564,6 +613,27 @@ mod tests {
         let mut c = PipelineConfig::load(&root().join("configs/smoke.toml")).unwrap();
         c.evaluation.rollouts_of.insert("webster".into(), 0);
         assert!(c.validate().unwrap_err().contains("evaluation.rollouts_of.webster"));
+    }
+
+    #[test]
+    fn selection_refuses_the_held_out_group_and_the_evaluations_seeds() {
+        let mut c = PipelineConfig::load(&root().join("configs/quick.toml")).unwrap();
+        let text = "rollouts = 10\nseed = 5000\n";
+        c.dr_marl.selection = Some(toml::from_str(text).unwrap());
+        assert_eq!(c.dr_marl.selection.as_ref().unwrap().groups, (0..8).collect::<Vec<u32>>(), "held-in by default");
+        c.validate().unwrap();
+        let sel = c.dr_marl.selection.as_mut().unwrap();
+        sel.groups.push(8);
+        let error = c.validate().unwrap_err();
+        assert!(error.contains("`dr_marl.selection.groups` holds 8"), "{error}");
+        let sel = c.dr_marl.selection.as_mut().unwrap();
+        sel.groups.pop();
+        // Group 1's 35 evaluation rollouts use seeds 1000..1035.
+        sel.seed = 1030;
+        let error = c.validate().unwrap_err();
+        assert!(error.contains("1030..1040 overlaps the evaluation's seeds 1000..1035"), "{error}");
+        c.dr_marl.selection.as_mut().unwrap().seed = 1035;
+        c.validate().unwrap();
     }
 
     #[test]

@@ -97,7 +97,7 @@ pub fn rebuild_report(args: ReportArgs) -> Result<PathBuf, PipelineError> {
         }
     }
     let config = PipelineConfig::load(&args.out.join("pipeline.toml"))?;
-    let stages: Vec<StageDone> = ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain"]
+    let stages: Vec<StageDone> = ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain", "selection"]
         .iter()
         .map(|s| args.out.join(s))
         .filter(|d| d.join("done.json").is_file())
@@ -228,10 +228,25 @@ fn run_one(
     if let Some(dir) = until(Until::DrMarl, "dr-marl") {
         return Ok(dir);
     }
+    let selection = if p.config.dr_marl.selection.is_some() {
+        Some(p.stage("selection", stop, |p, stop| p.selection(stop))?)
+    } else {
+        None
+    };
     p.evaluation(clone.is_some(), cotrain.is_some(), stop)?;
     let stages: Vec<StageDone> =
-        [clone, Some(baseline), Some(estimator), Some(dr), cotrain].into_iter().flatten().collect();
+        [clone, Some(baseline), Some(estimator), Some(dr), cotrain, selection].into_iter().flatten().collect();
     report::write(&p.out, &p.config, &stages)
+}
+
+/// One `actor evaluate` run: a controller (a policy checkpoint, or none for a classical one)
+/// on one group, its records into `path`.
+struct Job {
+    label: String,
+    policy: Option<PathBuf>,
+    group: u32,
+    rollouts: u32,
+    path: PathBuf,
 }
 
 #[derive(Clone)]
@@ -430,11 +445,15 @@ impl Pipeline {
 
     /// Follows the learner's `update` lines until `target` versions, logging each to
     /// `DIR/<stage>/updates.jsonl`; returns the version reached.
+    ///
+    /// With `archive`, every checkpoint the learner announces is copied into `archive/` as it is
+    /// written (the learner itself keeps only its newest two).
     fn train_until(
         &self,
         stage: &str,
         cluster: &mut Cluster,
         target: u64,
+        archive: Option<&Path>,
         stop: &AtomicBool,
     ) -> Result<u64, PipelineError> {
         let path = self.dir(stage).join("updates.jsonl");
@@ -444,11 +463,19 @@ impl Pipeline {
             .open(&path)
             .map_err(|e| PipelineError::io(&path, e))?;
         let started = Instant::now();
-        cluster.wait_for(None, stop, |e| {
-            let events::Event::Update(update) = &e.event else { return None };
+        let mut archive_error = None;
+        let reached = cluster.wait_for(None, stop, |e| {
             if e.from != "learner" {
                 return None;
             }
+            if let (events::Event::Checkpoint(c), Some(archive)) = (&e.event, archive) {
+                if let Err(error) = archive_checkpoint(&c.path, archive) {
+                    archive_error = Some(error);
+                    return Some(0);
+                }
+                return None;
+            }
+            let events::Event::Update(update) = &e.event else { return None };
             use std::io::Write;
             let _ = writeln!(log, "{}", e.line);
             let stats = &update.stats;
@@ -469,7 +496,11 @@ impl Pipeline {
                 stats.samples_can_act as f64 / stats.samples as f64,
             );
             (version >= target).then_some(version)
-        })
+        });
+        match archive_error {
+            Some(error) => Err(error),
+            None => reached,
+        }
     }
 
     /// Stops the cluster and returns the simulated seconds its actors stepped.
@@ -521,7 +552,7 @@ impl Pipeline {
             actor_args.extend(expert);
         }
         self.start_actors(&mut cluster, self.config.run.actors, b.horizon_s, b.warmup_s, &actor_args)?;
-        let reached = self.train_until(stage, &mut cluster, target, stop);
+        let reached = self.train_until(stage, &mut cluster, target, None, stop);
         let simulated = Self::finish(&mut cluster);
         Ok((reached?, simulated))
     }
@@ -641,9 +672,99 @@ impl Pipeline {
             self.config.run.warmup_s,
             &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
         )?;
-        let reached = self.train_until(stage, &mut cluster, target, stop);
+        let trajectory = self.dir(stage).join("trajectory");
+        let archive = (d.selection.is_some() && !co_train).then_some(trajectory.as_path());
+        if let Some(dir) = archive {
+            std::fs::create_dir_all(dir).map_err(|e| PipelineError::io(dir, e))?;
+        }
+        let reached = self.train_until(stage, &mut cluster, target, archive, stop);
         let simulated = Self::finish(&mut cluster);
-        Ok((reached?, simulated))
+        let reached = reached?;
+        if let Some(dir) = archive {
+            // The checkpoint written on stop (the last version) when no periodic one holds it.
+            let last = policy::checkpoint::resolve(&checkpoints)
+                .map_err(|e| PipelineError::Policy { path: checkpoints.clone(), message: e.to_string() })?;
+            if last.file_name().is_some_and(|n| !dir.join(n).is_dir()) {
+                archive_checkpoint(&last, dir)?;
+            }
+        }
+        Ok((reached, simulated))
+    }
+
+    /// With `[dr_marl.selection]`: every checkpoint of the DR-MARL stage (`dr-marl/trajectory/`)
+    /// and the blend run on the held-in groups with the validation seeds; the one with the
+    /// lowest J_worst queue (ties: J_avg) is written to `selection/chosen.json` and evaluated as
+    /// `dr-marl`. Returns (the chosen policy's version, simulated seconds of the validation).
+    fn selection(&self, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
+        let Some(sel) = &self.config.dr_marl.selection else { return Ok((0, 0)) };
+        let candidates = self.candidates()?;
+        let dir = self.dir("selection").join("validation");
+        let mut jobs = Vec::new();
+        for (label, policy) in &candidates {
+            for &group in &sel.groups {
+                let path = dir.join(format!("{label}-group-{group}.jsonl"));
+                let (label, policy) = (label.clone(), Some(policy.clone()));
+                jobs.push(Job { label, policy, group, rollouts: sel.rollouts, path });
+            }
+        }
+        let rollouts = jobs.len() as u64 * u64::from(sel.rollouts);
+        self.run_jobs("selection", &dir, jobs, sel.seed, None, stop)?;
+        let records = report::load_records(&dir)?;
+        let order: Vec<String> = candidates.iter().map(|c| c.0.clone()).collect();
+        let (ranked, _) = report::rank_by_queue(&records, &order);
+        let Some(best) = ranked.first() else {
+            return Err(PipelineError::Report(format!(
+                "no candidate was validated on every group in {}",
+                dir.display()
+            )));
+        };
+        let (_, path) = candidates.iter().find(|c| c.0 == best.controller).ok_or_else(|| {
+            PipelineError::Report(format!("the chosen candidate {} is not a candidate", best.controller))
+        })?;
+        let version = records[&best.controller].values().flatten().find_map(|r| r.policy_version).unwrap_or(0);
+        let chosen = Chosen {
+            label: best.controller.clone(),
+            policy: path.clone(),
+            policy_version: version,
+            j_worst: best.j_worst,
+            worst_group: best.worst_group,
+            j_avg: best.j_avg,
+            groups: sel.groups.clone(),
+            rollouts: sel.rollouts,
+            seed: sel.seed,
+        };
+        let text = serde_json::to_string_pretty(&chosen).map_err(|e| PipelineError::Report(e.to_string()))?;
+        write_atomic(&self.dir("selection").join(CHOSEN_FILE), text.as_bytes())?;
+        eprintln!(
+            "[selection] chose {} (version {version}): J_worst {:.2} in group {}, J_avg {:.2} over {} candidates",
+            chosen.label,
+            chosen.j_worst,
+            chosen.worst_group,
+            chosen.j_avg,
+            candidates.len()
+        );
+        Ok((version, rollouts * self.config.evaluation.seconds))
+    }
+
+    /// The selection's candidates: (label, policy folder) for every checkpoint in
+    /// `dr-marl/trajectory/` (labelled `update-<version>`) and the blend (`blend-<weight>`)
+    /// when `dr_marl.blend` is below 1.
+    fn candidates(&self) -> Result<Vec<(String, PathBuf)>, PipelineError> {
+        let trajectory = self.dir("dr-marl").join("trajectory");
+        let mut out: Vec<(String, PathBuf)> = std::fs::read_dir(&trajectory)
+            .map_err(|e| PipelineError::io(&trajectory, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join(policy::checkpoint::LEARNER_FILE).is_file())
+            .filter_map(|p| Some((p.file_name()?.to_str()?.to_owned(), p)))
+            .collect();
+        out.sort();
+        if out.is_empty() {
+            return Err(PipelineError::Report(format!("no checkpoint in {}", trajectory.display())));
+        }
+        if self.config.dr_marl.blend < 1.0 {
+            out.push((format!("blend-{}", self.config.dr_marl.blend), self.blended("dr-marl")?));
+        }
+        Ok(out)
     }
 
     /// Every (controller, group) job; each job's records land in
@@ -673,7 +794,11 @@ impl Pipeline {
         }
         for stage in tuned {
             let checkpoints = self.dir(stage).join("checkpoints");
-            if self.config.dr_marl.blend < 1.0 {
+            if stage == "dr-marl" && self.config.dr_marl.selection.is_some() {
+                let chosen = read_chosen(&self.dir("selection"))?;
+                controllers.push((stage.into(), Some(chosen.policy)));
+                controllers.push(("dr-marl-tuned".into(), Some(checkpoints)));
+            } else if self.config.dr_marl.blend < 1.0 {
                 controllers.push((stage.into(), Some(self.blended(stage)?)));
                 if stage == "dr-marl" {
                     controllers.push(("dr-marl-tuned".into(), Some(checkpoints)));
@@ -805,22 +930,34 @@ impl Pipeline {
     fn evaluate(&self, controllers: &[(String, Option<PathBuf>)], stop: &AtomicBool) -> Result<(), PipelineError> {
         let e = &self.config.evaluation;
         let dir = self.dir("evaluation");
-        std::fs::create_dir_all(&dir).map_err(|err| PipelineError::io(&dir, err))?;
+        let trips = e.trips.then(|| dir.join("trips"));
         let mut jobs = Vec::new();
         for (label, policy) in controllers {
             for &group in &e.groups {
+                let rollouts = e.rollouts_for(label, group);
                 let path = dir.join(format!("{label}-group-{group}.jsonl"));
-                if !path.is_file() {
-                    jobs.push((label.clone(), policy.clone(), group, path));
-                }
+                jobs.push(Job { label: label.clone(), policy: policy.clone(), group, rollouts, path });
             }
         }
-        eprintln!(
-            "[evaluation] {} jobs to run ({} done before), {} at once",
-            jobs.len(),
-            controllers.len() * e.groups.len() - jobs.len(),
-            e.workers
-        );
+        self.run_jobs("evaluation", &dir, jobs, e.seed, trips.as_deref(), stop)
+    }
+
+    /// Runs the `actor evaluate` jobs whose records file is not there yet, `evaluation.workers`
+    /// at once, rollout r of each with seed `seed + r`; `name` prefixes the progress lines.
+    fn run_jobs(
+        &self,
+        name: &str,
+        dir: &Path,
+        jobs: Vec<Job>,
+        seed: u64,
+        trips: Option<&Path>,
+        stop: &AtomicBool,
+    ) -> Result<(), PipelineError> {
+        let e = &self.config.evaluation;
+        std::fs::create_dir_all(dir).map_err(|err| PipelineError::io(dir, err))?;
+        let all = jobs.len();
+        let jobs: Vec<Job> = jobs.into_iter().filter(|j| !j.path.is_file()).collect();
+        eprintln!("[{name}] {} jobs to run ({} done before), {} at once", jobs.len(), all - jobs.len(), e.workers);
         let started = Instant::now();
         let total = jobs.len();
         let queue = std::sync::Mutex::new(jobs.into_iter());
@@ -834,14 +971,14 @@ impl Pipeline {
                             return;
                         }
                         let Some(job) = queue.lock().ok().and_then(|mut q| q.next()) else { return };
-                        match self.evaluate_job(&job.0, job.1.as_deref(), job.2, &job.3, stop) {
+                        match self.evaluate_job(&job, dir, seed, trips, stop) {
                             Ok(()) => {
                                 let n = finished.fetch_add(1, Ordering::Relaxed) + 1;
                                 eprintln!(
-                                    "[evaluation] {:>6.0} s | {n}/{total} | {} group {}",
+                                    "[{name}] {:>6.0} s | {n}/{total} | {} group {}",
                                     started.elapsed().as_secs_f64(),
-                                    job.0,
-                                    job.2
+                                    job.label,
+                                    job.group
                                 );
                             }
                             Err(error) => {
@@ -864,22 +1001,23 @@ impl Pipeline {
         Ok(())
     }
 
+    /// One `actor evaluate` job; its records land in `job.path` once all its rollouts came.
     fn evaluate_job(
         &self,
-        label: &str,
-        policy: Option<&Path>,
-        group: u32,
-        path: &Path,
+        job: &Job,
+        dir: &Path,
+        seed: u64,
+        trips: Option<&Path>,
         stop: &AtomicBool,
     ) -> Result<(), PipelineError> {
         let e = &self.config.evaluation;
+        let Job { label, group, rollouts, path, .. } = job;
         let mut c = self.actor_command();
         c.arg("evaluate");
-        match policy {
+        match &job.policy {
             Some(dir) => c.args(["--controller", "policy", "--label", label]).arg("--policy").arg(dir),
             None => c.args(["--controller", label]),
         };
-        let rollouts = e.rollouts_for(label, group);
         c.args([
             "--group",
             &group.to_string(),
@@ -888,11 +1026,11 @@ impl Pipeline {
             "--seconds",
             &e.seconds.to_string(),
         ]);
-        c.args(["--seed", &e.seed.to_string(), "--series-every", &e.series_every_s.to_string()]);
-        if e.trips {
-            c.arg("--trips").arg(self.dir("evaluation").join("trips"));
+        c.args(["--seed", &seed.to_string(), "--series-every", &e.series_every_s.to_string()]);
+        if let Some(trips) = trips {
+            c.arg("--trips").arg(trips);
         }
-        let logs = self.dir("evaluation").join("logs");
+        let logs = dir.join("logs");
         let name = format!("{label}-group-{group}");
         let mut cluster = Cluster::new(&logs, &self.token)?;
         cluster.spawn(&name, c)?;
@@ -901,7 +1039,7 @@ impl Pipeline {
             if let Ok(record) = serde_json::from_str::<RolloutRecord>(&ev.line) {
                 records.push(record);
             }
-            (records.len() == rollouts as usize).then_some(())
+            (records.len() == *rollouts as usize).then_some(())
         });
         cluster.stop();
         outcome?;
@@ -912,6 +1050,27 @@ impl Pipeline {
         }
         write_atomic(path, text.as_bytes())
     }
+}
+
+/// Copies the checkpoint folder `from` into `archive/<its name>` (through a temporary folder
+/// renamed into place, so that a copy cut short is never taken for a checkpoint).
+fn archive_checkpoint(from: &Path, archive: &Path) -> Result<(), PipelineError> {
+    let Some(name) = from.file_name() else {
+        return Err(PipelineError::Report(format!("checkpoint path {} has no folder name", from.display())));
+    };
+    let to = archive.join(name);
+    let tmp = archive.join(format!(".{}.tmp", name.to_string_lossy()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| PipelineError::io(&tmp, e))?;
+    for entry in std::fs::read_dir(from).map_err(|e| PipelineError::io(from, e))? {
+        let entry = entry.map_err(|e| PipelineError::io(from, e))?;
+        if entry.file_type().map_err(|e| PipelineError::io(&entry.path(), e))?.is_file() {
+            let target = tmp.join(entry.file_name());
+            std::fs::copy(entry.path(), &target).map_err(|e| PipelineError::io(&target, e))?;
+        }
+    }
+    let _ = std::fs::remove_dir_all(&to);
+    std::fs::rename(&tmp, &to).map_err(|e| PipelineError::io(&to, e))
 }
 
 /// Whether `program` is an executable file in a directory of `PATH`.
@@ -925,6 +1084,33 @@ fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<Str
         events::Event::Listening(address) if e.from == name => Some(format!("http://{}", address.addr)),
         _ => None,
     })
+}
+
+/// The selection's choice, `DIR/selection/chosen.json`.
+pub const CHOSEN_FILE: &str = "chosen.json";
+
+/// What `[dr_marl.selection]` chose, and on what.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Chosen {
+    /// The candidate's label (`update-<version>` or `blend-<weight>`).
+    pub label: String,
+    /// Its policy folder.
+    pub policy: PathBuf,
+    pub policy_version: u64,
+    /// Its validation J_worst queue, the group, and J_avg.
+    pub j_worst: f64,
+    pub worst_group: u32,
+    pub j_avg: f64,
+    /// The validation's groups, rollouts per group and first seed.
+    pub groups: Vec<u32>,
+    pub rollouts: u32,
+    pub seed: u64,
+}
+
+pub(crate) fn read_chosen(dir: &Path) -> Result<Chosen, PipelineError> {
+    let path = dir.join(CHOSEN_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| PipelineError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| PipelineError::Record { path, line: 1, message: e.to_string() })
 }
 
 fn read_done(dir: &Path) -> Result<StageDone, PipelineError> {

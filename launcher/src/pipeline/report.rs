@@ -60,6 +60,7 @@ pub fn write(out: &Path, config: &PipelineConfig, stages: &[StageDone]) -> Resul
     }
     state_table(&mut md, &records, &order);
     ranking_section(&mut md, &records, &order);
+    selection_section(&mut md, out)?;
     let estimator = estimator_log(out)?;
     estimator_section(&mut md, &estimator);
     let mut figures = Vec::new();
@@ -329,7 +330,16 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
         100.0 * config.dr_marl.even_share,
         config.dr_marl.anchor_coef
     );
-    if config.dr_marl.blend < 1.0 {
+    if let Some(sel) = &config.dr_marl.selection {
+        let _ = writeln!(
+            md,
+            "DR-MARL as evaluated (`dr_marl.selection`): the candidate with the lowest J_worst queue on the held-in \
+             groups over {} validation rollouts each (seeds from {}), among every checkpoint the fine-tuning wrote \
+             and the blend θ_MARL + {} · (θ_fine-tuned − θ_MARL); the last checkpoint runs as `dr-marl-tuned` \
+             (see the section on the selection). The rule was set before the evaluation, never from group 8.\n",
+            sel.rollouts, sel.seed, config.dr_marl.blend
+        );
+    } else if config.dr_marl.blend < 1.0 {
         let _ = writeln!(
             md,
             "DR-MARL as evaluated (`dr_marl.blend`): the weights θ_MARL + {b} · (θ_fine-tuned − θ_MARL), \
@@ -721,6 +731,48 @@ fn ranking_section(md: &mut String, records: &Records, order: &[String]) {
         let _ = writeln!(md, "\nNot ranked (not evaluated on every group): {}.", partial.join(", "));
     }
     let _ = writeln!(md, "\n{}\n", ranking_sentence(&ranked));
+}
+
+/// With `[dr_marl.selection]`: the candidates' validation figures and the one chosen.
+fn selection_section(md: &mut String, out: &Path) -> Result<(), PipelineError> {
+    let dir = out.join("selection");
+    if !dir.join(super::CHOSEN_FILE).is_file() {
+        return Ok(());
+    }
+    let chosen = super::read_chosen(&dir)?;
+    let records = load_records(&dir.join("validation"))?;
+    let mut order: Vec<String> = records.keys().cloned().collect();
+    order.sort();
+    let (ranked, _) = rank_by_queue(&records, &order);
+    let groups: Vec<String> = chosen.groups.iter().map(u32::to_string).collect();
+    let _ = writeln!(
+        md,
+        "## Selection of the evaluated DR-MARL
+
+         `dr-marl` is the candidate with the lowest J_worst queue (ties: J_avg) on the held-in groups {} over {}          validation rollouts each (seeds {}..{}, none of them an evaluation seed); the candidates are every          checkpoint the fine-tuning wrote and the blend. `dr-marl-tuned` is the last checkpoint. Group 8 plays no part.
+
+         | candidate | version | validation J_worst queue (group) | validation J_avg queue | |
+|---|---:|---:|---:|---|",
+        groups.join(", "),
+        chosen.rollouts,
+        chosen.seed,
+        chosen.seed + u64::from(chosen.rollouts),
+    );
+    for r in &ranked {
+        let version = records[&r.controller]
+            .values()
+            .flatten()
+            .find_map(|x| x.policy_version)
+            .map_or(String::new(), |v| v.to_string());
+        let mark = if r.controller == chosen.label { "chosen" } else { "" };
+        let _ = writeln!(
+            md,
+            "| {} | {version} | {:.2} ({}) | {:.2} | {mark} |",
+            r.controller, r.j_worst, r.worst_group, r.j_avg
+        );
+    }
+    md.push('\n');
+    Ok(())
 }
 
 pub(crate) const PALETTE: [RGBColor; 10] = [

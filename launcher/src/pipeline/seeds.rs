@@ -98,7 +98,7 @@ fn load_seed(out: &Path, seed: u64) -> Result<SeedResult, PipelineError> {
     let order: Vec<String> = super::report::controller_order(&records);
     let (ranked, _) = rank_by_queue(&records, &order);
     let mut stage_wall_s = 0.0;
-    for stage in ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain"] {
+    for stage in ["clone", "baseline", "estimator", "dr-marl", "dr-marl-cotrain", "selection"] {
         if dir.join(stage).join("done.json").is_file() {
             stage_wall_s += super::read_done(&dir.join(stage))?.wall_s;
         }
