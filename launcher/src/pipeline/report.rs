@@ -747,16 +747,15 @@ fn selection_section(md: &mut String, out: &Path) -> Result<(), PipelineError> {
     let groups: Vec<String> = chosen.groups.iter().map(u32::to_string).collect();
     let _ = writeln!(
         md,
-        "## Selection of the evaluated DR-MARL
-
-         `dr-marl` is the candidate with the lowest J_worst queue (ties: J_avg) on the held-in groups {} over {}          validation rollouts each (seeds {}..{}, none of them an evaluation seed); the candidates are every          checkpoint the fine-tuning wrote and the blend. `dr-marl-tuned` is the last checkpoint. Group 8 plays no part.
-
-         | candidate | version | validation J_worst queue (group) | validation J_avg queue | |
-|---|---:|---:|---:|---|",
+        "## Selection of the evaluated DR-MARL\n\n\
+         `dr-marl` is the candidate with the lowest J_worst queue (ties: J_avg) on the held-in groups {} over {} \
+         validation rollouts each (seeds {}–{}, none of them an evaluation seed); the candidates are every \
+         checkpoint the fine-tuning wrote and the blend. `dr-marl-tuned` is the last checkpoint. Group 8 plays no part.\n\n\
+         | candidate | version | validation J_worst queue (group) | validation J_avg queue | |\n|---|---:|---:|---:|---|",
         groups.join(", "),
         chosen.rollouts,
         chosen.seed,
-        chosen.seed + u64::from(chosen.rollouts),
+        chosen.seed + u64::from(chosen.rollouts) - 1,
     );
     for r in &ranked {
         let version = records[&r.controller]

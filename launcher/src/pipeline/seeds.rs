@@ -167,12 +167,13 @@ fn header(md: &mut String, config: &PipelineConfig, results: &[SeedResult], runs
     let seeds: Vec<String> = results.iter().map(|r| r.seed.to_string()).collect();
     let _ = writeln!(
         md,
-        "# The pipeline over {} training seeds\n\n\
+        "# The pipeline over {} training seed{}\n\n\
          One configuration, run once per training seed (`run.seed` = {}; every other field the same, \
          checked), each into `seed-<s>/` with its own `report.md`. The evaluation's seeds are the same \
          in every run (from {}), so within a seed every comparison is paired. J_worst = max over groups \
          of the group's mean queue, J_avg = mean over groups; lower is better.\n",
         results.len(),
+        if results.len() == 1 { "" } else { "s" },
         seeds.join(", "),
         config.evaluation.seed,
     );
