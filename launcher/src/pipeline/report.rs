@@ -1053,10 +1053,11 @@ fn training_figure(path: &Path, out: &Path) -> Result<(), PipelineError> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn record(controller: &str, group: u32, rollout: u32, queue: f64, backlog: u64) -> RolloutRecord {
+    /// A rollout record with queue `queue` and end backlog `backlog`, seed 1 + `rollout`.
+    pub(crate) fn record(controller: &str, group: u32, rollout: u32, queue: f64, backlog: u64) -> RolloutRecord {
         RolloutRecord {
             controller: controller.into(),
             group,

@@ -108,23 +108,12 @@ fn load_seed(out: &Path, seed: u64) -> Result<SeedResult, PipelineError> {
 
 /// The invocations recorded in `DIR/seeds.jsonl` (none when the file is missing).
 fn seed_runs(out: &Path) -> Result<Vec<SeedRun>, PipelineError> {
-    let path = out.join("seeds.jsonl");
-    let text = match std::fs::read_to_string(&path) {
-        Ok(text) => text,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(PipelineError::io(&path, e)),
-    };
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| PipelineError::Record {
-                path: path.clone(),
-                line: i + 1,
-                message: e.to_string(),
-            })
-        })
-        .collect()
+    use crate::benchmark::BenchmarkError;
+    crate::benchmark::read_jsonl(&out.join("seeds.jsonl")).map_err(|e| match e {
+        BenchmarkError::Io { path, source } => PipelineError::Io { path, source },
+        BenchmarkError::Record { path, line, message } => PipelineError::Record { path, line, message },
+        other => PipelineError::Report(other.to_string()),
+    })
 }
 
 /// Appends one finished invocation to `DIR/seeds.jsonl`.
@@ -333,34 +322,7 @@ fn write_csv(path: &Path, results: &[SeedResult], controllers: &[String]) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::evaluation::RolloutRecord;
-
-    fn record(controller: &str, group: u32, rollout: u32, queue: f64) -> RolloutRecord {
-        RolloutRecord {
-            controller: controller.into(),
-            group,
-            rollout,
-            seed: 1000 + u64::from(rollout),
-            seconds: 60,
-            policy_version: None,
-            mean_queue: queue,
-            mean_speed: 5.0,
-            mean_travel_time_s: 60.0,
-            total_waiting_s: 0.0,
-            throughput: 10,
-            inserted: 20,
-            teleports: 0,
-            backlog: 0,
-            mean_backlog: 0.0,
-            collisions: 0,
-            junction_collisions_checked: true,
-            wall_s: 0.1,
-            series_every_s: 10,
-            queue_series: vec![queue],
-            speed_series: vec![5.0],
-            intersection_queue: Vec::new(),
-        }
-    }
+    use crate::pipeline::report::tests::record;
 
     /// A seed folder with its resolved configuration and, per (controller, group), the queues
     /// of rollouts 0, 1, ….
@@ -375,7 +337,7 @@ mod tests {
             let lines: Vec<String> = queues
                 .iter()
                 .enumerate()
-                .map(|(i, &q)| serde_json::to_string(&record(controller, *group, i as u32, q)).unwrap())
+                .map(|(i, &q)| serde_json::to_string(&record(controller, *group, i as u32, q, 0)).unwrap())
                 .collect();
             let file = dir.join("evaluation").join(format!("{controller}-group-{group}.jsonl"));
             std::fs::write(file, lines.join("\n") + "\n").unwrap();
