@@ -97,8 +97,9 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert_eq!((record.group, record.seconds, record.queue_series.len()), (7, 120, 12));
     assert!(record.inserted > 50 && record.mean_speed > 0.5, "{record:?}");
     assert!(record.policy_version.unwrap() >= 3);
-    // The blends name what they were made of, and act with the fine-tuned policy's version.
-    for stage in ["dr-marl", "dr-marl-cotrain"] {
+    // The blends name what they were made of, and act with the fine-tuned policy's version (for
+    // `dr-marl`, chosen among blends, below).
+    for stage in ["dr-marl-cotrain"] {
         let text = std::fs::read_to_string(out.join(stage).join("blend/blend/provenance.json")).unwrap();
         let provenance: serde_json::Value = serde_json::from_str(&text).unwrap();
         assert_eq!(provenance["blend"], 0.5, "{text}");
@@ -109,9 +110,9 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert_eq!(blended.policy_version, provenance["tuned_version"].as_u64(), "{text}");
     }
 
-    // The selection (smoke.toml: `[dr_marl] selection`): every checkpoint the fine-tuning wrote
-    // and the blend ran on the held-in groups 0–7 only, with the validation seeds; the chosen one
-    // is the evaluated `dr-marl`.
+    // The selection (smoke.toml: `[dr_marl] selection`, `candidates = "blends"`): every
+    // checkpoint the fine-tuning wrote, blended toward the baseline, ran on the held-in groups
+    // 0–7 only, with the validation seeds; the chosen one is the evaluated `dr-marl`.
     let chosen: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("selection/chosen.json")).unwrap()).unwrap();
     let validation = out.join("selection/validation");
@@ -126,12 +127,29 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
         assert_eq!(record.seed, 2000, "{name}: validation seeds are not evaluation seeds");
         candidates.insert(candidate.to_owned());
     }
-    assert!(candidates.contains("blend-0.5") && candidates.iter().any(|c| c.starts_with("update-")), "{candidates:?}");
+    let archived: Vec<String> = std::fs::read_dir(out.join("dr-marl/trajectory"))
+        .unwrap()
+        .flatten()
+        .map(|e| format!("{}-blend-0.5", e.file_name().to_string_lossy()))
+        .collect();
+    assert!(!archived.is_empty() && archived.iter().all(|a| candidates.contains(a)), "{archived:?} {candidates:?}");
+    assert_eq!(candidates.len(), archived.len(), "blends only: {candidates:?}");
     let label = chosen["label"].as_str().unwrap();
     assert!(candidates.contains(label), "{chosen}");
+    assert_eq!(chosen["candidates"], "blends", "{chosen}");
     for group in 0..8 {
         assert!(validation.join(format!("{label}-group-{group}.jsonl")).is_file(), "{label} on group {group}");
     }
+    // The chosen blend was made of its archived checkpoint and the baseline, and acts with the
+    // checkpoint's version.
+    let policy = std::path::PathBuf::from(chosen["policy"].as_str().unwrap());
+    let text = std::fs::read_to_string(policy.join("blend/provenance.json")).unwrap();
+    let provenance: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(provenance["blend"], 0.5, "{text}");
+    assert!(provenance["baseline"].as_str().unwrap().contains("baseline/checkpoints"), "{text}");
+    let update = label.strip_suffix("-blend-0.5").unwrap();
+    assert!(provenance["tuned"].as_str().unwrap().ends_with(&format!("dr-marl/trajectory/{update}")), "{text}");
+    assert_eq!(chosen["policy_version"].as_u64(), provenance["tuned_version"].as_u64(), "{text}");
     let evaluated = std::fs::read_to_string(out.join("evaluation/dr-marl-group-0.jsonl")).unwrap();
     let evaluated: RolloutRecord = serde_json::from_str(evaluated.lines().next().unwrap()).unwrap();
     assert_eq!(evaluated.policy_version, chosen["policy_version"].as_u64(), "{chosen}");

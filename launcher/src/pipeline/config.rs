@@ -282,6 +282,37 @@ pub struct Selection {
     pub rollouts: u32,
     /// Validation rollout r uses seed `seed + r` (disjoint from the evaluation's seeds).
     pub seed: u64,
+    /// Which policies compete (default `checkpoints`, session 20's rule).
+    #[serde(default, skip_serializing_if = "Candidates::is_default")]
+    pub candidates: Candidates,
+}
+
+/// `dr_marl.selection.candidates`: what the selection chooses among.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Candidates {
+    /// Every checkpoint the fine-tuning wrote, as it is, and the last one's blend
+    /// (`dr_marl.blend`).
+    #[default]
+    Checkpoints,
+    /// Every checkpoint the fine-tuning wrote, each blended toward the baseline by
+    /// `dr_marl.blend`: the selection looks at held-in traffic only, so every candidate keeps
+    /// the blend, the guard of the traffic no step sees.
+    Blends,
+}
+
+impl Candidates {
+    fn is_default(&self) -> bool {
+        *self == Candidates::default()
+    }
+
+    /// What competes, in the report's words.
+    pub fn described(self) -> &'static str {
+        match self {
+            Candidates::Checkpoints => "every checkpoint the fine-tuning wrote and the last one's blend",
+            Candidates::Blends => "every checkpoint the fine-tuning wrote, each blended toward MARL's weights",
+        }
+    }
 }
 
 /// The group no training or selection step sees (Sioux Falls' demand on the grid).
@@ -464,6 +495,13 @@ impl PipelineConfig {
             if sel.groups.is_empty() || sel.rollouts == 0 {
                 return Err("`dr_marl.selection` needs groups and a positive `rollouts`".to_owned());
             }
+            if sel.candidates == Candidates::Blends && self.dr_marl.blend >= 1.0 {
+                return Err(
+                    "`dr_marl.selection.candidates = \"blends\"` needs `dr_marl.blend` below 1 (at 1 the blends are \
+                     the checkpoints)"
+                        .to_owned(),
+                );
+            }
             if let Some(g) = sel.groups.iter().find(|&&g| g >= HELD_OUT_GROUP) {
                 return Err(format!(
                     "`dr_marl.selection.groups` holds {g}; selection uses the held-in groups 0–{} only",
@@ -622,6 +660,17 @@ mod tests {
         c.dr_marl.selection = Some(toml::from_str(text).unwrap());
         assert_eq!(c.dr_marl.selection.as_ref().unwrap().groups, (0..8).collect::<Vec<u32>>(), "held-in by default");
         c.validate().unwrap();
+        assert_eq!(c.dr_marl.selection.as_ref().unwrap().candidates, Candidates::Checkpoints, "session 20's rule");
+        let blends: Selection = toml::from_str("rollouts = 10\nseed = 5000\ncandidates = \"blends\"\n").unwrap();
+        assert_eq!(blends.candidates, Candidates::Blends);
+        let mut b = c.clone();
+        b.dr_marl.selection = Some(blends);
+        b.validate().unwrap();
+        b.dr_marl.blend = 1.0;
+        let error = b.validate().unwrap_err();
+        assert!(error.contains("`dr_marl.selection.candidates = \"blends\"` needs `dr_marl.blend` below 1"), "{error}");
+        let error = toml::from_str::<Selection>("rollouts = 1\nseed = 5000\ncandidates = \"blend\"\n").unwrap_err();
+        assert!(error.to_string().contains("candidates"), "{error}");
         let sel = c.dr_marl.selection.as_mut().unwrap();
         sel.groups.push(8);
         let error = c.validate().unwrap_err();

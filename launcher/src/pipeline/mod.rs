@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluation::RolloutRecord;
 use cluster::{Cluster, Event};
-use config::BaselineInit;
+use config::{BaselineInit, Candidates};
 pub use config::PipelineConfig;
 use plumbing::events;
 
@@ -732,6 +732,7 @@ impl Pipeline {
             groups: sel.groups.clone(),
             rollouts: sel.rollouts,
             seed: sel.seed,
+            candidates: sel.candidates,
         };
         let text = serde_json::to_string_pretty(&chosen).map_err(|e| PipelineError::Report(e.to_string()))?;
         write_atomic(&self.dir("selection").join(CHOSEN_FILE), text.as_bytes())?;
@@ -746,9 +747,11 @@ impl Pipeline {
         Ok((version, rollouts * self.config.evaluation.seconds))
     }
 
-    /// The selection's candidates: (label, policy folder) for every checkpoint in
-    /// `dr-marl/trajectory/` (labelled `update-<version>`) and the blend (`blend-<weight>`)
-    /// when `dr_marl.blend` is below 1.
+    /// The selection's candidates: (label, policy folder). With `candidates = "checkpoints"`
+    /// every checkpoint in `dr-marl/trajectory/` (labelled `update-<version>`) and the last
+    /// one's blend (`blend-<weight>`) when `dr_marl.blend` is below 1; with `"blends"` every
+    /// checkpoint's blend (`update-<version>-blend-<weight>`, written into
+    /// `dr-marl/blends/update-<version>/`).
     fn candidates(&self) -> Result<Vec<(String, PathBuf)>, PipelineError> {
         let trajectory = self.dir("dr-marl").join("trajectory");
         let mut out: Vec<(String, PathBuf)> = std::fs::read_dir(&trajectory)
@@ -761,8 +764,20 @@ impl Pipeline {
         if out.is_empty() {
             return Err(PipelineError::Report(format!("no checkpoint in {}", trajectory.display())));
         }
-        if self.config.dr_marl.blend < 1.0 {
-            out.push((format!("blend-{}", self.config.dr_marl.blend), self.blended("dr-marl")?));
+        let weight = self.config.dr_marl.blend;
+        let blends = self.config.dr_marl.selection.as_ref().is_some_and(|s| s.candidates == Candidates::Blends);
+        if blends {
+            let root = self.dir("dr-marl").join("blends");
+            return out
+                .into_iter()
+                .map(|(label, checkpoint)| {
+                    let blended = self.blend(&checkpoint, &root.join(&label))?;
+                    Ok((format!("{label}-blend-{weight}"), blended))
+                })
+                .collect();
+        }
+        if weight < 1.0 {
+            out.push((format!("blend-{weight}"), self.blended("dr-marl")?));
         }
         Ok(out)
     }
@@ -814,10 +829,19 @@ impl Pipeline {
     /// `stage`'s last checkpoint and the baseline's, written once as a policy checkpoint into
     /// `DIR/<stage>/blend/` (with a `provenance.json`); its folder.
     fn blended(&self, stage: &str) -> Result<PathBuf, PipelineError> {
+        let tuned_root = self.dir(stage).join("checkpoints");
+        let tuned_dir = policy::checkpoint::resolve(&tuned_root)
+            .map_err(|e| PipelineError::Policy { path: tuned_root.clone(), message: e.to_string() })?;
+        self.blend(&tuned_dir, &self.dir(stage).join("blend"))
+    }
+
+    /// The blend `θ_baseline + dr_marl.blend · (θ_tuned − θ_baseline)` of the checkpoint folder
+    /// `tuned_dir` and the baseline's last checkpoint, written once as a policy checkpoint into
+    /// `root` (with a `provenance.json`); `root`.
+    fn blend(&self, tuned_dir: &Path, root: &Path) -> Result<PathBuf, PipelineError> {
         use policy::checkpoint::{CONFIG_FILE, LATEST, load_policy, read_string, resolve, save_policy};
-        let root = self.dir(stage).join("blend");
         if root.join(LATEST).is_file() {
-            return Ok(root);
+            return Ok(root.to_path_buf());
         }
         let weight = self.config.dr_marl.blend;
         let failed = |path: &Path| {
@@ -825,18 +849,16 @@ impl Pipeline {
             move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
         };
         let base_root = self.dir("baseline").join("checkpoints");
-        let tuned_root = self.dir(stage).join("checkpoints");
         let base_dir = resolve(&base_root).map_err(|e| failed(&base_root)(e.into()))?;
-        let tuned_dir = resolve(&tuned_root).map_err(|e| failed(&tuned_root)(e.into()))?;
         let base = load_policy(&base_dir).map_err(failed(&base_dir))?;
-        let tuned = load_policy(&tuned_dir).map_err(failed(&tuned_dir))?;
+        let tuned = load_policy(tuned_dir).map_err(failed(tuned_dir))?;
         if base.config() != tuned.config() {
             let message = format!("its model config differs from the baseline's ({})", base_dir.display());
-            return Err(PipelineError::Policy { path: tuned_dir, message });
+            return Err(PipelineError::Policy { path: tuned_dir.to_path_buf(), message });
         }
-        let model = policy::model::blend(base.model(), tuned.model(), weight as f32).map_err(failed(&tuned_dir))?;
+        let model = policy::model::blend(base.model(), tuned.model(), weight as f32).map_err(failed(tuned_dir))?;
         let blended = policy::inference::Policy::new(model, tuned.config().clone(), tuned.version());
-        let config_toml = read_string(&tuned_dir.join(CONFIG_FILE)).map_err(|e| failed(&tuned_dir)(e.into()))?;
+        let config_toml = read_string(&tuned_dir.join(CONFIG_FILE)).map_err(|e| failed(tuned_dir)(e.into()))?;
         let notes = serde_json::json!({
             "blend": weight,
             "formula": "baseline + blend * (tuned - baseline), parameter by parameter",
@@ -845,15 +867,16 @@ impl Pipeline {
             "tuned": tuned_dir,
             "tuned_version": tuned.version(),
         });
-        save_policy(&root, "blend", &blended, &config_toml, &notes).map_err(failed(&root))?;
+        save_policy(root, "blend", &blended, &config_toml, &notes).map_err(failed(root))?;
         eprintln!(
-            "[evaluation] {stage}: blended {weight} of {} (version {}) into {} (version {})",
+            "[pipeline] blended {weight} of {} (version {}) into {} (version {}): {}",
             tuned_dir.display(),
             tuned.version(),
             base_dir.display(),
-            base.version()
+            base.version(),
+            root.display()
         );
-        Ok(root)
+        Ok(root.to_path_buf())
     }
 
     /// sumo-gui screenshots (`actor watch --screenshot`) of the worst group under each of
@@ -1105,6 +1128,9 @@ pub struct Chosen {
     pub groups: Vec<u32>,
     pub rollouts: u32,
     pub seed: u64,
+    /// What competed (absent in session 20's files: `checkpoints`).
+    #[serde(default)]
+    pub candidates: Candidates,
 }
 
 pub(crate) fn read_chosen(dir: &Path) -> Result<Chosen, PipelineError> {

@@ -334,10 +334,13 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
         let _ = writeln!(
             md,
             "DR-MARL as evaluated (`dr_marl.selection`): the candidate with the lowest J_worst queue on the held-in \
-             groups over {} validation rollouts each (seeds from {}), among every checkpoint the fine-tuning wrote \
-             and the blend θ_MARL + {} · (θ_fine-tuned − θ_MARL); the last checkpoint runs as `dr-marl-tuned` \
-             (see the section on the selection). The rule was set before the evaluation, never from group 8.\n",
-            sel.rollouts, sel.seed, config.dr_marl.blend
+             groups over {} validation rollouts each (seeds from {}), among {} (the blend: θ_MARL + {} · \
+             (θ_fine-tuned − θ_MARL)); the last checkpoint runs as `dr-marl-tuned` (see the section on the \
+             selection). The rule was set before the evaluation, never from group 8.\n",
+            sel.rollouts,
+            sel.seed,
+            sel.candidates.described(),
+            config.dr_marl.blend
         );
     } else if config.dr_marl.blend < 1.0 {
         let _ = writeln!(
@@ -749,13 +752,14 @@ fn selection_section(md: &mut String, out: &Path) -> Result<(), PipelineError> {
         md,
         "## Selection of the evaluated DR-MARL\n\n\
          `dr-marl` is the candidate with the lowest J_worst queue (ties: J_avg) on the held-in groups {} over {} \
-         validation rollouts each (seeds {}–{}, none of them an evaluation seed); the candidates are every \
-         checkpoint the fine-tuning wrote and the blend. `dr-marl-tuned` is the last checkpoint. Group 8 plays no part.\n\n\
+         validation rollouts each (seeds {}–{}, none of them an evaluation seed); the candidates are {}. \
+         `dr-marl-tuned` is the last checkpoint. Group 8 plays no part.\n\n\
          | candidate | version | validation J_worst queue (group) | validation J_avg queue | |\n|---|---:|---:|---:|---|",
         groups.join(", "),
         chosen.rollouts,
         chosen.seed,
         chosen.seed + u64::from(chosen.rollouts) - 1,
+        chosen.candidates.described(),
     );
     for r in &ranked {
         let version = records[&r.controller]
