@@ -36,8 +36,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluation::RolloutRecord;
 use cluster::{Cluster, Event};
-use config::{BaselineInit, Candidates};
 pub use config::PipelineConfig;
+use config::{BaselineInit, Candidates};
 use plumbing::events;
 
 /// Options of `launcher pipeline`.
