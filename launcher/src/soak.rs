@@ -29,6 +29,13 @@
 //!   deviations, over the updates of every twin in that bin (so the spread holds both the
 //!   scatter along one run and the drift between runs).
 //!
+//!
+//! `--kills` picks which of these kills are made (`all`, `learner`, `actors`, `scheduler`,
+//! `none`), at the same times, so that each kind of fault is measured on its own; the checks of
+//! the kinds not made are left out. With `none` the "disturbed" run is one more undisturbed run,
+//! and every run is also judged against all the others: the curve check's false alarms, counted
+//! (`false alarms` line, `false_alarms` in `soak.json`).
+//!
 //! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -51,6 +58,36 @@ pub enum Twin {
     Parallel,
     /// After the disturbed run, one after the other.
     After,
+}
+
+/// Which processes the disturbed run's kills hit (the others run undisturbed). The times are
+/// the same in every mode, so that the kinds of fault can be compared one at a time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Kills {
+    /// Every kind: the actors' train workers, one SUMO, the scheduler and the learner.
+    All,
+    /// The learner only, at 50 % of the time.
+    Learner,
+    /// The actors' train workers and one SUMO only.
+    Actors,
+    /// The scheduler only, at 30 % of the time.
+    Scheduler,
+    /// None: the "disturbed" run is one more undisturbed run, judged as a disturbed one would
+    /// be. Every run is then also judged against all the others (the false alarms of the curve
+    /// check, measured).
+    None,
+}
+
+impl Kills {
+    fn hits(self, target: Target) -> bool {
+        match self {
+            Kills::All => true,
+            Kills::Learner => target == Target::Learner,
+            Kills::Actors => matches!(target, Target::Actor(_) | Target::Sumo(_)),
+            Kills::Scheduler => target == Target::Scheduler,
+            Kills::None => false,
+        }
+    }
 }
 
 /// Options of `soak`.
@@ -84,6 +121,9 @@ pub struct SoakArgs {
     /// When the undisturbed twins run.
     #[arg(long, value_enum, default_value_t = Twin::Parallel)]
     pub twin: Twin,
+    /// Which processes the kills hit.
+    #[arg(long, value_enum, default_value_t = Kills::All)]
+    pub kills: Kills,
     /// Undisturbed twins (same command and seeds, no kills); their updates together give the
     /// curve's spread.
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=8))]
@@ -301,6 +341,7 @@ fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
         }
         plan.push((t, Target::Actor(victim)));
     }
+    plan.retain(|&(_, target)| args.kills.hits(target));
     plan.sort_by(|a, b| a.0.total_cmp(&b.0));
     plan
 }
@@ -441,16 +482,21 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         "soak": "summary",
         "passed": all,
         "minutes": args.minutes,
+        "kills_mode": format!("{:?}", args.kills).to_lowercase(),
         "kills": kills.iter().map(|k| json!({"t_s": round1(k.t), "target": k.target.label(), "pid": k.pid, "run_id": k.run_id})).collect::<Vec<_>>(),
         "checks": verdict.checks.iter().map(|c| json!({"check": c.name, "passed": c.passed, "detail": c.detail})).collect::<Vec<_>>(),
         "chaos": verdict.chaos_summary,
         "twins": verdict.twin_summaries,
+        "false_alarms": verdict.false_alarms,
         "figure": args.out.join("soak.png"),
     });
     for check in &verdict.checks {
         println!("{}", json!({"soak": "check", "check": check.name, "passed": check.passed, "detail": check.detail}));
     }
     println!("{}", json!({"soak": "runs", "chaos": verdict.chaos_summary, "twins": verdict.twin_summaries}));
+    if let Some(false_alarms) = &verdict.false_alarms {
+        println!("{}", json!({"soak": "false alarms", "detail": false_alarms}));
+    }
     std::fs::write(args.out.join("soak.json"), serde_json::to_string_pretty(&summary)?)?;
     Ok(all)
 }
@@ -471,6 +517,8 @@ struct Verdict {
     bins: Vec<Bin>,
     chaos_summary: Value,
     twin_summaries: Vec<Value>,
+    /// With `--kills none`: every undisturbed run judged against the others ([`false_alarms`]).
+    false_alarms: Option<Value>,
 }
 
 /// A point of a learning curve: (trained env steps so far, mean episode reward per step, wall
@@ -515,11 +563,18 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
     let count = |f: fn(&Target) -> bool| kills.iter().filter(|k| f(&k.target)).count();
     let (actor_kills, sumo_kills) = (count(|t| matches!(t, Target::Actor(_))), count(|t| matches!(t, Target::Sumo(_))));
     let (scheduler_kills, learner_kills) = (count(|t| *t == Target::Scheduler), count(|t| *t == Target::Learner));
-    let wanted_actor_kills = ((args.minutes * 60.0 - 60.0) / args.actor_kill_every_s * 0.7).floor() as usize;
+    let hits = |target| usize::from(args.kills.hits(target));
+    let wanted_actor_kills = hits(Target::Actor(0))
+        * ((args.minutes * 60.0 - 60.0) / args.actor_kill_every_s * 0.7).floor().max(1.0) as usize;
+    let actors_as_planned = if wanted_actor_kills == 0 { actor_kills == 0 } else { actor_kills >= wanted_actor_kills };
     checks.push(Check {
         name: "kills made",
-        passed: actor_kills >= wanted_actor_kills.max(1) && sumo_kills == 1 && scheduler_kills == 1 && learner_kills == 1,
-        detail: json!({"actor": actor_kills, "sumo": sumo_kills, "scheduler": scheduler_kills, "learner": learner_kills, "actor_kills_wanted_at_least": wanted_actor_kills.max(1)}),
+        passed: actors_as_planned
+            && sumo_kills == hits(Target::Sumo(0))
+            && scheduler_kills == hits(Target::Scheduler)
+            && learner_kills == hits(Target::Learner),
+        detail: json!({"kills": format!("{:?}", args.kills).to_lowercase(), "actor": actor_kills, "sumo": sumo_kills,
+            "scheduler": scheduler_kills, "learner": learner_kills, "actor_kills_wanted_at_least": wanted_actor_kills}),
     });
 
     // Complete episodes only.
@@ -564,7 +619,7 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
             "not_finished_by_their_actor": unfinished, "short": short, "updates_without_batch_list": unlisted}),
     });
 
-    // Versions continue across the learner's restart.
+    // Versions continue across the learner's restart (when the learner is one of the targets).
     let learner_kill = kills.iter().find(|k| k.target == Target::Learner);
     let versions = match learner_kill {
         Some(kill) => {
@@ -604,7 +659,9 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
             Check { name: "versions continue", passed: false, detail: json!({"why": "the learner was never killed"}) }
         }
     };
-    checks.push(versions);
+    if args.kills.hits(Target::Learner) {
+        checks.push(versions);
+    }
 
     // Every victim rejoined.
     let mut rejoins = Vec::new();
@@ -681,18 +738,53 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
             json!({"target": kill.target.label(), "t_s": round1(kill.t), "rejoined": rejoined, "detail": detail}),
         );
     }
-    checks.push(Check {
-        name: "every victim rejoined",
-        passed: all_rejoined && !kills.is_empty(),
-        detail: json!(rejoins),
-    });
+    if args.kills != Kills::None {
+        checks.push(Check {
+            name: "every victim rejoined",
+            passed: all_rejoined && !kills.is_empty(),
+            detail: json!(rejoins),
+        });
+    }
 
     // The learning curve against the twins' spread.
     let c = curve(&updates);
     let w: Vec<_> = twins.iter().map(|twin| curve(&twin.logs.updates())).collect();
     let (bins, check) = curve_check(&c, &w);
     checks.push(check);
-    Verdict { checks, bins, chaos_summary: run_summary(chaos), twin_summaries: twins.iter().map(run_summary).collect() }
+    let false_alarms = (args.kills == Kills::None).then(|| {
+        let mut all = vec![c.clone()];
+        all.extend(w.iter().cloned());
+        let names: Vec<&str> =
+            std::iter::once(chaos.name.as_str()).chain(twins.iter().map(|t| t.name.as_str())).collect();
+        false_alarms(&all, &names)
+    });
+    Verdict {
+        checks,
+        bins,
+        chaos_summary: run_summary(chaos),
+        twin_summaries: twins.iter().map(run_summary).collect(),
+        false_alarms,
+    }
+}
+
+/// With no kills every run is undisturbed: each one's curve judged against all the others', as
+/// the disturbed run's is against the twins'. Every bin outside is a false alarm of the curve
+/// check with as many twins as there are other runs.
+fn false_alarms(curves: &[Vec<Point>], names: &[&str]) -> Value {
+    let trials: Vec<Value> = (0..curves.len())
+        .map(|i| {
+            let others: Vec<Vec<Point>> =
+                curves.iter().enumerate().filter(|&(k, _)| k != i).map(|(_, c)| c.clone()).collect();
+            let (bins, check) = curve_check(&curves[i], &others);
+            json!({"judged": names[i], "against": others.len(), "passed": check.passed, "bins_compared": bins.len(),
+                "outside": check.detail["outside"]})
+        })
+        .collect();
+    let failed = trials.iter().filter(|t| t["passed"] == false).count();
+    let (bins, outside) = trials.iter().fold((0, 0), |(b, o), t| {
+        (b + t["bins_compared"].as_u64().unwrap_or(0), o + t["outside"].as_array().map_or(0, Vec::len) as u64)
+    });
+    json!({"trials": trials.len(), "failed": failed, "bins_compared": bins, "bins_outside": outside, "each": trials})
 }
 
 /// The curve check: the disturbed curve `c` against the twins' curves `w` (points as
@@ -852,6 +944,40 @@ mod tests {
             !plan.iter().any(|&(t, s)| s == Target::Actor(2) && t > 840.0 && t < 930.0),
             "the actor whose SUMO was killed is left alone long enough to show it restarted SUMO"
         );
+    }
+
+    #[test]
+    fn each_kind_of_kill_keeps_its_times_and_the_others_are_left_out() {
+        let with = |kills: &str| plan(&SoakArgs::parse_from(["soak", "--minutes", "20", "--kills", kills]), 1200.0);
+        let all = with("all");
+        assert_eq!(with("learner"), vec![(600.0, Target::Learner)]);
+        assert_eq!(with("scheduler"), vec![(360.0, Target::Scheduler)]);
+        assert!(with("none").is_empty());
+        let actors = with("actors");
+        let expected: Vec<(f64, Target)> =
+            all.iter().copied().filter(|(_, t)| matches!(t, Target::Actor(_) | Target::Sumo(_))).collect();
+        assert_eq!(actors, expected, "the actor kills of `all`, at the same times");
+        assert!(actors.len() >= 15 && actors.iter().any(|(_, t)| matches!(t, Target::Sumo(_))), "{actors:?}");
+        let error = SoakArgs::try_parse_from(["soak", "--kills", "some"]).unwrap_err().to_string();
+        assert!(error.contains("--kills"), "{error}");
+    }
+
+    #[test]
+    fn with_no_kills_every_run_is_judged_against_all_the_others() {
+        let line = |level: f64| -> Vec<Point> {
+            (1..=16).map(|i| (2400.0 * i as f64, level + if i % 2 == 0 { 0.05 } else { -0.05 }, i as f64)).collect()
+        };
+        // Three runs close together and one far above: the far one is a false alarm (its bins lie
+        // outside the other three's band), and the other three are not.
+        let curves = [line(-1.0), line(-1.05), line(-0.95), line(2.0)];
+        let result = false_alarms(&curves, &["chaos", "twin-1", "twin-2", "twin-3"]);
+        assert_eq!(result["trials"], 4, "{result}");
+        assert_eq!(result["each"][3]["judged"], "twin-3");
+        assert_eq!(result["each"][3]["against"], 3);
+        assert_eq!(result["each"][3]["passed"], false, "{result}");
+        assert_eq!(result["failed"], 1, "the far run's band (with it among the others) holds the close ones: {result}");
+        assert_eq!(result["bins_outside"], 4, "{result}");
+        assert_eq!(result["bins_compared"], 16, "4 bins in each of 4 trials: {result}");
     }
 
     #[test]
