@@ -99,16 +99,15 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     assert!(record.policy_version.unwrap() >= 3);
     // The blends name what they were made of, and act with the fine-tuned policy's version (for
     // `dr-marl`, chosen among blends, below).
-    for stage in ["dr-marl-cotrain"] {
-        let text = std::fs::read_to_string(out.join(stage).join("blend/blend/provenance.json")).unwrap();
-        let provenance: serde_json::Value = serde_json::from_str(&text).unwrap();
-        assert_eq!(provenance["blend"], 0.5, "{text}");
-        assert!(provenance["baseline"].as_str().unwrap().contains("baseline/checkpoints"), "{text}");
-        assert!(provenance["tuned"].as_str().unwrap().contains(&format!("{stage}/checkpoints")), "{text}");
-        let blended = std::fs::read_to_string(out.join(format!("evaluation/{stage}-group-7.jsonl"))).unwrap();
-        let blended: RolloutRecord = serde_json::from_str(blended.lines().next().unwrap()).unwrap();
-        assert_eq!(blended.policy_version, provenance["tuned_version"].as_u64(), "{text}");
-    }
+    let stage = "dr-marl-cotrain";
+    let text = std::fs::read_to_string(out.join(stage).join("blend/blend/provenance.json")).unwrap();
+    let provenance: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(provenance["blend"], 0.5, "{text}");
+    assert!(provenance["baseline"].as_str().unwrap().contains("baseline/checkpoints"), "{text}");
+    assert!(provenance["tuned"].as_str().unwrap().contains(&format!("{stage}/checkpoints")), "{text}");
+    let blended = std::fs::read_to_string(out.join(format!("evaluation/{stage}-group-7.jsonl"))).unwrap();
+    let blended: RolloutRecord = serde_json::from_str(blended.lines().next().unwrap()).unwrap();
+    assert_eq!(blended.policy_version, provenance["tuned_version"].as_u64(), "{text}");
 
     // The selection (smoke.toml: `[dr_marl] selection`, `candidates = "blends"`): every
     // checkpoint the fine-tuning wrote, blended toward the baseline, ran on the held-in groups
