@@ -2,7 +2,7 @@
 # docs/seeds-blends/derive.sh VARIANT [SEEDS]: evaluates trained stages again under another rule
 # or measurement, into VARIANT/seed-<s>, so that the variants are compared on the same trained
 # policies (baseline, clone, estimator and DR-MARL fine-tuning copied, never retrained):
-#   before     from after/: configs/quick.toml without [dr_marl.selection], so `dr-marl` is the
+#   before     from after/: after's config without [dr_marl.selection], so `dr-marl` is the
 #              0.5 blend of the last checkpoint (the rule up to 5faf314);
 #   v1         from after/: session 20's candidates (every checkpoint as it is, and the last
 #              one's blend);
@@ -24,10 +24,13 @@ case $variant in
     *) echo "derive.sh: unknown variant $variant (before, v1, after-35, before-35)" >&2; exit 2 ;;
 esac
 config=$here/$variant.toml
-python3 - "$root/configs/quick.toml" "$variant" "$config" <<'PY'
-import re, sys
+# after/ ran configs/quick.toml as of commit 41af8f5 (with [dr_marl.selection], candidates = "blends").
+git -C "$root" show 41af8f5:configs/quick.toml > "$config.src"
+python3 - "$config.src" "$variant" "$config" <<'PY'
+import os, re, sys
 src, variant, out = sys.argv[1:]
 text = open(src).read()
+os.remove(src)
 def edit(text, pattern, replacement, what):
     text, n = re.subn(pattern, replacement, text)
     if n != 1:
@@ -39,7 +42,7 @@ if variant == "v1":
     text = edit(text, r'\ncandidates = "blends"\n', "\n", "candidates")
 if variant.endswith("-35"):
     text = edit(text, r"\nrollouts_of_group = \{ 1 = 35 \}\n", "\nrollouts_of_group = { 1 = 35, 6 = 35 }\n", "rollouts_of_group")
-open(out, "w").write(f"# derive.sh {variant}: configs/quick.toml, edited\n" + text)
+open(out, "w").write(f"# derive.sh {variant}: configs/quick.toml of 41af8f5, edited\n" + text)
 PY
 for s in ${seeds//,/ }; do
     from=$here/$source/seed-$s
