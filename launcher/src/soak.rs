@@ -79,6 +79,11 @@ pub enum Kills {
 }
 
 impl Kills {
+    /// The mode as `--kills` spells it.
+    fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).map(|v| v.get_name().to_owned()).unwrap_or_default()
+    }
+
     fn hits(self, target: Target) -> bool {
         match self {
             Kills::All => true,
@@ -482,7 +487,7 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         "soak": "summary",
         "passed": all,
         "minutes": args.minutes,
-        "kills_mode": format!("{:?}", args.kills).to_lowercase(),
+        "kills_mode": args.kills.name(),
         "kills": kills.iter().map(|k| json!({"t_s": round1(k.t), "target": k.target.label(), "pid": k.pid, "run_id": k.run_id})).collect::<Vec<_>>(),
         "checks": verdict.checks.iter().map(|c| json!({"check": c.name, "passed": c.passed, "detail": c.detail})).collect::<Vec<_>>(),
         "chaos": verdict.chaos_summary,
@@ -573,7 +578,7 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
             && sumo_kills == hits(Target::Sumo(0))
             && scheduler_kills == hits(Target::Scheduler)
             && learner_kills == hits(Target::Learner),
-        detail: json!({"kills": format!("{:?}", args.kills).to_lowercase(), "actor": actor_kills, "sumo": sumo_kills,
+        detail: json!({"kills": args.kills.name(), "actor": actor_kills, "sumo": sumo_kills,
             "scheduler": scheduler_kills, "learner": learner_kills, "actor_kills_wanted_at_least": wanted_actor_kills}),
     });
 

@@ -697,7 +697,7 @@ impl Pipeline {
     /// `dr-marl`. Returns (the chosen policy's version, simulated seconds of the validation).
     fn selection(&self, stop: &AtomicBool) -> Result<(u64, u64), PipelineError> {
         let Some(sel) = &self.config.dr_marl.selection else { return Ok((0, 0)) };
-        let candidates = self.candidates()?;
+        let candidates = self.candidates(sel.candidates)?;
         let dir = self.dir("selection").join("validation");
         let mut jobs = Vec::new();
         for (label, policy) in &candidates {
@@ -752,7 +752,7 @@ impl Pipeline {
     /// one's blend (`blend-<weight>`) when `dr_marl.blend` is below 1; with `"blends"` every
     /// checkpoint's blend (`update-<version>-blend-<weight>`, written into
     /// `dr-marl/blends/update-<version>/`).
-    fn candidates(&self) -> Result<Vec<(String, PathBuf)>, PipelineError> {
+    fn candidates(&self, kind: Candidates) -> Result<Vec<(String, PathBuf)>, PipelineError> {
         let trajectory = self.dir("dr-marl").join("trajectory");
         let mut out: Vec<(String, PathBuf)> = std::fs::read_dir(&trajectory)
             .map_err(|e| PipelineError::io(&trajectory, e))?
@@ -765,8 +765,7 @@ impl Pipeline {
             return Err(PipelineError::Report(format!("no checkpoint in {}", trajectory.display())));
         }
         let weight = self.config.dr_marl.blend;
-        let blends = self.config.dr_marl.selection.as_ref().is_some_and(|s| s.candidates == Candidates::Blends);
-        if blends {
+        if kind == Candidates::Blends {
             let root = self.dir("dr-marl").join("blends");
             return out
                 .into_iter()
