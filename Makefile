@@ -42,9 +42,9 @@ test: sumo resco deploy-tools xvfb
 
 ## soak: the chaos soak (SOAK_MINUTES, default 20, plus a few minutes to stop and judge):
 ## trains through the launcher while kill -9 hits an actor about every 60 s, one SUMO, the
-## scheduler and the learner (restarted with --resume-latest), beside 2 undisturbed twin runs at
-## the same time (their updates together give the curve's spread); prints its checks as JSON
-## lines and draws target/soak/soak.png.
+## scheduler and the learner (restarted with --resume-latest), beside 3 undisturbed twin runs at
+## the same time; prints its checks as JSON lines (the curve's: learning kept across the
+## learner's restart, and at least half the smallest twin's gain) and draws target/soak/soak.png.
 SOAK_MINUTES ?= 20
 soak: sumo build
 	./target/release/soak --minutes $(SOAK_MINUTES) --out target/soak

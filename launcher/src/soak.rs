@@ -9,10 +9,9 @@
 //!
 //! A twin is the same launcher command without kills, on other ports, at the same time
 //! (`--twin parallel`, all runs share the cores) or after it (`--twin after`, one after the
-//! other). There are `--twins` of them (2 by default): asynchronous actors make two undisturbed
-//! runs with the same seeds drift apart (in session 12 two single twins of the same command
-//! were at −0.6 and −1.9 team reward per step after about 40 000 trained env steps), so the
-//! spread of one twin's own updates understates what an undisturbed run can do.
+//! other). There are `--twins` of them (3 by default). Asynchronous actors make undisturbed runs
+//! of the same seeds end far apart: in docs/soak-31, ten of them ended from +0.05 to +0.91 team
+//! reward per step, after gains of about 2 from their first level.
 //!
 //! Checks, from the children's logs (`DIR/{chaos,twin-1,…}/logs/NAME.jsonl`):
 //! - **complete episodes only**: every episode of every batch (the update lines' `batch`) was
@@ -23,18 +22,26 @@
 //! - **rejoined**: after every kill aimed at an actor (its worker or its SUMO) a batch trains an
 //!   episode that actor finished after the kill; after the scheduler's kill it listens again and
 //!   finishes another estimator iteration;
-//! - **the curve**: in every bin of trained env steps all runs reach (3 to 8 bins, about 4 of
-//!   each twin's updates; at least half of them must hold 2 twin updates and 1 disturbed one),
-//!   the disturbed run's mean episode reward per step lies within the twins' mean ± 2 standard
-//!   deviations, over the updates of every twin in that bin (so the spread holds both the
-//!   scatter along one run and the drift between runs).
+//! - **learning kept across the learner's restart** ([`restart_check`]): the 8 updates after the
+//!   restart lose at most half of what the run had gained, from its first 8 updates to the 8
+//!   before the kill (fresh weights lose all of it);
+//! - **learned as much as the twins** ([`learning_check`]): over the env steps every run reaches,
+//!   the run's gain (mean reward per step over the last quarter minus over the first eighth) is at
+//!   least half the gain of the twin that gained least.
 //!
+//! The two curve checks tolerate what undisturbed runs do and no more: on the ten undisturbed
+//! runs of docs/soak-31, each judged against every three of the other nine (840 trials) and
+//! across a restart that did not happen, neither fails (the unit tests replay them). They see a
+//! restart that loses the policy and a run that stops learning or collapses; they cannot see a
+//! cost smaller than the spread between undisturbed runs (a run ending at +0.2 where its twins
+//! end at +0.8 passes, as undisturbed runs do that).
 //!
 //! `--kills` picks which of these kills are made (`all`, `learner`, `actors`, `scheduler`,
 //! `none`), at the same times, so that each kind of fault is measured on its own; the checks of
 //! the kinds not made are left out. With `none` the "disturbed" run is one more undisturbed run,
-//! and every run is also judged against all the others: the curve check's false alarms, counted
-//! (`false alarms` line, `false_alarms` in `soak.json`).
+//! and every run is also judged by both curve checks against all the others, and across a
+//! restart at the learner's time that did not happen: the checks' false alarms, counted (`false
+//! alarms` line, `false_alarms` in `soak.json`).
 //!
 //! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
 
@@ -129,9 +136,9 @@ pub struct SoakArgs {
     /// Which processes the kills hit.
     #[arg(long, value_enum, default_value_t = Kills::All)]
     pub kills: Kills,
-    /// Undisturbed twins (same command and seeds, no kills); their updates together give the
-    /// curve's spread.
-    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=8))]
+    /// Undisturbed twins (same command and seeds, no kills): the learning check compares the
+    /// run's gain with the smallest of theirs.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u16).range(1..=8))]
     pub twins: u16,
     /// The actor configuration (the soak runs it on the TraCI backend, so that every actor has a
     /// SUMO process to kill).
@@ -322,7 +329,7 @@ fn plan(args: &SoakArgs, seconds: f64) -> Vec<(f64, Target)> {
     let sumo_actor = args.actors.saturating_sub(1);
     let services = [
         (0.3 * seconds, Target::Scheduler),
-        (0.5 * seconds, Target::Learner),
+        (learner_at(seconds), Target::Learner),
         (0.7 * seconds, Target::Sumo(sumo_actor)),
     ];
     let sumo_at = services[2].0;
@@ -518,8 +525,6 @@ struct Check {
 
 struct Verdict {
     checks: Vec<Check>,
-    /// Per-bin (x0, x1, twins' mean, twins' sd, chaos mean).
-    bins: Vec<Bin>,
     chaos_summary: Value,
     twin_summaries: Vec<Value>,
     /// With `--kills none`: every undisturbed run judged against the others ([`false_alarms`]).
@@ -529,9 +534,6 @@ struct Verdict {
 /// A point of a learning curve: (trained env steps so far, mean episode reward per step, wall
 /// time of the update, s).
 type Point = (f64, f64, f64);
-
-/// A bin of the curve check: (first env step, last env step, twins' mean, twins' sd, chaos mean).
-type Bin = (f64, f64, f64, f64, f64);
 
 /// (trained env steps so far, mean episode reward per step) after each update.
 fn curve(updates: &[(f64, UpdateEvent)]) -> Vec<Point> {
@@ -751,81 +753,136 @@ fn judge(args: &SoakArgs, chaos: &Run, twins: &[Run], kills: &[Kill]) -> Verdict
         });
     }
 
-    // The learning curve against the twins' spread.
+    // The learning curve: kept across the learner's restart, and as much learned as the twins.
     let c = curve(&updates);
     let w: Vec<_> = twins.iter().map(|twin| curve(&twin.logs.updates())).collect();
-    let (bins, check) = curve_check(&c, &w);
-    checks.push(check);
+    if let Some(kill) = learner_kill {
+        checks.push(restart_check(&c, kill.t));
+    }
+    checks.push(learning_check(&c, &w));
     let false_alarms = (args.kills == Kills::None).then(|| {
         let mut all = vec![c.clone()];
         all.extend(w.iter().cloned());
         let names: Vec<&str> =
             std::iter::once(chaos.name.as_str()).chain(twins.iter().map(|t| t.name.as_str())).collect();
-        false_alarms(&all, &names)
+        false_alarms(&all, &names, learner_at(args.minutes * 60.0))
     });
     Verdict {
         checks,
-        bins,
         chaos_summary: run_summary(chaos),
         twin_summaries: twins.iter().map(run_summary).collect(),
         false_alarms,
     }
 }
 
-/// With no kills every run is undisturbed: each one's curve judged against all the others', as
-/// the disturbed run's is against the twins'. Every bin outside is a false alarm of the curve
-/// check with as many twins as there are other runs.
-fn false_alarms(curves: &[Vec<Point>], names: &[&str]) -> Value {
+/// With no kills every run is undisturbed: each one judged by both curve checks, as the disturbed
+/// run would be, against all the other runs as its twins, and across a learner restart that did
+/// not happen, at `restart_at` on its own clock. Every failure is a false alarm.
+fn false_alarms(curves: &[Vec<Point>], names: &[&str], restart_at: f64) -> Value {
     let trials: Vec<Value> = (0..curves.len())
         .map(|i| {
             let others: Vec<Vec<Point>> =
                 curves.iter().enumerate().filter(|&(k, _)| k != i).map(|(_, c)| c.clone()).collect();
-            let (bins, check) = curve_check(&curves[i], &others);
-            json!({"judged": names[i], "against": others.len(), "passed": check.passed, "bins_compared": bins.len(),
-                "outside": check.detail["outside"]})
+            let (restart, learning) = (restart_check(&curves[i], restart_at), learning_check(&curves[i], &others));
+            json!({"judged": names[i], "against": others.len(),
+                "restart_passed": restart.passed, "restart_margin": restart.detail["margin"],
+                "learning_passed": learning.passed, "learning_margin": learning.detail["margin"]})
         })
         .collect();
-    let failed = trials.iter().filter(|t| t["passed"] == false).count();
-    let (bins, outside) = trials.iter().fold((0, 0), |(b, o), t| {
-        (b + t["bins_compared"].as_u64().unwrap_or(0), o + t["outside"].as_array().map_or(0, Vec::len) as u64)
-    });
-    json!({"trials": trials.len(), "failed": failed, "bins_compared": bins, "bins_outside": outside, "each": trials})
+    let failed = |key: &str| trials.iter().filter(|t| t[key] == false).count();
+    json!({"trials": trials.len(), "restart_failed": failed("restart_passed"), "learning_failed": failed("learning_passed"),
+        "restart_at_s": restart_at, "each": trials})
 }
 
-/// The curve check: the disturbed curve `c` against the twins' curves `w` (points as
-/// [`curve`] makes them), binned over the trained env steps every run reaches. Returns the bins
-/// compared (x0, x1, twins' mean, twins' sd, chaos mean) and the check.
-fn curve_check(c: &[Point], w: &[Vec<Point>]) -> (Vec<Bin>, Check) {
+/// Updates averaged at a run's start and on either side of the learner's restart.
+const WINDOW: usize = 8;
+
+/// The share of a run's learning that each curve check lets the faults take away. Measured
+/// (docs/soak-31): undisturbed runs of the same seeds end from +0.05 to +0.91 reward per step,
+/// after gains of about 2, so a tighter rule fails runs that nothing disturbed.
+const MAY_LOSE: f64 = 0.5;
+
+/// When the learner is killed in a run of `seconds` (the plan's time, also where the false-alarm
+/// trials put a restart that did not happen).
+fn learner_at(seconds: f64) -> f64 {
+    0.5 * seconds
+}
+
+fn mean_of(ys: impl Iterator<Item = f64>) -> Option<f64> {
+    let (sum, n) = ys.fold((0.0, 0usize), |(s, n), y| (s + y, n + 1));
+    (n > 0).then(|| sum / n as f64)
+}
+
+/// The learner's restart kept what the run had learned: over the `WINDOW` updates after the
+/// restart (`at`, seconds on the run's clock) the mean reward per step is at most `MAY_LOSE` of
+/// the run's gain below the `WINDOW` updates before it, the gain being the level before the kill
+/// minus the level of the run's first `WINDOW` updates. A restart from fresh weights falls back
+/// to about the first level (a loss of all the gain); one from an older checkpoint loses part.
+fn restart_check(c: &[Point], at: f64) -> Check {
+    let k = c.iter().take_while(|p| p.2 <= at).count();
+    let level = |points: &[Point]| mean_of(points.iter().map(|p| p.1));
+    let windows = (k >= 2 * WINDOW && c.len() >= k + WINDOW)
+        .then(|| (level(&c[..WINDOW]), level(&c[k - WINDOW..k]), level(&c[k..k + WINDOW])));
+    let tolerates = format!(
+        "a fall over the {WINDOW} updates after the restart of up to {MAY_LOSE} of what the run had gained since its first {WINDOW}"
+    );
+    match windows {
+        Some((Some(first), Some(before), Some(after))) => {
+            let gained = before - first;
+            let threshold = before - MAY_LOSE * gained.max(0.0);
+            Check {
+                name: "learning kept across the learner's restart",
+                passed: after >= threshold,
+                detail: json!({"first_level": first, "level_before": before, "level_after": after, "gained": gained,
+                    "lowest_allowed": threshold, "margin": after - threshold, "updates_before_restart": k,
+                    "tolerates": tolerates}),
+            }
+        }
+        _ => Check {
+            name: "learning kept across the learner's restart",
+            passed: false,
+            detail: json!({"why": format!("{} updates before the restart and {} after; {} and {WINDOW} needed",
+                k, c.len() - k, 2 * WINDOW), "tolerates": tolerates}),
+        },
+    }
+}
+
+/// The run learned at least `1 - MAY_LOSE` of what the twin that learned least did: over the
+/// trained env steps every run reaches, a run's gain is its mean reward per step over the last
+/// quarter minus its mean over the first eighth. It sees a run that stopped learning early or
+/// collapsed; it cannot see one that learned somewhat less than its twins, because undisturbed
+/// runs of the same seeds end far apart (see [`MAY_LOSE`]).
+fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
     let last = |points: &[Point]| points.last().map(|p| p.0).unwrap_or(0.0);
     let reach = w.iter().map(|points| last(points)).fold(last(c), f64::min);
-    let mut bins = Vec::new();
-    let mut outside = Vec::new();
-    // About 4 of each twin's updates per bin (a spread needs several), 3 to 8 bins.
-    let twin_updates = w.iter().flatten().filter(|p| p.0 <= reach).count() / w.len().max(1);
-    let bin_count = (twin_updates / 4).clamp(3, 8);
-    for b in 0..bin_count {
-        let (x0, x1) = (reach * b as f64 / bin_count as f64, reach * (b + 1) as f64 / bin_count as f64);
-        let inside = |p: &&Point| p.0 > x0 && p.0 <= x1;
-        let tw: Vec<f64> = w.iter().flatten().filter(inside).map(|p| p.1).collect();
-        let ch: Vec<f64> = c.iter().filter(inside).map(|p| p.1).collect();
-        if tw.len() < 2 || ch.is_empty() {
-            continue;
-        }
-        let mean = tw.iter().sum::<f64>() / tw.len() as f64;
-        let sd = (tw.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (tw.len() - 1) as f64).sqrt();
-        let chaos_mean = ch.iter().sum::<f64>() / ch.len() as f64;
-        if (chaos_mean - mean).abs() > 2.0 * sd {
-            outside.push(json!({"bin": b, "chaos": chaos_mean, "twins_mean": mean, "twins_sd": sd}));
-        }
-        bins.push((x0, x1, mean, sd, chaos_mean));
-    }
-    let check = Check {
-        name: "curve within the twins' spread",
-        passed: bins.len() * 2 >= bin_count && outside.is_empty(),
-        detail: json!({"twins": w.len(), "bin_count": bin_count, "bins_compared": bins.len(), "env_steps_compared": reach, "outside": outside,
-            "bins": bins.iter().map(|b| json!({"env_steps": [b.0, b.1], "twins_mean": b.2, "twins_sd": b.3, "chaos_mean": b.4})).collect::<Vec<_>>()}),
+    let gain = |points: &[Point]| -> Option<(f64, f64)> {
+        let first = mean_of(points.iter().filter(|p| p.0 <= reach / 8.0).map(|p| p.1))?;
+        let end = mean_of(points.iter().filter(|p| p.0 > 0.75 * reach && p.0 <= reach).map(|p| p.1))?;
+        Some((first, end))
     };
-    (bins, check)
+    let tolerates = format!("a gain down to {} of the smallest twin's", 1.0 - MAY_LOSE);
+    let twins: Option<Vec<(f64, f64)>> = w.iter().map(|points| gain(points)).collect();
+    match (gain(c), twins) {
+        (Some((first, end)), Some(twins)) if !twins.is_empty() => {
+            let least = twins.iter().map(|(a, b)| b - a).fold(f64::INFINITY, f64::min);
+            let threshold = (1.0 - MAY_LOSE) * least;
+            let gained = end - first;
+            Check {
+                name: "learned as much as the twins",
+                passed: gained >= threshold,
+                detail: json!({"env_steps_compared": reach, "first_level": first, "final_level": end, "gained": gained,
+                    "twins_gained": twins.iter().map(|(a, b)| b - a).collect::<Vec<_>>(),
+                    "twins_final_level": twins.iter().map(|t| t.1).collect::<Vec<_>>(),
+                    "lowest_allowed": threshold, "margin": gained - threshold, "tolerates": tolerates}),
+            }
+        }
+        _ => Check {
+            name: "learned as much as the twins",
+            passed: false,
+            detail: json!({"why": "a run has no update in the first eighth or the last quarter of the env steps all reach",
+                "env_steps_compared": reach, "twins": w.len(), "tolerates": tolerates}),
+        },
+    }
 }
 
 /// A kind of kill in the figure: its legend, its colour, and which targets it covers.
@@ -842,12 +899,20 @@ fn draw(path: &Path, chaos: &Run, twins: &[Run], kills: &[Kill], verdict: &Verdi
     // Where the disturbed run was, in trained env steps, when each kill was made.
     let x_at = |t: f64| c.iter().take_while(|p| p.2 <= t).last().map(|p| p.0).unwrap_or(0.0);
     let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("{}: {e}", path.display());
+    let failed: Vec<&str> = verdict.checks.iter().filter(|c| !c.passed).map(|c| c.name).collect();
     let root = BitMapBackend::new(path, (1100, 640)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Chaos soak: mean episode reward per step against trained env steps (kills as vertical lines)",
-            ("sans-serif", 20),
+            format!(
+                "Chaos soak: mean episode reward per step against trained env steps (kills as lines); {}",
+                if failed.is_empty() {
+                    "every check passed".to_string()
+                } else {
+                    format!("failed: {}", failed.join(", "))
+                }
+            ),
+            ("sans-serif", 18),
         )
         .margin(12)
         .x_label_area_size(44)
@@ -862,13 +927,22 @@ fn draw(path: &Path, chaos: &Run, twins: &[Run], kills: &[Kill], verdict: &Verdi
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(&e))?;
+    // The twins' envelope: in each of 8 bins of the env steps all reach, their lowest and
+    // highest bin mean (shown; the checks are the lines of `verdict`).
     let band = RGBColor(31, 119, 180);
-    for &(bx0, bx1, mean, sd, _) in &verdict.bins {
+    let reach = w.iter().map(|points| points.last().map_or(0.0, |p| p.0)).fold(f64::INFINITY, f64::min);
+    for b in 0..8 {
+        let (bx0, bx1) = (reach * b as f64 / 8.0, reach * (b + 1) as f64 / 8.0);
+        let means: Vec<f64> = w
+            .iter()
+            .filter_map(|points| mean_of(points.iter().filter(|p| p.0 > bx0 && p.0 <= bx1).map(|p| p.1)))
+            .collect();
+        let (lo, hi) = means.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &y| (a.min(y), b.max(y)));
+        if !reach.is_finite() || !lo.is_finite() {
+            continue;
+        }
         chart
-            .draw_series(std::iter::once(Rectangle::new(
-                [(bx0, mean - 2.0 * sd), (bx1, mean + 2.0 * sd)],
-                band.mix(0.12).filled(),
-            )))
+            .draw_series(std::iter::once(Rectangle::new([(bx0, lo), (bx1, hi)], band.mix(0.12).filled())))
             .map_err(|e| err(&e))?;
     }
     let kinds: [KillKind; 4] = [
@@ -897,7 +971,7 @@ fn draw(path: &Path, chaos: &Run, twins: &[Run], kills: &[Kill], verdict: &Verdi
         .map(|(k, (points, twin))| (format!("undisturbed {}", twin.name), points, shades[k % shades.len()]))
         .collect();
     if let Some(first) = lines.first_mut() {
-        first.0.push_str(" (band: twins' mean ± 2 sd per bin)");
+        first.0.push_str(" (band: the twins' lowest to highest mean per bin)");
     }
     lines.push(("disturbed".to_string(), &c, RGBColor(0, 0, 0)));
     for (label, points, color) in lines {
@@ -967,22 +1041,136 @@ mod tests {
         assert!(error.contains("--kills"), "{error}");
     }
 
+    /// A learning curve: `n` updates of 2400 env steps, one a second, rising from -2 to 0 over
+    /// the first half and flat after, with an alternating wobble of 0.1.
+    fn rising(n: usize) -> Vec<Point> {
+        (1..=n)
+            .map(|i| {
+                let level = -2.0 + 2.0 * (2.0 * i as f64 / n as f64).min(1.0);
+                (2400.0 * i as f64, level + if i % 2 == 0 { 0.1 } else { -0.1 }, i as f64)
+            })
+            .collect()
+    }
+
     #[test]
-    fn with_no_kills_every_run_is_judged_against_all_the_others() {
-        let line = |level: f64| -> Vec<Point> {
-            (1..=16).map(|i| (2400.0 * i as f64, level + if i % 2 == 0 { 0.05 } else { -0.05 }, i as f64)).collect()
+    fn the_restart_check_fails_a_restart_from_fresh_weights_and_tolerates_half_the_gain() {
+        let run = rising(80);
+        let ok = restart_check(&run, 60.0);
+        assert!(ok.passed, "{}", ok.detail);
+        // From the first 8 updates' level (-2 + 0.05 x 4.5; the wobble cancels) to the plateau's 0.
+        assert!((ok.detail["gained"].as_f64().unwrap() - 1.775).abs() < 1e-9, "{}", ok.detail);
+        // Fresh weights at the restart: the run falls back to its first level and climbs again.
+        let fresh: Vec<Point> = run[..60]
+            .iter()
+            .copied()
+            .chain(rising(80)[..20].iter().map(|p| (p.0 + 144_000.0, p.1, p.2 + 60.0)))
+            .collect();
+        let lost = restart_check(&fresh, 60.0);
+        assert!(!lost.passed, "{}", lost.detail);
+        // A fall of 40 % of the gain is tolerated, one of 70 % is not.
+        let fall = |share: f64| -> Vec<Point> {
+            run.iter().map(|&(x, y, t)| (x, if t > 60.0 { y - share * 2.0 } else { y }, t)).collect()
         };
-        // Three runs close together and one far above: the far one is a false alarm (its bins lie
-        // outside the other three's band), and the other three are not.
-        let curves = [line(-1.0), line(-1.05), line(-0.95), line(2.0)];
-        let result = false_alarms(&curves, &["chaos", "twin-1", "twin-2", "twin-3"]);
-        assert_eq!(result["trials"], 4, "{result}");
-        assert_eq!(result["each"][3]["judged"], "twin-3");
-        assert_eq!(result["each"][3]["against"], 3);
-        assert_eq!(result["each"][3]["passed"], false, "{result}");
-        assert_eq!(result["failed"], 1, "the far run's band (with it among the others) holds the close ones: {result}");
-        assert_eq!(result["bins_outside"], 4, "{result}");
-        assert_eq!(result["bins_compared"], 16, "4 bins in each of 4 trials: {result}");
+        assert!(restart_check(&fall(0.4), 60.0).passed);
+        assert!(!restart_check(&fall(0.7), 60.0).passed);
+        // Too few updates on either side to judge: a failure that says why.
+        let early = restart_check(&run, 10.0);
+        assert!(!early.passed && early.detail["why"].is_string(), "{}", early.detail);
+        let late = restart_check(&run, 78.0);
+        assert!(!late.passed && late.detail["why"].is_string(), "{}", late.detail);
+    }
+
+    #[test]
+    fn the_learning_check_fails_a_run_that_learned_less_than_half_of_the_smallest_twins_gain() {
+        let twin = |scale: f64| -> Vec<Point> {
+            rising(64).iter().map(|&(x, y, t)| (x, -2.0 + scale * (y + 2.0), t)).collect()
+        };
+        let twins = [twin(1.0), twin(0.8)];
+        for (scale, passes) in [(1.1, true), (0.6, true), (0.3, false), (0.0, false)] {
+            let check = learning_check(&twin(scale), &twins);
+            assert_eq!(check.passed, passes, "gain x{scale}: {}", check.detail);
+        }
+        let detail = learning_check(&twin(0.6), &twins).detail;
+        // The smallest twin's gain is 0.8 x about 1.95; half of it is allowed.
+        let least =
+            detail["twins_gained"].as_array().unwrap().iter().filter_map(Value::as_f64).fold(f64::INFINITY, f64::min);
+        assert!((detail["lowest_allowed"].as_f64().unwrap() - 0.5 * least).abs() < 1e-9, "{detail}");
+        // Only the env steps every run reaches count: a longer twin does not move the window.
+        let longer = twin(1.0).into_iter().chain((65..=96).map(|i| (2400.0 * i as f64, 5.0, i as f64))).collect();
+        let same = learning_check(&twin(0.6), &[longer, twin(0.8)]);
+        assert_eq!(same.detail["env_steps_compared"], detail["env_steps_compared"]);
+        assert_eq!(same.detail["gained"], detail["gained"]);
+        // A twin without updates in the windows compared cannot judge.
+        let none = learning_check(&twin(1.0), &[Vec::new()]);
+        assert!(!none.passed && none.detail["why"].is_string(), "{}", none.detail);
+    }
+
+    /// The undisturbed runs of docs/soak-31 (same command and seeds, three soaks): their learner
+    /// logs as curves, the clock being the update's index (the saved logs hold no read times).
+    fn measured_undisturbed_runs() -> Vec<(String, Vec<Point>)> {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/soak-31");
+        let mut runs = Vec::new();
+        for (soak, names) in [
+            ("none-1", &["chaos", "twin-1", "twin-2", "twin-3"][..]),
+            ("learner-1", &["twin-1", "twin-2", "twin-3"]),
+            ("actors-1", &["twin-1", "twin-2", "twin-3"]),
+        ] {
+            for name in names {
+                let path = root.join(soak).join(format!("{name}-learner.jsonl"));
+                let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                let updates: Vec<(f64, UpdateEvent)> = text
+                    .lines()
+                    .filter_map(|l| match Event::parse(l) {
+                        Some(Event::Update(u)) => Some(u),
+                        _ => None,
+                    })
+                    .enumerate()
+                    .map(|(i, u)| ((i + 1) as f64, u))
+                    .collect();
+                runs.push((format!("{soak}/{name}"), curve(&updates)));
+            }
+        }
+        runs
+    }
+
+    #[test]
+    fn the_measured_undisturbed_runs_raise_no_false_alarm_and_a_lost_restart_or_a_collapse_still_fails() {
+        let runs = measured_undisturbed_runs();
+        assert_eq!(runs.len(), 10);
+        assert!(runs.iter().all(|(_, c)| c.len() > 100), "every run has its ~130 updates");
+        // Every run against every three of the others as its twins, and across a restart at half
+        // its updates that did not happen.
+        let mut trials = 0;
+        for (i, (name, c)) in runs.iter().enumerate() {
+            let restart = restart_check(c, (c.len() / 2) as f64);
+            assert!(restart.passed, "{name}: {}", restart.detail);
+            let others: Vec<&Vec<Point>> =
+                runs.iter().enumerate().filter(|&(k, _)| k != i).map(|(_, r)| &r.1).collect();
+            for a in 0..others.len() {
+                for b in a + 1..others.len() {
+                    for d in b + 1..others.len() {
+                        let check = learning_check(c, &[others[a].clone(), others[b].clone(), others[d].clone()]);
+                        assert!(check.passed, "{name} against {a}, {b}, {d}: {}", check.detail);
+                        trials += 1;
+                    }
+                }
+            }
+            // The same run with fresh weights at the restart, or collapsed to its first level for
+            // its last half: both fail.
+            let half = c.len() / 2;
+            let fresh: Vec<Point> = c[..half]
+                .iter()
+                .copied()
+                .chain(c.iter().take(c.len() - half).map(|p| (p.0 + c[half - 1].0, p.1, p.2 + half as f64)))
+                .collect();
+            assert!(!restart_check(&fresh, half as f64).passed, "{name} from fresh weights");
+            let first = c[0].1;
+            let collapsed: Vec<Point> =
+                c.iter().map(|&(x, y, t)| (x, if t > half as f64 { first } else { y }, t)).collect();
+            let against: Vec<Vec<Point>> = others.iter().take(3).map(|o| (*o).clone()).collect();
+            assert!(!learning_check(&collapsed, &against).passed, "{name} collapsed");
+        }
+        assert_eq!(trials, 10 * 84);
     }
 
     #[test]
@@ -999,31 +1187,6 @@ mod tests {
         };
         let c = curve(&[(1.0, update(2, -50.0)), (2.0, update(3, -20.0))]);
         assert_eq!(c, vec![(200.0, -0.5, 1.0), (500.0, -0.2, 2.0)]);
-    }
-
-    #[test]
-    fn the_curve_band_pools_every_twins_updates_so_drift_between_runs_counts() {
-        // Points every 2400 env steps; a curve is (env steps, reward per step, wall time).
-        let line = |level: f64, wobble: f64| -> Vec<Point> {
-            (1..=16).map(|i| (2400.0 * i as f64, level + if i % 2 == 0 { wobble } else { -wobble }, i as f64)).collect()
-        };
-        let (low_twin, high_twin) = (line(-1.9, 0.05), line(-0.6, 0.05));
-        let between = line(-1.2, 0.05);
-        // One twin alone: its own scatter (sd ≈ 0.05) says the run in between is far outside.
-        let (bins, one) = curve_check(&between, std::slice::from_ref(&low_twin));
-        assert_eq!(bins.len(), 4, "16 updates of one twin give 4 bins");
-        assert!(!one.passed, "{}", one.detail);
-        // Two twins that drifted apart: the band spans both, and the run in between is inside.
-        let (bins, two) = curve_check(&between, &[low_twin.clone(), high_twin.clone()]);
-        assert!(two.passed, "{}", two.detail);
-        assert_eq!(bins.len(), 4);
-        assert!(bins.iter().all(|b| (b.2 + 1.25).abs() < 1e-9 && b.3 > 0.6), "{bins:?}");
-        // A run far below both twins still fails.
-        let (_, below) = curve_check(&line(-4.0, 0.05), &[low_twin.clone(), high_twin.clone()]);
-        assert!(!below.passed, "{}", below.detail);
-        // A disturbed run that trained too little to cover half the bins fails too.
-        let (_, short) = curve_check(&between[..1], &[low_twin, high_twin]);
-        assert!(!short.passed, "{}", short.detail);
     }
 
     #[test]
