@@ -5,7 +5,7 @@ of several soaks, to measure their false alarms on undisturbed runs.
 
 The undisturbed runs are every run of a soak made with `--kills none` (its stdout.jsonl has a
 `false alarms` line) and the twins of the others. Each is judged:
-- across a learner restart that did not happen, at half its updates (the clock is the update's
+- across a learner restart that did not happen, at half its updates (and at 30-70 %) (the clock is the update's
   index; the saved logs hold no read times): the 8 updates after against the 8 before, allowed
   to lose half of the gain from the run's first 8;
 - against every 3 of the other undisturbed runs as its twins: its gain (mean reward per step over
@@ -79,13 +79,15 @@ for name, c in undisturbed.items():
     print(f"  {name:22s} {len(c):4d} updates, {reach:7.0f} env steps, own gain {g:+.2f} to {end:+.2f}, "
           f"restart margin at half {restart(c, len(c) // 2):+.2f}")
 restart_fails = sum(restart(c, len(c) // 2) < 0 for c in undisturbed.values())
+positions = [restart(c, int(len(c) * f)) for c in undisturbed.values() for f in (0.3, 0.4, 0.5, 0.6, 0.7)]
 margins = []
 for name, c in undisturbed.items():
     others = [o for o in undisturbed if o != name]
     for twins in itertools.combinations(others, 3):
         margins.append((learning(c, [undisturbed[t] for t in twins]), name, twins))
 fails = [m for m in margins if m[0] < 0]
-print(f"restart check: {restart_fails} of {len(undisturbed)} undisturbed runs fail")
+print(f"restart check: {restart_fails} of {len(undisturbed)} undisturbed runs fail at half their updates; "
+      f"{sum(m < 0 for m in positions)} of {len(positions)} at 30, 40, 50, 60 and 70 % (smallest margin {min(positions):+.2f})")
 print(f"learning check: {len(fails)} of {len(margins)} trials fail (each run against every 3 others); "
       f"smallest margin {min(margins)[0]:+.2f} ({min(margins)[1]} against {', '.join(min(margins)[2])})")
 for name, (c, k) in disturbed.items():

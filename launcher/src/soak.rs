@@ -10,8 +10,8 @@
 //! A twin is the same launcher command without kills, on other ports, at the same time
 //! (`--twin parallel`, all runs share the cores) or after it (`--twin after`, one after the
 //! other). There are `--twins` of them (3 by default). Asynchronous actors make undisturbed runs
-//! of the same seeds end far apart: in docs/soak-31, ten of them ended from +0.05 to +0.91 team
-//! reward per step, after gains of about 2 from their first level.
+//! of the same seeds end far apart: in docs/soak-31, 19 of them ended from +0.05 to +1.10 team
+//! reward per step, after gains of 1.8 to 3.0 from their first level.
 //!
 //! Checks, from the children's logs (`DIR/{chaos,twin-1,…}/logs/NAME.jsonl`):
 //! - **complete episodes only**: every episode of every batch (the update lines' `batch`) was
@@ -25,12 +25,12 @@
 //! - **learning kept across the learner's restart** ([`restart_check`]): the 8 updates after the
 //!   restart lose at most half of what the run had gained, from its first 8 updates to the 8
 //!   before the kill (fresh weights lose all of it);
-//! - **learned as much as the twins** ([`learning_check`]): over the env steps every run reaches,
+//! - **gain at least half the smallest twin's** ([`learning_check`]): over the env steps every run reaches,
 //!   the run's gain (mean reward per step over the last quarter minus over the first eighth) is at
 //!   least half the gain of the twin that gained least.
 //!
-//! The two curve checks tolerate what undisturbed runs do and no more: on the ten undisturbed
-//! runs of docs/soak-31, each judged against every three of the other nine (840 trials) and
+//! The two curve checks are as loose as undisturbed runs require: on the 19 undisturbed
+//! runs of docs/soak-31, each judged against every three of the other 18 (15 504 trials) and
 //! across a restart that did not happen, neither fails (the unit tests replay them). They see a
 //! restart that loses the policy and a run that stops learning or collapses; they cannot see a
 //! cost smaller than the spread between undisturbed runs (a run ending at +0.2 where its twins
@@ -798,8 +798,8 @@ fn false_alarms(curves: &[Vec<Point>], names: &[&str], restart_at: f64) -> Value
 const WINDOW: usize = 8;
 
 /// The share of a run's learning that each curve check lets the faults take away. Measured
-/// (docs/soak-31): undisturbed runs of the same seeds end from +0.05 to +0.91 reward per step,
-/// after gains of about 2, so a tighter rule fails runs that nothing disturbed.
+/// (docs/soak-31): undisturbed runs of the same seeds end from +0.05 to +1.10 reward per step,
+/// after gains of 1.8 to 3.0, so a much tighter rule fails runs that nothing disturbed.
 const MAY_LOSE: f64 = 0.5;
 
 /// When the learner is killed in a run of `seconds` (the plan's time, also where the false-alarm
@@ -868,7 +868,7 @@ fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
             let threshold = (1.0 - MAY_LOSE) * least;
             let gained = end - first;
             Check {
-                name: "learned as much as the twins",
+                name: "gain at least half the smallest twin's",
                 passed: gained >= threshold,
                 detail: json!({"env_steps_compared": reach, "first_level": first, "final_level": end, "gained": gained,
                     "twins_gained": twins.iter().map(|(a, b)| b - a).collect::<Vec<_>>(),
@@ -877,7 +877,7 @@ fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
             }
         }
         _ => Check {
-            name: "learned as much as the twins",
+            name: "gain at least half the smallest twin's",
             passed: false,
             detail: json!({"why": "a run has no update in the first eighth or the last quarter of the env steps all reach",
                 "env_steps_compared": reach, "twins": w.len(), "tolerates": tolerates}),
@@ -1105,7 +1105,7 @@ mod tests {
         assert!(!none.passed && none.detail["why"].is_string(), "{}", none.detail);
     }
 
-    /// The undisturbed runs of docs/soak-31 (same command and seeds, three soaks): their learner
+    /// The undisturbed runs of docs/soak-31 (same command and seeds, six soaks): their learner
     /// logs as curves, the clock being the update's index (the saved logs hold no read times).
     fn measured_undisturbed_runs() -> Vec<(String, Vec<Point>)> {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/soak-31");
@@ -1114,6 +1114,9 @@ mod tests {
             ("none-1", &["chaos", "twin-1", "twin-2", "twin-3"][..]),
             ("learner-1", &["twin-1", "twin-2", "twin-3"]),
             ("actors-1", &["twin-1", "twin-2", "twin-3"]),
+            ("make-1", &["twin-1", "twin-2", "twin-3"]),
+            ("make-2", &["twin-1", "twin-2", "twin-3"]),
+            ("make-3", &["twin-1", "twin-2", "twin-3"]),
         ] {
             for name in names {
                 let path = root.join(soak).join(format!("{name}-learner.jsonl"));
@@ -1136,7 +1139,7 @@ mod tests {
     #[test]
     fn the_measured_undisturbed_runs_raise_no_false_alarm_and_a_lost_restart_or_a_collapse_still_fails() {
         let runs = measured_undisturbed_runs();
-        assert_eq!(runs.len(), 10);
+        assert_eq!(runs.len(), 19);
         assert!(runs.iter().all(|(_, c)| c.len() > 100), "every run has its ~130 updates");
         // Every run against every three of the others as its twins, and across a restart at half
         // its updates that did not happen.
@@ -1170,7 +1173,7 @@ mod tests {
             let against: Vec<Vec<Point>> = others.iter().take(3).map(|o| (*o).clone()).collect();
             assert!(!learning_check(&collapsed, &against).passed, "{name} collapsed");
         }
-        assert_eq!(trials, 10 * 84);
+        assert_eq!(trials, 19 * 816, "each of 19 runs against every 3 of the other 18");
     }
 
     #[test]
