@@ -819,31 +819,29 @@ fn mean_of(ys: impl Iterator<Item = f64>) -> Option<f64> {
 /// minus the level of the run's first `WINDOW` updates. A restart from fresh weights falls back
 /// to about the first level (a loss of all the gain); one from an older checkpoint loses part.
 fn restart_check(c: &[Point], at: f64) -> Check {
+    const NAME: &str = "learning kept across the learner's restart";
     let k = c.iter().take_while(|p| p.2 <= at).count();
-    let level = |points: &[Point]| mean_of(points.iter().map(|p| p.1));
-    let windows = (k >= 2 * WINDOW && c.len() >= k + WINDOW)
-        .then(|| (level(&c[..WINDOW]), level(&c[k - WINDOW..k]), level(&c[k..k + WINDOW])));
     let tolerates = format!(
         "a fall over the {WINDOW} updates after the restart of up to {MAY_LOSE} of what the run had gained since its first {WINDOW}"
     );
-    match windows {
-        Some((Some(first), Some(before), Some(after))) => {
-            let gained = before - first;
-            let threshold = before - MAY_LOSE * gained.max(0.0);
-            Check {
-                name: "learning kept across the learner's restart",
-                passed: after >= threshold,
-                detail: json!({"first_level": first, "level_before": before, "level_after": after, "gained": gained,
-                    "lowest_allowed": threshold, "margin": after - threshold, "updates_before_restart": k,
-                    "tolerates": tolerates}),
-            }
-        }
-        _ => Check {
-            name: "learning kept across the learner's restart",
+    if k < 2 * WINDOW || c.len() < k + WINDOW {
+        return Check {
+            name: NAME,
             passed: false,
             detail: json!({"why": format!("{} updates before the restart and {} after; {} and {WINDOW} needed",
                 k, c.len() - k, 2 * WINDOW), "tolerates": tolerates}),
-        },
+        };
+    }
+    let level = |points: &[Point]| points.iter().map(|p| p.1).sum::<f64>() / points.len() as f64;
+    let (first, before, after) = (level(&c[..WINDOW]), level(&c[k - WINDOW..k]), level(&c[k..k + WINDOW]));
+    let gained = before - first;
+    let threshold = before - MAY_LOSE * gained.max(0.0);
+    Check {
+        name: NAME,
+        passed: after >= threshold,
+        detail: json!({"first_level": first, "level_before": before, "level_after": after, "gained": gained,
+            "lowest_allowed": threshold, "margin": after - threshold, "updates_before_restart": k,
+            "tolerates": tolerates}),
     }
 }
 
@@ -853,6 +851,7 @@ fn restart_check(c: &[Point], at: f64) -> Check {
 /// collapsed; it cannot see one that learned somewhat less than its twins, because undisturbed
 /// runs of the same seeds end far apart (see [`MAY_LOSE`]).
 fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
+    const NAME: &str = "gain at least half the smallest twin's";
     let last = |points: &[Point]| points.last().map(|p| p.0).unwrap_or(0.0);
     let reach = w.iter().map(|points| last(points)).fold(last(c), f64::min);
     let gain = |points: &[Point]| -> Option<(f64, f64)> {
@@ -868,7 +867,7 @@ fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
             let threshold = (1.0 - MAY_LOSE) * least;
             let gained = end - first;
             Check {
-                name: "gain at least half the smallest twin's",
+                name: NAME,
                 passed: gained >= threshold,
                 detail: json!({"env_steps_compared": reach, "first_level": first, "final_level": end, "gained": gained,
                     "twins_gained": twins.iter().map(|(a, b)| b - a).collect::<Vec<_>>(),
@@ -877,7 +876,7 @@ fn learning_check(c: &[Point], w: &[Vec<Point>]) -> Check {
             }
         }
         _ => Check {
-            name: "gain at least half the smallest twin's",
+            name: NAME,
             passed: false,
             detail: json!({"why": "a run has no update in the first eighth or the last quarter of the env steps all reach",
                 "env_steps_compared": reach, "twins": w.len(), "tolerates": tolerates}),
