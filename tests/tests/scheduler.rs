@@ -183,6 +183,12 @@ fn training_from_two_actors_then_frozen_serving_refusals_and_a_killed_actor() {
     let log = std::fs::read_to_string(estimator_dir.join("training.csv")).expect("training.csv");
     assert!(log.starts_with("iteration,tuples,trained_on,mean_reward_s,w0,"), "{log}");
     assert!(log.lines().count() >= 3, "a header and two iterations: {log}");
+    // Between two episodes (SUMO's restart and the warm-up) an actor holds no decision; CI once
+    // stopped both actors in that gap. Stop them while each holds one (decisions keep opening
+    // after `done`).
+    wait_status(&url, Duration::from_secs(60), "both actors to hold a decision", |s| {
+        ["actor-a", "actor-b"].iter().all(|name| s.open_by_actor.get(*name).copied().unwrap_or(0) >= 1)
+    });
     for actor in [&mut a, &mut b] {
         let (stopped, v) = stop_actor(actor);
         assert!(v["scheduler_reports"].as_u64().unwrap_or(0) >= 5, "{stopped}");
