@@ -298,6 +298,9 @@ pub struct WindowEvent {
     pub reward_s: f64,
     /// Of that, the waiting of vehicles not yet inserted (seconds).
     pub entry_waiting_s: f64,
+    /// The training group the window's episode was held on (`held_share`), if it was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_group: Option<usize>,
 }
 
 /// Diagnostics of one update. Losses and KL are means over the minibatches that ran.

@@ -92,6 +92,13 @@ pub struct ServeArgs {
     /// estimator's mixture (frozen and training modes).
     #[arg(long)]
     pub even_share: Option<f64>,
+    /// `scheduler.held_share`: the share of episodes held on one training group, drawn by its
+    /// hardness so far (frozen and training modes).
+    #[arg(long)]
+    pub held_share: Option<f64>,
+    /// `scheduler.held_temperature`: the held draw's softmax temperature.
+    #[arg(long)]
+    pub held_temperature: Option<f64>,
     /// `estimator.iterations`.
     #[arg(long)]
     pub iterations: Option<u64>,
@@ -169,6 +176,12 @@ impl ServeArgs {
         }
         if let Some(share) = self.even_share {
             s.even_share = share;
+        }
+        if let Some(share) = self.held_share {
+            s.held_share = share;
+        }
+        if let Some(t) = self.held_temperature {
+            s.held_temperature = t;
         }
         if let Some(t) = self.decision_timeout_s {
             s.decision_timeout_s = t;

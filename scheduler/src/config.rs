@@ -295,6 +295,18 @@ pub struct SchedulerConfig {
     /// traffic the baseline was trained on (the paper's λ_mix view of the worst case as a
     /// mixture). Such windows are never training tuples. 0 (the paper) disables it.
     pub even_share: f64,
+    /// `frozen` and `training`: the share of episodes (drawn at their first window) held on one
+    /// training group for every window, the group drawn by how hard its held windows were so
+    /// far (`service::held`: group DRO over whole episodes). The evaluation holds one group for
+    /// an hour; the estimator chooses one window at a time. Held windows are never training
+    /// tuples. 0 (the paper) disables it.
+    pub held_share: f64,
+    /// The held draw's softmax temperature, over each group's mean held-window reward relative
+    /// to the mean over the groups (0.1: a group 10 % harder than the average is e times as
+    /// likely).
+    pub held_temperature: f64,
+    /// The held draw's uniform share (every group keeps at least `held_floor / 8`).
+    pub held_floor: f64,
     /// Serve Prometheus metrics over HTTP on this address (e.g. "127.0.0.1:9161"; port 0 picks
     /// one, printed as a `metrics` JSON line).
     pub metrics: Option<String>,
@@ -318,6 +330,9 @@ impl Default for SchedulerConfig {
             seed: 1,
             decision_timeout_s: 600.0,
             even_share: 0.0,
+            held_share: 0.0,
+            held_temperature: 0.1,
+            held_floor: 0.2,
             metrics: None,
             tensorboard: None,
         }
@@ -350,6 +365,15 @@ impl FileConfig {
         }
         if !(0.0..1.0).contains(&s.even_share) {
             return Err(ConfigError::invalid("scheduler.even_share", "must be in [0, 1)"));
+        }
+        if !(0.0..=1.0).contains(&s.held_share) {
+            return Err(ConfigError::invalid("scheduler.held_share", "must be in [0, 1]"));
+        }
+        if !(s.held_temperature.is_finite() && s.held_temperature > 0.0) {
+            return Err(ConfigError::invalid("scheduler.held_temperature", "must be a positive number"));
+        }
+        if !(0.0..=1.0).contains(&s.held_floor) {
+            return Err(ConfigError::invalid("scheduler.held_floor", "must be in [0, 1]"));
         }
         match s.mode {
             ModeKind::Fixed => {
@@ -435,6 +459,17 @@ mod tests {
         file.validate().expect("group 7 is a training group");
         file.scheduler.even_share = 1.0;
         assert!(file.validate().unwrap_err().to_string().contains("scheduler.even_share"));
+        file.scheduler.even_share = 0.25;
+        for (field, set) in [
+            ("scheduler.held_share", (1.5, 0.1, 0.2)),
+            ("scheduler.held_temperature", (0.5, 0.0, 0.2)),
+            ("scheduler.held_floor", (0.5, 0.1, -0.1)),
+        ] {
+            (file.scheduler.held_share, file.scheduler.held_temperature, file.scheduler.held_floor) = set;
+            assert!(file.validate().unwrap_err().to_string().contains(field), "{field}");
+        }
+        (file.scheduler.held_share, file.scheduler.held_temperature, file.scheduler.held_floor) = (1.0, 0.1, 0.2);
+        file.validate().expect("every episode held is allowed");
         c = EstimatorConfig { clip_ratio: 1.5, ..EstimatorConfig::default() };
         assert!(c.validate().unwrap_err().to_string().contains("estimator.clip_ratio"));
         c = EstimatorConfig { alpha_max: Some(0.5), ..EstimatorConfig::default() };

@@ -243,6 +243,15 @@ pub struct DrMarlStage {
     /// the baseline learned, and unseen traffic like group 8, for the worst case. 0: the paper.
     #[serde(default)]
     pub even_share: f64,
+    /// The share of fine-tuning episodes held on one training group for every window (the
+    /// scheduler's `held_share`), the group drawn by how hard its held windows were so far:
+    /// the evaluation holds one group for an hour, the estimator chooses one window at a time
+    /// (issue 32). 0: the paper.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub held_share: f64,
+    /// The held draw's softmax temperature (the scheduler's `held_temperature`, default 0.1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_temperature: Option<f64>,
     /// Weight of the anchor term `KL(π_baseline ‖ π)` in the fine-tuning loss (the learner's
     /// `ppo.anchor_coef`, anchored to the baseline checkpoint): the second guard, which holds the
     /// policy near the baseline on every state it visits, not only on even-demand windows.
@@ -328,6 +337,10 @@ fn one() -> f64 {
 
 fn is_one(x: &f64) -> bool {
     *x == 1.0
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl DrMarlStage {
@@ -487,6 +500,14 @@ impl PipelineConfig {
         }
         if !(0.0..1.0).contains(&self.dr_marl.even_share) {
             return Err("`dr_marl.even_share` must be in [0, 1)".to_owned());
+        }
+        if !(0.0..=1.0).contains(&self.dr_marl.held_share) {
+            return Err("`dr_marl.held_share` must be in [0, 1]".to_owned());
+        }
+        if let Some(t) = self.dr_marl.held_temperature
+            && !(t.is_finite() && t > 0.0)
+        {
+            return Err(format!("`dr_marl.held_temperature` is {t}; it must be a positive number"));
         }
         if !(self.dr_marl.blend > 0.0 && self.dr_marl.blend <= 1.0) {
             return Err(format!("`dr_marl.blend` is {}; it must be in (0, 1]", self.dr_marl.blend));

@@ -664,6 +664,16 @@ impl Pipeline {
         };
         let even: [&std::ffi::OsStr; 2] = ["--even-share".as_ref(), even_share.as_ref()];
         scheduler_args.extend(even);
+        let held_share = d.held_share.to_string();
+        let held_temperature = d.held_temperature.map(|t| t.to_string());
+        if d.held_share > 0.0 {
+            let held: [&std::ffi::OsStr; 2] = ["--held-share".as_ref(), held_share.as_ref()];
+            scheduler_args.extend(held);
+            if let Some(t) = &held_temperature {
+                let temperature: [&std::ffi::OsStr; 2] = ["--held-temperature".as_ref(), t.as_ref()];
+                scheduler_args.extend(temperature);
+            }
+        }
         let scheduler = self.start_scheduler(&mut cluster, stop, stage, &scheduler_args)?;
         self.start_actors(
             &mut cluster,

@@ -330,6 +330,15 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
         100.0 * config.dr_marl.even_share,
         config.dr_marl.anchor_coef
     );
+    if config.dr_marl.held_share > 0.0 {
+        let _ = writeln!(
+            md,
+            "DR-MARL episodes held on one training group for every window (`dr_marl.held_share`): {:.0} %, \
+             the group drawn by how hard its held windows were so far (softmax temperature {}).\n",
+            100.0 * config.dr_marl.held_share,
+            config.dr_marl.held_temperature.unwrap_or(0.1)
+        );
+    }
     if let Some(sel) = &config.dr_marl.selection {
         let _ = writeln!(
             md,

@@ -25,6 +25,7 @@ use crate::error::EstimatorError;
 use crate::estimator::{Estimator, Tuple};
 use plumbing::events::IterationStats;
 
+use super::held::{Held, one_hot};
 use super::ledger::{Decision, Dropped, Ledger};
 
 /// A window report, as the domain sees it (the type the actor sends, `plumbing::window`).
@@ -107,6 +108,12 @@ pub struct Status {
     pub open_by_actor: BTreeMap<String, u64>,
     /// Windows given the even demand instead of the estimator's mixture (`even_share`).
     pub even_windows: u64,
+    /// Closed windows of held episodes (`held_share`).
+    pub held_windows: u64,
+    /// The probabilities the next held episode's group is drawn with (empty when none are).
+    pub held_weights: Vec<f64>,
+    /// The mean reward of each group's held windows so far, vehicle-seconds.
+    pub held_mean_reward_s: Vec<f64>,
 }
 
 /// How mixtures are chosen.
@@ -157,6 +164,8 @@ pub struct Core {
     /// draws that pick them.
     even_share: f64,
     even_rng: Rng,
+    /// Held episodes (`held_share`) and the draw of their groups.
+    held: Held,
     status: Status,
     /// TensorBoard scalars: per iteration (step = iteration) and per closed window (step =
     /// windows closed so far).
@@ -178,11 +187,15 @@ impl Core {
             even_share: s.even_share,
             // Its own stream, so that the mixtures drawn stay those of a run without it.
             even_rng: Rng::seed_from_u64(s.seed ^ 0x00e7_e75a_a2e0),
+            held: Held::new(config.estimator.groups, s.held_share, s.held_temperature, s.held_floor, s.seed),
             status: Status { mode: s.mode.name(), ..Status::default() },
             events,
             tensorboard: None,
         };
         core.refresh_estimator_status();
+        if core.held.enabled() {
+            core.refresh_held_status();
+        }
         // A resumed estimator that already reached its budget stops learning at once.
         core.check_done();
         core
@@ -226,6 +239,10 @@ impl Core {
                         _ => WindowReward::Waiting,
                     };
                     let reward_s = reward.of(report.total_waiting_time_s, report.entry_waiting_time_s);
+                    if let Some(group) = decision.held_group {
+                        self.held.record(group, reward_s);
+                        self.refresh_held_status();
+                    }
                     self.scalars(
                         self.status.tuples as i64,
                         &[
@@ -242,6 +259,7 @@ impl Core {
                         weights: decision.log_weights.iter().map(|l| l.exp()).collect(),
                         reward_s,
                         entry_waiting_s: report.entry_waiting_time_s,
+                        held_group: decision.held_group,
                     }));
                     let tuple = Tuple { context: decision.context, log_weights: decision.log_weights, reward_s };
                     // A window given the even demand chose no mixture: nothing to learn from.
@@ -252,10 +270,18 @@ impl Core {
             }
         }
         if report.episode_end {
+            self.held.end(&report.actor_id, report.run_id);
             return Ok(Reply { weights: Vec::new(), baseline: false, decision_id: 0, estimator_version: 0 });
         }
-        let Choice { weights, log_weights, baseline, estimator_version } =
-            self.choose(&report.context).map_err(ReportOutcome::Failed)?;
+        let held_group = if matches!(self.chooser, Chooser::Estimator { .. }) {
+            self.held.group_for(&report.actor_id, report.run_id, report.episode_id, report.window_index)
+        } else {
+            None
+        };
+        let Choice { weights, log_weights, baseline, estimator_version } = match held_group {
+            Some(group) => self.held_choice(group),
+            None => self.choose(&report.context).map_err(ReportOutcome::Failed)?,
+        };
         let decision_id = self.ledger.open(Decision {
             actor_id: report.actor_id,
             run_id: report.run_id,
@@ -263,6 +289,7 @@ impl Core {
             window_index: report.window_index,
             context: report.context,
             log_weights,
+            held_group,
         });
         Ok(Reply { weights, baseline, decision_id, estimator_version })
     }
@@ -419,6 +446,22 @@ impl Core {
     }
 
     /// The mixture for `context`.
+    /// The demand of a window of an episode held on `group`: that group alone, no estimator
+    /// draw (so no tuple the estimator learns from).
+    fn held_choice(&self, group: usize) -> Choice {
+        let estimator_version = match &self.chooser {
+            Chooser::Estimator { estimator, .. } => estimator.version(),
+            _ => 0,
+        };
+        Choice { weights: one_hot(group, self.held.groups()), log_weights: Vec::new(), baseline: false, estimator_version }
+    }
+
+    fn refresh_held_status(&mut self) {
+        self.status.held_windows = self.held.windows();
+        self.status.held_weights = self.held.weights();
+        self.status.held_mean_reward_s = self.held.means();
+    }
+
     fn choose(&mut self, context: &[f32]) -> Result<Choice, EstimatorError> {
         let even = Choice { weights: Vec::new(), log_weights: Vec::new(), baseline: true, estimator_version: 0 };
         if matches!(self.chooser, Chooser::Estimator { .. })
@@ -569,6 +612,50 @@ mod tests {
         let Chooser::Estimator { estimator, .. } = &c.chooser else { panic!("an estimator") };
         assert!(estimator.buffer.iter().all(|t| t.reward_s == 150.0), "the delay reward");
         assert_eq!(estimator.buffer.len() as u64, mixtures);
+    }
+
+    #[test]
+    fn held_episodes_get_one_group_every_window_are_not_trained_on_and_lean_to_the_hardest() {
+        let dir_guard = tempfile::tempdir().expect("a temporary directory");
+        let dir = dir_guard.path().to_path_buf();
+        let mut c = core(&format!(
+            "[scheduler]\nmode = \"training\"\nheld_share = 0.5\ncheckpoint_dir = {:?}\n\
+             [estimator]\nbatch_tuples = 100000\n",
+            dir.display().to_string()
+        ));
+        let now = Instant::now();
+        // Group 6's held windows cost 3 times the others': after a few hundred episodes the
+        // held draw gives it most of the held episodes.
+        let (mut held_episodes, mut mixture_windows, mut by_group) = (0u64, 0u64, [0u64; 8]);
+        for episode in 0..400u64 {
+            let mut open = c.report(report("a", 1, episode, 0, 0, 0.0), now).expect("window 0");
+            let group = open.weights.iter().position(|&w| w == 1.0);
+            if let Some(g) = group {
+                held_episodes += 1;
+                by_group[g] += 1;
+            }
+            for w in 1..=4u32 {
+                match group {
+                    Some(g) => assert_eq!(open.weights, one_hot(g, 8), "episode {episode} window {w}"),
+                    None => mixture_windows += 1,
+                }
+                let wait = if group == Some(6) { 300.0 } else { 100.0 };
+                open = c.report(report("a", 1, episode, w, open.decision_id, wait), now).expect("a window");
+            }
+            let wait = if group == Some(6) { 300.0 } else { 100.0 };
+            let end = Report { episode_end: true, ..report("a", 1, episode, 5, open.decision_id, wait) };
+            c.report(end, now).expect("episode end");
+        }
+        assert!((160..=240).contains(&held_episodes), "{held_episodes} of 400 episodes held at 0.5");
+        let s = c.status();
+        assert_eq!(s.held_windows, 5 * held_episodes);
+        assert!((s.held_mean_reward_s[6] - 300.0).abs() < 1e-9 && (s.held_mean_reward_s[0] - 100.0).abs() < 1e-9);
+        assert!(s.held_weights[6] > 0.8, "{:?}", s.held_weights);
+        assert!(by_group[6] * 2 > held_episodes, "group 6 drawn for most held episodes: {by_group:?}");
+        assert!(by_group.iter().all(|&n| n >= 1), "every group tried: {by_group:?}");
+        // Only the estimator's own mixtures are its tuples.
+        let Chooser::Estimator { estimator, .. } = &c.chooser else { panic!("an estimator") };
+        assert_eq!(estimator.buffer.len() as u64, mixture_windows + (400 - held_episodes));
     }
 
     #[test]

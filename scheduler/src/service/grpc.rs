@@ -53,6 +53,9 @@ fn status_to_wire(s: CoreStatus) -> v1::SchedulerStatus {
         tuples_by_actor: s.tuples_by_actor.into_iter().collect(),
         open_by_actor: s.open_by_actor.into_iter().collect(),
         even_windows: s.even_windows,
+        held_windows: s.held_windows,
+        held_weights: s.held_weights,
+        held_mean_reward_s: s.held_mean_reward_s,
     }
 }
 

@@ -26,6 +26,8 @@ pub struct Decision {
     pub context: Vec<f32>,
     /// ln w_τ of the mixture handed out.
     pub log_weights: Vec<f32>,
+    /// The training group the window's episode is held on (`held_share`), if it is.
+    pub held_group: Option<usize>,
 }
 
 /// Decisions dropped at once, and why.
@@ -188,6 +190,7 @@ mod tests {
             window_index: r.window_index,
             context: Vec::new(),
             log_weights: Vec::new(),
+            held_group: None,
         }
     }
 

@@ -23,6 +23,11 @@ pub fn render(status: &Status) -> String {
         "Windows given the even demand instead of the estimator's mixture (even_share).",
         status.even_windows as f64,
     );
+    page.counter(
+        "scheduler_held_windows_total",
+        "Closed windows of episodes held on one training group (held_share).",
+        status.held_windows as f64,
+    );
     page.gauge("scheduler_estimator_iterations", "Estimator training iterations done.", status.iterations as f64);
     page.gauge(
         "scheduler_last_mean_reward_seconds",

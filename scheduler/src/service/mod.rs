@@ -13,6 +13,7 @@
 
 pub mod core;
 pub mod grpc;
+pub mod held;
 pub mod ledger;
 pub mod metrics;
 
