@@ -11,6 +11,9 @@ On SUMO 1.28 it gives the actor's figure to the last digit (cologne1, seeds 1 an
 
     python3 resco_delay.py SUMO_BINARY SCENARIO SEED TAG    # prints: scenario seed delay_s ...
 
+RESCO_NET=FILE runs another net file (for ingolstadt7: RESCO's own, whose program of the big
+cluster has a phase that the sumo-rl wheel's copy comments out; see ../calibration.md).
+
 Run from the repository root after `make resco` (the scenarios in .venv/resco/).
 """
 
@@ -29,7 +32,7 @@ with open("configs/resco/protocol.toml", "rb") as f:
 begin, end = protocol["begin"], protocol["end"]
 tripinfo = f"/tmp/resco-delay.{tag}.{scenario}.{seed}.xml"
 subprocess.run(
-    [sumo, "--net-file", f"{root}/{scenario}.net.xml", "--route-files", routes,
+    [sumo, "--net-file", os.environ.get("RESCO_NET", f"{root}/{scenario}.net.xml"), "--route-files", routes,
      "--begin", str(begin), "--end", str(end), "--seed", seed, "--step-length", "1",
      "--time-to-teleport", "-1", "--no-step-log", "true", "--no-warnings", "true",
      "--duration-log.disable", "true", "--tripinfo-output", tripinfo,
