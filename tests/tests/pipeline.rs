@@ -51,6 +51,32 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     // DR-MARL continues the baseline's version count (initialised from it).
     assert!(dr["version"].as_u64().unwrap() >= baseline["version"].as_u64().unwrap() + 2, "{dr}");
 
+    // Held episodes (smoke.toml: `dr_marl.held_share = 0.5`): the fine-tuning's scheduler held
+    // some episodes on one training group for every window they had, and gave the others the
+    // estimator's mixtures (the draws are the scheduler seed's, so which ones is fixed).
+    let log = std::fs::read_to_string(out.join("dr-marl/logs/scheduler.log")).unwrap();
+    let mut episodes: std::collections::BTreeMap<(String, u64, u64), Vec<plumbing::events::WindowEvent>> =
+        std::collections::BTreeMap::new();
+    for line in log.lines() {
+        if let Some(plumbing::events::Event::Window(w)) = plumbing::events::Event::parse(line) {
+            episodes.entry((w.actor_id.clone(), w.run_id, w.episode_id)).or_default().push(w);
+        }
+    }
+    let mut held = 0;
+    for (key, windows) in &episodes {
+        let Some(group) = windows[0].held_group else {
+            assert!(windows.iter().all(|w| w.held_group.is_none()), "{key:?}: {windows:?}");
+            continue;
+        };
+        held += 1;
+        for w in windows {
+            assert_eq!(w.held_group, Some(group), "{key:?}: every window of a held episode holds its group");
+            let one_hot: Vec<f32> = (0..8).map(|k| if k == group { 1.0 } else { 0.0 }).collect();
+            assert_eq!(w.weights, one_hot, "{key:?}");
+        }
+    }
+    assert!(held >= 1 && held < episodes.len(), "{held} of {} fine-tuning episodes held", episodes.len());
+
     // The baseline stage (and its clone part) ran the even demand only, from t = 0: every episode
     // line of its actors says so (no warm-up, every window the baseline), and the clone's update
     // trained on max-pressure's demonstrations (smoke.toml: `init = "max-pressure"`, one
