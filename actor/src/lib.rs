@@ -34,6 +34,7 @@ pub mod config;
 pub mod controller;
 pub mod delay;
 pub mod demand;
+pub mod derive;
 pub mod describe;
 pub mod env;
 pub mod evaluate;

@@ -53,6 +53,8 @@ pub enum NetworkCliError {
     #[error(transparent)]
     Sumo(#[from] crate::install::NotFound),
     #[error(transparent)]
+    Derive(#[from] crate::derive::DeriveError),
+    #[error(transparent)]
     Env(#[from] crate::netenv::NetEnvError),
     #[error(transparent)]
     Worker(Box<crate::worker::WorkerError>),
@@ -174,6 +176,19 @@ pub enum NetworkCommand {
     Check {
         #[command(flatten)]
         scenario: ScenarioArgs,
+    },
+    /// Derives demand groups from the scenario's own route files (`crate::derive`): one route
+    /// file per group of the spec, each headed by how it was made, and `groups.toml`; prints one
+    /// JSON line per group with its vehicle count.
+    Derive {
+        #[command(flatten)]
+        scenario: ScenarioArgs,
+        /// The groups to make (`[[group]]` tables).
+        #[arg(long, default_value = "configs/network/groups.toml")]
+        spec: PathBuf,
+        /// The folder the groups are written to.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Runs a classical controller over the scenario's window, once per seed, and prints one
     /// JSON line per rollout: RESCO's delay, trips, vehicles never inserted, queue, teleports.
@@ -310,6 +325,28 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
         NetworkCommand::Check { scenario } => {
             let s = NetworkScenario::load(scenario.files()?)?;
             emit(serde_json::to_string(&check_report(&scenario.name(), &s)).expect("plain data"));
+        }
+        NetworkCommand::Derive { scenario, spec, out } => {
+            let files = scenario.files()?;
+            // The scenario is checked first: every edge a route names is in the net.
+            NetworkScenario::load(files.clone())?;
+            let spec = crate::derive::DeriveSpec::load(&spec)?;
+            let install = SumoInstall::locate(None)?;
+            let origins = crate::derive::edge_origins(&files.net)?;
+            let scratch = tempfile::tempdir()
+                .map_err(|source| crate::derive::DeriveError::Write { path: out.clone(), source })?;
+            let duarouter = install.home.join("bin").join("duarouter");
+            let cx = crate::derive::Context {
+                net: &files.net,
+                begin_s: f64::from(files.begin_s),
+                end_s: f64::from(files.end_s),
+                origins: &origins,
+                duarouter: &duarouter,
+                scratch: scratch.path(),
+            };
+            for group in crate::derive::derive(&scenario.name(), &files.routes, &spec, &cx, &out)? {
+                emit(serde_json::to_string(&group).expect("plain data"));
+            }
         }
         NetworkCommand::Bench { scenario, timing, seed, repeats } => {
             let world = world(&scenario, &timing, sumo.clone())?;

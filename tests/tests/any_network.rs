@@ -399,3 +399,99 @@ fn libsumo_in_the_actors_process_gives_the_records_traci_gives() {
         assert_eq!(comparable(&over_libsumo), comparable(&over_traci), "{}: the backends differ", controller.name());
     }
 }
+
+/// `actor network derive` on cologne1 with real duarouter: the groups' files carry their headers
+/// and vehicle counts, load as scenarios of the same net, and run under SUMO; the same spec
+/// writes the same files again; a spec with a bad step is refused naming the file and group.
+#[test]
+fn derived_demand_groups_are_written_reproducibly_and_run_under_sumo() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("groups.toml");
+    std::fs::write(
+        &spec,
+        "[[group]]\nname = \"g0\"\nset = \"training\"\n\
+         [[group]]\nname = \"g1-up\"\nset = \"training\"\nseed = 1\nsteps = [{ volume = { factor = 1.25 } }]\n\
+         [[group]]\nname = \"e0\"\nset = \"evaluation\"\nseed = 2\n\
+         steps = [{ compress = { factor = 0.6 } }, { reroute = { seed = 5, random_factor = 2.0 } }]\n",
+    )
+    .unwrap();
+    let derive = |out: &std::path::Path, spec: &std::path::Path| {
+        std::process::Command::new(integration_tests::binary("actor"))
+            .current_dir(integration_tests::root())
+            .args(["network", "derive", "--resco", "cologne1", "--spec"])
+            .arg(spec)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .expect("actor network derive starts")
+    };
+    let out = dir.path().join("a");
+    let run = derive(&out, &spec);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let groups: Vec<actor::derive::DerivedGroup> =
+        String::from_utf8_lossy(&run.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let names: Vec<&str> = groups.iter().map(|g| g.name.as_str()).collect();
+    assert_eq!(names, ["g0", "g1-up", "e0"]);
+    let original = resco_scenario("cologne1");
+    assert_eq!(groups[0].vehicles, original.routes.vehicles, "group 0 is the scenario's routes");
+    let ratio = groups[1].vehicles as f64 / groups[0].vehicles as f64;
+    assert!((ratio - 1.25).abs() < 0.05, "{ratio}");
+    assert_eq!(groups[2].vehicles, groups[0].vehicles, "compressing and rerouting keep every vehicle");
+    let manifest = std::fs::read_to_string(out.join("groups.toml")).unwrap();
+    assert!(manifest.contains("scenario = \"cologne1\"") && manifest.contains("set = \"evaluation\""), "{manifest}");
+    for g in &groups {
+        let text = std::fs::read_to_string(out.join(&g.file)).unwrap();
+        assert!(text.contains(&format!("Demand group `{}`", g.name)), "{}", &text[..300]);
+        assert!(text.contains(&format!("Vehicles: {} (", g.vehicles)), "{}", &text[..400]);
+        // Each loads as a scenario of the same net (every edge its routes name exists) …
+        let mut files = original.files.clone();
+        files.routes = vec![out.join(&g.file)];
+        let loaded = NetworkScenario::load(files).unwrap();
+        assert_eq!(loaded.routes.vehicles, g.vehicles);
+    }
+    let rerouted = std::fs::read_to_string(out.join("e0.rou.xml")).unwrap();
+    assert!(rerouted.contains("<route edges="), "duarouter wrote routes");
+    assert!(rerouted.contains("rerouted by duarouter (weights.random-factor 2, seed 5)"));
+    // … and runs: max-pressure on the rerouted, compressed group.
+    let eval = std::process::Command::new(integration_tests::binary("actor"))
+        .current_dir(integration_tests::root())
+        .args([
+            "network",
+            "evaluate",
+            "--controller",
+            "max-pressure",
+            "--seeds",
+            "1",
+            "--begin",
+            "25200",
+            "--end",
+            "28800",
+        ])
+        .arg("--net")
+        .arg(&original.files.net)
+        .arg("--routes")
+        .arg(out.join("e0.rou.xml"))
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    let record: plumbing::events::NetRolloutRecord =
+        serde_json::from_str(String::from_utf8_lossy(&eval.stdout).lines().next().unwrap()).unwrap();
+    assert!(record.trips > 1000, "{record:?}");
+    // The same spec writes the same files.
+    let again = dir.path().join("b");
+    assert!(derive(&again, &spec).status.success());
+    for g in &groups {
+        assert_eq!(
+            std::fs::read(out.join(&g.file)).unwrap(),
+            std::fs::read(again.join(&g.file)).unwrap(),
+            "{}",
+            g.name
+        );
+    }
+    // A bad step is refused before anything is written, naming the file and the group.
+    std::fs::write(&spec, std::fs::read_to_string(&spec).unwrap().replace("0.6", "1.6")).unwrap();
+    let bad = derive(&dir.path().join("c"), &spec);
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && stderr.contains("groups.toml: group e0: step"), "{stderr}");
+    assert!(!dir.path().join("c").exists());
+}
