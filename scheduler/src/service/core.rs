@@ -453,7 +453,12 @@ impl Core {
             Chooser::Estimator { estimator, .. } => estimator.version(),
             _ => 0,
         };
-        Choice { weights: one_hot(group, self.held.groups()), log_weights: Vec::new(), baseline: false, estimator_version }
+        Choice {
+            weights: one_hot(group, self.held.groups()),
+            log_weights: Vec::new(),
+            baseline: false,
+            estimator_version,
+        }
     }
 
     fn refresh_held_status(&mut self) {
