@@ -156,7 +156,11 @@ impl DeriveSpec {
             for step in &g.steps {
                 let bad = match *step {
                     Step::Volume { factor, copy_spread_s } | Step::Sector { factor, copy_spread_s, .. } => {
-                        !(factor.is_finite() && factor > 0.0 && factor <= 10.0) || !(copy_spread_s >= 0.0)
+                        !(factor.is_finite()
+                            && factor > 0.0
+                            && factor <= 10.0
+                            && copy_spread_s.is_finite()
+                            && copy_spread_s >= 0.0)
                     }
                     Step::Compress { factor } => !(factor > 0.0 && factor <= 1.0),
                     Step::Shift { seconds } => !seconds.is_finite(),

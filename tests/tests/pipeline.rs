@@ -51,7 +51,7 @@ fn the_smoke_pipeline_runs_end_to_end_and_its_report_has_every_table_and_figure(
     // DR-MARL continues the baseline's version count (initialised from it).
     assert!(dr["version"].as_u64().unwrap() >= baseline["version"].as_u64().unwrap() + 2, "{dr}");
 
-    // Held episodes (smoke.toml: `dr_marl.held_share = 0.5`): the fine-tuning's scheduler held
+    // Held episodes (smoke.toml: `dr_marl.held_share = 0.75`): the fine-tuning's scheduler held
     // some episodes on one training group for every window they had, and gave the others the
     // estimator's mixtures (the draws are the scheduler seed's, so which ones is fixed).
     let log = std::fs::read_to_string(out.join("dr-marl/logs/scheduler.log")).unwrap();

@@ -256,7 +256,10 @@ impl Core {
                         run_id: decision.run_id,
                         episode_id: decision.episode_id,
                         window_index: decision.window_index,
-                        weights: decision.log_weights.iter().map(|l| l.exp()).collect(),
+                        weights: match decision.held_group {
+                            Some(group) => one_hot(group, self.held.groups()),
+                            None => decision.log_weights.iter().map(|l| l.exp()).collect(),
+                        },
                         reward_s,
                         entry_waiting_s: report.entry_waiting_time_s,
                         held_group: decision.held_group,

@@ -49,13 +49,21 @@ mod tests {
 
     #[test]
     fn every_metric_has_help_type_and_value() {
-        let status = Status { reports: 5, tuples: 3, done: true, last_mean_reward_s: 812.5, ..Status::default() };
+        let status = Status {
+            reports: 5,
+            tuples: 3,
+            done: true,
+            last_mean_reward_s: 812.5,
+            held_windows: 4,
+            ..Status::default()
+        };
         let text = render(&status);
         assert!(text.contains("scheduler_reports_total 5\n"), "{text}");
         assert!(text.contains("scheduler_tuples_total 3\n"));
         assert!(text.contains("scheduler_training_done 1\n"));
         assert!(text.contains("scheduler_last_mean_reward_seconds 812.5\n"));
         assert_eq!(text.matches("# TYPE").count(), text.matches("# HELP").count());
-        assert_eq!(text.lines().filter(|l| !l.starts_with('#')).count(), 9);
+        assert!(text.contains("scheduler_held_windows_total 4\n"));
+        assert_eq!(text.lines().filter(|l| !l.starts_with('#')).count(), 10);
     }
 }
