@@ -298,10 +298,9 @@ pub fn read_routes(paths: &[PathBuf]) -> Result<RouteSet, DeriveError> {
                             )));
                         }
                     };
-                    let vehicle_attrs = attributes_in_order(&e).map_err(err)?;
                     set.vehicles.push(Vehicle {
                         tag: name,
-                        attrs: vehicle_attrs,
+                        attrs: attrs.into_pairs(),
                         inner,
                         depart,
                         first_edge,
@@ -331,16 +330,6 @@ fn nested_route(inner: &str) -> Option<(String, String)> {
     let body = &rest[edges_at + 1..];
     let edges = &body[..body.find(quote)?];
     Some((edges.split_whitespace().next()?.to_owned(), edges.split_whitespace().last()?.to_owned()))
-}
-
-fn attributes_in_order(e: &quick_xml::events::BytesStart<'_>) -> Result<Vec<(String, String)>, String> {
-    let mut out = Vec::new();
-    for attr in e.attributes() {
-        let attr = attr.map_err(|err| err.to_string())?;
-        let value = attr.normalized_value(quick_xml::XmlVersion::Implicit1_0).map_err(|err| err.to_string())?;
-        out.push((attr.key.as_ref().to_owned(), value.into_owned()));
-    }
-    Ok(out)
 }
 
 fn escape(v: &str) -> String {

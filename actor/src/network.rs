@@ -356,6 +356,11 @@ impl Attrs {
         self.0.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
     }
 
+    /// Every attribute as (name, value), in file order.
+    pub(crate) fn into_pairs(self) -> Vec<(String, String)> {
+        self.0
+    }
+
     pub(crate) fn need(&self, key: &str) -> Result<&str, String> {
         self.get(key).ok_or_else(|| format!("missing attribute `{key}`"))
     }
