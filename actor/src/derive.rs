@@ -199,7 +199,8 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
-    fn attr(&self, key: &str) -> Option<&str> {
+    /// The attribute `key` as the file gives it.
+    pub fn attr(&self, key: &str) -> Option<&str> {
         self.attrs.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
     }
 
@@ -323,13 +324,20 @@ pub fn read_routes(paths: &[PathBuf]) -> Result<RouteSet, DeriveError> {
 }
 
 fn nested_route(inner: &str) -> Option<(String, String)> {
-    let at = inner.find("<route")?;
-    let rest = &inner[at..];
+    let edges = nested_route_edges(inner)?;
+    Some((edges.first()?.clone(), edges.last()?.clone()))
+}
+
+/// The edges of the first `<route edges=…>` in `text` (a vehicle's nested route, or a shared
+/// route's definition), if it has any.
+pub fn nested_route_edges(text: &str) -> Option<Vec<String>> {
+    let at = text.find("<route")?;
+    let rest = &text[at..];
     let edges_at = rest.find("edges=")? + "edges=".len();
     let quote = rest[edges_at..].chars().next()?;
     let body = &rest[edges_at + 1..];
-    let edges = &body[..body.find(quote)?];
-    Some((edges.split_whitespace().next()?.to_owned(), edges.split_whitespace().last()?.to_owned()))
+    let edges: Vec<String> = body[..body.find(quote)?].split_whitespace().map(str::to_owned).collect();
+    (!edges.is_empty()).then_some(edges)
 }
 
 fn escape(v: &str) -> String {

@@ -12,6 +12,7 @@
 //! - [`network_scenario`]: a scenario from files (net, route files, window, controlled lights), checked.
 //! - [`netenv`]: the environment of such a scenario, and fixed-time, max-pressure and greedy on it.
 //! - [`network_cli`]: `actor network check|evaluate` on any such scenario.
+//! - [`route_groups`]: a scenario's derived demand groups, mixed per window for the scheduler.
 //! - [`resco`]: the RESCO benchmark's eight scenarios: where their files are and RESCO's protocol.
 //! - [`traci`]: a pure-Rust TraCI client (framing, typed commands, the SUMO child process).
 //! - [`sim`]: the one trait through which the environment talks to SUMO, and its TraCI backend.
@@ -51,6 +52,7 @@ pub mod network_scenario;
 pub mod observation;
 pub mod resco;
 pub mod rng;
+pub mod route_groups;
 pub mod run;
 pub mod scenarios;
 pub mod signal;

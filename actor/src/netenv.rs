@@ -30,8 +30,9 @@ use crate::install::SumoInstall;
 use crate::libsumo::LibsumoSimulation;
 use crate::netfile::LaneId;
 use crate::network_scenario::NetworkScenario;
+use crate::route_groups::Insertion;
 use crate::signal::{PhaseTable, Signal};
-use crate::sim::{SimError, Simulation, TraciSimulation, VehicleSink};
+use crate::sim::{Departure, SimError, Simulation, TraciSimulation, VehicleSink};
 use plumbing::events::NetRolloutRecord;
 use policy::layout::{Layout, MOVEMENT_FEATURES, PHASE_FEATURES};
 use serde::{Deserialize, Serialize};
@@ -386,6 +387,10 @@ pub struct NetEnv {
     time: f64,
     totals: Totals,
     incoming: Vec<LaneId>,
+    /// Vehicles of demand groups handed in by [`NetEnv::schedule`], not yet given to SUMO, by
+    /// departure; and every one handed in (id, departure), for the delay.
+    pending: std::collections::VecDeque<Insertion>,
+    scheduled_here: Vec<(String, f64)>,
 }
 
 impl NetEnv {
@@ -443,7 +448,59 @@ impl NetEnv {
             time,
             totals: Totals { backend, ..Totals::default() },
             incoming,
+            pending: std::collections::VecDeque::new(),
+            scheduled_here: Vec::new(),
         })
+    }
+
+    /// Hands SUMO `vehicles` (of [`crate::route_groups`], by departure, none departing before
+    /// now): each is given its route and inserted at its departure second, with its own type and
+    /// departure attributes, and counts from then on in [`NetEnv::waiting_to_enter`] and in
+    /// [`NetEnv::scheduled`] as a route file's vehicle does.
+    pub fn schedule(&mut self, vehicles: &[&Insertion]) {
+        for v in vehicles {
+            self.pending.push_back((*v).clone());
+            self.schedule.push(v.depart_s);
+            self.scheduled_here.push((v.id.clone(), v.depart_s));
+        }
+        self.pending.make_contiguous().sort_by(|a, b| a.depart_s.total_cmp(&b.depart_s));
+        self.schedule[self.due..].sort_by(f64::total_cmp);
+    }
+
+    /// Every vehicle the episode schedules in its window: the route files' and those handed in
+    /// by [`NetEnv::schedule`] (RESCO's delay counts each, inserted or not).
+    pub fn scheduled(&self) -> Vec<(String, f64)> {
+        let mut all = self.world.scenario.routes.scheduled.clone();
+        all.extend(self.scheduled_here.iter().cloned());
+        all
+    }
+
+    /// Halting vehicles on every lane of the net after the last step (the window report's
+    /// waiting, one vehicle-second per vehicle and step).
+    pub fn halting(&self) -> usize {
+        self.lanes.on.iter().map(|lane| lane.iter().filter(|&&(_, v)| v < HALTING_SPEED).count()).sum()
+    }
+
+    /// Per controlled light, the mean speed (m/s; the lanes' mean speed limit when empty) and
+    /// the density (vehicles per km of lane) on its incoming lanes after the last step: the
+    /// window context of the worst-case estimator, as the grid's is per intersection.
+    pub fn context(&self, out: &mut Vec<[f64; 2]>) {
+        out.clear();
+        let net = &self.world.scenario.net;
+        for light in &self.world.lights {
+            let mut lanes: Vec<LaneId> = light.movements.iter().map(|m| m.from_lane).collect();
+            lanes.sort_unstable();
+            lanes.dedup();
+            let (mut vehicles, mut speed_sum, mut length, mut limit) = (0usize, 0.0, 0.0, 0.0);
+            for &lane in &lanes {
+                vehicles += self.lanes.on[lane].len();
+                speed_sum += self.lanes.on[lane].iter().map(|&(_, v)| v).sum::<f64>();
+                length += net.lanes[lane].length;
+                limit += net.lanes[lane].speed;
+            }
+            let speed = if vehicles == 0 { limit / lanes.len().max(1) as f64 } else { speed_sum / vehicles as f64 };
+            out.push([speed, vehicles as f64 / (length / 1000.0).max(1e-3)]);
+        }
     }
 
     pub fn world(&self) -> &Arc<NetWorld> {
@@ -463,6 +520,20 @@ impl NetEnv {
     /// One simulated second: applies `decisions` (a green phase per controlled light, or none)
     /// where a light can act, sets the lights' states and steps SUMO.
     pub fn step(&mut self, decisions: &[Option<usize>]) -> Result<(), NetEnvError> {
+        while self.pending.front().is_some_and(|v| v.depart_s <= self.time) {
+            let v = self.pending.pop_front().expect("a front");
+            let route = format!("{}.route", v.id);
+            let edges: Vec<&str> = v.edges.iter().map(String::as_str).collect();
+            self.sim.add_route(&route, &edges)?;
+            self.sim.add_departure(&Departure {
+                id: &v.id,
+                route: &route,
+                type_id: &v.type_id,
+                depart_lane: &v.depart_lane,
+                depart_pos: &v.depart_pos,
+                depart_speed: &v.depart_speed,
+            })?;
+        }
         for (j, signal) in self.signals.iter_mut().enumerate() {
             if let Some(p) = decisions.get(j).copied().flatten()
                 && p < self.world.lights[j].table.phase_count()

@@ -55,6 +55,8 @@ pub enum NetworkCliError {
     #[error(transparent)]
     Derive(#[from] crate::derive::DeriveError),
     #[error(transparent)]
+    Groups(#[from] crate::route_groups::RouteGroupsError),
+    #[error(transparent)]
     Env(#[from] crate::netenv::NetEnvError),
     #[error(transparent)]
     Worker(Box<crate::worker::WorkerError>),
@@ -287,6 +289,11 @@ pub enum NetworkCommand {
         /// κ_b, the weight of the vehicles waiting to enter (0: off).
         #[arg(long, default_value_t = 0.0)]
         kappa_backlog: f64,
+        /// Demand groups written by `actor network derive` (the folder of its `groups.toml`):
+        /// with --scheduler, each window's vehicles are drawn from the scheduler's mixture over
+        /// the training groups instead of the scenario's route files.
+        #[arg(long)]
+        groups: Option<PathBuf>,
     },
 }
 
@@ -356,8 +363,30 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
             let world = world(&scenario, &timing, sumo.clone())?;
             emit(serde_json::to_string(&crate::describe::network(&world)).expect("plain data"));
         }
-        NetworkCommand::TrainWorker { scenario, timing, worker, chunk_seconds, local_rewards, kappa_backlog } => {
-            let world = world(&scenario, &timing, sumo.clone())?;
+        NetworkCommand::TrainWorker {
+            scenario,
+            timing,
+            worker,
+            chunk_seconds,
+            local_rewards,
+            kappa_backlog,
+            groups,
+        } => {
+            let (world, groups) = match groups {
+                None => (world(&scenario, &timing, sumo.clone())?, None),
+                Some(dir) => {
+                    let files = scenario.files()?;
+                    let install = SumoInstall::locate(None)?;
+                    let duarouter = install.home.join("bin").join("duarouter");
+                    let groups = crate::route_groups::RouteGroups::load(&dir, &files.net, &duarouter)?;
+                    // SUMO loads the groups' vehicle types only; the vehicles come window by window.
+                    let routes = vec![groups.definitions.clone()];
+                    (
+                        world_with_routes(&scenario, &timing, sumo.clone(), Some(routes))?,
+                        Some(std::sync::Arc::new(groups)),
+                    )
+                }
+            };
             let (config, episodes) = worker.into_config().map_err(|e| NetworkCliError::Args(format!("{e:#}")))?;
             if chunk_seconds == 0 {
                 return Err(NetworkCliError::Args("--chunk-seconds must be positive".into()));
@@ -371,7 +400,7 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
                 },
                 ..crate::config::RewardConfig::default()
             };
-            let scenario = crate::worker::Scenario::Net { world, reward, chunk_seconds };
+            let scenario = crate::worker::Scenario::Net { world, reward, chunk_seconds, groups };
             let report = crate::worker::run(scenario, config, episodes)?;
             emit(plumbing::events::Event::Stopped(report).to_line());
         }
@@ -458,8 +487,22 @@ pub fn world(
     timing: &TimingArgs,
     sumo: SumoConfig,
 ) -> Result<std::sync::Arc<NetWorld>, NetworkCliError> {
+    world_with_routes(scenario, timing, sumo, None)
+}
+
+/// [`world`] with other route files than the scenario's, when given.
+fn world_with_routes(
+    scenario: &ScenarioArgs,
+    timing: &TimingArgs,
+    sumo: SumoConfig,
+    routes: Option<Vec<PathBuf>>,
+) -> Result<std::sync::Arc<NetWorld>, NetworkCliError> {
     let (signal, step) = timing.resolve(scenario)?;
-    let loaded = NetworkScenario::load(scenario.files()?)?;
+    let mut files = scenario.files()?;
+    if let Some(routes) = routes {
+        files.routes = routes;
+    }
+    let loaded = NetworkScenario::load(files)?;
     let install = SumoInstall::locate(None)?;
     Ok(NetWorld::new(&scenario.name(), loaded, install, sumo, signal, step, timing.time_to_teleport)?
         .with_ranges(netenv::Ranges { pressure_m: timing.pressure_range_m, wave_m: timing.wave_range_m }))

@@ -58,6 +58,20 @@ impl Backlog {
     }
 }
 
+/// A route-file vehicle handed to SUMO at run time: its id, the route it was given (added with
+/// [`Simulation::add_route`]) and the attributes a route file gives it, as SUMO reads them
+/// (`type`, `departLane`, `departPos`, `departSpeed`; SUMO's defaults are `DEFAULT_VEHTYPE`,
+/// `first`, `base`, `0`).
+#[derive(Debug, Clone, Copy)]
+pub struct Departure<'a> {
+    pub id: &'a str,
+    pub route: &'a str,
+    pub type_id: &'a str,
+    pub depart_lane: &'a str,
+    pub depart_pos: &'a str,
+    pub depart_speed: &'a str,
+}
+
 /// Receives each vehicle's sample from a step, in any order.
 pub trait VehicleSink {
     /// A vehicle in the network: `lane` is its lane id (empty while it waits to be inserted or
@@ -87,6 +101,11 @@ pub trait Simulation {
     /// Queues a vehicle `id` that departs now on route `route`, entering on the best lane at
     /// its maximum speed; it is reported by every step from then until it arrives.
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError>;
+    /// Queues a vehicle of a route file that departs now on route `route` with its own type and
+    /// departure attributes ([`Departure`]). It is not subscribed to: like the route files'
+    /// vehicles it is reported from the step after its departure, under
+    /// [`Simulation::follow_route_files`], and it is not counted in [`SimulationCounts::pending`].
+    fn add_departure(&mut self, departure: &Departure<'_>) -> Result<(), SimError>;
     /// From the next step on, also reports the vehicles SUMO inserts by itself (a scenario's
     /// route files), each from the step after the one it departed in: TraCI can subscribe to a
     /// vehicle only once its departure is known, and libsumo leaves it out of its first step so
@@ -197,6 +216,11 @@ impl Simulation for TraciSimulation {
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
         self.process.client.queue_add_vehicle(id, route, "best", "max");
         self.backlog.added();
+        Ok(())
+    }
+
+    fn add_departure(&mut self, d: &Departure<'_>) -> Result<(), SimError> {
+        self.process.client.queue_add_departure(d);
         Ok(())
     }
 

@@ -396,6 +396,10 @@ impl Simulation for GuiSimulation {
         self.inner.add_vehicle(id, route)
     }
 
+    fn add_departure(&mut self, departure: &crate::sim::Departure<'_>) -> Result<(), SimError> {
+        self.inner.add_departure(departure)
+    }
+
     fn follow_route_files(&mut self) -> Result<(), SimError> {
         self.inner.follow_route_files()
     }

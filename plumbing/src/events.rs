@@ -389,27 +389,21 @@ impl IterationStats {
     }
 }
 
-/// The groups an estimator mixes (its weights per decision), the columns `w0`…`w7` of
-/// [`TrainingRow`].
+/// The grid's groups an estimator mixes (its weights per decision): `w0`…`w7` of its
+/// [`TrainingRow`]s. An estimator over a scenario's derived groups has as many as it has groups.
 pub const MIXED_GROUPS: usize = 8;
 
-/// One row of the scheduler's `training.csv`: an [`IterationStats`] with the mean weights as
-/// the columns `w0`…`w7`. The scheduler writes it and the pipeline's report reads it, both
-/// through the `csv` crate. The fields mean what [`IterationStats`]' do.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One row of the scheduler's `training.csv`: an [`IterationStats`] with the mean weights as the
+/// columns `w0`…`w{K-1}` (K = 8 on the grid). The scheduler writes it and the pipeline's report
+/// reads it ([`TrainingRow::header`], [`TrainingRow::fields`], [`read_training_log`]); numbers
+/// are written as the `csv` crate writes them. The fields mean what [`IterationStats`]' do.
+#[derive(Debug, Clone, PartialEq)]
 pub struct TrainingRow {
     pub iteration: u64,
     pub tuples: usize,
     pub trained_on: usize,
     pub mean_reward_s: f64,
-    pub w0: f64,
-    pub w1: f64,
-    pub w2: f64,
-    pub w3: f64,
-    pub w4: f64,
-    pub w5: f64,
-    pub w6: f64,
-    pub w7: f64,
+    pub weights: Vec<f64>,
     pub entropy: f64,
     pub loss: f64,
     pub reward_mean_s: f64,
@@ -417,35 +411,99 @@ pub struct TrainingRow {
     pub grad_norm: f64,
 }
 
+const FIRST_COLUMNS: [&str; 4] = ["iteration", "tuples", "trained_on", "mean_reward_s"];
+const LAST_COLUMNS: [&str; 5] = ["entropy", "loss", "reward_mean_s", "reward_std_s", "grad_norm"];
+
 impl TrainingRow {
-    /// The row of `stats`; `None` unless it has [`MIXED_GROUPS`] mean weights.
-    pub fn of(stats: &IterationStats) -> Option<Self> {
-        let &[w0, w1, w2, w3, w4, w5, w6, w7] = stats.mean_weights.as_slice() else { return None };
-        Some(Self {
+    /// The row of `stats`.
+    pub fn of(stats: &IterationStats) -> Self {
+        Self {
             iteration: stats.iteration,
             tuples: stats.tuples,
             trained_on: stats.trained_on,
             mean_reward_s: stats.mean_reward_s,
-            w0,
-            w1,
-            w2,
-            w3,
-            w4,
-            w5,
-            w6,
-            w7,
+            weights: stats.mean_weights.clone(),
             entropy: stats.entropy,
             loss: stats.loss,
             reward_mean_s: stats.reward_mean_s,
             reward_std_s: stats.reward_std_s,
             grad_norm: stats.grad_norm,
-        })
+        }
     }
 
-    /// The mean weights of groups 0–7.
-    pub fn weights(&self) -> [f64; MIXED_GROUPS] {
-        [self.w0, self.w1, self.w2, self.w3, self.w4, self.w5, self.w6, self.w7]
+    /// The mean weights of groups 0…K−1.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
     }
+
+    /// The header of a log over `groups` groups.
+    pub fn header(groups: usize) -> Vec<String> {
+        let weights = (0..groups).map(|k| format!("w{k}"));
+        FIRST_COLUMNS
+            .iter()
+            .map(|c| c.to_string())
+            .chain(weights)
+            .chain(LAST_COLUMNS.iter().map(|c| c.to_string()))
+            .collect()
+    }
+
+    /// The row's fields, in [`TrainingRow::header`]'s order.
+    pub fn fields(&self) -> Vec<String> {
+        let number = |v: f64| ryu::Buffer::new().format(v).to_owned();
+        let mut out = vec![self.iteration.to_string(), self.tuples.to_string(), self.trained_on.to_string()];
+        out.push(number(self.mean_reward_s));
+        out.extend(self.weights.iter().map(|&w| number(w)));
+        out.extend([self.entropy, self.loss, self.reward_mean_s, self.reward_std_s, self.grad_norm].map(number));
+        out
+    }
+
+    /// A row of a log whose header has `groups` weight columns.
+    fn parse(record: &csv::StringRecord, groups: usize) -> Result<Self, String> {
+        let field = |i: usize| record.get(i).unwrap_or("");
+        let int =
+            |i: usize| field(i).parse::<u64>().map_err(|_| format!("column {} is `{}`, not a count", i + 1, field(i)));
+        let float =
+            |i: usize| field(i).parse::<f64>().map_err(|_| format!("column {} is `{}`, not a number", i + 1, field(i)));
+        if record.len() != FIRST_COLUMNS.len() + groups + LAST_COLUMNS.len() {
+            return Err(format!(
+                "{} fields, the header has {}",
+                record.len(),
+                FIRST_COLUMNS.len() + groups + LAST_COLUMNS.len()
+            ));
+        }
+        let last = FIRST_COLUMNS.len() + groups;
+        Ok(Self {
+            iteration: int(0)?,
+            tuples: int(1)? as usize,
+            trained_on: int(2)? as usize,
+            mean_reward_s: float(3)?,
+            weights: (4..last).map(float).collect::<Result<_, _>>()?,
+            entropy: float(last)?,
+            loss: float(last + 1)?,
+            reward_mean_s: float(last + 2)?,
+            reward_std_s: float(last + 3)?,
+            grad_norm: float(last + 4)?,
+        })
+    }
+}
+
+/// Every row of a `training.csv`, or the line (1-based) and what is wrong with it.
+pub fn read_training_log(path: &std::path::Path) -> Result<Vec<TrainingRow>, (usize, String)> {
+    let mut reader = csv::Reader::from_path(path).map_err(|e| (0, e.to_string()))?;
+    let headers = reader.headers().map_err(|e| (1, e.to_string()))?.clone();
+    let names: Vec<&str> = headers.iter().collect();
+    let groups = names.len().saturating_sub(FIRST_COLUMNS.len() + LAST_COLUMNS.len());
+    let expected = TrainingRow::header(groups);
+    if names != expected.iter().map(String::as_str).collect::<Vec<_>>() {
+        return Err((1, format!("the header is `{}`, not `{}`", names.join(","), expected.join(","))));
+    }
+    let mut rows = Vec::new();
+    for record in reader.records() {
+        let record = record.map_err(|e| (e.position().map_or(0, |p| p.line() as usize), e.to_string()))?;
+        let line = record.position().map_or(0, |p| p.line() as usize);
+        rows.push(TrainingRow::parse(&record, groups).map_err(|m| (line, m))?);
+    }
+    Ok(rows)
 }
 
 /// What an actor's train worker prints when it stops (`"event": "stopped"`).

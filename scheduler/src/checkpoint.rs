@@ -25,7 +25,7 @@
 //! of the new tuples (the decisions since the previous iteration, groups 0–7), the mean
 //! Dirichlet entropy (nats) and loss over its minibatches, the running reward mean and standard
 //! deviation (the normalisation, vehicle-seconds) and the mean gradient norm before clipping.
-//! Plot `w0`…`w7` against `iteration` for the estimator's mean weights over training. On resume
+//! (`w0`…`w{K-1}` for an estimator over K groups: a scenario's derived ones.) Plot `w0`…`w7` against `iteration` for the estimator's mean weights over training. On resume
 //! the rows after the resumed iteration are removed.
 
 use std::collections::VecDeque;
@@ -43,7 +43,7 @@ use crate::config::EstimatorConfig;
 use crate::error::EstimatorError;
 use crate::estimator::{Counters, Estimator, RunningStats, Tuple, adam};
 use crate::model::EstimatorNet;
-use plumbing::events::{IterationStats, MIXED_GROUPS, TrainingRow};
+use plumbing::events::{IterationStats, TrainingRow, read_training_log};
 
 const FORMAT_VERSION: u32 = 1;
 const LATEST: &str = "LATEST";
@@ -184,22 +184,32 @@ pub fn load(path: &Path) -> Result<(Estimator, PathBuf), EstimatorError> {
     Ok((estimator, dir))
 }
 
-/// Appends `stats` to `ROOT/training.csv` (writing the header first when the file is new).
+/// Appends `stats` to `ROOT/training.csv` (writing the header first when the file is new; a
+/// log over another number of groups is refused).
 pub fn append_training_log(root: &Path, stats: &IterationStats) -> Result<(), EstimatorError> {
     fs::create_dir_all(root).map_err(io(root))?;
     let path = root.join(TRAINING_LOG);
-    let row = TrainingRow::of(stats).ok_or_else(|| EstimatorError::Format {
-        path: path.clone(),
-        message: format!(
-            "iteration {} has {} mean weights, the log has {MIXED_GROUPS}",
-            stats.iteration,
-            stats.mean_weights.len()
-        ),
-    })?;
+    let row = TrainingRow::of(stats);
     let new = !path.exists();
+    if !new {
+        let header = fs::read_to_string(&path).map_err(io(&path))?.lines().next().unwrap_or_default().to_owned();
+        if header != TrainingRow::header(row.weights.len()).join(",") {
+            return Err(EstimatorError::Format {
+                path,
+                message: format!(
+                    "iteration {} has {} mean weights; the log's header is `{header}`",
+                    stats.iteration,
+                    row.weights.len()
+                ),
+            });
+        }
+    }
     let file = fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
-    let mut writer = csv::WriterBuilder::new().has_headers(new).from_writer(file);
-    writer.serialize(&row).map_err(|e| csv_error(&path, e))?;
+    let mut writer = csv::Writer::from_writer(file);
+    if new {
+        writer.write_record(TrainingRow::header(row.weights.len())).map_err(|e| csv_error(&path, e))?;
+    }
+    writer.write_record(row.fields()).map_err(|e| csv_error(&path, e))?;
     let file = writer.into_inner().map_err(|e| io(&path)(e.into_error()))?;
     file.sync_data().map_err(io(&path))
 }
@@ -210,22 +220,21 @@ pub fn truncate_training_log(root: &Path, iteration: u64) -> Result<(), Estimato
     if !path.exists() {
         return Ok(());
     }
-    let mut kept = Vec::new();
-    for row in csv::Reader::from_path(&path).map_err(|e| csv_error(&path, e))?.deserialize::<TrainingRow>() {
-        let row = row.map_err(|e| csv_error(&path, e))?;
-        if row.iteration <= iteration {
-            kept.push(row);
-        }
-    }
+    let rows = read_training_log(&path).map_err(|(line, message)| EstimatorError::Format {
+        path: path.clone(),
+        message: format!("line {line}: {message}"),
+    })?;
+    let kept: Vec<&TrainingRow> = rows.iter().filter(|r| r.iteration <= iteration).collect();
+    let Some(first) = kept.first() else {
+        // No row: the log starts over.
+        return fs::remove_file(&path).map_err(io(&path));
+    };
     let mut writer = csv::Writer::from_writer(Vec::new());
+    writer.write_record(TrainingRow::header(first.weights.len())).map_err(|e| csv_error(&path, e))?;
     for row in &kept {
-        writer.serialize(row).map_err(|e| csv_error(&path, e))?;
+        writer.write_record(row.fields()).map_err(|e| csv_error(&path, e))?;
     }
     let text = writer.into_inner().map_err(|e| io(&path)(e.into_error()))?;
-    if kept.is_empty() {
-        // No row, so no header from serde: the log starts over.
-        return fs::remove_file(&path).map_err(io(&path));
-    }
     let tmp = root.join(format!("{TRAINING_LOG}.tmp"));
     write_synced(&tmp, &text)?;
     fs::rename(&tmp, &path).map_err(io(&path))
@@ -258,7 +267,7 @@ mod tests {
             tuples: 4,
             trained_on: 8,
             mean_reward_s: 1000.0 + iteration as f64,
-            mean_weights: vec![0.125; MIXED_GROUPS],
+            mean_weights: vec![0.125; plumbing::events::MIXED_GROUPS],
             entropy: -3.0,
             loss: 0.5,
             reward_mean_s: 900.0,
@@ -282,11 +291,10 @@ mod tests {
         assert_eq!(text.lines().count(), 4, "one header and three rows: {text}");
 
         truncate_training_log(dir.path(), 2).unwrap();
-        let rows: Vec<TrainingRow> =
-            csv::Reader::from_path(&path).unwrap().deserialize().collect::<Result<_, _>>().unwrap();
+        let rows = read_training_log(&path).unwrap();
         assert_eq!(rows.iter().map(|r| r.iteration).collect::<Vec<_>>(), vec![1, 2]);
-        assert_eq!(rows[1], TrainingRow::of(&stats(2)).unwrap());
-        assert_eq!(rows[0].weights(), [0.125; MIXED_GROUPS]);
+        assert_eq!(rows[1], TrainingRow::of(&stats(2)));
+        assert_eq!(rows[0].weights(), [0.125; plumbing::events::MIXED_GROUPS]);
 
         // A row that is not a number is named by its line.
         fs::write(
@@ -306,5 +314,15 @@ x,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1,1
         let mut odd = stats(4);
         odd.mean_weights.pop();
         assert!(append_training_log(dir.path(), &odd).unwrap_err().to_string().contains("7 mean weights"));
+
+        // A scenario's estimator over 3 derived groups logs w0-w2.
+        let three = tempfile::tempdir().unwrap();
+        let mut row = stats(1);
+        row.mean_weights = vec![0.5, 0.25, 0.25];
+        append_training_log(three.path(), &row).unwrap();
+        let path = three.path().join(TRAINING_LOG);
+        let text = fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with("iteration,tuples,trained_on,mean_reward_s,w0,w1,w2,entropy,"), "{text}");
+        assert_eq!(read_training_log(&path).unwrap(), vec![TrainingRow::of(&row)]);
     }
 }

@@ -136,6 +136,10 @@ impl Simulation for LibsumoSimulation {
         Ok(())
     }
 
+    fn add_departure(&mut self, d: &crate::sim::Departure<'_>) -> Result<(), SimError> {
+        ffi::bridge::add_departure(d.id, d.route, d.type_id, d.depart_lane, d.depart_pos, d.depart_speed).map_err(err)
+    }
+
     fn follow_route_files(&mut self) -> Result<(), SimError> {
         self.follow = true;
         Ok(())
@@ -209,6 +213,9 @@ impl Simulation for LibsumoSimulation {
         unreachable_backend()
     }
     fn add_vehicle(&mut self, _: &str, _: &str) -> Result<(), SimError> {
+        unreachable_backend()
+    }
+    fn add_departure(&mut self, _: &crate::sim::Departure<'_>) -> Result<(), SimError> {
         unreachable_backend()
     }
     fn follow_route_files(&mut self) -> Result<(), SimError> {

@@ -35,6 +35,12 @@ void add_vehicle(rust::Str id, rust::Str route) {
                         "current", "", "", "", 0, 0);
 }
 
+void add_departure(rust::Str id, rust::Str route, rust::Str type_id, rust::Str lane, rust::Str pos, rust::Str speed) {
+  // The TraCI backend's queue_add_departure: a route-file vehicle's own attributes.
+  libsumo::Vehicle::add(own(id), own(route), own(type_id), "now", own(lane), own(pos), own(speed), "current", "max",
+                        "current", "", "", "", 0, 0);
+}
+
 void set_signal_state(rust::Str tls, rust::Str state) {
   libsumo::TrafficLight::setRedYellowGreenState(own(tls), own(state));
 }

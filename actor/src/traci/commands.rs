@@ -138,6 +138,31 @@ impl Client {
         self.queue_subscribe_vehicle(id);
     }
 
+    /// Queues a route-file vehicle that departs now with its own type and departure attributes;
+    /// no subscription (it is followed as the route files' vehicles are).
+    pub fn queue_add_departure(&mut self, d: &crate::sim::Departure<'_>) {
+        let strings = [
+            d.route,
+            d.type_id,
+            "now",
+            d.depart_lane,
+            d.depart_pos,
+            d.depart_speed,
+            "current",
+            "max",
+            "current",
+            "",
+            "",
+            "",
+        ];
+        self.scratch.u8(var::VEHICLE_ADD_FULL).string(d.id).u8(ty::COMPOUND).i32(14);
+        for s in strings {
+            self.scratch.typed_string(s);
+        }
+        self.scratch.typed_i32(0).typed_i32(0);
+        self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
+    }
+
     /// Queues a subscription to vehicle `id`'s lane, lane position and speed (a vehicle SUMO
     /// inserted from a route file, say), reported with every step from the next one on.
     pub fn queue_subscribe_vehicle(&mut self, id: &str) {

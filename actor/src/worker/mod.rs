@@ -415,8 +415,15 @@ pub fn emit<T: Serialize>(value: &T) {
 pub enum Scenario {
     /// The paper's grid.
     Grid(Arc<World>),
-    /// A scenario from files: its world, the reward's weights and the simulated seconds per chunk.
-    Net { world: Arc<crate::netenv::NetWorld>, reward: crate::config::RewardConfig, chunk_seconds: u32 },
+    /// A scenario from files: its world, the reward's weights, the simulated seconds per chunk
+    /// and, for the scheduler's mixtures, its demand groups (the world then loads only their
+    /// vehicle types).
+    Net {
+        world: Arc<crate::netenv::NetWorld>,
+        reward: crate::config::RewardConfig,
+        chunk_seconds: u32,
+        groups: Option<Arc<crate::route_groups::RouteGroups>>,
+    },
 }
 
 /// Runs the worker until SIGINT/SIGTERM (or `stop_after_episodes` episodes, when set).
@@ -425,13 +432,21 @@ pub fn run(
     config: WorkerConfig,
     stop_after_episodes: Option<u64>,
 ) -> Result<WorkerReport, WorkerError> {
-    if let Scenario::Net { .. } = &scenario {
-        if config.scheduler.is_some() {
-            return Err(WorkerError::Unsupported(
-                "--scheduler: demand mixtures over a scenario's route files are not available yet; \
-                 a scenario from files trains on its own routes"
-                    .into(),
-            ));
+    if let Scenario::Net { groups, .. } = &scenario {
+        match (config.scheduler.is_some(), groups.is_some()) {
+            (true, false) => {
+                return Err(WorkerError::Unsupported(
+                    "--scheduler on a scenario from files mixes its demand groups: give --groups DIR \
+                     (written by `actor network derive`)"
+                        .into(),
+                ));
+            }
+            (false, true) => {
+                return Err(WorkerError::Unsupported(
+                    "--groups: the demand groups are mixed by the scheduler's windows: give --scheduler URL".into(),
+                ));
+            }
+            _ => {}
         }
         if config.transport == plumbing::shm::TransportChoice::Shm {
             return Err(WorkerError::Unsupported(
@@ -467,6 +482,9 @@ pub fn run(
         }
         None => None,
     };
+    // The grid's demand (for a scenario from files, always the baseline: unused) and a scenario
+    // from files' own.
+    let mut net_demand = net_episode::NetDemand::RouteFiles;
     let (demand, mixture_requests) = match (&config.scheduler, &scenario) {
         (Some(url), Scenario::Grid(world)) => {
             let groups = crate::scenarios::ScenarioSet::load(&config.scenarios_dir, &world.network.grid)?;
@@ -475,6 +493,14 @@ pub fn run(
             let patience = Duration::from_secs_f64(config.scheduler_patience_s);
             let (client, requests) = mixtures::channel(patience, counters.clone());
             (DemandSource::Scheduler { client, groups: Arc::new(groups) }, Some((channel, requests)))
+        }
+        (Some(url), Scenario::Net { groups: Some(groups), .. }) => {
+            let channel =
+                runtime.block_on(async { plumbing::tls::endpoint(url, &config.tls).map(|e| e.connect_lazy()) })?;
+            let patience = Duration::from_secs_f64(config.scheduler_patience_s);
+            let (client, requests) = mixtures::channel(patience, counters.clone());
+            net_demand = net_episode::NetDemand::Scheduler { client, groups: groups.clone() };
+            (DemandSource::Baseline, Some((channel, requests)))
         }
         _ => (DemandSource::Baseline, None),
     };
@@ -528,7 +554,7 @@ pub fn run(
             };
             std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?
         }
-        Scenario::Net { world, reward, chunk_seconds } => {
+        Scenario::Net { world, reward, chunk_seconds, .. } => {
             let env_thread = net_episode::NetEnvThread {
                 world,
                 reward,
@@ -542,6 +568,7 @@ pub fn run(
                 stop: stop_flag.clone(),
                 counters: counters.clone(),
                 trips_dir: tempfile::tempdir()?,
+                demand: net_demand,
             };
             std::thread::Builder::new().name("env".to_owned()).spawn(move || env_thread.run())?
         }

@@ -11,8 +11,19 @@
 //! beside the policy and its phases travel as `expert_actions` (the clone); episodes that start
 //! below `demonstrate_until_version` apply them.
 //!
-//! The scheduler's demand mixtures over route files and shared memory are not available here
-//! yet: the worker refuses them before anything starts.
+//! **With a scheduler** (`--groups DIR --scheduler URL`), SUMO loads only the demand groups'
+//! vehicle types and the vehicles come from [`RouteGroups`]: the episode's window is cut into
+//! `window_s` windows (600 s; both the decision step and the scenario's window must divide into
+//! it). At the window's start, as on the grid, the report of the window that ended (its context:
+//! each light's mean speed and density on its incoming lanes, [`NetEnv::context`]; the
+//! vehicle-seconds halting anywhere in the net; the vehicle-seconds waiting to enter) goes to the
+//! scheduler, and its mixture draws the next window's vehicles ([`RouteGroups::draw`], from the
+//! actor seed, the episode and the window). The first report is the empty network at the
+//! window's start (no warm-up: a scenario's window starts empty, as RESCO's do); the last one
+//! (`episode_end`) closes the last decision. The scheduler's `baseline` is group 0 alone (the
+//! scenario's own routes); unanswered, a window keeps the mixture it had under no decision.
+//!
+//! Shared memory is not available here yet: the worker refuses it before anything starts.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -28,8 +39,14 @@ use tokio::sync::mpsc;
 use crate::config::{RewardConfig, RewardSharing};
 use crate::delay::{read_tripinfo, resco_delay};
 use crate::netenv::{Controller, NetEnv, NetEnvError, NetWorld, check_layout};
+use crate::rng::SplitMix64;
+use crate::route_groups::RouteGroups;
 use crate::worker::episode::{PolicyFeed, mix};
+use crate::worker::mixtures::{Answer, Demand, MixtureClient, MixtureError, WindowAccumulator, WindowReport};
 use crate::worker::{WorkerConfig, WorkerCounters, emit};
+
+/// Stream of the actor seed that draws each window's vehicles from its mixture.
+const DRAW_STREAM: u64 = 0x4D49_5854_5552; // "MIXTUR"
 
 /// Why an episode ended early.
 #[derive(Debug, thiserror::Error)]
@@ -47,6 +64,31 @@ pub enum NetEpisodeError {
     /// A stop was requested or the link is gone.
     #[error("stopped")]
     Stopped,
+    /// The scheduler refused a report or sent weights that do not form a mixture of the groups.
+    #[error("scheduler: {0}")]
+    Scheduler(String),
+}
+
+impl From<MixtureError> for NetEpisodeError {
+    fn from(error: MixtureError) -> Self {
+        match error {
+            MixtureError::Stopped => Self::Stopped,
+            MixtureError::Refused(message) => Self::Scheduler(message),
+        }
+    }
+}
+
+/// Where an episode's vehicles come from.
+pub enum NetDemand {
+    /// The scenario's route files, inserted by SUMO.
+    RouteFiles,
+    /// The scheduler's mixture over the demand groups, window by window.
+    Scheduler {
+        /// The handle to the scheduler task.
+        client: MixtureClient,
+        /// The training groups, in the mixture's order.
+        groups: Arc<RouteGroups>,
+    },
 }
 
 /// What the environment thread needs.
@@ -76,6 +118,8 @@ pub struct NetEnvThread {
     pub counters: Arc<WorkerCounters>,
     /// Where each episode's tripinfo is written, read and removed.
     pub trips_dir: tempfile::TempDir,
+    /// The route files, or the scheduler's mixtures over demand groups.
+    pub demand: NetDemand,
 }
 
 /// The layout `policy` reads, checked against every light of `world`.
@@ -129,11 +173,11 @@ impl NetEnvThread {
                 Ok(summary) => {
                     self.counters.episodes.fetch_add(1, Ordering::Relaxed);
                     let wall = started.elapsed().as_secs_f64();
+                    let scheduled = env.scheduled();
                     let totals = env.close().ok();
-                    let delay = read_tripinfo(&tripinfo).ok().map(|trips| {
-                        let scenario = &self.world.scenario;
-                        resco_delay(&trips, &scenario.routes.scheduled, f64::from(scenario.files.end_s))
-                    });
+                    let delay = read_tripinfo(&tripinfo)
+                        .ok()
+                        .map(|trips| resco_delay(&trips, &scheduled, f64::from(self.world.scenario.files.end_s)));
                     let _ = std::fs::remove_file(&tripinfo);
                     emit(&serde_json::json!({
                         "event": "episode", "run_id": self.run_id, "episode_id": episode_id,
@@ -147,6 +191,7 @@ impl NetEnvThread {
                         "delay_s": delay.as_ref().map(|d| d.delay_s),
                         "never_inserted": delay.as_ref().map(|d| d.never_inserted),
                         "vehicles": delay.as_ref().map(|d| d.vehicles),
+                        "demands": summary.demands, "window_vehicles": summary.window_vehicles,
                     }));
                 }
                 Err(NetEpisodeError::Stopped) => {
@@ -156,6 +201,11 @@ impl NetEnvThread {
                 }
                 Err(NetEpisodeError::Unfit(message)) => {
                     tracing::error!(%message, "the policy cannot act on this scenario; stopping");
+                    let _ = env.close();
+                    return;
+                }
+                Err(NetEpisodeError::Scheduler(message)) => {
+                    tracing::error!(%message, episode_id, "the scheduler refused the episode; stopping");
                     let _ = env.close();
                     return;
                 }
@@ -195,6 +245,21 @@ impl NetEnvThread {
         let mut expert_decisions: Vec<Option<usize>> = vec![None; n];
         let mut expert_actions = vec![0u32; n];
         let mut summary = NetEpisodeSummary { demonstration, ..NetEpisodeSummary::default() };
+        let mut windows = match &self.demand {
+            NetDemand::RouteFiles => None,
+            NetDemand::Scheduler { groups, .. } => Some(Windows::new(
+                groups.clone(),
+                u32::try_from(self.config.window_s).unwrap_or(u32::MAX),
+                &world,
+                SplitMix64::stream(mix(self.config.seed, episode_id), DRAW_STREAM),
+            )?),
+        };
+        if let Some(w) = &mut windows {
+            let mut context = Vec::new();
+            env.context(&mut context);
+            w.acc.add(&context, 0.0, 0);
+            self.next_window(env, w, episode_id, 0, &mut summary)?;
+        }
         observations.clear();
         env.observe(layout, &mut observations);
         while !env.done() {
@@ -243,6 +308,11 @@ impl NetEnvThread {
                 for (total, r) in step_rewards.iter_mut().zip(&second_rewards) {
                     *total += r - backlog;
                 }
+                if let Some(w) = &mut windows {
+                    env.context(&mut w.context);
+                    let waiting = u32::try_from(env.waiting_to_enter()).unwrap_or(u32::MAX);
+                    w.acc.add(&w.context, env.halting() as f64, waiting);
+                }
                 seconds += 1;
             }
             self.counters.steps.fetch_add(u64::from(seconds), Ordering::Relaxed);
@@ -272,6 +342,27 @@ impl NetEnvThread {
                     .push(FinalObservation { step: chunk.len() - 1, observations: observations.clone() });
             }
             let elapsed = (env.time() - f64::from(begin)).round() as u32;
+            if let Some(w) = &mut windows
+                && (truncated || elapsed % w.window_s == 0)
+            {
+                let index = elapsed / w.window_s;
+                if truncated {
+                    let totals = w.acc.take();
+                    let report = WindowReport {
+                        total_waiting_time_s: totals.waiting_s,
+                        entry_waiting_time_s: totals.entry_waiting_s,
+                        decision_id: w.decision,
+                        time_s: f64::from(elapsed),
+                        episode_end: true,
+                        ..self.report(episode_id, index, totals.context)
+                    };
+                    if let NetDemand::Scheduler { client, .. } = &self.demand {
+                        client.ask(report)?;
+                    }
+                } else {
+                    self.next_window(env, w, episode_id, index, &mut summary)?;
+                }
+            }
             if truncated || elapsed - chunk_start >= self.chunk_seconds {
                 if !truncated {
                     chunk.next_observations = observations.clone();
@@ -300,6 +391,115 @@ impl NetEnvThread {
         summary.waiting_to_enter_end = env.waiting_to_enter();
         Ok(summary)
     }
+
+    /// The report of window `index` of `episode_id` with `context`; the caller fills the rest.
+    fn report(&self, episode_id: u64, index: u32, context: Vec<f32>) -> WindowReport {
+        WindowReport {
+            actor_id: self.config.actor_id.clone(),
+            run_id: self.run_id,
+            episode_id,
+            window_index: index,
+            context,
+            total_waiting_time_s: 0.0,
+            entry_waiting_time_s: 0.0,
+            decision_id: 0,
+            time_s: 0.0,
+            episode_end: false,
+        }
+    }
+
+    /// At the start of window `index`: reports the window that ended (window 0: the network as
+    /// it starts), takes the scheduler's mixture (or keeps the one it had, unanswered) and
+    /// hands SUMO the window's vehicles drawn from it.
+    fn next_window(
+        &self,
+        env: &mut NetEnv,
+        w: &mut Windows,
+        episode_id: u64,
+        index: u32,
+        summary: &mut NetEpisodeSummary,
+    ) -> Result<(), NetEpisodeError> {
+        let NetDemand::Scheduler { client, .. } = &self.demand else { return Ok(()) };
+        let totals = w.acc.take();
+        let report = WindowReport {
+            total_waiting_time_s: totals.waiting_s,
+            entry_waiting_time_s: totals.entry_waiting_s,
+            decision_id: w.decision,
+            time_s: f64::from(index * w.window_s),
+            ..self.report(episode_id, index, totals.context)
+        };
+        match client.ask(report)? {
+            Answer::Unanswered => {
+                w.decision = 0;
+                summary.demands.push("kept");
+            }
+            Answer::Reply(reply) => {
+                self.counters.scheduler_reports.fetch_add(1, Ordering::Relaxed);
+                w.decision = reply.decision_id;
+                match reply.demand {
+                    Demand::Mixture(weights) => {
+                        w.weights = weights;
+                        summary.demands.push("mixture");
+                    }
+                    Demand::Baseline => {
+                        w.weights = (0..w.groups.len()).map(|k| if k == 0 { 1.0 } else { 0.0 }).collect();
+                        summary.demands.push("baseline");
+                    }
+                    Demand::None => summary.demands.push("kept"),
+                }
+            }
+        }
+        let from = f64::from(self.world.scenario.files.begin_s + index * w.window_s);
+        let drawn = w
+            .groups
+            .draw(&w.weights, from, from + f64::from(w.window_s), &mut w.rng)
+            .map_err(|e| NetEpisodeError::Scheduler(format!("window {index}: {e}")))?;
+        summary.window_vehicles.push(drawn.len());
+        env.schedule(&drawn);
+        Ok(())
+    }
+}
+
+/// An episode's windows under the scheduler.
+struct Windows {
+    groups: Arc<RouteGroups>,
+    window_s: u32,
+    /// The mixture in force (even until the first reply).
+    weights: Vec<f64>,
+    /// The decision applied in the window that runs (0: none).
+    decision: u64,
+    rng: SplitMix64,
+    acc: WindowAccumulator,
+    /// Scratch for each second's context.
+    context: Vec<[f64; 2]>,
+}
+
+impl Windows {
+    fn new(
+        groups: Arc<RouteGroups>,
+        window_s: u32,
+        world: &NetWorld,
+        rng: SplitMix64,
+    ) -> Result<Self, NetEpisodeError> {
+        let files = &world.scenario.files;
+        let length = files.end_s - files.begin_s;
+        if window_s == 0 || window_s % world.decision_step_s != 0 || length % window_s != 0 {
+            return Err(NetEpisodeError::Unfit(format!(
+                "the scheduler's window of {window_s} s must be a multiple of the decision step ({} s) and                  divide the scenario's window {}–{} s ({length} s)",
+                world.decision_step_s, files.begin_s, files.end_s
+            )));
+        }
+        let k = groups.len();
+        Ok(Self {
+            groups,
+            window_s,
+            weights: vec![1.0 / k as f64; k],
+            decision: 0,
+            rng,
+            acc: WindowAccumulator::default(),
+            context: Vec::new(),
+        })
+    }
 }
 
 /// What an episode's line reports.
@@ -310,4 +510,7 @@ struct NetEpisodeSummary {
     seconds: u64,
     demonstration: bool,
     waiting_to_enter_end: u64,
+    /// With a scheduler: each window's kind of demand and the vehicles drawn for it.
+    demands: Vec<&'static str>,
+    window_vehicles: Vec<usize>,
 }

@@ -937,15 +937,11 @@ fn estimator_log(out: &Path) -> Result<Vec<(String, Vec<TrainingRow>)>, Pipeline
         if !path.exists() {
             continue;
         }
-        let bad = |e: csv::Error| PipelineError::Record {
+        let rows = plumbing::events::read_training_log(&path).map_err(|(line, message)| PipelineError::Record {
             path: path.clone(),
-            line: e.position().map_or(0, |p| p.line() as usize),
-            message: e.to_string(),
-        };
-        let mut rows = Vec::new();
-        for row in csv::Reader::from_path(&path).map_err(bad)?.deserialize::<TrainingRow>() {
-            rows.push(row.map_err(bad)?);
-        }
+            line,
+            message,
+        })?;
         logs.push((label.to_owned(), rows));
     }
     Ok(logs)
@@ -955,7 +951,8 @@ fn weights_figure(path: &Path, logs: &[(String, Vec<TrainingRow>)]) -> Result<()
     let Some((_, rows)) = logs.first() else {
         return chart(path, "CB-WCE mean mixture weights (no training log found)", "iteration", "weight", &[]);
     };
-    let lines: Vec<Line> = (0..plumbing::events::MIXED_GROUPS)
+    let groups = rows.first().map_or(0, |r| r.weights().len());
+    let lines: Vec<Line> = (0..groups)
         .map(|j| Line {
             label: format!("group {j}"),
             points: rows.iter().map(|r| (r.iteration as f64, r.weights()[j])).collect(),
@@ -1163,14 +1160,7 @@ pub(crate) mod tests {
             tuples: 8,
             trained_on: 8,
             mean_reward_s: objective,
-            w0: 0.5,
-            w1: 0.5,
-            w2: 0.0,
-            w3: 0.0,
-            w4: 0.0,
-            w5: 0.0,
-            w6: 0.0,
-            w7: 0.0,
+            weights: vec![0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
             entropy: 0.0,
             loss: 0.0,
             reward_mean_s: 0.0,

@@ -166,6 +166,8 @@ pub struct Core {
     even_rng: Rng,
     /// Held episodes (`held_share`) and the draw of their groups.
     held: Held,
+    /// Values per report's context (`estimator.context_dim`: 2 per intersection or light).
+    context_dim: usize,
     status: Status,
     /// TensorBoard scalars: per iteration (step = iteration) and per closed window (step =
     /// windows closed so far).
@@ -177,6 +179,11 @@ impl Core {
     /// The state for a validated `config` and its chooser.
     pub fn new(config: &FileConfig, chooser: Chooser, events: Option<Events>) -> Self {
         let s = &config.scheduler;
+        // An estimator read from a checkpoint knows its own context's size.
+        let context_dim = match &chooser {
+            Chooser::Estimator { estimator, .. } => estimator.config().context_dim,
+            _ => config.estimator.context_dim,
+        };
         let mut core = Self {
             mode: s.mode,
             chooser,
@@ -188,6 +195,7 @@ impl Core {
             // Its own stream, so that the mixtures drawn stay those of a run without it.
             even_rng: Rng::seed_from_u64(s.seed ^ 0x00e7_e75a_a2e0),
             held: Held::new(config.estimator.groups, s.held_share, s.held_temperature, s.held_floor, s.seed),
+            context_dim,
             status: Status { mode: s.mode.name(), ..Status::default() },
             events,
             tensorboard: None,
@@ -334,7 +342,7 @@ impl Core {
     }
 
     fn validate(&self, report: &Report) -> Result<(), ReportError> {
-        let expected = crate::config::CONTEXT_DIM;
+        let expected = self.context_dim;
         if report.context.len() != expected {
             return Err(ReportError {
                 field: "context",
