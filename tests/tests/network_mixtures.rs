@@ -93,12 +93,13 @@ fn start_scheduler(config: &Path, args: &[&str]) -> (Child, String) {
     (scheduler, url)
 }
 
-/// One episode of cologne1 under `scheduler`'s mixtures; the actor's episode line.
-fn one_episode(groups: &Path, policy: &Path, scheduler: &str, seed: u64) -> serde_json::Value {
+/// One episode of cologne1 under `scheduler`'s mixtures (SUMO on `backend`); the actor's
+/// episode line.
+fn one_episode(groups: &Path, policy: &Path, scheduler: &str, seed: u64, backend: &str) -> serde_json::Value {
     let mut command = Command::new(binary("actor"));
     command
         .current_dir(root())
-        .args(["network", "train-worker", "--resco", "cologne1", "--groups"])
+        .args(["--backend", backend, "network", "train-worker", "--resco", "cologne1", "--groups"])
         .arg(groups)
         .args(["--scheduler", scheduler, "--frozen-policy"])
         .arg(policy)
@@ -133,9 +134,14 @@ fn a_scheduler_mixes_a_citys_derived_groups_window_by_window_and_its_cb_wce_trai
     std::fs::write(&config, "[scheduler]\nmode = \"fixed\"\ngroup = 2\n[estimator]\ncontext_dim = 2\ngroups = 3\n")
         .unwrap();
     let (mut scheduler, url) = start_scheduler(&config, &[]);
-    let episode = one_episode(&groups, &policy, &url, 1);
+    let episode = one_episode(&groups, &policy, &url, 1, "auto");
     assert_eq!(episode["demands"], serde_json::json!(vec!["mixture"; WINDOWS]), "{episode}");
     assert_eq!(counts(&episode, "window_vehicles"), dense, "{episode}");
+    // Over TraCI the vehicles are handed in by another path (ADD_FULL): the same episode.
+    let traci = one_episode(&groups, &policy, &url, 1, "traci");
+    for key in ["window_vehicles", "vehicles", "arrived", "teleports", "delay_s", "never_inserted", "team_reward_sum"] {
+        assert_eq!(traci[key], episode[key], "{key}: TraCI {traci} against {episode}");
+    }
     assert_eq!(
         episode["vehicles"].as_u64(),
         Some(dense.iter().sum::<usize>() as u64),
@@ -147,10 +153,10 @@ fn a_scheduler_mixes_a_citys_derived_groups_window_by_window_and_its_cb_wce_trai
     );
     assert!(episode["delay_s"].as_f64().unwrap() > 0.0, "{episode}");
     let s = cluster::scheduler_status(&url).unwrap();
-    // Six windows, each closed by the next report or the episode's end (the actor may open the
+    // Two episodes of six windows, each closed by the next report or the episode's end (an actor may open the
     // next episode's first window before it stops).
-    assert_eq!(s.tuples, WINDOWS as u64, "a closed decision per window: {s:?}");
-    assert!(s.reports >= WINDOWS as u64 + 1 && s.reports_rejected == 0, "{s:?}");
+    assert_eq!(s.tuples, 2 * WINDOWS as u64, "a closed decision per window of the two episodes: {s:?}");
+    assert!(s.reports > 2 * WINDOWS as u64 && s.reports_rejected == 0, "{s:?}");
     scheduler.signal(libc::SIGTERM);
     scheduler.wait_exit(Duration::from_secs(20)).expect("the scheduler stops");
 
@@ -164,7 +170,7 @@ fn a_scheduler_mixes_a_citys_derived_groups_window_by_window_and_its_cb_wce_trai
         &config,
         &["--mode", "training", "--batch-tuples", "5", "--iterations", "1", "--checkpoint-dir", est],
     );
-    let episode = one_episode(&groups, &policy, &url, 2);
+    let episode = one_episode(&groups, &policy, &url, 2, "auto");
     assert_eq!(episode["demands"], serde_json::json!(vec!["mixture"; WINDOWS]), "{episode}");
     let drawn = counts(&episode, "window_vehicles");
     for w in 0..WINDOWS {

@@ -343,7 +343,7 @@ impl NetEnvThread {
             }
             let elapsed = (env.time() - f64::from(begin)).round() as u32;
             if let Some(w) = &mut windows
-                && (truncated || elapsed % w.window_s == 0)
+                && (truncated || elapsed.is_multiple_of(w.window_s))
             {
                 let index = elapsed / w.window_s;
                 if truncated {
@@ -483,7 +483,7 @@ impl Windows {
     ) -> Result<Self, NetEpisodeError> {
         let files = &world.scenario.files;
         let length = files.end_s - files.begin_s;
-        if window_s == 0 || window_s % world.decision_step_s != 0 || length % window_s != 0 {
+        if window_s == 0 || !window_s.is_multiple_of(world.decision_step_s) || !length.is_multiple_of(window_s) {
             return Err(NetEpisodeError::Unfit(format!(
                 "the scheduler's window of {window_s} s must be a multiple of the decision step ({} s) and                  divide the scenario's window {}–{} s ({length} s)",
                 world.decision_step_s, files.begin_s, files.end_s
