@@ -8,7 +8,9 @@
 //!   and is named `<id>#d<k>`.
 //! - `sector = "N" | "E" | "S" | "W"` with `sector_factor = k`: a vehicle whose origin (the start
 //!   node of its first edge) lies in that compass quarter around the origins' centroid gets `k`
-//!   copies (as `volume`), every other one is thinned so that the total stays the same.
+//!   copies (as `volume`), every other one is thinned so that the total stays the same. When no
+//!   origin lies in the quarter (a one-junction net), the origin edge whose bearing is nearest
+//!   the quarter's middle stands in for it, and the file's header has a note that says which.
 //! - `compress = c` (0 < c ≤ 1): departures in the window move toward its middle, `t' = m +
 //!   c · (t − m)`: the same vehicles in a peak `c` times as long.
 //! - `shift_s = s`: departures move by `s` seconds, clamped into the window.
@@ -230,6 +232,8 @@ impl Vehicle {
 pub struct RouteSet {
     pub definitions: Vec<String>,
     pub vehicles: Vec<Vehicle>,
+    /// What a step had to do otherwise than its description says (for the file's header).
+    pub notes: Vec<String>,
 }
 
 /// Reads route files. A `flow` is refused (expand flows into vehicles first, e.g. with
@@ -406,12 +410,20 @@ pub fn apply(group: &GroupSpec, base: &RouteSet, cx: &Context<'_>) -> Result<Rou
                 out
             }
             Step::Sector { sector, factor, copy_spread_s } => {
-                let inside: Vec<bool> = in_sector(&set.vehicles, sector, cx.origins);
+                let mut inside: Vec<bool> = in_sector(&set.vehicles, sector, cx.origins);
                 let n = set.vehicles.len() as f64;
-                let n_in = inside.iter().filter(|&&b| b).count() as f64;
-                if n_in == 0.0 {
-                    return Err(step_err(format!("no vehicle starts in the {sector:?} quarter")));
+                if !inside.contains(&true) {
+                    // A small net (one junction) may have no origin in a quarter: its origin
+                    // nearest the quarter's bearing stands in, and the header says so.
+                    let (edge, nearest) = nearest_origin(&set.vehicles, sector, cx.origins)
+                        .ok_or_else(|| step_err(format!("no vehicle starts in the {sector:?} quarter")))?;
+                    inside = set.vehicles.iter().map(|v| v.first_edge == edge).collect();
+                    set.notes.push(format!(
+                        "no origin lies in the {sector:?} quarter: edge {edge}, the origin nearest its bearing \
+                         ({nearest:.0}° from east), stands in for it"
+                    ));
                 }
+                let n_in = inside.iter().filter(|&&b| b).count() as f64;
                 let rest = (n - factor * n_in) / (n - n_in).max(1.0);
                 if rest < 0.0 {
                     return Err(step_err(format!(
@@ -467,6 +479,40 @@ fn retime(vehicles: &[Vehicle], f: impl Fn(f64) -> f64) -> Vec<Vehicle> {
         .collect()
 }
 
+/// The origin edge (of some vehicle) whose bearing from the origins' centroid is nearest the
+/// middle of `sector`'s quarter, and that bearing (degrees from east, counter-clockwise).
+fn nearest_origin(
+    vehicles: &[Vehicle],
+    sector: Sector,
+    origins: &HashMap<String, (f64, f64)>,
+) -> Option<(String, f64)> {
+    let known: Vec<(f64, f64)> = vehicles.iter().filter_map(|v| origins.get(&v.first_edge).copied()).collect();
+    let n = known.len().max(1) as f64;
+    let (cx, cy) = (known.iter().map(|p| p.0).sum::<f64>() / n, known.iter().map(|p| p.1).sum::<f64>() / n);
+    let middle = match sector {
+        Sector::E => 0.0,
+        Sector::N => 90.0,
+        Sector::W => 180.0,
+        Sector::S => 270.0,
+    };
+    let mut best: Option<(f64, String, f64)> = None;
+    for v in vehicles {
+        let Some(&(x, y)) = origins.get(&v.first_edge) else { continue };
+        let bearing = (y - cy).atan2(x - cx).to_degrees().rem_euclid(360.0);
+        let off = (bearing - middle).rem_euclid(360.0);
+        let off = off.min(360.0 - off);
+        // Ties go to the edge named first in sort order, so the choice is reproducible.
+        let better = match &best {
+            None => true,
+            Some((o, e, _)) => off < *o - 1e-9 || ((off - *o).abs() <= 1e-9 && v.first_edge < *e),
+        };
+        if better {
+            best = Some((off, v.first_edge.clone(), bearing));
+        }
+    }
+    best.map(|(_, edge, bearing)| (edge, bearing))
+}
+
 /// Whether each vehicle's origin lies in `sector`: the compass quarter (N: 45°–135° from east,
 /// counter-clockwise) around the centroid of all origins.
 fn in_sector(vehicles: &[Vehicle], sector: Sector, origins: &HashMap<String, (f64, f64)>) -> Vec<bool> {
@@ -500,7 +546,7 @@ fn reroute(
 ) -> Result<RouteSet, DeriveError> {
     let trips_path = cx.scratch.join(format!("{}.trips.xml", group.name));
     let routed_path = cx.scratch.join(format!("{}.routed.xml", group.name));
-    let mut trips = RouteSet { definitions: set.definitions.clone(), vehicles: Vec::new() };
+    let mut trips = RouteSet { definitions: set.definitions.clone(), ..RouteSet::default() };
     for v in &set.vehicles {
         let mut attrs: Vec<(String, String)> =
             v.attrs.iter().filter(|(k, _)| !matches!(k.as_str(), "route" | "from" | "to" | "via")).cloned().collect();
@@ -588,7 +634,7 @@ pub fn derive(
             "Demand group `{}` ({:?} set) of scenario {scenario}, written by `actor network derive`.\n\
              From: {sources} ({} vehicles).\n\
              Steps, in order: {}.\n\
-             Seed: {}. Vehicles: {} ({} departing in the window {}–{} s).",
+             Seed: {}. Vehicles: {} ({} departing in the window {}–{} s).{}",
             group.name,
             group.set,
             base.vehicles.len(),
@@ -597,7 +643,8 @@ pub fn derive(
             set.vehicles.len(),
             in_window,
             cx.begin_s,
-            cx.end_s
+            cx.end_s,
+            set.notes.iter().map(|n| format!("\nNote: {n}.")).collect::<String>()
         );
         let file = format!("{}.rou.xml", group.name);
         write_file(&out.join(&file), &render(&set, &header))?;
@@ -726,8 +773,15 @@ mod tests {
         assert!((total - 2000.0).abs() < 60.0, "{total}");
         let e = apply(&group(vec![Step::Sector { sector: Sector::N, factor: 5.0, copy_spread_s: 60.0 }]), &base, &cx);
         assert!(e.unwrap_err().to_string().contains("leaves nothing to thin"));
-        let e = apply(&group(vec![Step::Sector { sector: Sector::E, factor: 2.0, copy_spread_s: 60.0 }]), &base, &cx);
-        assert!(e.unwrap_err().to_string().contains("no vehicle starts in the E quarter"));
+        // No origin lies in the E quarter: the origin nearest east stands in (north and south
+        // tie at 90°; the first by name), and the note says so.
+        let east =
+            apply(&group(vec![Step::Sector { sector: Sector::E, factor: 2.0, copy_spread_s: 60.0 }]), &base, &cx)
+                .unwrap();
+        assert_eq!(east.vehicles.iter().filter(|v| v.first_edge == "north").count(), 1000);
+        assert_eq!(east.notes.len(), 1);
+        assert!(east.notes[0].contains("no origin lies in the E quarter: edge north"), "{:?}", east.notes);
+        assert!(north.notes.is_empty(), "{:?}", north.notes);
 
         let peak = apply(&group(vec![Step::Compress { factor: 0.5 }]), &base, &cx).unwrap();
         let (lo, hi) = (peak.vehicles[0].depart, peak.vehicles.last().unwrap().depart);
