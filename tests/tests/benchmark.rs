@@ -107,3 +107,75 @@ fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("marl-cold"), "{stderr}");
 }
+
+/// `dr-marl` on cologne1: marl trains first, then the scenario's demand groups are derived, its
+/// CB-WCE trains on the windows of marl run frozen, and marl is fine-tuned under the frozen
+/// CB-WCE's mixtures; the evaluated policy is the 0.5 blend, and the report has the CB-WCE's
+/// objective by quarter.
+#[test]
+fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_and_blends() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let out = dir.path().join("resco");
+    let run = Command::new(binary("launcher"))
+        .current_dir(root())
+        .args(["benchmark", "--scenarios", "cologne1", "--controllers", "max-pressure,dr-marl"])
+        .args(["--episodes", "2", "--seeds", "2", "--jobs", "2", "--estimator-iterations", "4", "--out"])
+        .arg(&out)
+        .output()
+        .expect("launcher benchmark starts");
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "launcher benchmark failed:\n{stderr}");
+    assert!(
+        stderr.contains("training marl on cologne1") && stderr.contains("training dr-marl on cologne1"),
+        "{stderr}"
+    );
+
+    // The groups: the spec's 12, of which 8 train the CB-WCE.
+    let manifest = std::fs::read_to_string(out.join("groups/cologne1/groups.toml")).expect("the groups' manifest");
+    assert_eq!(manifest.matches("set = \"training\"").count(), 8, "{manifest}");
+    assert_eq!(manifest.matches("set = \"evaluation\"").count(), 4, "{manifest}");
+
+    // The CB-WCE: 4 iterations over 8 groups, logged with a weight column per group.
+    let cb = out.join("train/cologne1.cb-wce");
+    let done: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(cb.join("done.json")).expect("done.json")).expect("JSON");
+    assert_eq!(
+        (done["iterations"].as_u64(), done["groups"].as_u64(), done["context_dim"].as_u64()),
+        (Some(4), Some(8), Some(2)),
+        "{done}"
+    );
+    let log = plumbing::events::read_training_log(&cb.join("checkpoints/training.csv")).expect("training.csv");
+    assert_eq!(log.len(), 4);
+    assert!(log.iter().all(|r| r.weights().len() == 8 && r.mean_reward_s > 0.0), "{log:?}");
+
+    // The fine-tuning continued marl's versions (one update of 2 episodes), its episodes ran
+    // the scheduler's windows, and the blend is what the evaluation loaded.
+    let marl: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("train/cologne1.marl/done.json")).expect("marl's done.json"),
+    )
+    .expect("JSON");
+    let tuned = out.join("train/cologne1.dr-marl");
+    let done: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("done.json")).expect("done.json")).expect("JSON");
+    assert_eq!(done["version"].as_u64(), marl["version"].as_u64().map(|v| v + 1), "{done} after {marl}");
+    let episodes = std::fs::read_to_string(tuned.join("episodes.jsonl")).expect("episodes.jsonl");
+    for line in episodes.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).expect("JSON");
+        let demands = v["demands"].as_array().expect("the windows' demands");
+        assert_eq!(demands.len(), 6, "{line}");
+        assert!(demands.iter().all(|d| d == "mixture" || d == "baseline" || d == "kept"), "{line}");
+    }
+    let provenance = std::fs::read_to_string(
+        tuned
+            .join("blend")
+            .join(std::fs::read_to_string(tuned.join("blend/LATEST")).expect("the blend").trim())
+            .join("provenance.json"),
+    )
+    .expect("the blend's provenance");
+    assert!(provenance.contains("\"blend\": 0.5") || provenance.contains("\"blend\":0.5"), "{provenance}");
+
+    let csv = std::fs::read_to_string(out.join("results.csv")).expect("results.csv");
+    assert_eq!(csv.lines().filter(|l| l.starts_with("cologne1,dr-marl,")).count(), 2, "{csv}");
+    let report = std::fs::read_to_string(out.join("report.md")).expect("report.md");
+    assert!(report.contains("## The CB-WCE per scenario") && report.contains("| cologne1 | 4 | 8 |"), "{report}");
+}

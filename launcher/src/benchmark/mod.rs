@@ -15,6 +15,7 @@
 //! learning curves (`DIR/curves/<scenario>.png`: delay per training episode, RESCO's published
 //! last-10 levels drawn in).
 
+pub mod robust;
 pub mod train;
 
 use crate::evaluation::mean_ci;
@@ -50,7 +51,9 @@ pub struct BenchmarkArgs {
     /// Controllers, comma-separated: the classical fixed-time, max-pressure, greedy; the learned
     /// marl (PPO from scratch) and marl-warm (from a max-pressure warm start), trained per
     /// scenario; marl-all (one policy trained on the whole suite at once) and marl-transfer
-    /// (trained on the suite but `--transfer-to`, evaluated there), trained once.
+    /// (trained on the suite but `--transfer-to`, evaluated there), trained once; dr-marl
+    /// (marl fine-tuned under the scenario's CB-WCE over its derived demand groups, then blended
+    /// halfway back to marl; marl is trained first).
     #[arg(long, value_delimiter = ',', default_value = "fixed-time,max-pressure,greedy,marl,marl-warm")]
     pub controllers: Vec<String>,
     /// The learned controllers' training per scenario: quick (20 episodes of the window) or
@@ -63,6 +66,12 @@ pub struct BenchmarkArgs {
     /// Actors (SUMO instances) per training run; one episode from each per update.
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// dr-marl: the demand groups' spec (`actor network derive --spec`).
+    #[arg(long, default_value = "configs/network/groups.toml")]
+    pub groups_spec: PathBuf,
+    /// dr-marl: CB-WCE iterations per scenario (default: 16 at the quick budget, 50 at full).
+    #[arg(long)]
+    pub estimator_iterations: Option<u64>,
     /// The learner's base configuration for the learned controllers.
     #[arg(long, default_value = "configs/network/learner.toml")]
     pub learner_config: PathBuf,
@@ -147,6 +156,11 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         out: args.out.clone(),
         learner_config: args.learner_config.clone(),
         budget: args.budget,
+        groups_spec: args.groups_spec.clone(),
+        estimator_iterations: args.estimator_iterations.unwrap_or(match args.budget {
+            train::Budget::Quick => 16,
+            train::Budget::Full => 50,
+        }),
         episodes: args.episodes.unwrap_or(args.budget.episodes()),
         actors: args.actors,
         seed: args.train_seed,
@@ -159,10 +173,15 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     let mut wanted: Vec<(String, Vec<String>, String)> = Vec::new();
     for scenario in &scenarios {
         for controller in args.controllers.iter().filter(|c| train::LEARNED.contains(&c.as_str())) {
-            if let Some((run, on)) = train::run_of(controller, scenario, &suite, &args.transfer_to)
-                && !wanted.iter().any(|(r, _, c)| *r == run && c == controller)
-            {
-                wanted.push((run, on, controller.clone()));
+            // DR-MARL starts from the scenario's marl: that trains first.
+            let needs: &[&str] =
+                if controller == robust::DR_MARL { &["marl", robust::DR_MARL] } else { &[controller.as_str()] };
+            for controller in needs {
+                if let Some((run, on)) = train::run_of(controller, scenario, &suite, &args.transfer_to)
+                    && !wanted.iter().any(|(r, _, c)| *r == run && c == controller)
+                {
+                    wanted.push((run, on, controller.to_string()));
+                }
             }
         }
     }
@@ -269,6 +288,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     let published = published()?;
     let mut text = report_markdown(&scenarios, &args.controllers, &records, &published);
     text += &train::training_markdown(&training, &scenarios, &args.controllers, &records, &published)?;
+    text += &robust::estimator_markdown(&training, &scenarios)?;
     std::fs::write(&report, text).map_err(io(&report))?;
     Ok(report)
 }

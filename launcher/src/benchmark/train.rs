@@ -27,10 +27,11 @@ use crate::pipeline::cluster::Cluster;
 /// The learned controllers: PPO from scratch, from the max-pressure warm start, one policy
 /// trained on every scenario of the benchmark at once, and one trained on all but the
 /// `--transfer-to` scenario (evaluated there only).
-pub const LEARNED: [&str; 4] = ["marl", "marl-warm", "marl-all", "marl-transfer"];
+pub const LEARNED: [&str; 5] = ["marl", "marl-warm", "marl-all", "marl-transfer", super::robust::DR_MARL];
 
-/// The learned controllers that train on one scenario each.
-pub const PER_SCENARIO: [&str; 2] = ["marl", "marl-warm"];
+/// The learned controllers that train on one scenario each (`dr-marl`: fine-tuned from `marl`
+/// under the scenario's CB-WCE, [`super::robust`]).
+pub const PER_SCENARIO: [&str; 3] = ["marl", "marl-warm", super::robust::DR_MARL];
 
 /// The training run a learned controller's rows on `scenario` come from: its folder's name and
 /// the scenarios its actors run. None: `controller` is not evaluated on `scenario`.
@@ -78,6 +79,10 @@ pub struct Training {
     /// The learner's base configuration (a phase-competition model).
     pub learner_config: PathBuf,
     pub budget: Budget,
+    /// The demand groups' spec for `dr-marl` (`actor network derive --spec`).
+    pub groups_spec: PathBuf,
+    /// CB-WCE iterations per scenario for `dr-marl`.
+    pub estimator_iterations: u64,
     /// Training episodes per run: the budget's, or `--episodes`.
     pub episodes: u64,
     /// Actors, each with its own SUMO; one episode from each per update.
@@ -128,9 +133,11 @@ impl Training {
         self.out.join("train").join(format!("{run}.{controller}"))
     }
 
-    /// The checkpoints of a finished run (what the evaluation loads).
+    /// The checkpoints of a finished run (what the evaluation loads; for `dr-marl` its blend
+    /// with `marl`, [`super::robust`]).
     pub fn checkpoints(&self, run: &str, controller: &str) -> PathBuf {
-        self.dir(run, controller).join("checkpoints")
+        let sub = if controller == super::robust::DR_MARL { "blend" } else { "checkpoints" };
+        self.dir(run, controller).join(sub)
     }
 
     /// Actors of a run over `scenarios`: at least one per scenario.
@@ -179,7 +186,8 @@ impl Training {
         config.service.max_streams = config.service.max_streams.min(actors * 2);
         config.service.queue_episodes = config.service.queue_episodes.min(actors.max(2));
         config.service.seed = self.seed;
-        config.ppo.anneal_lr = true;
+        // A fine-tuning's versions start at marl's: a constant learning rate, as the grid's.
+        config.ppo.anneal_lr = controller != super::robust::DR_MARL;
         config.ppo.anneal_over_updates = updates;
         let demonstrations = self.demonstration_updates(controller);
         if demonstrations > 0 {
@@ -223,6 +231,9 @@ impl Training {
                 message: e.to_string(),
             },
         };
+        // DR-MARL fine-tunes `marl` under the scenario's CB-WCE (trained first when it is not).
+        let fine_tune =
+            if controller == super::robust::DR_MARL { Some(self.fine_tune_inputs(scenario, stop)?) } else { None };
         let config = self.learner_config(&dir, controller, scenarios.len())?;
         let mut descriptions = Vec::new();
         for name in scenarios {
@@ -263,14 +274,24 @@ impl Training {
             learner.arg("--resume").arg(&checkpoints);
         } else {
             learner.arg("--config").arg(&config);
+            if let Some(f) = &fine_tune {
+                learner.arg("--init").arg(&f.init);
+            }
         }
         cluster.spawn("learner", learner).map_err(pipeline)?;
-        let url = cluster
-            .wait_for(Some(std::time::Duration::from_secs(120)), stop, |e| match &e.event {
-                events::Event::Listening(address) if e.from == "learner" => Some(format!("http://{}", address.addr)),
-                _ => None,
-            })
-            .map_err(pipeline)?;
+        let url = crate::pipeline::listening(&mut cluster, "learner", stop).map_err(pipeline)?;
+        // The fine-tuning's demand: the frozen CB-WCE's mixtures over the groups.
+        let scheduler = match &fine_tune {
+            Some(f) => {
+                let mut c = Command::new(self.bin_dir.join("scheduler"));
+                c.args(["serve", "--listen", "127.0.0.1:0", "--mode", "frozen", "--estimator"]).arg(&f.estimator);
+                c.args(["--seed", &(self.seed + 100).to_string()]);
+                c.args(["--even-share", &super::robust::EVEN_SHARE.to_string()]);
+                cluster.spawn("scheduler", c).map_err(pipeline)?;
+                Some(crate::pipeline::listening(&mut cluster, "scheduler", stop).map_err(pipeline)?)
+            }
+            None => None,
+        };
 
         // A resumed run's actors take seeds after every earlier run's: none replays an episode.
         let episodes_path = dir.join("episodes.jsonl");
@@ -289,10 +310,14 @@ impl Training {
             if demonstrations > 0 {
                 actor.args(["--expert", "--demonstrate-until-version", &demonstrations.to_string()]);
             }
+            if let (Some(f), Some(url)) = (&fine_tune, &scheduler) {
+                actor.arg("--groups").arg(&f.groups).args(["--scheduler", url]);
+            }
             cluster.spawn(&name, actor).map_err(pipeline)?;
         }
 
-        let target = self.updates(scenarios.len());
+        // The fine-tuning's versions continue from `marl`'s.
+        let target = self.updates(scenarios.len()) + fine_tune.as_ref().map_or(0, |f| f.init_version);
         let open = |path: &Path| {
             std::fs::OpenOptions::new()
                 .create(true)
@@ -352,6 +377,9 @@ impl Training {
             wall_s: started.elapsed().as_secs_f64(),
             checkpoint: std::fs::read_to_string(checkpoints.join("LATEST")).ok().map(|s| s.trim().to_owned()),
         };
+        if fine_tune.is_some() {
+            self.blend_dr_marl(scenario)?;
+        }
         let path = dir.join("done.json");
         let text = serde_json::to_string_pretty(&done).map_err(|e| BenchmarkError::Published(e.to_string()))?;
         std::fs::write(&path, text).map_err(|e| BenchmarkError::Io { path, source: e })?;
@@ -593,6 +621,8 @@ mod tests {
 
     #[test]
     fn each_learned_controller_has_its_run_and_the_transfer_only_its_held_out_scenario() {
+        // DR-MARL trains per scenario.
+        assert_eq!(run_of("dr-marl", "cologne8", &[], "cologne8"), Some(("cologne8".into(), vec!["cologne8".into()])));
         let suite: Vec<String> = super::super::RESCO.iter().map(|s| s.to_string()).collect();
         assert_eq!(run_of("marl", "cologne1", &suite, "cologne8"), Some(("cologne1".into(), vec!["cologne1".into()])));
         assert_eq!(run_of("marl-warm", "grid4x4", &suite, "cologne8").unwrap().0, "grid4x4");
@@ -639,6 +669,8 @@ mod tests {
             out: PathBuf::new(),
             learner_config: PathBuf::new(),
             budget: Budget::Full,
+            groups_spec: PathBuf::new(),
+            estimator_iterations: 50,
             episodes: 100,
             actors: 2,
             seed: 1,

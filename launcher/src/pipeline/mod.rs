@@ -848,44 +848,7 @@ impl Pipeline {
     /// `tuned_dir` and the baseline's last checkpoint, written once as a policy checkpoint into
     /// `root` (with a `provenance.json`); `root`.
     fn blend(&self, tuned_dir: &Path, root: &Path) -> Result<PathBuf, PipelineError> {
-        use policy::checkpoint::{CONFIG_FILE, LATEST, load_policy, read_string, resolve, save_policy};
-        if root.join(LATEST).is_file() {
-            return Ok(root.to_path_buf());
-        }
-        let weight = self.config.dr_marl.blend;
-        let failed = |path: &Path| {
-            let path = path.to_path_buf();
-            move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
-        };
-        let base_root = self.dir("baseline").join("checkpoints");
-        let base_dir = resolve(&base_root).map_err(|e| failed(&base_root)(e.into()))?;
-        let base = load_policy(&base_dir).map_err(failed(&base_dir))?;
-        let tuned = load_policy(tuned_dir).map_err(failed(tuned_dir))?;
-        if base.config() != tuned.config() {
-            let message = format!("its model config differs from the baseline's ({})", base_dir.display());
-            return Err(PipelineError::Policy { path: tuned_dir.to_path_buf(), message });
-        }
-        let model = policy::model::blend(base.model(), tuned.model(), weight as f32).map_err(failed(tuned_dir))?;
-        let blended = policy::inference::Policy::new(model, tuned.config().clone(), tuned.version());
-        let config_toml = read_string(&tuned_dir.join(CONFIG_FILE)).map_err(|e| failed(tuned_dir)(e.into()))?;
-        let notes = serde_json::json!({
-            "blend": weight,
-            "formula": "baseline + blend * (tuned - baseline), parameter by parameter",
-            "baseline": base_dir,
-            "baseline_version": base.version(),
-            "tuned": tuned_dir,
-            "tuned_version": tuned.version(),
-        });
-        save_policy(root, "blend", &blended, &config_toml, &notes).map_err(failed(root))?;
-        eprintln!(
-            "[pipeline] blended {weight} of {} (version {}) into {} (version {}): {}",
-            tuned_dir.display(),
-            tuned.version(),
-            base_dir.display(),
-            base.version(),
-            root.display()
-        );
-        Ok(root.to_path_buf())
+        blend_policies(&self.dir("baseline").join("checkpoints"), tuned_dir, self.config.dr_marl.blend, root)
     }
 
     /// sumo-gui screenshots (`actor watch --screenshot`) of the worst group under each of
@@ -1110,8 +1073,51 @@ fn on_path(program: &str) -> bool {
     std::env::var_os("PATH").is_some_and(|paths| std::env::split_paths(&paths).any(|d| d.join(program).is_file()))
 }
 
+/// The blend `θ_base + weight · (θ_tuned − θ_base)`, parameter by parameter, of the checkpoint
+/// folder `tuned_dir` and the last checkpoint under `base_root`, written once as a policy
+/// checkpoint into `root` (with a `provenance.json`); `root`. DR-MARL's evaluated policy, on the
+/// grid (`dr_marl.blend`) and on a RESCO scenario (`launcher benchmark`'s `dr-marl`).
+pub fn blend_policies(base_root: &Path, tuned_dir: &Path, weight: f64, root: &Path) -> Result<PathBuf, PipelineError> {
+    use policy::checkpoint::{CONFIG_FILE, LATEST, load_policy, read_string, resolve, save_policy};
+    if root.join(LATEST).is_file() {
+        return Ok(root.to_path_buf());
+    }
+    let failed = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
+    };
+    let base_dir = resolve(base_root).map_err(|e| failed(base_root)(e.into()))?;
+    let base = load_policy(&base_dir).map_err(failed(&base_dir))?;
+    let tuned = load_policy(tuned_dir).map_err(failed(tuned_dir))?;
+    if base.config() != tuned.config() {
+        let message = format!("its model config differs from the baseline's ({})", base_dir.display());
+        return Err(PipelineError::Policy { path: tuned_dir.to_path_buf(), message });
+    }
+    let model = policy::model::blend(base.model(), tuned.model(), weight as f32).map_err(failed(tuned_dir))?;
+    let blended = policy::inference::Policy::new(model, tuned.config().clone(), tuned.version());
+    let config_toml = read_string(&tuned_dir.join(CONFIG_FILE)).map_err(|e| failed(tuned_dir)(e.into()))?;
+    let notes = serde_json::json!({
+        "blend": weight,
+        "formula": "baseline + blend * (tuned - baseline), parameter by parameter",
+        "baseline": base_dir,
+        "baseline_version": base.version(),
+        "tuned": tuned_dir,
+        "tuned_version": tuned.version(),
+    });
+    save_policy(root, "blend", &blended, &config_toml, &notes).map_err(failed(root))?;
+    eprintln!(
+        "[pipeline] blended {weight} of {} (version {}) into {} (version {}): {}",
+        tuned_dir.display(),
+        tuned.version(),
+        base_dir.display(),
+        base.version(),
+        root.display()
+    );
+    Ok(root.to_path_buf())
+}
+
 /// Waits for `name`'s `listening` line and returns its URL.
-fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<String, PipelineError> {
+pub(crate) fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<String, PipelineError> {
     cluster.wait_for(Some(Duration::from_secs(120)), stop, |e| match &e.event {
         events::Event::Listening(address) if e.from == name => Some(format!("http://{}", address.addr)),
         _ => None,
