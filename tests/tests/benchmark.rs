@@ -178,4 +178,7 @@ fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_a
     assert_eq!(csv.lines().filter(|l| l.starts_with("cologne1,dr-marl,")).count(), 2, "{csv}");
     let report = std::fs::read_to_string(out.join("report.md")).expect("report.md");
     assert!(report.contains("## The CB-WCE per scenario") && report.contains("| cologne1 | 4 | 8 |"), "{report}");
+    // The training table counts the fine-tuning's own update, after marl's.
+    assert!(report.contains("| cologne1 | dr-marl | 1 (0) |"), "{report}");
+    assert_eq!(done["init_version"], marl["version"], "{done}");
 }

@@ -103,6 +103,9 @@ pub struct TrainingDone {
     pub budget_episodes: u64,
     /// The policy version reached (PPO and demonstration updates).
     pub version: u64,
+    /// The version it started from (`dr-marl`: `marl`'s; 0 from scratch).
+    #[serde(default)]
+    pub init_version: u64,
     /// Of them, demonstration updates (the warm start's cloning).
     pub demonstration_updates: u64,
     /// Training episodes the actors finished (every run of this folder).
@@ -371,6 +374,7 @@ impl Training {
             budget: self.budget,
             budget_episodes: self.episodes,
             version,
+            init_version: fine_tune.as_ref().map_or(0, |f| f.init_version),
             demonstration_updates: demonstrations,
             episodes: episodes.len() as u64,
             simulated_s: episodes.iter().map(|e| e.simulated_s).sum(),
@@ -446,7 +450,9 @@ pub fn training_markdown(
          decays to 0 at half the budget. `marl-all` is one policy trained on all eight scenarios at once (one \
          actor per scenario, each update one episode from every actor), `marl-transfer` the same on the seven \
          others than the scenario it is evaluated on; their rows count this scenario's episodes of the run (the \
-         wall time and updates are the whole run's). A training episode's delay is RESCO's, of the stochastic policy that \
+         wall time and updates are the whole run's). `dr-marl` is `marl` fine-tuned for the same budget under the \
+         scenario's CB-WCE; its row counts the fine-tuning's updates and episodes (after `marl`'s), and its \
+         evaluation is the 0.5 blend with `marl`. A training episode's delay is RESCO's, of the stochastic policy that \
          drove it (as RESCO's published curves are of their training episodes); the table's evaluation is the \
          deterministic policy over the seeds above.\n\n",
         training.actors, training.episodes, training.budget
@@ -473,7 +479,7 @@ pub fn training_markdown(
             let cell = |v: Option<f64>| v.map_or_else(|| "–".to_owned(), |v| format!("{v:.2}"));
             md += &format!(
                 "| {scenario} | {controller} | {} ({}) | {} | {} | {:.2} | {:.0} | {} | {} | {} |\n",
-                done.version,
+                done.version - done.init_version,
                 done.demonstration_updates,
                 episodes.len(),
                 episodes.iter().map(|e| e.simulated_s).sum::<u64>(),
