@@ -19,13 +19,14 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, clap::Args)]
 pub struct ScenarioArgs {
     /// A RESCO scenario by name (grid4x4, arterial4x4, cologne1, cologne3, cologne8, ingolstadt1,
-    /// ingolstadt7, ingolstadt21), with RESCO's window and lights.
-    #[arg(long, conflicts_with_all = ["net", "routes"])]
+    /// ingolstadt7, ingolstadt21), with RESCO's window and lights. With --routes, other route
+    /// files on its net (a demand group `actor network derive` wrote, say).
+    #[arg(long, conflicts_with = "net")]
     pub resco: Option<String>,
     /// A SUMO network (`.net.xml`, as netconvert writes it).
     #[arg(long, requires = "routes")]
     pub net: Option<PathBuf>,
-    /// Its route files, comma-separated.
+    /// Its route files, comma-separated (with --resco: in place of the scenario's).
     #[arg(long, value_delimiter = ',')]
     pub routes: Vec<PathBuf>,
     /// The window's first simulated second (with --net; a RESCO scenario has its own).
@@ -83,6 +84,9 @@ impl ScenarioArgs {
     /// RESCO scenario's.
     pub fn files(&self) -> Result<ScenarioFiles, NetworkCliError> {
         let mut files = match (&self.resco, &self.net) {
+            (Some(name), _) if !self.routes.is_empty() => {
+                ScenarioFiles { routes: self.routes.clone(), ..resco::scenario_files(name)? }
+            }
             (Some(name), _) => resco::scenario_files(name)?,
             (None, Some(net)) => ScenarioFiles {
                 net: net.clone(),

@@ -190,6 +190,20 @@ fn a_scheduler_mixes_a_citys_derived_groups_window_by_window_and_its_cb_wce_trai
     scheduler.signal(libc::SIGTERM);
     scheduler.wait_exit(Duration::from_secs(30)).expect("the scheduler stops");
 
+    // A group's file runs on RESCO's scenario in place of its routes (RESCO's net, window,
+    // lights and timing): the evaluation under shift's rollout. It schedules the group's vehicles.
+    let out = Command::new(binary("actor"))
+        .current_dir(root())
+        .args(["network", "evaluate", "--resco", "cologne1", "--controller", "max-pressure"])
+        .args(["--seeds", "1", "--routes"])
+        .arg(groups.join("g2-dense.rou.xml"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let record: serde_json::Value =
+        serde_json::from_str(String::from_utf8_lossy(&out.stdout).lines().next().expect("a record")).unwrap();
+    assert_eq!(record["vehicles"].as_u64(), Some(dense.iter().sum::<usize>() as u64), "{record}");
+
     // 3. Refusals, by name, before anything runs.
     let refused = |args: &[&str]| {
         let out = Command::new(binary("actor"))
