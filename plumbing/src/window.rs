@@ -28,6 +28,25 @@ pub struct WindowReport {
     pub episode_end: bool,
 }
 
+impl WindowReport {
+    /// The report of window `window_index` with its `context`, before the caller fills in the
+    /// waiting times, the decision, the time and the end flag (all zero or false here).
+    pub fn new(actor_id: &str, run_id: u64, episode_id: u64, window_index: u32, context: Vec<f32>) -> Self {
+        Self {
+            actor_id: actor_id.to_owned(),
+            run_id,
+            episode_id,
+            window_index,
+            context,
+            total_waiting_time_s: 0.0,
+            entry_waiting_time_s: 0.0,
+            decision_id: 0,
+            time_s: 0.0,
+            episode_end: false,
+        }
+    }
+}
+
 impl From<WindowReport> for v1::WindowReport {
     fn from(r: WindowReport) -> Self {
         Self {

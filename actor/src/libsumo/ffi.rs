@@ -24,7 +24,6 @@ pub mod bridge {
         fn close() -> Result<()>;
         fn version() -> Result<String>;
         fn add_route(id: &str, edges: &[String]) -> Result<()>;
-        fn add_vehicle(id: &str, route: &str) -> Result<()>;
         fn add_departure(id: &str, route: &str, type_id: &str, lane: &str, pos: &str, speed: &str) -> Result<()>;
         fn set_signal_state(tls: &str, state: &str) -> Result<()>;
         fn signal_state(tls: &str) -> Result<String>;

@@ -131,7 +131,8 @@ impl Simulation for LibsumoSimulation {
     }
 
     fn add_vehicle(&mut self, id: &str, route: &str) -> Result<(), SimError> {
-        ffi::bridge::add_vehicle(id, route).map_err(err)?;
+        // The TraCI backend's vehicle.add: the default type, the best lane, the maximum speed.
+        ffi::bridge::add_departure(id, route, "DEFAULT_VEHTYPE", "best", "base", "max").map_err(err)?;
         self.backlog.added();
         Ok(())
     }

@@ -29,14 +29,8 @@ rust::String version() { return rust::String(libsumo::Simulation::getVersion().s
 
 void add_route(rust::Str id, rust::Slice<const rust::String> edges) { libsumo::Route::add(own(id), own(edges)); }
 
-void add_vehicle(rust::Str id, rust::Str route) {
-  // The same attributes as the TraCI backend's vehicle.add (ADD_FULL).
-  libsumo::Vehicle::add(own(id), own(route), "DEFAULT_VEHTYPE", "now", "best", "base", "max", "current", "max",
-                        "current", "", "", "", 0, 0);
-}
-
 void add_departure(rust::Str id, rust::Str route, rust::Str type_id, rust::Str lane, rust::Str pos, rust::Str speed) {
-  // The TraCI backend's queue_add_departure: a route-file vehicle's own attributes.
+  // The TraCI backend's ADD_FULL (traci::commands::queue_add_departure).
   libsumo::Vehicle::add(own(id), own(route), own(type_id), "now", own(lane), own(pos), own(speed), "current", "max",
                         "current", "", "", "", 0, 0);
 }

@@ -45,7 +45,6 @@ void start(rust::Slice<const rust::String> args);
 void close();
 rust::String version();
 void add_route(rust::Str id, rust::Slice<const rust::String> edges);
-void add_vehicle(rust::Str id, rust::Str route);
 void add_departure(rust::Str id, rust::Str route, rust::Str type_id, rust::Str lane, rust::Str pos, rust::Str speed);
 void set_signal_state(rust::Str tls, rust::Str state);
 rust::String signal_state(rust::Str tls);

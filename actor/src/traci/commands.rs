@@ -115,31 +115,20 @@ impl Client {
     /// Queues a vehicle that departs now on `route`, then subscribes to its lane, lane position
     /// and speed, so that it reports every step from its insertion until it leaves.
     pub fn queue_add_vehicle(&mut self, id: &str, route: &str, depart_lane: &str, depart_speed: &str) {
-        let strings = [
+        self.queue_add_departure(&crate::sim::Departure {
+            id,
             route,
-            "DEFAULT_VEHTYPE",
-            "now",
+            type_id: "DEFAULT_VEHTYPE",
             depart_lane,
-            "base",
+            depart_pos: "base",
             depart_speed,
-            "current",
-            "max",
-            "current",
-            "",
-            "",
-            "",
-        ];
-        self.scratch.u8(var::VEHICLE_ADD_FULL).string(id).u8(ty::COMPOUND).i32(14);
-        for s in strings {
-            self.scratch.typed_string(s);
-        }
-        self.scratch.typed_i32(0).typed_i32(0);
-        self.queue(cmd::SET_VEHICLE, Expect::Status(cmd::SET_VEHICLE));
+        });
         self.queue_subscribe_vehicle(id);
     }
 
-    /// Queues a route-file vehicle that departs now with its own type and departure attributes;
-    /// no subscription (it is followed as the route files' vehicles are).
+    /// Queues a vehicle that departs now with its type and departure attributes (ADD_FULL, the
+    /// arrival and person fields at SUMO's defaults); no subscription (a route file's vehicle
+    /// is followed as the route files' vehicles are).
     pub fn queue_add_departure(&mut self, d: &crate::sim::Departure<'_>) {
         let strings = [
             d.route,

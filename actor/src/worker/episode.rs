@@ -328,18 +328,7 @@ impl EnvThread {
     /// The report of window `window_index` of `episode_id` with the window's `context`; the
     /// caller fills in the waiting time, decision, time and end flag.
     fn report(&self, episode_id: u64, window_index: u32, context: Vec<f32>) -> WindowReport {
-        WindowReport {
-            actor_id: self.config.actor_id.clone(),
-            run_id: self.run_id,
-            episode_id,
-            window_index,
-            context,
-            total_waiting_time_s: 0.0,
-            entry_waiting_time_s: 0.0,
-            decision_id: 0,
-            time_s: 0.0,
-            episode_end: false,
-        }
+        WindowReport::new(&self.config.actor_id, self.run_id, episode_id, window_index, context)
     }
 
     /// One episode of `horizon` steps; returns the summed team reward.

@@ -394,18 +394,7 @@ impl NetEnvThread {
 
     /// The report of window `index` of `episode_id` with `context`; the caller fills the rest.
     fn report(&self, episode_id: u64, index: u32, context: Vec<f32>) -> WindowReport {
-        WindowReport {
-            actor_id: self.config.actor_id.clone(),
-            run_id: self.run_id,
-            episode_id,
-            window_index: index,
-            context,
-            total_waiting_time_s: 0.0,
-            entry_waiting_time_s: 0.0,
-            decision_id: 0,
-            time_s: 0.0,
-            episode_end: false,
-        }
+        WindowReport::new(&self.config.actor_id, self.run_id, episode_id, index, context)
     }
 
     /// At the start of window `index`: reports the window that ended (window 0: the network as

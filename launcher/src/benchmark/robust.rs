@@ -104,16 +104,7 @@ impl Training {
 
     /// The CB-WCE stage's record, if it finished.
     pub fn estimator_done(&self, scenario: &str) -> Result<Option<EstimatorDone>, BenchmarkError> {
-        let path = self.dir(scenario, "cb-wce").join("done.json");
-        match std::fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| BenchmarkError::Record {
-                path,
-                line: 1,
-                message: e.to_string(),
-            }),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(BenchmarkError::Io { path, source: e }),
-        }
+        super::train::read_done(&self.dir(scenario, "cb-wce").join("done.json"))
     }
 
     /// Everything the fine-tuning of `scenario` starts from; trains the CB-WCE first when it

@@ -160,16 +160,7 @@ impl Training {
 
     /// The finished run's record, if it finished.
     pub fn done(&self, scenario: &str, controller: &str) -> Result<Option<TrainingDone>, BenchmarkError> {
-        let path = self.dir(scenario, controller).join("done.json");
-        match std::fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| BenchmarkError::Record {
-                path,
-                line: 1,
-                message: e.to_string(),
-            }),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(BenchmarkError::Io { path, source: e }),
-        }
+        read_done(&self.dir(scenario, controller).join("done.json"))
     }
 
     /// Writes the run's learner config from the base one: one episode per actor per update, the
@@ -388,6 +379,19 @@ impl Training {
         let text = serde_json::to_string_pretty(&done).map_err(|e| BenchmarkError::Published(e.to_string()))?;
         std::fs::write(&path, text).map_err(|e| BenchmarkError::Io { path, source: e })?;
         Ok(done)
+    }
+}
+
+/// A finished stage's `done.json`; none when the stage has not finished.
+pub(super) fn read_done<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>, BenchmarkError> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => serde_json::from_str(&text).map(Some).map_err(|e| BenchmarkError::Record {
+            path: path.to_owned(),
+            line: 1,
+            message: e.to_string(),
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(BenchmarkError::Io { path: path.to_owned(), source: e }),
     }
 }
 
