@@ -5,7 +5,8 @@
 //! The steps, applied in the order a group lists them:
 //! - `volume = f`: every vehicle is kept `⌊f⌋` times and once more with probability `f − ⌊f⌋`
 //!   (so `f < 1` thins). A copy after the first departs up to `copy_spread_s` later (uniform)
-//!   and is named `<id>#d<k>`.
+//!   and is named `<id>#d<k>` (`<id>#<s>d<k>` when the step is the group's step `s` > 0, so
+//!   that a second step's copies never take the first one's names).
 //! - `sector = "N" | "E" | "S" | "W"` with `sector_factor = k`: a vehicle whose origin (the start
 //!   node of its first edge) lies in that compass quarter around the origins' centroid gets `k`
 //!   copies (as `volume`), every other one is thinned so that the total stays the same. When no
@@ -400,12 +401,12 @@ pub fn apply(group: &GroupSpec, base: &RouteSet, cx: &Context<'_>) -> Result<Rou
     let mut rng = Rng::stream(group.seed, 0x0de7_1be5);
     let mut set = base.clone();
     let step_err = |message: String| DeriveError::Step { group: group.name.clone(), message };
-    for step in &group.steps {
+    for (s, step) in group.steps.iter().enumerate() {
         set.vehicles = match *step {
             Step::Volume { factor, copy_spread_s } => {
                 let mut out = Vec::new();
                 for v in &set.vehicles {
-                    copies(v, factor, copy_spread_s, &mut rng, &mut out);
+                    copies(v, s, factor, copy_spread_s, &mut rng, &mut out);
                 }
                 out
             }
@@ -432,7 +433,7 @@ pub fn apply(group: &GroupSpec, base: &RouteSet, cx: &Context<'_>) -> Result<Rou
                 }
                 let mut out = Vec::new();
                 for (v, &inside) in set.vehicles.iter().zip(&inside) {
-                    copies(v, if inside { factor } else { rest }, copy_spread_s, &mut rng, &mut out);
+                    copies(v, s, if inside { factor } else { rest }, copy_spread_s, &mut rng, &mut out);
                 }
                 out
             }
@@ -451,15 +452,16 @@ pub fn apply(group: &GroupSpec, base: &RouteSet, cx: &Context<'_>) -> Result<Rou
     Ok(set)
 }
 
-/// `factor` copies of `v` in expectation (see `volume`).
-fn copies(v: &Vehicle, factor: f64, spread_s: f64, rng: &mut Rng, out: &mut Vec<Vehicle>) {
+/// `factor` copies of `v` in expectation (see `volume`), made by the group's step `step`.
+fn copies(v: &Vehicle, step: usize, factor: f64, spread_s: f64, rng: &mut Rng, out: &mut Vec<Vehicle>) {
     let whole = factor.floor() as usize;
     let n = whole + usize::from(rng.next_f64() < factor - factor.floor());
     for k in 0..n {
         let mut c = v.clone();
         if k > 0 {
             let id = c.attr("id").unwrap_or("v").to_owned();
-            c.set("id", format!("{id}#d{k}"));
+            let name = if step == 0 { format!("{id}#d{k}") } else { format!("{id}#{step}d{k}") };
+            c.set("id", name);
             c.depart += spread_s * rng.next_f64();
             c.set("depart", format!("{:.2}", c.depart));
         }
@@ -762,6 +764,19 @@ mod tests {
         assert_eq!(ids.len(), up.vehicles.len(), "copies get their own ids");
         let again = apply(&group(vec![Step::Volume { factor: 1.3, copy_spread_s: 60.0 }]), &base, &cx).unwrap();
         assert_eq!(again, up, "the same seed gives the same group");
+        // Two duplicating steps (the evaluation set's volume then sector): every id once.
+        let both = apply(
+            &group(vec![
+                Step::Volume { factor: 1.3, copy_spread_s: 60.0 },
+                Step::Sector { sector: Sector::N, factor: 1.5, copy_spread_s: 60.0 },
+            ]),
+            &base,
+            &cx,
+        )
+        .unwrap();
+        let ids: std::collections::HashSet<&str> = both.vehicles.iter().filter_map(|v| v.attr("id")).collect();
+        assert_eq!(ids.len(), both.vehicles.len(), "a second step's copies get their own ids");
+        assert!(ids.iter().any(|id| id.contains("#d1#1d1")), "a copy of a copy");
 
         // 500 of 2000 start north: ×2 there, the other 1500 thinned to 1000, total kept.
         let north =

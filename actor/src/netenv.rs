@@ -862,6 +862,8 @@ pub fn rollout_on(
         waiting_to_enter: totals.waiting_to_enter_sum / steps,
         teleports: totals.teleports,
         wall_s: started.elapsed().as_secs_f64(),
+        group: None,
+        set: None,
     })
 }
 

@@ -112,6 +112,11 @@ pub struct GroupAggregate {
 
 /// Aggregates the per-group means `group_means` of a metric (see [`GroupAggregate`]).
 pub fn aggregate(group_means: &[f64], metric: Metric, alpha: f64) -> Option<GroupAggregate> {
+    aggregate_by(group_means, metric.higher_is_better(), alpha)
+}
+
+/// [`aggregate`] for any measure, given its direction (RESCO's delay: lower is better).
+pub fn aggregate_by(group_means: &[f64], higher_is_better: bool, alpha: f64) -> Option<GroupAggregate> {
     if group_means.is_empty() {
         return None;
     }
@@ -119,7 +124,7 @@ pub fn aggregate(group_means: &[f64], metric: Metric, alpha: f64) -> Option<Grou
     // Worst first.
     order.sort_by(|&a, &b| {
         let (x, y) = (group_means[a], group_means[b]);
-        if metric.higher_is_better() { x.total_cmp(&y) } else { y.total_cmp(&x) }
+        if higher_is_better { x.total_cmp(&y) } else { y.total_cmp(&x) }
     });
     let k = ((alpha * group_means.len() as f64).ceil() as usize).clamp(1, group_means.len());
     let cvar = order[..k].iter().map(|&i| group_means[i]).sum::<f64>() / k as f64;
@@ -194,6 +199,17 @@ pub fn worst_case_bootstrap(
 ) -> Option<WorstCaseDifference> {
     let groups: Vec<Vec<(f64, f64)>> =
         a.iter().map(|(g, ra)| b.get(g).map(|rb| paired_values(ra, rb, metric)).unwrap_or_default()).collect();
+    worst_case_bootstrap_pairs(&groups, metric.higher_is_better(), alpha, seed)
+}
+
+/// [`worst_case_bootstrap`] on the `(a, b)` values of every shared seed, per group, of a measure
+/// in the given direction.
+pub fn worst_case_bootstrap_pairs(
+    groups: &[Vec<(f64, f64)>],
+    higher_is_better: bool,
+    alpha: f64,
+    seed: u64,
+) -> Option<WorstCaseDifference> {
     if groups.is_empty() || groups.iter().any(|pairs| pairs.len() < 2) {
         return None;
     }
@@ -210,7 +226,8 @@ pub fn worst_case_bootstrap(
             means.0.push(x / n as f64);
             means.1.push(y / n as f64);
         }
-        let (ga, gb) = (aggregate(&means.0, metric, alpha)?, aggregate(&means.1, metric, alpha)?);
+        let (ga, gb) =
+            (aggregate_by(&means.0, higher_is_better, alpha)?, aggregate_by(&means.1, higher_is_better, alpha)?);
         Some((gb.j_worst - ga.j_worst, gb.cvar - ga.cvar))
     };
     let (worst, cvar) = measure(&|_, i| i)?;

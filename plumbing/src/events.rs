@@ -41,6 +41,13 @@ pub struct NetRolloutRecord {
     pub waiting_to_enter: f64,
     pub teleports: u64,
     pub wall_s: f64,
+    /// The demand group (`launcher benchmark --under-shift`): `g0-original` for the scenario's
+    /// own routes, else a derived group's name. The actor leaves it out; the benchmark sets it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub group: Option<String>,
+    /// The group's set: `training` or `evaluation`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub set: Option<String>,
 }
 
 /// One evaluation rollout.

@@ -98,7 +98,7 @@ fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_
     let stderr = String::from_utf8_lossy(&again.stderr);
     assert!(again.status.success(), "{stderr}");
     assert!(!stderr.contains("training marl"), "{stderr}");
-    assert!(stderr.contains("0 rollouts to run"), "{stderr}");
+    assert!(stderr.contains("0 rollouts (0 processes) to run"), "{stderr}");
     assert_eq!(std::fs::read_to_string(out.join("report.md")).expect("report.md"), report);
 
     // A controller the benchmark does not know is named.
@@ -111,15 +111,17 @@ fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_
 /// `dr-marl` on cologne1: marl trains first, then the scenario's demand groups are derived, its
 /// CB-WCE trains on the windows of marl run frozen, and marl is fine-tuned under the frozen
 /// CB-WCE's mixtures; the evaluated policy is the 0.5 blend, and the report has the CB-WCE's
-/// objective by quarter.
+/// objective by quarter. With `--under-shift` every controller is then evaluated on every group,
+/// and the report judges them over the training and the evaluation groups.
 #[test]
 fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_and_blends() {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let out = dir.path().join("resco");
     let run = Command::new(binary("launcher"))
         .current_dir(root())
-        .args(["benchmark", "--scenarios", "cologne1", "--controllers", "max-pressure,dr-marl"])
-        .args(["--episodes", "2", "--seeds", "2", "--jobs", "2", "--estimator-iterations", "4", "--out"])
+        .args(["benchmark", "--scenarios", "cologne1", "--controllers", "max-pressure,marl,dr-marl"])
+        .args(["--episodes", "2", "--fine-tune-episodes", "2", "--seeds", "2", "--jobs", "2"])
+        .args(["--estimator-iterations", "4", "--under-shift", "--out"])
         .arg(&out)
         .output()
         .expect("launcher benchmark starts");
@@ -174,10 +176,51 @@ fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_a
     .expect("the blend's provenance");
     assert!(provenance.contains("\"blend\": 0.5") || provenance.contains("\"blend\":0.5"), "{provenance}");
 
+    // Under shift: every controller on each of the 12 groups with both seeds, each row naming its
+    // group and set as the manifest does.
     let csv = std::fs::read_to_string(out.join("results.csv")).expect("results.csv");
-    assert_eq!(csv.lines().filter(|l| l.starts_with("cologne1,dr-marl,")).count(), 2, "{csv}");
+    let header: Vec<&str> = csv.lines().next().expect("a header").split(',').collect();
+    assert_eq!(header[..4], ["scenario", "controller", "seed", "delay_s"], "{csv}");
+    assert_eq!(header[header.len() - 2..], ["group", "set"], "{csv}");
+    let mut groups = Vec::new();
+    let mut name = None;
+    for line in manifest.lines() {
+        if let Some(v) = line.strip_prefix("name = ") {
+            name = Some(v.trim_matches('"').to_owned());
+        }
+        if let (Some(v), Some(n)) = (line.strip_prefix("set = "), &name) {
+            groups.push((n.clone(), v.trim_matches('"').to_owned()));
+        }
+    }
+    assert_eq!(groups.len(), 12, "{manifest}");
+    for controller in ["max-pressure", "marl", "dr-marl"] {
+        for (group, set) in &groups {
+            let rows: Vec<&str> = csv
+                .lines()
+                .filter(|l| {
+                    l.starts_with(&format!("cologne1,{controller},")) && l.ends_with(&format!(",{group},{set}"))
+                })
+                .collect();
+            assert_eq!(rows.len(), 2, "{controller} on {group}:\n{csv}");
+        }
+    }
+    // A derived group is other demand: its rollouts schedule other vehicle counts than group 0's.
+    let vehicles = |group: &str| -> Vec<String> {
+        csv.lines()
+            .filter(|l| l.starts_with("cologne1,max-pressure,") && l.ends_with(&format!(",{group},training")))
+            .map(|l| l.split(',').nth(4).expect("vehicles").to_owned())
+            .collect()
+    };
+    assert_ne!(vehicles("g0-original"), vehicles("g2-volume-1.2"), "{csv}");
     let report = std::fs::read_to_string(out.join("report.md")).expect("report.md");
     assert!(report.contains("## The CB-WCE per scenario") && report.contains("| cologne1 | 4 | 8 |"), "{report}");
+    for section in
+        ["## Under demand shift: the scenarios", "## cologne1 under demand shift", "| marl | ", "(best classical)"]
+    {
+        assert!(report.contains(section), "{section}: {report}");
+    }
+    assert!(report.contains("| e3-west-x2.5-reroute | evaluation |"), "{report}");
+    assert!(out.join("shift/cologne1.png").is_file(), "the figure of delay per group");
     // The training table counts the fine-tuning's own update, after marl's.
     assert!(report.contains("| cologne1 | dr-marl | 1 (0) |"), "{report}");
     assert_eq!(done["init_version"], marl["version"], "{done}");

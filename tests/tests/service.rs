@@ -259,8 +259,13 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
         let ppo_learner = learner::ppo::PpoLearner::new(config.model.clone(), config.ppo.clone(), 1).expect("learner");
         let token = Token::new(TOKEN).expect("token");
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let mode =
-            Mode::Train { learner: Box::new(ppo_learner), checkpoint_dir: None, ingest_only: false, tensorboard: None };
+        let mode = Mode::Train {
+            learner: Box::new(ppo_learner),
+            checkpoint_dir: None,
+            ingest_only: false,
+            until_version: None,
+            tensorboard: None,
+        };
         let endpoints = Endpoints {
             token: token.clone(),
             transport: TransportChoice::Grpc,
@@ -346,4 +351,43 @@ fn unauthenticated_malformed_and_bad_act_requests_are_refused() {
         server.await.expect("server task").expect("clean shutdown");
     });
     eprintln!("unauthenticated_malformed_and_bad_act_requests_are_refused: {:.1} s", started.elapsed().as_secs_f64());
+}
+
+#[test]
+fn a_learner_told_until_version_2_trains_two_updates_and_drops_the_episodes_after_them() {
+    let _one_at_a_time = PROCESSES.lock().unwrap_or_else(|e| e.into_inner());
+    let dir_guard = tempfile::tempdir().expect("a temporary directory");
+    let dir = dir_guard.path().to_path_buf();
+    let (mut learner, url) = start_learner_with(&dir, 1, 0, &["--until-version", "2"]);
+    let (mut actor, _) = start_actor(&url, "actor-a", 1, 60, 30);
+
+    // Version 2, then four more episodes' chunks accepted while the version stays at 2.
+    let at_target = wait_status(&url, Duration::from_secs(120), "version 2", |s| s.policy_version >= 2);
+    let s = wait_status(&url, Duration::from_secs(120), "8 more chunks after version 2", |s| {
+        s.chunks_accepted >= at_target.chunks_accepted + 8
+    });
+    assert_eq!(s.policy_version, 2, "{s:?}");
+
+    learner.signal(libc::SIGTERM);
+    let exit = learner.wait_exit(Duration::from_secs(30)).expect("the learner stops on SIGTERM");
+    assert!(exit.success(), "learner exit: {exit:?}");
+    let lines = learner.drain().to_vec();
+    let updates: Vec<u64> = lines
+        .iter()
+        .filter_map(|l| match plumbing::events::Event::parse(l) {
+            Some(plumbing::events::Event::Update(u)) => Some(u.stats.policy_version),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(updates, [1, 2], "{:?}", learner.seen);
+    let checkpoints: Vec<Option<u64>> = lines
+        .iter()
+        .filter_map(|l| match plumbing::events::Event::parse(l) {
+            Some(plumbing::events::Event::Checkpoint(c)) => Some(c.policy_version),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(checkpoints.last(), Some(&Some(2)), "the final checkpoint holds version 2: {:?}", learner.seen);
+    actor.signal(libc::SIGTERM);
+    actor.wait_exit(Duration::from_secs(20)).expect("the actor stops on SIGTERM");
 }

@@ -16,6 +16,7 @@
 //! last-10 levels drawn in).
 
 pub mod robust;
+pub mod shift;
 pub mod train;
 
 use crate::evaluation::mean_ci;
@@ -72,6 +73,16 @@ pub struct BenchmarkArgs {
     /// dr-marl: CB-WCE iterations per scenario (default: 16 at the quick budget, 50 at full).
     #[arg(long)]
     pub estimator_iterations: Option<u64>,
+    /// dr-marl: fine-tuning episodes per scenario after marl's (default: the budget's, or
+    /// `--episodes`).
+    #[arg(long)]
+    pub fine_tune_episodes: Option<u64>,
+    /// Evaluate every controller also on each of the scenario's derived demand groups
+    /// (`DIR/groups/<scenario>/`, training and evaluation sets), `--seeds` each; the report adds
+    /// J_avg, J_worst and CVaR₀.₂₅ of delay per set, DR-MARL's paired differences against MARL
+    /// and the best classical controller, and a figure per scenario (`DIR/shift/`).
+    #[arg(long)]
+    pub under_shift: bool,
     /// The learner's base configuration for the learned controllers.
     #[arg(long, default_value = "configs/network/learner.toml")]
     pub learner_config: PathBuf,
@@ -103,7 +114,7 @@ pub enum BenchmarkError {
     Scenario(String),
     #[error("unknown controller `{0}` (known: {known}, {learned})", known = CLASSICAL.join(", "), learned = train::LEARNED.join(", "))]
     Controller(String),
-    #[error("--seeds, --jobs, --actors and --episodes must be at least 1")]
+    #[error("--seeds, --jobs, --actors, --episodes and --fine-tune-episodes must be at least 1")]
     Counts,
     #[error("training {controller} on {scenario}: {message}")]
     Training { scenario: String, controller: String, message: String },
@@ -113,8 +124,8 @@ pub enum BenchmarkError {
     Tensorboard(#[from] plumbing::tensorboard::TensorboardError),
     #[error("{path}, line {line}: {message}")]
     Record { path: PathBuf, line: usize, message: String },
-    #[error("actor network evaluate on {scenario}, {controller}, seed {seed} failed: {message}")]
-    Rollout { scenario: String, controller: String, seed: u64, message: String },
+    #[error("actor network evaluate on {scenario} (group {group}), {controller}, seeds {seeds} failed: {message}")]
+    Rollout { scenario: String, group: String, controller: String, seeds: String, message: String },
     #[error("stopped by a signal; run the same command again to resume")]
     Stopped,
     #[error("{0}")]
@@ -130,7 +141,12 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     if args.suite != "resco" {
         return Err(BenchmarkError::Suite(args.suite));
     }
-    if args.seeds == 0 || args.jobs == 0 || args.actors == 0 || args.episodes == Some(0) {
+    if args.seeds == 0
+        || args.jobs == 0
+        || args.actors == 0
+        || args.episodes == Some(0)
+        || args.fine_tune_episodes == Some(0)
+    {
         return Err(BenchmarkError::Counts);
     }
     let scenarios: Vec<String> =
@@ -162,6 +178,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
             train::Budget::Full => 50,
         }),
         episodes: args.episodes.unwrap_or(args.budget.episodes()),
+        fine_tune_episodes: args.fine_tune_episodes.or(args.episodes).unwrap_or(args.budget.episodes()),
         actors: args.actors,
         seed: args.train_seed,
         transfer_to: args.transfer_to.clone(),
@@ -187,7 +204,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     }
     for (run, on, controller) in &wanted {
         match training.done(run, controller)? {
-            Some(done) if done.budget_episodes == training.episodes => continue,
+            Some(done) if done.budget_episodes == training.episodes_for(controller) => continue,
             Some(done) => {
                 return Err(BenchmarkError::Training {
                     scenario: run.clone(),
@@ -196,7 +213,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
                         "{} was trained for {} episodes per scenario, not {}; use another --out",
                         training.dir(run, controller).display(),
                         done.budget_episodes,
-                        training.episodes
+                        training.episodes_for(controller)
                     ),
                 });
             }
@@ -212,21 +229,49 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
             done.version, done.episodes, done.simulated_s, done.wall_s
         );
     }
-    // Every (scenario, controller, seed) not yet recorded.
+    // The groups each scenario is evaluated on: its own routes, and with --under-shift its
+    // derived training and evaluation groups.
+    let mut groups: BTreeMap<String, Vec<shift::Group>> = BTreeMap::new();
+    for scenario in &scenarios {
+        let gs = if args.under_shift {
+            shift::groups(&training, scenario)?
+        } else {
+            vec![shift::Group { name: shift::ORIGINAL.into(), set: shift::TRAINING.into(), routes: None }]
+        };
+        groups.insert(scenario.clone(), gs);
+    }
+    // Every (scenario, group, controller) with seeds not yet recorded: one `actor network
+    // evaluate` over those seeds, each record appended as it arrives.
     let mut todo = Vec::new();
     for scenario in &scenarios {
-        for controller in &args.controllers {
-            if train::run_of(controller, scenario, &suite, &args.transfer_to).is_none() {
-                continue;
-            }
-            let file = runs.join(format!("{scenario}.{controller}.jsonl"));
-            let done: Vec<u64> = read_records(&file)?.iter().map(|r| r.seed).collect();
-            for seed in (1..=args.seeds).filter(|s| !done.contains(s)) {
-                todo.push((scenario.clone(), controller.clone(), seed, file.clone()));
+        for group in &groups[scenario] {
+            for controller in &args.controllers {
+                if train::run_of(controller, scenario, &suite, &args.transfer_to).is_none() {
+                    continue;
+                }
+                let file = shift::runs_file(&runs, scenario, controller, group);
+                let done: Vec<u64> = read_records(&file)?.iter().map(|r| r.seed).collect();
+                let seeds: Vec<u64> = (1..=args.seeds).filter(|s| !done.contains(s)).collect();
+                if !seeds.is_empty() {
+                    todo.push(Job {
+                        scenario: scenario.clone(),
+                        controller: controller.clone(),
+                        group: group.clone(),
+                        seeds,
+                        file,
+                    });
+                }
             }
         }
     }
-    eprintln!("[benchmark] {} rollouts to run into {}", todo.len(), runs.display());
+    eprintln!(
+        "[benchmark] {} rollouts ({} processes) to run into {}",
+        todo.iter().map(|j| j.seeds.len()).sum::<usize>(),
+        todo.len(),
+        runs.display()
+    );
+    let logs = runs.join("logs");
+    std::fs::create_dir_all(&logs).map_err(io(&logs))?;
     let queue = std::sync::Mutex::new(todo.into_iter());
     let failure: std::sync::Mutex<Option<BenchmarkError>> = std::sync::Mutex::new(None);
     let append = std::sync::Mutex::new(());
@@ -237,27 +282,29 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
                     if stop.load(Ordering::SeqCst) || failure.lock().expect("not poisoned").is_some() {
                         return;
                     }
-                    let Some((scenario, controller, seed, file)) = queue.lock().expect("not poisoned").next() else {
+                    let Some(job) = queue.lock().expect("not poisoned").next() else {
                         return;
                     };
                     let policy = train::LEARNED
-                        .contains(&controller.as_str())
-                        .then(|| train::run_of(&controller, &scenario, &suite, &args.transfer_to))
+                        .contains(&job.controller.as_str())
+                        .then(|| train::run_of(&job.controller, &job.scenario, &suite, &args.transfer_to))
                         .flatten()
-                        .map(|(run, _)| training.checkpoints(&run, &controller));
-                    match rollout(&bin_dir, &scenario, &controller, policy.as_deref(), seed) {
-                        Ok(line) => {
-                            let _guard = append.lock().expect("not poisoned");
-                            let written = std::fs::OpenOptions::new()
-                                .create(true)
-                                .append(true)
-                                .open(&file)
-                                .and_then(|mut f| writeln!(f, "{line}"));
-                            if let Err(e) = written {
-                                *failure.lock().expect("not poisoned") = Some(io(&file)(e));
-                            }
-                            eprintln!("[benchmark] {scenario} {controller} seed {seed} done");
-                        }
+                        .map(|(run, _)| training.checkpoints(&run, &job.controller));
+                    let log = logs.join(format!("{}.{}@{}.log", job.scenario, job.controller, job.group.name));
+                    let result = rollouts(&bin_dir, &job, policy.as_deref(), &log, |line| {
+                        let _guard = append.lock().expect("not poisoned");
+                        std::fs::OpenOptions::new()
+                            .create(true)
+                            .append(true)
+                            .open(&job.file)
+                            .and_then(|mut f| writeln!(f, "{line}"))
+                            .map_err(io(&job.file))
+                    });
+                    match result {
+                        Ok(()) => eprintln!(
+                            "[benchmark] {} {} {}: seeds {:?} done",
+                            job.scenario, job.group.name, job.controller, job.seeds
+                        ),
                         Err(_) if stop.load(Ordering::SeqCst) => return,
                         Err(e) => {
                             *failure.lock().expect("not poisoned") = Some(e);
@@ -275,20 +322,35 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     }
     let mut records = Vec::new();
     for scenario in &scenarios {
-        for controller in &args.controllers {
-            let mut r = read_records(&runs.join(format!("{scenario}.{controller}.jsonl")))?;
-            r.retain(|r| r.seed <= args.seeds);
-            r.sort_by_key(|r| r.seed);
-            records.extend(r);
+        for group in &groups[scenario] {
+            for controller in &args.controllers {
+                let mut r = read_records(&shift::runs_file(&runs, scenario, controller, group))?;
+                r.retain(|r| r.seed <= args.seeds);
+                r.sort_by_key(|r| r.seed);
+                for record in &mut r {
+                    record.group = Some(group.name.clone());
+                    record.set = Some(group.set.clone());
+                }
+                records.extend(r);
+            }
         }
     }
     write_csv(&args.out.join("results.csv"), &records)?;
-    tensorboard_scalars(&args.out.join("tensorboard").join("evaluation"), &scenarios, &args.controllers, &records)?;
+    // The tables of the scenario's own routes (RESCO's protocol) read group 0's rollouts.
+    let own: Vec<NetRolloutRecord> = records
+        .iter()
+        .filter(|r| groups.get(&r.scenario).and_then(|g| g.first()).is_some_and(|g| r.group.as_ref() == Some(&g.name)))
+        .cloned()
+        .collect();
+    tensorboard_scalars(&args.out.join("tensorboard").join("evaluation"), &scenarios, &args.controllers, &own)?;
     let report = args.out.join("report.md");
     let published = published()?;
-    let mut text = report_markdown(&scenarios, &args.controllers, &records, &published);
-    text += &train::training_markdown(&training, &scenarios, &args.controllers, &records, &published)?;
+    let mut text = report_markdown(&scenarios, &args.controllers, &own, &published);
+    text += &train::training_markdown(&training, &scenarios, &args.controllers, &own, &published)?;
     text += &robust::estimator_markdown(&training, &scenarios)?;
+    if args.under_shift {
+        text += &shift::markdown(&args.out, &scenarios, &args.controllers, &groups, &records)?;
+    }
     std::fs::write(&report, text).map_err(io(&report))?;
     Ok(report)
 }
@@ -331,43 +393,80 @@ fn tensorboard_scalars(
     Ok(())
 }
 
-/// One rollout through the actor binary; its JSON line.
-/// `policy`: a learned controller's checkpoints (its records are renamed `controller`).
-fn rollout(
+/// One (scenario, group, controller) and the seeds it still needs.
+struct Job {
+    scenario: String,
+    controller: String,
+    group: shift::Group,
+    seeds: Vec<u64>,
+    /// Its runs file.
+    file: PathBuf,
+}
+
+/// The job's rollouts through one `actor network evaluate --seeds …` (its stderr into `log`);
+/// `each` gets every record's JSON line (renamed `controller`, its group and set filled in) as
+/// the actor prints it. `policy`: a learned controller's checkpoints.
+fn rollouts(
     bin_dir: &Path,
-    scenario: &str,
-    controller: &str,
+    job: &Job,
     policy: Option<&Path>,
-    seed: u64,
-) -> Result<String, BenchmarkError> {
+    log: &Path,
+    mut each: impl FnMut(&str) -> Result<(), BenchmarkError>,
+) -> Result<(), BenchmarkError> {
+    use std::io::BufRead;
+    let seeds: Vec<String> = job.seeds.iter().map(u64::to_string).collect();
     let fail = |message: String| BenchmarkError::Rollout {
-        scenario: scenario.to_owned(),
-        controller: controller.to_owned(),
-        seed,
+        scenario: job.scenario.clone(),
+        group: job.group.name.clone(),
+        controller: job.controller.clone(),
+        seeds: seeds.join(","),
         message,
     };
     let actor = bin_dir.join("actor");
     let mut command = Command::new(&actor);
-    command.args(["network", "evaluate", "--resco", scenario, "--seeds", &seed.to_string()]);
+    command.args(["network", "evaluate", "--resco", &job.scenario, "--seeds", &seeds.join(",")]);
+    if let Some(routes) = &job.group.routes {
+        command.arg("--routes").arg(routes);
+    }
     match policy {
         Some(dir) => command.arg("--policy").arg(dir),
-        None => command.args(["--controller", controller]),
+        None => command.args(["--controller", &job.controller]),
     };
-    let out = command.output().map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout.lines().find(|l| l.starts_with('{')).map(str::to_owned);
-    match (out.status.success(), line) {
-        (true, Some(line)) => {
+    let stderr = std::fs::File::create(log).map_err(io(log))?;
+    command.stdin(std::process::Stdio::null()).stdout(std::process::Stdio::piped()).stderr(stderr);
+    let mut child = command.spawn().map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
+    let stdout = child.stdout.take().ok_or_else(|| fail("its stdout is not piped".to_owned()))?;
+    let mut got = 0;
+    let read = || -> Result<(), BenchmarkError> {
+        for line in std::io::BufReader::new(stdout).lines() {
+            let line = line.map_err(|e| fail(format!("reading its output: {e}")))?;
+            if !line.starts_with('{') {
+                continue;
+            }
             let mut record: NetRolloutRecord =
                 serde_json::from_str(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
-            record.controller = controller.to_owned();
-            serde_json::to_string(&record).map_err(|e| fail(e.to_string()))
+            record.controller = job.controller.clone();
+            record.group = Some(job.group.name.clone());
+            record.set = Some(job.group.set.clone());
+            each(&serde_json::to_string(&record).map_err(|e| fail(e.to_string()))?)?;
+            got += 1;
         }
-        _ => {
-            let stderr = String::from_utf8_lossy(&out.stderr);
-            Err(fail(format!("{}: {}", out.status, stderr.lines().last().unwrap_or("(no output)"))))
-        }
+        Ok(())
+    };
+    let read = read();
+    let status = child.wait().map_err(|e| fail(format!("waiting for it: {e}")))?;
+    read?;
+    if status.success() && got == job.seeds.len() {
+        return Ok(());
     }
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    // The actor's own error line, else the log's last line.
+    let last = text
+        .lines()
+        .find(|l| l.starts_with("Error"))
+        .or_else(|| text.lines().rev().find(|l| !l.trim().is_empty()))
+        .unwrap_or("(no output)");
+    Err(fail(format!("{status}, {got} of {} records; {}: {last}", job.seeds.len(), log.display())))
 }
 
 /// The records of one runs file (none when it does not exist yet).
@@ -561,6 +660,8 @@ mod tests {
             waiting_to_enter: 1.0,
             teleports: 0,
             wall_s: 1.0,
+            group: None,
+            set: None,
         }
     }
 

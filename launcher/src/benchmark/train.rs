@@ -85,6 +85,8 @@ pub struct Training {
     pub estimator_iterations: u64,
     /// Training episodes per run: the budget's, or `--episodes`.
     pub episodes: u64,
+    /// `dr-marl`'s fine-tuning episodes (after `marl`'s): `--fine-tune-episodes`, or `episodes`.
+    pub fine_tune_episodes: u64,
     /// Actors, each with its own SUMO; one episode from each per update.
     pub actors: usize,
     /// The learner's seed and the first actor's.
@@ -148,14 +150,19 @@ impl Training {
         self.actors.max(scenarios)
     }
 
-    /// Updates of a run over `scenarios`: the budget's episodes per scenario.
-    fn updates(&self, scenarios: usize) -> u64 {
-        (self.episodes * scenarios as u64).div_ceil(self.actors_for(scenarios) as u64).max(1)
+    /// The episodes per scenario `controller` trains for: the budget's (`dr-marl`: its own).
+    pub fn episodes_for(&self, controller: &str) -> u64 {
+        if controller == super::robust::DR_MARL { self.fine_tune_episodes } else { self.episodes }
+    }
+
+    /// Updates of a run of `controller` over `scenarios`: its episodes per scenario.
+    fn updates(&self, controller: &str, scenarios: usize) -> u64 {
+        (self.episodes_for(controller) * scenarios as u64).div_ceil(self.actors_for(scenarios) as u64).max(1)
     }
 
     /// The warm start's demonstration updates: a tenth of the budget, at least one.
     fn demonstration_updates(&self, controller: &str) -> u64 {
-        if controller == "marl-warm" { (self.updates(1) / 10).max(1) } else { 0 }
+        if controller == "marl-warm" { (self.updates(controller, 1) / 10).max(1) } else { 0 }
     }
 
     /// The finished run's record, if it finished.
@@ -173,7 +180,7 @@ impl Training {
             line: 0,
             message: e.to_string(),
         })?;
-        let updates = self.updates(scenarios);
+        let updates = self.updates(controller, scenarios);
         let actors = self.actors_for(scenarios);
         config.service.rollouts_per_update = actors;
         config.service.max_episode_steps = config.service.max_episode_steps.max(RESCO_MAX_DECISIONS);
@@ -256,8 +263,11 @@ impl Training {
             .map_err(|e| BenchmarkError::Io { path: "/dev/urandom".into(), source: e })?;
         let mut cluster = Cluster::new(&dir.join("logs"), &token).map_err(pipeline)?;
         let resumed = checkpoints.join("LATEST").is_file();
+        // The fine-tuning's versions continue from `marl`'s; the learner trains no further.
+        let target = self.updates(controller, scenarios.len()) + fine_tune.as_ref().map_or(0, |f| f.init_version);
         let mut learner = Command::new(self.bin_dir.join("learner"));
-        learner.args(["serve-train", "--listen", "127.0.0.1:0", "--checkpoint-dir"]).arg(&checkpoints);
+        learner.args(["serve-train", "--listen", "127.0.0.1:0", "--until-version", &target.to_string()]);
+        learner.arg("--checkpoint-dir").arg(&checkpoints);
         // OUT/tensorboard/<scenario>.<controller>: `tensorboard --logdir OUT/tensorboard` lines
         // the runs up.
         learner.arg("--tensorboard").arg(self.out.join("tensorboard").join(format!("{run}.{controller}")));
@@ -310,8 +320,6 @@ impl Training {
             cluster.spawn(&name, actor).map_err(pipeline)?;
         }
 
-        // The fine-tuning's versions continue from `marl`'s.
-        let target = self.updates(scenarios.len()) + fine_tune.as_ref().map_or(0, |f| f.init_version);
         let open = |path: &Path| {
             std::fs::OpenOptions::new()
                 .create(true)
@@ -351,10 +359,20 @@ impl Training {
             (version >= target).then_some(version)
         });
         let statuses = cluster.stop();
-        let version = reached.map_err(pipeline)?;
+        let mut version = reached.map_err(pipeline)?;
         for (name, status) in &statuses {
             if !status.is_some_and(|s| s.success()) {
                 eprintln!("[benchmark] {scenario} {controller}: {name} did not stop cleanly ({status:?})");
+            }
+        }
+        // What arrived while the stage stopped: an update from a batch that filled meanwhile
+        // (its version is in the final checkpoint) and the actors' last episodes.
+        for e in cluster.drain() {
+            if e.from.starts_with("actor-") && e.line.contains("\"event\":\"episode\"") {
+                let _ = writeln!(episodes_log, "{}", e.line);
+            } else if let (events::Event::Update(update), "learner") = (&e.event, e.from.as_str()) {
+                let _ = writeln!(updates_log, "{}", e.line);
+                version = version.max(update.stats.policy_version);
             }
         }
         drop(episodes_log);
@@ -363,7 +381,7 @@ impl Training {
             scenario: scenario.to_owned(),
             controller: controller.to_owned(),
             budget: self.budget,
-            budget_episodes: self.episodes,
+            budget_episodes: self.episodes_for(controller),
             version,
             init_version: fine_tune.as_ref().map_or(0, |f| f.init_version),
             demonstration_updates: demonstrations,
@@ -454,12 +472,12 @@ pub fn training_markdown(
          decays to 0 at half the budget. `marl-all` is one policy trained on all eight scenarios at once (one \
          actor per scenario, each update one episode from every actor), `marl-transfer` the same on the seven \
          others than the scenario it is evaluated on; their rows count this scenario's episodes of the run (the \
-         wall time and updates are the whole run's). `dr-marl` is `marl` fine-tuned for the same budget under the \
+         wall time and updates are the whole run's). `dr-marl` is `marl` fine-tuned for {} episodes under the \
          scenario's CB-WCE; its row counts the fine-tuning's updates and episodes (after `marl`'s), and its \
          evaluation is the 0.5 blend with `marl`. A training episode's delay is RESCO's, of the stochastic policy that \
          drove it (as RESCO's published curves are of their training episodes); the table's evaluation is the \
          deterministic policy over the seeds above.\n\n",
-        training.actors, training.episodes, training.budget
+        training.actors, training.episodes, training.budget, training.fine_tune_episodes
     );
     md += "| scenario | controller | updates (demonstration) | episodes | simulated s | × RESCO's 100 episodes | wall s | first 10 training episodes (s) | last 10 (s) | evaluated (s) |\n";
     md += "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|\n";
@@ -682,12 +700,14 @@ mod tests {
             groups_spec: PathBuf::new(),
             estimator_iterations: 50,
             episodes: 100,
+            fine_tune_episodes: 40,
             actors: 2,
             seed: 1,
             transfer_to: "cologne8".into(),
         };
-        assert_eq!((training.actors_for(1), training.updates(1)), (2, 50));
-        assert_eq!((training.actors_for(8), training.updates(8)), (8, 100));
+        assert_eq!((training.actors_for(1), training.updates("marl", 1)), (2, 50));
+        assert_eq!((training.actors_for(8), training.updates("marl-all", 8)), (8, 100));
+        assert_eq!(training.updates("dr-marl", 1), 20, "the fine-tuning's own episodes");
         assert_eq!((training.demonstration_updates("marl-warm"), training.demonstration_updates("marl")), (5, 0));
     }
 }

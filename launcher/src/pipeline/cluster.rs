@@ -32,6 +32,8 @@ pub struct Event {
 struct Member {
     name: String,
     child: Child,
+    /// The thread that forwards the child's stdout; it ends at the child's end of file.
+    reader: std::thread::JoinHandle<()>,
 }
 
 /// The children of one stage.
@@ -71,7 +73,7 @@ impl Cluster {
             message: "its stdout is not piped".to_owned(),
         })?;
         let (from, tx) = (name.to_owned(), self.events_tx.clone());
-        std::thread::spawn(move || {
+        let reader = std::thread::spawn(move || {
             let mut log = log;
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 let _ = writeln!(log, "{line}");
@@ -80,7 +82,7 @@ impl Cluster {
                 let _ = tx.send(Event { from: from.clone(), event, line });
             }
         });
-        self.members.push(Member { name: name.to_owned(), child });
+        self.members.push(Member { name: name.to_owned(), child, reader });
         Ok(())
     }
 
@@ -138,6 +140,10 @@ impl Cluster {
     /// Stops every child: all actors at once (SIGTERM, then SIGKILL after 30 s), then the other
     /// children newest first (the scheduler, then the learner; 120 s each, so that final
     /// checkpoints get written). Returns each child's exit status (`None`: it had to be killed).
+    /// Every line a stopped child printed is on the event channel when this returns ([`drain`]
+    /// reads them), unless its stdout stayed open 5 s past its exit (a grandchild holding it).
+    ///
+    /// [`drain`]: Self::drain
     pub fn stop(&mut self) -> Vec<(String, Option<ExitStatus>)> {
         let members = std::mem::take(&mut self.members);
         let (mut actors, mut services): (Vec<Member>, Vec<Member>) =
@@ -148,11 +154,13 @@ impl Cluster {
         }
         for mut a in actors {
             let status = reap(&mut a.child, Duration::from_secs(30));
+            finish_reading(a.reader);
             out.push((a.name, status));
         }
         while let Some(mut m) = services.pop() {
             terminate(&m.child);
             let status = reap(&mut m.child, Duration::from_secs(120));
+            finish_reading(m.reader);
             out.push((m.name, status));
         }
         out
@@ -161,6 +169,17 @@ impl Cluster {
     /// Events already received, without waiting.
     pub fn drain(&mut self) -> Vec<Event> {
         self.events.try_iter().collect()
+    }
+}
+
+/// Waits (up to 5 s) for a reaped child's reader to forward its last lines.
+fn finish_reading(reader: std::thread::JoinHandle<()>) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while !reader.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if reader.is_finished() {
+        let _ = reader.join();
     }
 }
 

@@ -379,10 +379,11 @@ impl Pipeline {
         cluster: &mut Cluster,
         stop: &AtomicBool,
         stage: &str,
+        until_version: u64,
         extra: &[&std::ffi::OsStr],
     ) -> Result<String, PipelineError> {
         let mut c = self.command("learner");
-        c.args(["serve-train", "--listen", "127.0.0.1:0"]).args(extra);
+        c.args(["serve-train", "--listen", "127.0.0.1:0", "--until-version", &until_version.to_string()]).args(extra);
         c.arg("--tensorboard").arg(self.tensorboard(stage));
         cluster.spawn("learner", c)?;
         listening(cluster, "learner", stop)
@@ -533,7 +534,7 @@ impl Pipeline {
             args.extend(["--config".as_ref(), config.as_os_str()]);
         }
         let target = if clone { b.demonstration_updates } else { b.updates };
-        let learner = self.start_learner(&mut cluster, stop, stage, &args)?;
+        let learner = self.start_learner(&mut cluster, stop, stage, target, &args)?;
         let scheduler =
             self.start_scheduler(&mut cluster, stop, stage, &["--mode".as_ref(), "fixed".as_ref(), "--even".as_ref()])?;
         // The paper's baseline: the even demand from t = 0 (or after a warm-up under it).
@@ -627,7 +628,7 @@ impl Pipeline {
         } else {
             args.extend(["--config".as_ref(), config.as_os_str(), "--init".as_ref(), baseline.as_os_str()]);
         }
-        let learner = self.start_learner(&mut cluster, stop, stage, &args)?;
+        let learner = self.start_learner(&mut cluster, stop, stage, target, &args)?;
         let estimator_out = self.dir(stage).join("estimator");
         let batch = (self.config.estimator.rollouts * self.config.estimator_windows()).to_string();
         let seed = (self.config.run.seed + 100).to_string();

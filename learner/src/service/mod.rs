@@ -109,6 +109,8 @@ pub enum Mode {
         checkpoint_dir: Option<PathBuf>,
         /// Benchmark the ingest: every full batch is counted and dropped, never trained on.
         ingest_only: bool,
+        /// Train no further than this policy version (later episodes are dropped).
+        until_version: Option<u64>,
         /// Where each update's scalars go, if anywhere.
         tensorboard: Option<plumbing::tensorboard::EventWriter>,
     },
@@ -155,7 +157,7 @@ pub async fn serve(
     };
 
     let (episode_tx, control_tx, trainer) = match mode {
-        Mode::Train { learner, checkpoint_dir, ingest_only, tensorboard } => {
+        Mode::Train { learner, checkpoint_dir, ingest_only, until_version, tensorboard } => {
             let (episode_tx, episode_rx) = mpsc::channel(config.service.queue_episodes);
             let (control_tx, control_rx) = mpsc::channel(4);
             let trainer = Trainer {
@@ -166,6 +168,7 @@ pub async fn serve(
                 publish,
                 events,
                 ingest_only,
+                until_version,
                 admission: admission.clone(),
                 tensorboard,
             };

@@ -63,6 +63,11 @@ pub struct ServeTrainArgs {
     /// (`deploy/bench-ingest.sh`). The policy never changes.
     #[arg(long)]
     pub ingest_only: bool,
+    /// Train up to this policy version, then take no more batches: episodes that arrive after it
+    /// are counted and dropped, and the final checkpoint holds exactly this version. How a
+    /// pipeline stage ends at its budget whatever the stop's timing.
+    #[arg(long)]
+    pub until_version: Option<u64>,
     /// Write TensorBoard scalars of every update into this run folder (`tensorboard --logdir`
     /// on it or its parent); a resumed run appends without repeating steps.
     #[arg(long)]
@@ -210,6 +215,7 @@ pub fn serve_train(args: ServeTrainArgs, stop: &AtomicBool) -> Result<(), RunErr
         learner: Box::new(learner),
         checkpoint_dir: args.checkpoint_dir.clone(),
         ingest_only: args.ingest_only,
+        until_version: args.until_version,
         tensorboard,
     };
     run_server(args.listen, config, mode, token, args.transport, args.net, stop)

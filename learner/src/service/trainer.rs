@@ -67,6 +67,8 @@ pub struct Trainer {
     pub events: Option<mpsc::UnboundedSender<String>>,
     /// Count and drop full batches instead of training (benchmarks the ingest).
     pub ingest_only: bool,
+    /// Train no further than this policy version: later episodes are retired and dropped.
+    pub until_version: Option<u64>,
     /// The admission whose ticket closes as each episode is taken.
     pub admission: Arc<Admission>,
     /// Each update's scalars, at its environment steps (see [`Trainer::scalars`]).
@@ -102,6 +104,17 @@ impl Trainer {
                 Event::Episode(episode) => {
                     // Taken, into the batch or as stale: either way it is no longer under way.
                     self.admission.retire(episode.run_id, episode.episode_id);
+                    if let Some(until) = self.until_version
+                        && self.learner.counters().policy_version >= until
+                    {
+                        tracing::info!(
+                            run_id = episode.run_id,
+                            episode_id = episode.episode_id,
+                            until,
+                            "episode dropped: --until-version is reached"
+                        );
+                        continue;
+                    }
                     if self.is_stale(&episode) {
                         let samples = (episode.trajectory.len() * episode.trajectory.num_agents) as u64;
                         self.lock().dropped_stale_samples += samples;
