@@ -77,6 +77,13 @@ pub struct BenchmarkArgs {
     /// `--episodes`).
     #[arg(long)]
     pub fine_tune_episodes: Option<u64>,
+    /// dr-marl: the fine-tuning's constant learning rate (default: the learner config's).
+    /// `marl` ends its training with the rate annealed to nearly 0.
+    #[arg(long)]
+    pub fine_tune_learning_rate: Option<f64>,
+    /// dr-marl: the fine-tuning's KL anchor to marl's policy (`ppo.anchor_coef`; default 0).
+    #[arg(long)]
+    pub fine_tune_anchor: Option<f64>,
     /// Evaluate every controller also on each of the scenario's derived demand groups
     /// (`DIR/groups/<scenario>/`, training and evaluation sets), `--seeds` each; the report adds
     /// J_avg, J_worst and CVaR₀.₂₅ of delay per set, DR-MARL's paired differences against MARL
@@ -179,6 +186,8 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         }),
         episodes: args.episodes.unwrap_or(args.budget.episodes()),
         fine_tune_episodes: args.fine_tune_episodes.or(args.episodes).unwrap_or(args.budget.episodes()),
+        fine_tune_learning_rate: args.fine_tune_learning_rate,
+        fine_tune_anchor: args.fine_tune_anchor,
         actors: args.actors,
         seed: args.train_seed,
         transfer_to: args.transfer_to.clone(),

@@ -117,12 +117,16 @@ impl Training {
         if self.estimator_done(scenario)?.is_none() {
             self.train_estimator(scenario, &groups, stop)?;
         }
-        Ok(FineTune {
-            init: self.checkpoints(scenario, "marl"),
-            init_version: marl.version,
-            groups,
-            estimator: self.dir(scenario, "cb-wce").join("checkpoints"),
-        })
+        // The version of the checkpoint `--init` loads (a run from before `--until-version` may
+        // have passed its done.json's by an update made while it stopped).
+        let init = self.checkpoints(scenario, "marl");
+        let init_version = policy::checkpoint::resolve(&init)
+            .and_then(|dir| policy::checkpoint::read_string(&dir.join("learner.json")))
+            .ok()
+            .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+            .and_then(|v| v["counters"]["policy_version"].as_u64())
+            .unwrap_or(marl.version);
+        Ok(FineTune { init, init_version, groups, estimator: self.dir(scenario, "cb-wce").join("checkpoints") })
     }
 
     /// Stage 2: the CB-WCE trained on the windows of actors that run `marl` frozen.

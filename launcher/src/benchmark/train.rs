@@ -87,6 +87,10 @@ pub struct Training {
     pub episodes: u64,
     /// `dr-marl`'s fine-tuning episodes (after `marl`'s): `--fine-tune-episodes`, or `episodes`.
     pub fine_tune_episodes: u64,
+    /// `dr-marl`'s constant learning rate (`None`: the base config's).
+    pub fine_tune_learning_rate: Option<f64>,
+    /// `dr-marl`'s KL anchor to `marl` (`None`: the base config's, 0).
+    pub fine_tune_anchor: Option<f64>,
     /// Actors, each with its own SUMO; one episode from each per update.
     pub actors: usize,
     /// The learner's seed and the first actor's.
@@ -187,8 +191,17 @@ impl Training {
         config.service.max_streams = config.service.max_streams.min(actors * 2);
         config.service.queue_episodes = config.service.queue_episodes.min(actors.max(2));
         config.service.seed = self.seed;
-        // A fine-tuning's versions start at marl's: a constant learning rate, as the grid's.
+        // A fine-tuning's versions start at marl's: a constant learning rate, as the grid's
+        // (`--fine-tune-learning-rate`, else the base config's), and the grid's anchor option.
         config.ppo.anneal_lr = controller != super::robust::DR_MARL;
+        if controller == super::robust::DR_MARL {
+            if let Some(lr) = self.fine_tune_learning_rate {
+                config.ppo.learning_rate = lr;
+            }
+            if let Some(anchor) = self.fine_tune_anchor {
+                config.ppo.anchor_coef = anchor;
+            }
+        }
         config.ppo.anneal_over_updates = updates;
         let demonstrations = self.demonstration_updates(controller);
         if demonstrations > 0 {
@@ -701,6 +714,8 @@ mod tests {
             estimator_iterations: 50,
             episodes: 100,
             fine_tune_episodes: 40,
+            fine_tune_learning_rate: None,
+            fine_tune_anchor: None,
             actors: 2,
             seed: 1,
             transfer_to: "cologne8".into(),
