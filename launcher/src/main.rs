@@ -28,7 +28,7 @@ enum Command {
     /// A benchmark suite (RESCO's eight scenarios): the classical controllers over ≥ 10 SUMO
     /// seeds each by RESCO's delay, into DIR/results.csv and DIR/report.md beside RESCO's
     /// published figures; resumable.
-    Benchmark(launcher::benchmark::BenchmarkArgs),
+    Benchmark(Box<launcher::benchmark::BenchmarkArgs>),
     /// Rebuild the report of a pipeline run from its output folder.
     Report(launcher::pipeline::ReportArgs),
     /// The traffic ablation: one row per change against a base pipeline configuration, each
@@ -71,7 +71,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             writeln!(out, "{}", Event::Ablation(PathEvent { path: table }).to_line())?;
         }
         Some(Command::Benchmark(args)) => {
-            let report = launcher::benchmark::run(args, &stop)?;
+            let report = launcher::benchmark::run(*args, &stop)?;
             writeln!(out, "{}", Event::Report(PathEvent { path: report }).to_line())?;
         }
         Some(Command::Report(args)) => {
