@@ -413,8 +413,9 @@ struct Job {
 }
 
 /// The job's rollouts through one `actor network evaluate --seeds …` (its stderr into `log`);
-/// `each` gets every record's JSON line (renamed `controller`, its group and set filled in) as
-/// the actor prints it. `policy`: a learned controller's checkpoints.
+/// `each` gets every record's JSON line (renamed `controller`; its group and set come from the
+/// runs file it is read from) as the actor prints it. `policy`: a learned controller's
+/// checkpoints.
 fn rollouts(
     bin_dir: &Path,
     job: &Job,
@@ -455,8 +456,6 @@ fn rollouts(
             let mut record: NetRolloutRecord =
                 serde_json::from_str(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
             record.controller = job.controller.clone();
-            record.group = Some(job.group.name.clone());
-            record.set = Some(job.group.set.clone());
             each(&serde_json::to_string(&record).map_err(|e| fail(e.to_string()))?)?;
             got += 1;
         }
@@ -653,7 +652,8 @@ pub fn report_markdown(
 mod tests {
     use super::*;
 
-    fn record(scenario: &str, controller: &str, seed: u64, delay_s: f64) -> NetRolloutRecord {
+    /// A rollout record with fixed counts (`shift`'s tests use it too).
+    pub(crate) fn record(scenario: &str, controller: &str, seed: u64, delay_s: f64) -> NetRolloutRecord {
         NetRolloutRecord {
             scenario: scenario.into(),
             controller: controller.into(),

@@ -110,9 +110,9 @@ impl Training {
     /// Everything the fine-tuning of `scenario` starts from; trains the CB-WCE first when it
     /// has not finished. `marl` must have finished on the scenario.
     pub fn fine_tune_inputs(&self, scenario: &str, stop: &AtomicBool) -> Result<FineTune, BenchmarkError> {
-        let Some(marl) = self.done(scenario, "marl")? else {
+        if self.done(scenario, "marl")?.is_none() {
             return Err(fail(scenario, "marl has not been trained on it (the fine-tuning starts from it)".into()));
-        };
+        }
         let groups = self.groups(scenario)?;
         if self.estimator_done(scenario)?.is_none() {
             self.train_estimator(scenario, &groups, stop)?;
@@ -120,12 +120,9 @@ impl Training {
         // The version of the checkpoint `--init` loads (a run from before `--until-version` may
         // have passed its done.json's by an update made while it stopped).
         let init = self.checkpoints(scenario, "marl");
-        let init_version = policy::checkpoint::resolve(&init)
-            .and_then(|dir| policy::checkpoint::read_string(&dir.join("learner.json")))
-            .ok()
-            .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
-            .and_then(|v| v["counters"]["policy_version"].as_u64())
-            .unwrap_or(marl.version);
+        let init_version = policy::checkpoint::load_policy(&init)
+            .map_err(|e| fail(scenario, format!("marl's checkpoint: {e}")))?
+            .version();
         Ok(FineTune { init, init_version, groups, estimator: self.dir(scenario, "cb-wce").join("checkpoints") })
     }
 

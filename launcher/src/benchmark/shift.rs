@@ -411,22 +411,8 @@ mod tests {
 
     fn record(controller: &str, group: &str, seed: u64, delay_s: f64) -> NetRolloutRecord {
         NetRolloutRecord {
-            scenario: "cologne1".into(),
-            controller: controller.into(),
-            seed,
-            delay_s,
-            vehicles: 100,
-            trips: 90,
-            unfinished: 8,
-            never_inserted: 2,
-            trip_time_s: 60.0,
-            waiting_time_s: 20.0,
-            queue: 5.0,
-            waiting_to_enter: 1.0,
-            teleports: 0,
-            wall_s: 1.0,
             group: Some(group.into()),
-            set: None,
+            ..crate::benchmark::tests::record("cologne1", controller, seed, delay_s)
         }
     }
 
