@@ -108,25 +108,35 @@ fn the_benchmark_trains_marl_from_scratch_and_warm_then_reports_them_beside_max_
     assert!(stderr.contains("marl-cold"), "{stderr}");
 }
 
-/// `dr-marl` on cologne1: marl trains first, then the scenario's demand groups are derived, its
-/// CB-WCE trains on the windows of marl run frozen, and marl is fine-tuned under the frozen
-/// CB-WCE's mixtures; the evaluated policy is the 0.5 blend, and the report has the CB-WCE's
-/// objective by quarter. With `--under-shift` every controller is then evaluated on every group,
-/// and the report judges them over the training and the evaluation groups.
+/// The paper's three stages on cologne1, from `launcher pipeline` with the scenario in its
+/// config (a `[network]` table): marl trains first, then the scenario's demand groups are
+/// derived, its CB-WCE trains on the windows of marl run frozen, and marl is fine-tuned under the
+/// frozen CB-WCE's mixtures. The evaluated blend is chosen on the training groups only (selection
+/// seeds, no evaluation group), and the report has the CB-WCE's objective by quarter. Every
+/// controller is then evaluated on every group, and the report judges them over the training
+/// and the evaluation groups.
 #[test]
-fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_and_blends() {
+fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_and_selects_its_blend() {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let out = dir.path().join("resco");
-    let run = Command::new(binary("launcher"))
-        .current_dir(root())
-        .args(["benchmark", "--scenarios", "cologne1", "--controllers", "max-pressure,marl,dr-marl"])
-        .args(["--episodes", "2", "--fine-tune-episodes", "2", "--seeds", "2", "--jobs", "2"])
-        .args(["--estimator-iterations", "4", "--under-shift", "--out"])
-        .arg(&out)
-        .output()
-        .expect("launcher benchmark starts");
+    let config = dir.path().join("cologne1.toml");
+    let text = "[network]\nscenario = \"cologne1\"\n\n[baseline]\nepisodes = 2\n\n[estimator]\niterations = 4\n\n\
+                [dr_marl]\nepisodes = 2\nblend = \"select\"\nselect_seeds = 1\n\n\
+                [evaluation]\nseeds = 2\njobs = 2\nclassical = [\"max-pressure\"]\n";
+    std::fs::write(&config, text).expect("the config");
+    let pipeline = |config: &std::path::Path| {
+        Command::new(binary("launcher"))
+            .current_dir(root())
+            .args(["pipeline", "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .expect("launcher pipeline starts")
+    };
+    let run = pipeline(&config);
     let stderr = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "launcher benchmark failed:\n{stderr}");
+    assert!(run.status.success(), "launcher pipeline failed:\n{stderr}");
     assert!(
         stderr.contains("training marl on cologne1") && stderr.contains("training dr-marl on cologne1"),
         "{stderr}"
@@ -151,7 +161,7 @@ fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_a
     assert!(log.iter().all(|r| r.weights().len() == 8 && r.mean_reward_s > 0.0), "{log:?}");
 
     // The fine-tuning continued marl's versions (one update of 2 episodes), its episodes ran
-    // the scheduler's windows, and the blend is what the evaluation loaded.
+    // the scheduler's windows, and the selected blend is what the evaluation loaded.
     let marl: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(out.join("train/cologne1.marl/done.json")).expect("marl's done.json"),
     )
@@ -167,14 +177,36 @@ fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_a
         assert_eq!(demands.len(), 6, "{line}");
         assert!(demands.iter().all(|d| d == "mixture" || d == "baseline" || d == "kept"), "{line}");
     }
+    // The selection: five candidate weights, each on the 8 training groups with the one
+    // selection seed 1001, none on an evaluation group; the chosen one has the lowest J_worst.
+    let selection: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("selection.json")).expect("selection.json"))
+            .expect("JSON");
+    assert_eq!(selection["seeds"], serde_json::json!([1001]), "{selection}");
+    assert_eq!(selection["groups"].as_array().map(Vec::len), Some(8), "{selection}");
+    let candidates = selection["candidates"].as_array().expect("the candidates");
+    let alphas: Vec<f64> = candidates.iter().filter_map(|c| c["alpha"].as_f64()).collect();
+    assert_eq!(alphas, [0.0, 0.25, 0.5, 0.75, 1.0], "{selection}");
+    let chosen = selection["alpha"].as_f64().expect("the chosen weight");
+    let lowest = candidates.iter().filter_map(|c| c["j_worst_s"].as_f64()).fold(f64::MAX, f64::min);
+    let chosen_worst = candidates.iter().find(|c| c["alpha"].as_f64() == Some(chosen)).expect("the chosen one");
+    assert_eq!(chosen_worst["j_worst_s"].as_f64(), Some(lowest), "{selection}");
+    let files: Vec<String> = std::fs::read_dir(tuned.join("selection"))
+        .expect("the selection's runs")
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|f| f.ends_with(".jsonl"))
+        .collect();
+    assert_eq!(files.len(), 5 * 8, "{files:?}");
+    assert!(files.iter().all(|f| f.contains("@g")), "only training groups (g…), no evaluation group (e…): {files:?}");
     let provenance = std::fs::read_to_string(
         tuned
-            .join("blend")
-            .join(std::fs::read_to_string(tuned.join("blend/LATEST")).expect("the blend").trim())
+            .join("selected")
+            .join(std::fs::read_to_string(tuned.join("selected/LATEST")).expect("the selected blend").trim())
             .join("provenance.json"),
     )
-    .expect("the blend's provenance");
-    assert!(provenance.contains("\"blend\": 0.5") || provenance.contains("\"blend\":0.5"), "{provenance}");
+    .expect("the selected blend's provenance");
+    let blend: serde_json::Value = serde_json::from_str(&provenance).expect("JSON");
+    assert_eq!(blend["blend"].as_f64(), Some(chosen), "{provenance}");
 
     // Under shift: every controller on each of the 12 groups with both seeds, each row naming its
     // group and set as the manifest does.
@@ -223,5 +255,13 @@ fn dr_marl_derives_the_groups_trains_the_cb_wce_on_frozen_marl_then_fine_tunes_a
     assert!(out.join("shift/cologne1.png").is_file(), "the figure of delay per group");
     // The training table counts the fine-tuning's own update, after marl's.
     assert!(report.contains("| cologne1 | dr-marl | 1 (0) |"), "{report}");
+    assert!(report.contains("## DR-MARL's blend, chosen on the training groups"), "{report}");
     assert_eq!(done["init_version"], marl["version"], "{done}");
+
+    // The folder keeps its configuration: another one into it is refused, naming both.
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, text.replace("seeds = 2", "seeds = 3")).expect("the other config");
+    let refused = pipeline(&other);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && stderr.contains("other.toml") && stderr.contains("pipeline.toml"), "{stderr}");
 }

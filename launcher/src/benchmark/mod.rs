@@ -16,6 +16,7 @@
 //! last-10 levels drawn in).
 
 pub mod robust;
+pub mod select;
 pub mod shift;
 pub mod train;
 
@@ -25,7 +26,6 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// RESCO's published per-scenario figures (see its header for the source).
@@ -37,6 +37,8 @@ pub const RESCO: [&str; 8] =
 
 /// The classical controllers, as `actor network evaluate --controller` names them.
 pub const CLASSICAL: [&str; 3] = ["fixed-time", "max-pressure", "greedy"];
+/// `--transfer-to`'s default: the scenario `marl-transfer` is judged on.
+pub const DEFAULT_TRANSFER_TO: &str = "cologne8";
 
 /// Where two of ours and RESCO's are called different, relative.
 const CALIBRATION_TOLERANCE: f64 = 0.15;
@@ -84,6 +86,12 @@ pub struct BenchmarkArgs {
     /// dr-marl: the fine-tuning's KL anchor to marl's policy (`ppo.anchor_coef`; default 0).
     #[arg(long)]
     pub fine_tune_anchor: Option<f64>,
+    /// dr-marl: choose the evaluated blend weight on the training groups instead of the fixed
+    /// 0.5: each of `marl + α (fine-tuned − marl)`, α in 0, 0.25, 0.5, 0.75, 1, runs N seeds
+    /// (1001..=1000+N) on every training group; the lowest J_worst of delay is evaluated
+    /// (`DIR/train/<scenario>.dr-marl/selected/`, `selection.json`). No evaluation group is run.
+    #[arg(long, value_name = "N")]
+    pub select_blend: Option<u64>,
     /// Evaluate every controller also on each of the scenario's derived demand groups
     /// (`DIR/groups/<scenario>/`, training and evaluation sets), `--seeds` each; the report adds
     /// J_avg, J_worst and CVaR₀.₂₅ of delay per set, DR-MARL's paired differences against MARL
@@ -94,7 +102,7 @@ pub struct BenchmarkArgs {
     #[arg(long, default_value = "configs/network/learner.toml")]
     pub learner_config: PathBuf,
     /// The scenario `marl-transfer` is evaluated on, trained on the suite's seven others.
-    #[arg(long, default_value = "cologne8")]
+    #[arg(long, default_value = DEFAULT_TRANSFER_TO)]
     pub transfer_to: String,
     /// The training runs' seed (the learner's and the first actor's).
     #[arg(long, default_value_t = 1)]
@@ -121,7 +129,7 @@ pub enum BenchmarkError {
     Scenario(String),
     #[error("unknown controller `{0}` (known: {known}, {learned})", known = CLASSICAL.join(", "), learned = train::LEARNED.join(", "))]
     Controller(String),
-    #[error("--seeds, --jobs, --actors, --episodes and --fine-tune-episodes must be at least 1")]
+    #[error("--seeds, --jobs, --actors, --episodes, --fine-tune-episodes and --select-blend must be at least 1")]
     Counts,
     #[error("training {controller} on {scenario}: {message}")]
     Training { scenario: String, controller: String, message: String },
@@ -144,7 +152,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BenchmarkError + '_ {
 }
 
 /// Runs what is missing, then writes the CSV and the report; returns the report's path.
-pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, BenchmarkError> {
+pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkError> {
     if args.suite != "resco" {
         return Err(BenchmarkError::Suite(args.suite));
     }
@@ -153,6 +161,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         || args.actors == 0
         || args.episodes == Some(0)
         || args.fine_tune_episodes == Some(0)
+        || args.select_blend == Some(0)
     {
         return Err(BenchmarkError::Counts);
     }
@@ -188,6 +197,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         fine_tune_episodes: args.fine_tune_episodes.or(args.episodes).unwrap_or(args.budget.episodes()),
         fine_tune_learning_rate: args.fine_tune_learning_rate,
         fine_tune_anchor: args.fine_tune_anchor,
+        select_blend: args.select_blend,
         actors: args.actors,
         seed: args.train_seed,
         transfer_to: args.transfer_to.clone(),
@@ -238,6 +248,14 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
             done.version, done.episodes, done.simulated_s, done.wall_s
         );
     }
+    // DR-MARL's blend, chosen on the training groups before any evaluation group runs.
+    if let Some(n) = args.select_blend
+        && args.controllers.iter().any(|c| c == robust::DR_MARL)
+    {
+        for scenario in &scenarios {
+            training.select_blend(scenario, n, args.jobs, stop)?;
+        }
+    }
     // The groups each scenario is evaluated on: its own routes, and with --under-shift its
     // derived training and evaluation groups.
     let mut groups: BTreeMap<String, Vec<shift::Group>> = BTreeMap::new();
@@ -262,12 +280,18 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
                 let done: Vec<u64> = read_records(&file)?.iter().map(|r| r.seed).collect();
                 let seeds: Vec<u64> = (1..=args.seeds).filter(|s| !done.contains(s)).collect();
                 if !seeds.is_empty() {
+                    let policy = train::LEARNED
+                        .contains(&controller.as_str())
+                        .then(|| train::run_of(controller, scenario, &suite, &args.transfer_to))
+                        .flatten()
+                        .map(|(run, _)| training.checkpoints(&run, controller));
                     todo.push(Job {
                         scenario: scenario.clone(),
                         controller: controller.clone(),
                         group: group.clone(),
                         seeds,
                         file,
+                        policy,
                     });
                 }
             }
@@ -279,56 +303,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
         todo.len(),
         runs.display()
     );
-    let logs = runs.join("logs");
-    std::fs::create_dir_all(&logs).map_err(io(&logs))?;
-    let queue = std::sync::Mutex::new(todo.into_iter());
-    let failure: std::sync::Mutex<Option<BenchmarkError>> = std::sync::Mutex::new(None);
-    let append = std::sync::Mutex::new(());
-    std::thread::scope(|scope| {
-        for _ in 0..args.jobs {
-            scope.spawn(|| {
-                loop {
-                    if stop.load(Ordering::SeqCst) || failure.lock().expect("not poisoned").is_some() {
-                        return;
-                    }
-                    let Some(job) = queue.lock().expect("not poisoned").next() else {
-                        return;
-                    };
-                    let policy = train::LEARNED
-                        .contains(&job.controller.as_str())
-                        .then(|| train::run_of(&job.controller, &job.scenario, &suite, &args.transfer_to))
-                        .flatten()
-                        .map(|(run, _)| training.checkpoints(&run, &job.controller));
-                    let log = logs.join(format!("{}.{}@{}.log", job.scenario, job.controller, job.group.name));
-                    let result = rollouts(&bin_dir, &job, policy.as_deref(), &log, |line| {
-                        let _guard = append.lock().expect("not poisoned");
-                        std::fs::OpenOptions::new()
-                            .create(true)
-                            .append(true)
-                            .open(&job.file)
-                            .and_then(|mut f| writeln!(f, "{line}"))
-                            .map_err(io(&job.file))
-                    });
-                    match result {
-                        Ok(()) => eprintln!(
-                            "[benchmark] {} {} {}: seeds {:?} done",
-                            job.scenario, job.group.name, job.controller, job.seeds
-                        ),
-                        Err(_) if stop.load(Ordering::SeqCst) => return,
-                        Err(e) => {
-                            *failure.lock().expect("not poisoned") = Some(e);
-                        }
-                    }
-                }
-            });
-        }
-    });
-    if let Some(e) = failure.into_inner().expect("not poisoned") {
-        return Err(e);
-    }
-    if stop.load(Ordering::SeqCst) {
-        return Err(BenchmarkError::Stopped);
-    }
+    run_jobs(&bin_dir, todo, &runs.join("logs"), args.jobs, stop)?;
     let mut records = Vec::new();
     for scenario in &scenarios {
         for group in &groups[scenario] {
@@ -357,6 +332,7 @@ pub fn run(args: BenchmarkArgs, stop: &Arc<AtomicBool>) -> Result<PathBuf, Bench
     let mut text = report_markdown(&scenarios, &args.controllers, &own, &published);
     text += &train::training_markdown(&training, &scenarios, &args.controllers, &own, &published)?;
     text += &robust::estimator_markdown(&training, &scenarios)?;
+    text += &select::markdown(&training, &scenarios)?;
     if args.under_shift {
         text += &shift::markdown(&args.out, &scenarios, &args.controllers, &groups, &records)?;
     }
@@ -410,6 +386,58 @@ struct Job {
     seeds: Vec<u64>,
     /// Its runs file.
     file: PathBuf,
+    /// A learned controller's checkpoints (`None`: a classical controller by its name).
+    policy: Option<PathBuf>,
+}
+
+/// Runs `todo`, `jobs` at a time, each record appended to its job's runs file as it arrives and
+/// each process's stderr into `logs/`; the first failure stops the others from starting.
+fn run_jobs(bin_dir: &Path, todo: Vec<Job>, logs: &Path, jobs: usize, stop: &AtomicBool) -> Result<(), BenchmarkError> {
+    std::fs::create_dir_all(logs).map_err(io(logs))?;
+    let queue = std::sync::Mutex::new(todo.into_iter());
+    let failure: std::sync::Mutex<Option<BenchmarkError>> = std::sync::Mutex::new(None);
+    let append = std::sync::Mutex::new(());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| {
+                loop {
+                    if stop.load(Ordering::SeqCst) || failure.lock().expect("not poisoned").is_some() {
+                        return;
+                    }
+                    let Some(job) = queue.lock().expect("not poisoned").next() else {
+                        return;
+                    };
+                    let log = logs.join(format!("{}.{}@{}.log", job.scenario, job.controller, job.group.name));
+                    let result = rollouts(bin_dir, &job, job.policy.as_deref(), &log, |line| {
+                        let _guard = append.lock().expect("not poisoned");
+                        std::fs::OpenOptions::new()
+                            .create(true)
+                            .append(true)
+                            .open(&job.file)
+                            .and_then(|mut f| writeln!(f, "{line}"))
+                            .map_err(io(&job.file))
+                    });
+                    match result {
+                        Ok(()) => eprintln!(
+                            "[benchmark] {} {} {}: seeds {:?} done",
+                            job.scenario, job.group.name, job.controller, job.seeds
+                        ),
+                        Err(_) if stop.load(Ordering::SeqCst) => return,
+                        Err(e) => {
+                            *failure.lock().expect("not poisoned") = Some(e);
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failure.into_inner().expect("not poisoned") {
+        return Err(e);
+    }
+    if stop.load(Ordering::SeqCst) {
+        return Err(BenchmarkError::Stopped);
+    }
+    Ok(())
 }
 
 /// The job's rollouts through one `actor network evaluate --seeds …` (its stderr into `log`);

@@ -91,13 +91,40 @@ fn run(command: &mut Command, scenario: &str) -> Result<String, BenchmarkError> 
 
 impl Training {
     /// The scenario's demand groups, derived once into `DIR/groups/<scenario>/`.
+    /// A folder kept in git without its route files (they are written again byte for byte) is
+    /// derived again; a manifest that then differs from the kept one is an error.
     pub fn groups(&self, scenario: &str) -> Result<PathBuf, BenchmarkError> {
         let dir = self.out.join("groups").join(scenario);
-        if !dir.join("groups.toml").is_file() {
+        let manifest = dir.join("groups.toml");
+        let kept = match std::fs::read_to_string(&manifest) {
+            Ok(text) => Some(text),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(BenchmarkError::Io { path: manifest, source: e }),
+        };
+        let complete = kept.is_some()
+            && super::shift::read_groups(&dir)?.iter().all(|g| g.routes.as_ref().is_none_or(|r| r.is_file()));
+        if !complete {
             let mut c = Command::new(self.bin_dir.join("actor"));
             c.args(["network", "derive", "--resco", scenario, "--spec"]).arg(&self.groups_spec).arg("--out").arg(&dir);
             run(&mut c, scenario)?;
             eprintln!("[benchmark] {scenario}: demand groups derived into {}", dir.display());
+            let derived = std::fs::read_to_string(&manifest)
+                .map_err(|e| BenchmarkError::Io { path: manifest.clone(), source: e })?;
+            if let Some(kept) = kept
+                && kept != derived
+            {
+                std::fs::write(&manifest, &kept)
+                    .map_err(|e| BenchmarkError::Io { path: manifest.clone(), source: e })?;
+                return Err(fail(
+                    scenario,
+                    format!(
+                        "{}'s route files were missing and deriving them again with {} gave another manifest \
+                         (the kept one is restored); use the spec it was made with",
+                        manifest.display(),
+                        self.groups_spec.display()
+                    ),
+                ));
+            }
         }
         Ok(dir)
     }

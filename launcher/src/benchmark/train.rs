@@ -91,6 +91,9 @@ pub struct Training {
     pub fine_tune_learning_rate: Option<f64>,
     /// `dr-marl`'s KL anchor to `marl` (`None`: the base config's, 0).
     pub fine_tune_anchor: Option<f64>,
+    /// `dr-marl`'s blend chosen on the training groups with this many seeds
+    /// ([`super::select`]); `None`: the fixed [`super::robust::BLEND`].
+    pub select_blend: Option<u64>,
     /// Actors, each with its own SUMO; one episode from each per update.
     pub actors: usize,
     /// The learner's seed and the first actor's.
@@ -143,9 +146,14 @@ impl Training {
     }
 
     /// The checkpoints of a finished run (what the evaluation loads; for `dr-marl` its blend
-    /// with `marl`, [`super::robust`]).
+    /// with `marl`, [`super::robust`], or the blend chosen on the training groups,
+    /// [`super::select`]).
     pub fn checkpoints(&self, run: &str, controller: &str) -> PathBuf {
-        let sub = if controller == super::robust::DR_MARL { "blend" } else { "checkpoints" };
+        let sub = match controller {
+            super::robust::DR_MARL if self.select_blend.is_some() => super::select::SELECTED,
+            super::robust::DR_MARL => "blend",
+            _ => "checkpoints",
+        };
         self.dir(run, controller).join(sub)
     }
 
@@ -716,6 +724,7 @@ mod tests {
             fine_tune_episodes: 40,
             fine_tune_learning_rate: None,
             fine_tune_anchor: None,
+            select_blend: None,
             actors: 2,
             seed: 1,
             transfer_to: "cologne8".into(),

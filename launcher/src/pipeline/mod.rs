@@ -18,10 +18,14 @@
 //! interrupted training stage resumes from its latest checkpoint; an evaluation job's records are
 //! written (renamed into place) only when the job completed. `DIR/pipeline.toml` is the resolved
 //! configuration; a second run with a different configuration into the same DIR is refused.
+//!
+//! A configuration with a `[network]` table is the same three stages on a network from files (a
+//! RESCO scenario) and its evaluation under demand shift ([`network`]).
 
 pub mod ablate;
 pub mod cluster;
 pub mod config;
+pub mod network;
 pub mod report;
 pub mod seeds;
 pub mod trips;
@@ -129,6 +133,8 @@ pub enum PipelineError {
     Policy { path: PathBuf, message: String },
     #[error("stopped on request; run the same command again to resume")]
     Stopped,
+    #[error("{0}")]
+    Benchmark(String),
 }
 
 impl PipelineError {
@@ -154,6 +160,17 @@ pub struct StageDone {
 /// Returns the report's path, or with `--until` the folder of the last stage run (with
 /// `--seeds`, the output folder).
 pub fn run(args: PipelineArgs, stop: &AtomicBool) -> Result<PathBuf, PipelineError> {
+    let text = std::fs::read_to_string(&args.config).map_err(|e| PipelineError::io(&args.config, e))?;
+    if network::is_network(&text) {
+        if args.until.is_some() || !args.seeds.is_empty() {
+            let message = "a `[network]` pipeline takes neither --until nor --seeds (its stages resume \
+                           by themselves; `run.seed` is its training seed)"
+                .to_owned();
+            return Err(PipelineError::Config { path: args.config.clone(), message });
+        }
+        let config = network::NetworkPipeline::load(&args.config)?;
+        return network::run(&config, &args.config, &args.out, args.bin_dir.clone(), stop);
+    }
     let config = PipelineConfig::load(&args.config)?;
     if config.baseline.init != BaselineInit::MaxPressure && args.until == Some(Until::Clone) {
         let message = "`--until clone` needs `baseline.init = \"max-pressure\"`".to_owned();
