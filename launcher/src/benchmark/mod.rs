@@ -408,7 +408,7 @@ fn run_jobs(bin_dir: &Path, todo: Vec<Job>, logs: &Path, jobs: usize, stop: &Ato
                         return;
                     };
                     let log = logs.join(format!("{}.{}@{}.log", job.scenario, job.controller, job.group.name));
-                    let result = rollouts(bin_dir, &job, job.policy.as_deref(), &log, |line| {
+                    let result = rollouts(bin_dir, &job, job.policy.as_deref(), &log, stop, |line| {
                         let _guard = append.lock().expect("not poisoned");
                         std::fs::OpenOptions::new()
                             .create(true)
@@ -443,13 +443,15 @@ fn run_jobs(bin_dir: &Path, todo: Vec<Job>, logs: &Path, jobs: usize, stop: &Ato
 /// The job's rollouts through one `actor network evaluate --seeds …` (its stderr into `log`);
 /// `each` gets every record's JSON line (renamed `controller`; its group and set come from the
 /// runs file it is read from) as the actor prints it. `policy`: a learned controller's
-/// checkpoints.
+/// checkpoints. When `stop` is set the actor is asked to stop (SIGTERM); it also dies with the
+/// thread that started it.
 fn rollouts(
     bin_dir: &Path,
     job: &Job,
     policy: Option<&Path>,
     log: &Path,
-    mut each: impl FnMut(&str) -> Result<(), BenchmarkError>,
+    stop: &AtomicBool,
+    mut each: impl FnMut(&str) -> Result<(), BenchmarkError> + Send,
 ) -> Result<(), BenchmarkError> {
     use std::io::BufRead;
     let seeds: Vec<String> = job.seeds.iter().map(u64::to_string).collect();
@@ -472,24 +474,35 @@ fn rollouts(
     };
     let stderr = std::fs::File::create(log).map_err(io(log))?;
     command.stdin(std::process::Stdio::null()).stdout(std::process::Stdio::piped()).stderr(stderr);
+    plumbing::process::die_with_parent(&mut command);
     let mut child = command.spawn().map_err(|e| fail(format!("cannot start {}: {e}", actor.display())))?;
     let stdout = child.stdout.take().ok_or_else(|| fail("its stdout is not piped".to_owned()))?;
     let mut got = 0;
-    let read = || -> Result<(), BenchmarkError> {
-        for line in std::io::BufReader::new(stdout).lines() {
-            let line = line.map_err(|e| fail(format!("reading its output: {e}")))?;
-            if !line.starts_with('{') {
-                continue;
+    let read = std::thread::scope(|scope| {
+        let reader = scope.spawn(|| -> Result<(), BenchmarkError> {
+            for line in std::io::BufReader::new(stdout).lines() {
+                let line = line.map_err(|e| fail(format!("reading its output: {e}")))?;
+                if !line.starts_with('{') {
+                    continue;
+                }
+                let mut record: NetRolloutRecord =
+                    serde_json::from_str(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
+                record.controller = job.controller.clone();
+                each(&serde_json::to_string(&record).map_err(|e| fail(e.to_string()))?)?;
+                got += 1;
             }
-            let mut record: NetRolloutRecord =
-                serde_json::from_str(&line).map_err(|e| fail(format!("its line {line}: {e}")))?;
-            record.controller = job.controller.clone();
-            each(&serde_json::to_string(&record).map_err(|e| fail(e.to_string()))?)?;
-            got += 1;
+            Ok(())
+        });
+        // The reader ends when the actor closes its stdout (it exits); a stop asks it to.
+        let mut asked = false;
+        while !reader.is_finished() {
+            if !asked && stop.load(Ordering::SeqCst) {
+                asked = plumbing::process::terminate(&child);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
         }
-        Ok(())
-    };
-    let read = read();
+        reader.join().unwrap_or_else(|_| Err(fail("its output's reader panicked".to_owned())))
+    });
     let status = child.wait().map_err(|e| fail(format!("waiting for it: {e}")))?;
     read?;
     if status.success() && got == job.seeds.len() {
