@@ -59,6 +59,11 @@ fn label(alpha: f64) -> String {
     format!("{alpha}")
 }
 
+/// A candidate's rollouts on one training group.
+fn runs_file(runs: &std::path::Path, alpha: f64, group: &Group) -> PathBuf {
+    runs.join(format!("{}@{}.jsonl", label(alpha), group.name))
+}
+
 /// The lowest J_worst, the first of equals (candidates come in [`ALPHAS`]' order).
 pub fn choose(candidates: &[Candidate]) -> Option<&Candidate> {
     candidates.iter().fold(None, |best: Option<&Candidate>, c| match best {
@@ -138,7 +143,7 @@ impl Training {
                 crate::pipeline::blend_policies(&marl, &tuned, alpha, &dir.join("candidates").join(label(alpha)))
                     .map_err(|e| fail(scenario, format!("blend {alpha}: {e}")))?;
             for group in &groups {
-                let file = runs.join(format!("{}@{}.jsonl", label(alpha), group.name));
+                let file = runs_file(&runs, alpha, group);
                 let done: Vec<u64> = super::read_records(&file)?.iter().map(|r| r.seed).collect();
                 let missing: Vec<u64> = wanted.iter().copied().filter(|s| !done.contains(s)).collect();
                 if !missing.is_empty() {
@@ -164,7 +169,7 @@ impl Training {
         for alpha in ALPHAS {
             let mut rs = Vec::new();
             for group in &groups {
-                let file = runs.join(format!("{}@{}.jsonl", label(alpha), group.name));
+                let file = runs_file(&runs, alpha, group);
                 for mut r in super::read_records(&file)? {
                     if wanted.contains(&r.seed) {
                         r.group = Some(group.name.clone());
