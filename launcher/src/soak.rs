@@ -43,6 +43,14 @@
 //! restart at the learner's time that did not happen: the checks' false alarms, counted (`false
 //! alarms` line, `false_alarms` in `soak.json`).
 //!
+//! **Pace.** The plan's times assume a machine fast enough for the curve checks: the restart
+//! check needs 2 × 8 updates before the learner's kill and 8 after it. On a slower machine (seen:
+//! 22 updates in 20 minutes where another machine made 110) the learner's kill waits until the
+//! disturbed run has made [`UPDATES_BEFORE_KILL`] updates, the rest of the plan waits with it,
+//! and the soak runs on past `--minutes` until the run has made [`UPDATES_AFTER_KILL`] more
+//! (without a learner kill: both counts), up to `--max-minutes`. Each wait is a JSON line, and
+//! `soak.json` keeps the seconds the plan was delayed.
+//!
 //! Output: one JSON line per kill and per check on stdout, `DIR/soak.json`, `DIR/soak.png`.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -106,9 +114,14 @@ impl Kills {
 #[derive(Debug, clap::Parser)]
 #[command(about = "Chaos soak: train through the launcher while kill -9 hits its processes, beside undisturbed twins")]
 pub struct SoakArgs {
-    /// Training time of each run, minutes.
+    /// Training time of each run, minutes (longer when the disturbed run is too slow for the
+    /// curve checks: see the module's "Pace").
     #[arg(long, default_value_t = 20.0)]
     pub minutes: f64,
+    /// The longest the soak waits for the updates its curve checks need, minutes from the start;
+    /// past it, the checks judge what there is (and say how many updates they lacked).
+    #[arg(long, default_value_t = 60.0)]
+    pub max_minutes: f64,
     /// Output folder (replaced).
     #[arg(long, default_value = "target/soak")]
     pub out: PathBuf,
@@ -244,6 +257,11 @@ impl Logs {
     /// Run id → actor name, over every incarnation.
     fn run_owners(&self) -> HashMap<u64, String> {
         self.events("started").filter_map(|l| Some((l.value["run_id"].as_u64()?, l.from.clone()))).collect()
+    }
+
+    /// The learner's update lines so far, over every incarnation.
+    fn update_count(&self) -> usize {
+        self.lines.iter().filter(|l| l.from == "learner" && l.value["event"] == "update").count()
     }
 
     fn updates(&self) -> Vec<(f64, UpdateEvent)> {
@@ -430,9 +448,17 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
             twins.push(Run::start(&twin_name(k), &args, &bin_dir, twin_ports(k))?);
         }
     }
-    let mut pending = plan(&args, seconds).into_iter().peekable();
+    let planned = plan(&args, seconds);
+    let mut learner_planned = planned.iter().any(|&(_, target)| target == Target::Learner);
+    let mut pending = planned.into_iter().peekable();
     let mut kills = Vec::new();
-    while started.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+    // How far the plan has been pushed back waiting for the disturbed run's updates (see "Pace"),
+    // and how many updates it had made when its learner was killed.
+    let mut delay = 0.0;
+    let mut updates_at_learner_kill = None;
+    let mut said_waiting = (false, false);
+    let cap = args.max_minutes.max(args.minutes) * 60.0;
+    while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(250));
         let t = started.elapsed().as_secs_f64();
         chaos.logs.poll(t)?;
@@ -445,10 +471,40 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
                 chaos.dir.join("launcher.log").display()
             );
         }
-        while let Some(&(at, target)) = pending.peek() {
-            if at > t {
+        let made = chaos.logs.update_count();
+        if t >= seconds + delay {
+            if may_end(made, learner_planned, updates_at_learner_kill) {
                 break;
             }
+            if !said_waiting.1 {
+                said_waiting.1 = true;
+                println!(
+                    "{}",
+                    json!({"soak": "running on", "t_s": round1(t), "updates": made, "why": "the curve checks need more of the disturbed run's updates", "until_s": cap})
+                );
+            }
+        }
+        if t >= cap {
+            println!("{}", json!({"soak": "max minutes reached", "t_s": round1(t), "updates": made}));
+            break;
+        }
+        while let Some(&(at, target)) = pending.peek() {
+            match due(at + delay, t, target, made) {
+                Due::Later => break,
+                Due::Wait => {
+                    if !said_waiting.0 {
+                        said_waiting.0 = true;
+                        println!(
+                            "{}",
+                            json!({"soak": "learner kill waits", "t_s": round1(t), "updates": made, "needed": UPDATES_BEFORE_KILL})
+                        );
+                    }
+                    delay = t - at;
+                    break;
+                }
+                Due::Now => {}
+            }
+            let at = at + delay;
             // A target that is down (restarting) is tried again on the next tick, up to 30 s late.
             match strike(&chaos, target, args.actors, t) {
                 Some(kill) => {
@@ -456,6 +512,9 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
                         "{}",
                         json!({"soak": "kill", "t_s": round1(kill.t), "target": kill.target.label(), "pid": kill.pid, "run_id": kill.run_id})
                     );
+                    if target == Target::Learner {
+                        updates_at_learner_kill = Some(made);
+                    }
                     kills.push(kill);
                     pending.next();
                 }
@@ -464,6 +523,8 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
                         "{}",
                         json!({"soak": "kill skipped", "t_s": round1(t), "target": target.label(), "why": "no such process for 30 s"})
                     );
+                    // Nothing to wait for after a learner kill that was not made.
+                    learner_planned &= target != Target::Learner;
                     pending.next();
                 }
                 None => break,
@@ -479,7 +540,8 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         for k in 1..=args.twins {
             let twin_start = Instant::now();
             let mut twin = Run::start(&twin_name(k), &args, &bin_dir, twin_ports(k))?;
-            while twin_start.elapsed().as_secs_f64() < seconds && !stop.load(Ordering::Relaxed) {
+            // As long as the disturbed run ran.
+            while twin_start.elapsed().as_secs_f64() < t && !stop.load(Ordering::Relaxed) {
                 std::thread::sleep(Duration::from_millis(500));
                 twin.logs.poll(twin_start.elapsed().as_secs_f64())?;
             }
@@ -494,6 +556,9 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
         "soak": "summary",
         "passed": all,
         "minutes": args.minutes,
+        "seconds_run": round1(t),
+        "plan_delayed_s": round1(delay),
+        "updates_at_learner_kill": updates_at_learner_kill,
         "kills_mode": args.kills.name(),
         "kills": kills.iter().map(|k| json!({"t_s": round1(k.t), "target": k.target.label(), "pid": k.pid, "run_id": k.run_id})).collect::<Vec<_>>(),
         "checks": verdict.checks.iter().map(|c| json!({"check": c.name, "passed": c.passed, "detail": c.detail})).collect::<Vec<_>>(),
@@ -806,6 +871,45 @@ const MAY_LOSE: f64 = 0.5;
 /// trials put a restart that did not happen).
 fn learner_at(seconds: f64) -> f64 {
     0.5 * seconds
+}
+
+/// Updates the disturbed run must have made before its learner is killed: the restart check's
+/// 2 × [`WINDOW`] before the kill, and 2 to spare.
+const UPDATES_BEFORE_KILL: usize = 2 * WINDOW + 2;
+/// Updates it must make after the learner's kill: the restart check's [`WINDOW`], and 2 to spare.
+const UPDATES_AFTER_KILL: usize = WINDOW + 2;
+
+/// What the soak does with the next kill of its plan, now due at `at` (its planned time plus the
+/// plan's delay so far), at `t`, with `made` updates of the disturbed run.
+#[derive(Debug, PartialEq, Eq)]
+enum Due {
+    /// Not yet.
+    Later,
+    /// The learner's kill is due but the run has too few updates for the restart check: the
+    /// kill, and the rest of the plan with it, waits.
+    Wait,
+    Now,
+}
+
+fn due(at: f64, t: f64, target: Target, made: usize) -> Due {
+    if at > t {
+        Due::Later
+    } else if target == Target::Learner && made < UPDATES_BEFORE_KILL {
+        Due::Wait
+    } else {
+        Due::Now
+    }
+}
+
+/// Whether the disturbed run, with `made` updates, has what the curve checks need: with a
+/// learner kill in the plan, [`UPDATES_AFTER_KILL`] updates after it (`None`: not made yet);
+/// without one, both counts (the false-alarm trials put a restart where the kill would be).
+fn may_end(made: usize, learner_planned: bool, updates_at_learner_kill: Option<usize>) -> bool {
+    match (learner_planned, updates_at_learner_kill) {
+        (true, Some(at_kill)) => made >= at_kill + UPDATES_AFTER_KILL,
+        (true, None) => false,
+        (false, _) => made >= UPDATES_BEFORE_KILL + UPDATES_AFTER_KILL,
+    }
 }
 
 fn mean_of(ys: impl Iterator<Item = f64>) -> Option<f64> {
@@ -1133,6 +1237,31 @@ mod tests {
             }
         }
         runs
+    }
+
+    #[test]
+    fn a_slow_run_delays_the_learner_kill_and_runs_on_until_the_restart_check_has_its_updates() {
+        let (before, after) = (UPDATES_BEFORE_KILL, UPDATES_AFTER_KILL);
+        assert!(before >= 2 * WINDOW && after >= WINDOW, "the restart check's windows fit");
+        // The learner's kill at its time waits while the run has too few updates; others do not.
+        assert_eq!(due(600.0, 599.0, Target::Learner, before), Due::Later);
+        assert_eq!(due(600.0, 600.5, Target::Learner, before - 1), Due::Wait);
+        assert_eq!(due(600.0, 600.5, Target::Learner, before), Due::Now);
+        assert_eq!(due(600.0, 600.5, Target::Actor(1), 0), Due::Now);
+        assert_eq!(due(600.0, 600.5, Target::Scheduler, 0), Due::Now);
+        // With a learner kill planned, the soak ends only once the kill was made and followed
+        // by enough updates; without one, once it has both counts.
+        assert!(!may_end(10_000, true, None));
+        assert!(!may_end(before + after - 1, true, Some(before)));
+        assert!(may_end(before + after, true, Some(before)));
+        assert!(may_end(40 + after, true, Some(40)));
+        assert!(!may_end(before + after - 1, false, None));
+        assert!(may_end(before + after, false, None));
+        // The fast machine's soaks (docs/soak-31/make-*: 110 and more updates, the learner
+        // killed at 42 to 48) never waited.
+        assert!(may_end(110, true, Some(48)));
+        let args = SoakArgs::parse_from(["soak"]);
+        assert_eq!((args.minutes, args.max_minutes), (20.0, 60.0));
     }
 
     #[test]
