@@ -41,7 +41,7 @@ test: sumo resco deploy-tools xvfb
 	$(CARGO) test --release --workspace
 
 ## soak: the chaos soak (SOAK_MINUTES, default 20, plus a few minutes to stop and judge; longer,
-## up to 60 min, on a machine too slow for the curve checks' updates in that time):
+## up to 90 min, on a machine too slow for the curve checks' 80 updates in that time):
 ## trains through the launcher while kill -9 hits an actor about every 60 s, one SUMO, the
 ## scheduler and the learner (restarted with --resume-latest), beside 3 undisturbed twin runs at
 ## the same time; prints its checks as JSON lines (the curve's: learning kept across the

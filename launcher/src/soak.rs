@@ -44,7 +44,8 @@
 //! alarms` line, `false_alarms` in `soak.json`).
 //!
 //! **Pace.** The plan's times assume a machine fast enough for the curve checks: the restart
-//! check needs 2 × 8 updates before the learner's kill and 8 after it. On a slower machine (seen:
+//! check needs 2 × 8 updates before the learner's kill and 8 after it, and the learning check
+//! about 80 in all to raise no false alarms (docs/soak-31). On a slower machine (seen:
 //! 22 updates in 20 minutes where another machine made 110) the learner's kill waits until the
 //! disturbed run has made [`UPDATES_BEFORE_KILL`] updates, the rest of the plan waits with it,
 //! and the soak runs on past `--minutes` until the run has made [`UPDATES_AFTER_KILL`] more
@@ -120,7 +121,7 @@ pub struct SoakArgs {
     pub minutes: f64,
     /// The longest the soak waits for the updates its curve checks need, minutes from the start;
     /// past it, the checks judge what there is (and say how many updates they lacked).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 90.0)]
     pub max_minutes: f64,
     /// Output folder (replaced).
     #[arg(long, default_value = "target/soak")]
@@ -873,11 +874,13 @@ fn learner_at(seconds: f64) -> f64 {
     0.5 * seconds
 }
 
-/// Updates the disturbed run must have made before its learner is killed: the restart check's
-/// 2 × [`WINDOW`] before the kill, and 2 to spare.
-const UPDATES_BEFORE_KILL: usize = 2 * WINDOW + 2;
-/// Updates it must make after the learner's kill: the restart check's [`WINDOW`], and 2 to spare.
-const UPDATES_AFTER_KILL: usize = WINDOW + 2;
+/// Updates the disturbed run must have made before its learner is killed. The restart check
+/// needs 2 × [`WINDOW`]; the learning check needs about 80 in all to raise no false alarms
+/// (docs/soak-31, session 27: the 19 undisturbed runs cut to 36 updates fail 5.4 % of its
+/// trials, to 64 0.1 %, to 80 none). The fast machine's soaks killed the learner at 42 to 48.
+const UPDATES_BEFORE_KILL: usize = 40;
+/// Updates it must make after the learner's kill (80 in all with the 40 before).
+const UPDATES_AFTER_KILL: usize = 40;
 
 /// What the soak does with the next kill of its plan, now due at `at` (its planned time plus the
 /// plan's delay so far), at `t`, with `made` updates of the disturbed run.
@@ -1260,8 +1263,10 @@ mod tests {
         // The fast machine's soaks (docs/soak-31/make-*: 110 and more updates, the learner
         // killed at 42 to 48) never waited.
         assert!(may_end(110, true, Some(48)));
+        assert_eq!(due(600.0, 600.5, Target::Learner, 42), Due::Now);
+        assert!(before + after >= 80, "the learning check's measured need");
         let args = SoakArgs::parse_from(["soak"]);
-        assert_eq!((args.minutes, args.max_minutes), (20.0, 60.0));
+        assert_eq!((args.minutes, args.max_minutes), (20.0, 90.0));
     }
 
     #[test]
