@@ -457,7 +457,8 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
     // and how many updates it had made when its learner was killed.
     let mut delay = 0.0;
     let mut updates_at_learner_kill = None;
-    let mut said_waiting = (false, false);
+    // Each wait is said once.
+    let (mut said_kill_waits, mut said_running_on) = (false, false);
     let cap = args.max_minutes.max(args.minutes) * 60.0;
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(250));
@@ -477,8 +478,8 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
             if may_end(made, learner_planned, updates_at_learner_kill) {
                 break;
             }
-            if !said_waiting.1 {
-                said_waiting.1 = true;
+            if !said_running_on {
+                said_running_on = true;
                 println!(
                     "{}",
                     json!({"soak": "running on", "t_s": round1(t), "updates": made, "why": "the curve checks need more of the disturbed run's updates", "until_s": cap})
@@ -493,8 +494,8 @@ pub fn run(args: SoakArgs, stop: &AtomicBool) -> anyhow::Result<bool> {
             match due(at + delay, t, target, made) {
                 Due::Later => break,
                 Due::Wait => {
-                    if !said_waiting.0 {
-                        said_waiting.0 = true;
+                    if !said_kill_waits {
+                        said_kill_waits = true;
                         println!(
                             "{}",
                             json!({"soak": "learner kill waits", "t_s": round1(t), "updates": made, "needed": UPDATES_BEFORE_KILL})
@@ -888,8 +889,8 @@ const UPDATES_AFTER_KILL: usize = 40;
 enum Due {
     /// Not yet.
     Later,
-    /// The learner's kill is due but the run has too few updates for the restart check: the
-    /// kill, and the rest of the plan with it, waits.
+    /// The learner's kill is due but the run has fewer than [`UPDATES_BEFORE_KILL`] updates:
+    /// the kill, and the rest of the plan with it, waits.
     Wait,
     Now,
 }
