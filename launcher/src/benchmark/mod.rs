@@ -69,6 +69,12 @@ pub struct BenchmarkArgs {
     /// Actors (SUMO instances) per training run; one episode from each per update.
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// The learned controllers' training reward: κ_b, the weight of the vehicles waiting to
+    /// enter the network (`actor network train-worker --kappa-backlog`: −κ_b·b/100 of team
+    /// reward per second with b of them). 0 is the paper's reward, which cannot see them. The
+    /// evaluation's delay counts them whatever it is.
+    #[arg(long, default_value_t = 0.0)]
+    pub kappa_backlog: f64,
     /// dr-marl: the demand groups' spec (`actor network derive --spec`).
     #[arg(long, default_value = "configs/network/groups.toml")]
     pub groups_spec: PathBuf,
@@ -131,6 +137,8 @@ pub enum BenchmarkError {
     Controller(String),
     #[error("--seeds, --jobs, --actors, --episodes, --fine-tune-episodes and --select-blend must be at least 1")]
     Counts,
+    #[error("--kappa-backlog: {0} is not a finite weight of at least 0")]
+    KappaBacklog(f64),
     #[error("training {controller} on {scenario}: {message}")]
     Training { scenario: String, controller: String, message: String },
     #[error("{path}: {source}")]
@@ -164,6 +172,9 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
         || args.select_blend == Some(0)
     {
         return Err(BenchmarkError::Counts);
+    }
+    if !(args.kappa_backlog >= 0.0 && args.kappa_backlog.is_finite()) {
+        return Err(BenchmarkError::KappaBacklog(args.kappa_backlog));
     }
     let scenarios: Vec<String> =
         if args.scenarios.is_empty() { RESCO.iter().map(|s| s.to_string()).collect() } else { args.scenarios.clone() };
@@ -199,6 +210,7 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
         fine_tune_anchor: args.fine_tune_anchor,
         select_blend: args.select_blend,
         actors: args.actors,
+        kappa_backlog: args.kappa_backlog,
         seed: args.train_seed,
         transfer_to: args.transfer_to.clone(),
     };

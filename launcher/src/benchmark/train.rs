@@ -96,10 +96,22 @@ pub struct Training {
     pub select_blend: Option<u64>,
     /// Actors, each with its own SUMO; one episode from each per update.
     pub actors: usize,
+    /// κ_b of the training reward (`--kappa-backlog`; 0: the paper's). A run's folder keeps it
+    /// in `reward.json`; resuming or reusing the run with another is refused.
+    pub kappa_backlog: f64,
     /// The learner's seed and the first actor's.
     pub seed: u64,
     /// Where `marl-transfer` is evaluated (trained on the suite's others).
     pub transfer_to: String,
+}
+
+/// The file of a run's folder that names the reward it trains on.
+const REWARD_FILE: &str = "reward.json";
+
+/// `reward.json`: the training reward's option beyond the paper.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainingReward {
+    kappa_backlog: f64,
 }
 
 /// `done.json` of a finished training run.
@@ -179,7 +191,45 @@ impl Training {
 
     /// The finished run's record, if it finished.
     pub fn done(&self, scenario: &str, controller: &str) -> Result<Option<TrainingDone>, BenchmarkError> {
-        read_done(&self.dir(scenario, controller).join("done.json"))
+        let dir = self.dir(scenario, controller);
+        self.check_reward(&dir)?;
+        read_done(&dir.join("done.json"))
+    }
+
+    /// Refuses a run's folder that trained on another reward than `--kappa-backlog` asks for.
+    /// A folder without `reward.json` (written before the option existed) trained on κ_b = 0.
+    fn check_reward(&self, dir: &Path) -> Result<(), BenchmarkError> {
+        let path = dir.join(REWARD_FILE);
+        let recorded = match std::fs::read_to_string(&path) {
+            Ok(text) => {
+                let reward: TrainingReward = serde_json::from_str(&text).map_err(|e| BenchmarkError::Record {
+                    path: path.clone(),
+                    line: e.line(),
+                    message: e.to_string(),
+                })?;
+                reward.kappa_backlog
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                let started = dir.join("done.json").is_file() || dir.join("checkpoints").join("LATEST").is_file();
+                if !started {
+                    return Ok(());
+                }
+                0.0
+            }
+            Err(e) => return Err(BenchmarkError::Io { path, source: e }),
+        };
+        if recorded != self.kappa_backlog {
+            return Err(BenchmarkError::Record {
+                path,
+                line: 1,
+                message: format!(
+                    "this run trained with kappa_backlog {recorded} and the command asks for {}: give the same \
+                     --kappa-backlog, or another --out",
+                    self.kappa_backlog
+                ),
+            });
+        }
+        Ok(())
     }
 
     /// Writes the run's learner config from the base one: one episode per actor per update, the
@@ -243,8 +293,13 @@ impl Training {
         let scenario = run;
         let dir = self.dir(run, controller);
         let checkpoints = dir.join("checkpoints");
+        self.check_reward(&dir)?;
         std::fs::create_dir_all(&checkpoints)
             .map_err(|e| BenchmarkError::Io { path: checkpoints.clone(), source: e })?;
+        let reward = dir.join(REWARD_FILE);
+        let text = serde_json::to_string(&TrainingReward { kappa_backlog: self.kappa_backlog })
+            .map_err(|e| BenchmarkError::Published(e.to_string()))?;
+        std::fs::write(&reward, text + "\n").map_err(|e| BenchmarkError::Io { path: reward.clone(), source: e })?;
         let pipeline = |e: PipelineError| match e {
             PipelineError::Stopped => BenchmarkError::Stopped,
             e => BenchmarkError::Training {
@@ -329,6 +384,7 @@ impl Training {
             let on = &scenarios[i % scenarios.len()];
             actor.args(["network", "train-worker", "--resco", on, "--actor-id", &name]);
             actor.args(["--seed", &seed.to_string(), "--learner", &url]);
+            actor.args(["--kappa-backlog", &self.kappa_backlog.to_string()]);
             if scenarios.len() > 1 {
                 actor.args(["--lockstep", "1"]);
             }
@@ -726,6 +782,7 @@ mod tests {
             fine_tune_anchor: None,
             select_blend: None,
             actors: 2,
+            kappa_backlog: 0.0,
             seed: 1,
             transfer_to: "cologne8".into(),
         };
@@ -733,5 +790,49 @@ mod tests {
         assert_eq!((training.actors_for(8), training.updates("marl-all", 8)), (8, 100));
         assert_eq!(training.updates("dr-marl", 1), 20, "the fine-tuning's own episodes");
         assert_eq!((training.demonstration_updates("marl-warm"), training.demonstration_updates("marl")), (5, 0));
+    }
+
+    #[test]
+    fn a_run_folder_refuses_another_training_reward_and_an_old_folder_counts_as_the_papers() {
+        let out = tempfile::tempdir().expect("tempdir");
+        let training = |kappa_backlog: f64| Training {
+            bin_dir: PathBuf::new(),
+            out: out.path().to_owned(),
+            learner_config: PathBuf::new(),
+            budget: Budget::Full,
+            groups_spec: PathBuf::new(),
+            estimator_iterations: 50,
+            episodes: 100,
+            fine_tune_episodes: 40,
+            fine_tune_learning_rate: None,
+            fine_tune_anchor: None,
+            select_blend: None,
+            actors: 2,
+            kappa_backlog,
+            seed: 1,
+            transfer_to: "cologne8".into(),
+        };
+        let (paper, backlog) = (training(0.0), training(1.0));
+        let dir = paper.dir("cologne8", "marl");
+        // Nothing trained yet: any reward may start.
+        assert!(backlog.check_reward(&dir).is_ok());
+        // A run finished before reward.json existed trained the paper's reward.
+        std::fs::create_dir_all(dir.join("checkpoints")).unwrap();
+        std::fs::write(dir.join("checkpoints").join("LATEST"), "update-00000050").unwrap();
+        assert!(paper.check_reward(&dir).is_ok());
+        let refused = backlog.done("cologne8", "marl").expect_err("another reward").to_string();
+        assert!(
+            refused.contains("reward.json") && refused.contains("kappa_backlog 0 and the command asks for 1"),
+            "{refused}"
+        );
+        // A recorded reward is kept to: the paper's is refused where 1 trained.
+        std::fs::write(dir.join(REWARD_FILE), "{\"kappa_backlog\":1.0}\n").unwrap();
+        assert!(backlog.check_reward(&dir).is_ok());
+        let refused = paper.check_reward(&dir).expect_err("another reward").to_string();
+        assert!(refused.contains("kappa_backlog 1 and the command asks for 0"), "{refused}");
+        // A broken record names its file.
+        std::fs::write(dir.join(REWARD_FILE), "{\"kappa\":1}").unwrap();
+        let broken = backlog.check_reward(&dir).expect_err("broken").to_string();
+        assert!(broken.contains("reward.json, line 1") && broken.contains("kappa_backlog"), "{broken}");
     }
 }

@@ -75,6 +75,10 @@ pub struct Run {
     /// The learner's base configuration (`[service]`, `[model]`, `[ppo]`).
     #[serde(default = "default_learner_config")]
     pub learner_config: PathBuf,
+    /// κ_b of the training reward, the weight of the vehicles waiting to enter (`launcher
+    /// benchmark --kappa-backlog`); 0, the paper's reward, by default.
+    #[serde(default)]
+    pub kappa_backlog: f64,
 }
 
 fn default_actors() -> usize {
@@ -87,7 +91,12 @@ fn default_seed() -> u64 {
 
 impl Default for Run {
     fn default() -> Self {
-        Run { actors: default_actors(), seed: default_seed(), learner_config: default_learner_config() }
+        Run {
+            actors: default_actors(),
+            seed: default_seed(),
+            learner_config: default_learner_config(),
+            kappa_backlog: 0.0,
+        }
     }
 }
 
@@ -227,6 +236,9 @@ impl NetworkPipeline {
             }
             _ => {}
         }
+        if !(self.run.kappa_backlog >= 0.0 && self.run.kappa_backlog.is_finite()) {
+            return Err(format!("run.kappa_backlog: {} is not a finite weight of at least 0", self.run.kappa_backlog));
+        }
         if let Some(lr) = self.dr_marl.learning_rate
             && !(lr > 0.0 && lr.is_finite())
         {
@@ -258,6 +270,7 @@ impl NetworkPipeline {
             },
             episodes: Some(self.baseline.episodes),
             actors: self.run.actors,
+            kappa_backlog: self.run.kappa_backlog,
             groups_spec: self.network.groups_spec.clone(),
             estimator_iterations: Some(self.estimator.iterations),
             fine_tune_episodes: Some(self.dr_marl.episodes),
@@ -350,6 +363,10 @@ mod tests {
             bad("[dr_marl]\nepisodes = 2", "[dr_marl]\nepisodes = 2\nblend = \"best\"")
                 .starts_with("dr_marl.blend: `best`")
         );
+        assert!(bad("[baseline]", "[run]\nkappa_backlog = -1.0\n[baseline]").starts_with("run.kappa_backlog: -1"));
+        let backlog = MINIMAL.replace("[baseline]", "[run]\nkappa_backlog = 1.5\n[baseline]");
+        let args = NetworkPipeline::parse(&backlog).expect("valid").benchmark_args(Path::new("o"), None);
+        assert_eq!((args.kappa_backlog, args.actors), (1.5, 2), "the reward option reaches the benchmark");
         let unknown = bad("iterations = 2", "iterations = 2\nrounds = 3");
         assert!(unknown.starts_with("line 6: unknown field `rounds`"), "{unknown}");
         assert!(
