@@ -767,37 +767,11 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_run_over_several_scenarios_has_an_actor_for_each_and_their_episodes_in_its_budget() {
-        let training = Training {
+    /// The full budget's training into `out`, 2 actors, with `kappa_backlog`.
+    fn full_budget(out: &Path, kappa_backlog: f64) -> Training {
+        Training {
             bin_dir: PathBuf::new(),
-            out: PathBuf::new(),
-            learner_config: PathBuf::new(),
-            budget: Budget::Full,
-            groups_spec: PathBuf::new(),
-            estimator_iterations: 50,
-            episodes: 100,
-            fine_tune_episodes: 40,
-            fine_tune_learning_rate: None,
-            fine_tune_anchor: None,
-            select_blend: None,
-            actors: 2,
-            kappa_backlog: 0.0,
-            seed: 1,
-            transfer_to: "cologne8".into(),
-        };
-        assert_eq!((training.actors_for(1), training.updates("marl", 1)), (2, 50));
-        assert_eq!((training.actors_for(8), training.updates("marl-all", 8)), (8, 100));
-        assert_eq!(training.updates("dr-marl", 1), 20, "the fine-tuning's own episodes");
-        assert_eq!((training.demonstration_updates("marl-warm"), training.demonstration_updates("marl")), (5, 0));
-    }
-
-    #[test]
-    fn a_run_folder_refuses_another_training_reward_and_an_old_folder_counts_as_the_papers() {
-        let out = tempfile::tempdir().expect("tempdir");
-        let training = |kappa_backlog: f64| Training {
-            bin_dir: PathBuf::new(),
-            out: out.path().to_owned(),
+            out: out.to_owned(),
             learner_config: PathBuf::new(),
             budget: Budget::Full,
             groups_spec: PathBuf::new(),
@@ -811,8 +785,22 @@ mod tests {
             kappa_backlog,
             seed: 1,
             transfer_to: "cologne8".into(),
-        };
-        let (paper, backlog) = (training(0.0), training(1.0));
+        }
+    }
+
+    #[test]
+    fn a_run_over_several_scenarios_has_an_actor_for_each_and_their_episodes_in_its_budget() {
+        let training = full_budget(Path::new(""), 0.0);
+        assert_eq!((training.actors_for(1), training.updates("marl", 1)), (2, 50));
+        assert_eq!((training.actors_for(8), training.updates("marl-all", 8)), (8, 100));
+        assert_eq!(training.updates("dr-marl", 1), 20, "the fine-tuning's own episodes");
+        assert_eq!((training.demonstration_updates("marl-warm"), training.demonstration_updates("marl")), (5, 0));
+    }
+
+    #[test]
+    fn a_run_folder_refuses_another_training_reward_and_an_old_folder_counts_as_the_papers() {
+        let out = tempfile::tempdir().expect("tempdir");
+        let (paper, backlog) = (full_budget(out.path(), 0.0), full_budget(out.path(), 1.0));
         let dir = paper.dir("cologne8", "marl");
         // Nothing trained yet: any reward may start.
         assert!(backlog.check_reward(&dir).is_ok());
