@@ -76,9 +76,14 @@ pub struct Run {
     #[serde(default = "default_learner_config")]
     pub learner_config: PathBuf,
     /// κ_b of the training reward, the weight of the vehicles waiting to enter (`launcher
-    /// benchmark --kappa-backlog`); 0, the paper's reward, by default.
-    #[serde(default)]
+    /// benchmark --kappa-backlog`); 0, the paper's reward, by default. Not written when 0, so
+    /// that a folder's `pipeline.toml` from before the option still matches its configuration.
+    #[serde(default, skip_serializing_if = "is_paper_reward")]
     pub kappa_backlog: f64,
+}
+
+fn is_paper_reward(kappa_backlog: &f64) -> bool {
+    *kappa_backlog == 0.0
 }
 
 fn default_actors() -> usize {
@@ -367,6 +372,12 @@ mod tests {
         let backlog = MINIMAL.replace("[baseline]", "[run]\nkappa_backlog = 1.5\n[baseline]");
         let args = NetworkPipeline::parse(&backlog).expect("valid").benchmark_args(Path::new("o"), None);
         assert_eq!((args.kappa_backlog, args.actors), (1.5, 2), "the reward option reaches the benchmark");
+        // The paper's reward leaves the resolved file as it was before the option existed.
+        let resolved = toml::to_string_pretty(&NetworkPipeline::parse(MINIMAL).expect("valid")).unwrap();
+        assert!(!resolved.contains("kappa_backlog"), "{resolved}");
+        assert!(
+            toml::to_string_pretty(&NetworkPipeline::parse(&backlog).unwrap()).unwrap().contains("kappa_backlog = 1.5")
+        );
         let unknown = bad("iterations = 2", "iterations = 2\nrounds = 3");
         assert!(unknown.starts_with("line 6: unknown field `rounds`"), "{unknown}");
         assert!(
