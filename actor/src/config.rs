@@ -132,6 +132,13 @@ impl ActorConfig {
         if s.min_green_s == 0 {
             return Err(invalid("signal.min_green_s", "every phase change shows at least 1 s of green"));
         }
+        if s.clearance_extension_s != 0 {
+            return Err(invalid(
+                "signal.clearance_extension_s",
+                "the grid's environment does not measure its junctions: this is for networks from files \
+                 (`actor network … --clearance-extension`)",
+            ));
+        }
         let o = &self.observation;
         positive("observation.max_phase_time_s", o.max_phase_time_s)?;
         positive("observation.jam_spacing_m", o.jam_spacing_m)?;
@@ -300,6 +307,13 @@ pub struct SignalConfig {
     /// Green shown after every clearance before the next decision is taken, in seconds: the one
     /// minimum green of every controller.
     pub min_green_s: u32,
+    /// At most this many seconds of further red after the yellow and all-red while a vehicle of
+    /// a link losing its green is still inside the junction (on the link's internal lanes): the
+    /// clearance ends when the junction has cleared or this runs out. 0 (the default, the
+    /// paper's and RESCO's): the clearance is fixed. Networks from files only; the grid's
+    /// environment does not measure the junction.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub clearance_extension_s: u32,
     /// The learned policy's actions: `phases` (the paper's 8, one per phase) or `keep-or-phase`
     /// (the 8 phases and a 9th, "keep the current phase", so that holding a green is one action).
     pub actions: ActionEncoding,
@@ -327,8 +341,13 @@ impl ActionEncoding {
 
 impl Default for SignalConfig {
     fn default() -> Self {
-        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1, actions: ActionEncoding::Phases }
+        Self { yellow_s: 3, all_red_s: 2, min_green_s: 1, clearance_extension_s: 0, actions: ActionEncoding::Phases }
     }
+}
+
+/// serde's test for a field left out when 0, so files written before it existed read the same.
+fn is_zero(v: &u32) -> bool {
+    *v == 0
 }
 
 /// Normalization constants of the observation (see `observation` for each feature).
@@ -551,5 +570,21 @@ pub struct MaxPressureConfig {
 impl Default for MaxPressureConfig {
     fn default() -> Self {
         Self { saturation_flow_vphpl: 1800.0 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_grid_refuses_a_clearance_extension_and_writes_none_when_zero() {
+        let config = ActorConfig::default();
+        config.validate().expect("the defaults are valid");
+        let text = toml::to_string(&config.signal).unwrap();
+        assert!(!text.contains("clearance_extension_s"), "0 is not written: {text}");
+        let held = ActorConfig::load_with(None, &["signal.clearance_extension_s=10".to_owned()]).unwrap_err();
+        assert!(held.to_string().contains("signal.clearance_extension_s"), "{held}");
+        assert!(held.to_string().contains("--clearance-extension"), "{held}");
     }
 }

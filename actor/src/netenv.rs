@@ -35,6 +35,7 @@ use crate::signal::{PhaseTable, Signal};
 use crate::sim::{Departure, SimError, Simulation, TraciSimulation, VehicleSink};
 use plumbing::events::NetRolloutRecord;
 use policy::layout::{Layout, MOVEMENT_FEATURES, PHASE_FEATURES};
+use rustc_hash::FxHashMap;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -300,6 +301,27 @@ pub fn smallest_layout(world: &NetWorld) -> Layout {
     }
 }
 
+/// Each internal lane of the controlled lights' links → the (light, link) pairs that cross on
+/// it, and a cleared per-light, per-link flag table for [`Collector`] to fill.
+fn internal_lanes(world: &NetWorld) -> (FxHashMap<String, Vec<(usize, usize)>>, Vec<Vec<bool>>) {
+    let net = &world.scenario.net;
+    let mut internal: FxHashMap<String, Vec<(usize, usize)>> = FxHashMap::default();
+    let mut inside = Vec::with_capacity(world.lights.len());
+    for (j, &l) in world.scenario.controlled.iter().enumerate() {
+        let light = &net.lights[l];
+        for (k, connections) in light.links.iter().enumerate() {
+            for lane in connections.iter().flat_map(|c| &c.internal) {
+                let pairs = internal.entry(lane.clone()).or_default();
+                if !pairs.contains(&(j, k)) {
+                    pairs.push((j, k));
+                }
+            }
+        }
+        inside.push(vec![false; light.links.len()]);
+    }
+    (internal, inside)
+}
+
 /// Checks that every controlled light fits `layout`; the error names the first that does not.
 pub fn check_layout(world: &NetWorld, layout: Layout) -> Result<(), NetEnvError> {
     for light in &world.lights {
@@ -319,6 +341,9 @@ pub fn check_layout(world: &NetWorld, layout: Layout) -> Result<(), NetEnvError>
 struct Collector<'a> {
     scenario: &'a NetworkScenario,
     lanes: &'a mut Lanes,
+    /// [`NetEnv`]'s `internal` and `inside` (empty without a clearance extension).
+    internal: &'a FxHashMap<String, Vec<(usize, usize)>>,
+    inside: &'a mut [Vec<bool>],
 }
 
 impl VehicleSink for Collector<'_> {
@@ -326,6 +351,10 @@ impl VehicleSink for Collector<'_> {
         if let Some(k) = self.scenario.net.lane(lane) {
             let length = self.scenario.net.lanes[k].length;
             self.lanes.on[k].push(((length - position).max(0.0), speed));
+        } else if let Some(links) = self.internal.get(lane) {
+            for &(j, k) in links {
+                self.inside[j][k] = true;
+            }
         }
     }
 
@@ -391,6 +420,11 @@ pub struct NetEnv {
     /// departure; and every one handed in (id, departure), for the delay.
     pending: std::collections::VecDeque<Insertion>,
     scheduled_here: Vec<(String, f64)>,
+    /// With a clearance extension: each internal lane → the (light, link) pairs crossing on it,
+    /// and per light, per link, whether a vehicle was on one of its internal lanes after the
+    /// last step. Empty without.
+    internal: FxHashMap<String, Vec<(usize, usize)>>,
+    inside: Vec<Vec<bool>>,
 }
 
 impl NetEnv {
@@ -434,6 +468,11 @@ impl NetEnv {
         incoming.sort_unstable();
         incoming.dedup();
         let lanes = Lanes { on: vec![Vec::new(); world.scenario.net.lanes.len()] };
+        let (internal, inside) = if control && world.timing.clearance_extension_s > 0 {
+            internal_lanes(&world)
+        } else {
+            (FxHashMap::default(), Vec::new())
+        };
         let time = f64::from(files.begin_s);
         let mut schedule: Vec<f64> = world.scenario.routes.scheduled.iter().map(|(_, d)| *d).collect();
         schedule.sort_by(f64::total_cmp);
@@ -450,6 +489,8 @@ impl NetEnv {
             incoming,
             pending: std::collections::VecDeque::new(),
             scheduled_here: Vec::new(),
+            internal,
+            inside,
         })
     }
 
@@ -545,10 +586,21 @@ impl NetEnv {
         for lane in &mut self.lanes.on {
             lane.clear();
         }
-        let mut collector = Collector { scenario: &self.world.scenario, lanes: &mut self.lanes };
+        for links in &mut self.inside {
+            links.fill(false);
+        }
+        let mut collector = Collector {
+            scenario: &self.world.scenario,
+            lanes: &mut self.lanes,
+            internal: &self.internal,
+            inside: &mut self.inside,
+        };
         let counts = self.sim.step(&mut collector)?;
-        for signal in &mut self.signals {
-            signal.advance();
+        for (j, signal) in self.signals.iter_mut().enumerate() {
+            match self.inside.get(j) {
+                Some(links) => signal.advance_clearing(|k| links.get(k).copied().unwrap_or(false)),
+                None => signal.advance(),
+            }
         }
         self.time = counts.time;
         self.departed_total += u64::from(counts.departed);

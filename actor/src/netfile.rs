@@ -73,6 +73,9 @@ pub struct Connection {
     /// The junction whose request table holds it, and its index there.
     pub junction: String,
     pub request: usize,
+    /// The internal lanes a vehicle crosses the junction on: `via`, then each internal lane
+    /// after an internal junction (where a left turner waits for a gap). Empty without `via`.
+    pub internal: Vec<String>,
 }
 
 /// One phase of a light's program as the net writes it.
@@ -308,12 +311,19 @@ impl NetFile {
                     }
                 }
                 let (junction, request) = request_of[lane.as_str()];
+                let mut internal: Vec<String> = c.via.iter().cloned().collect();
+                while let Some(next) = internal.last().and_then(|l| raw.internal_next.get(l))
+                    && internal.len() < 8
+                {
+                    internal.push(next.clone());
+                }
                 links[k].push(Connection {
                     from_lane: lane_by_id.get(&format!("{}_{}", c.from, c.from_lane)).copied(),
                     to_lane: lane_by_id.get(&format!("{}_{}", c.to, c.to_lane)).copied(),
                     dir: c.dir,
                     junction: junction.to_owned(),
                     request,
+                    internal,
                 });
             }
             let mut foes = vec![vec![false; n]; n];
@@ -688,6 +698,8 @@ pub(crate) mod tests {
         assert_eq!(light.links[0][0].to_lane, net.lane("c_0"));
         assert_eq!(light.links[0][0].dir, 'l');
         assert_eq!(light.links[1][0].request, 0);
+        assert_eq!(light.links[0][0].internal, [":C_1_0"]);
+        assert_eq!(light.links[1][0].internal, [":C_0_0"]);
         assert!(light.foes[0][1] && light.foes[1][0]);
         assert!(light.conflicts[0][1] && light.conflicts[1][0]);
         assert_eq!(light.conflict_in("GG"), Some((0, 1)));
@@ -755,6 +767,19 @@ pub(crate) mod tests {
         let e = net.select(&["C".into(), "gneJ9".into()]).unwrap_err().to_string();
         assert!(e.contains("light gneJ9 is not a traffic light of this net (it has 1: C)"), "{e}");
         assert_eq!(net.select(&[]).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn a_link_past_an_internal_junction_lists_both_internal_lanes() {
+        // b's left turn waits at an internal junction: :C_1_0, then :C_2_0 on to c.
+        let text = merge_net("00").replace(
+            r#"<connection from=":C_1" to="c" fromLane="0" toLane="0" dir="l" state="M"/>"#,
+            r#"<connection from=":C_1" to="c" fromLane="0" toLane="0" via=":C_2_0" dir="l" state="m"/>
+    <connection from=":C_2" to="c" fromLane="0" toLane="0" dir="l" state="M"/>"#,
+        );
+        let net = parse(&text).unwrap();
+        assert_eq!(net.lights[0].links[0][0].internal, [":C_1_0", ":C_2_0"]);
+        assert_eq!(net.lights[0].links[1][0].internal, [":C_0_0"]);
     }
 
     #[test]

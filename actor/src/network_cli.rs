@@ -138,6 +138,12 @@ pub struct TimingArgs {
     /// Green shown after a change before the next decision counts, s.
     #[arg(long)]
     pub min_green: Option<u32>,
+    /// Hold the red on the links losing their green, after the yellow and all-red, while a
+    /// vehicle of theirs is still inside the junction: at most this many seconds more (0: the
+    /// fixed clearance, RESCO's). For max-pressure, greedy and learned policies; fixed-time
+    /// runs the net's programs.
+    #[arg(long, default_value_t = 0)]
+    pub clearance_extension: u32,
     /// SUMO's `--time-to-teleport` (RESCO: -1, never, so a gridlock stays a gridlock).
     #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
     pub time_to_teleport: i64,
@@ -170,6 +176,7 @@ impl TimingArgs {
         if let Some(g) = self.min_green {
             timing.min_green_s = g;
         }
+        timing.clearance_extension_s = self.clearance_extension;
         Ok((timing, step))
     }
 }

@@ -248,14 +248,42 @@ impl<P: PhaseKey> Signal<P> {
 
     /// Moves the clock on by the one second that was just simulated.
     pub fn advance(&mut self) {
+        self.advance_clearing(|_| false);
+    }
+
+    /// As [`Signal::advance`], with `inside(k)` telling whether a vehicle of link `k` is still
+    /// inside the junction after that second. Once the yellow and all-red are over, a clearance
+    /// whose losing links (green in the phase left, not in the next) hold a vehicle inside stays
+    /// red on them, for at most `clearance_extension_s` more seconds: a left turner waiting in the
+    /// junction for a gap gets out before the crossing stream is let in.
+    pub fn advance_clearing(&mut self, inside: impl Fn(usize) -> bool) {
         self.since_change = self.since_change.saturating_add(1);
+        let fixed = self.timing.yellow_s + self.timing.all_red_s;
         self.interval = match self.interval {
             Interval::Green { phase, elapsed } => Interval::Green { phase, elapsed: elapsed.saturating_add(1) },
-            Interval::Clearance { to, elapsed, .. } if elapsed + 1 >= self.timing.yellow_s + self.timing.all_red_s => {
-                Interval::Green { phase: to, elapsed: 0 }
+            Interval::Clearance { from, to, elapsed } if elapsed + 1 >= fixed => {
+                let held =
+                    elapsed + 1 < fixed + self.timing.clearance_extension_s && self.losing(from, to).any(|k| inside(k));
+                if held {
+                    Interval::Clearance { from, to, elapsed: elapsed + 1 }
+                } else {
+                    Interval::Green { phase: to, elapsed: 0 }
+                }
             }
             Interval::Clearance { from, to, elapsed } => Interval::Clearance { from, to, elapsed: elapsed + 1 },
         };
+    }
+
+    /// The links green in `from` and not in `to`.
+    fn losing(&self, from: P, to: P) -> impl Iterator<Item = usize> + '_ {
+        let (old, new) = (&self.table.green[from.index()], &self.table.green[to.index()]);
+        old.iter().zip(new).enumerate().filter(|(_, (was, will))| **was && !**will).map(|(k, _)| k)
+    }
+
+    /// Whether the links losing their green are held red past the fixed clearance now.
+    pub fn clearance_extended(&self) -> bool {
+        matches!(self.interval, Interval::Clearance { elapsed, .. }
+            if elapsed >= self.timing.yellow_s + self.timing.all_red_s)
     }
 }
 
@@ -315,5 +343,56 @@ mod tests {
         s.advance();
         assert!(s.decide(Phase::West), "keeping the phase is a decision too");
         assert!(!s.in_clearance());
+    }
+
+    #[test]
+    fn clearance_is_held_while_a_losing_link_is_inside_up_to_the_extension() {
+        let timing = SignalConfig {
+            yellow_s: 3,
+            all_red_s: 0,
+            min_green_s: 1,
+            clearance_extension_s: 4,
+            ..SignalConfig::default()
+        };
+        // North → North-South straight: North's left links 3 and 4 lose their green, its
+        // straight and right (0–2) carry over.
+        let switch = || {
+            let mut s = Signal::new(table(), timing.clone(), Phase::North);
+            s.advance();
+            assert!(s.decide(Phase::NorthSouthStraightRight));
+            s
+        };
+        let seconds_to_green = |inside: &dyn Fn(u32, usize) -> bool| {
+            let mut s = switch();
+            let mut t = 0;
+            while s.in_clearance() {
+                assert!(t < 20, "the clearance never ends");
+                let now = t;
+                s.advance_clearing(|k| inside(now, k));
+                t += 1;
+            }
+            t
+        };
+        assert_eq!(seconds_to_green(&|_, _| false), 3, "an empty junction: the fixed clearance");
+        assert_eq!(seconds_to_green(&|_, k| k < 3), 3, "a carryover link inside does not hold it");
+        assert_eq!(seconds_to_green(&|t, k| k == 4 && t < 4), 5, "held until the left turner is out");
+        assert_eq!(seconds_to_green(&|_, k| k == 3), 7, "at most 4 s more");
+
+        let mut s = switch();
+        for _ in 0..3 {
+            s.advance_clearing(|k| k == 3);
+        }
+        assert!(s.clearance_extended());
+        assert_eq!(&s.state()[..6], "GGGrrr", "the losing links show red while held, carryover stays green");
+        assert!(!s.can_act(), "no decision is taken while held");
+
+        let plain = SignalConfig { clearance_extension_s: 0, ..timing };
+        let mut s = Signal::new(table(), plain, Phase::North);
+        s.advance();
+        s.decide(Phase::NorthSouthStraightRight);
+        for _ in 0..3 {
+            s.advance_clearing(|_| true);
+        }
+        assert!(!s.in_clearance(), "with no extension a full junction changes nothing");
     }
 }

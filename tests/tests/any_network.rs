@@ -495,3 +495,50 @@ fn derived_demand_groups_are_written_reproducibly_and_run_under_sumo() {
     assert!(!bad.status.success() && stderr.contains("groups.toml: group e0: step"), "{stderr}");
     assert!(!dir.path().join("c").exists());
 }
+
+/// cologne1 under its departures compressed ×0.5 (the benchmark's evaluation group
+/// `e2-peak-0.5`), max-pressure, SUMO seed 7: with RESCO's fixed 3 s clearance a left turner
+/// waiting inside the junction for a gap is still there when the crossing stream gets green, the
+/// two block each other on the junction's internal lanes and, with no teleports, the net stops
+/// for good (over a thousand vehicles never get in). Holding the red on the links losing their
+/// green until their vehicles are out (`--clearance-extension`) keeps it moving.
+#[test]
+fn holding_the_clearance_while_the_junction_is_occupied_prevents_cologne1s_junction_deadlock() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("groups.toml");
+    std::fs::write(
+        &spec,
+        "[[group]]\nname = \"g0\"\nset = \"training\"\n\
+         [[group]]\nname = \"e2-peak-0.5\"\nset = \"evaluation\"\nseed = 102\nsteps = [{ compress = { factor = 0.5 } }]\n",
+    )
+    .unwrap();
+    let out = dir.path().join("groups");
+    let derive = std::process::Command::new(integration_tests::binary("actor"))
+        .current_dir(integration_tests::root())
+        .args(["network", "derive", "--resco", "cologne1", "--spec"])
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("actor network derive starts");
+    assert!(derive.status.success(), "{}", String::from_utf8_lossy(&derive.stderr));
+    let evaluate = |extension: u32| -> plumbing::events::NetRolloutRecord {
+        let run = std::process::Command::new(integration_tests::binary("actor"))
+            .current_dir(integration_tests::root())
+            .args(["network", "evaluate", "--resco", "cologne1", "--controller", "max-pressure", "--seeds", "7"])
+            .arg("--routes")
+            .arg(out.join("e2-peak-0.5.rou.xml"))
+            .args(["--clearance-extension", &extension.to_string()])
+            .output()
+            .expect("actor network evaluate starts");
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        serde_json::from_str(String::from_utf8_lossy(&run.stdout).lines().next().unwrap()).unwrap()
+    };
+    let fixed = evaluate(0);
+    assert!(fixed.never_inserted > 1000 && fixed.delay_s > 1000.0, "the fixed clearance deadlocks: {fixed:?}");
+    let held = evaluate(10);
+    assert_eq!(held.never_inserted, 0, "{held:?}");
+    assert_eq!(held.teleports, 0, "{held:?}");
+    assert!(held.delay_s < fixed.delay_s / 2.0, "{held:?}");
+    assert_eq!(held.vehicles, fixed.vehicles);
+}

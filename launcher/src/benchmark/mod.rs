@@ -22,6 +22,7 @@ pub mod train;
 
 use crate::evaluation::mean_ci;
 use plumbing::events::NetRolloutRecord;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -75,6 +76,13 @@ pub struct BenchmarkArgs {
     /// evaluation's delay counts them whatever it is.
     #[arg(long, default_value_t = 0.0)]
     pub kappa_backlog: f64,
+    /// Every controlled light but fixed-time's (the net's programs) holds the red on the links
+    /// losing their green, after RESCO's 3 s yellow, while a vehicle of theirs is still inside
+    /// the junction: at most this many seconds more (`actor network … --clearance-extension`),
+    /// in training and in evaluation alike. 0 is RESCO's fixed clearance. The folder keeps it in
+    /// `timing.json`; resuming it with another is refused.
+    #[arg(long, default_value_t = 0)]
+    pub clearance_extension: u32,
     /// dr-marl: the demand groups' spec (`actor network derive --spec`).
     #[arg(long, default_value = "configs/network/groups.toml")]
     pub groups_spec: PathBuf,
@@ -193,7 +201,9 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
             .unwrap_or_else(|| PathBuf::from(".")),
     };
     let runs = args.out.join("runs");
+    check_timing(&args.out, args.clearance_extension)?;
     std::fs::create_dir_all(&runs).map_err(io(&runs))?;
+    write_timing(&args.out, args.clearance_extension)?;
     let training = train::Training {
         bin_dir: bin_dir.clone(),
         out: args.out.clone(),
@@ -211,6 +221,7 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
         select_blend: args.select_blend,
         actors: args.actors,
         kappa_backlog: args.kappa_backlog,
+        clearance_extension: args.clearance_extension,
         seed: args.train_seed,
         transfer_to: args.transfer_to.clone(),
     };
@@ -304,6 +315,7 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
                         seeds,
                         file,
                         policy,
+                        clearance_extension: args.clearance_extension,
                     });
                 }
             }
@@ -342,6 +354,14 @@ pub fn run(args: BenchmarkArgs, stop: &AtomicBool) -> Result<PathBuf, BenchmarkE
     let report = args.out.join("report.md");
     let published = published()?;
     let mut text = report_markdown(&scenarios, &args.controllers, &own, &published);
+    if args.clearance_extension > 0 {
+        text += &format!(
+            "**Timing beyond RESCO's:** every controller but fixed-time held the red on the links losing \
+             their green, after the yellow, while a vehicle of theirs was inside the junction, at most {} s \
+             more (`--clearance-extension`), in training and evaluation.\n\n",
+            args.clearance_extension
+        );
+    }
     text += &train::training_markdown(&training, &scenarios, &args.controllers, &own, &published)?;
     text += &robust::estimator_markdown(&training, &scenarios)?;
     text += &select::markdown(&training, &scenarios)?;
@@ -400,6 +420,62 @@ struct Job {
     file: PathBuf,
     /// A learned controller's checkpoints (`None`: a classical controller by its name).
     policy: Option<PathBuf>,
+    /// `--clearance-extension` (0: RESCO's fixed clearance).
+    clearance_extension: u32,
+}
+
+/// The file of a benchmark folder that names the timing its rollouts and training ran under.
+const TIMING_FILE: &str = "timing.json";
+
+/// `timing.json`: the signal timing's option beyond RESCO's protocol.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct BenchmarkTiming {
+    clearance_extension_s: u32,
+}
+
+/// Refuses a folder whose rollouts or training ran under another clearance than
+/// `--clearance-extension` asks for. A folder without `timing.json` (written before the option
+/// existed) ran RESCO's fixed clearance; an empty or new one takes any.
+fn check_timing(out: &Path, clearance_extension: u32) -> Result<(), BenchmarkError> {
+    let path = out.join(TIMING_FILE);
+    let recorded = match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let timing: BenchmarkTiming = serde_json::from_str(&text).map_err(|e| BenchmarkError::Record {
+                path: path.clone(),
+                line: e.line(),
+                message: e.to_string(),
+            })?;
+            timing.clearance_extension_s
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let used = ["runs", "train"]
+                .iter()
+                .any(|d| std::fs::read_dir(out.join(d)).is_ok_and(|mut entries| entries.any(|e| e.is_ok())));
+            if !used {
+                return Ok(());
+            }
+            0
+        }
+        Err(e) => return Err(BenchmarkError::Io { path, source: e }),
+    };
+    if recorded != clearance_extension {
+        return Err(BenchmarkError::Record {
+            path,
+            line: 1,
+            message: format!(
+                "this folder ran with clearance_extension_s {recorded} and the command asks for {clearance_extension}: \
+                 give the same --clearance-extension, or another --out"
+            ),
+        });
+    }
+    Ok(())
+}
+
+fn write_timing(out: &Path, clearance_extension: u32) -> Result<(), BenchmarkError> {
+    let path = out.join(TIMING_FILE);
+    let text = serde_json::to_string(&BenchmarkTiming { clearance_extension_s: clearance_extension })
+        .map_err(|e| BenchmarkError::Published(e.to_string()))?;
+    std::fs::write(&path, text + "\n").map_err(io(&path))
 }
 
 /// Runs `todo`, `jobs` at a time, each record appended to its job's runs file as it arrives and
@@ -484,6 +560,9 @@ fn rollouts(
         Some(dir) => command.arg("--policy").arg(dir),
         None => command.args(["--controller", &job.controller]),
     };
+    if job.clearance_extension > 0 {
+        command.args(["--clearance-extension", &job.clearance_extension.to_string()]);
+    }
     let stderr = std::fs::File::create(log).map_err(io(log))?;
     command.stdin(std::process::Stdio::null()).stdout(std::process::Stdio::piped()).stderr(stderr);
     plumbing::process::die_with_parent(&mut command);
@@ -774,5 +853,28 @@ mod tests {
         assert!(e.contains("x.jsonl, line 2"), "{e}");
         std::fs::write(&path, format!("{line}\n")).unwrap();
         assert_eq!(read_records(&path).unwrap()[0].seed, 3);
+    }
+
+    #[test]
+    fn a_folder_resumes_only_under_the_clearance_it_ran_with() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        check_timing(out, 10).expect("a new folder takes any");
+        std::fs::create_dir_all(out.join("runs")).unwrap();
+        check_timing(out, 10).expect("an empty one too");
+        std::fs::write(out.join("runs").join("cologne1.max-pressure.jsonl"), "{}\n").unwrap();
+        let old = check_timing(out, 10).unwrap_err().to_string();
+        assert!(
+            old.contains("timing.json") && old.contains("clearance_extension_s 0 and the command asks for 10"),
+            "{old}"
+        );
+        check_timing(out, 0).expect("a folder from before the option ran the fixed clearance");
+        write_timing(out, 10).unwrap();
+        check_timing(out, 10).expect("the same");
+        let other = check_timing(out, 0).unwrap_err().to_string();
+        assert!(other.contains("clearance_extension_s 10 and the command asks for 0"), "{other}");
+        std::fs::write(out.join(TIMING_FILE), "{\"clearance_extension_s\": -1}\n").unwrap();
+        let broken = check_timing(out, 10).unwrap_err().to_string();
+        assert!(broken.contains("timing.json, line 1"), "{broken}");
     }
 }

@@ -203,6 +203,7 @@ impl Training {
             actor.args(["network", "train-worker", "--resco", scenario, "--actor-id", &name]);
             actor.args(["--seed", &(self.seed + 500 + i as u64).to_string(), "--scheduler", &url, "--groups"]);
             actor.arg(groups).arg("--frozen-policy").arg(&marl);
+            self.timing_args(&mut actor);
             cluster.spawn(&name, actor).map_err(pipeline)?;
         }
         let target = self.estimator_iterations;

@@ -154,6 +154,7 @@ impl Training {
                         seeds: missing,
                         file,
                         policy: Some(policy.clone()),
+                        clearance_extension: self.clearance_extension,
                     });
                 }
             }

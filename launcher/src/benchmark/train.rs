@@ -99,6 +99,9 @@ pub struct Training {
     /// κ_b of the training reward (`--kappa-backlog`; 0: the paper's). A run's folder keeps it
     /// in `reward.json`; resuming or reusing the run with another is refused.
     pub kappa_backlog: f64,
+    /// `--clearance-extension` of every actor (0: RESCO's fixed clearance); the benchmark's
+    /// folder keeps it (`timing.json`).
+    pub clearance_extension: u32,
     /// The learner's seed and the first actor's.
     pub seed: u64,
     /// Where `marl-transfer` is evaluated (trained on the suite's others).
@@ -194,6 +197,13 @@ impl Training {
         let dir = self.dir(scenario, controller);
         self.check_reward(&dir)?;
         read_done(&dir.join("done.json"))
+    }
+
+    /// The actors' timing options beyond RESCO's protocol.
+    pub fn timing_args(&self, actor: &mut Command) {
+        if self.clearance_extension > 0 {
+            actor.args(["--clearance-extension", &self.clearance_extension.to_string()]);
+        }
     }
 
     /// Refuses a run's folder that trained on another reward than `--kappa-backlog` asks for.
@@ -385,6 +395,7 @@ impl Training {
             actor.args(["network", "train-worker", "--resco", on, "--actor-id", &name]);
             actor.args(["--seed", &seed.to_string(), "--learner", &url]);
             actor.args(["--kappa-backlog", &self.kappa_backlog.to_string()]);
+            self.timing_args(&mut actor);
             if scenarios.len() > 1 {
                 actor.args(["--lockstep", "1"]);
             }
@@ -783,6 +794,7 @@ mod tests {
             select_blend: None,
             actors: 2,
             kappa_backlog,
+            clearance_extension: 0,
             seed: 1,
             transfer_to: "cologne8".into(),
         }

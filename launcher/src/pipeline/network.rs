@@ -80,6 +80,15 @@ pub struct Run {
     /// that a folder's `pipeline.toml` from before the option still matches its configuration.
     #[serde(default, skip_serializing_if = "is_paper_reward")]
     pub kappa_backlog: f64,
+    /// Seconds the red may be held past the yellow while the junction still holds a vehicle of
+    /// a link losing its green (`launcher benchmark --clearance-extension`); 0, RESCO's fixed
+    /// clearance, by default and then not written.
+    #[serde(default, skip_serializing_if = "is_fixed_clearance")]
+    pub clearance_extension_s: u32,
+}
+
+fn is_fixed_clearance(seconds: &u32) -> bool {
+    *seconds == 0
 }
 
 fn is_paper_reward(kappa_backlog: &f64) -> bool {
@@ -101,6 +110,7 @@ impl Default for Run {
             seed: default_seed(),
             learner_config: default_learner_config(),
             kappa_backlog: 0.0,
+            clearance_extension_s: 0,
         }
     }
 }
@@ -276,6 +286,7 @@ impl NetworkPipeline {
             episodes: Some(self.baseline.episodes),
             actors: self.run.actors,
             kappa_backlog: self.run.kappa_backlog,
+            clearance_extension: self.run.clearance_extension_s,
             groups_spec: self.network.groups_spec.clone(),
             estimator_iterations: Some(self.estimator.iterations),
             fine_tune_episodes: Some(self.dr_marl.episodes),
@@ -372,6 +383,13 @@ mod tests {
         let backlog = MINIMAL.replace("[baseline]", "[run]\nkappa_backlog = 1.5\n[baseline]");
         let args = NetworkPipeline::parse(&backlog).expect("valid").benchmark_args(Path::new("o"), None);
         assert_eq!((args.kappa_backlog, args.actors), (1.5, 2), "the reward option reaches the benchmark");
+        let held = MINIMAL.replace("[baseline]", "[run]\nclearance_extension_s = 10\n[baseline]");
+        let held_args = NetworkPipeline::parse(&held).unwrap().benchmark_args(Path::new("out"), None);
+        assert_eq!(held_args.clearance_extension, 10, "the clearance option reaches the benchmark");
+        assert!(
+            !toml::to_string_pretty(&NetworkPipeline::parse(MINIMAL).unwrap()).unwrap().contains("clearance_extension"),
+            "0 is not written"
+        );
         // The paper's reward leaves the resolved file as it was before the option existed.
         let resolved = toml::to_string_pretty(&NetworkPipeline::parse(MINIMAL).expect("valid")).unwrap();
         assert!(!resolved.contains("kappa_backlog"), "{resolved}");
