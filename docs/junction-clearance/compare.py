@@ -8,8 +8,9 @@ controllers (the learned ones are the same weights), groups and SUMO seeds, with
 
 Per scenario and controller, over the evaluation groups: J_worst of RESCO's delay in each arm
 and held − fixed with a paired, stratified bootstrap (seeds resampled within each group, one
-draw for both arms; 2000 draws, 2.5–97.5 %); the gridlocked rollouts (more than 100 vehicles
-never inserted) out of 40; group 0's mean delay in each arm and the paired difference
+draw for both arms; 2000 draws, 2.5–97.5 %); the gridlocked rollouts out of 40 (more than a
+quarter of the rollout's vehicles never inserted: the net has stopped; an oversaturated entry
+leaves 100–250 of cologne3's 2000–2800 outside and keeps moving); group 0's mean delay in each arm and the paired difference
 (mean ± 95 % t). Then, in the held arm: DR-MARL − MARL and DR-MARL − the best classical
 controller (fixed-time's records from docs/resco-backlog), with the same bootstrap.
 
@@ -30,7 +31,7 @@ FIXED = HERE.parent / "resco-backlog" / "results.csv"
 CONTROLLERS = ("max-pressure", "greedy", "marl", "dr-marl")
 CLASSICAL = ("fixed-time", "max-pressure", "greedy")
 DRAWS = 2000
-GRIDLOCK = 100
+GRIDLOCK = 0.25
 T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
         2.060, 2.056, 2.052, 2.048, 2.045]
@@ -90,7 +91,8 @@ def paired_worst(a_rows, b_rows, groups):
 
 
 def gridlocked(rows):
-    return sum(1 for g in rows for r in g.values() if float(r["never_inserted"]) > GRIDLOCK)
+    return sum(1 for g in rows for r in g.values()
+               if float(r["never_inserted"]) > GRIDLOCK * float(r["vehicles"]))
 
 
 def main():
