@@ -301,11 +301,14 @@ pub fn smallest_layout(world: &NetWorld) -> Layout {
     }
 }
 
+/// An internal lane's id → the (light, link) pairs that cross the junction on it.
+type InternalLanes = FxHashMap<String, Vec<(usize, usize)>>;
+
 /// Each internal lane of the controlled lights' links → the (light, link) pairs that cross on
 /// it, and a cleared per-light, per-link flag table for [`Collector`] to fill.
-fn internal_lanes(world: &NetWorld) -> (FxHashMap<String, Vec<(usize, usize)>>, Vec<Vec<bool>>) {
+fn internal_lanes(world: &NetWorld) -> (InternalLanes, Vec<Vec<bool>>) {
     let net = &world.scenario.net;
-    let mut internal: FxHashMap<String, Vec<(usize, usize)>> = FxHashMap::default();
+    let mut internal = InternalLanes::default();
     let mut inside = Vec::with_capacity(world.lights.len());
     for (j, &l) in world.scenario.controlled.iter().enumerate() {
         let light = &net.lights[l];
@@ -342,7 +345,7 @@ struct Collector<'a> {
     scenario: &'a NetworkScenario,
     lanes: &'a mut Lanes,
     /// [`NetEnv`]'s `internal` and `inside` (empty without a clearance extension).
-    internal: &'a FxHashMap<String, Vec<(usize, usize)>>,
+    internal: &'a InternalLanes,
     inside: &'a mut [Vec<bool>],
 }
 
@@ -423,7 +426,7 @@ pub struct NetEnv {
     /// With a clearance extension: each internal lane → the (light, link) pairs crossing on it,
     /// and per light, per link, whether a vehicle was on one of its internal lanes after the
     /// last step. Empty without.
-    internal: FxHashMap<String, Vec<(usize, usize)>>,
+    internal: InternalLanes,
     inside: Vec<Vec<bool>>,
 }
 

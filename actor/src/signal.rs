@@ -263,7 +263,7 @@ impl<P: PhaseKey> Signal<P> {
             Interval::Green { phase, elapsed } => Interval::Green { phase, elapsed: elapsed.saturating_add(1) },
             Interval::Clearance { from, to, elapsed } if elapsed + 1 >= fixed => {
                 let held =
-                    elapsed + 1 < fixed + self.timing.clearance_extension_s && self.losing(from, to).any(|k| inside(k));
+                    elapsed + 1 < fixed + self.timing.clearance_extension_s && self.losing(from, to).any(&inside);
                 if held {
                     Interval::Clearance { from, to, elapsed: elapsed + 1 }
                 } else {
