@@ -15,6 +15,9 @@ leaves 100–250 of cologne3's 2000–2800 outside and keeps moving); group 0's 
 controller (fixed-time's records from docs/resco-backlog), with the same bootstrap.
 
 Usage: python3 docs/junction-clearance/compare.py EXT [SCENARIO,...]
+       python3 docs/junction-clearance/compare.py RESULTS.csv [SCENARIO,...]
+The second form takes the held arm from a benchmark run under `--clearance-extension`
+(docs/resco-clearance/results.csv: its policies trained under the held clearance too).
 """
 
 import csv
@@ -38,14 +41,18 @@ T975 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
 
 
 def load_fixed():
+    return load_fixed_from(FIXED)
+
+
+def load_fixed_from(path):
     rows, sets = defaultdict(dict), {}
-    with open(FIXED, newline="") as f:
+    with open(path, newline="") as f:
         for line, r in enumerate(csv.DictReader(f), start=2):
             try:
                 rows[(r["scenario"], r["controller"], r["group"])][int(r["seed"])] = r
                 sets[(r["scenario"], r["group"])] = r["set"]
             except (KeyError, ValueError) as e:
-                sys.exit(f"{FIXED}:{line}: {e}")
+                sys.exit(f"{path}:{line}: {e}")
     return rows, sets
 
 
@@ -100,7 +107,12 @@ def main():
         sys.exit(__doc__)
     ext = sys.argv[1]
     fixed, sets = load_fixed()
-    held = load_held(ext)
+    if ext.endswith(".csv"):
+        path = Path(ext)
+        ext = json.loads((path.parent / "timing.json").read_text())["clearance_extension_s"]
+        held, _ = load_fixed_from(path)
+    else:
+        held = load_held(ext)
     scenarios = sys.argv[2].split(",") if len(sys.argv) > 2 else sorted({k[0] for k in held})
     print(f"Held clearance (at most {ext} s more) against the fixed one, J_worst of delay (s) over "
           "the evaluation groups:\n")
