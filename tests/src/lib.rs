@@ -5,7 +5,7 @@ pub mod docker;
 
 use actor::config::ActorConfig;
 use actor::env::World;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// The repository root.
@@ -250,4 +250,16 @@ pub fn hand_built(
         lights: Vec::new(),
     })
     .unwrap()
+}
+
+/// `actor network derive --resco SCENARIO --spec SPEC --out OUT`, run from the repository root.
+pub fn derive_groups(scenario: &str, spec: &Path, out: &Path) -> std::process::Output {
+    std::process::Command::new(binary("actor"))
+        .current_dir(root())
+        .args(["network", "derive", "--resco", scenario, "--spec"])
+        .arg(spec)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("actor network derive starts")
 }

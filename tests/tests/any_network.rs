@@ -415,16 +415,8 @@ fn derived_demand_groups_are_written_reproducibly_and_run_under_sumo() {
          steps = [{ compress = { factor = 0.6 } }, { reroute = { seed = 5, random_factor = 2.0 } }]\n",
     )
     .unwrap();
-    let derive = |out: &std::path::Path, spec: &std::path::Path| {
-        std::process::Command::new(integration_tests::binary("actor"))
-            .current_dir(integration_tests::root())
-            .args(["network", "derive", "--resco", "cologne1", "--spec"])
-            .arg(spec)
-            .arg("--out")
-            .arg(out)
-            .output()
-            .expect("actor network derive starts")
-    };
+    let derive =
+        |out: &std::path::Path, spec: &std::path::Path| integration_tests::derive_groups("cologne1", spec, out);
     let out = dir.path().join("a");
     let run = derive(&out, &spec);
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
@@ -513,14 +505,7 @@ fn holding_the_clearance_while_the_junction_is_occupied_prevents_cologne1s_junct
     )
     .unwrap();
     let out = dir.path().join("groups");
-    let derive = std::process::Command::new(integration_tests::binary("actor"))
-        .current_dir(integration_tests::root())
-        .args(["network", "derive", "--resco", "cologne1", "--spec"])
-        .arg(&spec)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("actor network derive starts");
+    let derive = integration_tests::derive_groups("cologne1", &spec, &out);
     assert!(derive.status.success(), "{}", String::from_utf8_lossy(&derive.stderr));
     let evaluate = |extension: u32| -> plumbing::events::NetRolloutRecord {
         let run = std::process::Command::new(integration_tests::binary("actor"))

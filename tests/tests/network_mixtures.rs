@@ -29,14 +29,7 @@ fn derive(dir: &Path) -> PathBuf {
     )
     .unwrap();
     let out = dir.join("groups");
-    let run = Command::new(binary("actor"))
-        .current_dir(root())
-        .args(["network", "derive", "--resco", "cologne1", "--spec"])
-        .arg(&spec)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("actor network derive starts");
+    let run = integration_tests::derive_groups("cologne1", &spec, &out);
     assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
     out
 }

@@ -438,16 +438,9 @@ struct BenchmarkTiming {
 /// existed) ran RESCO's fixed clearance; an empty or new one takes any.
 fn check_timing(out: &Path, clearance_extension: u32) -> Result<(), BenchmarkError> {
     let path = out.join(TIMING_FILE);
-    let recorded = match std::fs::read_to_string(&path) {
-        Ok(text) => {
-            let timing: BenchmarkTiming = serde_json::from_str(&text).map_err(|e| BenchmarkError::Record {
-                path: path.clone(),
-                line: e.line(),
-                message: e.to_string(),
-            })?;
-            timing.clearance_extension_s
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+    let recorded = match train::read_done::<BenchmarkTiming>(&path)? {
+        Some(timing) => timing.clearance_extension_s,
+        None => {
             let used = ["runs", "train"]
                 .iter()
                 .any(|d| std::fs::read_dir(out.join(d)).is_ok_and(|mut entries| entries.any(|e| e.is_ok())));
@@ -456,7 +449,6 @@ fn check_timing(out: &Path, clearance_extension: u32) -> Result<(), BenchmarkErr
             }
             0
         }
-        Err(e) => return Err(BenchmarkError::Io { path, source: e }),
     };
     if recorded != clearance_extension {
         return Err(BenchmarkError::Record {
