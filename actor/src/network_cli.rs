@@ -65,6 +65,8 @@ pub enum NetworkCliError {
     Args(String),
     #[error(transparent)]
     Watch(Box<crate::watch::WatchError>),
+    #[error("the rollout of seed {seed} in its own process: {message}")]
+    Rollout { seed: u64, message: String },
     #[error("--policy {path}: {source}")]
     Policy {
         path: PathBuf,
@@ -447,7 +449,19 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
                 extra_args: sumo_args.iter().flat_map(|a| a.split_whitespace().map(str::to_owned)).collect(),
                 ..sumo
             };
+            let libsumo =
+                sumo.backend == Backend::Libsumo || (sumo.backend == Backend::Auto && crate::libsumo::available());
             let world = world(&scenario, &timing, sumo)?;
+            if libsumo && seeds.len() > 1 {
+                // libsumo carries some of SUMO's state from one simulation to the next in a
+                // process, so a rollout's record would depend on the rollouts before it (cologne1,
+                // max-pressure, seed 3: 25.186 s alone, 26.676 s after seeds 1 and 2). Each rollout
+                // runs in a process of its own: the record the seed gives alone, and over TraCI.
+                for seed in seeds {
+                    emit(rollout_in_own_process(seed)?);
+                }
+                return Ok(());
+            }
             for seed in seeds {
                 let keep = match &trips_dir {
                     Some(dir) => {
@@ -464,6 +478,58 @@ pub fn run(command: NetworkCommand, backend: Backend, emit: &mut dyn FnMut(Strin
         }
     }
     Ok(())
+}
+
+/// One rollout of this process's own command (`actor … network evaluate …`) in a new process of
+/// the same binary, with `--seeds` replaced by `seed`: its JSON line. Its stderr is this one's;
+/// it dies with this process.
+fn rollout_in_own_process(seed: u64) -> Result<String, NetworkCliError> {
+    use std::process::Stdio;
+    let fail = |message: String| NetworkCliError::Rollout { seed, message };
+    let exe = std::env::current_exe().map_err(|e| fail(format!("this binary's path: {e}")))?;
+    let mut command = std::process::Command::new(&exe);
+    command.args(with_seed(std::env::args_os().skip(1), seed));
+    command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit());
+    plumbing::process::die_with_parent(&mut command);
+    let child = command.spawn().map_err(|e| fail(format!("cannot start {}: {e}", exe.display())))?;
+    let out = child.wait_with_output().map_err(|e| fail(format!("waiting for it: {e}")))?;
+    if !out.status.success() {
+        return Err(fail(format!("it ended with {} (its error is above)", out.status)));
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let mut records = stdout.lines().filter(|l| l.starts_with('{'));
+    match (records.next(), records.next()) {
+        (Some(line), None) => Ok(line.to_owned()),
+        _ => Err(fail(format!("it printed no single record: {stdout:?}"))),
+    }
+}
+
+/// `args` with their `--seeds` value (`--seeds V` or `--seeds=V`; appended when absent) replaced
+/// by `seed`. The value of `--sumo-args` is passed on as it is, whatever it reads.
+fn with_seed(args: impl IntoIterator<Item = std::ffi::OsString>, seed: u64) -> Vec<std::ffi::OsString> {
+    let mut args = args.into_iter();
+    let mut out = Vec::new();
+    let mut replaced = false;
+    while let Some(arg) = args.next() {
+        let is_seeds = arg == "--seeds";
+        if is_seeds || arg.to_str().is_some_and(|a| a.starts_with("--seeds=")) {
+            if is_seeds {
+                args.next();
+            }
+            out.extend(["--seeds".into(), seed.to_string().into()]);
+            replaced = true;
+            continue;
+        }
+        let verbatim = arg == "--sumo-args";
+        out.push(arg);
+        if verbatim {
+            out.extend(args.next());
+        }
+    }
+    if !replaced {
+        out.extend(["--seeds".into(), seed.to_string().into()]);
+    }
+    out
 }
 
 /// The checkpoint at `path`, if given.
@@ -540,5 +606,34 @@ pub fn check_report(name: &str, s: &NetworkScenario) -> CheckReport {
         vehicles: s.routes.vehicles,
         flows: s.routes.flows,
         vehicles_in_window: s.routes.scheduled.len(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::with_seed;
+    use std::ffi::OsString;
+
+    fn args(a: &[&str]) -> Vec<OsString> {
+        a.iter().map(OsString::from).collect()
+    }
+
+    #[test]
+    fn a_rollouts_own_process_gets_its_seed_alone() {
+        let evaluate = ["network", "evaluate", "--resco", "cologne1"];
+        let with = |rest: &[&str]| with_seed(args(&[&evaluate[..], rest].concat()), 3);
+        let expected = |rest: &[&str]| args(&[&evaluate[..], rest].concat());
+        assert_eq!(
+            with(&["--seeds", "1,2,3", "--controller", "greedy"]),
+            expected(&["--seeds", "3", "--controller", "greedy"])
+        );
+        assert_eq!(with(&["--seeds=1,2,3"]), expected(&["--seeds", "3"]));
+        // The default seeds: the one seed is appended.
+        assert_eq!(with(&["--controller", "greedy"]), expected(&["--controller", "greedy", "--seeds", "3"]));
+        // SUMO's options pass as they are, even one that reads like ours.
+        assert_eq!(
+            with(&["--sumo-args", "--seeds 9", "--seeds", "2,3"]),
+            expected(&["--sumo-args", "--seeds 9", "--seeds", "3"])
+        );
     }
 }

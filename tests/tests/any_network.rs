@@ -400,6 +400,30 @@ fn libsumo_in_the_actors_process_gives_the_records_traci_gives() {
     }
 }
 
+/// libsumo carries some of SUMO's state from one simulation to the next in a process: on
+/// cologne1, max-pressure's seed 3 gave 26.676 s after seeds 1 and 2 in one process, 25.186 s
+/// alone. `actor network evaluate` runs each rollout in a process of its own, so the last record
+/// of `--seeds 1,2,3` is seed 3's alone, which TraCI (a new SUMO per rollout) gives too.
+#[test]
+fn a_libsumo_record_does_not_depend_on_the_rollouts_before_it() {
+    use actor::netenv::{Controller, rollout};
+    let world = resco_world("cologne1");
+    let over_traci = rollout(&world, Controller::MaxPressure, 3, None).unwrap();
+    let out = std::process::Command::new(integration_tests::binary("actor"))
+        .current_dir(integration_tests::root())
+        .args(["--backend", "libsumo", "network", "evaluate", "--resco", "cologne1"])
+        .args(["--controller", "max-pressure", "--seeds", "1,2,3"])
+        .output()
+        .expect("actor network evaluate starts");
+    assert!(out.status.success(), "actor network evaluate failed: {}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let records: Vec<plumbing::events::NetRolloutRecord> =
+        stdout.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.iter().map(|r| r.seed).collect::<Vec<_>>(), [1, 2, 3], "{stdout}");
+    assert!(over_traci.trips > 1000, "{over_traci:?}");
+    assert_eq!(comparable(&records[2]), comparable(&over_traci), "seed 3 after seeds 1 and 2");
+}
+
 /// `actor network derive` on cologne1 with real duarouter: the groups' files carry their headers
 /// and vehicle counts, load as scenarios of the same net, and run under SUMO; the same spec
 /// writes the same files again; a spec with a bad step is refused naming the file and group.
