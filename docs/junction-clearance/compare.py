@@ -17,7 +17,9 @@ controller (fixed-time's records from docs/resco-backlog), with the same bootstr
 Usage: python3 docs/junction-clearance/compare.py EXT [SCENARIO,...]
        python3 docs/junction-clearance/compare.py RESULTS.csv [SCENARIO,...]
 The second form takes the held arm from a benchmark run under `--clearance-extension`
-(docs/resco-clearance/results.csv: its policies trained under the held clearance too).
+(docs/resco-clearance/results.csv: its policies trained under the held clearance too). A
+scenario the fixed arm has no rollouts of (grid4x4, arterial4x4, ingolstadt21 in
+docs/resco-backlog) reads "not run" in the first table.
 """
 
 import csv
@@ -110,7 +112,9 @@ def main():
     if ext.endswith(".csv"):
         path = Path(ext)
         ext = json.loads((path.parent / "timing.json").read_text())["clearance_extension_s"]
-        held, _ = load_fixed_from(path)
+        held, held_sets = load_fixed_from(path)
+        # A scenario the fixed arm never evaluated still has its groups in the held one.
+        sets = {**held_sets, **sets}
     else:
         held = load_held(ext)
     scenarios = sys.argv[2].split(",") if len(sys.argv) > 2 else sorted({k[0] for k in held})
@@ -124,6 +128,9 @@ def main():
         evaluation = sorted(g for (sc, g), st in sets.items() if sc == s and st == "evaluation")
         for c in CONTROLLERS:
             if not all((s, c, g) in held for g in evaluation + ["g0-original"]):
+                continue
+            if not all((s, c, g) in fixed for g in evaluation + ["g0-original"]):
+                print(f"| {s} | {c} | not run | | | | | | | |")
                 continue
             a = [fixed[(s, c, g)] for g in evaluation]
             b = [held[(s, c, g)] for g in evaluation]
@@ -145,7 +152,9 @@ def main():
           "| DR-MARL − best classical [95 %] | group 0: DR-MARL − MARL |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s, evaluation in summary:
-        arm = lambda c: [(fixed if c == "fixed-time" else held)[(s, c, g)] for g in evaluation]
+        # fixed-time runs the net's programs in both arms: the held folder's copy, else the fixed one's.
+        arm = lambda c: [(held if c != "fixed-time" or (s, c, g) in held else fixed)[(s, c, g)]
+                         for g in evaluation]
         if not all((s, c, g) in held for c in ("max-pressure", "greedy") for g in evaluation):
             continue
         js = {c: worst([[(0.0, float(r["delay_s"])) for r in g.values()] for g in arm(c)], 1)
