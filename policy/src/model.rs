@@ -341,6 +341,31 @@ pub fn blend(base: &ActorCritic, tuned: &ActorCritic, weight: f32) -> Result<Act
     with_parameter_values(tuned.clone(), blended)
 }
 
+/// The parameter-by-parameter mean of networks of the same shape (tail averaging: the mean of
+/// the last checkpoints of one training run, which started from the same weights, sits where
+/// the run's last updates wandered around rather than where the last one happened to stop; the
+/// stochastic weight averaging of Izmailov et al., "Averaging weights leads to wider optima and
+/// better generalization", UAI 2018). `launcher pipeline` uses it as `dr_marl.average_last`.
+pub fn average(networks: &[ActorCritic]) -> Result<ActorCritic, PolicyError> {
+    let Some((first, rest)) = networks.split_first() else {
+        return Err(PolicyError::Tensor("no network to average".into()));
+    };
+    let mut sums: Vec<Vec<f64>> =
+        parameter_values(first).into_iter().map(|p| p.into_iter().map(f64::from).collect()).collect();
+    for network in rest {
+        let values = parameter_values(network);
+        if values.len() != sums.len() || values.iter().zip(&sums).any(|(x, y)| x.len() != y.len()) {
+            return Err(PolicyError::Tensor("the networks to average do not have the same shapes".into()));
+        }
+        for (sum, value) in sums.iter_mut().zip(values) {
+            sum.iter_mut().zip(value).for_each(|(s, v)| *s += f64::from(v));
+        }
+    }
+    let n = networks.len() as f64;
+    let mean = sums.into_iter().map(|p| p.into_iter().map(|s| (s / n) as f32).collect()).collect();
+    with_parameter_values(first.clone(), mean)
+}
+
 /// FNV-1a over the bits of every parameter, to tell runs apart or prove them identical.
 pub fn parameter_fingerprint<M: Module>(module: &M) -> u64 {
     let mut hash = 0xcbf2_9ce4_8422_2325u64;
@@ -430,6 +455,26 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn an_average_is_the_mean_of_its_networks_parameter_by_parameter() {
+        let config = ModelConfig::default();
+        let device = Device::flex();
+        let nets: Vec<ActorCritic> = (1..=3).map(|s| config.init(&device, &mut Rng::seed_from_u64(s))).collect();
+        let values: Vec<Vec<f32>> = nets.iter().map(|n| parameter_values(n).concat()).collect();
+        let mean = parameter_values(&average(&nets).expect("same shapes")).concat();
+        assert_eq!(mean.len(), values[0].len());
+        for (i, m) in mean.iter().enumerate() {
+            let expected = (values[0][i] as f64 + values[1][i] as f64 + values[2][i] as f64) / 3.0;
+            assert!((*m as f64 - expected).abs() <= 1e-7, "parameter value {i}: {m} against {expected}");
+        }
+        // One network averages to itself; none, or another shape, is refused.
+        assert!(parameter_values(&average(&nets[..1]).expect("one")) == parameter_values(&nets[0]));
+        assert!(average(&[]).is_err());
+        let wide =
+            ModelConfig { actor_hidden: vec![32], ..ModelConfig::default() }.init(&device, &mut Rng::seed_from_u64(4));
+        assert!(average(&[nets[0].clone(), wide]).is_err());
     }
 
     #[test]

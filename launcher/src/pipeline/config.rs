@@ -265,6 +265,14 @@ pub struct DrMarlStage {
     /// `dr-marl-tuned`. Chosen before the evaluation and never from group 8.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub blend: f64,
+    /// The fine-tuned weights `dr-marl` blends (and `dr-marl-tuned` runs): the parameter mean
+    /// of the stage's last `average_last` checkpoints, one every `learner.service.checkpoint_every`
+    /// updates (`policy::model::average`, tail averaging) instead of the last checkpoint alone
+    /// (issue 32: which update ends the stage decided the worst group). Above 1 the blend of
+    /// the last checkpoint alone, the rule before, is evaluated too, as `dr-marl-last`. 1: the
+    /// last checkpoint (the paper).
+    #[serde(default = "one_checkpoint", skip_serializing_if = "is_one_checkpoint")]
+    pub average_last: usize,
     /// Actors of this stage (default: `run.actors`). With R rollouts per update and A actors
     /// the learner updates about A / R times while one actor runs an episode, so the paper's 2
     /// rollouts of 9600 s stay within `learner.ppo.max_policy_lag` only with few actors (see
@@ -337,6 +345,14 @@ fn one() -> f64 {
 
 fn is_one(x: &f64) -> bool {
     *x == 1.0
+}
+
+fn one_checkpoint() -> usize {
+    1
+}
+
+fn is_one_checkpoint(n: &usize) -> bool {
+    *n == 1
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -511,6 +527,26 @@ impl PipelineConfig {
         }
         if !(self.dr_marl.blend > 0.0 && self.dr_marl.blend <= 1.0) {
             return Err(format!("`dr_marl.blend` is {}; it must be in (0, 1]", self.dr_marl.blend));
+        }
+        let (average, every) = (self.dr_marl.average_last, self.learner.service.checkpoint_every);
+        if average == 0 {
+            return Err("`dr_marl.average_last` is 0; it counts checkpoints, at least 1".to_owned());
+        }
+        if average > 1 {
+            if self.dr_marl.selection.is_some() {
+                return Err("`dr_marl.average_last` above 1 and `[dr_marl.selection]` both choose the \
+                            fine-tuned weights; keep one"
+                    .to_owned());
+            }
+            let span = every.saturating_mul(average as u64 - 1);
+            if every == 0 || span >= self.dr_marl.updates {
+                return Err(format!(
+                    "`dr_marl.average_last = {average}` needs {average} checkpoints of the fine-tuning: \
+                     `learner.service.checkpoint_every` ({every}) times {} must be below `dr_marl.updates` ({})",
+                    average - 1,
+                    self.dr_marl.updates
+                ));
+            }
         }
         if let Some(sel) = &self.dr_marl.selection {
             if sel.groups.is_empty() || sel.rollouts == 0 {
@@ -704,6 +740,27 @@ mod tests {
         assert!(error.contains("1030..1040 overlaps the evaluation's seeds 1000..1035"), "{error}");
         c.dr_marl.selection.as_mut().unwrap().seed = 1035;
         c.validate().unwrap();
+    }
+
+    #[test]
+    fn averaging_needs_its_checkpoints_within_the_fine_tuning() {
+        let mut c = PipelineConfig::load(&root().join("configs/quick.toml")).unwrap();
+        assert_eq!(c.dr_marl.average_last, 1, "the last checkpoint by default");
+        c.dr_marl.average_last = 4;
+        c.learner.service.checkpoint_every = 20;
+        // 60 fine-tuning updates hold the checkpoints 200 + 60, 40, 20 and 0: the baseline's.
+        let error = c.validate().unwrap_err();
+        assert!(
+            error.contains("`learner.service.checkpoint_every` (20) times 3 must be below `dr_marl.updates` (60)"),
+            "{error}"
+        );
+        c.learner.service.checkpoint_every = 10;
+        c.validate().unwrap();
+        c.dr_marl.selection = Some(toml::from_str("rollouts = 10\nseed = 5000\n").unwrap());
+        assert!(c.validate().unwrap_err().contains("keep one"));
+        c.dr_marl.selection = None;
+        c.dr_marl.average_last = 0;
+        assert!(c.validate().unwrap_err().contains("`dr_marl.average_last` is 0"));
     }
 
     #[test]

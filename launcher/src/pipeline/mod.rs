@@ -701,7 +701,7 @@ impl Pipeline {
             &["--learner".as_ref(), learner.as_ref(), "--scheduler".as_ref(), scheduler.as_ref()],
         )?;
         let trajectory = self.dir(stage).join("trajectory");
-        let archive = (d.selection.is_some() && !co_train).then_some(trajectory.as_path());
+        let archive = ((d.selection.is_some() || d.average_last > 1) && !co_train).then_some(trajectory.as_path());
         if let Some(dir) = archive {
             std::fs::create_dir_all(dir).map_err(|e| PipelineError::io(dir, e))?;
         }
@@ -843,23 +843,55 @@ impl Pipeline {
             } else if self.config.dr_marl.blend < 1.0 {
                 controllers.push((stage.into(), Some(self.blended(stage)?)));
                 if stage == "dr-marl" {
-                    controllers.push(("dr-marl-tuned".into(), Some(checkpoints)));
+                    controllers.push(("dr-marl-tuned".into(), Some(self.fine_tuned(stage)?)));
+                    if self.averaged(stage) {
+                        controllers.push(("dr-marl-last".into(), Some(self.blend_last(stage)?)));
+                    }
                 }
             } else {
-                controllers.push((stage.into(), Some(checkpoints)));
+                controllers.push((stage.into(), Some(self.fine_tuned(stage)?)));
+                if self.averaged(stage) {
+                    controllers.push(("dr-marl-last".into(), Some(checkpoints)));
+                }
             }
         }
         Ok(controllers)
     }
 
     /// The blend `θ_baseline + dr_marl.blend · (θ_stage − θ_baseline)` of the fine-tuned
-    /// `stage`'s last checkpoint and the baseline's, written once as a policy checkpoint into
-    /// `DIR/<stage>/blend/` (with a `provenance.json`); its folder.
+    /// `stage`'s weights ([`Self::fine_tuned`]) and the baseline's, written once as a policy
+    /// checkpoint into `DIR/<stage>/blend/` (with a `provenance.json`); its folder.
     fn blended(&self, stage: &str) -> Result<PathBuf, PipelineError> {
-        let tuned_root = self.dir(stage).join("checkpoints");
+        let tuned_root = self.fine_tuned(stage)?;
         let tuned_dir = policy::checkpoint::resolve(&tuned_root)
             .map_err(|e| PipelineError::Policy { path: tuned_root.clone(), message: e.to_string() })?;
         self.blend(&tuned_dir, &self.dir(stage).join("blend"))
+    }
+
+    /// With `dr_marl.average_last` above 1, the same blend of `stage`'s last checkpoint alone
+    /// (the rule before), into `DIR/<stage>/blend-last/`: evaluated as `dr-marl-last`.
+    fn blend_last(&self, stage: &str) -> Result<PathBuf, PipelineError> {
+        let tuned_root = self.dir(stage).join("checkpoints");
+        let tuned_dir = policy::checkpoint::resolve(&tuned_root)
+            .map_err(|e| PipelineError::Policy { path: tuned_root.clone(), message: e.to_string() })?;
+        self.blend(&tuned_dir, &self.dir(stage).join("blend-last"))
+    }
+
+    /// Whether `stage`'s fine-tuned weights are a tail average (`dr_marl.average_last` above 1;
+    /// the DR-MARL stage only, whose checkpoints are archived in `trajectory/`).
+    fn averaged(&self, stage: &str) -> bool {
+        stage == "dr-marl" && self.config.dr_marl.average_last > 1 && self.config.dr_marl.selection.is_none()
+    }
+
+    /// The fine-tuned weights of `stage` as a policy folder: its last checkpoint (`checkpoints/`),
+    /// or with `dr_marl.average_last = N` above 1 the parameter mean of the last N checkpoints
+    /// of `trajectory/`, written once into `DIR/<stage>/average/`.
+    fn fine_tuned(&self, stage: &str) -> Result<PathBuf, PipelineError> {
+        if !self.averaged(stage) {
+            return Ok(self.dir(stage).join("checkpoints"));
+        }
+        let n = self.config.dr_marl.average_last;
+        average_policies(&self.dir(stage).join("trajectory"), n, &self.dir(stage).join("average"))
     }
 
     /// The blend `θ_baseline + dr_marl.blend · (θ_tuned − θ_baseline)` of the checkpoint folder
@@ -1134,6 +1166,56 @@ pub fn blend_policies(base_root: &Path, tuned_dir: &Path, weight: f64, root: &Pa
     Ok(root.to_path_buf())
 }
 
+/// The parameter mean (`policy::model::average`) of the last `n` checkpoints (by version) in
+/// `trajectory`, written once as a policy checkpoint into `root` (with a `provenance.json` that
+/// names them); `root`. Fewer than `n` checkpoints there is an error that says how many.
+pub fn average_policies(trajectory: &Path, n: usize, root: &Path) -> Result<PathBuf, PipelineError> {
+    use policy::checkpoint::{CONFIG_FILE, LATEST, LEARNER_FILE, load_policy, read_string, save_policy};
+    if root.join(LATEST).is_file() {
+        return Ok(root.to_path_buf());
+    }
+    let failed = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
+    };
+    let dirs: Vec<PathBuf> = std::fs::read_dir(trajectory)
+        .map_err(|e| PipelineError::io(trajectory, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(LEARNER_FILE).is_file())
+        .collect();
+    let mut policies = Vec::with_capacity(dirs.len());
+    for dir in &dirs {
+        policies.push(load_policy(dir).map_err(failed(dir))?);
+    }
+    let mut order: Vec<usize> = (0..dirs.len()).collect();
+    order.sort_by_key(|&i| policies[i].version());
+    if order.len() < n {
+        let message =
+            format!("`dr_marl.average_last` is {n}, but the fine-tuning wrote {} checkpoints here", order.len());
+        return Err(PipelineError::Policy { path: trajectory.to_path_buf(), message });
+    }
+    let last: Vec<usize> = order.split_off(order.len() - n);
+    let (newest, first) = (last[last.len() - 1], last[0]);
+    if let Some(&i) = last.iter().find(|&&i| policies[i].config() != policies[first].config()) {
+        let message = format!("its model config differs from that of {}", dirs[first].display());
+        return Err(PipelineError::Policy { path: dirs[i].clone(), message });
+    }
+    let models: Vec<policy::model::ActorCritic> = last.iter().map(|&i| policies[i].model().clone()).collect();
+    let model = policy::model::average(&models).map_err(failed(trajectory))?;
+    let config = policies[newest].config().clone();
+    let averaged = policy::inference::Policy::new(model, config, policies[newest].version());
+    let config_toml = read_string(&dirs[newest].join(CONFIG_FILE)).map_err(|e| failed(&dirs[newest])(e.into()))?;
+    let versions: Vec<u64> = last.iter().map(|&i| policies[i].version()).collect();
+    let notes = serde_json::json!({
+        "average_of": last.iter().map(|&i| &dirs[i]).collect::<Vec<_>>(),
+        "versions": versions,
+        "formula": "the mean of the checkpoints' parameters, parameter by parameter",
+    });
+    save_policy(root, "average", &averaged, &config_toml, &notes).map_err(failed(root))?;
+    eprintln!("[pipeline] averaged the checkpoints {versions:?} of {} into {}", trajectory.display(), root.display());
+    Ok(root.to_path_buf())
+}
+
 /// Waits for `name`'s `listening` line and returns its URL.
 pub(crate) fn listening(cluster: &mut Cluster, name: &str, stop: &AtomicBool) -> Result<String, PipelineError> {
     cluster.wait_for(Some(Duration::from_secs(120)), stop, |e| match &e.event {
@@ -1188,4 +1270,57 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PipelineErro
 /// 32 hex characters from the kernel's random source.
 fn random_token() -> Result<String, PipelineError> {
     plumbing::process::random_token().map_err(|e| PipelineError::io(Path::new("/dev/urandom"), e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use policy::checkpoint::{CONFIG_FILE, load_policy, read_string, resolve, save_policy};
+    use policy::model::parameter_values;
+
+    /// Two checkpoints of one kept training run (docs/seeds-held, seed 1): the baseline and
+    /// the fine-tuned DR-MARL, of the same network.
+    fn kept_checkpoints() -> Vec<PathBuf> {
+        let run = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/seeds-held/before/seed-1");
+        ["baseline", "dr-marl"].iter().map(|stage| resolve(&run.join(stage).join("checkpoints")).unwrap()).collect()
+    }
+
+    #[test]
+    fn a_tail_average_is_the_mean_of_the_newest_checkpoints() {
+        let kept = kept_checkpoints();
+        let (baseline, tuned) = (load_policy(&kept[0]).unwrap(), load_policy(&kept[1]).unwrap());
+        let config_toml = read_string(&kept[1].join(CONFIG_FILE)).unwrap();
+        // A trajectory of three checkpoints, in folders whose names do not follow the versions:
+        // version 230 the tuned weights, 220 the baseline's, 210 the tuned ones again.
+        let trajectory = tempfile::tempdir().unwrap();
+        for (folder, source, version) in [("a", &tuned, 230), ("b", &baseline, 220), ("c", &tuned, 210)] {
+            let policy = policy::inference::Policy::new(source.model().clone(), source.config().clone(), version);
+            let dir =
+                save_policy(&trajectory.path().join(folder), "update", &policy, &config_toml, &serde_json::json!({}))
+                    .unwrap();
+            std::fs::rename(dir, trajectory.path().join(format!("update-{folder}"))).unwrap();
+        }
+        let out = tempfile::tempdir().unwrap();
+        let root = out.path().join("average");
+        assert_eq!(average_policies(trajectory.path(), 2, &root).unwrap(), root);
+        let averaged = load_policy(&resolve(&root).unwrap()).unwrap();
+        assert_eq!(averaged.version(), 230, "the newest checkpoint's version");
+        let (a, b) = (parameter_values(baseline.model()).concat(), parameter_values(tuned.model()).concat());
+        assert_ne!(a, b, "the two kept checkpoints differ, so the test tells an average from either");
+        let mean = parameter_values(averaged.model()).concat();
+        assert_eq!(mean.len(), a.len());
+        let off = mean.iter().zip(a.iter().zip(&b)).fold(0.0f32, |m, (z, (x, y))| m.max((z - (x + y) / 2.0).abs()));
+        assert!(off <= 1e-6, "the average of versions 220 and 230 is off their mean by {off}");
+        let provenance = std::fs::read_to_string(resolve(&root).unwrap().join("provenance.json")).unwrap();
+        assert!(
+            provenance.contains("220") && provenance.contains("230") && !provenance.contains("210"),
+            "{provenance}"
+        );
+        // Written once: a second call keeps the first average.
+        average_policies(trajectory.path(), 3, &root).unwrap();
+        assert!(parameter_values(load_policy(&resolve(&root).unwrap()).unwrap().model()).concat() == mean);
+        // More checkpoints asked for than written is an error that says how many there are.
+        let error = average_policies(trajectory.path(), 4, &out.path().join("four")).unwrap_err().to_string();
+        assert!(error.contains("`dr_marl.average_last` is 4, but the fine-tuning wrote 3 checkpoints"), "{error}");
+    }
 }

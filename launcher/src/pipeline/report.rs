@@ -199,9 +199,10 @@ pub(crate) fn controller_order(records: &Records) -> Vec<String> {
         "mp-clone" => 3,
         "marl" => 4,
         "dr-marl-tuned" => 5,
-        "dr-marl" => 6,
-        "dr-marl-cotrain" => 7,
-        _ => 8,
+        "dr-marl-last" => 6,
+        "dr-marl" => 7,
+        "dr-marl-cotrain" => 8,
+        _ => 9,
     };
     let mut names: Vec<String> = records.keys().cloned().collect();
     names.sort_by_key(|n| (rank(n), n.clone()));
@@ -360,6 +361,16 @@ fn signal_timing(md: &mut String, config: &PipelineConfig) {
             b = config.dr_marl.blend
         );
     }
+    if config.dr_marl.average_last > 1 && config.dr_marl.selection.is_none() {
+        let _ = writeln!(
+            md,
+            "θ_fine-tuned (`dr_marl.average_last`): the parameter mean of the fine-tuning's last {n} checkpoints, \
+             one every {every} updates (tail averaging); `dr-marl-last` is the same blend of the last checkpoint \
+             alone, the rule before.\n",
+            n = config.dr_marl.average_last,
+            every = config.learner.service.checkpoint_every
+        );
+    }
 }
 
 fn stats(records: &Records, controller: &str, group: u32, metric: Metric) -> Option<MeanCi> {
@@ -453,12 +464,13 @@ pub fn worst_case_sentence(records: &Records, groups: &[u32], alpha: f64) -> Str
 }
 
 /// The pairs compared seed by seed: (a, b) for the difference b − a.
-const PAIRS: [(&str, &str); 6] = [
+const PAIRS: [(&str, &str); 7] = [
     ("marl", "dr-marl"),
     ("max-pressure", "dr-marl"),
     ("max-pressure", "marl"),
     ("marl", "dr-marl-tuned"),
     ("dr-marl-tuned", "dr-marl"),
+    ("dr-marl-last", "dr-marl"),
     ("marl", "dr-marl-cotrain"),
 ];
 
