@@ -862,19 +862,20 @@ impl Pipeline {
     /// `stage`'s weights ([`Self::fine_tuned`]) and the baseline's, written once as a policy
     /// checkpoint into `DIR/<stage>/blend/` (with a `provenance.json`); its folder.
     fn blended(&self, stage: &str) -> Result<PathBuf, PipelineError> {
-        let tuned_root = self.fine_tuned(stage)?;
-        let tuned_dir = policy::checkpoint::resolve(&tuned_root)
-            .map_err(|e| PipelineError::Policy { path: tuned_root.clone(), message: e.to_string() })?;
-        self.blend(&tuned_dir, &self.dir(stage).join("blend"))
+        self.blend_root(&self.fine_tuned(stage)?, &self.dir(stage).join("blend"))
     }
 
     /// With `dr_marl.average_last` above 1, the same blend of `stage`'s last checkpoint alone
     /// (the rule before), into `DIR/<stage>/blend-last/`: evaluated as `dr-marl-last`.
     fn blend_last(&self, stage: &str) -> Result<PathBuf, PipelineError> {
-        let tuned_root = self.dir(stage).join("checkpoints");
-        let tuned_dir = policy::checkpoint::resolve(&tuned_root)
-            .map_err(|e| PipelineError::Policy { path: tuned_root.clone(), message: e.to_string() })?;
-        self.blend(&tuned_dir, &self.dir(stage).join("blend-last"))
+        self.blend_root(&self.dir(stage).join("checkpoints"), &self.dir(stage).join("blend-last"))
+    }
+
+    /// [`Self::blend`] of the checkpoint `tuned_root` resolves to.
+    fn blend_root(&self, tuned_root: &Path, root: &Path) -> Result<PathBuf, PipelineError> {
+        let tuned_dir = policy::checkpoint::resolve(tuned_root)
+            .map_err(|e| PipelineError::Policy { path: tuned_root.to_path_buf(), message: e.to_string() })?;
+        self.blend(&tuned_dir, root)
     }
 
     /// Whether `stage`'s fine-tuned weights are a tail average (`dr_marl.average_last` above 1;
@@ -1178,36 +1179,34 @@ pub fn average_policies(trajectory: &Path, n: usize, root: &Path) -> Result<Path
         let path = path.to_path_buf();
         move |e: policy::error::PolicyError| PipelineError::Policy { path, message: e.to_string() }
     };
-    let dirs: Vec<PathBuf> = std::fs::read_dir(trajectory)
-        .map_err(|e| PipelineError::io(trajectory, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join(LEARNER_FILE).is_file())
-        .collect();
-    let mut policies = Vec::with_capacity(dirs.len());
-    for dir in &dirs {
-        policies.push(load_policy(dir).map_err(failed(dir))?);
+    let mut checkpoints: Vec<(PathBuf, policy::inference::Policy)> = Vec::new();
+    for entry in std::fs::read_dir(trajectory).map_err(|e| PipelineError::io(trajectory, e))? {
+        let dir = entry.map_err(|e| PipelineError::io(trajectory, e))?.path();
+        if dir.join(LEARNER_FILE).is_file() {
+            let policy = load_policy(&dir).map_err(failed(&dir))?;
+            checkpoints.push((dir, policy));
+        }
     }
-    let mut order: Vec<usize> = (0..dirs.len()).collect();
-    order.sort_by_key(|&i| policies[i].version());
-    if order.len() < n {
+    if checkpoints.len() < n {
         let message =
-            format!("`dr_marl.average_last` is {n}, but the fine-tuning wrote {} checkpoints here", order.len());
+            format!("`dr_marl.average_last` is {n}, but the fine-tuning wrote {} checkpoints here", checkpoints.len());
         return Err(PipelineError::Policy { path: trajectory.to_path_buf(), message });
     }
-    let last: Vec<usize> = order.split_off(order.len() - n);
-    let (newest, first) = (last[last.len() - 1], last[0]);
-    if let Some(&i) = last.iter().find(|&&i| policies[i].config() != policies[first].config()) {
-        let message = format!("its model config differs from that of {}", dirs[first].display());
-        return Err(PipelineError::Policy { path: dirs[i].clone(), message });
+    checkpoints.sort_by_key(|(_, p)| p.version());
+    let last = &checkpoints[checkpoints.len() - n..];
+    let (first_dir, first) = &last[0];
+    if let Some((dir, _)) = last.iter().find(|(_, p)| p.config() != first.config()) {
+        let message = format!("its model config differs from that of {}", first_dir.display());
+        return Err(PipelineError::Policy { path: dir.clone(), message });
     }
-    let models: Vec<policy::model::ActorCritic> = last.iter().map(|&i| policies[i].model().clone()).collect();
+    let (newest_dir, newest) = &last[n - 1];
+    let models: Vec<policy::model::ActorCritic> = last.iter().map(|(_, p)| p.model().clone()).collect();
     let model = policy::model::average(&models).map_err(failed(trajectory))?;
-    let config = policies[newest].config().clone();
-    let averaged = policy::inference::Policy::new(model, config, policies[newest].version());
-    let config_toml = read_string(&dirs[newest].join(CONFIG_FILE)).map_err(|e| failed(&dirs[newest])(e.into()))?;
-    let versions: Vec<u64> = last.iter().map(|&i| policies[i].version()).collect();
+    let averaged = policy::inference::Policy::new(model, newest.config().clone(), newest.version());
+    let config_toml = read_string(&newest_dir.join(CONFIG_FILE)).map_err(|e| failed(newest_dir)(e.into()))?;
+    let versions: Vec<u64> = last.iter().map(|(_, p)| p.version()).collect();
     let notes = serde_json::json!({
-        "average_of": last.iter().map(|&i| &dirs[i]).collect::<Vec<_>>(),
+        "average_of": last.iter().map(|(dir, _)| dir).collect::<Vec<_>>(),
         "versions": versions,
         "formula": "the mean of the checkpoints' parameters, parameter by parameter",
     });
